@@ -1,0 +1,1 @@
+//! Glue between quadsim and rl, shared by the example binaries (being written).

@@ -1,0 +1,1 @@
+//! FiLM, FiLM*, multihead layers and conditioning encoders on candle-nn (being written).

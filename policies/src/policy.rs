@@ -1,0 +1,48 @@
+//! The conditioned-policy and value-function traits that learners (`rl`) program against.
+//!
+//! Contract (other crates rely on it; extend, do not change):
+//! - Inputs are batched candle tensors on the CPU: `obs` of shape `(b, obs_dim)` holding **raw**
+//!   observations (the network applies its own frozen observation normalizer first), and `cond`
+//!   of shape `(b, cond_dim)` holding the **raw** user conditioning in physical units (e.g. max
+//!   TWR 3.2); the network applies its own encoder (continuous or one-hot) internally.
+//! - The action distribution is a diagonal Gaussian with a state-independent learned log-std.
+//! - Observation normalization is part of the network: `set_obs_normalizer(mean, std)` freezes
+//!   `(obs - mean) / std` as the first operation (identity until set), and it is saved with it.
+//! - `named_vars()` lists every trainable variable in a stable order with a stable name, so that
+//!   a learner can build an optimizer, clip gradients and checkpoint moments by name.
+
+use candle_core::{Result, Tensor, Var};
+
+/// A policy mapping (observation, conditioning) to a diagonal Gaussian over actions.
+pub trait ConditionedPolicy {
+    /// Length of one observation row.
+    fn obs_dim(&self) -> usize;
+    /// Length of one raw conditioning row.
+    fn cond_dim(&self) -> usize;
+    /// Length of one action row.
+    fn action_dim(&self) -> usize;
+    /// Mean action.
+    ///
+    /// # Shapes
+    /// `obs: (b, obs_dim)`, `cond: (b, cond_dim)` -> `(b, action_dim)`
+    fn mean(&self, obs: &Tensor, cond: &Tensor) -> Result<Tensor>;
+    /// The state-independent log standard deviation, shape `(action_dim,)`.
+    fn log_std(&self) -> Tensor;
+    /// Every trainable variable, in a stable order, with its tensor name in the saved file.
+    fn named_vars(&self) -> Vec<(String, Var)>;
+    /// Freeze the observation normalization `(obs - mean) / std` (each of length `obs_dim`).
+    fn set_obs_normalizer(&mut self, mean: &[f32], std: &[f32]) -> Result<()>;
+}
+
+/// A state-value function over the same inputs as the policy.
+pub trait ValueFunction {
+    /// State value.
+    ///
+    /// # Shapes
+    /// `obs: (b, obs_dim)`, `cond: (b, cond_dim)` -> `(b,)`
+    fn value(&self, obs: &Tensor, cond: &Tensor) -> Result<Tensor>;
+    /// Every trainable variable, in a stable order, with its tensor name in the saved file.
+    fn named_vars(&self) -> Vec<(String, Var)>;
+    /// Freeze the observation normalization `(obs - mean) / std` (each of length `obs_dim`).
+    fn set_obs_normalizer(&mut self, mean: &[f32], std: &[f32]) -> Result<()>;
+}

@@ -1,0 +1,1 @@
+//! Quadrotor racing simulator (being written).

@@ -1,0 +1,73 @@
+//! The batched, tensor-free vector-environment interface that PPO consumes.
+//!
+//! `rl` owns this trait (the consumer side) so that any simulator can plug in by
+//! implementing it in an adapter, without depending on candle. All buffers are flat,
+//! row-major `f32` / `bool` slices:
+//!
+//! | buffer | length | meaning |
+//! |---|---|---|
+//! | `observations()` | `num_envs * obs_dim` | current observation of each env (raw, un-normalized) |
+//! | `conditioning()` | `num_envs * cond_dim` | current user conditioning of each env, raw physical units |
+//! | `rewards()` | `num_envs` | reward of the last `step` |
+//! | `terminated()` | `num_envs` | the last `step` ended the episode by a terminal event (no bootstrap) |
+//! | `truncated()` | `num_envs` | the last `step` ended the episode by a time limit (bootstrap from the final observation) |
+//! | `final_observations()` | `num_envs * obs_dim` | last observation of the episode that just ended; rows valid only where `terminated || truncated` |
+//! | `final_conditioning()` | `num_envs * cond_dim` | conditioning of the episode that just ended; same validity |
+//!
+//! Autoreset (Gymnasium "same-step" mode): an env whose episode ends in `step` is reset inside
+//! that same call; `observations()` then holds the first observation of the new episode and
+//! `final_observations()` the last observation of the old one.
+
+/// Sizes of a batched environment.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct EnvSpec {
+    /// Number of parallel environments.
+    pub num_envs: usize,
+    /// Length of one observation row.
+    pub obs_dim: usize,
+    /// Length of one action row. Actions are nominally in `[-1, 1]`; the env clips.
+    pub action_dim: usize,
+    /// Length of one conditioning row (0 for an unconditioned task).
+    pub cond_dim: usize,
+}
+
+/// Statistics of one finished episode, reported by the step that ended it.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct EpisodeInfo {
+    /// Index of the env whose episode ended.
+    pub env: usize,
+    /// Undiscounted sum of rewards of the episode.
+    pub episode_return: f32,
+    /// Number of steps in the episode.
+    pub length: u32,
+    /// Whether it ended by termination (true) or truncation (false).
+    pub terminated: bool,
+}
+
+/// A batch of environments stepped together. See the module docs for the buffer layout.
+pub trait VecEnv {
+    /// Sizes of this batch.
+    fn spec(&self) -> EnvSpec;
+    /// Reseed and reset every env. Equal seeds must give equal episodes.
+    fn reset(&mut self, seed: u64);
+    /// Step every env with `actions` (`num_envs * action_dim`), with same-step autoreset.
+    fn step(&mut self, actions: &[f32]);
+    /// Current observations, `num_envs * obs_dim`.
+    fn observations(&self) -> &[f32];
+    /// Current conditioning, `num_envs * cond_dim`.
+    fn conditioning(&self) -> &[f32];
+    /// Rewards of the last step, `num_envs`.
+    fn rewards(&self) -> &[f32];
+    /// Termination flags of the last step, `num_envs`.
+    fn terminated(&self) -> &[bool];
+    /// Truncation flags of the last step, `num_envs`.
+    fn truncated(&self) -> &[bool];
+    /// Final observations of episodes that ended in the last step, `num_envs * obs_dim`.
+    fn final_observations(&self) -> &[f32];
+    /// Conditioning of episodes that ended in the last step, `num_envs * cond_dim`.
+    fn final_conditioning(&self) -> &[f32];
+    /// Episodes that ended in the last step (empty if none). Default: none reported.
+    fn episode_infos(&self) -> &[EpisodeInfo] {
+        &[]
+    }
+}

@@ -1,0 +1,3 @@
+//! PPO for conditioned policies (being written).
+pub mod env;
+pub use env::{EnvSpec, EpisodeInfo, VecEnv};
