@@ -1,0 +1,287 @@
+//! Physical parameters of the quadrotor ([`QuadParams`]), loadable from TOML.
+//!
+//! Defaults are the paper's racing quadrotor (Table I: mass 0.807 kg, 36 N max thrust,
+//! TWR 4.5, inertia diag(2.5, 2.1, 4.3) g m^2) completed with the public UZH-RPG model of
+//! the same class (agile_flight `kingfisher.yaml`, flightmare), see DESIGN.md section 3.
+//!
+//! Rotor order and spin directions (default, flightmare convention), body x forward,
+//! y left, z up:
+//!
+//! | rotor | position (m) | position | yaw torque sign | spin seen from above |
+//! |---|---|---|---|---|
+//! | 1 | (+0.0775, -0.10, 0) | front right | +1 | clockwise |
+//! | 2 | (-0.0775, +0.10, 0) | rear left | +1 | clockwise |
+//! | 3 | (-0.0775, -0.10, 0) | rear right | -1 | counter-clockwise |
+//! | 4 | (+0.0775, +0.10, 0) | front left | -1 | counter-clockwise |
+//!
+//! A rotor spinning clockwise seen from above produces a reaction torque `+c_d Omega^2`
+//! about body +z.
+
+use crate::error::{check_finite, check_finite_slice, check_non_negative, check_positive, invalid, Result};
+use crate::residual::ResidualCoeffs;
+use serde::{Deserialize, Serialize};
+use std::path::Path;
+
+/// Initial state used by the replay tool (and by [`crate::dynamics::QuadState::from_initial`]).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct InitialState {
+    /// World position `p` (m). Default origin.
+    pub position: [f64; 3],
+    /// World-from-body unit quaternion `(w, x, y, z)`; normalized on use. Default identity.
+    pub quaternion: [f64; 4],
+    /// World velocity (m/s). Default zero.
+    pub velocity: [f64; 3],
+    /// Body rates (rad/s). Default zero.
+    pub omega: [f64; 3],
+    /// Motor speeds (rad/s); `None` = hover speed `sqrt(m g / (4 c_l))`. Default `None`.
+    pub motor_speeds: Option<[f64; 4]>,
+}
+
+impl Default for InitialState {
+    fn default() -> Self {
+        Self {
+            position: [0.0; 3],
+            quaternion: [1.0, 0.0, 0.0, 0.0],
+            velocity: [0.0; 3],
+            omega: [0.0; 3],
+            motor_speeds: None,
+        }
+    }
+}
+
+/// Physical parameters of the quadrotor and its low-level controller.
+///
+/// Every field has a default (the paper's platform); a TOML file may override any subset.
+/// Unknown fields are rejected.
+///
+/// ```
+/// let p = quadsim::QuadParams::from_toml_str("mass = 1.0").unwrap();
+/// assert_eq!(p.mass, 1.0);
+/// assert!(quadsim::QuadParams::from_toml_str("mass = -1.0").is_err());
+/// assert!(quadsim::QuadParams::from_toml_str("mas = 1.0").is_err());
+/// ```
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct QuadParams {
+    /// Mass `m` (kg). Default 0.807 (paper Table I).
+    pub mass: f64,
+    /// Diagonal of the inertia `J` (kg m^2). Default (2.5e-3, 2.1e-3, 4.3e-3) (paper Table I).
+    pub inertia: [f64; 3],
+    /// Gravity magnitude `g` (m/s^2), acting along world -z. Default 9.81.
+    pub gravity: f64,
+    /// Rotor positions `r_P,i` in the body frame (m), order in the module docs.
+    /// Default (+-0.0775, +-0.10, 0) "cross" (DESIGN.md s3).
+    pub rotor_positions: [[f64; 3]; 4],
+    /// Yaw reaction torque sign of each rotor (+1 or -1). Default (+1, +1, -1, -1).
+    pub rotor_yaw_signs: [f64; 4],
+    /// Thrust coefficient `c_l` (N/(rad/s)^2): `f_i = c_l Omega_i^2`.
+    /// Default 1.148e-6 = 36 N / (4 * 2800^2) (DESIGN.md s3).
+    pub thrust_coeff: f64,
+    /// Yaw torque per newton of thrust `kappa` (m): `c_d = kappa c_l`. Default 0.022.
+    pub kappa: f64,
+    /// Motor time constant `k_mot` (s), first-order: `Omega_dot = (Omega_cmd - Omega) / k_mot`.
+    /// Default 0.033 (kingfisher.yaml).
+    pub motor_time_constant: f64,
+    /// Minimum motor speed (rad/s). Default 150.
+    pub motor_omega_min: f64,
+    /// Maximum motor speed (rad/s). Default 2800.
+    pub motor_omega_max: f64,
+    /// Per-motor thrust clamp of the allocation (N), `[0, motor_thrust_max]`. Default 9.0
+    /// (= c_l 2800^2; DESIGN.md s3).
+    pub motor_thrust_max: f64,
+    /// Body-rate limits of the action range (rad/s), roll, pitch, yaw. Default (10, 10, 4).
+    pub body_rate_max: [f64; 3],
+    /// Proportional gains `K` of the body-rate controller (1/s). Default (20, 20, 41).
+    pub rate_gains: [f64; 3],
+    /// Gray-box residual aerodynamics coefficients. Default: linear body drag + induced lift.
+    pub residual: ResidualCoeffs,
+    /// Initial state for the replay tool. Default: at rest at the origin, hover motor speed.
+    pub initial: InitialState,
+}
+
+impl Default for QuadParams {
+    fn default() -> Self {
+        let (lx, ly) = (0.0775, 0.10);
+        Self {
+            mass: 0.807,
+            inertia: [2.5e-3, 2.1e-3, 4.3e-3],
+            gravity: 9.81,
+            rotor_positions: [[lx, -ly, 0.0], [-lx, ly, 0.0], [-lx, -ly, 0.0], [lx, ly, 0.0]],
+            rotor_yaw_signs: [1.0, 1.0, -1.0, -1.0],
+            thrust_coeff: 1.148e-6,
+            kappa: 0.022,
+            motor_time_constant: 0.033,
+            motor_omega_min: 150.0,
+            motor_omega_max: 2800.0,
+            motor_thrust_max: 9.0,
+            body_rate_max: [10.0, 10.0, 4.0],
+            rate_gains: [20.0, 20.0, 41.0],
+            residual: ResidualCoeffs::default(),
+            initial: InitialState::default(),
+        }
+    }
+}
+
+impl QuadParams {
+    /// Parses TOML (any subset of fields) and validates.
+    pub fn from_toml_str(s: &str) -> Result<Self> {
+        let p: Self = crate::error::from_toml(s, None)?;
+        p.validate()?;
+        Ok(p)
+    }
+
+    /// Reads a TOML file and validates.
+    pub fn from_toml_file(path: impl AsRef<Path>) -> Result<Self> {
+        let path = path.as_ref();
+        let s = crate::error::read_file(path)?;
+        let p: Self = crate::error::from_toml(&s, Some(path.to_path_buf()))?;
+        p.validate()?;
+        Ok(p)
+    }
+
+    /// Maximum collective thrust `4 * motor_thrust_max` capped by `4 c_l Omega_max^2` (N).
+    pub fn max_total_thrust(&self) -> f64 {
+        4.0 * self
+            .motor_thrust_max
+            .min(self.thrust_coeff * self.motor_omega_max * self.motor_omega_max)
+    }
+
+    /// Maximum mass-normalized collective thrust `c_max` (m/s^2); 44.6 for the defaults.
+    pub fn c_max(&self) -> f64 {
+        self.max_total_thrust() / self.mass
+    }
+
+    /// Maximum thrust-to-weight ratio `c_max / g`; 4.55 for the defaults.
+    pub fn max_twr(&self) -> f64 {
+        self.c_max() / self.gravity
+    }
+
+    /// Motor speed at which the four rotors carry the weight (rad/s): `sqrt(m g / (4 c_l))`.
+    pub fn hover_motor_speed(&self) -> f64 {
+        (self.mass * self.gravity / (4.0 * self.thrust_coeff)).sqrt()
+    }
+
+    /// Rejects non-physical values with an error naming the field.
+    pub fn validate(&self) -> Result<()> {
+        check_positive("mass", self.mass)?;
+        for (i, j) in self.inertia.iter().enumerate() {
+            check_positive(&format!("inertia[{i}]"), *j)?;
+        }
+        check_non_negative("gravity", self.gravity)?;
+        for (i, r) in self.rotor_positions.iter().enumerate() {
+            check_finite_slice(&format!("rotor_positions[{i}]"), r)?;
+        }
+        for (i, s) in self.rotor_yaw_signs.iter().enumerate() {
+            if *s != 1.0 && *s != -1.0 {
+                return Err(invalid(format!("rotor_yaw_signs[{i}]"), format!("must be +1 or -1, got {s}")));
+            }
+        }
+        check_positive("thrust_coeff", self.thrust_coeff)?;
+        check_finite("kappa", self.kappa)?;
+        check_positive("motor_time_constant", self.motor_time_constant)?;
+        check_non_negative("motor_omega_min", self.motor_omega_min)?;
+        check_positive("motor_omega_max", self.motor_omega_max)?;
+        if self.motor_omega_min > self.motor_omega_max {
+            return Err(invalid(
+                "motor_omega_min",
+                format!(
+                    "must be <= motor_omega_max ({}), got {}",
+                    self.motor_omega_max, self.motor_omega_min
+                ),
+            ));
+        }
+        check_positive("motor_thrust_max", self.motor_thrust_max)?;
+        for (i, w) in self.body_rate_max.iter().enumerate() {
+            check_positive(&format!("body_rate_max[{i}]"), *w)?;
+        }
+        for (i, k) in self.rate_gains.iter().enumerate() {
+            check_positive(&format!("rate_gains[{i}]"), *k)?;
+        }
+        if self.max_total_thrust() <= self.mass * self.gravity {
+            return Err(invalid(
+                "motor_thrust_max",
+                format!(
+                    "maximum total thrust {:.3} N cannot lift the weight {:.3} N",
+                    self.max_total_thrust(),
+                    self.mass * self.gravity
+                ),
+            ));
+        }
+        // allocation must be invertible: checked by building it
+        crate::control::allocation_matrix(self)
+            .try_inverse()
+            .ok_or_else(|| invalid("rotor_positions", "rotor layout gives a singular allocation matrix"))?;
+        self.residual.validate()?;
+        let init = &self.initial;
+        check_finite_slice("initial.position", &init.position)?;
+        check_finite_slice("initial.quaternion", &init.quaternion)?;
+        let qn: f64 = init.quaternion.iter().map(|x| x * x).sum::<f64>().sqrt();
+        if qn < 1e-9 {
+            return Err(invalid("initial.quaternion", "must not be zero"));
+        }
+        check_finite_slice("initial.velocity", &init.velocity)?;
+        check_finite_slice("initial.omega", &init.omega)?;
+        if let Some(m) = init.motor_speeds {
+            for (i, w) in m.iter().enumerate() {
+                let f = format!("initial.motor_speeds[{i}]");
+                check_finite(&f, *w)?;
+                if *w < self.motor_omega_min || *w > self.motor_omega_max {
+                    return Err(invalid(
+                        f,
+                        format!(
+                            "must be in [{}, {}], got {w}",
+                            self.motor_omega_min, self.motor_omega_max
+                        ),
+                    ));
+                }
+            }
+        }
+        Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use approx::assert_relative_eq;
+
+    #[test]
+    fn defaults_match_paper_table_1() {
+        let p = QuadParams::default();
+        p.validate().unwrap();
+        assert_relative_eq!(p.max_total_thrust(), 36.0, epsilon = 0.01);
+        assert_relative_eq!(p.c_max(), 44.6, epsilon = 0.05);
+        assert_relative_eq!(p.max_twr(), 4.55, epsilon = 0.01);
+        // hover: 4 c_l W^2 = m g
+        let w = p.hover_motor_speed();
+        assert_relative_eq!(4.0 * p.thrust_coeff * w * w, 0.807 * 9.81, epsilon = 1e-9);
+    }
+
+    #[test]
+    fn bad_values_are_rejected_with_field_name() {
+        let cases = [
+            ("mass = -1.0", "mass"),
+            ("inertia = [0.0, 1e-3, 1e-3]", "inertia[0]"),
+            ("motor_omega_min = 3000.0", "motor_omega_min"),
+            ("thrust_coeff = nan", "thrust_coeff"),
+            ("motor_time_constant = 0.0", "motor_time_constant"),
+            ("rotor_yaw_signs = [1.0, 1.0, 1.0, 0.5]", "rotor_yaw_signs[3]"),
+            ("motor_thrust_max = 1.0", "motor_thrust_max"),
+            ("[initial]\nquaternion = [0.0, 0.0, 0.0, 0.0]", "initial.quaternion"),
+        ];
+        for (src, field) in cases {
+            let e = QuadParams::from_toml_str(src).unwrap_err();
+            assert!(e.to_string().contains(field), "{src}: {e}");
+        }
+        let e = QuadParams::from_toml_str("masss = 1.0").unwrap_err();
+        assert!(e.to_string().contains("masss"), "{e}");
+    }
+
+    #[test]
+    fn toml_round_trip() {
+        let p = QuadParams::default();
+        let s = toml::to_string(&p).unwrap();
+        assert_eq!(QuadParams::from_toml_str(&s).unwrap(), p);
+    }
+}

@@ -1,0 +1,453 @@
+//! Race tracks: gates, the built-in tracks, TOML loading and crossing geometry.
+//!
+//! A gate has a center (m, world), a heading yaw (deg, about world +z) and a square opening
+//! (m). Its local x axis `n = (cos yaw, sin yaw, 0)` is the pass direction; local y is
+//! `(-sin yaw, cos yaw, 0)`, local z is world z. The frame rim around the opening is
+//! `rim` wide (default 0.275 m). DESIGN.md section 4:
+//!
+//! * **pass**: the segment between two consecutive physics positions crosses the gate plane in
+//!   `+x` with the in-plane `l_inf` distance to the center below `opening / 2`;
+//! * **collision**: the segment crosses the plane inside the outer rim (`l_inf` in
+//!   `[opening/2, opening/2 + rim]`), or crosses backwards (`-x`) through the opening;
+//! * crossing a gate that is not the next one forward through its opening is neither.
+//!
+//! Crossing is tested on the segment, so no speed tunnels through a gate. The vehicle is a
+//! point (its arms are not modelled). The world is an axis-aligned box; leaving it or going
+//! below its floor (`min[2]`) is a crash.
+//!
+//! Track TOML (unknown fields are rejected):
+//!
+//! ```toml
+//! name = "my track"
+//! [[gates]]
+//! center = [0.0, 0.0, 2.0]
+//! heading_deg = 0.0
+//! # opening = 1.5   rim = 0.275   (optional, per gate)
+//! [[gates]]
+//! center = [6.0, 0.0, 2.0]
+//! heading_deg = 180.0
+//! [start]
+//! position = [-3.0, 0.0, 0.5]
+//! yaw_deg = 0.0
+//! [world_box]
+//! min = [-10.0, -10.0, 0.05]
+//! max = [10.0, 10.0, 6.0]
+//! ```
+
+use crate::error::{check_finite, check_finite_slice, check_non_negative, check_positive, invalid, Result};
+use nalgebra::Vector3;
+use serde::{Deserialize, Serialize};
+use std::path::Path;
+
+fn default_opening() -> f64 {
+    1.5
+}
+fn default_rim() -> f64 {
+    0.275
+}
+
+/// One race gate.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Gate {
+    /// Center (m, world).
+    pub center: [f64; 3],
+    /// Heading: yaw of the pass direction about world +z (deg).
+    pub heading_deg: f64,
+    /// Side of the square opening (m). Default 1.5.
+    #[serde(default = "default_opening")]
+    pub opening: f64,
+    /// Width of the frame rim around the opening (m). Default 0.275.
+    #[serde(default = "default_rim")]
+    pub rim: f64,
+}
+
+impl Gate {
+    /// A gate with the default 1.5 m opening and 0.275 m rim.
+    pub fn new(center: [f64; 3], heading_deg: f64) -> Self {
+        Self {
+            center,
+            heading_deg,
+            opening: default_opening(),
+            rim: default_rim(),
+        }
+    }
+
+    /// Center as a vector (m).
+    pub fn center_vec(&self) -> Vector3<f64> {
+        Vector3::from(self.center)
+    }
+
+    /// Pass direction (gate x axis), a unit vector in the horizontal plane.
+    pub fn normal(&self) -> Vector3<f64> {
+        let (s, c) = self.heading_deg.to_radians().sin_cos();
+        Vector3::new(c, s, 0.0)
+    }
+
+    /// In-plane horizontal axis (gate y axis).
+    pub fn lateral(&self) -> Vector3<f64> {
+        let (s, c) = self.heading_deg.to_radians().sin_cos();
+        Vector3::new(-s, c, 0.0)
+    }
+
+    /// The four inner corners of the opening (m, world), order: (+y,+z), (-y,+z), (-y,-z), (+y,-z)
+    /// in gate coordinates (top-left, top-right, bottom-right, bottom-left seen from behind).
+    pub fn corners(&self) -> [Vector3<f64>; 4] {
+        let h = 0.5 * self.opening;
+        let c = self.center_vec();
+        let l = self.lateral() * h;
+        let u = Vector3::new(0.0, 0.0, h);
+        [c + l + u, c - l + u, c - l - u, c + l - u]
+    }
+
+    fn validate(&self, field: &str) -> Result<()> {
+        check_finite_slice(&format!("{field}.center"), &self.center)?;
+        check_finite(&format!("{field}.heading_deg"), self.heading_deg)?;
+        check_positive(&format!("{field}.opening"), self.opening)?;
+        check_non_negative(&format!("{field}.rim"), self.rim)?;
+        Ok(())
+    }
+}
+
+/// Start pose of a track (evaluation laps begin here, at rest, hover motor speed).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct StartPose {
+    /// Position (m, world).
+    pub position: [f64; 3],
+    /// Yaw (deg).
+    pub yaw_deg: f64,
+}
+
+/// Axis-aligned world box (m); `min[2]` is the floor.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct WorldBox {
+    /// Lower corner (m).
+    pub min: [f64; 3],
+    /// Upper corner (m).
+    pub max: [f64; 3],
+}
+
+impl WorldBox {
+    /// Whether `p` is inside (inclusive).
+    #[inline]
+    pub fn contains(&self, p: &Vector3<f64>) -> bool {
+        (0..3).all(|i| p[i] >= self.min[i] && p[i] <= self.max[i])
+    }
+}
+
+/// The three tracks of the paper, built in (DESIGN.md section 4).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum BuiltinTrack {
+    /// Split-S: 7 gates incl. the stacked double gate (uzh-rpg/marl-racing `track.yaml`).
+    SplitS,
+    /// Square: 4 gates on the corners of a 10 m square at z = 2 m (this project's own).
+    Square,
+    /// Figure-8: 6 gates, crossing at the origin, z = 2 m (this project's own).
+    Figure8,
+}
+
+/// A race track: an ordered, closed loop of gates with a start pose and a world box.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Track {
+    /// Human-readable name.
+    pub name: String,
+    /// Gates in pass order; after the last comes the first again (laps).
+    pub gates: Vec<Gate>,
+    /// Start pose.
+    pub start: StartPose,
+    /// World box.
+    pub world_box: WorldBox,
+}
+
+impl Track {
+    /// One of the built-in tracks.
+    pub fn builtin(which: BuiltinTrack) -> Self {
+        match which {
+            BuiltinTrack::SplitS => Self::split_s(),
+            BuiltinTrack::Square => Self::square(),
+            BuiltinTrack::Figure8 => Self::figure8(),
+        }
+    }
+
+    /// Split-S (DESIGN.md s4): start (-5.0, 4.7, 0.61) yaw -45 deg, box
+    /// x [-10, 14], y [-8, 9], z [0.05, 6] m.
+    pub fn split_s() -> Self {
+        let g = [
+            ([-0.60, -0.86, 3.68], -20.0),
+            ([9.00, 6.45, 1.05], 0.0),
+            ([8.85, -3.80, 1.05], -130.0),
+            ([-4.30, -5.60, 3.40], 180.0),
+            ([-4.30, -5.60, 1.42], 0.0),
+            ([4.50, -0.45, 1.05], 80.0),
+            ([-1.95, 6.81, 1.05], -150.0),
+        ];
+        Self {
+            name: "split_s".into(),
+            gates: g.iter().map(|(c, h)| Gate::new(*c, *h)).collect(),
+            start: StartPose {
+                position: [-5.0, 4.7, 0.61],
+                yaw_deg: -45.0,
+            },
+            world_box: WorldBox {
+                min: [-10.0, -8.0, 0.05],
+                max: [14.0, 9.0, 6.0],
+            },
+        }
+    }
+
+    /// Square (DESIGN.md s4, this project's own layout): corners of a 10 m square at
+    /// z = 2 m, counter-clockwise. Start (0, -6.5, 0.5) yaw 0; box x, y [-10, 10], z [0.05, 6].
+    pub fn square() -> Self {
+        let g = [
+            ([5.0, -5.0, 2.0], 45.0),
+            ([5.0, 5.0, 2.0], 135.0),
+            ([-5.0, 5.0, 2.0], -135.0),
+            ([-5.0, -5.0, 2.0], -45.0),
+        ];
+        Self {
+            name: "square".into(),
+            gates: g.iter().map(|(c, h)| Gate::new(*c, *h)).collect(),
+            start: StartPose {
+                position: [0.0, -6.5, 0.5],
+                yaw_deg: 0.0,
+            },
+            world_box: WorldBox {
+                min: [-10.0, -10.0, 0.05],
+                max: [10.0, 10.0, 6.0],
+            },
+        }
+    }
+
+    /// Figure-8 (DESIGN.md s4, this project's own layout): 6 gates at z = 2 m, right loop
+    /// counter-clockwise, left loop clockwise. Start (0, -4.5, 0.5) yaw 0; box
+    /// x [-12, 12], y [-8, 8], z [0.05, 6].
+    pub fn figure8() -> Self {
+        let g = [
+            ([4.5, -3.5, 2.0], 0.0),
+            ([8.0, 0.0, 2.0], 90.0),
+            ([4.5, 3.5, 2.0], 180.0),
+            ([-4.5, -3.5, 2.0], 180.0),
+            ([-8.0, 0.0, 2.0], 90.0),
+            ([-4.5, 3.5, 2.0], 0.0),
+        ];
+        Self {
+            name: "figure8".into(),
+            gates: g.iter().map(|(c, h)| Gate::new(*c, *h)).collect(),
+            start: StartPose {
+                position: [0.0, -4.5, 0.5],
+                yaw_deg: 0.0,
+            },
+            world_box: WorldBox {
+                min: [-12.0, -8.0, 0.05],
+                max: [12.0, 8.0, 6.0],
+            },
+        }
+    }
+
+    /// Parses a track from TOML and validates it.
+    pub fn from_toml_str(s: &str) -> Result<Self> {
+        let t: Self = crate::error::from_toml(s, None)?;
+        t.validate()?;
+        Ok(t)
+    }
+
+    /// Reads a track TOML file and validates it.
+    pub fn from_toml_file(path: impl AsRef<Path>) -> Result<Self> {
+        let path = path.as_ref();
+        let s = crate::error::read_file(path)?;
+        let t: Self = crate::error::from_toml(&s, Some(path.to_path_buf()))?;
+        t.validate()?;
+        Ok(t)
+    }
+
+    /// Checks: at least 2 gates, finite numbers, positive openings, non-negative rims,
+    /// `min < max` for the box, start inside the box.
+    pub fn validate(&self) -> Result<()> {
+        if self.gates.len() < 2 {
+            return Err(invalid("gates", format!("a track needs at least 2 gates, got {}", self.gates.len())));
+        }
+        for (i, g) in self.gates.iter().enumerate() {
+            g.validate(&format!("gates[{i}]"))?;
+        }
+        check_finite_slice("start.position", &self.start.position)?;
+        check_finite("start.yaw_deg", self.start.yaw_deg)?;
+        check_finite_slice("world_box.min", &self.world_box.min)?;
+        check_finite_slice("world_box.max", &self.world_box.max)?;
+        for i in 0..3 {
+            if self.world_box.min[i] >= self.world_box.max[i] {
+                return Err(invalid(
+                    format!("world_box.min[{i}]"),
+                    format!("must be < world_box.max[{i}] ({}), got {}", self.world_box.max[i], self.world_box.min[i]),
+                ));
+            }
+        }
+        if !self.world_box.contains(&Vector3::from(self.start.position)) {
+            return Err(invalid("start.position", "must lie inside world_box"));
+        }
+        Ok(())
+    }
+}
+
+/// What a segment did with respect to one gate.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub enum Crossing {
+    /// The segment does not cross the gate plane within the outer rim.
+    None,
+    /// Crossed forward through the opening, at segment fraction `t` in `[0, 1]`.
+    Forward {
+        /// Fraction of the segment at the crossing.
+        t: f64,
+    },
+    /// Hit the frame, or crossed backwards through the opening, at fraction `t`.
+    Collision {
+        /// Fraction of the segment at the crossing.
+        t: f64,
+    },
+}
+
+/// A gate with precomputed axes, for fast crossing tests.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct GateGeom {
+    /// Center (m).
+    pub center: Vector3<f64>,
+    /// Pass direction (unit).
+    pub normal: Vector3<f64>,
+    /// In-plane lateral axis (unit).
+    pub lateral: Vector3<f64>,
+    /// Half the opening (m).
+    pub half_opening: f64,
+    /// Half the opening plus the rim (m).
+    pub half_outer: f64,
+    /// Inner corners (m, world), order of [`Gate::corners`].
+    pub corners: [Vector3<f64>; 4],
+}
+
+impl GateGeom {
+    /// Precomputes `gate`.
+    pub fn new(gate: &Gate) -> Self {
+        Self {
+            center: gate.center_vec(),
+            normal: gate.normal(),
+            lateral: gate.lateral(),
+            half_opening: 0.5 * gate.opening,
+            half_outer: 0.5 * gate.opening + gate.rim,
+            corners: gate.corners(),
+        }
+    }
+
+    /// Classifies the segment `p0 -> p1` (m, world) against this gate (module docs).
+    /// A segment that ends exactly on the plane counts as crossing; one that starts on it does not,
+    /// so consecutive segments never report the same crossing twice.
+    #[inline]
+    pub fn crossing(&self, p0: &Vector3<f64>, p1: &Vector3<f64>) -> Crossing {
+        let d0 = p0 - self.center;
+        let d1 = p1 - self.center;
+        let x0 = d0.dot(&self.normal);
+        let x1 = d1.dot(&self.normal);
+        let forward = x0 < 0.0 && x1 >= 0.0;
+        let backward = x0 > 0.0 && x1 <= 0.0;
+        if !forward && !backward {
+            return Crossing::None;
+        }
+        let t = x0 / (x0 - x1);
+        let d = d0 + (d1 - d0) * t;
+        let y = d.dot(&self.lateral).abs();
+        let z = d.z.abs();
+        let linf = y.max(z);
+        if linf < self.half_opening {
+            if forward {
+                Crossing::Forward { t }
+            } else {
+                Crossing::Collision { t }
+            }
+        } else if linf <= self.half_outer {
+            Crossing::Collision { t }
+        } else {
+            Crossing::None
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn gate() -> GateGeom {
+        GateGeom::new(&Gate::new([0.0, 0.0, 2.0], 0.0))
+    }
+
+    #[test]
+    fn pass_through_center() {
+        let g = gate();
+        let c = g.crossing(&Vector3::new(-0.1, 0.0, 2.0), &Vector3::new(0.3, 0.0, 2.0));
+        assert_eq!(c, Crossing::Forward { t: 0.25 });
+    }
+
+    #[test]
+    fn fast_crossing_between_two_physics_steps_is_caught() {
+        // 20 m/s at 1 ms: 2 cm per step; at 100 m/s and 20 ms the segment is 2 m long and
+        // neither end point is near the plane.
+        let g = gate();
+        let c = g.crossing(&Vector3::new(-1.0, 0.1, 2.2), &Vector3::new(1.0, 0.1, 2.2));
+        assert_eq!(c, Crossing::Forward { t: 0.5 });
+    }
+
+    #[test]
+    fn frame_and_backwards_are_collisions_outside_is_nothing() {
+        let g = gate();
+        // y = 0.85: inside the rim (0.75 .. 1.025)
+        let c = g.crossing(&Vector3::new(-0.1, 0.85, 2.0), &Vector3::new(0.1, 0.85, 2.0));
+        assert!(matches!(c, Crossing::Collision { .. }));
+        // z offset 0.8 above center: top bar
+        let c = g.crossing(&Vector3::new(-0.1, 0.0, 2.8), &Vector3::new(0.1, 0.0, 2.8));
+        assert!(matches!(c, Crossing::Collision { .. }));
+        let c = g.crossing(&Vector3::new(0.1, 0.0, 2.0), &Vector3::new(-0.1, 0.0, 2.0));
+        assert!(matches!(c, Crossing::Collision { .. }));
+        let c = g.crossing(&Vector3::new(-0.1, 1.2, 2.0), &Vector3::new(0.1, 1.2, 2.0));
+        assert_eq!(c, Crossing::None);
+        // no crossing at all
+        let c = g.crossing(&Vector3::new(-0.5, 0.0, 2.0), &Vector3::new(-0.1, 0.0, 2.0));
+        assert_eq!(c, Crossing::None);
+    }
+
+    #[test]
+    fn rotated_gate_uses_its_heading() {
+        // heading 90: pass direction +y
+        let g = GateGeom::new(&Gate::new([1.0, 1.0, 1.0], 90.0));
+        let c = g.crossing(&Vector3::new(1.2, 0.5, 1.0), &Vector3::new(1.2, 1.5, 1.0));
+        assert_eq!(c, Crossing::Forward { t: 0.5 });
+        // crosses the plane y = 1 at x = 3, 2 m beside the gate
+        let c = g.crossing(&Vector3::new(2.5, 0.9, 1.0), &Vector3::new(3.5, 1.1, 1.0));
+        assert_eq!(c, Crossing::None);
+    }
+
+    #[test]
+    fn builtins_validate() {
+        for b in [BuiltinTrack::SplitS, BuiltinTrack::Square, BuiltinTrack::Figure8] {
+            Track::builtin(b).validate().unwrap();
+        }
+        assert_eq!(Track::split_s().gates.len(), 7);
+    }
+
+    #[test]
+    fn bad_tracks_give_errors_naming_the_field() {
+        let one_gate = "name = \"a\"\n[[gates]]\ncenter = [0.0, 0.0, 1.0]\nheading_deg = 0.0\n[start]\nposition = [0.0, 0.0, 0.5]\nyaw_deg = 0.0\n[world_box]\nmin = [-5.0, -5.0, 0.0]\nmax = [5.0, 5.0, 5.0]\n";
+        let e = Track::from_toml_str(one_gate).unwrap_err().to_string();
+        assert!(e.contains("at least 2 gates"), "{e}");
+        let two = one_gate.replace("[start]", "[[gates]]\ncenter = [3.0, 0.0, 1.0]\nheading_deg = 0.0\nopening = 0.0\n[start]");
+        let e = Track::from_toml_str(&two).unwrap_err().to_string();
+        assert!(e.contains("gates[1].opening"), "{e}");
+        let nan = two.replace("opening = 0.0", "").replace("[3.0, 0.0, 1.0]", "[3.0, nan, 1.0]");
+        let e = Track::from_toml_str(&nan).unwrap_err().to_string();
+        assert!(e.contains("gates[1].center[1]"), "{e}");
+        let unknown = two.replace("opening = 0.0", "widht = 2.0");
+        let e = Track::from_toml_str(&unknown).unwrap_err().to_string();
+        assert!(e.contains("widht"), "{e}");
+        let ok = two.replace("opening = 0.0", "");
+        Track::from_toml_str(&ok).unwrap();
+    }
+}
