@@ -1,1 +1,4 @@
-//! Glue between quadsim and rl, shared by the example binaries (being written).
+//! Glue between `quadsim` and `rl`, shared by the example binaries: the vector-environment
+//! adapter, evaluation over conditioning grids, conditioning schedules and plots.
+pub mod plot;
+pub mod schedule;
