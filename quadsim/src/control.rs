@@ -54,7 +54,9 @@ impl RateController {
         Self {
             inertia: j,
             j_k: j.component_mul(&k),
-            alloc_inv: allocation_matrix(params).try_inverse().unwrap_or_else(Matrix4::identity),
+            alloc_inv: allocation_matrix(params)
+                .try_inverse()
+                .unwrap_or_else(Matrix4::identity),
             mass: params.mass,
             c_max: params.c_max(),
             rate_max: Vector3::from(params.body_rate_max),
@@ -78,13 +80,22 @@ impl RateController {
     /// Motor speed commands (rad/s) for thrust `c` (m/s^2), set-point `omega_ref` and
     /// measured body rates `omega_body` (rad/s). See the module docs for the law.
     #[inline(always)]
-    pub fn motor_commands(&self, c: f64, omega_ref: &Vector3<f64>, omega_body: &Vector3<f64>) -> Vector4<f64> {
+    pub fn motor_commands(
+        &self,
+        c: f64,
+        omega_ref: &Vector3<f64>,
+        omega_body: &Vector3<f64>,
+    ) -> Vector4<f64> {
         let c = c.clamp(0.0, self.c_max);
         let w_ref = omega_ref.sup(&(-self.rate_max)).inf(&self.rate_max);
         let jw = self.inertia.component_mul(omega_body);
         let tau = self.j_k.component_mul(&(w_ref - omega_body)) + omega_body.cross(&jw);
         let f = self.alloc_inv * Vector4::new(self.mass * c, tau.x, tau.y, tau.z);
-        f.map(|fi| (fi.clamp(0.0, self.f_max) * self.inv_cl).sqrt().clamp(self.omega_min, self.omega_max))
+        f.map(|fi| {
+            (fi.clamp(0.0, self.f_max) * self.inv_cl)
+                .sqrt()
+                .clamp(self.omega_min, self.omega_max)
+        })
     }
 }
 

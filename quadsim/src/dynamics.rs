@@ -55,7 +55,12 @@ impl QuadState {
     /// The initial state described by `params.initial` (hover motor speed if unset).
     pub fn from_initial(params: &QuadParams) -> Self {
         let i = &params.initial;
-        let mut q = Quaternion::new(i.quaternion[0], i.quaternion[1], i.quaternion[2], i.quaternion[3]);
+        let mut q = Quaternion::new(
+            i.quaternion[0],
+            i.quaternion[1],
+            i.quaternion[2],
+            i.quaternion[3],
+        );
         normalize(&mut q);
         let motors = i
             .motor_speeds
@@ -192,18 +197,27 @@ impl Quadrotor {
         s.q_world_body +=
             (k1.q_world_body + (k2.q_world_body + k3.q_world_body) * 2.0 + k4.q_world_body) * h6;
         s.vel_world += (k1.vel_world + 2.0 * (k2.vel_world + k3.vel_world) + k4.vel_world) * h6;
-        s.omega_body += (k1.omega_body + 2.0 * (k2.omega_body + k3.omega_body) + k4.omega_body) * h6;
+        s.omega_body +=
+            (k1.omega_body + 2.0 * (k2.omega_body + k3.omega_body) + k4.omega_body) * h6;
         s.motor_speeds +=
             (k1.motor_speeds + 2.0 * (k2.motor_speeds + k3.motor_speeds) + k4.motor_speeds) * h6;
         normalize(&mut s.q_world_body);
-        s.motor_speeds = s.motor_speeds.map(|w| w.clamp(self.omega_min, self.omega_max));
+        s.motor_speeds = s
+            .motor_speeds
+            .map(|w| w.clamp(self.omega_min, self.omega_max));
     }
 
     /// One physics step with the low-level controller in the loop: motor commands from
     /// thrust `c` (m/s^2) and `omega_ref` (rad/s) at the current rates, then [`Self::step`].
     /// Returns the motor commands used.
     #[inline]
-    pub fn step_ctbr(&self, s: &mut QuadState, c: f64, omega_ref: &Vector3<f64>, dt: f64) -> Vector4<f64> {
+    pub fn step_ctbr(
+        &self,
+        s: &mut QuadState,
+        c: f64,
+        omega_ref: &Vector3<f64>,
+        dt: f64,
+    ) -> Vector4<f64> {
         let cmd = self.controller.motor_commands(c, omega_ref, &s.omega_body);
         self.step(s, &cmd, dt);
         cmd

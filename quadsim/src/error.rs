@@ -102,7 +102,10 @@ pub(crate) fn check_finite_slice(field: &str, v: &[f64]) -> Result<()> {
 }
 
 /// Parses a TOML string into `T`, mapping errors to [`QuadsimError::Toml`].
-pub(crate) fn from_toml<T: serde::de::DeserializeOwned>(s: &str, path: Option<PathBuf>) -> Result<T> {
+pub(crate) fn from_toml<T: serde::de::DeserializeOwned>(
+    s: &str,
+    path: Option<PathBuf>,
+) -> Result<T> {
     toml::from_str(s).map_err(|e| QuadsimError::Toml {
         path,
         message: e.to_string(),

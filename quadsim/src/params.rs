@@ -17,7 +17,9 @@
 //! A rotor spinning clockwise seen from above produces a reaction torque `+c_d Omega^2`
 //! about body +z.
 
-use crate::error::{check_finite, check_finite_slice, check_non_negative, check_positive, invalid, Result};
+use crate::error::{
+    check_finite, check_finite_slice, check_non_negative, check_positive, invalid, Result,
+};
 use crate::residual::ResidualCoeffs;
 use serde::{Deserialize, Serialize};
 use std::path::Path;
@@ -107,7 +109,12 @@ impl Default for QuadParams {
             mass: 0.807,
             inertia: [2.5e-3, 2.1e-3, 4.3e-3],
             gravity: 9.81,
-            rotor_positions: [[lx, -ly, 0.0], [-lx, ly, 0.0], [-lx, -ly, 0.0], [lx, ly, 0.0]],
+            rotor_positions: [
+                [lx, -ly, 0.0],
+                [-lx, ly, 0.0],
+                [-lx, -ly, 0.0],
+                [lx, ly, 0.0],
+            ],
             rotor_yaw_signs: [1.0, 1.0, -1.0, -1.0],
             thrust_coeff: 1.148e-6,
             kappa: 0.022,
@@ -174,7 +181,10 @@ impl QuadParams {
         }
         for (i, s) in self.rotor_yaw_signs.iter().enumerate() {
             if *s != 1.0 && *s != -1.0 {
-                return Err(invalid(format!("rotor_yaw_signs[{i}]"), format!("must be +1 or -1, got {s}")));
+                return Err(invalid(
+                    format!("rotor_yaw_signs[{i}]"),
+                    format!("must be +1 or -1, got {s}"),
+                ));
             }
         }
         check_positive("thrust_coeff", self.thrust_coeff)?;
@@ -211,7 +221,12 @@ impl QuadParams {
         // allocation must be invertible: checked by building it
         crate::control::allocation_matrix(self)
             .try_inverse()
-            .ok_or_else(|| invalid("rotor_positions", "rotor layout gives a singular allocation matrix"))?;
+            .ok_or_else(|| {
+                invalid(
+                    "rotor_positions",
+                    "rotor layout gives a singular allocation matrix",
+                )
+            })?;
         self.residual.validate()?;
         let init = &self.initial;
         check_finite_slice("initial.position", &init.position)?;
@@ -266,9 +281,15 @@ mod tests {
             ("motor_omega_min = 3000.0", "motor_omega_min"),
             ("thrust_coeff = nan", "thrust_coeff"),
             ("motor_time_constant = 0.0", "motor_time_constant"),
-            ("rotor_yaw_signs = [1.0, 1.0, 1.0, 0.5]", "rotor_yaw_signs[3]"),
+            (
+                "rotor_yaw_signs = [1.0, 1.0, 1.0, 0.5]",
+                "rotor_yaw_signs[3]",
+            ),
             ("motor_thrust_max = 1.0", "motor_thrust_max"),
-            ("[initial]\nquaternion = [0.0, 0.0, 0.0, 0.0]", "initial.quaternion"),
+            (
+                "[initial]\nquaternion = [0.0, 0.0, 0.0, 0.0]",
+                "initial.quaternion",
+            ),
         ];
         for (src, field) in cases {
             let e = QuadParams::from_toml_str(src).unwrap_err();

@@ -34,7 +34,9 @@
 //! max = [10.0, 10.0, 6.0]
 //! ```
 
-use crate::error::{check_finite, check_finite_slice, check_non_negative, check_positive, invalid, Result};
+use crate::error::{
+    check_finite, check_finite_slice, check_non_negative, check_positive, invalid, Result,
+};
 use nalgebra::Vector3;
 use serde::{Deserialize, Serialize};
 use std::path::Path;
@@ -268,7 +270,10 @@ impl Track {
     /// `min < max` for the box, start inside the box.
     pub fn validate(&self) -> Result<()> {
         if self.gates.len() < 2 {
-            return Err(invalid("gates", format!("a track needs at least 2 gates, got {}", self.gates.len())));
+            return Err(invalid(
+                "gates",
+                format!("a track needs at least 2 gates, got {}", self.gates.len()),
+            ));
         }
         for (i, g) in self.gates.iter().enumerate() {
             g.validate(&format!("gates[{i}]"))?;
@@ -281,7 +286,10 @@ impl Track {
             if self.world_box.min[i] >= self.world_box.max[i] {
                 return Err(invalid(
                     format!("world_box.min[{i}]"),
-                    format!("must be < world_box.max[{i}] ({}), got {}", self.world_box.max[i], self.world_box.min[i]),
+                    format!(
+                        "must be < world_box.max[{i}] ({}), got {}",
+                        self.world_box.max[i], self.world_box.min[i]
+                    ),
                 ));
             }
         }
@@ -400,7 +408,10 @@ mod tests {
     fn frame_and_backwards_are_collisions_outside_is_nothing() {
         let g = gate();
         // y = 0.85: inside the rim (0.75 .. 1.025)
-        let c = g.crossing(&Vector3::new(-0.1, 0.85, 2.0), &Vector3::new(0.1, 0.85, 2.0));
+        let c = g.crossing(
+            &Vector3::new(-0.1, 0.85, 2.0),
+            &Vector3::new(0.1, 0.85, 2.0),
+        );
         assert!(matches!(c, Crossing::Collision { .. }));
         // z offset 0.8 above center: top bar
         let c = g.crossing(&Vector3::new(-0.1, 0.0, 2.8), &Vector3::new(0.1, 0.0, 2.8));
@@ -427,7 +438,11 @@ mod tests {
 
     #[test]
     fn builtins_validate() {
-        for b in [BuiltinTrack::SplitS, BuiltinTrack::Square, BuiltinTrack::Figure8] {
+        for b in [
+            BuiltinTrack::SplitS,
+            BuiltinTrack::Square,
+            BuiltinTrack::Figure8,
+        ] {
             Track::builtin(b).validate().unwrap();
         }
         assert_eq!(Track::split_s().gates.len(), 7);
@@ -438,10 +453,15 @@ mod tests {
         let one_gate = "name = \"a\"\n[[gates]]\ncenter = [0.0, 0.0, 1.0]\nheading_deg = 0.0\n[start]\nposition = [0.0, 0.0, 0.5]\nyaw_deg = 0.0\n[world_box]\nmin = [-5.0, -5.0, 0.0]\nmax = [5.0, 5.0, 5.0]\n";
         let e = Track::from_toml_str(one_gate).unwrap_err().to_string();
         assert!(e.contains("at least 2 gates"), "{e}");
-        let two = one_gate.replace("[start]", "[[gates]]\ncenter = [3.0, 0.0, 1.0]\nheading_deg = 0.0\nopening = 0.0\n[start]");
+        let two = one_gate.replace(
+            "[start]",
+            "[[gates]]\ncenter = [3.0, 0.0, 1.0]\nheading_deg = 0.0\nopening = 0.0\n[start]",
+        );
         let e = Track::from_toml_str(&two).unwrap_err().to_string();
         assert!(e.contains("gates[1].opening"), "{e}");
-        let nan = two.replace("opening = 0.0", "").replace("[3.0, 0.0, 1.0]", "[3.0, nan, 1.0]");
+        let nan = two
+            .replace("opening = 0.0", "")
+            .replace("[3.0, 0.0, 1.0]", "[3.0, nan, 1.0]");
         let e = Track::from_toml_str(&nan).unwrap_err().to_string();
         assert!(e.contains("gates[1].center[1]"), "{e}");
         let unknown = two.replace("opening = 0.0", "widht = 2.0");

@@ -62,8 +62,16 @@ fn torque_free_spin_conserves_momentum_and_energy() {
     }
     let l1 = rotation_matrix(&s.q_world_body) * j.component_mul(&s.omega_body);
     let e1 = 0.5 * s.omega_body.dot(&j.component_mul(&s.omega_body));
-    assert!((l1 - l0).norm() / l0.norm() < 1e-9, "L drift {}", (l1 - l0).norm() / l0.norm());
-    assert!((e1 - e0).abs() / e0 < 1e-9, "E drift {}", (e1 - e0).abs() / e0);
+    assert!(
+        (l1 - l0).norm() / l0.norm() < 1e-9,
+        "L drift {}",
+        (l1 - l0).norm() / l0.norm()
+    );
+    assert!(
+        (e1 - e0).abs() / e0 < 1e-9,
+        "E drift {}",
+        (e1 - e0).abs() / e0
+    );
     // and it really rotated
     assert!((s.q_world_body.w - 1.0).abs() > 0.1);
 }
@@ -98,7 +106,10 @@ fn rk4_error_falls_16x_when_step_halves() {
     let e1 = state_err(&rk4_run(0.008, t), &reference);
     let e2 = state_err(&rk4_run(0.004, t), &reference);
     let ratio = e1 / e2;
-    assert!((12.0..20.0).contains(&ratio), "ratio {ratio} (e1 {e1:e}, e2 {e2:e})");
+    assert!(
+        (12.0..20.0).contains(&ratio),
+        "ratio {ratio} (e1 {e1:e}, e2 {e2:e})"
+    );
 }
 
 /// Body-rate step response: from hover, a roll-rate set-point step of 0 -> 5 rad/s settles
@@ -117,7 +128,10 @@ fn rate_controller_settles_a_step() {
         }
     }
     assert!(last_outside < 0.25, "settling time {last_outside} s");
-    assert!(last_outside > 0.02, "implausibly fast settling {last_outside} s");
+    assert!(
+        last_outside > 0.02,
+        "implausibly fast settling {last_outside} s"
+    );
 }
 
 /// Yaw step 0 -> 2 rad/s settles within 5 % in under 0.3 s.
@@ -139,7 +153,9 @@ fn rate_controller_settles_a_yaw_step() {
 
 fn arb_quat() -> impl Strategy<Value = Quaternion<f64>> {
     (-1.0..1.0f64, -1.0..1.0f64, -1.0..1.0f64, -1.0..1.0f64)
-        .prop_filter("non-zero", |(a, b, c, d)| a * a + b * b + c * c + d * d > 1e-3)
+        .prop_filter("non-zero", |(a, b, c, d)| {
+            a * a + b * b + c * c + d * d > 1e-3
+        })
         .prop_map(|(a, b, c, d)| {
             let mut q = Quaternion::new(a, b, c, d);
             normalize(&mut q);

@@ -1,0 +1,214 @@
+//! User conditioning `zeta`: maximum thrust-to-weight ratio and/or viewing yaw offset
+//! (paper Sec. III-B.2, DESIGN.md section 5).
+//!
+//! Vector layout (raw physical units, `cond_dim` floats per environment):
+//!
+//! | [`ConditioningKind`] | `cond_dim` | vector |
+//! |---|---|---|
+//! | `None` | 0 | `[]` |
+//! | `Twr` | 1 | `[twr]` (-, thrust-to-weight ratio) |
+//! | `View` | 1 | `[view_offset_deg]` (deg) |
+//! | `TwrView` | 2 | `[twr, view_offset_deg]` |
+//!
+//! A kind without TWR means no thrust limit (the TWR is the platform's physical maximum);
+//! a kind without view means offset 0.
+
+use crate::error::{check_finite, invalid, Result};
+use rand::Rng;
+use serde::{Deserialize, Serialize};
+
+/// Which conditioning signal the task uses.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "snake_case")]
+pub enum ConditioningKind {
+    /// No conditioning (`cond_dim = 0`).
+    None,
+    /// Maximum thrust-to-weight ratio, `[twr]`.
+    #[default]
+    Twr,
+    /// Viewing yaw offset, `[view_offset_deg]`.
+    View,
+    /// Both, `[twr, view_offset_deg]`.
+    TwrView,
+}
+
+impl ConditioningKind {
+    /// Length of the conditioning vector.
+    pub fn dim(self) -> usize {
+        match self {
+            Self::None => 0,
+            Self::Twr | Self::View => 1,
+            Self::TwrView => 2,
+        }
+    }
+}
+
+/// How the conditioning of a new episode is chosen.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "snake_case", deny_unknown_fields)]
+pub enum ConditioningSampling {
+    /// Uniform in the configured ranges, once per episode (training).
+    #[default]
+    Uniform,
+    /// Always these values (fixed-TWR reference policies, evaluation).
+    Fixed {
+        /// Thrust-to-weight ratio (ignored by kinds without TWR).
+        twr: f64,
+        /// Viewing yaw offset (deg; ignored by kinds without view).
+        view_offset_deg: f64,
+    },
+}
+
+/// Conditioning configuration.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ConditioningConfig {
+    /// Which signal. Default `Twr`.
+    pub kind: ConditioningKind,
+    /// TWR sampling range `[lo, hi]`. Default `[1.6, 4.5]` (paper Sec. IV-A).
+    pub twr_range: [f64; 2],
+    /// Viewing offset sampling range `[lo, hi]` (deg). Default `[-45, 45]`.
+    pub view_range_deg: [f64; 2],
+    /// Per-episode sampling or a fixed value. Default `Uniform`.
+    pub sampling: ConditioningSampling,
+}
+
+impl Default for ConditioningConfig {
+    fn default() -> Self {
+        Self {
+            kind: ConditioningKind::Twr,
+            twr_range: [1.6, 4.5],
+            view_range_deg: [-45.0, 45.0],
+            sampling: ConditioningSampling::Uniform,
+        }
+    }
+}
+
+impl ConditioningConfig {
+    /// Ranges finite and ordered, TWR positive, offsets within +-180 deg.
+    pub fn validate(&self) -> Result<()> {
+        let [lo, hi] = self.twr_range;
+        check_finite("conditioning.twr_range[0]", lo)?;
+        check_finite("conditioning.twr_range[1]", hi)?;
+        if lo <= 0.0 || lo > hi {
+            return Err(invalid(
+                "conditioning.twr_range",
+                format!("need 0 < lo <= hi, got [{lo}, {hi}]"),
+            ));
+        }
+        let [lo, hi] = self.view_range_deg;
+        check_finite("conditioning.view_range_deg[0]", lo)?;
+        check_finite("conditioning.view_range_deg[1]", hi)?;
+        if lo > hi || lo < -180.0 || hi > 180.0 {
+            return Err(invalid(
+                "conditioning.view_range_deg",
+                format!("need -180 <= lo <= hi <= 180, got [{lo}, {hi}]"),
+            ));
+        }
+        if let ConditioningSampling::Fixed {
+            twr,
+            view_offset_deg,
+        } = self.sampling
+        {
+            check_finite("conditioning.sampling.fixed.twr", twr)?;
+            check_finite(
+                "conditioning.sampling.fixed.view_offset_deg",
+                view_offset_deg,
+            )?;
+            if twr <= 0.0 {
+                return Err(invalid(
+                    "conditioning.sampling.fixed.twr",
+                    format!("must be > 0, got {twr}"),
+                ));
+            }
+        }
+        Ok(())
+    }
+}
+
+/// The conditioning in effect for one environment, physical units.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Conditioning {
+    /// Maximum thrust-to-weight ratio (-).
+    pub twr: f64,
+    /// Viewing yaw offset (deg), positive = camera looks left of the gate (about world +z).
+    pub view_offset_deg: f64,
+}
+
+impl Conditioning {
+    /// Writes the vector of `kind` into `out` (`kind.dim()` floats).
+    pub fn write(&self, kind: ConditioningKind, out: &mut [f32]) {
+        match kind {
+            ConditioningKind::None => {}
+            ConditioningKind::Twr => out[0] = self.twr as f32,
+            ConditioningKind::View => out[0] = self.view_offset_deg as f32,
+            ConditioningKind::TwrView => {
+                out[0] = self.twr as f32;
+                out[1] = self.view_offset_deg as f32;
+            }
+        }
+    }
+
+    /// Reads a vector of `kind`; components the kind lacks take `default`'s values.
+    pub fn read(kind: ConditioningKind, v: &[f32], default: Conditioning) -> Result<Self> {
+        if v.len() != kind.dim() {
+            return Err(crate::QuadsimError::Shape {
+                what: "conditioning",
+                expected: kind.dim(),
+                got: v.len(),
+            });
+        }
+        let mut c = default;
+        match kind {
+            ConditioningKind::None => {}
+            ConditioningKind::Twr => c.twr = v[0] as f64,
+            ConditioningKind::View => c.view_offset_deg = v[0] as f64,
+            ConditioningKind::TwrView => {
+                c.twr = v[0] as f64;
+                c.view_offset_deg = v[1] as f64;
+            }
+        }
+        check_finite("conditioning.twr", c.twr)?;
+        check_finite("conditioning.view_offset_deg", c.view_offset_deg)?;
+        if c.twr <= 0.0 {
+            return Err(invalid(
+                "conditioning.twr",
+                format!("must be > 0, got {}", c.twr),
+            ));
+        }
+        Ok(c)
+    }
+
+    /// Draws the conditioning of a new episode. `max_twr` is used for kinds without TWR.
+    pub fn sample<R: Rng>(
+        cfg: &ConditioningConfig,
+        sampling: ConditioningSampling,
+        max_twr: f64,
+        rng: &mut R,
+    ) -> Self {
+        let has_twr = matches!(cfg.kind, ConditioningKind::Twr | ConditioningKind::TwrView);
+        let has_view = matches!(cfg.kind, ConditioningKind::View | ConditioningKind::TwrView);
+        let (twr, view) = match sampling {
+            ConditioningSampling::Uniform => {
+                // always draw both so the random stream does not depend on the kind
+                let t = uniform(rng, cfg.twr_range);
+                let v = uniform(rng, cfg.view_range_deg);
+                (t, v)
+            }
+            ConditioningSampling::Fixed {
+                twr,
+                view_offset_deg,
+            } => (twr, view_offset_deg),
+        };
+        Self {
+            twr: if has_twr { twr } else { max_twr },
+            view_offset_deg: if has_view { view } else { 0.0 },
+        }
+    }
+}
+
+/// Uniform draw in `[r[0], r[1]]` (exactly `r[0]` when the range is empty).
+pub(crate) fn uniform<R: Rng>(rng: &mut R, r: [f64; 2]) -> f64 {
+    let u: f64 = rng.gen();
+    r[0] + (r[1] - r[0]) * u
+}

@@ -1,0 +1,469 @@
+//! Configuration of the racing task ([`EnvConfig`]), TOML-loadable.
+//!
+//! Example (every field optional; unknown fields rejected):
+//!
+//! ```toml
+//! track = { builtin = "split_s" }     # or { file = "my_track.toml" } or [track.inline] ...
+//! policy_rate_hz = 50.0
+//! physics_dt = 0.001
+//! episode_time_limit = 20.0
+//! thrust_limit = "penalty_and_clamp"
+//! [conditioning]
+//! kind = "twr"
+//! twr_range = [1.6, 4.5]
+//! sampling = "uniform"                 # or { fixed = { twr = 3.0, view_offset_deg = 0.0 } }
+//! [reward]
+//! perception = 0.025
+//! [observation]
+//! gate = "corners"
+//! [params]
+//! mass = 0.807
+//! ```
+
+use crate::conditioning::ConditioningConfig;
+use crate::error::{
+    check_finite, check_finite_slice, check_non_negative, check_positive, invalid, Result,
+};
+use crate::params::QuadParams;
+use crate::track::{BuiltinTrack, Track};
+use serde::{Deserialize, Serialize};
+use std::path::{Path, PathBuf};
+
+/// Where the track comes from.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case", deny_unknown_fields)]
+pub enum TrackSource {
+    /// One of the built-in tracks.
+    Builtin(BuiltinTrack),
+    /// A track TOML file (see [`crate::track`]).
+    File(PathBuf),
+    /// A track given inline.
+    Inline(Track),
+}
+
+impl Default for TrackSource {
+    fn default() -> Self {
+        Self::Builtin(BuiltinTrack::SplitS)
+    }
+}
+
+impl TrackSource {
+    /// Loads and validates the track.
+    pub fn load(&self) -> Result<Track> {
+        match self {
+            Self::Builtin(b) => Ok(Track::builtin(*b)),
+            Self::File(p) => Track::from_toml_file(p),
+            Self::Inline(t) => {
+                t.validate()?;
+                Ok(t.clone())
+            }
+        }
+    }
+}
+
+/// Reward weights of paper eq. (3) plus an optional body-rate penalty.
+///
+/// `r = r_prog + r_perc - r_twr - r_crash - r_rate` per policy step with
+/// * `r_prog = progress * (d_prev - d_now)`, `d` the distance (m) to the next gate center;
+/// * `r_perc = perception * exp(perception_exponent * delta_cam^4)`, `delta_cam` (rad);
+/// * `r_twr = max(twr_scale * exp(twr_exponent * (c_cmd - c_twr) / c_max) - 1, 0)`;
+/// * `r_crash = crash` on a crash (which terminates);
+/// * `r_rate = body_rate * |omega|^2` (omega in rad/s at the end of the step).
+///
+/// Why `twr_scale = 1`, `twr_exponent = 10`: with `lambda4 = 1` the penalty is exactly zero
+/// for any `c_cmd <= c_twr` (no cost for staying within the limit), and `lambda5 = 10` makes
+/// exceeding the limit by 10 % of `c_max` (4.5 m/s^2) cost `e - 1 = 1.72` per step, more
+/// than the progress a 20 m/s flight earns in one 20 ms step (0.4), while exceeding by
+/// 1 m/s^2 costs 0.25 per step: thrust above the user's limit never pays.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct RewardConfig {
+    /// `lambda1`, per metre of progress. Default 1.0.
+    pub progress: f64,
+    /// `lambda2`, perception reward scale. Default 0.025 (DESIGN.md s5: 0.02-0.05).
+    pub perception: f64,
+    /// `lambda3` (1/rad^4). Default -10.
+    pub perception_exponent: f64,
+    /// `lambda4`. Default 1.0 (see the type docs).
+    pub twr_scale: f64,
+    /// `lambda5`. Default 10.0 (see the type docs).
+    pub twr_exponent: f64,
+    /// Crash penalty. Default 5.0 (paper eq. 3).
+    pub crash: f64,
+    /// Body-rate penalty per (rad/s)^2 per step. Default 0 (not in paper eq. 3; UZH code uses
+    /// around 2e-4).
+    pub body_rate: f64,
+}
+
+impl Default for RewardConfig {
+    fn default() -> Self {
+        Self {
+            progress: 1.0,
+            perception: 0.025,
+            perception_exponent: -10.0,
+            twr_scale: 1.0,
+            twr_exponent: 10.0,
+            crash: 5.0,
+            body_rate: 0.0,
+        }
+    }
+}
+
+/// How the next gate is encoded in the observation.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "snake_case")]
+pub enum GateEncoding {
+    /// Gate center relative to the drone (3), paper.
+    Center,
+    /// The four inner corners relative to the drone (12), UZH racing code.
+    #[default]
+    Corners,
+}
+
+/// Frame of the gate vectors in the observation.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "snake_case")]
+pub enum ObsFrame {
+    /// World frame.
+    #[default]
+    World,
+    /// Body frame (rotated by `R^T`).
+    Body,
+}
+
+/// An optional observation block.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "snake_case")]
+pub enum Toggle {
+    /// Left out.
+    Off,
+    /// Included.
+    #[default]
+    On,
+}
+
+/// Observation options. The layout (in order, `f32`) is:
+///
+/// | block | len | content |
+/// |---|---|---|
+/// | position | 3 | `p` world (m) |
+/// | velocity | 3 | `v` body frame (m/s) |
+/// | attitude | 9 | `R_world_body` row-major |
+/// | body rates (`body_rates = on`) | 3 | `omega` (rad/s) |
+/// | next gate | 3 / 12 | `Center`: `c - p`; `Corners`: `corner_k - p`, k = 0..3 ([`crate::Gate::corners`] order), in `frame` |
+/// | gate after next (`next_next = on`) | 3 / 12 | `Center`: `c' - c`; `Corners`: `corner'_k - corner_k`, in `frame` |
+/// | previous action (`previous_action = on`) | 4 | last action, clipped to `[-1, 1]` |
+///
+/// `obs_dim`: paper (`Center`, all off) 18; default (`Corners`, all on) 46; `Center` with all on 25;
+/// `Corners` with all off 27. The conditioning is *not* in the observation.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ObservationConfig {
+    /// Next-gate encoding. Default `Corners`.
+    pub gate: GateEncoding,
+    /// Frame of the gate vectors. Default `World`.
+    pub frame: ObsFrame,
+    /// Include the gate after next. Default `On`.
+    pub next_next: Toggle,
+    /// Include the body rates. Default `On`.
+    pub body_rates: Toggle,
+    /// Include the previous action. Default `On`.
+    pub previous_action: Toggle,
+}
+
+impl Default for ObservationConfig {
+    fn default() -> Self {
+        Self {
+            gate: GateEncoding::Corners,
+            frame: ObsFrame::World,
+            next_next: Toggle::On,
+            body_rates: Toggle::On,
+            previous_action: Toggle::On,
+        }
+    }
+}
+
+impl ObservationConfig {
+    /// The paper's observation: position, body velocity, rotation matrix, next gate center (18).
+    pub fn paper() -> Self {
+        Self {
+            gate: GateEncoding::Center,
+            frame: ObsFrame::World,
+            next_next: Toggle::Off,
+            body_rates: Toggle::Off,
+            previous_action: Toggle::Off,
+        }
+    }
+
+    /// Length of the observation vector (see the type docs).
+    pub fn dim(&self) -> usize {
+        let g = match self.gate {
+            GateEncoding::Center => 3,
+            GateEncoding::Corners => 12,
+        };
+        let mut d = 15 + g;
+        if self.body_rates == Toggle::On {
+            d += 3;
+        }
+        if self.next_next == Toggle::On {
+            d += g;
+        }
+        if self.previous_action == Toggle::On {
+            d += 4;
+        }
+        d
+    }
+}
+
+/// How the user's TWR limit acts on the commanded thrust (paper III-B.3, DESIGN.md s5).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "snake_case")]
+pub enum ThrustLimitMode {
+    /// Only the `r_twr` penalty (paper training).
+    Penalty,
+    /// Only clamping `c` to `c_twr = twr * g` (evaluation).
+    Clamp,
+    /// Both: penalized on the requested thrust, and clamped.
+    #[default]
+    PenaltyAndClamp,
+}
+
+impl ThrustLimitMode {
+    /// Whether the penalty is active.
+    pub fn penalizes(self) -> bool {
+        matches!(self, Self::Penalty | Self::PenaltyAndClamp)
+    }
+    /// Whether the clamp is active.
+    pub fn clamps(self) -> bool {
+        matches!(self, Self::Clamp | Self::PenaltyAndClamp)
+    }
+}
+
+/// Episode resets (paper III-B.4): a random gate, a state from that gate's buffer of
+/// recorded passing states, bounded uniform perturbation.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ResetConfig {
+    /// Capacity of each per-gate ring buffer of states. Default 32.
+    pub buffer_size: usize,
+    /// Probability of starting from the track's start pose (at rest, perturbed) instead of a
+    /// gate buffer. Default 0.1.
+    pub start_probability: f64,
+    /// Seeded buffer states hover this far (m) before each gate, facing it. Default 1.5.
+    pub seed_distance: f64,
+    /// Position perturbation bound, per axis (m). Default 0.3.
+    pub position_noise: f64,
+    /// Velocity perturbation bound, per axis (m/s). Default 0.5.
+    pub velocity_noise: f64,
+    /// Attitude perturbation bound, per axis of an axis-angle vector (rad). Default 0.15.
+    pub attitude_noise: f64,
+    /// Body-rate perturbation bound, per axis (rad/s). Default 0.5.
+    pub rate_noise: f64,
+}
+
+impl Default for ResetConfig {
+    fn default() -> Self {
+        Self {
+            buffer_size: 32,
+            start_probability: 0.1,
+            seed_distance: 1.5,
+            position_noise: 0.3,
+            velocity_noise: 0.5,
+            attitude_noise: 0.15,
+            rate_noise: 0.5,
+        }
+    }
+}
+
+/// Everything that defines the racing task.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct EnvConfig {
+    /// The track. Default built-in Split-S.
+    pub track: TrackSource,
+    /// The quadrotor. Default the paper's platform.
+    pub params: QuadParams,
+    /// Conditioning. Default TWR in [1.6, 4.5], sampled per episode.
+    pub conditioning: ConditioningConfig,
+    /// Reward weights.
+    pub reward: RewardConfig,
+    /// Observation options.
+    pub observation: ObservationConfig,
+    /// Thrust-limit mode. Default `PenaltyAndClamp`.
+    pub thrust_limit: ThrustLimitMode,
+    /// Policy (action) rate (Hz). Default 50.
+    pub policy_rate_hz: f64,
+    /// Physics step (s). Default 0.001. `1 / (policy_rate_hz * physics_dt)` must be an integer.
+    pub physics_dt: f64,
+    /// Episode time limit (s), then `truncated`. Default 20 (more than two Split-S laps).
+    pub episode_time_limit: f64,
+    /// Camera optical axis in the body frame (normalized on use). Default `(1, 0, 0)`.
+    pub camera_axis_body: [f64; 3],
+    /// Resets.
+    pub reset: ResetConfig,
+}
+
+impl Default for EnvConfig {
+    fn default() -> Self {
+        Self {
+            track: TrackSource::default(),
+            params: QuadParams::default(),
+            conditioning: ConditioningConfig::default(),
+            reward: RewardConfig::default(),
+            observation: ObservationConfig::default(),
+            thrust_limit: ThrustLimitMode::default(),
+            policy_rate_hz: 50.0,
+            physics_dt: 0.001,
+            episode_time_limit: 20.0,
+            camera_axis_body: [1.0, 0.0, 0.0],
+            reset: ResetConfig::default(),
+        }
+    }
+}
+
+impl EnvConfig {
+    /// Parses TOML and validates (including loading the track).
+    pub fn from_toml_str(s: &str) -> Result<Self> {
+        let c: Self = crate::error::from_toml(s, None)?;
+        c.validate()?;
+        Ok(c)
+    }
+
+    /// Reads a TOML file and validates.
+    pub fn from_toml_file(path: impl AsRef<Path>) -> Result<Self> {
+        let path = path.as_ref();
+        let s = crate::error::read_file(path)?;
+        let c: Self = crate::error::from_toml(&s, Some(path.to_path_buf()))?;
+        c.validate()?;
+        Ok(c)
+    }
+
+    /// Number of physics steps per policy step, `round(1 / (policy_rate_hz * physics_dt))`.
+    pub fn substeps(&self) -> usize {
+        (1.0 / (self.policy_rate_hz * self.physics_dt)).round() as usize
+    }
+
+    /// Checks every field; loads the track to check it too.
+    pub fn validate(&self) -> Result<()> {
+        self.params.validate().map_err(|e| prefix(e, "params."))?;
+        self.track.load().map_err(|e| prefix(e, "track."))?;
+        self.conditioning.validate()?;
+        let r = &self.reward;
+        for (n, v) in [
+            ("reward.progress", r.progress),
+            ("reward.perception", r.perception),
+            ("reward.perception_exponent", r.perception_exponent),
+            ("reward.twr_scale", r.twr_scale),
+            ("reward.twr_exponent", r.twr_exponent),
+            ("reward.crash", r.crash),
+            ("reward.body_rate", r.body_rate),
+        ] {
+            check_finite(n, v)?;
+        }
+        check_positive("policy_rate_hz", self.policy_rate_hz)?;
+        check_positive("physics_dt", self.physics_dt)?;
+        let ratio = 1.0 / (self.policy_rate_hz * self.physics_dt);
+        if ratio < 0.999 || (ratio - ratio.round()).abs() > 1e-6 * ratio {
+            return Err(invalid(
+                "physics_dt",
+                format!(
+                    "1 / (policy_rate_hz * physics_dt) must be a positive integer, got {ratio}"
+                ),
+            ));
+        }
+        check_positive("episode_time_limit", self.episode_time_limit)?;
+        check_finite_slice("camera_axis_body", &self.camera_axis_body)?;
+        if self.camera_axis_body.iter().map(|x| x * x).sum::<f64>() < 1e-12 {
+            return Err(invalid("camera_axis_body", "must not be zero"));
+        }
+        let s = &self.reset;
+        if s.buffer_size == 0 {
+            return Err(invalid("reset.buffer_size", "must be >= 1"));
+        }
+        check_finite("reset.start_probability", s.start_probability)?;
+        if !(0.0..=1.0).contains(&s.start_probability) {
+            return Err(invalid(
+                "reset.start_probability",
+                format!("must be in [0, 1], got {}", s.start_probability),
+            ));
+        }
+        check_non_negative("reset.seed_distance", s.seed_distance)?;
+        check_non_negative("reset.position_noise", s.position_noise)?;
+        check_non_negative("reset.velocity_noise", s.velocity_noise)?;
+        check_non_negative("reset.attitude_noise", s.attitude_noise)?;
+        check_non_negative("reset.rate_noise", s.rate_noise)?;
+        Ok(())
+    }
+}
+
+fn prefix(e: crate::QuadsimError, p: &str) -> crate::QuadsimError {
+    match e {
+        crate::QuadsimError::InvalidValue { field, reason } => crate::QuadsimError::InvalidValue {
+            field: format!("{p}{field}"),
+            reason,
+        },
+        other => other,
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn default_validates_and_dims() {
+        EnvConfig::default().validate().unwrap();
+        assert_eq!(EnvConfig::default().substeps(), 20);
+        assert_eq!(ObservationConfig::default().dim(), 46);
+        assert_eq!(ObservationConfig::paper().dim(), 18);
+    }
+
+    #[test]
+    fn toml_example_parses() {
+        let s = r#"
+track = { builtin = "square" }
+thrust_limit = "clamp"
+[conditioning]
+kind = "twr_view"
+sampling = { fixed = { twr = 3.0, view_offset_deg = 10.0 } }
+[observation]
+gate = "center"
+frame = "body"
+previous_action = "off"
+[params]
+mass = 0.9
+"#;
+        let c = EnvConfig::from_toml_str(s).unwrap();
+        assert_eq!(c.params.mass, 0.9);
+        assert_eq!(c.thrust_limit, ThrustLimitMode::Clamp);
+        assert_eq!(c.observation.dim(), 3 + 3 + 9 + 3 + 3 + 3);
+        let back = toml::to_string(&c).unwrap();
+        assert_eq!(EnvConfig::from_toml_str(&back).unwrap(), c);
+    }
+
+    #[test]
+    fn bad_configs_name_the_field() {
+        for (s, f) in [
+            ("physics_dt = 0.003", "physics_dt"),
+            ("policy_rate_hz = -1.0", "policy_rate_hz"),
+            ("[params]\nmass = 0.0", "params.mass"),
+            (
+                "[conditioning]\ntwr_range = [3.0, 2.0]",
+                "conditioning.twr_range",
+            ),
+            ("[reward]\ncrash = nan", "reward.crash"),
+            (
+                "[reset]\nstart_probability = 2.0",
+                "reset.start_probability",
+            ),
+            ("[reward]\nprogres = 1.0", "progres"),
+            (
+                "track = { file = \"/nonexistent/track.toml\" }",
+                "/nonexistent/track.toml",
+            ),
+        ] {
+            let e = EnvConfig::from_toml_str(s).unwrap_err().to_string();
+            assert!(e.contains(f), "{s}: {e}");
+        }
+    }
+}

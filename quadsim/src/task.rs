@@ -1,0 +1,677 @@
+//! The racing task on one vehicle ([`RaceEnv`]): observation, action mapping, reward,
+//! resets, lap timing and conditioning (paper Sec. III-B, DESIGN.md section 5).
+//!
+//! **Action** `a` in `[-1, 1]^4` (clipped; NaN read as 0): collective mass-normalized thrust
+//! `c_req = (a0 + 1) / 2 * c_max` (m/s^2, `c_max` = 44.6 for the defaults) and body-rate
+//! set-point `omega_ref = (a1, a2, a3) * body_rate_max` (rad/s). With a clamping
+//! [`ThrustLimitMode`], the applied thrust is `min(c_req, c_twr)`, `c_twr = min(twr g, c_max)`.
+//! The low-level controller runs at every physics step.
+//!
+//! **Step**: `substeps` physics steps (RK4, default 20 x 1 ms), each followed by gate
+//! crossing tests on the segment between the two positions and the world box / floor test.
+//! Reward as in [`RewardConfig`]. A crash (floor, box, gate frame, backwards through a gate,
+//! non-finite state) sets `terminated`; reaching the time limit sets `truncated`.
+//!
+//! **Laps**: a lap is the time between two consecutive passes of gate 1 (index 0), pass
+//! times interpolated inside the physics step (flying laps).
+
+use crate::conditioning::{
+    uniform, Conditioning, ConditioningConfig, ConditioningKind, ConditioningSampling,
+};
+use crate::config::{EnvConfig, GateEncoding, ObsFrame, RewardConfig, ThrustLimitMode, Toggle};
+use crate::dynamics::{QuadState, Quadrotor};
+use crate::error::{QuadsimError, Result};
+use crate::math::{quat_from_axis_angle, quat_from_yaw, rotate, rotate_inv, rotation_matrix};
+use crate::track::{Crossing, GateGeom, Track};
+use nalgebra::{Vector3, Vector4};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use std::sync::Arc;
+
+/// Why an episode terminated.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum CrashKind {
+    /// Below the world box floor.
+    Floor,
+    /// Outside the world box.
+    OutOfBounds,
+    /// Hit the frame of gate `gate` (index), or crossed it backwards.
+    Gate {
+        /// Gate index (0-based).
+        gate: usize,
+    },
+    /// The state became non-finite.
+    NonFinite,
+}
+
+/// Result of one [`RaceEnv::step`].
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct StepResult {
+    /// Reward of this step.
+    pub reward: f32,
+    /// The episode ended by a crash (no bootstrap).
+    pub terminated: bool,
+    /// The episode hit the time limit (bootstrap).
+    pub truncated: bool,
+    /// Gates passed during this step.
+    pub gates_passed: u32,
+    /// Lap time (s) completed during this step, if any.
+    pub lap_completed: Option<f64>,
+    /// Cause of termination.
+    pub crash: Option<CrashKind>,
+}
+
+/// Immutable data shared by all environments of a batch.
+#[derive(Debug)]
+pub struct EnvShared {
+    cfg: EnvConfig,
+    quad: Quadrotor,
+    track: Track,
+    gates: Vec<GateGeom>,
+    substeps: usize,
+    dt: f64,
+    c_max: f64,
+    max_twr: f64,
+    camera_axis_body: Vector3<f64>,
+    obs_dim: usize,
+    cond_dim: usize,
+}
+
+impl EnvShared {
+    /// Validates `cfg`, loads the track and builds the model.
+    pub fn new(cfg: EnvConfig) -> Result<Self> {
+        cfg.validate()?;
+        let track = cfg.track.load()?;
+        let quad = Quadrotor::new(cfg.params.clone())?;
+        let gates = track.gates.iter().map(GateGeom::new).collect();
+        let axis = Vector3::from(cfg.camera_axis_body).normalize();
+        Ok(Self {
+            substeps: cfg.substeps(),
+            dt: cfg.physics_dt,
+            c_max: cfg.params.c_max(),
+            max_twr: cfg.params.max_twr(),
+            camera_axis_body: axis,
+            obs_dim: cfg.observation.dim(),
+            cond_dim: cfg.conditioning.kind.dim(),
+            quad,
+            track,
+            gates,
+            cfg,
+        })
+    }
+}
+
+/// A fixed-capacity ring buffer of states.
+#[derive(Clone, Debug)]
+struct StateRing {
+    items: Vec<QuadState>,
+    next: usize,
+    cap: usize,
+}
+
+impl StateRing {
+    fn push(&mut self, s: QuadState) {
+        if self.items.len() < self.cap {
+            self.items.push(s);
+        } else {
+            self.items[self.next] = s;
+        }
+        self.next = (self.next + 1) % self.cap;
+    }
+}
+
+/// One racing environment. See the module docs.
+#[derive(Clone, Debug)]
+pub struct RaceEnv {
+    sh: Arc<EnvShared>,
+    state: QuadState,
+    time: f64,
+    steps: u32,
+    next_gate: usize,
+    d_prev: f64,
+    prev_action: [f32; 4],
+    c_applied: f64,
+    c_requested: f64,
+    heading_error: f64,
+    cond: Conditioning,
+    sampling: ConditioningSampling,
+    rng: ChaCha8Rng,
+    buffers: Vec<StateRing>,
+    lap_times: Vec<f64>,
+    last_gate0_time: Option<f64>,
+    gates_passed: u32,
+    episode_return: f64,
+    done: bool,
+}
+
+impl RaceEnv {
+    /// Builds an environment (validating `cfg`) and resets it with seed 0.
+    pub fn new(cfg: EnvConfig) -> Result<Self> {
+        Ok(Self::from_shared(Arc::new(EnvShared::new(cfg)?), 0, 0))
+    }
+
+    /// Builds an environment on shared data and resets it with `(seed, stream)`.
+    pub fn from_shared(sh: Arc<EnvShared>, seed: u64, stream: u64) -> Self {
+        let hover = sh.cfg.params.hover_motor_speed();
+        let mut env = Self {
+            state: QuadState::at_rest(Vector3::zeros(), hover),
+            time: 0.0,
+            steps: 0,
+            next_gate: 0,
+            d_prev: 0.0,
+            prev_action: [0.0; 4],
+            c_applied: sh.cfg.params.gravity,
+            c_requested: sh.cfg.params.gravity,
+            heading_error: 0.0,
+            cond: Conditioning {
+                twr: sh.max_twr,
+                view_offset_deg: 0.0,
+            },
+            sampling: sh.cfg.conditioning.sampling,
+            rng: ChaCha8Rng::seed_from_u64(seed),
+            buffers: Vec::new(),
+            lap_times: Vec::new(),
+            last_gate0_time: None,
+            gates_passed: 0,
+            episode_return: 0.0,
+            done: false,
+            sh,
+        };
+        env.reset_with_stream(seed, stream);
+        env
+    }
+
+    /// Reseeds (`ChaCha8Rng::seed_from_u64(seed)`, stream 0), refills the reset buffers and
+    /// starts a new episode. Equal seeds give equal episodes.
+    pub fn reset(&mut self, seed: u64) {
+        self.reset_with_stream(seed, 0);
+    }
+
+    /// Like [`Self::reset`] on random stream `stream`; env `i` of a [`crate::RaceVecEnv`]
+    /// uses `(seed, i)`.
+    pub fn reset_with_stream(&mut self, seed: u64, stream: u64) {
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        rng.set_stream(stream);
+        self.rng = rng;
+        self.seed_buffers();
+        self.reset_episode();
+    }
+
+    fn seed_buffers(&mut self) {
+        let sh = self.sh.clone();
+        let hover = sh.cfg.params.hover_motor_speed();
+        let cap = sh.cfg.reset.buffer_size;
+        self.buffers = sh
+            .track
+            .gates
+            .iter()
+            .map(|g| {
+                let n = g.normal();
+                let p = clamp_into_box(&sh.track, g.center_vec() - n * sh.cfg.reset.seed_distance);
+                let mut s = QuadState::at_rest(p, hover);
+                s.q_world_body = quat_from_yaw(g.heading_deg.to_radians());
+                let mut r = StateRing {
+                    items: Vec::with_capacity(cap),
+                    next: 0,
+                    cap,
+                };
+                r.push(s);
+                r
+            })
+            .collect();
+    }
+
+    /// Starts a new episode with this env's own random stream: conditioning drawn (unless
+    /// fixed), then the track start pose with probability `start_probability`, otherwise a
+    /// uniformly chosen gate and a uniformly chosen state from its buffer; then the bounded
+    /// perturbation of [`crate::ResetConfig`].
+    pub fn reset_episode(&mut self) {
+        let sh = self.sh.clone();
+        let cfg = &sh.cfg;
+        self.cond =
+            Conditioning::sample(&cfg.conditioning, self.sampling, sh.max_twr, &mut self.rng);
+        let from_start = self.rng.gen::<f64>() < cfg.reset.start_probability;
+        let (mut s, gate) = if from_start {
+            (self.start_state(), 0)
+        } else {
+            let g = self.rng.gen_range(0..sh.gates.len());
+            let buf = &self.buffers[g];
+            let k = self.rng.gen_range(0..buf.items.len());
+            (buf.items[k], g)
+        };
+        let r = &cfg.reset;
+        let mut noise = |b: f64| {
+            Vector3::new(
+                uniform(&mut self.rng, [-b, b]),
+                uniform(&mut self.rng, [-b, b]),
+                uniform(&mut self.rng, [-b, b]),
+            )
+        };
+        let dp = noise(r.position_noise);
+        let dv = noise(r.velocity_noise);
+        let da = noise(r.attitude_noise);
+        let dw = noise(r.rate_noise);
+        s.pos_world = clamp_into_box(&sh.track, s.pos_world + dp);
+        if !from_start {
+            s.vel_world += dv;
+            s.omega_body += dw;
+        }
+        s.q_world_body = quat_from_axis_angle(&da) * s.q_world_body;
+        crate::math::normalize(&mut s.q_world_body);
+        self.begin_episode(s, gate);
+    }
+
+    /// Starts an evaluation episode at the track's start pose (at rest, hover motor speed,
+    /// next gate 0), without perturbation and without drawing a new conditioning.
+    pub fn reset_at_start(&mut self) {
+        let s = self.start_state();
+        self.begin_episode(s, 0);
+    }
+
+    /// Starts an episode from an arbitrary state with `next_gate` as the target; the
+    /// conditioning is kept.
+    pub fn reset_to_state(&mut self, state: QuadState, next_gate: usize) {
+        let g = next_gate % self.sh.gates.len();
+        self.begin_episode(state, g);
+    }
+
+    /// Overwrites the vehicle state mid-episode (time, gate progress and laps are kept);
+    /// the progress reference distance is reset to the new position. For tests and tools.
+    pub fn set_state(&mut self, state: QuadState) {
+        self.state = state;
+        self.d_prev = (self.sh.gates[self.next_gate].center - state.pos_world).norm();
+        self.heading_error = self.compute_heading_error();
+    }
+
+    fn start_state(&self) -> QuadState {
+        let st = &self.sh.track.start;
+        let mut s = QuadState::at_rest(
+            Vector3::from(st.position),
+            self.sh.cfg.params.hover_motor_speed(),
+        );
+        s.q_world_body = quat_from_yaw(st.yaw_deg.to_radians());
+        s
+    }
+
+    fn begin_episode(&mut self, s: QuadState, gate: usize) {
+        self.state = s;
+        self.time = 0.0;
+        self.steps = 0;
+        self.next_gate = gate;
+        self.d_prev = (self.sh.gates[gate].center - s.pos_world).norm();
+        self.prev_action = [0.0; 4];
+        self.c_applied = self.sh.cfg.params.gravity;
+        self.c_requested = self.c_applied;
+        self.lap_times.clear();
+        self.last_gate0_time = None;
+        self.gates_passed = 0;
+        self.episode_return = 0.0;
+        self.done = false;
+        self.heading_error = self.compute_heading_error();
+    }
+
+    /// Applies one action (policy step). See the module docs. After an episode ended the
+    /// caller must reset; stepping a finished env continues the dynamics regardless.
+    ///
+    /// # Shapes
+    /// `action`: 4, `[thrust, roll rate, pitch rate, yaw rate]`, each nominally in `[-1, 1]`.
+    pub fn step(&mut self, action: &[f32; 4]) -> StepResult {
+        let sh = self.sh.clone();
+        let cfg = &sh.cfg;
+        let a = action.map(|x| if x.is_nan() { 0.0 } else { x.clamp(-1.0, 1.0) });
+        let c_req = (a[0] as f64 + 1.0) * 0.5 * sh.c_max;
+        let rate_max = sh.quad.controller().rate_max();
+        let w_ref = Vector3::new(
+            a[1] as f64 * rate_max.x,
+            a[2] as f64 * rate_max.y,
+            a[3] as f64 * rate_max.z,
+        );
+        let c_twr = (self.cond.twr * cfg.params.gravity).min(sh.c_max);
+        let c_app = if cfg.thrust_limit.clamps() {
+            c_req.min(c_twr)
+        } else {
+            c_req
+        };
+        let rw: &RewardConfig = &cfg.reward;
+
+        let mut reward = 0.0;
+        let mut crash = None;
+        let mut passed = 0;
+        let mut lap = None;
+        let wbox = &sh.track.world_box;
+        for _ in 0..sh.substeps {
+            let p0 = self.state.pos_world;
+            sh.quad.step_ctbr(&mut self.state, c_app, &w_ref, sh.dt);
+            let t0 = self.time;
+            self.time += sh.dt;
+            let p1 = self.state.pos_world;
+            for (i, g) in sh.gates.iter().enumerate() {
+                match g.crossing(&p0, &p1) {
+                    Crossing::None => {}
+                    Crossing::Forward { t } => {
+                        if i == self.next_gate {
+                            let pp = p0 + (p1 - p0) * t;
+                            reward += rw.progress * (self.d_prev - (g.center - pp).norm());
+                            let tp = t0 + t * sh.dt;
+                            if i == 0 {
+                                if let Some(t_last) = self.last_gate0_time {
+                                    self.lap_times.push(tp - t_last);
+                                    lap = Some(tp - t_last);
+                                }
+                                self.last_gate0_time = Some(tp);
+                            }
+                            passed += 1;
+                            self.gates_passed += 1;
+                            self.next_gate = (i + 1) % sh.gates.len();
+                            self.d_prev = (sh.gates[self.next_gate].center - pp).norm();
+                            let n = sh.gates.len();
+                            self.buffers[self.next_gate % n].push(self.state);
+                        }
+                    }
+                    Crossing::Collision { .. } => {
+                        crash = Some(CrashKind::Gate { gate: i });
+                        break;
+                    }
+                }
+            }
+            if crash.is_some() {
+                break;
+            }
+            if !self.state.is_finite() {
+                crash = Some(CrashKind::NonFinite);
+                break;
+            }
+            if p1.z < wbox.min[2] {
+                crash = Some(CrashKind::Floor);
+                break;
+            }
+            if !wbox.contains(&p1) {
+                crash = Some(CrashKind::OutOfBounds);
+                break;
+            }
+        }
+        let d_now = (sh.gates[self.next_gate].center - self.state.pos_world).norm();
+        if d_now.is_finite() {
+            reward += rw.progress * (self.d_prev - d_now);
+        }
+        self.d_prev = d_now;
+        self.heading_error = self.compute_heading_error();
+        reward += rw.perception * (rw.perception_exponent * self.heading_error.powi(4)).exp();
+        if cfg.thrust_limit.penalizes() {
+            reward -= (rw.twr_scale * (rw.twr_exponent * (c_req - c_twr) / sh.c_max).exp() - 1.0)
+                .max(0.0);
+        }
+        if rw.body_rate != 0.0 {
+            reward -= rw.body_rate * self.state.omega_body.norm_squared();
+        }
+        let terminated = crash.is_some();
+        if terminated {
+            reward -= rw.crash;
+        }
+        if !reward.is_finite() {
+            reward = -rw.crash;
+        }
+        self.steps += 1;
+        let truncated = !terminated && self.time >= cfg.episode_time_limit - 0.5 * sh.dt;
+        self.prev_action = a;
+        self.c_applied = c_app;
+        self.c_requested = c_req;
+        self.episode_return += reward;
+        self.done = terminated || truncated;
+        StepResult {
+            reward: reward as f32,
+            terminated,
+            truncated,
+            gates_passed: passed,
+            lap_completed: lap,
+            crash,
+        }
+    }
+
+    fn compute_heading_error(&self) -> f64 {
+        let s = &self.state;
+        let to_gate = self.sh.gates[self.next_gate].center - s.pos_world;
+        let n = to_gate.norm();
+        if n.is_nan() || n <= 1e-9 {
+            return 0.0;
+        }
+        let want = rotate(
+            &quat_from_yaw(self.cond.view_offset_deg.to_radians()),
+            &(to_gate / n),
+        );
+        let cam = rotate(&s.q_world_body, &self.sh.camera_axis_body);
+        cam.dot(&want).clamp(-1.0, 1.0).acos()
+    }
+
+    /// Writes the observation (layout in [`crate::ObservationConfig`]) into `out`.
+    ///
+    /// # Shapes
+    /// `out`: `obs_dim`.
+    pub fn write_observation(&self, out: &mut [f32]) {
+        let o = &self.sh.cfg.observation;
+        let s = &self.state;
+        let q = &s.q_world_body;
+        let mut k = 0;
+        let mut put = |out: &mut [f32], v: f64| {
+            out[k] = v as f32;
+            k += 1;
+        };
+        for i in 0..3 {
+            put(out, s.pos_world[i]);
+        }
+        let vb = rotate_inv(q, &s.vel_world);
+        for i in 0..3 {
+            put(out, vb[i]);
+        }
+        let r = rotation_matrix(q);
+        for i in 0..3 {
+            for j in 0..3 {
+                put(out, r[(i, j)]);
+            }
+        }
+        if o.body_rates == Toggle::On {
+            for i in 0..3 {
+                put(out, s.omega_body[i]);
+            }
+        }
+        let fr = |v: Vector3<f64>| match o.frame {
+            ObsFrame::World => v,
+            ObsFrame::Body => rotate_inv(q, &v),
+        };
+        let n = self.sh.gates.len();
+        let g = &self.sh.gates[self.next_gate];
+        let g2 = &self.sh.gates[(self.next_gate + 1) % n];
+        match o.gate {
+            GateEncoding::Center => {
+                let v = fr(g.center - s.pos_world);
+                for i in 0..3 {
+                    put(out, v[i]);
+                }
+                if o.next_next == Toggle::On {
+                    let v = fr(g2.center - g.center);
+                    for i in 0..3 {
+                        put(out, v[i]);
+                    }
+                }
+            }
+            GateEncoding::Corners => {
+                for c in &g.corners {
+                    let v = fr(c - s.pos_world);
+                    for i in 0..3 {
+                        put(out, v[i]);
+                    }
+                }
+                if o.next_next == Toggle::On {
+                    for (c2, c) in g2.corners.iter().zip(&g.corners) {
+                        let v = fr(c2 - c);
+                        for i in 0..3 {
+                            put(out, v[i]);
+                        }
+                    }
+                }
+            }
+        }
+        if o.previous_action == Toggle::On {
+            for a in self.prev_action {
+                put(out, a as f64);
+            }
+        }
+        debug_assert_eq!(k, self.sh.obs_dim);
+    }
+
+    /// The observation as a new vector (convenience; [`Self::write_observation`] does not allocate).
+    pub fn observation(&self) -> Vec<f32> {
+        let mut v = vec![0.0; self.sh.obs_dim];
+        self.write_observation(&mut v);
+        v
+    }
+
+    /// Writes the conditioning vector (layout in [`crate::conditioning`]) into `out`.
+    ///
+    /// # Shapes
+    /// `out`: `cond_dim`.
+    pub fn write_conditioning(&self, out: &mut [f32]) {
+        self.cond.write(self.sh.cfg.conditioning.kind, out);
+    }
+
+    /// Sets the conditioning now (the user turns the knob mid-flight); it holds until the
+    /// next [`Self::reset_episode`], which draws a new one unless sampling is fixed.
+    ///
+    /// # Shapes
+    /// `cond`: `cond_dim`.
+    pub fn set_conditioning(&mut self, cond: &[f32]) -> Result<()> {
+        self.cond = Conditioning::read(self.sh.cfg.conditioning.kind, cond, self.cond)?;
+        self.heading_error = self.compute_heading_error();
+        Ok(())
+    }
+
+    /// Sets the conditioning from physical values.
+    pub fn set_conditioning_values(&mut self, cond: Conditioning) {
+        self.cond = cond;
+        self.heading_error = self.compute_heading_error();
+    }
+
+    /// Chooses how later episodes draw their conditioning (e.g. `Fixed` for evaluation).
+    pub fn set_sampling(&mut self, sampling: ConditioningSampling) {
+        self.sampling = sampling;
+    }
+
+    /// Length of the observation.
+    pub fn obs_dim(&self) -> usize {
+        self.sh.obs_dim
+    }
+    /// Length of the conditioning vector.
+    pub fn cond_dim(&self) -> usize {
+        self.sh.cond_dim
+    }
+    /// Action length (4).
+    pub fn action_dim(&self) -> usize {
+        4
+    }
+    /// The full vehicle state.
+    pub fn state(&self) -> &QuadState {
+        &self.state
+    }
+    /// Episode time (s).
+    pub fn time(&self) -> f64 {
+        self.time
+    }
+    /// Policy steps in this episode.
+    pub fn episode_length(&self) -> u32 {
+        self.steps
+    }
+    /// Undiscounted return so far.
+    pub fn episode_return(&self) -> f64 {
+        self.episode_return
+    }
+    /// Index (0-based) of the gate to pass next.
+    pub fn next_gate(&self) -> usize {
+        self.next_gate
+    }
+    /// Gates passed in this episode.
+    pub fn gates_passed(&self) -> u32 {
+        self.gates_passed
+    }
+    /// Lap times (s) completed in this episode.
+    pub fn lap_times(&self) -> &[f64] {
+        &self.lap_times
+    }
+    /// Thrust applied in the last step, after the clamp (m/s^2).
+    pub fn last_thrust_cmd(&self) -> f64 {
+        self.c_applied
+    }
+    /// Thrust requested by the last action, before the clamp (m/s^2).
+    pub fn last_thrust_requested(&self) -> f64 {
+        self.c_requested
+    }
+    /// Last action, clipped.
+    pub fn last_action(&self) -> [f32; 4] {
+        self.prev_action
+    }
+    /// Angle `delta_cam` (rad) between the camera axis and the desired viewing direction, as
+    /// used by `r_perc`.
+    pub fn heading_error(&self) -> f64 {
+        self.heading_error
+    }
+    /// The conditioning in effect.
+    pub fn conditioning(&self) -> Conditioning {
+        self.cond
+    }
+    /// Whether the last step ended the episode.
+    pub fn is_done(&self) -> bool {
+        self.done
+    }
+    /// The track.
+    pub fn track(&self) -> &Track {
+        &self.sh.track
+    }
+    /// The configuration.
+    pub fn config(&self) -> &EnvConfig {
+        &self.sh.cfg
+    }
+    /// The quadrotor model.
+    pub fn quadrotor(&self) -> &Quadrotor {
+        &self.sh.quad
+    }
+    /// Maximum mass-normalized thrust `c_max` (m/s^2).
+    pub fn c_max(&self) -> f64 {
+        self.sh.c_max
+    }
+    /// The conditioning configuration.
+    pub fn conditioning_config(&self) -> &ConditioningConfig {
+        &self.sh.cfg.conditioning
+    }
+    /// The conditioning kind.
+    pub fn conditioning_kind(&self) -> ConditioningKind {
+        self.sh.cfg.conditioning.kind
+    }
+    /// The thrust-limit mode.
+    pub fn thrust_limit(&self) -> ThrustLimitMode {
+        self.sh.cfg.thrust_limit
+    }
+    /// Motor speeds (rad/s).
+    pub fn motor_speeds(&self) -> Vector4<f64> {
+        self.state.motor_speeds
+    }
+
+    /// Steps with an action slice, checking its length.
+    pub fn try_step(&mut self, action: &[f32]) -> Result<StepResult> {
+        let a: [f32; 4] = action.try_into().map_err(|_| QuadsimError::Shape {
+            what: "action",
+            expected: 4,
+            got: action.len(),
+        })?;
+        Ok(self.step(&a))
+    }
+}
+
+fn clamp_into_box(track: &Track, p: Vector3<f64>) -> Vector3<f64> {
+    let b = &track.world_box;
+    let m = 0.1;
+    // max/min instead of clamp: a box thinner than 2 m must not panic
+    Vector3::new(
+        p.x.min(b.max[0] - m).max(b.min[0] + m),
+        p.y.min(b.max[1] - m).max(b.min[1] + m),
+        p.z.min(b.max[2] - m).max(b.min[2] + m),
+    )
+}

@@ -1,0 +1,309 @@
+//! A batch of racing environments stepped in parallel ([`RaceVecEnv`]).
+//!
+//! Buffers (flat, row-major) mirror `rl::VecEnv`:
+//!
+//! | buffer | length |
+//! |---|---|
+//! | [`RaceVecEnv::observations`] | `num_envs * obs_dim` |
+//! | [`RaceVecEnv::conditioning`] | `num_envs * cond_dim` |
+//! | [`RaceVecEnv::rewards`], [`RaceVecEnv::terminated`], [`RaceVecEnv::truncated`] | `num_envs` |
+//! | [`RaceVecEnv::final_observations`] | `num_envs * obs_dim`, rows valid where the episode ended |
+//! | [`RaceVecEnv::final_conditioning`] | `num_envs * cond_dim`, same validity |
+//!
+//! Autoreset is Gymnasium's same-step mode: an env whose episode ends in `step` is reset in
+//! that call with its own random stream; `observations()` holds the new episode's first
+//! observation, `final_observations()` the old one's last. Env `i` is seeded with
+//! `(seed, stream i)` ([`RaceEnv::reset_with_stream`]) and owns its RNG and reset buffers,
+//! so results do not depend on the number of rayon threads.
+
+use crate::conditioning::ConditioningSampling;
+use crate::config::EnvConfig;
+use crate::error::{QuadsimError, Result};
+use crate::task::{EnvShared, RaceEnv, StepResult};
+use rayon::prelude::*;
+use std::sync::Arc;
+
+/// Statistics of one finished episode (same fields as `rl::EpisodeInfo`).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct EpisodeInfo {
+    /// Index of the env whose episode ended.
+    pub env: usize,
+    /// Undiscounted return.
+    pub episode_return: f32,
+    /// Number of policy steps.
+    pub length: u32,
+    /// Ended by termination (crash) rather than truncation.
+    pub terminated: bool,
+}
+
+/// `num_envs` [`RaceEnv`]s with flat output buffers. See the module docs.
+#[derive(Debug)]
+pub struct RaceVecEnv {
+    envs: Vec<RaceEnv>,
+    results: Vec<Slot>,
+    obs: Vec<f32>,
+    final_obs: Vec<f32>,
+    cond: Vec<f32>,
+    final_cond: Vec<f32>,
+    rewards: Vec<f32>,
+    terminated: Vec<bool>,
+    truncated: Vec<bool>,
+    infos: Vec<EpisodeInfo>,
+    obs_dim: usize,
+    cond_dim: usize,
+    min_chunk: usize,
+}
+
+impl RaceVecEnv {
+    /// Builds `num_envs` environments on one validated config and resets them with seed 0.
+    pub fn new(cfg: EnvConfig, num_envs: usize) -> Result<Self> {
+        if num_envs == 0 {
+            return Err(crate::error::invalid("num_envs", "must be >= 1"));
+        }
+        let sh = Arc::new(EnvShared::new(cfg)?);
+        let envs: Vec<RaceEnv> = (0..num_envs)
+            .map(|i| RaceEnv::from_shared(sh.clone(), 0, i as u64))
+            .collect();
+        let obs_dim = envs[0].obs_dim();
+        let cond_dim = envs[0].cond_dim();
+        let blank = StepResult {
+            reward: 0.0,
+            terminated: false,
+            truncated: false,
+            gates_passed: 0,
+            lap_completed: None,
+            crash: None,
+        };
+        let mut v = Self {
+            results: vec![
+                Slot {
+                    result: blank,
+                    episode_return: 0.0,
+                    length: 0
+                };
+                num_envs
+            ],
+            obs: vec![0.0; num_envs * obs_dim],
+            final_obs: vec![0.0; num_envs * obs_dim],
+            cond: vec![0.0; num_envs * cond_dim],
+            final_cond: vec![0.0; num_envs * cond_dim],
+            rewards: vec![0.0; num_envs],
+            terminated: vec![false; num_envs],
+            truncated: vec![false; num_envs],
+            infos: Vec::with_capacity(num_envs),
+            obs_dim,
+            cond_dim,
+            min_chunk: (num_envs / 16).max(1),
+            envs,
+        };
+        v.reset(0);
+        Ok(v)
+    }
+
+    /// Number of environments.
+    pub fn num_envs(&self) -> usize {
+        self.envs.len()
+    }
+    /// Observation length.
+    pub fn obs_dim(&self) -> usize {
+        self.obs_dim
+    }
+    /// Action length (4).
+    pub fn action_dim(&self) -> usize {
+        4
+    }
+    /// Conditioning length.
+    pub fn cond_dim(&self) -> usize {
+        self.cond_dim
+    }
+
+    /// Reseeds env `i` with `(seed, i)` and resets all; clears rewards, flags and infos.
+    pub fn reset(&mut self, seed: u64) {
+        let od = self.obs_dim;
+        self.envs
+            .par_iter_mut()
+            .zip(self.obs.par_chunks_mut(od))
+            .enumerate()
+            .with_min_len(self.min_chunk)
+            .for_each(|(i, (e, o))| {
+                e.reset_with_stream(seed, i as u64);
+                e.write_observation(o);
+            });
+        self.write_all_conditioning();
+        self.rewards.fill(0.0);
+        self.terminated.fill(false);
+        self.truncated.fill(false);
+        self.infos.clear();
+    }
+
+    fn write_all_conditioning(&mut self) {
+        let cd = self.cond_dim;
+        if cd == 0 {
+            return;
+        }
+        for (e, c) in self.envs.iter().zip(self.cond.chunks_mut(cd)) {
+            e.write_conditioning(c);
+        }
+    }
+
+    /// Steps every env with its row of `actions`, same-step autoreset.
+    ///
+    /// # Shapes
+    /// `actions`: `num_envs * 4`.
+    ///
+    /// # Panics
+    /// If `actions.len() != num_envs * 4` (a programming error; see [`Self::try_step`]).
+    pub fn step(&mut self, actions: &[f32]) {
+        if let Err(e) = self.try_step(actions) {
+            panic!("RaceVecEnv::step: {e}");
+        }
+    }
+
+    /// Like [`Self::step`] but returns an error on a wrong action length.
+    pub fn try_step(&mut self, actions: &[f32]) -> Result<()> {
+        let n = self.envs.len();
+        if actions.len() != n * 4 {
+            return Err(QuadsimError::Shape {
+                what: "actions",
+                expected: n * 4,
+                got: actions.len(),
+            });
+        }
+        let od = self.obs_dim;
+        let cd = self.cond_dim;
+        // final conditioning must be captured before the reset draws a new one
+        if cd > 0 {
+            self.final_cond.copy_from_slice(&self.cond);
+        }
+        self.envs
+            .par_iter_mut()
+            .zip(actions.par_chunks(4))
+            .zip(self.obs.par_chunks_mut(od))
+            .zip(self.final_obs.par_chunks_mut(od))
+            .zip(self.results.par_iter_mut())
+            .with_min_len(self.min_chunk)
+            .for_each(|((((e, a), o), fo), r)| {
+                // invariant: par_chunks(4) of a slice of length n * 4 yields length-4 chunks
+                let res = e.step(&[a[0], a[1], a[2], a[3]]);
+                let mut slot = Slot {
+                    result: res,
+                    episode_return: 0.0,
+                    length: 0,
+                };
+                if res.terminated || res.truncated {
+                    e.write_observation(fo);
+                    slot.episode_return = e.episode_return() as f32;
+                    slot.length = e.episode_length();
+                    e.reset_episode();
+                }
+                e.write_observation(o);
+                *r = slot;
+            });
+        self.infos.clear();
+        for (i, s) in self.results.iter().enumerate() {
+            let r = &s.result;
+            self.rewards[i] = r.reward;
+            self.terminated[i] = r.terminated;
+            self.truncated[i] = r.truncated;
+            if r.terminated || r.truncated {
+                self.infos.push(EpisodeInfo {
+                    env: i,
+                    episode_return: s.episode_return,
+                    length: s.length,
+                    terminated: r.terminated,
+                });
+            }
+        }
+        self.write_all_conditioning();
+        Ok(())
+    }
+
+    /// Current observations, `num_envs * obs_dim`.
+    pub fn observations(&self) -> &[f32] {
+        &self.obs
+    }
+    /// Current conditioning, `num_envs * cond_dim` (raw physical units).
+    pub fn conditioning(&self) -> &[f32] {
+        &self.cond
+    }
+    /// Rewards of the last step, `num_envs`.
+    pub fn rewards(&self) -> &[f32] {
+        &self.rewards
+    }
+    /// Termination (crash) flags of the last step, `num_envs`.
+    pub fn terminated(&self) -> &[bool] {
+        &self.terminated
+    }
+    /// Truncation (time limit) flags of the last step, `num_envs`.
+    pub fn truncated(&self) -> &[bool] {
+        &self.truncated
+    }
+    /// Last observations of the episodes that ended in the last step, `num_envs * obs_dim`.
+    pub fn final_observations(&self) -> &[f32] {
+        &self.final_obs
+    }
+    /// Conditioning of the episodes that ended in the last step, `num_envs * cond_dim`.
+    pub fn final_conditioning(&self) -> &[f32] {
+        &self.final_cond
+    }
+    /// Episodes that ended in the last step, in env order.
+    pub fn episode_infos(&self) -> &[EpisodeInfo] {
+        &self.infos
+    }
+    /// Per-env step results of the last step (gate passes, laps, crash causes).
+    pub fn step_results(&self) -> impl ExactSizeIterator<Item = &StepResult> {
+        self.results.iter().map(|s| &s.result)
+    }
+
+    /// Sets env `env`'s conditioning now (mid-episode knob); it holds until that env's next
+    /// episode, which draws a new one unless sampling is fixed ([`Self::set_sampling`]).
+    ///
+    /// # Shapes
+    /// `cond`: `cond_dim`.
+    pub fn set_conditioning(&mut self, env: usize, cond: &[f32]) -> Result<()> {
+        let n = self.envs.len();
+        let e = self.envs.get_mut(env).ok_or(QuadsimError::Shape {
+            what: "env index (expected < num_envs)",
+            expected: n,
+            got: env,
+        })?;
+        e.set_conditioning(cond)?;
+        let cd = self.cond_dim;
+        e.write_conditioning(&mut self.cond[env * cd..(env + 1) * cd]);
+        Ok(())
+    }
+
+    /// Sets how every env draws the conditioning of later episodes (`Fixed` disables
+    /// per-episode sampling, for evaluation).
+    pub fn set_sampling(&mut self, sampling: ConditioningSampling) {
+        for e in &mut self.envs {
+            e.set_sampling(sampling);
+        }
+    }
+
+    /// Env `i`.
+    pub fn env(&self, i: usize) -> &RaceEnv {
+        &self.envs[i]
+    }
+
+    /// Env `i`, mutable. After changing its state, call [`Self::refresh`] to update the buffers.
+    pub fn env_mut(&mut self, i: usize) -> &mut RaceEnv {
+        &mut self.envs[i]
+    }
+
+    /// Rewrites the observation and conditioning buffers from the envs.
+    pub fn refresh(&mut self) {
+        let od = self.obs_dim;
+        for (e, o) in self.envs.iter().zip(self.obs.chunks_mut(od)) {
+            e.write_observation(o);
+        }
+        self.write_all_conditioning();
+    }
+}
+
+#[derive(Clone, Copy, Debug)]
+struct Slot {
+    result: StepResult,
+    episode_return: f32,
+    length: u32,
+}

@@ -1,0 +1,417 @@
+//! Racing task and vector environment: determinism, VecEnv = N singles, terminal flags,
+//! gate events, lap timing, conditioning.
+
+use approx::assert_relative_eq;
+use nalgebra::Vector3;
+use quadsim::math::quat_from_yaw;
+use quadsim::*;
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+
+fn actions(rng: &mut ChaCha8Rng, n: usize) -> Vec<f32> {
+    // hover-biased random actions so that episodes last a while
+    (0..n)
+        .map(|k| {
+            if k % 4 == 0 {
+                -0.45 + 0.3 * (rng.gen::<f32>() - 0.5)
+            } else {
+                0.3 * (rng.gen::<f32>() - 0.5)
+            }
+        })
+        .collect()
+}
+
+fn short_cfg() -> EnvConfig {
+    EnvConfig {
+        episode_time_limit: 1.0,
+        ..EnvConfig::default()
+    }
+}
+
+/// One step of a single env: (observation after autoreset, reward, terminated, truncated, final observation).
+type Row = (Vec<f32>, f32, bool, bool, Vec<f32>);
+
+/// Runs one single env with autoreset; returns (observations, rewards, flags) per step.
+fn run_single(cfg: &EnvConfig, seed: u64, stream: u64, acts: &[Vec<f32>]) -> Vec<Row> {
+    let mut env = RaceEnv::new(cfg.clone()).unwrap();
+    env.reset_with_stream(seed, stream);
+    let mut out = Vec::new();
+    for a in acts {
+        let r = env.step(&[a[0], a[1], a[2], a[3]]);
+        let fin = env.observation();
+        if r.terminated || r.truncated {
+            env.reset_episode();
+        }
+        out.push((env.observation(), r.reward, r.terminated, r.truncated, fin));
+    }
+    out
+}
+
+#[test]
+fn equal_seeds_give_equal_episodes() {
+    let cfg = short_cfg();
+    let mut rng = ChaCha8Rng::seed_from_u64(7);
+    let acts: Vec<Vec<f32>> = (0..150).map(|_| actions(&mut rng, 4)).collect();
+    let a = run_single(&cfg, 42, 0, &acts);
+    let b = run_single(&cfg, 42, 0, &acts);
+    assert_eq!(a, b);
+    let c = run_single(&cfg, 43, 0, &acts);
+    assert_ne!(a[0].0, c[0].0, "different seeds should start differently");
+    // the episode really ended and restarted at least once (time limit 1 s = 50 steps)
+    assert!(a.iter().any(|x| x.2 || x.3));
+}
+
+#[test]
+fn vec_env_equals_n_single_envs() {
+    let cfg = short_cfg();
+    let n = 5;
+    let steps = 120;
+    let mut rng = ChaCha8Rng::seed_from_u64(3);
+    let acts: Vec<Vec<f32>> = (0..steps).map(|_| actions(&mut rng, 4 * n)).collect();
+    let mut v = RaceVecEnv::new(cfg.clone(), n).unwrap();
+    v.reset(11);
+    let od = v.obs_dim();
+    let mut rows = Vec::new();
+    for a in &acts {
+        v.step(a);
+        rows.push((
+            v.observations().to_vec(),
+            v.rewards().to_vec(),
+            v.terminated().to_vec(),
+            v.truncated().to_vec(),
+            v.final_observations().to_vec(),
+        ));
+    }
+    let mut any_done = false;
+    for i in 0..n {
+        let per: Vec<Vec<f32>> = acts.iter().map(|a| a[4 * i..4 * i + 4].to_vec()).collect();
+        let single = run_single(&cfg, 11, i as u64, &per);
+        for (t, s) in single.iter().enumerate() {
+            let r = &rows[t];
+            assert_eq!(&r.0[i * od..(i + 1) * od], &s.0[..], "obs env {i} step {t}");
+            assert_eq!(r.1[i], s.1, "reward env {i} step {t}");
+            assert_eq!(r.2[i], s.2);
+            assert_eq!(r.3[i], s.3);
+            if s.2 || s.3 {
+                any_done = true;
+                assert_eq!(
+                    &r.4[i * od..(i + 1) * od],
+                    &s.4[..],
+                    "final obs env {i} step {t}"
+                );
+            }
+        }
+    }
+    assert!(any_done);
+}
+
+#[test]
+fn vec_env_is_independent_of_thread_count() {
+    let cfg = short_cfg();
+    let run = |threads: usize| {
+        let pool = rayon::ThreadPoolBuilder::new()
+            .num_threads(threads)
+            .build()
+            .unwrap();
+        pool.install(|| {
+            let mut v = RaceVecEnv::new(cfg.clone(), 16).unwrap();
+            v.reset(5);
+            let mut rng = ChaCha8Rng::seed_from_u64(1);
+            let mut acc = Vec::new();
+            for _ in 0..80 {
+                v.step(&actions(&mut rng, 64));
+                acc.extend_from_slice(v.observations());
+                acc.extend_from_slice(v.rewards());
+                acc.extend(v.episode_infos().iter().map(|e| e.episode_return));
+            }
+            acc
+        })
+    };
+    assert_eq!(run(1), run(2));
+    assert_eq!(run(1), run(3));
+}
+
+#[test]
+fn episode_infos_report_return_and_length() {
+    let cfg = EnvConfig {
+        episode_time_limit: 0.2,
+        ..EnvConfig::default()
+    };
+    let mut v = RaceVecEnv::new(cfg, 3).unwrap();
+    v.reset(0);
+    let hover = [-0.56f32, 0.0, 0.0, 0.0];
+    let acts: Vec<f32> = hover.iter().cycle().take(12).copied().collect();
+    let mut sums = [0.0f32; 3];
+    for k in 0..10 {
+        v.step(&acts);
+        for (s, r) in sums.iter_mut().zip(v.rewards()) {
+            *s += r;
+        }
+        if k < 9 {
+            assert!(v.episode_infos().is_empty() || v.episode_infos().iter().all(|e| e.terminated));
+        }
+    }
+    // 0.2 s = 10 steps: every env that did not crash is truncated now
+    for info in v.episode_infos() {
+        assert!(!info.terminated);
+        assert_eq!(info.length, 10);
+        assert_relative_eq!(info.episode_return, sums[info.env], epsilon = 1e-4);
+        assert!(v.truncated()[info.env]);
+    }
+}
+
+#[test]
+fn crash_into_floor_terminates_time_limit_truncates() {
+    let mut env = RaceEnv::new(EnvConfig {
+        episode_time_limit: 0.5,
+        ..EnvConfig::default()
+    })
+    .unwrap();
+    env.reset_at_start();
+    // hover: c = g -> truncated after 25 steps, never terminated
+    let a0 = (2.0 * 9.81 / env.c_max() - 1.0) as f32;
+    let mut last = None;
+    for _ in 0..25 {
+        last = Some(env.step(&[a0, 0.0, 0.0, 0.0]));
+        assert!(!last.unwrap().terminated);
+    }
+    assert!(last.unwrap().truncated);
+    // zero thrust from the start pose (z = 0.61 m): hits the floor
+    env.reset_at_start();
+    let mut r = env.step(&[-1.0, 0.0, 0.0, 0.0]);
+    let mut k = 0;
+    while !r.terminated && k < 100 {
+        r = env.step(&[-1.0, 0.0, 0.0, 0.0]);
+        k += 1;
+    }
+    assert!(r.terminated && !r.truncated);
+    assert_eq!(r.crash, Some(CrashKind::Floor));
+    assert!(r.reward < -4.0);
+}
+
+fn line_track() -> Track {
+    // gate 0 at z 2 facing +x, gate 1 stacked above facing -x (a split-S pair)
+    Track {
+        name: "pair".into(),
+        gates: vec![
+            Gate::new([0.0, 0.0, 2.0], 0.0),
+            Gate::new([0.0, 0.0, 4.5], 180.0),
+        ],
+        start: StartPose {
+            position: [-3.0, 0.0, 0.5],
+            yaw_deg: 0.0,
+        },
+        world_box: WorldBox {
+            min: [-20.0, -20.0, 0.05],
+            max: [20.0, 20.0, 8.0],
+        },
+    }
+}
+
+fn flying(pos: [f64; 3], vel: [f64; 3], yaw: f64, motor: f64) -> QuadState {
+    let mut s = QuadState::at_rest(Vector3::from(pos), motor);
+    s.vel_world = Vector3::from(vel);
+    s.q_world_body = quat_from_yaw(yaw);
+    s
+}
+
+#[test]
+fn gate_passes_and_flying_lap_time() {
+    let cfg = EnvConfig {
+        track: TrackSource::Inline(line_track()),
+        params: QuadParams {
+            residual: ResidualCoeffs::zero(),
+            ..QuadParams::default()
+        },
+        ..EnvConfig::default()
+    };
+    let mut env = RaceEnv::new(cfg).unwrap();
+    let hover_w = env.config().params.hover_motor_speed();
+    let a0 = (2.0 * 9.81 / env.c_max() - 1.0) as f32;
+    let hover = [a0, 0.0, 0.0, 0.0];
+    // 20 m/s, 0.2 m before gate 0: the crossing happens between two physics steps, 10 ms in
+    env.reset_to_state(flying([-0.2, 0.0, 2.0], [20.0, 0.0, 0.0], 0.0, hover_w), 0);
+    let r = env.step(&hover);
+    assert_eq!(r.gates_passed, 1);
+    assert_eq!(env.next_gate(), 1);
+    assert!(r.lap_completed.is_none());
+    // gate 1 (stacked, facing -x)
+    env.set_state(flying(
+        [0.2, 0.0, 4.5],
+        [-20.0, 0.0, 0.0],
+        std::f64::consts::PI,
+        hover_w,
+    ));
+    let r = env.step(&hover);
+    assert_eq!(r.gates_passed, 1);
+    assert_eq!(env.next_gate(), 0);
+    // back through gate 0: lap = 2 policy steps = 0.04 s (same 10 ms offset both times)
+    env.set_state(flying([-0.2, 0.0, 2.0], [20.0, 0.0, 0.0], 0.0, hover_w));
+    let r = env.step(&hover);
+    assert_eq!(r.gates_passed, 1);
+    let lap = r.lap_completed.expect("a lap");
+    assert_relative_eq!(lap, 0.04, epsilon = 1e-4);
+    assert_eq!(env.lap_times(), &[lap]);
+    assert_eq!(env.gates_passed(), 3);
+}
+
+#[test]
+fn gate_frame_and_backward_crossings_crash() {
+    let cfg = EnvConfig {
+        track: TrackSource::Inline(line_track()),
+        ..EnvConfig::default()
+    };
+    let mut env = RaceEnv::new(cfg).unwrap();
+    let w = env.config().params.hover_motor_speed();
+    let a0 = (2.0 * 9.81 / env.c_max() - 1.0) as f32;
+    // into the rim (y = 0.85)
+    env.reset_to_state(flying([-0.2, 0.85, 2.0], [20.0, 0.0, 0.0], 0.0, w), 0);
+    let r = env.step(&[a0, 0.0, 0.0, 0.0]);
+    assert!(r.terminated);
+    assert_eq!(r.crash, Some(CrashKind::Gate { gate: 0 }));
+    // backwards through gate 0's opening
+    env.reset_to_state(flying([0.2, 0.0, 2.0], [-20.0, 0.0, 0.0], 0.0, w), 0);
+    let r = env.step(&[a0, 0.0, 0.0, 0.0]);
+    assert_eq!(r.crash, Some(CrashKind::Gate { gate: 0 }));
+    // beside the gate: nothing
+    env.reset_to_state(flying([-0.2, 3.0, 2.0], [20.0, 0.0, 0.0], 0.0, w), 0);
+    let r = env.step(&[a0, 0.0, 0.0, 0.0]);
+    assert!(!r.terminated && r.gates_passed == 0);
+}
+
+#[test]
+fn thrust_clamp_and_penalty_follow_the_conditioning() {
+    let mut cfg = EnvConfig {
+        thrust_limit: ThrustLimitMode::Clamp,
+        ..EnvConfig::default()
+    };
+    let mut env = RaceEnv::new(cfg.clone()).unwrap();
+    env.reset_at_start();
+    env.set_conditioning(&[1.5]).unwrap();
+    env.step(&[1.0, 0.0, 0.0, 0.0]);
+    assert_relative_eq!(env.last_thrust_cmd(), 1.5 * 9.81, epsilon = 1e-9);
+    assert_relative_eq!(env.last_thrust_requested(), env.c_max(), epsilon = 1e-9);
+    // knob turned mid-flight
+    env.set_conditioning(&[3.0]).unwrap();
+    env.step(&[1.0, 0.0, 0.0, 0.0]);
+    assert_relative_eq!(env.last_thrust_cmd(), 3.0 * 9.81, epsilon = 1e-9);
+    assert!(env.set_conditioning(&[1.0, 2.0]).is_err());
+    assert!(env.set_conditioning(&[f32::NAN]).is_err());
+
+    // penalty only: r_twr = exp(10 (c_max - 2 g) / c_max) - 1 = exp(5.6) - 1 ~ 270
+    cfg.thrust_limit = ThrustLimitMode::Penalty;
+    let mut env = RaceEnv::new(cfg).unwrap();
+    env.reset_at_start();
+    env.set_conditioning(&[2.0]).unwrap();
+    let r = env.step(&[1.0, 0.0, 0.0, 0.0]);
+    let c_max = env.c_max();
+    let pen = (10.0 * (c_max - 2.0 * 9.81) / c_max).exp() - 1.0;
+    assert!(pen > 250.0);
+    assert!(
+        (r.reward as f64) < -pen + 1.0 && (r.reward as f64) > -pen - 1.0,
+        "{}",
+        r.reward
+    );
+    assert_relative_eq!(env.last_thrust_cmd(), c_max, epsilon = 1e-9);
+}
+
+#[test]
+fn conditioning_sampling_ranges_and_fixed_mode() {
+    let cfg = EnvConfig {
+        conditioning: ConditioningConfig {
+            kind: ConditioningKind::TwrView,
+            ..ConditioningConfig::default()
+        },
+        ..EnvConfig::default()
+    };
+    let mut v = RaceVecEnv::new(cfg, 64).unwrap();
+    v.reset(9);
+    assert_eq!(v.cond_dim(), 2);
+    for c in v.conditioning().chunks(2) {
+        assert!((1.6..=4.5).contains(&c[0]));
+        assert!((-45.0..=45.0).contains(&c[1]));
+    }
+    v.set_conditioning(3, &[2.5, -10.0]).unwrap();
+    assert_eq!(&v.conditioning()[6..8], &[2.5, -10.0]);
+    assert!(v.set_conditioning(64, &[2.5, 0.0]).is_err());
+    v.set_sampling(ConditioningSampling::Fixed {
+        twr: 3.3,
+        view_offset_deg: 5.0,
+    });
+    v.reset(1);
+    for c in v.conditioning().chunks(2) {
+        assert_eq!(c, &[3.3, 5.0]);
+    }
+}
+
+#[test]
+fn observation_layouts_have_documented_sizes_and_values() {
+    let track = line_track();
+    let mk = |obs: ObservationConfig| {
+        let mut e = RaceEnv::new(EnvConfig {
+            track: TrackSource::Inline(track.clone()),
+            observation: obs,
+            ..EnvConfig::default()
+        })
+        .unwrap();
+        e.reset_to_state(flying([-3.0, 1.0, 2.0], [0.0, 0.0, 0.0], 0.0, 1500.0), 0);
+        e
+    };
+    let e = mk(ObservationConfig::paper());
+    let o = e.observation();
+    assert_eq!(o.len(), 18);
+    assert_eq!(&o[0..3], &[-3.0, 1.0, 2.0]);
+    assert_eq!(&o[6..15], &[1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0]);
+    assert_eq!(&o[15..18], &[3.0, -1.0, 0.0]);
+    let e = mk(ObservationConfig::default());
+    let o = e.observation();
+    assert_eq!(o.len(), 46);
+    // first corner (+y, +z) of gate 0 = (0, 0.75, 2.75) minus p
+    assert_eq!(&o[18..21], &[3.0, -0.25, 0.75]);
+    // next-next: gate 1 is gate 0 rotated by 180 deg and 2.5 m higher: corner 0 of gate 1 is
+    // (0, -0.75, 5.25), minus corner 0 of gate 0 (0, 0.75, 2.75)
+    let nn = &o[30..33];
+    assert_relative_eq!(nn[0], 0.0, epsilon = 1e-6);
+    assert_relative_eq!(nn[1], -1.5, epsilon = 1e-6);
+    assert_relative_eq!(nn[2], 2.5, epsilon = 1e-6);
+    // body frame: drone yawed +90 deg, the gate ahead in world +x is on the body's right (-y)
+    let mut e = mk(ObservationConfig {
+        frame: ObsFrame::Body,
+        ..ObservationConfig::paper()
+    });
+    e.set_state(flying(
+        [-3.0, 0.0, 2.0],
+        [0.0, 0.0, 0.0],
+        std::f64::consts::FRAC_PI_2,
+        1500.0,
+    ));
+    let o = e.observation();
+    assert_relative_eq!(o[15], 0.0, epsilon = 1e-6);
+    assert_relative_eq!(o[16], -3.0, epsilon = 1e-6);
+    // heading error: camera (body x = world y) vs gate direction (world x): 90 deg
+    assert_relative_eq!(
+        e.heading_error(),
+        std::f64::consts::FRAC_PI_2,
+        epsilon = 1e-9
+    );
+}
+
+#[test]
+fn resets_start_near_gates_or_start_and_inside_the_box() {
+    let mut env = RaceEnv::new(EnvConfig::default()).unwrap();
+    env.reset(3);
+    let track = env.track().clone();
+    for _ in 0..200 {
+        env.reset_episode();
+        let p = env.state().pos_world;
+        assert!(track.world_box.contains(&p));
+        let g = &track.gates[env.next_gate()];
+        let d = (g.center_vec() - p).norm();
+        let ds = (Vector3::from(track.start.position) - p).norm();
+        assert!(
+            d < 2.5 || ds < 1.0,
+            "reset {p:?} far from gate {} ({d} m)",
+            env.next_gate()
+        );
+    }
+}
