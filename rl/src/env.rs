@@ -70,4 +70,23 @@ pub trait VecEnv {
     fn episode_infos(&self) -> &[EpisodeInfo] {
         &[]
     }
+    /// The complete state of every env (RNG, physics, episode counters, current observations),
+    /// serialized, for exact checkpoint / resume. Default: `None` (unsupported; a resumed run
+    /// then restarts the envs with a fresh reset and is no longer bit-identical to an
+    /// uninterrupted one).
+    fn save_state(&self) -> Option<Vec<u8>> {
+        None
+    }
+    /// Restore a state produced by [`VecEnv::save_state`]. Default: unsupported.
+    fn load_state(&mut self, state: &[u8]) -> Result<(), EnvStateError> {
+        let _ = state;
+        Err(EnvStateError(
+            "this environment does not support state restore".into(),
+        ))
+    }
 }
+
+/// Failure to restore an environment state.
+#[derive(Clone, Debug, PartialEq, Eq, thiserror::Error)]
+#[error("{0}")]
+pub struct EnvStateError(pub String);

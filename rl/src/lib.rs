@@ -1,3 +1,51 @@
-//! PPO for conditioned policies (being written).
+//! PPO (Schulman et al. 2017) for user-conditioned policies, over a tensor-free batched
+//! vector-environment trait.
+//!
+//! - [`env`]: the [`VecEnv`] trait any simulator implements (flat `f32` buffers, separate
+//!   `terminated` / `truncated`, same-step autoreset with final observations, per-env
+//!   conditioning).
+//! - [`Trainer`]: rollouts, [`gae::compute_gae`], the clipped surrogate ([`loss`]), AdamW with
+//!   exportable moments and global gradient-norm clipping ([`optim`]), learning-rate schedule,
+//!   optional KL early stop, running observation normalization ([`normalize`]), optional reward
+//!   scaling, atomic checkpoints ([`checkpoint`]) and JSONL metrics ([`metrics`]).
+//! - [`evaluate`]: deterministic or stochastic evaluation over whole episodes.
+//! - [`mlp`]: a small MLP policy / value implementing the `policies` traits, for tests and the
+//!   Pendulum reference task (`cargo run --release -p rl --example pendulum`).
+//!
+//! `rl` knows nothing of quadrotors.
+//!
+//! ```no_run
+//! use rl::{evaluate, PpoConfig, TrainOptions, Trainer, VecEnv};
+//! # fn demo<E: VecEnv>(mut env: E) -> Result<(), rl::RlError> {
+//! let spec = env.spec();
+//! let policy = rl::mlp::MlpPolicy::new(spec.obs_dim, spec.cond_dim, spec.action_dim,
+//!     &[64, 64], rl::mlp::Activation::Tanh, 0.0, 1)?;
+//! let value = rl::mlp::MlpValue::new(spec.obs_dim, spec.cond_dim, &[64, 64],
+//!     rl::mlp::Activation::Tanh, 2)?;
+//! let mut trainer = Trainer::new(PpoConfig::default(), policy, value, spec, 0)?;
+//! trainer.train(&mut env, 100_000, &TrainOptions::default())?;
+//! let stats = evaluate(trainer.policy(), &mut env, 10, true, 123)?;
+//! println!("{}", stats.mean_return);
+//! # Ok(()) }
+//! ```
+pub mod checkpoint;
+pub mod config;
 pub mod env;
-pub use env::{EnvSpec, EpisodeInfo, VecEnv};
+pub mod error;
+pub mod eval;
+pub mod gae;
+pub mod loss;
+pub mod metrics;
+pub mod mlp;
+pub mod normalize;
+pub mod optim;
+pub mod ppo;
+
+pub use config::{LrSchedule, PpoConfig};
+pub use env::{EnvSpec, EnvStateError, EpisodeInfo, VecEnv};
+pub use error::{Result, RlError};
+pub use eval::{evaluate, EvalStats};
+pub use metrics::UpdateMetrics;
+pub use normalize::RunningMeanStd;
+pub use optim::{AdamW, AdamWConfig};
+pub use ppo::{TrainOptions, TrainSummary, Trainer, CHECKPOINT_FILE};

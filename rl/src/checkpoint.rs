@@ -1,0 +1,268 @@
+//! Trainer checkpoints: one safetensors file, written atomically.
+//!
+//! Tensors in the file:
+//! - `policy.<name>` / `value.<name>`: every variable of the networks (`named_vars()` names);
+//! - `adam.m.<var>` / `adam.v.<var>`: AdamW moments of each of those variables;
+//! - `obs_rms.mean`, `obs_rms.var` (f64), and `ret_rms.mean`, `ret_rms.var`, `ret_rms.returns`
+//!   (f64) when reward scaling is on;
+//! - `env_state` (u8): the env's [`VecEnv::save_state`] bytes, if it supports it;
+//! - `meta` (u8): UTF-8 JSON of [`CheckpointMeta`] (config, env sizes, counters, RNG state).
+//!
+//! The file is written to `<path>.tmp` and renamed over `<path>`, so a crash never leaves a
+//! half-written checkpoint. Loading checks the format tag, env sizes and every variable's name
+//! and shape, and reports a [`RlError::CorruptCheckpoint`] or [`RlError::CheckpointMismatch`];
+//! loading never writes.
+
+use std::collections::{HashMap, VecDeque};
+use std::path::{Path, PathBuf};
+
+use candle_core::{DType, Device, Tensor};
+use policies::{ConditionedPolicy, ValueFunction};
+use rand_chacha::ChaCha8Rng;
+use serde::{Deserialize, Serialize};
+
+use crate::config::PpoConfig;
+use crate::env::{EnvSpec, VecEnv};
+use crate::error::{Result, RlError};
+use crate::normalize::{RewardScaler, RunningMeanStd};
+use crate::ppo::Trainer;
+
+/// Format tag stored in every checkpoint.
+pub const FORMAT: &str = "rl-ppo-checkpoint";
+/// Format version.
+pub const VERSION: u32 = 1;
+
+/// JSON metadata of a checkpoint.
+#[derive(Clone, Debug, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct CheckpointMeta {
+    /// Always [`FORMAT`].
+    pub format: String,
+    /// [`VERSION`] of the writer.
+    pub version: u32,
+    /// The run's PPO config.
+    pub config: PpoConfig,
+    /// `(num_envs, obs_dim, action_dim, cond_dim)` of the env.
+    pub env: (usize, usize, usize, usize),
+    /// Seed given to `Trainer::new`.
+    pub seed: u64,
+    /// Env steps so far.
+    pub global_step: u64,
+    /// Updates so far.
+    pub updates: u64,
+    /// AdamW step count.
+    pub adam_step: u64,
+    /// The trainer's RNG (ChaCha8: key, stream and word position).
+    pub rng: ChaCha8Rng,
+    /// Sample count of the observation normalizer.
+    pub obs_rms_count: f64,
+    /// Sample count and discount of the reward scaler, when reward scaling is on.
+    pub ret_rms: Option<(f64, f64)>,
+    /// Per-env return of the running episode.
+    pub ep_return: Vec<f64>,
+    /// Per-env length of the running episode.
+    pub ep_length: Vec<u32>,
+    /// Last finished episodes `(return, length)`.
+    pub recent: Vec<(f64, u32)>,
+    /// Names of the optimized variables (`policy.*` then `value.*`).
+    pub var_names: Vec<String>,
+    /// How many of `var_names` belong to the policy.
+    pub n_policy_vars: usize,
+}
+
+fn spec_tuple(s: EnvSpec) -> (usize, usize, usize, usize) {
+    (s.num_envs, s.obs_dim, s.action_dim, s.cond_dim)
+}
+
+fn f64_tensor(x: &[f64]) -> Result<Tensor> {
+    Ok(Tensor::from_slice(x, x.len(), &Device::Cpu)?)
+}
+
+fn u8_tensor(x: &[u8]) -> Result<Tensor> {
+    Ok(Tensor::from_slice(x, x.len(), &Device::Cpu)?)
+}
+
+impl<P: ConditionedPolicy, V: ValueFunction> Trainer<P, V> {
+    /// Write a checkpoint of the whole training state to `path` (temp file + rename). The
+    /// parent folder is created if needed.
+    pub fn save_checkpoint<E: VecEnv>(&self, path: &Path, env: &E) -> Result<()> {
+        let mut t: HashMap<String, Tensor> = HashMap::new();
+        let (ms, vs) = self.opt.moments_as_tensors()?;
+        for (i, name) in self.var_names.iter().enumerate() {
+            t.insert(name.clone(), self.opt.vars()[i].as_tensor().copy()?);
+            t.insert(format!("adam.m.{name}"), ms[i].clone());
+            t.insert(format!("adam.v.{name}"), vs[i].clone());
+        }
+        t.insert("obs_rms.mean".into(), f64_tensor(&self.obs_rms.mean)?);
+        t.insert("obs_rms.var".into(), f64_tensor(&self.obs_rms.var)?);
+        if let Some(s) = &self.reward_scaler {
+            t.insert("ret_rms.mean".into(), f64_tensor(&s.rms.mean)?);
+            t.insert("ret_rms.var".into(), f64_tensor(&s.rms.var)?);
+            t.insert("ret_rms.returns".into(), f64_tensor(&s.returns)?);
+        }
+        if self.env_ready {
+            if let Some(state) = env.save_state() {
+                if !state.is_empty() {
+                    t.insert("env_state".into(), u8_tensor(&state)?);
+                }
+            }
+        }
+        let meta = CheckpointMeta {
+            format: FORMAT.into(),
+            version: VERSION,
+            config: self.cfg.clone(),
+            env: spec_tuple(self.spec),
+            seed: self.seed,
+            global_step: self.global_step,
+            updates: self.updates,
+            adam_step: self.opt.step,
+            rng: self.rng.clone(),
+            obs_rms_count: self.obs_rms.count,
+            ret_rms: self.reward_scaler.as_ref().map(|s| (s.rms.count, s.gamma)),
+            ep_return: self.ep_return.clone(),
+            ep_length: self.ep_length.clone(),
+            recent: self.recent.iter().copied().collect(),
+            var_names: self.var_names.clone(),
+            n_policy_vars: self.n_policy_vars,
+        };
+        t.insert("meta".into(), u8_tensor(&serde_json::to_vec(&meta)?)?);
+        if let Some(dir) = path.parent() {
+            if !dir.as_os_str().is_empty() {
+                std::fs::create_dir_all(dir).map_err(|e| RlError::io(dir, e))?;
+            }
+        }
+        let mut tmp = path.as_os_str().to_owned();
+        tmp.push(".tmp");
+        let tmp = PathBuf::from(tmp);
+        candle_core::safetensors::save(&t, &tmp)?;
+        std::fs::rename(&tmp, path).map_err(|e| RlError::io(path, e))?;
+        Ok(())
+    }
+
+    /// Continue a run from a checkpoint written by [`Trainer::save_checkpoint`]. `policy` and
+    /// `value` must be built with the same architecture as the checkpointed ones (their weights
+    /// are overwritten) and `spec` must equal the checkpointed env's sizes. The config comes from
+    /// the checkpoint. At the next [`Trainer::train`] the env is restored from the saved env
+    /// state (exact resume) or, if there is none, reset with a seed derived from the update count.
+    pub fn resume(path: &Path, policy: P, value: V, spec: EnvSpec) -> Result<Self> {
+        let corrupt = |reason: String| RlError::CorruptCheckpoint {
+            path: path.to_path_buf(),
+            reason,
+        };
+        let mismatch = |reason: String| RlError::CheckpointMismatch {
+            path: path.to_path_buf(),
+            reason,
+        };
+        let bytes = std::fs::read(path).map_err(|e| RlError::io(path, e))?;
+        let tensors = candle_core::safetensors::load_buffer(&bytes, &Device::Cpu)
+            .map_err(|e| corrupt(format!("not a readable safetensors file: {e}")))?;
+        let get = |name: &str| -> Result<&Tensor> {
+            tensors
+                .get(name)
+                .ok_or_else(|| corrupt(format!("missing tensor `{name}`")))
+        };
+        let meta_t = get("meta")?;
+        if meta_t.dtype() != DType::U8 {
+            return Err(corrupt("`meta` is not u8".into()));
+        }
+        let meta: CheckpointMeta = serde_json::from_slice(&meta_t.to_vec1::<u8>()?)
+            .map_err(|e| corrupt(format!("bad metadata: {e}")))?;
+        if meta.format != FORMAT || meta.version != VERSION {
+            return Err(mismatch(format!(
+                "format {} v{} (this build reads {FORMAT} v{VERSION})",
+                meta.format, meta.version
+            )));
+        }
+        if meta.env != spec_tuple(spec) {
+            return Err(mismatch(format!(
+                "env sizes (num_envs, obs, action, cond) = {:?} in the checkpoint, {:?} here",
+                meta.env,
+                spec_tuple(spec)
+            )));
+        }
+        let mut tr = Trainer::new(meta.config.clone(), policy, value, spec, meta.seed)
+            .map_err(|e| mismatch(format!("checkpointed config/networks rejected: {e}")))?;
+        if tr.var_names != meta.var_names || tr.n_policy_vars != meta.n_policy_vars {
+            return Err(mismatch(format!(
+                "network variables differ: checkpoint has {:?}, networks have {:?}",
+                meta.var_names, tr.var_names
+            )));
+        }
+        let f64s = |name: &str, len: usize| -> Result<Vec<f64>> {
+            let t = get(name)?;
+            if t.dtype() != DType::F64 || t.elem_count() != len {
+                return Err(corrupt(format!("`{name}` is not f64 of length {len}")));
+            }
+            Ok(t.to_vec1::<f64>()?)
+        };
+        // Validate everything before touching the networks.
+        let mut loaded = Vec::new();
+        for (i, name) in tr.var_names.iter().enumerate() {
+            let var = &tr.opt.vars()[i];
+            let mut three = Vec::new();
+            for key in [
+                name.clone(),
+                format!("adam.m.{name}"),
+                format!("adam.v.{name}"),
+            ] {
+                let t = get(&key)?;
+                if t.shape() != var.shape() || t.dtype() != var.dtype() {
+                    return Err(mismatch(format!(
+                        "`{key}` is {:?} {:?}, the network's variable is {:?} {:?}",
+                        t.dtype(),
+                        t.shape(),
+                        var.dtype(),
+                        var.shape()
+                    )));
+                }
+                three.push(t.clone());
+            }
+            loaded.push(three);
+        }
+        let obs_mean = f64s("obs_rms.mean", spec.obs_dim)?;
+        let obs_var = f64s("obs_rms.var", spec.obs_dim)?;
+        let scaler = match meta.ret_rms {
+            Some((count, gamma)) => Some(RewardScaler {
+                rms: RunningMeanStd {
+                    mean: f64s("ret_rms.mean", 1)?,
+                    var: f64s("ret_rms.var", 1)?,
+                    count,
+                },
+                returns: f64s("ret_rms.returns", spec.num_envs)?,
+                gamma,
+            }),
+            None => None,
+        };
+        if meta.ep_return.len() != spec.num_envs || meta.ep_length.len() != spec.num_envs {
+            return Err(corrupt("episode trackers have the wrong length".into()));
+        }
+        let env_state = match tensors.get("env_state") {
+            Some(t) if t.dtype() == DType::U8 => Some(t.to_vec1::<u8>()?),
+            Some(_) => return Err(corrupt("`env_state` is not u8".into())),
+            None => None,
+        };
+        for (i, three) in loaded.iter().enumerate() {
+            tr.opt.vars()[i].set(&three[0])?;
+            tr.opt.m[i] = three[1].flatten_all()?.to_vec1::<f32>()?;
+            tr.opt.v[i] = three[2].flatten_all()?.to_vec1::<f32>()?;
+        }
+        tr.opt.step = meta.adam_step;
+        tr.obs_rms = RunningMeanStd {
+            mean: obs_mean,
+            var: obs_var,
+            count: meta.obs_rms_count,
+        };
+        tr.reward_scaler = scaler;
+        tr.rng = meta.rng;
+        tr.global_step = meta.global_step;
+        tr.updates = meta.updates;
+        tr.ep_return = meta.ep_return;
+        tr.ep_length = meta.ep_length;
+        tr.recent = VecDeque::from(meta.recent);
+        tr.pending_env_state = env_state;
+        tr.env_ready = false;
+        tr.resumed_from = Some(path.to_path_buf());
+        tr.push_normalizer()?;
+        Ok(tr)
+    }
+}

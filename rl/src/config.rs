@@ -1,0 +1,346 @@
+//! PPO hyper-parameters.
+
+use serde::{Deserialize, Serialize};
+
+use crate::error::{Result, RlError};
+use crate::optim::AdamWConfig;
+
+/// Learning-rate schedule over the training run.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum LrSchedule {
+    /// `lr(t) = learning_rate`.
+    Constant,
+    /// Linear annealing to zero: `lr(t) = learning_rate * (1 - steps_done / total_steps)`,
+    /// evaluated at the start of each update (as Stable-Baselines3 / CleanRL).
+    Linear,
+}
+
+/// PPO configuration (Schulman et al. 2017, clipped surrogate objective).
+///
+/// Defaults are the starting points of DESIGN.md section 6 (UZH racing code: n_steps 250 per env,
+/// 10 epochs, lr 3e-4 annealed, gamma 0.99, GAE 0.95, clip 0.2, max_grad_norm 0.5, observation
+/// normalization). The rollout batch is `n_steps * num_envs` samples, split into
+/// `num_minibatches` equal minibatches per epoch.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct PpoConfig {
+    /// Steps collected per env per rollout. Default 250 (5 s at 50 Hz).
+    pub n_steps: usize,
+    /// Passes over each rollout batch. Default 10.
+    pub n_epochs: usize,
+    /// Minibatches per epoch; must divide `n_steps * num_envs`. Default 8.
+    pub num_minibatches: usize,
+    /// Discount factor `gamma` per step, in `[0, 1]`. Default 0.99.
+    pub gamma: f32,
+    /// GAE `lambda` in `[0, 1]`. Default 0.95.
+    pub gae_lambda: f32,
+    /// Probability-ratio clip `epsilon` (ratio kept in `[1 - eps, 1 + eps]`), > 0. Default 0.2.
+    pub clip_range: f32,
+    /// Value clip: if set, `V` may move at most this far from the rollout's value estimate
+    /// (loss is the max of the clipped and unclipped squared errors). Default `None`.
+    pub clip_range_vf: Option<f32>,
+    /// Weight of the value loss `0.5 (V - R)^2`. Default 0.5.
+    pub vf_coef: f32,
+    /// Weight of the entropy bonus. Default 0.0.
+    pub ent_coef: f32,
+    /// Global gradient-norm bound over policy and value parameters together. Default 0.5.
+    pub max_grad_norm: f32,
+    /// Initial learning rate of AdamW. Default 3e-4.
+    pub learning_rate: f64,
+    /// Learning-rate schedule. Default [`LrSchedule::Linear`].
+    pub lr_schedule: LrSchedule,
+    /// AdamW moments / weight decay. Default beta (0.9, 0.999), eps 1e-5, no decay.
+    pub adam: AdamWConfig,
+    /// Stop an update's remaining epochs once a minibatch's approximate KL
+    /// `mean((r - 1) - ln r)` exceeds `1.5 * target_kl` (SB3 convention). Default `None`.
+    pub target_kl: Option<f32>,
+    /// Normalize advantages per minibatch to zero mean, unit std. Default true.
+    pub normalize_advantage: bool,
+    /// Keep running observation statistics and freeze them into the networks before every
+    /// rollout. Default true.
+    pub normalize_obs: bool,
+    /// Added to the running variance before the square root: `std = sqrt(var + eps)`. Default 1e-8.
+    pub obs_norm_eps: f64,
+    /// Divide rewards by the running std of the discounted return
+    /// ([`crate::normalize::RewardScaler`]). Default false.
+    pub scale_rewards: bool,
+}
+
+impl Default for PpoConfig {
+    fn default() -> Self {
+        Self {
+            n_steps: 250,
+            n_epochs: 10,
+            num_minibatches: 8,
+            gamma: 0.99,
+            gae_lambda: 0.95,
+            clip_range: 0.2,
+            clip_range_vf: None,
+            vf_coef: 0.5,
+            ent_coef: 0.0,
+            max_grad_norm: 0.5,
+            learning_rate: 3e-4,
+            lr_schedule: LrSchedule::Linear,
+            adam: AdamWConfig::default(),
+            target_kl: None,
+            normalize_advantage: true,
+            normalize_obs: true,
+            obs_norm_eps: 1e-8,
+            scale_rewards: false,
+        }
+    }
+}
+
+fn finite_pos(field: &'static str, x: f64) -> Result<()> {
+    if x > 0.0 && x.is_finite() {
+        Ok(())
+    } else {
+        Err(RlError::config(
+            field,
+            format!("must be > 0 and finite, got {x}"),
+        ))
+    }
+}
+
+fn finite_nonneg(field: &'static str, x: f64) -> Result<()> {
+    if x >= 0.0 && x.is_finite() {
+        Ok(())
+    } else {
+        Err(RlError::config(
+            field,
+            format!("must be >= 0 and finite, got {x}"),
+        ))
+    }
+}
+
+fn unit(field: &'static str, x: f64) -> Result<()> {
+    if (0.0..=1.0).contains(&x) {
+        Ok(())
+    } else {
+        Err(RlError::config(
+            field,
+            format!("must be in [0, 1], got {x}"),
+        ))
+    }
+}
+
+impl PpoConfig {
+    /// Check every field on its own (sizes that depend on the env are checked by
+    /// [`PpoConfig::validate_for`]).
+    pub fn validate(&self) -> Result<()> {
+        if self.n_steps == 0 {
+            return Err(RlError::config("n_steps", "must be >= 1"));
+        }
+        if self.n_epochs == 0 {
+            return Err(RlError::config("n_epochs", "must be >= 1"));
+        }
+        if self.num_minibatches == 0 {
+            return Err(RlError::config("num_minibatches", "must be >= 1"));
+        }
+        unit("gamma", self.gamma as f64)?;
+        unit("gae_lambda", self.gae_lambda as f64)?;
+        finite_pos("clip_range", self.clip_range as f64)?;
+        if let Some(c) = self.clip_range_vf {
+            finite_pos("clip_range_vf", c as f64)?;
+        }
+        finite_nonneg("vf_coef", self.vf_coef as f64)?;
+        finite_nonneg("ent_coef", self.ent_coef as f64)?;
+        finite_pos("max_grad_norm", self.max_grad_norm as f64)?;
+        finite_pos("learning_rate", self.learning_rate)?;
+        if let Some(k) = self.target_kl {
+            finite_pos("target_kl", k as f64)?;
+        }
+        finite_pos("obs_norm_eps", self.obs_norm_eps)?;
+        self.adam.validate()
+    }
+
+    /// [`PpoConfig::validate`] plus the checks that need the number of envs: the rollout batch
+    /// `n_steps * num_envs` must split into `num_minibatches` equal, non-empty minibatches.
+    pub fn validate_for(&self, num_envs: usize) -> Result<()> {
+        self.validate()?;
+        if num_envs == 0 {
+            return Err(RlError::config("num_envs", "the environment has no envs"));
+        }
+        let batch = self.n_steps * num_envs;
+        if batch % self.num_minibatches != 0 || batch < self.num_minibatches {
+            return Err(RlError::config(
+                "num_minibatches",
+                format!(
+                    "must divide the rollout batch n_steps * num_envs = {} * {} = {batch}, got {}",
+                    self.n_steps, num_envs, self.num_minibatches
+                ),
+            ));
+        }
+        Ok(())
+    }
+
+    /// Samples per rollout, `n_steps * num_envs`.
+    pub fn batch_size(&self, num_envs: usize) -> usize {
+        self.n_steps * num_envs
+    }
+
+    /// Learning rate at the start of an update, after `steps_done` of `total_steps` env steps.
+    pub fn lr_at(&self, steps_done: u64, total_steps: u64) -> f64 {
+        match self.lr_schedule {
+            LrSchedule::Constant => self.learning_rate,
+            LrSchedule::Linear => {
+                let frac = if total_steps == 0 {
+                    1.0
+                } else {
+                    1.0 - (steps_done as f64 / total_steps as f64).min(1.0)
+                };
+                self.learning_rate * frac
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn default_is_valid() {
+        PpoConfig::default().validate_for(100).unwrap();
+    }
+
+    fn field_of(e: RlError) -> &'static str {
+        match e {
+            RlError::InvalidConfig { field, .. } => field,
+            other => panic!("expected InvalidConfig, got {other}"),
+        }
+    }
+
+    #[test]
+    fn bad_values_are_rejected_by_name() {
+        let d = PpoConfig::default();
+        let cases: Vec<(PpoConfig, &str)> = vec![
+            (
+                PpoConfig {
+                    num_minibatches: 0,
+                    ..d.clone()
+                },
+                "num_minibatches",
+            ),
+            (
+                PpoConfig {
+                    n_steps: 0,
+                    ..d.clone()
+                },
+                "n_steps",
+            ),
+            (
+                PpoConfig {
+                    n_epochs: 0,
+                    ..d.clone()
+                },
+                "n_epochs",
+            ),
+            (
+                PpoConfig {
+                    learning_rate: -1e-3,
+                    ..d.clone()
+                },
+                "learning_rate",
+            ),
+            (
+                PpoConfig {
+                    learning_rate: f64::NAN,
+                    ..d.clone()
+                },
+                "learning_rate",
+            ),
+            (
+                PpoConfig {
+                    gamma: 1.5,
+                    ..d.clone()
+                },
+                "gamma",
+            ),
+            (
+                PpoConfig {
+                    gae_lambda: -0.1,
+                    ..d.clone()
+                },
+                "gae_lambda",
+            ),
+            (
+                PpoConfig {
+                    clip_range: 0.0,
+                    ..d.clone()
+                },
+                "clip_range",
+            ),
+            (
+                PpoConfig {
+                    clip_range_vf: Some(-1.0),
+                    ..d.clone()
+                },
+                "clip_range_vf",
+            ),
+            (
+                PpoConfig {
+                    max_grad_norm: 0.0,
+                    ..d.clone()
+                },
+                "max_grad_norm",
+            ),
+            (
+                PpoConfig {
+                    ent_coef: -0.1,
+                    ..d.clone()
+                },
+                "ent_coef",
+            ),
+            (
+                PpoConfig {
+                    target_kl: Some(0.0),
+                    ..d.clone()
+                },
+                "target_kl",
+            ),
+        ];
+        for (cfg, field) in cases {
+            assert_eq!(field_of(cfg.validate().unwrap_err()), field);
+        }
+    }
+
+    #[test]
+    fn batch_must_divide_into_minibatches() {
+        let cfg = PpoConfig {
+            n_steps: 10,
+            num_minibatches: 3,
+            ..Default::default()
+        };
+        let e = cfg.validate_for(4).unwrap_err();
+        assert_eq!(field_of(e), "num_minibatches");
+        cfg.validate_for(3).unwrap();
+        assert_eq!(
+            field_of(PpoConfig::default().validate_for(0).unwrap_err()),
+            "num_envs"
+        );
+    }
+
+    #[test]
+    fn unknown_fields_are_rejected() {
+        let e = serde_json::from_str::<PpoConfig>(r#"{"n_stepz": 3}"#).unwrap_err();
+        assert!(e.to_string().contains("n_stepz"), "{e}");
+        let ok: PpoConfig =
+            serde_json::from_str(r#"{"n_steps": 3, "lr_schedule": "constant"}"#).unwrap();
+        assert_eq!(ok.n_steps, 3);
+        assert_eq!(ok.lr_schedule, LrSchedule::Constant);
+        assert_eq!(ok.n_epochs, 10);
+    }
+
+    #[test]
+    fn linear_schedule_hand_values() {
+        let cfg = PpoConfig {
+            learning_rate: 1e-3,
+            ..Default::default()
+        };
+        assert_eq!(cfg.lr_at(0, 100), 1e-3);
+        assert!((cfg.lr_at(25, 100) - 7.5e-4).abs() < 1e-12);
+        assert_eq!(cfg.lr_at(200, 100), 0.0);
+    }
+}

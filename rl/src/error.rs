@@ -1,0 +1,78 @@
+//! The error type of the `rl` crate.
+
+use std::path::PathBuf;
+
+/// Everything that can go wrong in `rl`. Bad user input (configs, checkpoints, mismatched
+/// environments) is reported here, never by a panic.
+#[derive(Debug, thiserror::Error)]
+pub enum RlError {
+    /// A configuration value is out of its valid range.
+    #[error("invalid config: `{field}` {reason}")]
+    InvalidConfig {
+        /// Name of the offending field.
+        field: &'static str,
+        /// What is wrong with it.
+        reason: String,
+    },
+    /// The environment, policy and value function disagree on sizes.
+    #[error("shape mismatch: {0}")]
+    ShapeMismatch(String),
+    /// A checkpoint file could not be parsed (truncated, not safetensors, missing entries).
+    #[error("corrupt checkpoint {path}: {reason}")]
+    CorruptCheckpoint {
+        /// The checkpoint file.
+        path: PathBuf,
+        /// What is wrong with it.
+        reason: String,
+    },
+    /// A checkpoint is well formed but does not belong to this policy / value / env.
+    #[error("checkpoint {path} does not match this run: {reason}")]
+    CheckpointMismatch {
+        /// The checkpoint file.
+        path: PathBuf,
+        /// Which part differs.
+        reason: String,
+    },
+    /// A fresh (not resumed) run would overwrite an existing checkpoint.
+    #[error("refusing to overwrite existing checkpoint {0} from a fresh run (resume it, or set `overwrite_checkpoint`)")]
+    CheckpointExists(PathBuf),
+    /// The environment cannot save or restore its state.
+    #[error("environment state: {0}")]
+    EnvState(String),
+    /// A file-system operation failed.
+    #[error("i/o error on {path}: {source}")]
+    Io {
+        /// The file or folder.
+        path: PathBuf,
+        /// The underlying error.
+        #[source]
+        source: std::io::Error,
+    },
+    /// JSON (de)serialization failed.
+    #[error("json: {0}")]
+    Json(#[from] serde_json::Error),
+    /// A tensor operation failed.
+    #[error("candle: {0}")]
+    Candle(#[from] candle_core::Error),
+}
+
+/// `Result` with [`RlError`].
+pub type Result<T> = std::result::Result<T, RlError>;
+
+impl RlError {
+    /// Shorthand for [`RlError::InvalidConfig`].
+    pub(crate) fn config(field: &'static str, reason: impl Into<String>) -> Self {
+        RlError::InvalidConfig {
+            field,
+            reason: reason.into(),
+        }
+    }
+
+    /// Shorthand for [`RlError::Io`].
+    pub(crate) fn io(path: impl Into<PathBuf>, source: std::io::Error) -> Self {
+        RlError::Io {
+            path: path.into(),
+            source,
+        }
+    }
+}

@@ -1,0 +1,661 @@
+//! The PPO trainer: rollouts, GAE, clipped-surrogate optimization, checkpoints, metrics.
+
+use std::collections::VecDeque;
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use candle_core::{Device, Tensor, Var};
+use policies::{ConditionedPolicy, ValueFunction};
+use rand::seq::SliceRandom;
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use rand_distr::{Distribution, StandardNormal};
+
+use crate::config::PpoConfig;
+use crate::env::{EnvSpec, VecEnv};
+use crate::error::{Result, RlError};
+use crate::gae::compute_gae;
+use crate::loss::{
+    clipped_surrogate, gaussian_entropy, gaussian_log_prob, gaussian_log_prob_from_noise,
+    value_loss,
+};
+use crate::metrics::{MetricsWriter, UpdateMetrics};
+use crate::normalize::{RewardScaler, RunningMeanStd};
+use crate::optim::{clip_grad_norm, AdamW};
+
+/// How many finished episodes the running return / length means cover.
+pub const EPISODE_WINDOW: usize = 100;
+
+/// File name of the checkpoint inside [`TrainOptions::checkpoint_dir`].
+pub const CHECKPOINT_FILE: &str = "checkpoint.safetensors";
+
+/// Side effects of [`Trainer::train`]: checkpoints, metrics, progress bar.
+#[derive(Clone, Debug, Default)]
+pub struct TrainOptions {
+    /// Folder for `checkpoint.safetensors` (written atomically: temp file + rename). `None`: no
+    /// checkpoints.
+    pub checkpoint_dir: Option<PathBuf>,
+    /// Write a checkpoint every this many updates (0: only at the end). Default 0.
+    pub checkpoint_every: u64,
+    /// Append one JSON line of [`UpdateMetrics`] per update to this file.
+    pub metrics_path: Option<PathBuf>,
+    /// Show an indicatif progress bar on stderr (drawn only when stderr is a terminal).
+    pub progress_bar: bool,
+    /// Allow a fresh (not resumed) run to replace an existing checkpoint file. Default false.
+    pub overwrite_checkpoint: bool,
+    /// Stop after this many updates of this call (the checkpoint is still written), e.g. to test
+    /// resume. `None`: run to `total_steps`.
+    pub max_updates: Option<u64>,
+}
+
+/// What [`Trainer::train`] returns.
+#[derive(Clone, Debug, Default)]
+pub struct TrainSummary {
+    /// Metrics of the last update of this call (`None` if no update ran).
+    pub last: Option<UpdateMetrics>,
+    /// Updates run by this call.
+    pub updates: u64,
+    /// Wall-clock seconds of this call.
+    pub wall_s: f64,
+}
+
+/// Flat rollout storage, row-major `(n_steps, num_envs, ...)`.
+#[derive(Default)]
+struct Rollout {
+    obs: Vec<f32>,
+    cond: Vec<f32>,
+    actions: Vec<f32>,
+    logp: Vec<f32>,
+    values: Vec<f32>,
+    rewards: Vec<f32>,
+    terminated: Vec<bool>,
+    truncated: Vec<bool>,
+    final_values: Vec<f32>,
+    last_values: Vec<f32>,
+    advantages: Vec<f32>,
+    returns: Vec<f32>,
+}
+
+impl Rollout {
+    fn clear(&mut self) {
+        self.obs.clear();
+        self.cond.clear();
+        self.actions.clear();
+        self.logp.clear();
+        self.values.clear();
+        self.rewards.clear();
+        self.terminated.clear();
+        self.truncated.clear();
+        self.final_values.clear();
+    }
+}
+
+/// PPO over a [`ConditionedPolicy`] and a [`ValueFunction`], one AdamW over both.
+///
+/// State that makes a run reproducible and resumable (all of it is in the checkpoint):
+/// network weights, AdamW moments and step, observation / reward normalizers, the ChaCha8 RNG
+/// (action noise and minibatch shuffles), per-env episode trackers, counters, and the env's own
+/// state when it supports [`VecEnv::save_state`].
+pub struct Trainer<P: ConditionedPolicy, V: ValueFunction> {
+    pub(crate) cfg: PpoConfig,
+    pub(crate) policy: P,
+    pub(crate) value: V,
+    pub(crate) spec: EnvSpec,
+    pub(crate) seed: u64,
+    pub(crate) rng: ChaCha8Rng,
+    pub(crate) opt: AdamW,
+    /// Names of the optimizer's variables: `policy.<name>` then `value.<name>`.
+    pub(crate) var_names: Vec<String>,
+    pub(crate) n_policy_vars: usize,
+    pub(crate) obs_rms: RunningMeanStd,
+    pub(crate) reward_scaler: Option<RewardScaler>,
+    pub(crate) global_step: u64,
+    pub(crate) updates: u64,
+    pub(crate) ep_return: Vec<f64>,
+    pub(crate) ep_length: Vec<u32>,
+    pub(crate) recent: VecDeque<(f64, u32)>,
+    /// Whether the env has been reset (or restored) for this trainer.
+    pub(crate) env_ready: bool,
+    /// Env state waiting to be restored into the env at the next `train` call.
+    pub(crate) pending_env_state: Option<Vec<u8>>,
+    pub(crate) resumed_from: Option<PathBuf>,
+    buf: Rollout,
+}
+
+impl<P: ConditionedPolicy, V: ValueFunction> Trainer<P, V> {
+    /// A fresh trainer. Checks the config against the env sizes and the networks' dimensions.
+    /// `seed` drives the env reset, action noise and minibatch shuffles.
+    pub fn new(cfg: PpoConfig, policy: P, value: V, spec: EnvSpec, seed: u64) -> Result<Self> {
+        cfg.validate_for(spec.num_envs)?;
+        if policy.obs_dim() != spec.obs_dim
+            || policy.cond_dim() != spec.cond_dim
+            || policy.action_dim() != spec.action_dim
+        {
+            return Err(RlError::ShapeMismatch(format!(
+                "policy (obs {}, cond {}, action {}) vs env (obs {}, cond {}, action {})",
+                policy.obs_dim(),
+                policy.cond_dim(),
+                policy.action_dim(),
+                spec.obs_dim,
+                spec.cond_dim,
+                spec.action_dim
+            )));
+        }
+        let mut vars: Vec<Var> = Vec::new();
+        let mut var_names = Vec::new();
+        let pv = policy.named_vars();
+        let n_policy_vars = pv.len();
+        for (n, v) in pv {
+            var_names.push(format!("policy.{n}"));
+            vars.push(v);
+        }
+        for (n, v) in value.named_vars() {
+            var_names.push(format!("value.{n}"));
+            vars.push(v);
+        }
+        let mut seen = std::collections::HashSet::new();
+        for n in &var_names {
+            if !seen.insert(n) {
+                return Err(RlError::ShapeMismatch(format!(
+                    "duplicate variable name {n}"
+                )));
+            }
+        }
+        let opt = AdamW::new(vars, cfg.adam)?;
+        let reward_scaler = cfg
+            .scale_rewards
+            .then(|| RewardScaler::new(spec.num_envs, cfg.gamma as f64));
+        Ok(Self {
+            rng: ChaCha8Rng::seed_from_u64(seed ^ 0x5050_4f5f_726c_0001),
+            obs_rms: RunningMeanStd::new(spec.obs_dim),
+            reward_scaler,
+            ep_return: vec![0.0; spec.num_envs],
+            ep_length: vec![0; spec.num_envs],
+            cfg,
+            policy,
+            value,
+            spec,
+            seed,
+            opt,
+            var_names,
+            n_policy_vars,
+            global_step: 0,
+            updates: 0,
+            recent: VecDeque::new(),
+            env_ready: false,
+            pending_env_state: None,
+            resumed_from: None,
+            buf: Rollout::default(),
+        })
+    }
+
+    /// The configuration.
+    pub fn config(&self) -> &PpoConfig {
+        &self.cfg
+    }
+    /// The current policy (its frozen observation normalizer is the one of the last rollout, or
+    /// the latest statistics after [`Trainer::train`] returns).
+    pub fn policy(&self) -> &P {
+        &self.policy
+    }
+    /// The current value function.
+    pub fn value(&self) -> &V {
+        &self.value
+    }
+    /// Give back the networks.
+    pub fn into_parts(self) -> (P, V) {
+        (self.policy, self.value)
+    }
+    /// Running observation statistics.
+    pub fn obs_normalizer(&self) -> &RunningMeanStd {
+        &self.obs_rms
+    }
+    /// Env steps collected so far.
+    pub fn global_step(&self) -> u64 {
+        self.global_step
+    }
+    /// Updates done so far.
+    pub fn updates(&self) -> u64 {
+        self.updates
+    }
+    /// The env sizes this trainer was built for.
+    pub fn env_spec(&self) -> EnvSpec {
+        self.spec
+    }
+    /// The seed given to [`Trainer::new`].
+    pub fn seed(&self) -> u64 {
+        self.seed
+    }
+
+    /// Freeze the current running observation statistics into both networks
+    /// (`set_obs_normalizer(mean, sqrt(var + eps))`). No-op when `normalize_obs` is off.
+    pub fn push_normalizer(&mut self) -> Result<()> {
+        if !self.cfg.normalize_obs {
+            return Ok(());
+        }
+        let mean = self.obs_rms.mean_f32();
+        let std = self.obs_rms.std_f32(self.cfg.obs_norm_eps);
+        self.policy.set_obs_normalizer(&mean, &std)?;
+        self.value.set_obs_normalizer(&mean, &std)?;
+        Ok(())
+    }
+
+    fn prepare_env<E: VecEnv>(&mut self, env: &mut E) -> Result<()> {
+        if env.spec() != self.spec {
+            return Err(RlError::ShapeMismatch(format!(
+                "env spec {:?} differs from the trainer's {:?}",
+                env.spec(),
+                self.spec
+            )));
+        }
+        if self.env_ready {
+            return Ok(());
+        }
+        match self.pending_env_state.take() {
+            Some(state) => env
+                .load_state(&state)
+                .map_err(|e| RlError::EnvState(e.to_string()))?,
+            // Fresh run, or a resumed run whose env could not save its state: reset with a seed
+            // derived from the run seed and the update count.
+            None => env.reset(
+                self.seed
+                    .wrapping_add(self.updates.wrapping_mul(0x9E37_79B9)),
+            ),
+        }
+        self.env_ready = true;
+        Ok(())
+    }
+
+    /// Train until `total_steps` env steps have been collected in total (counting steps of
+    /// earlier calls and of the run a checkpoint was resumed from). The last update may overshoot
+    /// by less than one rollout. The learning-rate schedule runs over `total_steps`.
+    pub fn train<E: VecEnv>(
+        &mut self,
+        env: &mut E,
+        total_steps: u64,
+        opts: &TrainOptions,
+    ) -> Result<TrainSummary> {
+        let t0 = Instant::now();
+        self.prepare_env(env)?;
+        let ckpt_path = opts
+            .checkpoint_dir
+            .as_ref()
+            .map(|d| d.join(CHECKPOINT_FILE));
+        if let Some(p) = &ckpt_path {
+            let ours = self.resumed_from.as_deref() == Some(p.as_path());
+            if p.exists() && !ours && !opts.overwrite_checkpoint && self.updates == 0 {
+                return Err(RlError::CheckpointExists(p.clone()));
+            }
+        }
+        let mut metrics = match &opts.metrics_path {
+            Some(p) => Some(MetricsWriter::append(p)?),
+            None => None,
+        };
+        let bar = progress_bar(opts.progress_bar, total_steps, self.global_step);
+        let mut summary = TrainSummary::default();
+        while self.global_step < total_steps {
+            if let Some(k) = opts.max_updates {
+                if summary.updates >= k {
+                    break;
+                }
+            }
+            let m = self.update(env, total_steps)?;
+            summary.updates += 1;
+            if let Some(w) = metrics.as_mut() {
+                w.write(&m)?;
+            }
+            bar.set_position(self.global_step.min(total_steps));
+            if let Some(r) = m.ep_return_mean {
+                bar.set_message(format!("return {r:.1}"));
+            }
+            if let Some(p) = &ckpt_path {
+                if opts.checkpoint_every > 0 && self.updates % opts.checkpoint_every == 0 {
+                    self.save_checkpoint(p, env)?;
+                }
+            }
+            summary.last = Some(m);
+        }
+        bar.finish_and_clear();
+        if let Some(p) = &ckpt_path {
+            self.save_checkpoint(p, env)?;
+            self.resumed_from = Some(p.clone());
+        }
+        self.push_normalizer()?;
+        summary.wall_s = t0.elapsed().as_secs_f64();
+        Ok(summary)
+    }
+
+    /// One rollout of `n_steps` per env followed by `n_epochs` of minibatch optimization.
+    fn update<E: VecEnv>(&mut self, env: &mut E, total_steps: u64) -> Result<UpdateMetrics> {
+        let lr = self.cfg.lr_at(self.global_step, total_steps);
+        self.push_normalizer()?;
+        let t_roll = Instant::now();
+        let episodes = self.rollout(env)?;
+        let rollout_s = t_roll.elapsed().as_secs_f64();
+        let t_upd = Instant::now();
+        let mut m = self.optimize(lr)?;
+        m.update_s = t_upd.elapsed().as_secs_f64();
+        self.updates += 1;
+        m.update = self.updates;
+        m.global_step = self.global_step;
+        m.episodes = episodes;
+        m.rollout_s = rollout_s;
+        let batch = self.cfg.batch_size(self.spec.num_envs) as f64;
+        m.env_steps_per_s = batch / rollout_s.max(1e-12);
+        m.learner_samples_per_s = batch * m.epochs as f64 / m.update_s.max(1e-12);
+        if !self.recent.is_empty() {
+            let n = self.recent.len() as f64;
+            m.ep_return_mean = Some(self.recent.iter().map(|e| e.0).sum::<f64>() / n);
+            m.ep_length_mean = Some(self.recent.iter().map(|e| e.1 as f64).sum::<f64>() / n);
+        }
+        Ok(m)
+    }
+
+    fn tensor2(data: &[f32], rows: usize, cols: usize) -> Result<Tensor> {
+        Ok(Tensor::from_slice(data, (rows, cols), &Device::Cpu)?)
+    }
+
+    /// Collect `n_steps` steps of every env into the rollout buffer and compute GAE. Returns the
+    /// number of episodes that ended.
+    fn rollout<E: VecEnv>(&mut self, env: &mut E) -> Result<u64> {
+        let EnvSpec {
+            num_envs: n,
+            obs_dim,
+            action_dim: ad,
+            cond_dim,
+        } = self.spec;
+        let mut buf = std::mem::take(&mut self.buf);
+        buf.clear();
+        let log_std = self.policy.log_std().to_vec1::<f32>()?;
+        let std: Vec<f32> = log_std.iter().map(|l| l.exp()).collect();
+        let mut actions = vec![0.0f32; n * ad];
+        let mut z = vec![0.0f32; ad];
+        let mut scaled = vec![0.0f32; n];
+        let mut episodes = 0u64;
+        for _ in 0..self.cfg.n_steps {
+            let obs = env.observations();
+            let cond = env.conditioning();
+            check_len("observations", obs.len(), n * obs_dim)?;
+            check_len("conditioning", cond.len(), n * cond_dim)?;
+            if self.cfg.normalize_obs {
+                self.obs_rms.update(obs);
+            }
+            let obs_t = Self::tensor2(obs, n, obs_dim)?;
+            let cond_t = Self::tensor2(cond, n, cond_dim)?;
+            let mean = self
+                .policy
+                .mean(&obs_t, &cond_t)?
+                .flatten_all()?
+                .to_vec1::<f32>()?;
+            let values = self.value.value(&obs_t, &cond_t)?.to_vec1::<f32>()?;
+            check_len("policy mean", mean.len(), n * ad)?;
+            check_len("value", values.len(), n)?;
+            buf.obs.extend_from_slice(obs);
+            buf.cond.extend_from_slice(cond);
+            for i in 0..n {
+                for j in 0..ad {
+                    z[j] = StandardNormal.sample(&mut self.rng);
+                    actions[i * ad + j] = mean[i * ad + j] + std[j] * z[j];
+                }
+                buf.logp.push(gaussian_log_prob_from_noise(&z, &log_std));
+            }
+            buf.actions.extend_from_slice(&actions);
+            buf.values.extend_from_slice(&values);
+            env.step(&actions);
+            let rewards = env.rewards();
+            let term = env.terminated();
+            let trunc = env.truncated();
+            check_len("rewards", rewards.len(), n)?;
+            check_len("terminated", term.len(), n)?;
+            check_len("truncated", trunc.len(), n)?;
+            let done: Vec<bool> = term.iter().zip(trunc).map(|(a, b)| *a || *b).collect();
+            for i in 0..n {
+                self.ep_return[i] += rewards[i] as f64;
+                self.ep_length[i] += 1;
+                if done[i] {
+                    episodes += 1;
+                    if self.recent.len() == EPISODE_WINDOW {
+                        self.recent.pop_front();
+                    }
+                    self.recent
+                        .push_back((self.ep_return[i], self.ep_length[i]));
+                    self.ep_return[i] = 0.0;
+                    self.ep_length[i] = 0;
+                }
+            }
+            match self.reward_scaler.as_mut() {
+                Some(s) => {
+                    s.scale(rewards, &done, &mut scaled);
+                    buf.rewards.extend_from_slice(&scaled);
+                }
+                None => buf.rewards.extend_from_slice(rewards),
+            }
+            buf.terminated.extend_from_slice(term);
+            buf.truncated.extend_from_slice(trunc);
+            // Bootstrap values of truncated episodes from their final observations.
+            let mut fv = vec![0.0f32; n];
+            let rows: Vec<usize> = (0..n).filter(|&i| trunc[i] && !term[i]).collect();
+            if !rows.is_empty() {
+                let fo = env.final_observations();
+                let fc = env.final_conditioning();
+                check_len("final_observations", fo.len(), n * obs_dim)?;
+                check_len("final_conditioning", fc.len(), n * cond_dim)?;
+                let mut o = Vec::with_capacity(rows.len() * obs_dim);
+                let mut c = Vec::with_capacity(rows.len() * cond_dim);
+                for &i in &rows {
+                    o.extend_from_slice(&fo[i * obs_dim..(i + 1) * obs_dim]);
+                    c.extend_from_slice(&fc[i * cond_dim..(i + 1) * cond_dim]);
+                }
+                let v = self
+                    .value
+                    .value(
+                        &Self::tensor2(&o, rows.len(), obs_dim)?,
+                        &Self::tensor2(&c, rows.len(), cond_dim)?,
+                    )?
+                    .to_vec1::<f32>()?;
+                for (k, &i) in rows.iter().enumerate() {
+                    fv[i] = v[k];
+                }
+            }
+            buf.final_values.extend_from_slice(&fv);
+            self.global_step += n as u64;
+        }
+        let obs_t = Self::tensor2(env.observations(), n, obs_dim)?;
+        let cond_t = Self::tensor2(env.conditioning(), n, cond_dim)?;
+        buf.last_values = self.value.value(&obs_t, &cond_t)?.to_vec1::<f32>()?;
+        let len = buf.rewards.len();
+        buf.advantages.resize(len, 0.0);
+        buf.returns.resize(len, 0.0);
+        compute_gae(
+            &buf.rewards,
+            &buf.values,
+            &buf.terminated,
+            &buf.truncated,
+            &buf.final_values,
+            &buf.last_values,
+            self.cfg.gamma,
+            self.cfg.gae_lambda,
+            &mut buf.advantages,
+            &mut buf.returns,
+        );
+        self.buf = buf;
+        Ok(episodes)
+    }
+
+    /// `n_epochs` passes of shuffled minibatches over the rollout buffer.
+    fn optimize(&mut self, lr: f64) -> Result<UpdateMetrics> {
+        let EnvSpec {
+            num_envs: n,
+            obs_dim,
+            action_dim: ad,
+            cond_dim,
+        } = self.spec;
+        let batch = self.cfg.n_steps * n;
+        let mb = batch / self.cfg.num_minibatches;
+        let buf = std::mem::take(&mut self.buf);
+        let mut idx: Vec<usize> = (0..batch).collect();
+        let mut m = UpdateMetrics {
+            learning_rate: lr,
+            explained_variance: explained_variance(&buf.values, &buf.returns),
+            ..Default::default()
+        };
+        let (mut n_mb, mut kl_sum, mut clip_sum) = (0usize, 0.0f64, 0.0f64);
+        let mut o = vec![0.0f32; mb * obs_dim];
+        let mut c = vec![0.0f32; mb * cond_dim];
+        let mut a = vec![0.0f32; mb * ad];
+        let (mut lp, mut adv, mut ret, mut ov) = (
+            vec![0.0f32; mb],
+            vec![0.0f32; mb],
+            vec![0.0f32; mb],
+            vec![0.0f32; mb],
+        );
+        let clip = self.cfg.clip_range as f64;
+        'epochs: for _epoch in 0..self.cfg.n_epochs {
+            idx.shuffle(&mut self.rng);
+            for chunk in idx.chunks_exact(mb) {
+                for (k, &i) in chunk.iter().enumerate() {
+                    o[k * obs_dim..(k + 1) * obs_dim]
+                        .copy_from_slice(&buf.obs[i * obs_dim..(i + 1) * obs_dim]);
+                    c[k * cond_dim..(k + 1) * cond_dim]
+                        .copy_from_slice(&buf.cond[i * cond_dim..(i + 1) * cond_dim]);
+                    a[k * ad..(k + 1) * ad].copy_from_slice(&buf.actions[i * ad..(i + 1) * ad]);
+                    lp[k] = buf.logp[i];
+                    adv[k] = buf.advantages[i];
+                    ret[k] = buf.returns[i];
+                    ov[k] = buf.values[i];
+                }
+                if self.cfg.normalize_advantage && mb > 1 {
+                    normalize_in_place(&mut adv);
+                }
+                let dev = Device::Cpu;
+                let obs_t = Tensor::from_slice(&o, (mb, obs_dim), &dev)?;
+                let cond_t = Tensor::from_slice(&c, (mb, cond_dim), &dev)?;
+                let act_t = Tensor::from_slice(&a, (mb, ad), &dev)?;
+                let old_lp_t = Tensor::from_slice(&lp, mb, &dev)?;
+                let adv_t = Tensor::from_slice(&adv, mb, &dev)?;
+                let ret_t = Tensor::from_slice(&ret, mb, &dev)?;
+                let ov_t = Tensor::from_slice(&ov, mb, &dev)?;
+
+                let mean = self.policy.mean(&obs_t, &cond_t)?;
+                let log_std = self.policy.log_std();
+                let logp = gaussian_log_prob(&act_t, &mean, &log_std)?;
+                let (pg_loss, ratio) = clipped_surrogate(&logp, &old_lp_t, &adv_t, clip)?;
+                // approx KL (Schulman's k3 estimator) and clip fraction, from the ratios.
+                let r = ratio.to_vec1::<f32>()?;
+                let kl = r
+                    .iter()
+                    .map(|&x| (x as f64 - 1.0) - (x as f64).ln())
+                    .sum::<f64>()
+                    / mb as f64;
+                let cf =
+                    r.iter().filter(|&&x| (x as f64 - 1.0).abs() > clip).count() as f64 / mb as f64;
+                if let Some(t) = self.cfg.target_kl {
+                    if kl > 1.5 * t as f64 {
+                        break 'epochs;
+                    }
+                }
+                let values = self.value.value(&obs_t, &cond_t)?;
+                let v_loss = value_loss(
+                    &values,
+                    &ov_t,
+                    &ret_t,
+                    self.cfg.clip_range_vf.map(|x| x as f64),
+                )?;
+                let entropy = gaussian_entropy(&log_std)?;
+                let loss = ((&pg_loss + (&v_loss * self.cfg.vf_coef as f64)?)?
+                    - (&entropy * self.cfg.ent_coef as f64)?)?;
+                let grads = loss.backward()?;
+                let mut flat = Vec::with_capacity(self.opt.vars().len());
+                for var in self.opt.vars() {
+                    flat.push(match grads.get(var.as_tensor()) {
+                        Some(g) => g.flatten_all()?.to_vec1::<f32>()?,
+                        None => vec![0.0; var.elem_count()],
+                    });
+                }
+                let gn = clip_grad_norm(&mut flat, self.cfg.max_grad_norm);
+                self.opt.step(&flat, lr)?;
+                n_mb += 1;
+                kl_sum += kl;
+                clip_sum += cf;
+                m.policy_loss += pg_loss.to_scalar::<f32>()? as f64;
+                m.value_loss += v_loss.to_scalar::<f32>()? as f64;
+                m.grad_norm += gn as f64;
+            }
+            m.epochs += 1;
+        }
+        if n_mb > 0 {
+            let k = n_mb as f64;
+            m.policy_loss /= k;
+            m.value_loss /= k;
+            m.grad_norm /= k;
+            m.approx_kl = kl_sum / k;
+            m.clip_fraction = clip_sum / k;
+        }
+        let log_std = self.policy.log_std();
+        m.entropy = gaussian_entropy(&log_std)?.to_scalar::<f32>()? as f64;
+        let ls = log_std.to_vec1::<f32>()?;
+        m.action_std = ls.iter().map(|l| l.exp() as f64).sum::<f64>() / ls.len().max(1) as f64;
+        self.buf = buf;
+        Ok(m)
+    }
+
+    /// Path this trainer was resumed from or last checkpointed to, if any.
+    pub fn checkpoint_path(&self) -> Option<&Path> {
+        self.resumed_from.as_deref()
+    }
+}
+
+fn check_len(what: &str, got: usize, want: usize) -> Result<()> {
+    if got == want {
+        Ok(())
+    } else {
+        Err(RlError::ShapeMismatch(format!(
+            "env returned {got} {what} values, expected {want}"
+        )))
+    }
+}
+
+/// `(x - mean) / (std + 1e-8)` with the population std.
+fn normalize_in_place(x: &mut [f32]) {
+    let n = x.len() as f64;
+    let mean = x.iter().map(|&v| v as f64).sum::<f64>() / n;
+    let var = x.iter().map(|&v| (v as f64 - mean).powi(2)).sum::<f64>() / n;
+    let s = var.sqrt() + 1e-8;
+    for v in x.iter_mut() {
+        *v = ((*v as f64 - mean) / s) as f32;
+    }
+}
+
+/// `1 - Var(y - y_pred) / Var(y)`; NaN if `Var(y) = 0`.
+pub fn explained_variance(y_pred: &[f32], y: &[f32]) -> f64 {
+    let n = y.len() as f64;
+    let var = |v: &mut dyn Iterator<Item = f64>| {
+        let xs: Vec<f64> = v.collect();
+        let m = xs.iter().sum::<f64>() / n;
+        xs.iter().map(|x| (x - m).powi(2)).sum::<f64>() / n
+    };
+    let vy = var(&mut y.iter().map(|&v| v as f64));
+    let vr = var(&mut y.iter().zip(y_pred).map(|(&a, &b)| a as f64 - b as f64));
+    if vy == 0.0 {
+        f64::NAN
+    } else {
+        1.0 - vr / vy
+    }
+}
+
+fn progress_bar(enabled: bool, total: u64, pos: u64) -> indicatif::ProgressBar {
+    if !enabled {
+        return indicatif::ProgressBar::hidden();
+    }
+    let bar = indicatif::ProgressBar::with_draw_target(
+        Some(total),
+        indicatif::ProgressDrawTarget::stderr(),
+    );
+    if let Ok(style) = indicatif::ProgressStyle::with_template(
+        "{elapsed_precise} [{bar:30}] {pos}/{len} steps ({per_sec}, ETA {eta}) {msg}",
+    ) {
+        bar.set_style(style.progress_chars("=> "));
+    }
+    bar.set_position(pos);
+    bar
+}

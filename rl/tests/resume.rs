@@ -1,0 +1,222 @@
+//! Checkpoint / resume: a run stopped after k updates and resumed equals the uninterrupted run;
+//! bad checkpoints give errors and are never overwritten.
+
+mod common;
+
+use common::PointEnv;
+use rl::mlp::{Activation, MlpPolicy, MlpValue};
+use rl::{PpoConfig, RlError, TrainOptions, Trainer, VecEnv, CHECKPOINT_FILE};
+
+fn nets(seed: u64) -> (MlpPolicy, MlpValue) {
+    (
+        MlpPolicy::new(2, 1, 1, &[8], Activation::Tanh, 0.0, seed).unwrap(),
+        MlpValue::new(2, 1, &[8], Activation::Tanh, seed + 1).unwrap(),
+    )
+}
+
+fn cfg() -> PpoConfig {
+    PpoConfig {
+        n_steps: 16,
+        n_epochs: 2,
+        num_minibatches: 4,
+        learning_rate: 3e-3,
+        scale_rewards: true,
+        clip_range_vf: Some(0.5),
+        ..Default::default()
+    }
+}
+
+fn weights(t: &Trainer<MlpPolicy, MlpValue>) -> Vec<Vec<f32>> {
+    use policies::{ConditionedPolicy, ValueFunction};
+    t.policy()
+        .named_vars()
+        .into_iter()
+        .chain(t.value().named_vars())
+        .map(|(_, v)| {
+            v.as_tensor()
+                .flatten_all()
+                .unwrap()
+                .to_vec1::<f32>()
+                .unwrap()
+        })
+        .collect()
+}
+
+const TOTAL: u64 = 6 * 16 * 4; // 6 updates of 4 envs x 16 steps
+
+#[test]
+fn resumed_run_equals_uninterrupted() {
+    let dir = tempfile::tempdir().unwrap();
+    // Uninterrupted.
+    let mut env = PointEnv::new(4);
+    let (p, v) = nets(3);
+    let mut full = Trainer::new(cfg(), p, v, env.spec(), 11).unwrap();
+    full.train(&mut env, TOTAL, &TrainOptions::default())
+        .unwrap();
+    assert_eq!(full.updates(), 6);
+
+    // Stopped after 2 updates (checkpoint at the end of the call) ...
+    let opts = TrainOptions {
+        checkpoint_dir: Some(dir.path().to_path_buf()),
+        max_updates: Some(2),
+        ..Default::default()
+    };
+    let mut env2 = PointEnv::new(4);
+    let (p, v) = nets(3);
+    let mut first = Trainer::new(cfg(), p, v, env2.spec(), 11).unwrap();
+    first.train(&mut env2, TOTAL, &opts).unwrap();
+    assert_eq!(first.updates(), 2);
+    drop(first);
+
+    // ... and resumed in a new process-like setting: fresh env object, differently seeded nets.
+    let mut env3 = PointEnv::new(4);
+    let (p, v) = nets(99);
+    let path = dir.path().join(CHECKPOINT_FILE);
+    let mut resumed = Trainer::resume(&path, p, v, env3.spec()).unwrap();
+    assert_eq!(resumed.updates(), 2);
+    let opts = TrainOptions {
+        checkpoint_dir: Some(dir.path().to_path_buf()),
+        checkpoint_every: 1,
+        ..Default::default()
+    };
+    resumed.train(&mut env3, TOTAL, &opts).unwrap();
+    assert_eq!(resumed.updates(), 6);
+    assert_eq!(resumed.global_step(), full.global_step());
+    assert_eq!(weights(&resumed), weights(&full));
+    assert_eq!(resumed.obs_normalizer(), full.obs_normalizer());
+    assert_eq!(env3.observations(), env.observations());
+}
+
+#[test]
+fn same_seed_same_run_different_seed_differs() {
+    let run = |seed| {
+        let mut env = PointEnv::new(2);
+        let (p, v) = nets(3);
+        let mut t = Trainer::new(cfg(), p, v, env.spec(), seed).unwrap();
+        t.train(&mut env, 3 * 32, &TrainOptions::default()).unwrap();
+        weights(&t)
+    };
+    assert_eq!(run(5), run(5));
+    assert_ne!(run(5), run(6));
+}
+
+#[test]
+fn bad_checkpoints_give_errors_and_are_not_overwritten() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join(CHECKPOINT_FILE);
+    let env = PointEnv::new(4);
+
+    // Garbage file.
+    std::fs::write(&path, b"definitely not safetensors").unwrap();
+    let (p, v) = nets(1);
+    match Trainer::resume(&path, p, v, env.spec()) {
+        Err(RlError::CorruptCheckpoint { .. }) => {}
+        other => panic!("expected CorruptCheckpoint, got {:?}", other.err()),
+    }
+    // A fresh run refuses to overwrite it.
+    let mut env_a = PointEnv::new(4);
+    let (p, v) = nets(1);
+    let mut t = Trainer::new(cfg(), p, v, env_a.spec(), 0).unwrap();
+    let opts = TrainOptions {
+        checkpoint_dir: Some(dir.path().to_path_buf()),
+        max_updates: Some(1),
+        ..Default::default()
+    };
+    assert!(matches!(
+        t.train(&mut env_a, TOTAL, &opts),
+        Err(RlError::CheckpointExists(_))
+    ));
+    assert_eq!(std::fs::read(&path).unwrap(), b"definitely not safetensors");
+
+    // A real checkpoint, then truncated.
+    let opts = TrainOptions {
+        overwrite_checkpoint: true,
+        ..opts
+    };
+    t.train(&mut env_a, TOTAL, &opts).unwrap();
+    let bytes = std::fs::read(&path).unwrap();
+    let short = dir.path().join("short.safetensors");
+    std::fs::write(&short, &bytes[..bytes.len() / 2]).unwrap();
+    let (p, v) = nets(1);
+    assert!(matches!(
+        Trainer::resume(&short, p, v, env.spec()),
+        Err(RlError::CorruptCheckpoint { .. })
+    ));
+
+    // Mismatched networks (hidden width 16 instead of 8).
+    let p = MlpPolicy::new(2, 1, 1, &[16], Activation::Tanh, 0.0, 0).unwrap();
+    let v = MlpValue::new(2, 1, &[8], Activation::Tanh, 0).unwrap();
+    match Trainer::resume(&path, p, v, env.spec()) {
+        Err(RlError::CheckpointMismatch { reason, .. }) => {
+            assert!(reason.contains("policy.fc0.weight"), "{reason}")
+        }
+        other => panic!("expected CheckpointMismatch, got {:?}", other.err()),
+    }
+    // Mismatched env.
+    let (p, v) = nets(1);
+    let other = PointEnv::new(3);
+    assert!(matches!(
+        Trainer::resume(&path, p, v, other.spec()),
+        Err(RlError::CheckpointMismatch { .. })
+    ));
+    // Missing file.
+    let (p, v) = nets(1);
+    assert!(matches!(
+        Trainer::resume(&dir.path().join("nope"), p, v, env.spec()),
+        Err(RlError::Io { .. })
+    ));
+    // The good checkpoint was not touched by the failed loads.
+    assert_eq!(std::fs::read(&path).unwrap(), bytes);
+}
+
+#[test]
+fn metrics_file_has_one_line_per_update() {
+    let dir = tempfile::tempdir().unwrap();
+    let mpath = dir.path().join("m.jsonl");
+    let mut env = PointEnv::new(4);
+    let (p, v) = nets(1);
+    let mut t = Trainer::new(cfg(), p, v, env.spec(), 0).unwrap();
+    let opts = TrainOptions {
+        metrics_path: Some(mpath.clone()),
+        ..Default::default()
+    };
+    t.train(&mut env, 3 * 64, &opts).unwrap();
+    let text = std::fs::read_to_string(&mpath).unwrap();
+    let lines: Vec<rl::UpdateMetrics> = text
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect();
+    assert_eq!(lines.len(), 3);
+    assert_eq!(lines[2].update, 3);
+    assert_eq!(lines[2].global_step, 192);
+    assert!(lines[2].ep_return_mean.is_some());
+    assert!(lines[2].learning_rate < lines[0].learning_rate);
+    assert_eq!(lines[0].epochs, 2);
+}
+
+#[test]
+fn mismatched_env_is_rejected() {
+    let (p, v) = nets(1);
+    let spec = rl::EnvSpec {
+        num_envs: 4,
+        obs_dim: 3,
+        action_dim: 1,
+        cond_dim: 1,
+    };
+    assert!(matches!(
+        Trainer::new(cfg(), p, v, spec, 0),
+        Err(RlError::ShapeMismatch(_))
+    ));
+    let (p, v) = nets(1);
+    let bad = PpoConfig {
+        num_minibatches: 7,
+        ..cfg()
+    };
+    assert!(matches!(
+        Trainer::new(bad, p, v, PointEnv::new(4).spec(), 0),
+        Err(RlError::InvalidConfig {
+            field: "num_minibatches",
+            ..
+        })
+    ));
+}
