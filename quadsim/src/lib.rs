@@ -9,6 +9,7 @@ pub mod dynamics;
 pub mod error;
 pub mod math;
 pub mod params;
+pub mod replay;
 pub mod residual;
 pub mod task;
 pub mod track;

@@ -94,7 +94,7 @@ pub fn quat_from_axis_angle(axis_angle: &Vector3<f64>) -> Quaternion<f64> {
 pub fn normalize(q: &mut Quaternion<f64>) {
     let n = q.norm();
     if n > 0.0 && n.is_finite() {
-        *q /= n;
+        *q *= 1.0 / n;
     } else {
         *q = Quaternion::new(1.0, 0.0, 0.0, 0.0);
     }

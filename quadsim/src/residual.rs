@@ -86,7 +86,13 @@ impl ResidualCoeffs {
     pub fn evaluate(&self, vel_body: &Vector3<f64>, m_mean: f64) -> (Vector3<f64>, Vector3<f64>) {
         let (vx, vy, vz) = (vel_body.x, vel_body.y, vel_body.z);
         let vhor2 = vx * vx + vy * vy;
-        let vhor = vhor2.sqrt();
+        let c = &self.fz;
+        // the square root is only needed by the odd vhor regressors; skip it when unused
+        let vhor = if c[1] != 0.0 || c[4] != 0.0 || c[5] != 0.0 || c[8] != 0.0 {
+            vhor2.sqrt()
+        } else {
+            0.0
+        };
         let c = &self.fx;
         let fx = c[0] + vx * (c[1] + c[2] * vx.abs() + c[3] * m_mean + c[4] * vx * vx);
         let c = &self.fy;

@@ -377,18 +377,23 @@ impl RaceEnv {
             if crash.is_some() {
                 break;
             }
-            if !self.state.is_finite() {
-                crash = Some(CrashKind::NonFinite);
-                break;
-            }
+            // a non-finite state reaches the position within a step and fails the box
+            // test below (NaN compares false); the full check runs once per policy step
             if p1.z < wbox.min[2] {
                 crash = Some(CrashKind::Floor);
                 break;
             }
             if !wbox.contains(&p1) {
-                crash = Some(CrashKind::OutOfBounds);
+                crash = Some(if self.state.is_finite() {
+                    CrashKind::OutOfBounds
+                } else {
+                    CrashKind::NonFinite
+                });
                 break;
             }
+        }
+        if crash.is_none() && !self.state.is_finite() {
+            crash = Some(CrashKind::NonFinite);
         }
         let d_now = (sh.gates[self.next_gate].center - self.state.pos_world).norm();
         if d_now.is_finite() {

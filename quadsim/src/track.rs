@@ -332,6 +332,8 @@ pub struct GateGeom {
     pub half_outer: f64,
     /// Inner corners (m, world), order of [`Gate::corners`].
     pub corners: [Vector3<f64>; 4],
+    /// `normal . center` (m), so the signed distance to the plane is `normal . p - offset`.
+    pub offset: f64,
 }
 
 impl GateGeom {
@@ -344,6 +346,7 @@ impl GateGeom {
             half_opening: 0.5 * gate.opening,
             half_outer: 0.5 * gate.opening + gate.rim,
             corners: gate.corners(),
+            offset: gate.normal().dot(&gate.center_vec()),
         }
     }
 
@@ -352,15 +355,16 @@ impl GateGeom {
     /// so consecutive segments never report the same crossing twice.
     #[inline]
     pub fn crossing(&self, p0: &Vector3<f64>, p1: &Vector3<f64>) -> Crossing {
-        let d0 = p0 - self.center;
-        let d1 = p1 - self.center;
-        let x0 = d0.dot(&self.normal);
-        let x1 = d1.dot(&self.normal);
+        // the normal is horizontal (gates have a yaw only): two products per end point
+        let x0 = self.normal.x * p0.x + self.normal.y * p0.y - self.offset;
+        let x1 = self.normal.x * p1.x + self.normal.y * p1.y - self.offset;
         let forward = x0 < 0.0 && x1 >= 0.0;
         let backward = x0 > 0.0 && x1 <= 0.0;
         if !forward && !backward {
             return Crossing::None;
         }
+        let d0 = p0 - self.center;
+        let d1 = p1 - self.center;
         let t = x0 / (x0 - x1);
         let d = d0 + (d1 - d0) * t;
         let y = d.dot(&self.lateral).abs();

@@ -1,0 +1,204 @@
+//! Open-loop replay of recorded commands (the `quadsim-replay` tool).
+//!
+//! Input CSV, header required, commands held from their row's time until the next row's:
+//! * [`ReplayMode::Motors`]: `t,omega1,omega2,omega3,omega4`, commanded motor speeds (rad/s,
+//!   `>= 0`, clamped to the motor range by the dynamics), rotor order and spin directions of
+//!   [`crate::params`];
+//! * [`ReplayMode::Ctbr`]: `t,thrust,wx,wy,wz`, mass-normalized collective thrust (m/s^2,
+//!   `>= 0`) and body-rate set-point (rad/s), tracked by the low-level controller at every
+//!   physics step.
+//!
+//! Times (s) must be finite and strictly increasing. Output: one row per input time,
+//! `t,px,py,pz,qw,qx,qy,qz,vx,vy,vz,wx,wy,wz,o1,o2,o3,o4` (world position m, unit quaternion
+//! world-from-body, world velocity m/s, body rates rad/s, motor speeds rad/s); the first row
+//! is the initial state, the state at `t_k+1` results from holding row `k`'s command, so the
+//! last row's command is never applied. Each interval is integrated in `ceil(dt_k / dt)`
+//! equal RK4 steps no longer than `dt`.
+
+use crate::dynamics::{QuadState, Quadrotor};
+use crate::error::{QuadsimError, Result};
+use nalgebra::{Vector3, Vector4};
+use serde::{Deserialize, Serialize};
+use std::io::{Read, Write};
+
+/// What the command columns mean.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "snake_case")]
+pub enum ReplayMode {
+    /// `t,omega1,omega2,omega3,omega4` motor speed commands (rad/s).
+    #[default]
+    Motors,
+    /// `t,thrust,wx,wy,wz` collective thrust (m/s^2) and body rates (rad/s).
+    Ctbr,
+}
+
+impl ReplayMode {
+    /// Expected CSV header.
+    pub fn header(self) -> [&'static str; 5] {
+        match self {
+            Self::Motors => ["t", "omega1", "omega2", "omega3", "omega4"],
+            Self::Ctbr => ["t", "thrust", "wx", "wy", "wz"],
+        }
+    }
+}
+
+/// One command row.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct CommandRow {
+    /// Time (s).
+    pub t: f64,
+    /// Four command values (meaning by [`ReplayMode`]).
+    pub cmd: [f64; 4],
+}
+
+/// Output CSV header.
+pub const STATE_HEADER: [&str; 18] = [
+    "t", "px", "py", "pz", "qw", "qx", "qy", "qz", "vx", "vy", "vz", "wx", "wy", "wz", "o1", "o2",
+    "o3", "o4",
+];
+
+fn csv_err(line: u64, message: impl Into<String>) -> QuadsimError {
+    QuadsimError::Csv {
+        line,
+        message: message.into(),
+    }
+}
+
+/// Parses and checks a command CSV. Errors name the 1-based line (header = line 1).
+pub fn parse_commands<R: Read>(reader: R, mode: ReplayMode) -> Result<Vec<CommandRow>> {
+    let mut rdr = csv::ReaderBuilder::new()
+        .has_headers(true)
+        .trim(csv::Trim::All)
+        .flexible(true)
+        .from_reader(reader);
+    let header = rdr
+        .headers()
+        .map_err(|e| csv_err(e.position().map_or(1, |p| p.line()), e.to_string()))?
+        .clone();
+    let want = mode.header();
+    if header.len() != 5 || header.iter().zip(want).any(|(h, w)| h != w) {
+        return Err(csv_err(
+            1,
+            format!(
+                "header must be `{}`, got `{}`",
+                want.join(","),
+                header.iter().collect::<Vec<_>>().join(",")
+            ),
+        ));
+    }
+    let mut rows: Vec<CommandRow> = Vec::new();
+    for rec in rdr.records() {
+        let rec = rec.map_err(|e| csv_err(e.position().map_or(0, |p| p.line()), e.to_string()))?;
+        let line = rec.position().map_or(0, |p| p.line());
+        if rec.len() != 5 {
+            return Err(csv_err(
+                line,
+                format!("expected 5 columns, got {}", rec.len()),
+            ));
+        }
+        let mut v = [0.0; 5];
+        for (i, f) in rec.iter().enumerate() {
+            let x: f64 = f.parse().map_err(|_| {
+                csv_err(line, format!("column `{}`: `{f}` is not a number", want[i]))
+            })?;
+            if !x.is_finite() {
+                return Err(csv_err(
+                    line,
+                    format!("column `{}`: value must be finite, got {f}", want[i]),
+                ));
+            }
+            v[i] = x;
+        }
+        if let Some(prev) = rows.last() {
+            if v[0] <= prev.t {
+                return Err(csv_err(
+                    line,
+                    format!("time {} is not after the previous row's {}", v[0], prev.t),
+                ));
+            }
+        }
+        let neg = match mode {
+            ReplayMode::Motors => (1..5).find(|&i| v[i] < 0.0),
+            ReplayMode::Ctbr => (v[1] < 0.0).then_some(1),
+        };
+        if let Some(i) = neg {
+            return Err(csv_err(
+                line,
+                format!("column `{}` must be >= 0, got {}", want[i], v[i]),
+            ));
+        }
+        rows.push(CommandRow {
+            t: v[0],
+            cmd: [v[1], v[2], v[3], v[4]],
+        });
+    }
+    if rows.is_empty() {
+        return Err(csv_err(1, "no command rows"));
+    }
+    Ok(rows)
+}
+
+/// Integrates `rows` from `init` (module docs); returns `(t_k, state at t_k)` for every row.
+pub fn replay(
+    quad: &Quadrotor,
+    init: QuadState,
+    rows: &[CommandRow],
+    mode: ReplayMode,
+    dt: f64,
+) -> Result<Vec<(f64, QuadState)>> {
+    crate::error::check_positive("dt", dt)?;
+    let mut out = Vec::with_capacity(rows.len());
+    let mut s = init;
+    for (k, row) in rows.iter().enumerate() {
+        out.push((row.t, s));
+        let Some(next) = rows.get(k + 1) else { break };
+        let span = next.t - row.t;
+        let n = ((span / dt) - 1e-9).ceil().max(1.0) as usize;
+        let h = span / n as f64;
+        let c = row.cmd;
+        for _ in 0..n {
+            match mode {
+                ReplayMode::Motors => quad.step(&mut s, &Vector4::from(c), h),
+                ReplayMode::Ctbr => {
+                    quad.step_ctbr(&mut s, c[0], &Vector3::new(c[1], c[2], c[3]), h);
+                }
+            }
+        }
+    }
+    Ok(out)
+}
+
+/// Writes states as CSV with [`STATE_HEADER`].
+pub fn write_states<W: Write>(writer: W, states: &[(f64, QuadState)]) -> Result<()> {
+    let mut w = csv::Writer::from_writer(writer);
+    let io = |e: csv::Error| csv_err(0, format!("write failed: {e}"));
+    w.write_record(STATE_HEADER).map_err(io)?;
+    for (t, s) in states {
+        let q = &s.q_world_body;
+        let vals = [
+            *t,
+            s.pos_world.x,
+            s.pos_world.y,
+            s.pos_world.z,
+            q.w,
+            q.i,
+            q.j,
+            q.k,
+            s.vel_world.x,
+            s.vel_world.y,
+            s.vel_world.z,
+            s.omega_body.x,
+            s.omega_body.y,
+            s.omega_body.z,
+            s.motor_speeds[0],
+            s.motor_speeds[1],
+            s.motor_speeds[2],
+            s.motor_speeds[3],
+        ];
+        w.write_record(vals.iter().map(|v| v.to_string()))
+            .map_err(io)?;
+    }
+    w.flush()
+        .map_err(|e| csv_err(0, format!("write failed: {e}")))?;
+    Ok(())
+}
