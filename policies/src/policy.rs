@@ -32,6 +32,15 @@ pub trait ConditionedPolicy {
     fn named_vars(&self) -> Vec<(String, Var)>;
     /// Freeze the observation normalization `(obs - mean) / std` (each of length `obs_dim`).
     fn set_obs_normalizer(&mut self, mean: &[f32], std: &[f32]) -> Result<()>;
+
+    /// The action distribution `N(mean(obs, cond), diag(exp(log_std))^2)`, with
+    /// `log_prob`, `entropy` and `sample` (see [`crate::DiagGaussian`]).
+    ///
+    /// # Shapes
+    /// `obs: (b, obs_dim)`, `cond: (b, cond_dim)` -> mean `(b, action_dim)`, log-std `(action_dim,)`
+    fn distribution(&self, obs: &Tensor, cond: &Tensor) -> Result<crate::DiagGaussian> {
+        Ok(crate::DiagGaussian::new(self.mean(obs, cond)?, self.log_std()))
+    }
 }
 
 /// A state-value function over the same inputs as the policy.

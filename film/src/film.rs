@@ -1,0 +1,351 @@
+//! FiLM and augmented FiLM (FiLM*) layers.
+
+use candle_core::{Module, Result, Tensor};
+use candle_nn::{Init, Linear, VarBuilder};
+use serde::{Deserialize, Serialize};
+
+use crate::{Activation, FilmError};
+
+/// A layer with a second, conditioning input (the two-input analogue of `candle_core::Module`).
+pub trait ConditionedModule {
+    /// Forward pass of `x` under conditioning `cond`.
+    fn forward_cond(&self, x: &Tensor, cond: &Tensor) -> Result<Tensor>;
+}
+
+/// The network producing `(gamma - 1, beta)` from the conditioning.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(tag = "kind", rename_all = "snake_case", deny_unknown_fields)]
+pub enum GeneratorConfig {
+    /// One linear map `cond_dim -> 2 width` (the reference implementation, ethanjperez/film).
+    Linear,
+    /// An MLP: `hidden_layers` layers of `hidden` units with `activation`, then the linear
+    /// output layer `hidden -> 2 width`.
+    Mlp {
+        /// Width of each hidden layer.
+        hidden: usize,
+        /// Number of hidden layers (>= 1).
+        hidden_layers: usize,
+        /// Nonlinearity after each hidden layer.
+        activation: Activation,
+    },
+}
+
+impl Default for GeneratorConfig {
+    fn default() -> Self {
+        GeneratorConfig::Linear
+    }
+}
+
+/// Configuration of a [`Film`] layer.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct FilmConfig {
+    /// Number of modulated features `w` (width of `h`).
+    pub width: usize,
+    /// Number of (already encoded) conditioning features `c`.
+    pub cond_dim: usize,
+    /// The generator network.
+    pub generator: GeneratorConfig,
+}
+
+impl Default for FilmConfig {
+    fn default() -> Self {
+        Self {
+            width: 128,
+            cond_dim: 1,
+            generator: GeneratorConfig::Linear,
+        }
+    }
+}
+
+impl FilmConfig {
+    /// A config with a linear generator.
+    pub fn new(width: usize, cond_dim: usize) -> Self {
+        Self {
+            width,
+            cond_dim,
+            generator: GeneratorConfig::Linear,
+        }
+    }
+
+    /// Replaces the generator.
+    pub fn with_generator(mut self, generator: GeneratorConfig) -> Self {
+        self.generator = generator;
+        self
+    }
+
+    /// Checks `width >= 1`, `cond_dim >= 1` and the generator's sizes.
+    pub fn validate(&self) -> crate::Result<()> {
+        if self.width == 0 || self.cond_dim == 0 {
+            return Err(FilmError::InvalidConfig(format!(
+                "FiLM needs width >= 1 and cond_dim >= 1, got width {} cond_dim {}",
+                self.width, self.cond_dim
+            )));
+        }
+        if let GeneratorConfig::Mlp {
+            hidden,
+            hidden_layers,
+            activation,
+        } = self.generator
+        {
+            if hidden == 0 || hidden_layers == 0 {
+                return Err(FilmError::InvalidConfig(
+                    "FiLM MLP generator needs hidden >= 1 and hidden_layers >= 1".into(),
+                ));
+            }
+            activation.validate()?;
+        }
+        Ok(())
+    }
+}
+
+/// Feature-wise linear modulation (Perez et al. 2018; paper Sec. III-B.2, Fig. 2d).
+///
+/// `[d, beta] = g(z)` (first `w` outputs `d`, last `w` outputs `beta`), `gamma = 1 + d`,
+/// `y = gamma * h + beta` element-wise.
+///
+/// The generator's output layer is **zero-initialized** (weight and bias), so a fresh layer is
+/// the identity `y = h` (DESIGN.md section 2). Hidden layers of an MLP generator use candle's
+/// default Kaiming-normal weights and `U(-1/sqrt(in), 1/sqrt(in))` biases.
+///
+/// Tensor names (relative to the `VarBuilder` prefix):
+/// - linear generator: `generator.out.weight (2w, c)`, `generator.out.bias (2w,)`
+/// - MLP generator adds `generator.hidden{i}.weight (hidden, c or hidden)`, `generator.hidden{i}.bias (hidden,)`
+///
+/// # Shapes
+/// `h: (b, w)`, `z: (b, c)` -> `(b, w)`
+#[derive(Debug, Clone)]
+pub struct Film {
+    hidden: Vec<Linear>,
+    activation: Activation,
+    out: Linear,
+    width: usize,
+    cond_dim: usize,
+}
+
+/// Builds (or loads) a [`Film`] layer.
+pub fn film(cfg: FilmConfig, vb: VarBuilder) -> Result<Film> {
+    cfg.validate()?;
+    let vb = vb.pp("generator");
+    let (mut hidden, mut activation, mut in_dim) = (Vec::new(), Activation::Identity, cfg.cond_dim);
+    if let GeneratorConfig::Mlp {
+        hidden: h,
+        hidden_layers,
+        activation: a,
+    } = cfg.generator
+    {
+        activation = a;
+        for i in 0..hidden_layers {
+            hidden.push(candle_nn::linear(in_dim, h, vb.pp(format!("hidden{i}")))?);
+            in_dim = h;
+        }
+    }
+    let vo = vb.pp("out");
+    let w = vo.get_with_hints((2 * cfg.width, in_dim), "weight", Init::Const(0.0))?;
+    let b = vo.get_with_hints(2 * cfg.width, "bias", Init::Const(0.0))?;
+    Ok(Film {
+        hidden,
+        activation,
+        out: Linear::new(w, Some(b)),
+        width: cfg.width,
+        cond_dim: cfg.cond_dim,
+    })
+}
+
+impl Film {
+    /// Number of modulated features.
+    pub fn width(&self) -> usize {
+        self.width
+    }
+
+    /// Number of conditioning features.
+    pub fn cond_dim(&self) -> usize {
+        self.cond_dim
+    }
+
+    /// The generator's hidden layers (empty for a linear generator) and their activation.
+    pub fn generator_hidden(&self) -> (&[Linear], Activation) {
+        (&self.hidden, self.activation)
+    }
+
+    /// The generator's output layer `(2w, in)`.
+    pub fn generator_out(&self) -> &Linear {
+        &self.out
+    }
+
+    /// `(gamma, beta)` for a batch of conditioning.
+    ///
+    /// # Shapes
+    /// `z: (b, c)` -> `((b, w), (b, w))`
+    pub fn gamma_beta(&self, z: &Tensor) -> Result<(Tensor, Tensor)> {
+        let mut g = z.clone();
+        for l in &self.hidden {
+            g = self.activation.forward(&l.forward(&g)?)?;
+        }
+        let g = self.out.forward(&g)?;
+        let gamma = (g.narrow(1, 0, self.width)? + 1.0)?;
+        let beta = g.narrow(1, self.width, self.width)?;
+        Ok((gamma, beta))
+    }
+}
+
+impl ConditionedModule for Film {
+    fn forward_cond(&self, h: &Tensor, z: &Tensor) -> Result<Tensor> {
+        let (gamma, beta) = self.gamma_beta(z)?;
+        h.mul(&gamma)?.add(&beta)
+    }
+}
+
+/// Augmented FiLM (FiLM*, paper Fig. 2e): the conditioning is also concatenated to the input
+/// of the network part `pi_1` before the FiLM layer.
+///
+/// `y = FiLM(pi_1([x, z]), z)`. `pi_1` is any `Module` mapping `(b, n + c) -> (b, w)` (in the
+/// paper's policies: one linear layer and its activation); the FiLM layer's tensors are
+/// created under the `VarBuilder` passed to [`film_star`].
+///
+/// # Shapes
+/// `x: (b, n)`, `z: (b, c)` -> `(b, w)`
+#[derive(Debug, Clone)]
+pub struct FilmStar<M> {
+    pre: M,
+    film: Film,
+}
+
+/// Builds a [`FilmStar`] from the part before the FiLM layer and the FiLM config.
+pub fn film_star<M: Module>(pre: M, cfg: FilmConfig, vb: VarBuilder) -> Result<FilmStar<M>> {
+    Ok(FilmStar {
+        pre,
+        film: film(cfg, vb)?,
+    })
+}
+
+impl<M> FilmStar<M> {
+    /// The part before the FiLM layer.
+    pub fn pre(&self) -> &M {
+        &self.pre
+    }
+
+    /// The FiLM layer.
+    pub fn film(&self) -> &Film {
+        &self.film
+    }
+}
+
+impl<M: Module> ConditionedModule for FilmStar<M> {
+    fn forward_cond(&self, x: &Tensor, z: &Tensor) -> Result<Tensor> {
+        let xz = Tensor::cat(&[x, z], 1)?;
+        self.film.forward_cond(&self.pre.forward(&xz)?, z)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::SeededVarMap;
+    use candle_core::{DType, Device, Var};
+
+    fn setup(width: usize, cond: usize, dtype: DType) -> Result<(SeededVarMap, Film)> {
+        let m = SeededVarMap::new(3);
+        let f = film(FilmConfig::new(width, cond), m.var_builder(dtype, &Device::Cpu))?;
+        Ok((m, f))
+    }
+
+    #[test]
+    fn fresh_film_is_identity() -> Result<()> {
+        let (_, f) = setup(5, 2, DType::F32)?;
+        let h = Tensor::new(&[[1.0f32, -2.0, 3.0, 0.5, 0.0], [4.0, 5.0, -6.0, 7.0, 8.0]], &Device::Cpu)?;
+        let z = Tensor::new(&[[0.3f32, -0.7], [1.0, 2.0]], &Device::Cpu)?;
+        assert_eq!(f.forward_cond(&h, &z)?.to_vec2::<f32>()?, h.to_vec2::<f32>()?);
+        Ok(())
+    }
+
+    /// Generator weight 0 and bias (-1 .. -1, b): gamma = 0, beta = b, so y = b for any h.
+    #[test]
+    fn gamma_zero_outputs_beta() -> Result<()> {
+        let (m, f) = setup(3, 1, DType::F32)?;
+        let bias = m.get_var("generator.out.bias").ok_or_else(|| candle_core::Error::Msg("no bias".into()))?;
+        bias.set(&Tensor::new(&[-1.0f32, -1.0, -1.0, 0.5, -2.0, 3.0], &Device::Cpu)?)?;
+        let h = Tensor::new(&[[9.0f32, -9.0, 1.0], [2.0, 2.0, 2.0]], &Device::Cpu)?;
+        let z = Tensor::new(&[[0.1f32], [-4.0]], &Device::Cpu)?;
+        let y = f.forward_cond(&h, &z)?.to_vec2::<f32>()?;
+        assert_eq!(y, vec![vec![0.5, -2.0, 3.0]; 2]);
+        Ok(())
+    }
+
+    /// d loss / d generator params from autograd vs central finite differences, in f64.
+    #[test]
+    fn generator_gradients_match_finite_differences() -> Result<()> {
+        let dev = Device::Cpu;
+        for generator in [
+            GeneratorConfig::Linear,
+            GeneratorConfig::Mlp {
+                hidden: 4,
+                hidden_layers: 1,
+                activation: Activation::Tanh,
+            },
+        ] {
+            let m = SeededVarMap::new(11);
+            let f = film(
+                FilmConfig::new(3, 2).with_generator(generator),
+                m.var_builder(DType::F64, &dev),
+            )?;
+            // Give the zero-initialized output layer nonzero values so every path is exercised.
+            for (name, v) in m.vars() {
+                let n = v.elem_count();
+                let vals: Vec<f64> = (0..n).map(|i| 0.3 * ((i as f64) * 1.7 + name.len() as f64).sin()).collect();
+                v.set(&Tensor::from_vec(vals, v.shape(), &dev)?)?;
+            }
+            let h = Tensor::new(&[[0.5f64, -1.0, 2.0], [1.5, 0.2, -0.3]], &dev)?;
+            let z = Tensor::new(&[[0.4f64, -0.6], [1.1, 0.9]], &dev)?;
+            let r = Tensor::new(&[[1.0f64, -2.0, 0.5], [0.3, 0.7, -1.2]], &dev)?;
+            let loss = |f: &Film| -> Result<Tensor> { f.forward_cond(&h, &z)?.mul(&r)?.sum_all() };
+            let grads = loss(&f)?.backward()?;
+            for (name, v) in m.vars() {
+                let g = grads
+                    .get(v.as_tensor())
+                    .ok_or_else(|| candle_core::Error::Msg(format!("no grad for {name}")))?
+                    .flatten_all()?
+                    .to_vec1::<f64>()?;
+                let base = v.as_tensor().flatten_all()?.to_vec1::<f64>()?;
+                let eps = 1e-6;
+                for i in 0..base.len() {
+                    let mut p = base.clone();
+                    p[i] += eps;
+                    v.set(&Tensor::from_vec(p.clone(), v.shape(), &dev)?)?;
+                    let lp = loss(&f)?.to_scalar::<f64>()?;
+                    p[i] -= 2.0 * eps;
+                    v.set(&Tensor::from_vec(p, v.shape(), &dev)?)?;
+                    let lm = loss(&f)?.to_scalar::<f64>()?;
+                    v.set(&Tensor::from_vec(base.clone(), v.shape(), &dev)?)?;
+                    let fd = (lp - lm) / (2.0 * eps);
+                    approx::assert_abs_diff_eq!(g[i], fd, epsilon = 1e-6);
+                }
+            }
+        }
+        Ok(())
+    }
+
+    #[test]
+    fn film_star_concatenates_cond() -> Result<()> {
+        let dev = Device::Cpu;
+        let m = SeededVarMap::new(0);
+        let vb = m.var_builder(DType::F32, &dev);
+        // pi_1 = identity-like linear on [x, z] of width 3 (sum of inputs), fixed by hand.
+        let w = Tensor::new(&[[1.0f32, 0.0, 1.0], [0.0, 1.0, 1.0]], &dev)?;
+        let pre = Linear::new(w, None);
+        let fs = film_star(pre, FilmConfig::new(2, 1), vb.pp("film"))?;
+        let x = Tensor::new(&[[1.0f32, 2.0]], &dev)?;
+        let z = Tensor::new(&[[10.0f32]], &dev)?;
+        // fresh FiLM = identity, so y = pi_1([x, z]) = [1 + 10, 2 + 10]
+        assert_eq!(fs.forward_cond(&x, &z)?.to_vec2::<f32>()?, vec![vec![11.0, 12.0]]);
+        let _unused: Option<Var> = m.get_var("film.generator.out.weight");
+        assert_eq!(m.names(), vec!["film.generator.out.weight", "film.generator.out.bias"]);
+        Ok(())
+    }
+
+    #[test]
+    fn bad_config_errors() {
+        assert!(FilmConfig::new(0, 1).validate().is_err());
+        assert!(FilmConfig::new(4, 0).validate().is_err());
+    }
+}

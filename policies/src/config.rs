@@ -1,0 +1,361 @@
+//! Configurations: the architecture choice, the conditioning spec, policy and value sizes.
+
+use std::fmt;
+use std::str::FromStr;
+
+use film::{Activation, CondRange, GeneratorConfig};
+use serde::{Deserialize, Serialize};
+
+use crate::PolicyError;
+
+/// The seven conditioning architectures of the paper (Sec. III-B.2, Fig. 2; DESIGN.md section 2).
+///
+/// Parsed from and printed as the paper's names; serde uses the same strings.
+///
+/// ```
+/// use policies::Architecture;
+/// let a: Architecture = "film*-c".parse().unwrap();
+/// assert_eq!(a, Architecture::FilmStarC);
+/// assert_eq!(a.to_string(), "film*-c");
+/// ```
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
+pub enum Architecture {
+    /// `fixed`: a plain MLP that ignores the conditioning (trained for one value).
+    #[serde(rename = "fixed")]
+    Fixed,
+    /// `naive-c`: continuous-encoded conditioning concatenated to the observation.
+    #[serde(rename = "naive-c")]
+    NaiveC,
+    /// `naive-d`: one-hot conditioning concatenated to the observation.
+    #[serde(rename = "naive-d")]
+    NaiveD,
+    /// `multihead-d`: shared trunk on the observation, one output head per (joint) bin.
+    #[serde(rename = "multihead-d")]
+    MultiheadD,
+    /// `film-c`: FiLM between the hidden layers, generated from the continuous encoding.
+    #[serde(rename = "film-c")]
+    FilmC,
+    /// `film*-c`: FiLM plus the continuous encoding concatenated to the input (the paper's pick).
+    #[serde(rename = "film*-c")]
+    FilmStarC,
+    /// `film*-d`: FiLM* with the one-hot encoding.
+    #[serde(rename = "film*-d")]
+    FilmStarD,
+}
+
+impl Architecture {
+    /// All seven, in the paper's order.
+    pub const ALL: [Architecture; 7] = [
+        Architecture::Fixed,
+        Architecture::NaiveC,
+        Architecture::NaiveD,
+        Architecture::MultiheadD,
+        Architecture::FilmC,
+        Architecture::FilmStarC,
+        Architecture::FilmStarD,
+    ];
+
+    /// The paper's name.
+    pub fn name(&self) -> &'static str {
+        match self {
+            Architecture::Fixed => "fixed",
+            Architecture::NaiveC => "naive-c",
+            Architecture::NaiveD => "naive-d",
+            Architecture::MultiheadD => "multihead-d",
+            Architecture::FilmC => "film-c",
+            Architecture::FilmStarC => "film*-c",
+            Architecture::FilmStarD => "film*-d",
+        }
+    }
+
+    /// Whether the conditioning is one-hot encoded (`-d` variants).
+    pub fn is_discrete(&self) -> bool {
+        matches!(
+            self,
+            Architecture::NaiveD | Architecture::MultiheadD | Architecture::FilmStarD
+        )
+    }
+
+    /// Whether the network uses the conditioning at all (all but `fixed`).
+    pub fn uses_conditioning(&self) -> bool {
+        !matches!(self, Architecture::Fixed)
+    }
+}
+
+impl fmt::Display for Architecture {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
+impl FromStr for Architecture {
+    type Err = PolicyError;
+    fn from_str(s: &str) -> Result<Self, Self::Err> {
+        let t = s.trim().to_ascii_lowercase();
+        Architecture::ALL
+            .into_iter()
+            .find(|a| a.name() == t)
+            .ok_or_else(|| {
+                PolicyError::InvalidConfig(format!(
+                    "unknown architecture `{s}`; expected one of fixed, naive-c, naive-d, multihead-d, film-c, film*-c, film*-d"
+                ))
+            })
+    }
+}
+
+/// The user conditioning: one declared range per raw dimension, and the bin count per
+/// dimension for the one-hot (`-d`) architectures.
+///
+/// Default: max thrust-to-weight ratio in `[1.6, 4.5]` (DESIGN.md section 5) with 14 bins
+/// (this project's choice: the paper's TWR sweep has 14 evaluation points; bin width 0.207).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ConditioningSpec {
+    /// Declared range per raw conditioning dimension (physical units). Empty = no conditioning.
+    pub ranges: Vec<CondRange>,
+    /// One-hot bins per dimension (same length as `ranges`); ignored by `-c` architectures.
+    pub bins: Vec<usize>,
+}
+
+impl Default for ConditioningSpec {
+    fn default() -> Self {
+        Self {
+            ranges: vec![CondRange::new(1.6, 4.5)],
+            bins: vec![14],
+        }
+    }
+}
+
+impl ConditioningSpec {
+    /// No conditioning (`cond_dim = 0`, for `fixed`).
+    pub fn none() -> Self {
+        Self {
+            ranges: vec![],
+            bins: vec![],
+        }
+    }
+
+    /// One dimension `[lo, hi]` with `bins` one-hot bins.
+    pub fn scalar(lo: f32, hi: f32, bins: usize) -> Self {
+        Self {
+            ranges: vec![CondRange::new(lo, hi)],
+            bins: vec![bins],
+        }
+    }
+
+    /// Number of raw conditioning dimensions.
+    pub fn dim(&self) -> usize {
+        self.ranges.len()
+    }
+
+    /// Checks ranges and bin counts.
+    pub fn validate(&self) -> crate::Result<()> {
+        if self.ranges.len() != self.bins.len() {
+            return Err(PolicyError::InvalidConfig(format!(
+                "conditioning has {} ranges but {} bin counts",
+                self.ranges.len(),
+                self.bins.len()
+            )));
+        }
+        for r in &self.ranges {
+            r.validate()?;
+        }
+        if self.bins.iter().any(|&k| k == 0) {
+            return Err(PolicyError::InvalidConfig("bin counts must be >= 1".into()));
+        }
+        Ok(())
+    }
+}
+
+/// Configuration of a policy network (two hidden layers, DESIGN.md section 2).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct PolicyConfig {
+    /// Which of the seven architectures.
+    pub architecture: Architecture,
+    /// Observation length `n` (raw, before the frozen normalizer). Default 18
+    /// (position 3, body velocity 3, rotation matrix 9, next-gate offset 3).
+    pub obs_dim: usize,
+    /// Action length `a`. Default 4 (collective thrust, body rates).
+    pub action_dim: usize,
+    /// The conditioning spec; `cond_dim = conditioning.dim()`.
+    pub conditioning: ConditioningSpec,
+    /// Hidden width `w` of both hidden layers. Default 128 (paper Sec. IV-D).
+    pub hidden: usize,
+    /// Hidden-layer nonlinearity. Default LeakyReLU(0.2).
+    pub activation: Activation,
+    /// Initial value of every entry of the learned log-std. Default -0.5 (DESIGN.md section 6).
+    pub log_std_init: f32,
+    /// FiLM generator (FiLM architectures only). Default linear.
+    pub film_generator: GeneratorConfig,
+}
+
+impl Default for PolicyConfig {
+    fn default() -> Self {
+        Self {
+            architecture: Architecture::FilmStarC,
+            obs_dim: 18,
+            action_dim: 4,
+            conditioning: ConditioningSpec::default(),
+            hidden: 128,
+            activation: Activation::default(),
+            log_std_init: -0.5,
+            film_generator: GeneratorConfig::Linear,
+        }
+    }
+}
+
+impl PolicyConfig {
+    /// A default config for `architecture` with the given observation and action sizes.
+    pub fn new(architecture: Architecture, obs_dim: usize, action_dim: usize) -> Self {
+        Self {
+            architecture,
+            obs_dim,
+            action_dim,
+            ..Self::default()
+        }
+    }
+
+    /// Raw conditioning length.
+    pub fn cond_dim(&self) -> usize {
+        self.conditioning.dim()
+    }
+
+    /// Width of the encoded conditioning the network sees: `d` (continuous), `sum K_i`
+    /// (one-hot) or 0 (`fixed`).
+    pub fn encoded_cond_dim(&self) -> usize {
+        match self.architecture {
+            Architecture::Fixed => 0,
+            a if a.is_discrete() => self.conditioning.bins.iter().sum(),
+            _ => self.conditioning.dim(),
+        }
+    }
+
+    /// Checks every field; `fixed` accepts `cond_dim = 0`, the others need `cond_dim >= 1`.
+    pub fn validate(&self) -> crate::Result<()> {
+        self.conditioning.validate()?;
+        self.activation.validate()?;
+        if self.obs_dim == 0 || self.action_dim == 0 || self.hidden == 0 {
+            return Err(PolicyError::InvalidConfig(format!(
+                "obs_dim, action_dim and hidden must be >= 1 (got {}, {}, {})",
+                self.obs_dim, self.action_dim, self.hidden
+            )));
+        }
+        if self.architecture.uses_conditioning() && self.cond_dim() == 0 {
+            return Err(PolicyError::InvalidConfig(format!(
+                "{} needs at least one conditioning dimension",
+                self.architecture
+            )));
+        }
+        if !self.log_std_init.is_finite() {
+            return Err(PolicyError::InvalidConfig("log_std_init must be finite".into()));
+        }
+        if matches!(
+            self.architecture,
+            Architecture::FilmC | Architecture::FilmStarC | Architecture::FilmStarD
+        ) {
+            film::FilmConfig::new(self.hidden, self.encoded_cond_dim())
+                .with_generator(self.film_generator)
+                .validate()?;
+        }
+        if self.architecture == Architecture::MultiheadD {
+            let heads: usize = self.conditioning.bins.iter().product();
+            if heads > 4096 {
+                return Err(PolicyError::InvalidConfig(format!(
+                    "multihead-d would need {heads} heads (product of bins); at most 4096"
+                )));
+            }
+        }
+        Ok(())
+    }
+}
+
+/// Configuration of a value network: two hidden layers, no FiLM; input is the observation
+/// (through its frozen normalizer) concatenated with the continuous encoding of the
+/// conditioning (paper Sec. III-B.1: same inputs as the policy).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ValueConfig {
+    /// Observation length `n`.
+    pub obs_dim: usize,
+    /// Declared conditioning ranges (continuous encoding); empty = obs only.
+    pub cond_ranges: Vec<CondRange>,
+    /// Hidden width. Default 512 (4x the policy, paper Sec. IV-D).
+    pub hidden: usize,
+    /// Hidden-layer nonlinearity. Default LeakyReLU(0.2).
+    pub activation: Activation,
+}
+
+impl Default for ValueConfig {
+    fn default() -> Self {
+        Self {
+            obs_dim: 18,
+            cond_ranges: ConditioningSpec::default().ranges,
+            hidden: 512,
+            activation: Activation::default(),
+        }
+    }
+}
+
+impl ValueConfig {
+    /// The value config matching a policy: same observation and conditioning, width 4x.
+    pub fn for_policy(p: &PolicyConfig) -> Self {
+        Self {
+            obs_dim: p.obs_dim,
+            cond_ranges: p.conditioning.ranges.clone(),
+            hidden: 4 * p.hidden,
+            activation: p.activation,
+        }
+    }
+
+    /// Raw conditioning length.
+    pub fn cond_dim(&self) -> usize {
+        self.cond_ranges.len()
+    }
+
+    /// Checks every field.
+    pub fn validate(&self) -> crate::Result<()> {
+        for r in &self.cond_ranges {
+            r.validate()?;
+        }
+        self.activation.validate()?;
+        if self.obs_dim == 0 || self.hidden == 0 {
+            return Err(PolicyError::InvalidConfig(format!(
+                "obs_dim and hidden must be >= 1 (got {}, {})",
+                self.obs_dim, self.hidden
+            )));
+        }
+        Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn names_round_trip() {
+        for a in Architecture::ALL {
+            assert_eq!(a.to_string().parse::<Architecture>().ok(), Some(a));
+            let j = serde_json::to_string(&a).unwrap_or_default();
+            assert_eq!(j, format!("\"{}\"", a.name()));
+        }
+        assert!("film".parse::<Architecture>().is_err());
+    }
+
+    #[test]
+    fn config_serde_and_validate() {
+        let c = PolicyConfig::default();
+        assert!(c.validate().is_ok());
+        let j = serde_json::to_string(&c).unwrap_or_default();
+        let back: PolicyConfig = serde_json::from_str(&j).unwrap_or_default();
+        assert_eq!(back, c);
+        assert!(serde_json::from_str::<PolicyConfig>(r#"{"hiden": 3}"#).is_err());
+        let mut bad = PolicyConfig::new(Architecture::FilmC, 3, 2);
+        bad.conditioning = ConditioningSpec::none();
+        assert!(bad.validate().is_err());
+        bad.architecture = Architecture::Fixed;
+        assert!(bad.validate().is_ok());
+        assert_eq!(ValueConfig::for_policy(&PolicyConfig::default()).hidden, 512);
+    }
+}

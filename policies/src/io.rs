@@ -1,0 +1,288 @@
+//! Saving and loading networks and arbitrary named tensors as safetensors.
+//!
+//! File layout (safetensors, all tensors `F32`, little-endian):
+//! - metadata `format = "policies/v1"`, `kind = "policy" | "value"`, `config = <JSON of
+//!   PolicyConfig / ValueConfig>`;
+//! - every trainable variable under its name (see the crate docs), plus `obs_norm.mean (n,)`
+//!   and `obs_norm.std (n,)`.
+//!
+//! Writes are atomic: the bytes go to a temporary file in the same directory which is then
+//! renamed over the target, so a reader never sees half a file.
+//!
+//! A learner can checkpoint extra state (e.g. AdamW moments) with [`save_tensors`] /
+//! [`load_tensors`] under its own names and metadata, in a separate file or alongside.
+
+use std::collections::HashMap;
+use std::path::Path;
+
+use candle_core::{DType, Device, Tensor};
+use safetensors::tensor::TensorView;
+use safetensors::{Dtype, SafeTensors};
+
+use crate::arch::Policy;
+use crate::config::{PolicyConfig, ValueConfig};
+use crate::layers::ObsNormalizer;
+use crate::policy::{ConditionedPolicy, ValueFunction};
+use crate::value::ValueNet;
+use crate::{PolicyError, Result};
+
+/// Value of the `format` metadata key.
+pub const FORMAT: &str = "policies/v1";
+/// Name of the saved normalizer mean.
+pub const OBS_NORM_MEAN: &str = "obs_norm.mean";
+/// Name of the saved normalizer std.
+pub const OBS_NORM_STD: &str = "obs_norm.std";
+
+fn p2s(p: &Path) -> String {
+    p.display().to_string()
+}
+
+/// Writes `tensors` (converted to `F32`) and `metadata` to `path` atomically.
+pub fn save_tensors(
+    path: impl AsRef<Path>,
+    tensors: &[(String, Tensor)],
+    metadata: HashMap<String, String>,
+) -> Result<()> {
+    let path = path.as_ref();
+    let mut raw: Vec<(String, Vec<usize>, Vec<u8>)> = Vec::with_capacity(tensors.len());
+    for (name, t) in tensors {
+        let v = t.to_dtype(DType::F32)?.flatten_all()?.to_vec1::<f32>()?;
+        let bytes: Vec<u8> = v.iter().flat_map(|x| x.to_le_bytes()).collect();
+        raw.push((name.clone(), t.dims().to_vec(), bytes));
+    }
+    let mut views = Vec::with_capacity(raw.len());
+    for (name, shape, bytes) in &raw {
+        let view = TensorView::new(Dtype::F32, shape.clone(), bytes).map_err(|e| PolicyError::Format {
+            path: p2s(path),
+            reason: e.to_string(),
+        })?;
+        views.push((name.as_str(), view));
+    }
+    let data = safetensors::serialize(views, &Some(metadata)).map_err(|e| PolicyError::Format {
+        path: p2s(path),
+        reason: e.to_string(),
+    })?;
+    let dir = path.parent().filter(|d| !d.as_os_str().is_empty()).unwrap_or(Path::new("."));
+    let file_name = path
+        .file_name()
+        .map(|f| f.to_string_lossy().into_owned())
+        .unwrap_or_else(|| "checkpoint".into());
+    let tmp = dir.join(format!(".{file_name}.tmp.{}", std::process::id()));
+    let io = |e| PolicyError::Io {
+        path: p2s(path),
+        source: e,
+    };
+    std::fs::write(&tmp, &data).map_err(io)?;
+    std::fs::rename(&tmp, path).map_err(|e| {
+        let _ = std::fs::remove_file(&tmp);
+        io(e)
+    })
+}
+
+/// A loaded file: its tensors (in file order) and metadata.
+#[derive(Debug, Clone)]
+pub struct TensorFile {
+    /// Name -> tensor (CPU, `F32`).
+    pub tensors: HashMap<String, Tensor>,
+    /// The metadata map (empty if the file has none).
+    pub metadata: HashMap<String, String>,
+}
+
+/// Reads every tensor and the metadata of a safetensors file. Errors on I/O failure, a
+/// truncated or otherwise invalid file, or a tensor that is not `F32`.
+pub fn load_tensors(path: impl AsRef<Path>) -> Result<TensorFile> {
+    let path = path.as_ref();
+    let bytes = std::fs::read(path).map_err(|e| PolicyError::Io {
+        path: p2s(path),
+        source: e,
+    })?;
+    let fmt = |e: safetensors::SafeTensorError| PolicyError::Format {
+        path: p2s(path),
+        reason: e.to_string(),
+    };
+    let (_, meta) = SafeTensors::read_metadata(&bytes).map_err(fmt)?;
+    let st = SafeTensors::deserialize(&bytes).map_err(fmt)?;
+    let mut tensors = HashMap::new();
+    for (name, view) in st.tensors() {
+        if view.dtype() != Dtype::F32 {
+            return Err(PolicyError::TensorShape {
+                path: p2s(path),
+                name,
+                expected: view.shape().to_vec(),
+                found: view.shape().to_vec(),
+                dtype: format!("{:?}", view.dtype()),
+            });
+        }
+        let data: Vec<f32> = view
+            .data()
+            .chunks_exact(4)
+            .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+            .collect();
+        let t = Tensor::from_vec(data, view.shape(), &Device::Cpu)?;
+        tensors.insert(name, t);
+    }
+    Ok(TensorFile {
+        tensors,
+        metadata: meta.metadata().clone().unwrap_or_default(),
+    })
+}
+
+fn meta_get<'a>(f: &'a TensorFile, path: &Path, key: &'static str) -> Result<&'a str> {
+    f.metadata
+        .get(key)
+        .map(|s| s.as_str())
+        .ok_or_else(|| PolicyError::Metadata {
+            path: p2s(path),
+            key,
+            reason: "missing".into(),
+        })
+}
+
+fn check_header(f: &TensorFile, path: &Path, kind: &str) -> Result<String> {
+    let format = meta_get(f, path, "format")?;
+    if format != FORMAT {
+        return Err(PolicyError::Metadata {
+            path: p2s(path),
+            key: "format",
+            reason: format!("`{format}`, expected `{FORMAT}`"),
+        });
+    }
+    let found = meta_get(f, path, "kind")?;
+    if found != kind {
+        return Err(PolicyError::WrongKind {
+            path: p2s(path),
+            expected: kind.into(),
+            found: found.into(),
+        });
+    }
+    Ok(meta_get(f, path, "config")?.to_string())
+}
+
+/// Copies the file's tensors into `vars` (every var must be present with its shape, and the
+/// file may hold nothing else besides the normalizer) and returns the normalizer.
+fn restore(
+    f: &TensorFile,
+    path: &Path,
+    vars: &[(String, candle_core::Var)],
+    obs_dim: usize,
+) -> Result<ObsNormalizer> {
+    let get = |name: &str, shape: &[usize]| -> Result<&Tensor> {
+        let t = f.tensors.get(name).ok_or_else(|| PolicyError::MissingTensor {
+            path: p2s(path),
+            name: name.into(),
+        })?;
+        if t.dims() != shape {
+            return Err(PolicyError::TensorShape {
+                path: p2s(path),
+                name: name.into(),
+                expected: shape.to_vec(),
+                found: t.dims().to_vec(),
+                dtype: "F32".into(),
+            });
+        }
+        Ok(t)
+    };
+    for (name, var) in vars {
+        var.set(get(name, var.dims())?)?;
+    }
+    let mean = get(OBS_NORM_MEAN, &[obs_dim])?.to_vec1::<f32>()?;
+    let std = get(OBS_NORM_STD, &[obs_dim])?.to_vec1::<f32>()?;
+    let mut names: Vec<&String> = f.tensors.keys().collect();
+    names.sort();
+    for name in names {
+        if name != OBS_NORM_MEAN && name != OBS_NORM_STD && !vars.iter().any(|(n, _)| n == name) {
+            return Err(PolicyError::UnexpectedTensor {
+                path: p2s(path),
+                name: name.clone(),
+            });
+        }
+    }
+    ObsNormalizer::new(obs_dim, &mean, &std)
+}
+
+fn with_norm(vars: Vec<(String, candle_core::Var)>, norm: &ObsNormalizer) -> Result<Vec<(String, Tensor)>> {
+    let mut t: Vec<(String, Tensor)> = vars
+        .into_iter()
+        .map(|(n, v)| (n, v.as_tensor().clone()))
+        .collect();
+    let n = norm.mean().len();
+    t.push((OBS_NORM_MEAN.into(), Tensor::from_slice(norm.mean(), n, &Device::Cpu)?));
+    t.push((OBS_NORM_STD.into(), Tensor::from_slice(norm.std(), n, &Device::Cpu)?));
+    Ok(t)
+}
+
+fn metadata(kind: &str, config: String) -> HashMap<String, String> {
+    HashMap::from([
+        ("format".to_string(), FORMAT.to_string()),
+        ("kind".to_string(), kind.to_string()),
+        ("config".to_string(), config),
+    ])
+}
+
+impl Policy {
+    /// Saves weights, normalizer and config (in the metadata) to `path`, atomically.
+    pub fn save(&self, path: impl AsRef<Path>) -> Result<()> {
+        let cfg = serde_json::to_string(self.config()).map_err(|e| PolicyError::InvalidConfig(e.to_string()))?;
+        let tensors = with_norm(self.named_vars(), self.core().normalizer())?;
+        save_tensors(path, &tensors, metadata("policy", cfg))
+    }
+
+    /// Loads a policy saved by [`Policy::save`]; the architecture and sizes come from the file.
+    ///
+    /// Errors (never panics) on a missing/truncated/invalid file, a value-network file, bad
+    /// metadata, and a missing, extra or misshapen tensor.
+    pub fn load(path: impl AsRef<Path>) -> Result<Self> {
+        let path = path.as_ref();
+        let f = load_tensors(path)?;
+        let cfg_s = check_header(&f, path, "policy")?;
+        let cfg: PolicyConfig = serde_json::from_str(&cfg_s).map_err(|e| PolicyError::Metadata {
+            path: p2s(path),
+            key: "config",
+            reason: e.to_string(),
+        })?;
+        let mut p = Policy::new(&cfg, 0)?;
+        let norm = restore(&f, path, &p.named_vars(), cfg.obs_dim)?;
+        p.set_obs_normalizer(norm.mean(), norm.std())?;
+        Ok(p)
+    }
+
+    /// [`Policy::load`], then errors with [`PolicyError::ConfigMismatch`] unless the file's
+    /// config equals `expected` (architecture, sizes, conditioning, activation, ...).
+    pub fn load_expecting(path: impl AsRef<Path>, expected: &PolicyConfig) -> Result<Self> {
+        let path = path.as_ref();
+        let p = Self::load(path)?;
+        if p.config() != expected {
+            return Err(PolicyError::ConfigMismatch {
+                path: p2s(path),
+                expected: serde_json::to_string(expected).unwrap_or_default(),
+                found: serde_json::to_string(p.config()).unwrap_or_default(),
+            });
+        }
+        Ok(p)
+    }
+}
+
+impl ValueNet {
+    /// Saves weights, normalizer and config to `path`, atomically.
+    pub fn save(&self, path: impl AsRef<Path>) -> Result<()> {
+        let cfg = serde_json::to_string(self.config()).map_err(|e| PolicyError::InvalidConfig(e.to_string()))?;
+        let tensors = with_norm(self.named_vars(), self.normalizer())?;
+        save_tensors(path, &tensors, metadata("value", cfg))
+    }
+
+    /// Loads a value network saved by [`ValueNet::save`] (errors as [`Policy::load`]).
+    pub fn load(path: impl AsRef<Path>) -> Result<Self> {
+        let path = path.as_ref();
+        let f = load_tensors(path)?;
+        let cfg_s = check_header(&f, path, "value")?;
+        let cfg: ValueConfig = serde_json::from_str(&cfg_s).map_err(|e| PolicyError::Metadata {
+            path: p2s(path),
+            key: "config",
+            reason: e.to_string(),
+        })?;
+        let mut v = ValueNet::new(&cfg, 0)?;
+        let norm = restore(&f, path, &v.var_store().vars(), cfg.obs_dim)?;
+        v.set_normalizer(norm);
+        Ok(v)
+    }
+}

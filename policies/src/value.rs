@@ -1,0 +1,104 @@
+//! The value network: two wide hidden layers, no FiLM (paper Sec. III-B.1, IV-D).
+
+use candle_core::{DType, Device, Module, Result, Tensor, Var};
+use candle_nn::Linear;
+use film::{ContinuousEncoder, SeededVarMap};
+
+use crate::config::ValueConfig;
+use crate::layers::{check_2d, output_linear, Dense, ObsNormalizer};
+use crate::policy::ValueFunction;
+use crate::PolicyError;
+
+/// `V(o, z) = out(f(fc2(f(fc1([x, c(z)])))))` with `x = (o - mu) / sigma` and `c(z)` the
+/// continuous encoding (omitted when `cond_dim = 0`).
+///
+/// Tensors: `fc1.weight (W, n + d)`, `fc1.bias (W,)`, `fc2.weight (W, W)`, `fc2.bias (W,)`,
+/// `out.weight (1, W)` (init `N(0, 1/W)`), `out.bias (1,)` (0), plus the non-trainable
+/// `obs_norm.mean (n,)`, `obs_norm.std (n,)` in saved files.
+///
+/// # Shapes
+/// `obs: (b, n)`, `cond: (b, d)` -> `(b,)`
+#[derive(Debug, Clone)]
+pub struct ValueNet {
+    cfg: ValueConfig,
+    norm: ObsNormalizer,
+    vars: SeededVarMap,
+    cont: ContinuousEncoder,
+    fc1: Dense,
+    fc2: Dense,
+    out: Linear,
+}
+
+impl ValueNet {
+    /// Builds a fresh value network; weights from `ChaCha8Rng::seed_from_u64(seed)`.
+    pub fn new(cfg: &ValueConfig, seed: u64) -> crate::Result<Self> {
+        cfg.validate()?;
+        let vars = SeededVarMap::new(seed);
+        let vb = vars.var_builder(DType::F32, &Device::Cpu);
+        let (n, d, w) = (cfg.obs_dim, cfg.cond_dim(), cfg.hidden);
+        let fc1 = Dense::new(n + d, w, cfg.activation, vb.pp("fc1"))?;
+        let fc2 = Dense::new(w, w, cfg.activation, vb.pp("fc2"))?;
+        let out = output_linear(w, 1, 1.0, vb.pp("out"))?;
+        Ok(Self {
+            cfg: cfg.clone(),
+            norm: ObsNormalizer::identity(n)?,
+            vars,
+            cont: ContinuousEncoder::new(&cfg.cond_ranges)?,
+            fc1,
+            fc2,
+            out,
+        })
+    }
+
+    /// The configuration.
+    pub fn config(&self) -> &ValueConfig {
+        &self.cfg
+    }
+
+    /// The frozen observation normalizer.
+    pub fn normalizer(&self) -> &ObsNormalizer {
+        &self.norm
+    }
+
+    pub(crate) fn var_store(&self) -> &SeededVarMap {
+        &self.vars
+    }
+
+    pub(crate) fn set_normalizer(&mut self, n: ObsNormalizer) {
+        self.norm = n;
+    }
+}
+
+impl ValueFunction for ValueNet {
+    fn value(&self, obs: &Tensor, cond: &Tensor) -> Result<Tensor> {
+        let b = check_2d(obs, self.cfg.obs_dim, "value obs")?;
+        let x = self.norm.forward(obs)?;
+        let input = if self.cfg.cond_dim() == 0 {
+            x
+        } else {
+            let bc = check_2d(cond, self.cfg.cond_dim(), "value cond")?;
+            if bc != b {
+                return Err(PolicyError::Shape {
+                    what: "value cond batch",
+                    expected: b,
+                    got: bc,
+                }
+                .into());
+            }
+            let e = self.cont.encode(cond)?.to_dtype(x.dtype())?;
+            Tensor::cat(&[&x, &e], 1)?
+        };
+        self.out
+            .forward(&self.fc2.forward(&self.fc1.forward(&input)?)?)?
+            .squeeze(1)
+    }
+
+    fn named_vars(&self) -> Vec<(String, Var)> {
+        self.vars.vars()
+    }
+
+    fn set_obs_normalizer(&mut self, mean: &[f32], std: &[f32]) -> Result<()> {
+        self.norm = ObsNormalizer::new(self.cfg.obs_dim, mean, std)?;
+        Ok(())
+    }
+}
