@@ -434,7 +434,11 @@ mod tests {
         // heading 90: pass direction +y
         let g = GateGeom::new(&Gate::new([1.0, 1.0, 1.0], 90.0));
         let c = g.crossing(&Vector3::new(1.2, 0.5, 1.0), &Vector3::new(1.2, 1.5, 1.0));
-        assert_eq!(c, Crossing::Forward { t: 0.5 });
+        match c {
+            // cos(90 deg) is 6e-17, not 0: t is 0.5 up to round-off
+            Crossing::Forward { t } => assert!((t - 0.5).abs() < 1e-12, "{t}"),
+            other => panic!("expected a pass, got {other:?}"),
+        }
         // crosses the plane y = 1 at x = 3, 2 m beside the gate
         let c = g.crossing(&Vector3::new(2.5, 0.9, 1.0), &Vector3::new(3.5, 1.1, 1.0));
         assert_eq!(c, Crossing::None);
