@@ -1,0 +1,226 @@
+//! Learner throughput: sample-epochs per second of PPO's optimization phase (forward of policy
+//! and value, backward, gradient clipping, AdamW) for a 2x128 policy and a 2x512 value network at
+//! minibatch 4096, next to the raw f32 matmul GFLOP/s measured in the same process.
+//!
+//! `cargo bench -p rl --bench learner -- [threads] [activation relu|tanh]`
+//! (`RAYON_NUM_THREADS` is set from `threads`, default 2, before the first matmul.)
+
+use std::time::Instant;
+
+use candle_core::{Device, Tensor};
+use policies::{ConditionedPolicy, ValueFunction};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use rl::loss::{clipped_surrogate, gaussian_entropy, gaussian_log_prob, value_loss};
+use rl::mlp::{Activation, MlpPolicy, MlpValue};
+use rl::optim::{clip_grad_norm, AdamW, AdamWConfig};
+use rl::{EnvSpec, PpoConfig, TrainOptions, Trainer, VecEnv};
+
+#[global_allocator]
+static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
+
+const OBS: usize = 32;
+const COND: usize = 1;
+const ACT: usize = 4;
+const MB: usize = 4096;
+
+/// Cheap env producing pseudo-random observations (the bench measures the learner, not an env).
+struct NoiseEnv {
+    n: usize,
+    rng: ChaCha8Rng,
+    obs: Vec<f32>,
+    cond: Vec<f32>,
+    rew: Vec<f32>,
+    flags: Vec<bool>,
+    trunc: Vec<bool>,
+    t: u32,
+}
+
+impl NoiseEnv {
+    fn new(n: usize) -> Self {
+        Self {
+            n,
+            rng: ChaCha8Rng::seed_from_u64(0),
+            obs: vec![0.0; n * OBS],
+            cond: vec![2.0; n * COND],
+            rew: vec![0.0; n],
+            flags: vec![false; n],
+            trunc: vec![false; n],
+            t: 0,
+        }
+    }
+}
+
+impl VecEnv for NoiseEnv {
+    fn spec(&self) -> EnvSpec {
+        EnvSpec {
+            num_envs: self.n,
+            obs_dim: OBS,
+            action_dim: ACT,
+            cond_dim: COND,
+        }
+    }
+    fn reset(&mut self, seed: u64) {
+        self.rng = ChaCha8Rng::seed_from_u64(seed);
+    }
+    fn step(&mut self, actions: &[f32]) {
+        for x in self.obs.iter_mut() {
+            *x = self.rng.gen_range(-1.0..1.0);
+        }
+        for (i, r) in self.rew.iter_mut().enumerate() {
+            *r = -actions[i * ACT].abs();
+        }
+        self.t += 1;
+        let end = self.t % 250 == 0;
+        self.trunc.iter_mut().for_each(|x| *x = end);
+    }
+    fn observations(&self) -> &[f32] {
+        &self.obs
+    }
+    fn conditioning(&self) -> &[f32] {
+        &self.cond
+    }
+    fn rewards(&self) -> &[f32] {
+        &self.rew
+    }
+    fn terminated(&self) -> &[bool] {
+        &self.flags
+    }
+    fn truncated(&self) -> &[bool] {
+        &self.trunc
+    }
+    fn final_observations(&self) -> &[f32] {
+        &self.obs
+    }
+    fn final_conditioning(&self) -> &[f32] {
+        &self.cond
+    }
+}
+
+fn median(mut v: Vec<f64>) -> f64 {
+    v.sort_by(|a, b| a.partial_cmp(b).unwrap());
+    v[v.len() / 2]
+}
+
+fn matmul_gflops(m: usize, k: usize, n: usize, reps: usize) -> candle_core::Result<f64> {
+    let a = Tensor::randn(0f32, 1.0, (m, k), &Device::Cpu)?;
+    let b = Tensor::randn(0f32, 1.0, (k, n), &Device::Cpu)?;
+    let _ = a.matmul(&b)?;
+    let mut times = Vec::new();
+    for _ in 0..reps {
+        let t = Instant::now();
+        let c = a.matmul(&b)?;
+        std::hint::black_box(&c);
+        times.push(t.elapsed().as_secs_f64());
+    }
+    Ok(2.0 * (m * k * n) as f64 / median(times) / 1e9)
+}
+
+fn main() -> anyhow::Result<()> {
+    let args: Vec<String> = std::env::args().filter(|a| a != "--bench").collect();
+    let threads = args.get(1).cloned().unwrap_or_else(|| "2".into());
+    let act = match args.get(2).map(String::as_str) {
+        Some("tanh") => Activation::Tanh,
+        _ => Activation::Relu,
+    };
+    std::env::set_var("RAYON_NUM_THREADS", &threads);
+    println!(
+        "threads {threads}, activation {act:?}, obs {OBS}, cond {COND}, act {ACT}, minibatch {MB}"
+    );
+
+    // Raw matmul.
+    let g_sq = matmul_gflops(4096, 512, 512, 20)?;
+    let g_in = matmul_gflops(4096, 33, 512, 20)?;
+    let g_pol = matmul_gflops(4096, 128, 128, 50)?;
+    println!("matmul f32 GFLOP/s: 4096x512x512 {g_sq:.1}, 4096x33x512 {g_in:.1}, 4096x128x128 {g_pol:.1}");
+
+    // Per-sample arithmetic: forward MACs; backward ~ 2x forward (weights and activations).
+    let pol_macs = (OBS + COND) * 128 + 128 * 128 + 128 * ACT;
+    let val_macs = (OBS + COND) * 512 + 512 * 512 + 512;
+    let flop_per_sample = 2.0 * 3.0 * (pol_macs + val_macs) as f64;
+    println!(
+        "arithmetic per sample-epoch ~{:.2} MFLOP (fwd+bwd); at {g_sq:.0} GFLOP/s the limit is {:.0} sample-epochs/s",
+        flop_per_sample / 1e6,
+        g_sq * 1e9 / flop_per_sample
+    );
+
+    // Phase breakdown on one minibatch.
+    let policy = MlpPolicy::new(OBS, COND, ACT, &[128, 128], act, -0.5, 1)?;
+    let value = MlpValue::new(OBS, COND, &[512, 512], act, 2)?;
+    let vars: Vec<_> = policy
+        .named_vars()
+        .into_iter()
+        .chain(value.named_vars())
+        .map(|(_, v)| v)
+        .collect();
+    let mut opt = AdamW::new(vars.clone(), AdamWConfig::default())?;
+    let mut rng = ChaCha8Rng::seed_from_u64(3);
+    let mut rand = |n: usize| -> Vec<f32> { (0..n).map(|_| rng.gen_range(-1.0f32..1.0)).collect() };
+    let dev = Device::Cpu;
+    let obs = Tensor::from_vec(rand(MB * OBS), (MB, OBS), &dev)?;
+    let cond = Tensor::from_vec(rand(MB * COND), (MB, COND), &dev)?;
+    let acts = Tensor::from_vec(rand(MB * ACT), (MB, ACT), &dev)?;
+    let old_lp = Tensor::from_vec(rand(MB), MB, &dev)?;
+    let adv = Tensor::from_vec(rand(MB), MB, &dev)?;
+    let ret = Tensor::from_vec(rand(MB), MB, &dev)?;
+    let (mut tf, mut tb, mut tg, mut ta) = (vec![], vec![], vec![], vec![]);
+    for _ in 0..12 {
+        let t = Instant::now();
+        let mean = policy.mean(&obs, &cond)?;
+        let ls = policy.log_std();
+        let lp = gaussian_log_prob(&acts, &mean, &ls)?;
+        let (pg, _) = clipped_surrogate(&lp, &old_lp, &adv, 0.2)?;
+        let v = value.value(&obs, &cond)?;
+        let vl = value_loss(&v, &ret, &ret, None)?;
+        let loss = ((pg + (vl * 0.5)?)? - (gaussian_entropy(&ls)? * 0.0)?)?;
+        let t1 = Instant::now();
+        let grads = loss.backward()?;
+        let t2 = Instant::now();
+        let mut flat = Vec::new();
+        for var in &vars {
+            flat.push(match grads.get(var.as_tensor()) {
+                Some(g) => g.flatten_all()?.to_vec1::<f32>()?,
+                None => vec![0.0; var.elem_count()],
+            });
+        }
+        clip_grad_norm(&mut flat, 0.5);
+        let t3 = Instant::now();
+        opt.step(&flat, 1e-4)?;
+        let t4 = Instant::now();
+        tf.push((t1 - t).as_secs_f64());
+        tb.push((t2 - t1).as_secs_f64());
+        tg.push((t3 - t2).as_secs_f64());
+        ta.push((t4 - t3).as_secs_f64());
+    }
+    let (f, b, g, a) = (median(tf), median(tb), median(tg), median(ta));
+    let total = f + b + g + a;
+    println!(
+        "one minibatch of {MB}: forward+loss {:.2} ms, backward {:.2} ms, grads to host + clip {:.2} ms, AdamW {:.2} ms, total {:.2} ms -> {:.0} sample-epochs/s ({:.1} GFLOP/s effective)",
+        f * 1e3, b * 1e3, g * 1e3, a * 1e3, total * 1e3, MB as f64 / total, flop_per_sample * MB as f64 / total / 1e9
+    );
+
+    // End-to-end through the Trainer (includes minibatch gathering and metrics).
+    let n_envs = 16;
+    let cfg = PpoConfig {
+        n_steps: 1024,
+        n_epochs: 4,
+        num_minibatches: 4, // 16384 / 4 = 4096 per minibatch
+        ..Default::default()
+    };
+    let mut env = NoiseEnv::new(n_envs);
+    let mut trainer = Trainer::new(cfg, policy, value, env.spec(), 0)?;
+    let mut rates = Vec::new();
+    let mut env_rates = Vec::new();
+    for k in 1..=3u64 {
+        let s = trainer.train(&mut env, k * 16384, &TrainOptions::default())?;
+        let m = s.last.expect("one update ran");
+        rates.push(m.learner_samples_per_s);
+        env_rates.push(m.env_steps_per_s);
+    }
+    println!(
+        "Trainer update (batch 16384, 4 minibatches of 4096, 4 epochs): {:.0} sample-epochs/s (median of 3 updates); rollout incl. inference {:.0} env-steps/s",
+        median(rates),
+        median(env_rates)
+    );
+    Ok(())
+}
