@@ -5,15 +5,18 @@
 
 pub mod arch;
 pub mod config;
+pub mod deploy;
 pub mod distribution;
 pub mod error;
 pub mod io;
+mod kernels;
 pub mod layers;
 pub mod policy;
 pub mod value;
 
 pub use arch::{FilmC, FilmStarC, FilmStarD, Fixed, MultiheadD, NaiveC, NaiveD, Policy, PolicyCore};
 pub use config::{Architecture, ConditioningSpec, PolicyConfig, ValueConfig};
+pub use deploy::DeployPolicy;
 pub use distribution::DiagGaussian;
 pub use error::{PolicyError, Result};
 pub use film::{Activation, CondRange, GeneratorConfig};

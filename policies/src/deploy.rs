@@ -1,0 +1,261 @@
+//! The deployment path: a plain-Rust forward of a loaded policy.
+//!
+//! [`DeployPolicy`] copies the weights out of a [`Policy`] once, into padded row-major `f32`
+//! buffers, and preallocates every intermediate buffer. [`DeployPolicy::act`] then computes the
+//! **mean action** for one observation with no candle call and no heap allocation (checked by
+//! the `deploy_alloc` test with a counting global allocator). It evaluates exactly the
+//! equations of the candle forward (see [`crate::arch`]), in `f32`; results agree with candle
+//! within `1e-5` (the `deploy_equivalence` property test), differences coming only from the
+//! summation order inside dot products.
+
+use std::path::Path;
+
+use candle_core::Tensor;
+use film::{Activation, ContinuousEncoder, OneHotEncoder};
+
+use crate::arch::Policy;
+use crate::config::Architecture;
+use crate::kernels::{pad8, simd_available, DenseF32};
+use crate::{PolicyError, Result};
+
+#[derive(Debug, Clone)]
+struct FilmF32 {
+    hidden: Vec<DenseF32>,
+    activation: Activation,
+    out: DenseF32,
+}
+
+/// A policy ready for the robot: `&[f32]` in, mean action out, no allocation per call.
+///
+/// ```
+/// use policies::{DeployPolicy, Policy, PolicyConfig};
+/// let p = Policy::new(&PolicyConfig::default(), 0).unwrap(); // film*-c, 18 obs, TWR cond
+/// let mut d = DeployPolicy::from_policy(&p).unwrap();
+/// let mut action = [0f32; 4];
+/// d.act(&[0.0; 18], &[3.0], &mut action).unwrap();
+/// ```
+#[derive(Debug, Clone)]
+pub struct DeployPolicy {
+    arch: Architecture,
+    obs_dim: usize,
+    cond_dim: usize,
+    action_dim: usize,
+    width: usize,
+    activation: Activation,
+    mean: Vec<f32>,
+    std: Vec<f32>,
+    cont: ContinuousEncoder,
+    onehot: OneHotEncoder,
+    concat_cond: bool,
+    fc1: DenseF32,
+    film: Option<FilmF32>,
+    fc2: DenseF32,
+    out: DenseF32,
+    simd: bool,
+    // scratch (padded, pads stay zero)
+    xin: Vec<f32>,
+    enc: Vec<f32>,
+    gen_a: Vec<f32>,
+    gen_b: Vec<f32>,
+    gb: Vec<f32>,
+    h1: Vec<f32>,
+    h2: Vec<f32>,
+}
+
+fn dense(p: &Policy, prefix: &str) -> Result<DenseF32> {
+    let get = |n: &str| -> Result<Tensor> {
+        let name = format!("{prefix}.{n}");
+        p.tensor(&name).ok_or_else(|| PolicyError::MissingTensor {
+            path: "<policy>".into(),
+            name,
+        })
+    };
+    let w = get("weight")?;
+    let b = get("bias")?.flatten_all()?.to_vec1::<f32>()?;
+    let dims = w.dims().to_vec();
+    let (n_out, n_in) = match dims.as_slice() {
+        [o, i] => (*o, *i),
+        [h, o, i] => (h * o, *i),
+        _ => {
+            return Err(PolicyError::TensorShape {
+                path: "<policy>".into(),
+                name: format!("{prefix}.weight"),
+                expected: vec![0, 0],
+                found: dims,
+                dtype: "F32".into(),
+            })
+        }
+    };
+    let w = w.flatten_all()?.to_vec1::<f32>()?;
+    Ok(DenseF32::new(&w, &b, n_out, n_in))
+}
+
+impl DeployPolicy {
+    /// Copies the weights, normalizer and encoders out of `p`.
+    pub fn from_policy(p: &Policy) -> Result<Self> {
+        let cfg = p.config();
+        let arch = cfg.architecture;
+        let (n, w, a) = (cfg.obs_dim, cfg.hidden, cfg.action_dim);
+        let c = cfg.encoded_cond_dim();
+        let concat_cond = matches!(
+            arch,
+            Architecture::NaiveC | Architecture::NaiveD | Architecture::FilmStarC | Architecture::FilmStarD
+        );
+        let film = if matches!(arch, Architecture::FilmC | Architecture::FilmStarC | Architecture::FilmStarD) {
+            let mut hidden = Vec::new();
+            let mut activation = Activation::Identity;
+            if let film::GeneratorConfig::Mlp {
+                hidden_layers,
+                activation: act,
+                ..
+            } = cfg.film_generator
+            {
+                activation = act;
+                for i in 0..hidden_layers {
+                    hidden.push(dense(p, &format!("film.generator.hidden{i}"))?);
+                }
+            }
+            Some(FilmF32 {
+                hidden,
+                activation,
+                out: dense(p, "film.generator.out")?,
+            })
+        } else {
+            None
+        };
+        let out = dense(p, if arch == Architecture::MultiheadD { "heads" } else { "out" })?;
+        let gen_w = film
+            .as_ref()
+            .and_then(|f| f.hidden.iter().map(|d| d.n_out()).max())
+            .unwrap_or(0);
+        let core = p.core();
+        let fc1 = dense(p, "fc1")?;
+        Ok(Self {
+            arch,
+            obs_dim: n,
+            cond_dim: cfg.cond_dim(),
+            action_dim: a,
+            width: w,
+            activation: cfg.activation,
+            mean: core.normalizer().mean().to_vec(),
+            std: core.normalizer().std().to_vec(),
+            cont: core.continuous_encoder().clone(),
+            onehot: core.one_hot_encoder().clone(),
+            concat_cond,
+            xin: vec![0.0; fc1.stride()],
+            fc1,
+            film,
+            fc2: dense(p, "fc2")?,
+            out,
+            simd: simd_available(),
+            enc: vec![0.0; pad8(c.max(1))],
+            gen_a: vec![0.0; pad8(gen_w.max(1))],
+            gen_b: vec![0.0; pad8(gen_w.max(1))],
+            gb: vec![0.0; 2 * w],
+            h1: vec![0.0; pad8(w)],
+            h2: vec![0.0; pad8(w)],
+        })
+    }
+
+    /// Loads a policy file ([`Policy::load`], candle is used here only) and prepares it.
+    pub fn load(path: impl AsRef<Path>) -> Result<Self> {
+        Self::from_policy(&Policy::load(path)?)
+    }
+
+    /// The architecture.
+    pub fn architecture(&self) -> Architecture {
+        self.arch
+    }
+
+    /// Observation length.
+    pub fn obs_dim(&self) -> usize {
+        self.obs_dim
+    }
+
+    /// Raw conditioning length (`fixed` ignores its conditioning; any length is accepted).
+    pub fn cond_dim(&self) -> usize {
+        self.cond_dim
+    }
+
+    /// Action length.
+    pub fn action_dim(&self) -> usize {
+        self.action_dim
+    }
+
+    /// Uses the portable kernel even where AVX2+FMA is available (for testing and timing).
+    pub fn force_portable(&mut self, portable: bool) {
+        self.simd = !portable && simd_available();
+    }
+
+    /// Mean action for one raw observation and raw conditioning row.
+    ///
+    /// Errors (without allocating) if `obs.len() != obs_dim`, `cond.len() != cond_dim` (not
+    /// checked for `fixed`) or `action_out.len() != action_dim`.
+    pub fn act(&mut self, obs: &[f32], cond: &[f32], action_out: &mut [f32]) -> Result<()> {
+        let (n, w, a) = (self.obs_dim, self.width, self.action_dim);
+        let check = |what, expected, got| {
+            if expected != got {
+                Err(PolicyError::Shape { what, expected, got })
+            } else {
+                Ok(())
+            }
+        };
+        check("deploy obs", n, obs.len())?;
+        check("deploy action", a, action_out.len())?;
+        let uses_cond = self.arch.uses_conditioning();
+        if uses_cond {
+            check("deploy cond", self.cond_dim, cond.len())?;
+        }
+        for i in 0..n {
+            self.xin[i] = (obs[i] - self.mean[i]) / self.std[i];
+        }
+        let c = if !uses_cond {
+            0
+        } else if self.arch.is_discrete() {
+            let c = self.onehot.out_dim();
+            self.onehot.encode_row(cond, &mut self.enc[..c]);
+            c
+        } else {
+            let c = self.cont.out_dim();
+            self.cont.encode_row(cond, &mut self.enc[..c]);
+            c
+        };
+        if self.concat_cond {
+            self.xin[n..n + c].copy_from_slice(&self.enc[..c]);
+        }
+        let simd = self.simd;
+        self.fc1.forward(&self.xin, &mut self.h1, simd);
+        self.activation.apply_slice(&mut self.h1[..w]);
+        if let Some(f) = &self.film {
+            if f.hidden.is_empty() {
+                f.out.forward(&self.enc, &mut self.gb, simd);
+            } else {
+                let (mut src, mut dst) = (&mut self.gen_a, &mut self.gen_b);
+                for (i, l) in f.hidden.iter().enumerate() {
+                    let m = l.n_out();
+                    if i == 0 {
+                        l.forward(&self.enc, &mut dst[..m], simd);
+                    } else {
+                        l.forward(src, &mut dst[..m], simd);
+                    }
+                    f.activation.apply_slice(&mut dst[..m]);
+                    std::mem::swap(&mut src, &mut dst);
+                }
+                f.out.forward(src, &mut self.gb, simd);
+            }
+            for i in 0..w {
+                let gamma = self.gb[i] + 1.0;
+                self.h1[i] = self.h1[i] * gamma + self.gb[w + i];
+            }
+        }
+        self.fc2.forward(&self.h1, &mut self.h2, simd);
+        self.activation.apply_slice(&mut self.h2[..w]);
+        let row0 = if self.arch == Architecture::MultiheadD {
+            self.onehot.joint_bin(cond) * a
+        } else {
+            0
+        };
+        self.out.forward_rows(&self.h2, action_out, row0, simd);
+        Ok(())
+    }
+}

@@ -1,0 +1,46 @@
+//! `DeployPolicy::act` makes zero heap allocations per call (counting global allocator).
+
+use std::alloc::{GlobalAlloc, Layout, System};
+use std::sync::atomic::{AtomicUsize, Ordering};
+
+use policies::{Architecture, DeployPolicy, Policy, PolicyConfig};
+
+struct Counting;
+static ALLOCS: AtomicUsize = AtomicUsize::new(0);
+
+unsafe impl GlobalAlloc for Counting {
+    unsafe fn alloc(&self, l: Layout) -> *mut u8 {
+        ALLOCS.fetch_add(1, Ordering::Relaxed);
+        System.alloc(l)
+    }
+    unsafe fn dealloc(&self, p: *mut u8, l: Layout) {
+        System.dealloc(p, l)
+    }
+    unsafe fn realloc(&self, p: *mut u8, l: Layout, n: usize) -> *mut u8 {
+        ALLOCS.fetch_add(1, Ordering::Relaxed);
+        System.realloc(p, l, n)
+    }
+}
+
+#[global_allocator]
+static GLOBAL: Counting = Counting;
+
+#[test]
+fn act_allocates_nothing() -> candle_core::Result<()> {
+    for arch in Architecture::ALL {
+        let mut cfg = PolicyConfig::new(arch, 18, 4);
+        cfg.conditioning = policies::ConditioningSpec::scalar(1.6, 4.5, 14);
+        let p = Policy::new(&cfg, 1)?;
+        let mut d = DeployPolicy::from_policy(&p)?;
+        let obs = [0.3f32; 18];
+        let mut a = [0f32; 4];
+        d.act(&obs, &[3.0], &mut a)?; // warm-up (feature detection cache etc.)
+        let before = ALLOCS.load(Ordering::SeqCst);
+        for i in 0..1000 {
+            d.act(&obs, &[1.6 + (i as f32) * 0.003], &mut a)?;
+        }
+        let after = ALLOCS.load(Ordering::SeqCst);
+        assert_eq!(after - before, 0, "{arch} allocated");
+    }
+    Ok(())
+}

@@ -1,0 +1,89 @@
+//! The plain-Rust deployment path equals the candle forward within 1e-5, for every
+//! architecture, over random weights, normalizers, inputs and conditioning (proptest).
+
+mod common;
+
+use candle_core::{Device, Tensor};
+use common::small_cfg;
+use policies::{Activation, Architecture, ConditionedPolicy, DeployPolicy, GeneratorConfig, Policy};
+use proptest::prelude::*;
+
+fn randomize(p: &mut Policy, seed: u64, obs_dim: usize) -> candle_core::Result<()> {
+    for (i, (_, v)) in p.named_vars().into_iter().enumerate() {
+        let noise = common::pseudo(1, v.elem_count(), -0.5, 0.5, seed ^ (i as u64 * 7919))
+            .reshape(v.shape())?;
+        v.set(&(v.as_tensor() + noise)?)?;
+    }
+    let mean = common::pseudo(1, obs_dim, -1.0, 1.0, seed ^ 1).flatten_all()?.to_vec1::<f32>()?;
+    let std = common::pseudo(1, obs_dim, 0.2, 3.0, seed ^ 2).flatten_all()?.to_vec1::<f32>()?;
+    p.set_obs_normalizer(&mean, &std)
+}
+
+proptest! {
+    #![proptest_config(ProptestConfig::with_cases(64))]
+    #[test]
+    fn deploy_matches_candle(
+        arch_i in 0usize..7,
+        hidden_i in 0usize..4,
+        obs_dim in 1usize..20,
+        act_i in 0usize..3,
+        mlp_gen in any::<bool>(),
+        seed in any::<u64>(),
+        obs in prop::collection::vec(-5.0f32..5.0, 20),
+        twr in 1.0f32..5.5,
+        yaw in -70.0f32..70.0,
+    ) {
+        let arch = Architecture::ALL[arch_i];
+        let mut cfg = small_cfg(arch, [5, 16, 37, 128][hidden_i]);
+        cfg.obs_dim = obs_dim;
+        cfg.activation = [Activation::default(), Activation::Relu, Activation::Tanh][act_i];
+        if mlp_gen {
+            cfg.film_generator = GeneratorConfig::Mlp { hidden: 11, hidden_layers: 2, activation: Activation::Tanh };
+        }
+        let fail = |e: String| TestCaseError::fail(e);
+        let mut p = Policy::new(&cfg, seed).map_err(|e| fail(e.to_string()))?;
+        randomize(&mut p, seed, obs_dim).map_err(|e| fail(e.to_string()))?;
+        let o = &obs[..obs_dim];
+        let z = [twr, yaw];
+        let ot = Tensor::from_slice(o, (1, obs_dim), &Device::Cpu).map_err(|e| fail(e.to_string()))?;
+        let zt = Tensor::from_slice(&z, (1, 2), &Device::Cpu).map_err(|e| fail(e.to_string()))?;
+        let want = p.mean(&ot, &zt).and_then(|m| m.flatten_all()?.to_vec1::<f32>()).map_err(|e| fail(e.to_string()))?;
+        let mut d = DeployPolicy::from_policy(&p).map_err(|e| fail(e.to_string()))?;
+        for portable in [false, true] {
+            d.force_portable(portable);
+            let mut got = [0f32; 3];
+            d.act(o, &z, &mut got).map_err(|e| fail(e.to_string()))?;
+            let scale = want.iter().fold(1.0f32, |m, x| m.max(x.abs()));
+            for (g, w) in got.iter().zip(&want) {
+                prop_assert!((g - w).abs() <= 1e-5 * scale, "{arch} portable={portable}: {got:?} vs {want:?}");
+            }
+        }
+    }
+}
+
+#[test]
+fn deploy_rejects_bad_lengths() -> candle_core::Result<()> {
+    let p = Policy::new(&small_cfg(Architecture::FilmStarC, 8), 0)?;
+    let mut d = DeployPolicy::from_policy(&p)?;
+    let mut a = [0f32; 3];
+    assert!(d.act(&[0.0; 6], &[3.0, 0.0], &mut a).is_err());
+    assert!(d.act(&[0.0; 7], &[3.0], &mut a).is_err());
+    assert!(d.act(&[0.0; 7], &[3.0, 0.0], &mut [0f32; 2]).is_err());
+    assert!(d.act(&[0.0; 7], &[3.0, 0.0], &mut a).is_ok());
+    Ok(())
+}
+
+#[test]
+fn deploy_load_from_file() -> candle_core::Result<()> {
+    let dir = tempfile::tempdir()?;
+    let p = Policy::new(&small_cfg(Architecture::MultiheadD, 8), 0)?;
+    let path = dir.path().join("p.safetensors");
+    p.save(&path)?;
+    let mut a = DeployPolicy::load(&path)?;
+    let mut b = DeployPolicy::from_policy(&p)?;
+    let (mut ya, mut yb) = ([0f32; 3], [0f32; 3]);
+    a.act(&[0.5; 7], &[2.0, 10.0], &mut ya)?;
+    b.act(&[0.5; 7], &[2.0, 10.0], &mut yb)?;
+    assert_eq!(ya, yb);
+    Ok(())
+}
