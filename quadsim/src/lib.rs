@@ -1,6 +1,108 @@
 //! # quadsim: a fast quadrotor racing simulator
 //!
-//! (crate docs being written.)
+//! A 17-state quadrotor (paper eq. 1 of Bauersfeld et al., "User-Conditioned Neural Control
+//! Policies for Mobile Robotics", ICRA 2023) with first-order motors, gray-box residual
+//! aerodynamics and a body-rate low-level controller, gated race tracks, the paper's racing
+//! task with user conditioning, and a batched, deterministic vector environment. No ML
+//! dependency: the learner plugs in through a few-line adapter (below).
+//!
+//! ## Frames, units, conventions
+//! * World frame: z up, gravity `g = (0, 0, -9.81)` m/s^2. Body frame: x forward, y left,
+//!   z up (thrust direction). SI units everywhere; angles in rad unless a name ends in `_deg`.
+//! * Quaternions are Hamilton `(w, x, y, z)`, `q_world_body` maps body to world vectors
+//!   (one helper module: [`math`]).
+//! * Rotor order, positions and spin directions: [`params`] (default front-right, rear-left,
+//!   rear-right, front-left; rotors 1 and 2 clockwise seen from above).
+//!
+//! ## What is simulated (module by module)
+//! * [`dynamics`]: `p_dot = v`, `q_dot = 1/2 q ⊗ (0, omega)`,
+//!   `v_dot = 1/m q ⊙ (f_prop + f_res) + g`,
+//!   `omega_dot = J^-1 (tau_prop + tau_res - omega x J omega)`,
+//!   `Omega_dot = (Omega_cmd - Omega) / k_mot`; `f_i = c_l Omega_i^2` along body z,
+//!   `tau_prop = sum r_i x f_i + s_i kappa f_i e_z`. Classic RK4 at `physics_dt` (1 ms),
+//!   quaternion renormalized and motor speeds clamped to `[150, 2800]` rad/s after each step.
+//! * [`residual`]: body-frame polynomial residual force/torque in `v_B`, `vhor`, `mean(Omega^2)`
+//!   with configurable coefficients (default linear drag + induced lift, DESIGN.md s3).
+//! * [`control`]: `tau = J K (omega_ref - omega) + omega x J omega`, `K = diag(20, 20, 41)`;
+//!   allocation `f = A^-1 [m c, tau]`, `f_i` clamped to `[0, 9]` N, `Omega_cmd = sqrt(f / c_l)`;
+//!   run at every physics step. Thrust clamped to `[0, c_max]`, rates to `(10, 10, 4)` rad/s.
+//! * [`track`]: gates (center, heading, 1.5 m opening, 0.275 m rim), Split-S / Square / Figure-8
+//!   built in, TOML tracks; pass and collision by segment-plane crossing between consecutive
+//!   physics positions (no tunnelling at any speed); world box and floor.
+//! * [`task`] ([`RaceEnv`]): action mapping, paper eq. (3) reward ([`RewardConfig`]), flying
+//!   lap timing, crash (`terminated`) vs time limit (`truncated`), resets from per-gate buffers
+//!   of recorded passing states with bounded perturbation ([`ResetConfig`]).
+//! * [`conditioning`]: `zeta` = `[twr]`, `[view_offset_deg]` or `[twr, view_offset_deg]`,
+//!   sampled per episode (default TWR in `[1.6, 4.5]`, view in `[-45, 45]` deg) or fixed,
+//!   settable at any step. The TWR limit acts through the `r_twr` penalty and/or a clamp of
+//!   the commanded thrust ([`ThrustLimitMode`]; evaluation should use a clamping mode).
+//! * [`vec_env`] ([`RaceVecEnv`]): N envs stepped with rayon, flat `f32` buffers, same-step
+//!   autoreset keeping the final observation; env `i` owns a ChaCha8 RNG seeded from
+//!   `(seed, stream i)`, so results are identical for any thread count.
+//! * [`replay`] and the `quadsim-replay` binary: open-loop replay of motor or CTBR commands.
+//!
+//! ## Observation (default `obs_dim` = 46; conditioning is NOT included)
+//!
+//! | block | len | content |
+//! |---|---|---|
+//! | 0..3 | 3 | position, world (m) |
+//! | 3..6 | 3 | velocity, body frame (m/s) |
+//! | 6..15 | 9 | `R_world_body`, row-major |
+//! | 15..18 | 3 | body rates (rad/s) (`body_rates = on`) |
+//! | 18..30 | 12 | next gate's 4 inner corners minus position, world frame (`gate = corners`) |
+//! | 30..42 | 12 | gate after next: its corners minus the next gate's corners (`next_next = on`) |
+//! | 42..46 | 4 | previous action in `[-1, 1]` (`previous_action = on`) |
+//!
+//! Other options ([`ObservationConfig`]): `gate = center` (3 + 3 instead of 12 + 12),
+//! `frame = body` (gate vectors rotated into the body frame), each optional block off.
+//! Sizes: paper ([`ObservationConfig::paper`]) 18; `center` with all blocks on 25; `corners`
+//! with all blocks off 27; default 46.
+//!
+//! ## Action (`action_dim` = 4)
+//! `[thrust, roll rate, pitch rate, yaw rate]` in `[-1, 1]` (clipped; NaN read as 0):
+//! `c = (a0 + 1) / 2 * c_max` (`c_max` = 36 N / 0.807 kg = 44.6 m/s^2), rates `a1..3 * (10, 10, 4)` rad/s.
+//! Hover is `a0 = 2 g / c_max - 1 = -0.56`.
+//!
+//! ## Quick start
+//! ```
+//! use quadsim::{EnvConfig, RaceVecEnv};
+//! let mut env = RaceVecEnv::new(EnvConfig::default(), 4).unwrap();
+//! env.reset(42);
+//! assert_eq!(env.obs_dim(), 46);
+//! assert_eq!(env.cond_dim(), 1); // [twr]
+//! let actions = vec![-0.56f32, 0.0, 0.0, 0.0].repeat(4);
+//! env.step(&actions);
+//! assert_eq!(env.rewards().len(), 4);
+//! for info in env.episode_infos() {
+//!     println!("env {} ended: return {}", info.env, info.episode_return);
+//! }
+//! ```
+//!
+//! ## Adapter to `rl::VecEnv` (in a crate that depends on both)
+//! ```text
+//! struct RaceAdapter(quadsim::RaceVecEnv, Vec<rl::EpisodeInfo>);
+//! impl rl::VecEnv for RaceAdapter {
+//!     fn spec(&self) -> rl::EnvSpec { rl::EnvSpec { num_envs: self.0.num_envs(),
+//!         obs_dim: self.0.obs_dim(), action_dim: 4, cond_dim: self.0.cond_dim() } }
+//!     fn reset(&mut self, seed: u64) { self.0.reset(seed); self.1.clear() }
+//!     fn step(&mut self, a: &[f32]) {
+//!         self.0.step(a);
+//!         self.1 = self.0.episode_infos().iter().map(|e| rl::EpisodeInfo { env: e.env,
+//!             episode_return: e.episode_return, length: e.length, terminated: e.terminated }).collect();
+//!     }
+//!     fn observations(&self) -> &[f32] { self.0.observations() }
+//!     // conditioning, rewards, terminated, truncated, final_observations,
+//!     // final_conditioning: forward likewise
+//!     fn episode_infos(&self) -> &[rl::EpisodeInfo] { &self.1 }
+//! }
+//! ```
+//!
+//! ## Configuration files
+//! [`EnvConfig`], [`QuadParams`] and [`Track`] are serde structs with `Default`,
+//! `deny_unknown_fields` and `validate()`; load with `from_toml_file`. Every bad value gives a
+//! [`QuadsimError`] naming the field, never a panic.
+
+#![warn(missing_docs)]
 
 pub mod conditioning;
 pub mod config;
