@@ -44,17 +44,19 @@ fn physics_one_core() {
     let p = q.params().clone();
     let mut s = QuadState::at_rest(Vector3::new(0.0, 0.0, 2.0), p.hover_motor_speed());
     let n = 20_000_000u64;
-    let (dt, cpu) = timed(|| for k in 0..n {
-        // slowly varying set-points so nothing is constant-folded
-        let u = (k % 1000) as f64 * 1e-3;
-        q.step_ctbr(
-            &mut s,
-            black_box(9.81 + u),
-            &Vector3::new(u, -u, 0.5 * u),
-            1e-3,
-        );
-        if k % 1000 == 999 {
-            s = QuadState::at_rest(Vector3::new(0.0, 0.0, 2.0), p.hover_motor_speed());
+    let (dt, cpu) = timed(|| {
+        for k in 0..n {
+            // slowly varying set-points so nothing is constant-folded
+            let u = (k % 1000) as f64 * 1e-3;
+            q.step_ctbr(
+                &mut s,
+                black_box(9.81 + u),
+                &Vector3::new(u, -u, 0.5 * u),
+                1e-3,
+            );
+            if k % 1000 == 999 {
+                s = QuadState::at_rest(Vector3::new(0.0, 0.0, 2.0), p.hover_motor_speed());
+            }
         }
     });
     black_box(&s);
@@ -139,7 +141,12 @@ fn vec_env(threads: usize) {
 
 fn main() {
     // `cargo bench` passes --bench; ignore arguments.
-    println!("load average before the run: {}", std::fs::read_to_string("/proc/loadavg").unwrap_or_default().trim());
+    println!(
+        "load average before the run: {}",
+        std::fs::read_to_string("/proc/loadavg")
+            .unwrap_or_default()
+            .trim()
+    );
     physics_one_core();
     single_env();
     vec_env(1);

@@ -90,6 +90,15 @@ impl QuadState {
     }
 
     #[inline(always)]
+    fn accumulate(&mut self, d: &QuadState, w: f64) {
+        self.pos_world += d.pos_world * w;
+        self.q_world_body += d.q_world_body * w;
+        self.vel_world += d.vel_world * w;
+        self.omega_body += d.omega_body * w;
+        self.motor_speeds += d.motor_speeds * w;
+    }
+
+    #[inline(always)]
     fn add_scaled(&self, d: &QuadState, h: f64) -> QuadState {
         QuadState {
             pos_world: self.pos_world + d.pos_world * h,
@@ -188,19 +197,16 @@ impl Quadrotor {
     #[inline]
     pub fn step(&self, s: &mut QuadState, omega_cmd: &Vector4<f64>, dt: f64) {
         let cmd = omega_cmd.map(|w| w.clamp(self.omega_min, self.omega_max));
-        let k1 = self.derivative(s, &cmd);
-        let k2 = self.derivative(&s.add_scaled(&k1, 0.5 * dt), &cmd);
-        let k3 = self.derivative(&s.add_scaled(&k2, 0.5 * dt), &cmd);
-        let k4 = self.derivative(&s.add_scaled(&k3, dt), &cmd);
-        let h6 = dt / 6.0;
-        s.pos_world += (k1.pos_world + 2.0 * (k2.pos_world + k3.pos_world) + k4.pos_world) * h6;
-        s.q_world_body +=
-            (k1.q_world_body + (k2.q_world_body + k3.q_world_body) * 2.0 + k4.q_world_body) * h6;
-        s.vel_world += (k1.vel_world + 2.0 * (k2.vel_world + k3.vel_world) + k4.vel_world) * h6;
-        s.omega_body +=
-            (k1.omega_body + 2.0 * (k2.omega_body + k3.omega_body) + k4.omega_body) * h6;
-        s.motor_speeds +=
-            (k1.motor_speeds + 2.0 * (k2.motor_speeds + k3.motor_speeds) + k4.motor_speeds) * h6;
+        // accumulate the RK4 weights stage by stage: fewer live temporaries (register spills)
+        let k = self.derivative(s, &cmd);
+        let mut acc = k;
+        let k = self.derivative(&s.add_scaled(&k, 0.5 * dt), &cmd);
+        acc.accumulate(&k, 2.0);
+        let k = self.derivative(&s.add_scaled(&k, 0.5 * dt), &cmd);
+        acc.accumulate(&k, 2.0);
+        let k = self.derivative(&s.add_scaled(&k, dt), &cmd);
+        acc.accumulate(&k, 1.0);
+        *s = s.add_scaled(&acc, dt / 6.0);
         normalize(&mut s.q_world_body);
         s.motor_speeds = s
             .motor_speeds

@@ -106,6 +106,7 @@ fn rk4_error_falls_16x_when_step_halves() {
     let e1 = state_err(&rk4_run(0.008, t), &reference);
     let e2 = state_err(&rk4_run(0.004, t), &reference);
     let ratio = e1 / e2;
+    eprintln!("RK4 error at 8 ms {e1:e}, at 4 ms {e2:e}, ratio {ratio:.2}");
     assert!(
         (12.0..20.0).contains(&ratio),
         "ratio {ratio} (e1 {e1:e}, e2 {e2:e})"
@@ -127,6 +128,7 @@ fn rate_controller_settles_a_step() {
             last_outside = k as f64 * 1e-3;
         }
     }
+    eprintln!("roll-rate step 0 -> 5 rad/s: 5 % settling time {last_outside:.3} s");
     assert!(last_outside < 0.25, "settling time {last_outside} s");
     assert!(
         last_outside > 0.02,
@@ -148,6 +150,7 @@ fn rate_controller_settles_a_yaw_step() {
             last_outside = k as f64 * 1e-3;
         }
     }
+    eprintln!("yaw-rate step 0 -> 2 rad/s: 5 % settling time {last_outside:.3} s");
     assert!(last_outside < 0.3, "settling time {last_outside} s");
 }
 
