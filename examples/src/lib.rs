@@ -1,4 +1,11 @@
 //! Glue between `quadsim` and `rl`, shared by the example binaries: the vector-environment
-//! adapter, evaluation over conditioning grids, conditioning schedules and plots.
+//! adapter, evaluation flights over conditioning grids, conditioning schedules and plots.
+pub mod adapter;
+pub mod cli;
+pub mod eval;
 pub mod plot;
+pub mod run;
 pub mod schedule;
+pub mod train;
+
+pub use adapter::RlRaceEnv;

@@ -1,0 +1,113 @@
+//! [`RlRaceEnv`]: the simulator's [`RaceVecEnv`] seen through the learner's [`rl::VecEnv`] trait.
+//!
+//! `quadsim` cannot depend on `rl` (the simulator carries no ML dependency) and `rl` knows no
+//! quadrotor, so the join lives here. The two crates use the same flat-buffer layout and
+//! same-step autoreset semantics; this adapter only forwards, and converts episode records.
+
+use quadsim::RaceVecEnv;
+use rl::{EnvSpec, EpisodeInfo, VecEnv};
+
+/// A [`RaceVecEnv`] implementing [`rl::VecEnv`].
+#[derive(Debug)]
+pub struct RlRaceEnv {
+    inner: RaceVecEnv,
+    infos: Vec<EpisodeInfo>,
+    /// Present the conditioning as empty (`cond_dim = 0`), for `fixed` reference policies
+    /// trained at one value; the simulator still applies it (reward, thrust clamp).
+    hide_conditioning: bool,
+}
+
+impl RlRaceEnv {
+    /// Wraps a vector environment.
+    pub fn new(inner: RaceVecEnv) -> Self {
+        Self {
+            inner,
+            infos: Vec::new(),
+            hide_conditioning: false,
+        }
+    }
+
+    /// Wraps a vector environment whose conditioning the policy must not see (`cond_dim = 0`).
+    pub fn without_conditioning(inner: RaceVecEnv) -> Self {
+        Self {
+            hide_conditioning: true,
+            ..Self::new(inner)
+        }
+    }
+
+    /// The wrapped simulator environment (e.g. to turn the knob with `set_conditioning`).
+    pub fn inner(&self) -> &RaceVecEnv {
+        &self.inner
+    }
+
+    /// Mutable access to the wrapped simulator environment.
+    pub fn inner_mut(&mut self) -> &mut RaceVecEnv {
+        &mut self.inner
+    }
+
+    fn copy_infos(&mut self) {
+        self.infos.clear();
+        self.infos
+            .extend(self.inner.episode_infos().iter().map(|e| EpisodeInfo {
+                env: e.env,
+                episode_return: e.episode_return,
+                length: e.length,
+                terminated: e.terminated,
+            }));
+    }
+}
+
+impl VecEnv for RlRaceEnv {
+    fn spec(&self) -> EnvSpec {
+        EnvSpec {
+            num_envs: self.inner.num_envs(),
+            obs_dim: self.inner.obs_dim(),
+            action_dim: self.inner.action_dim(),
+            cond_dim: if self.hide_conditioning {
+                0
+            } else {
+                self.inner.cond_dim()
+            },
+        }
+    }
+    fn reset(&mut self, seed: u64) {
+        self.inner.reset(seed);
+        self.infos.clear();
+    }
+    fn step(&mut self, actions: &[f32]) {
+        self.inner.step(actions);
+        self.copy_infos();
+    }
+    fn observations(&self) -> &[f32] {
+        self.inner.observations()
+    }
+    fn conditioning(&self) -> &[f32] {
+        if self.hide_conditioning {
+            &[]
+        } else {
+            self.inner.conditioning()
+        }
+    }
+    fn rewards(&self) -> &[f32] {
+        self.inner.rewards()
+    }
+    fn terminated(&self) -> &[bool] {
+        self.inner.terminated()
+    }
+    fn truncated(&self) -> &[bool] {
+        self.inner.truncated()
+    }
+    fn final_observations(&self) -> &[f32] {
+        self.inner.final_observations()
+    }
+    fn final_conditioning(&self) -> &[f32] {
+        if self.hide_conditioning {
+            &[]
+        } else {
+            self.inner.final_conditioning()
+        }
+    }
+    fn episode_infos(&self) -> &[EpisodeInfo] {
+        &self.infos
+    }
+}

@@ -1,0 +1,333 @@
+//! Evaluation flights: one policy, one conditioning value, flown from the track's start pose
+//! with the thrust limit enforced by the simulator's clamp (DESIGN.md section 5), so no lap
+//! time is gained by exceeding the user's limit.
+//!
+//! Metrics of one flight ([`FlightSummary`]):
+//! - lap times: flying laps, gate 1 to gate 1 (the first pass of gate 1 after the standing start
+//!   opens the first lap), s;
+//! - `max_speed` = max |v_world| over policy steps, m/s;
+//! - `max_accel` = max |v(t + dt) - v(t)| / dt over policy steps (world-frame kinematic
+//!   acceleration, gravity included in the motion it produces), m/s^2;
+//! - `mean_heading_error_deg`: mean over policy steps of the angle between the camera axis and the
+//!   user's viewing direction to the next gate (the `delta_cam` of the perception reward), deg;
+//! - `crashed` (terminated: floor, box, gate frame) and `timed_out` (flight time ran out before
+//!   `laps` laps were flown).
+
+use quadsim::conditioning::ConditioningSampling;
+use quadsim::config::{EnvConfig, ThrustLimitMode};
+use quadsim::task::RaceEnv;
+use serde::Serialize;
+
+/// Anything that maps an observation and a raw conditioning vector to an action in `[-1, 1]^4`.
+pub trait Actor {
+    /// Writes the action for `obs` under conditioning `cond` into `action`.
+    fn act(&mut self, obs: &[f32], cond: &[f32], action: &mut [f32]);
+}
+
+impl<F: FnMut(&[f32], &[f32], &mut [f32])> Actor for F {
+    fn act(&mut self, obs: &[f32], cond: &[f32], action: &mut [f32]) {
+        self(obs, cond, action)
+    }
+}
+
+/// How an evaluation flight is flown.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct FlightSettings {
+    /// Stop after this many completed flying laps.
+    pub laps: usize,
+    /// Stop after this much flight time (s); fewer laps than `laps` is then a timeout.
+    pub max_time_s: f64,
+}
+
+impl Default for FlightSettings {
+    fn default() -> Self {
+        Self {
+            laps: 3,
+            max_time_s: 40.0,
+        }
+    }
+}
+
+/// One sample of a flown trajectory, per policy step.
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct TrajectorySample {
+    /// Flight time, s.
+    pub t: f64,
+    /// Position, world, m.
+    pub px: f64,
+    /// .
+    pub py: f64,
+    /// .
+    pub pz: f64,
+    /// Velocity, world, m/s.
+    pub vx: f64,
+    /// .
+    pub vy: f64,
+    /// .
+    pub vz: f64,
+    /// Speed |v|, m/s.
+    pub speed: f64,
+    /// Applied mass-normalized thrust, m/s^2.
+    pub thrust: f64,
+    /// Conditioning in force (first component), e.g. max TWR.
+    pub cond0: f32,
+    /// Second conditioning component (viewing offset, deg) or NaN.
+    pub cond1: f32,
+    /// Index of the gate to pass next (0-based).
+    pub next_gate: usize,
+    /// Laps completed so far.
+    pub laps: usize,
+    /// Lap progress in [0, 1): (gates passed in this lap + fraction of the way to the next gate) / gates.
+    pub lap_progress: f64,
+    /// Camera heading error, deg.
+    pub heading_error_deg: f64,
+}
+
+/// The outcome of one evaluation flight.
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct FlightSummary {
+    /// Conditioning flown (raw, physical units).
+    pub cond: Vec<f32>,
+    /// Completed flying lap times, s.
+    pub lap_times: Vec<f64>,
+    /// Mean lap time, s (NaN without a lap).
+    pub mean_lap_time: f64,
+    /// The flight ended in a crash.
+    pub crashed: bool,
+    /// Crash cause, if any.
+    pub crash: Option<String>,
+    /// Time ran out before the requested laps.
+    pub timed_out: bool,
+    /// Max speed, m/s.
+    pub max_speed: f64,
+    /// Max kinematic acceleration, m/s^2.
+    pub max_accel: f64,
+    /// Mean camera heading error, deg.
+    pub mean_heading_error_deg: f64,
+    /// Flight time, s.
+    pub flight_time: f64,
+}
+
+/// Mean of a slice, NaN when empty.
+pub fn mean(xs: &[f64]) -> f64 {
+    if xs.is_empty() {
+        f64::NAN
+    } else {
+        xs.iter().sum::<f64>() / xs.len() as f64
+    }
+}
+
+/// The environment configuration used for evaluation: thrust clamp on, fixed conditioning
+/// sampling, and an episode limit no shorter than the flight.
+pub fn eval_env_config(base: &EnvConfig, settings: &FlightSettings) -> EnvConfig {
+    let mut cfg = base.clone();
+    cfg.thrust_limit = match cfg.thrust_limit {
+        ThrustLimitMode::Penalty => ThrustLimitMode::PenaltyAndClamp,
+        m => m,
+    };
+    cfg.episode_time_limit = cfg.episode_time_limit.max(settings.max_time_s + 1.0);
+    cfg
+}
+
+/// Fraction of the current lap flown: `(k + f) / n` with `k` the gates passed since gate 1,
+/// `f = 1 - d(p, g_next) / d(g_prev, g_next)` clamped to `[0, 1]`.
+pub fn lap_progress(env: &RaceEnv) -> f64 {
+    let gates = &env.track().gates;
+    let n = gates.len();
+    let next = env.next_gate();
+    let prev = (next + n - 1) % n;
+    let c = |i: usize| nalgebra::Vector3::from(gates[i].center);
+    let p = env.state().pos_world;
+    let seg = (c(next) - c(prev)).norm().max(1e-6);
+    let f: f64 = (1.0 - (c(next) - p).norm() / seg).clamp(0.0, 1.0);
+    // Gate 1 (index 0) is the lap line: after passing it, next = 1 and k = 0.
+    let k = (next + n - 1) % n;
+    (k as f64 + f) / n as f64
+}
+
+/// Flies one evaluation flight from the start pose. `schedule(t)` gives the conditioning in
+/// force at flight time `t`; `on_sample` sees every policy step (for trajectories).
+pub fn fly(
+    env: &mut RaceEnv,
+    actor: &mut dyn Actor,
+    settings: &FlightSettings,
+    schedule: &mut dyn FnMut(f64, usize) -> Vec<f32>,
+    on_sample: &mut dyn FnMut(&TrajectorySample),
+) -> Result<FlightSummary, quadsim::QuadsimError> {
+    let first = schedule(0.0, 0);
+    env.set_conditioning(&first)?;
+    env.reset_at_start();
+    let mut obs = vec![0f32; env.obs_dim()];
+    let mut cond = vec![0f32; env.cond_dim()];
+    let mut action = [0f32; 4];
+    let (mut max_speed, mut max_accel, mut heading_sum, mut steps) = (0f64, 0f64, 0f64, 0usize);
+    let mut crash = None;
+    let mut crashed = false;
+    let dt = 1.0 / env.config().policy_rate_hz;
+    loop {
+        let t = env.time();
+        let c = schedule(t, env.lap_times().len());
+        env.set_conditioning(&c)?;
+        env.write_observation(&mut obs);
+        env.write_conditioning(&mut cond);
+        actor.act(&obs, &cond, &mut action);
+        let v0 = env.state().vel_world;
+        let r = env.step(&action);
+        let s = env.state();
+        let v = s.vel_world;
+        max_speed = max_speed.max(v.norm());
+        max_accel = max_accel.max((v - v0).norm() / dt);
+        let he = env.heading_error().to_degrees();
+        heading_sum += he;
+        steps += 1;
+        on_sample(&TrajectorySample {
+            t: env.time(),
+            px: s.pos_world.x,
+            py: s.pos_world.y,
+            pz: s.pos_world.z,
+            vx: v.x,
+            vy: v.y,
+            vz: v.z,
+            speed: v.norm(),
+            thrust: env.last_thrust_cmd(),
+            cond0: cond.first().copied().unwrap_or(f32::NAN),
+            cond1: cond.get(1).copied().unwrap_or(f32::NAN),
+            next_gate: env.next_gate(),
+            laps: env.lap_times().len(),
+            lap_progress: lap_progress(env),
+            heading_error_deg: he,
+        });
+        if r.terminated {
+            crashed = true;
+            crash = r.crash.map(|c| format!("{c:?}"));
+            break;
+        }
+        if env.lap_times().len() >= settings.laps || env.time() >= settings.max_time_s || r.truncated {
+            break;
+        }
+    }
+    let lap_times = env.lap_times().to_vec();
+    Ok(FlightSummary {
+        cond: first,
+        mean_lap_time: mean(&lap_times),
+        timed_out: !crashed && lap_times.len() < settings.laps,
+        lap_times,
+        crashed,
+        crash,
+        max_speed,
+        max_accel,
+        mean_heading_error_deg: heading_sum / steps.max(1) as f64,
+        flight_time: env.time(),
+    })
+}
+
+/// Builds an evaluation env for `base` and flies one flight at a constant conditioning.
+pub fn eval_point(
+    base: &EnvConfig,
+    cond: &[f32],
+    actor: &mut dyn Actor,
+    settings: &FlightSettings,
+) -> Result<FlightSummary, quadsim::QuadsimError> {
+    let mut cfg = eval_env_config(base, settings);
+    cfg.conditioning.sampling = ConditioningSampling::Fixed {
+        twr: twr_of(base, cond).unwrap_or(base.conditioning.twr_range[1]),
+        view_offset_deg: view_of(base, cond).unwrap_or(0.0),
+    };
+    let mut env = RaceEnv::new(cfg)?;
+    let c = cond.to_vec();
+    fly(&mut env, actor, settings, &mut |_, _| c.clone(), &mut |_| {})
+}
+
+/// The TWR component of a raw conditioning vector, if the kind has one.
+pub fn twr_of(cfg: &EnvConfig, cond: &[f32]) -> Option<f64> {
+    use quadsim::conditioning::ConditioningKind as K;
+    match cfg.conditioning.kind {
+        K::Twr | K::TwrView => cond.first().map(|&x| x as f64),
+        K::View | K::None => None,
+    }
+}
+
+/// The viewing-offset component (deg) of a raw conditioning vector, if the kind has one.
+pub fn view_of(cfg: &EnvConfig, cond: &[f32]) -> Option<f64> {
+    use quadsim::conditioning::ConditioningKind as K;
+    match cfg.conditioning.kind {
+        K::View => cond.first().map(|&x| x as f64),
+        K::TwrView => cond.get(1).map(|&x| x as f64),
+        K::Twr | K::None => None,
+    }
+}
+
+/// `n` evenly spaced points in `[lo, hi]` (both included; `n = 1` gives `hi`).
+pub fn linspace(lo: f64, hi: f64, n: usize) -> Vec<f64> {
+    match n {
+        0 => vec![],
+        1 => vec![hi],
+        _ => (0..n)
+            .map(|i| lo + (hi - lo) * i as f64 / (n - 1) as f64)
+            .collect(),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn linspace_matches_the_papers_grid() {
+        let g = linspace(1.6, 4.5, 14);
+        assert_eq!(g.len(), 14);
+        assert!((g[0] - 1.6).abs() < 1e-12 && (g[13] - 4.5).abs() < 1e-12);
+        assert!((g[1] - g[0] - 2.9 / 13.0).abs() < 1e-12);
+        assert_eq!(linspace(0.0, 1.0, 1), vec![1.0]);
+    }
+
+    #[test]
+    fn mean_of_empty_is_nan() {
+        assert!(mean(&[]).is_nan());
+        assert_eq!(mean(&[1.0, 3.0]), 2.0);
+    }
+}
+
+/// The default evaluation grid for a conditioning kind, as raw conditioning vectors:
+/// TWR: 14 evenly spaced points in the TWR range (paper Fig. 4); view: 7 points in the view
+/// range (paper Fig. 7); both: the TWR sweep at offset 0 followed by the view sweep at the
+/// highest TWR.
+pub fn default_grid(cfg: &EnvConfig, twr_points: usize, view_points: usize) -> Vec<Vec<f32>> {
+    use quadsim::conditioning::ConditioningKind as K;
+    let c = &cfg.conditioning;
+    let twr = linspace(c.twr_range[0], c.twr_range[1], twr_points);
+    let view = linspace(c.view_range_deg[0], c.view_range_deg[1], view_points);
+    match c.kind {
+        K::None => vec![vec![]],
+        K::Twr => twr.iter().map(|&t| vec![t as f32]).collect(),
+        K::View => view.iter().map(|&v| vec![v as f32]).collect(),
+        K::TwrView => twr
+            .iter()
+            .map(|&t| vec![t as f32, 0.0])
+            .chain(view.iter().map(|&v| vec![c.twr_range[1] as f32, v as f32]))
+            .collect(),
+    }
+}
+
+/// Header of the evaluation CSV written by [`write_csv_row`].
+pub const CSV_HEADER: &str = "policy,cond0,cond1,laps,mean_lap_time_s,lap_times_s,crashed,crash,timed_out,max_speed_mps,max_accel_mps2,mean_heading_error_deg,flight_time_s";
+
+/// One CSV row of an evaluation flight.
+pub fn csv_row(policy: &str, s: &FlightSummary) -> String {
+    let laps: Vec<String> = s.lap_times.iter().map(|t| format!("{t:.3}")).collect();
+    format!(
+        "{policy},{},{},{},{:.4},{},{},{},{},{:.3},{:.3},{:.3},{:.3}",
+        s.cond.first().map(|x| x.to_string()).unwrap_or_default(),
+        s.cond.get(1).map(|x| x.to_string()).unwrap_or_default(),
+        s.lap_times.len(),
+        s.mean_lap_time,
+        laps.join(" "),
+        s.crashed,
+        s.crash.clone().unwrap_or_default(),
+        s.timed_out,
+        s.max_speed,
+        s.max_accel,
+        s.mean_heading_error_deg,
+        s.flight_time
+    )
+}

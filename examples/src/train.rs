@@ -1,0 +1,289 @@
+//! Training a conditioned racing policy: one TOML-serializable [`TrainConfig`] joining the
+//! simulator's [`EnvConfig`], the learner's [`PpoConfig`] and the network's architecture, and
+//! [`run_training`], which trains (or resumes) into a run folder:
+//!
+//! | file | what |
+//! |---|---|
+//! | `train.toml` | the full config of the run (written first, checked on resume) |
+//! | `env.toml` | the environment config, read by `eval` / `fly` to rebuild the observation |
+//! | `metrics.jsonl` | one line of `rl::UpdateMetrics` per PPO update |
+//! | `checkpoint.safetensors` | full learner state, written atomically every `checkpoint_every` updates |
+//! | `policy.safetensors` | the trained policy (weights, normalizer, config), written at the end |
+
+use std::path::{Path, PathBuf};
+
+use policies::{Architecture, CondRange, ConditioningSpec, Policy, PolicyConfig, ValueConfig, ValueNet};
+use quadsim::{ConditioningKind, ConditioningSampling, EnvConfig, RaceVecEnv};
+use rl::{PpoConfig, TrainOptions, TrainSummary, Trainer, VecEnv, CHECKPOINT_FILE};
+use serde::{Deserialize, Serialize};
+
+use crate::adapter::RlRaceEnv;
+
+/// Everything that defines a training run.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct TrainConfig {
+    /// Policy architecture (paper names: `fixed`, `naive-c`, ..., `film*-c`). Default `film*-c`.
+    pub architecture: Architecture,
+    /// Hidden width of the policy's two layers. Default 128 (paper Sec. IV-D).
+    pub hidden: usize,
+    /// Hidden width of the value network's two layers. Default 512 (4x, paper Sec. IV-D).
+    pub value_hidden: usize,
+    /// One-hot bins per conditioning dimension for the `-d` architectures. Default 14.
+    pub bins: usize,
+    /// Initial log-std of the Gaussian policy. Default -0.5 (DESIGN.md section 6).
+    pub log_std_init: f32,
+    /// Parallel environments. Default 100 (paper Sec. III-B.4).
+    pub num_envs: usize,
+    /// Environment steps to train for (all envs together). Default 10,000,000.
+    pub total_steps: u64,
+    /// Seed of network init, env resets, action noise and minibatch order. Default 0.
+    pub seed: u64,
+    /// Checkpoint every this many PPO updates (and at the end). Default 10.
+    pub checkpoint_every: u64,
+    /// The racing task.
+    pub env: EnvConfig,
+    /// The learner.
+    pub ppo: PpoConfig,
+}
+
+impl Default for TrainConfig {
+    fn default() -> Self {
+        Self {
+            architecture: Architecture::FilmStarC,
+            hidden: 128,
+            value_hidden: 512,
+            bins: 14,
+            log_std_init: -0.5,
+            num_envs: 100,
+            total_steps: 10_000_000,
+            seed: 0,
+            checkpoint_every: 10,
+            env: EnvConfig::default(),
+            ppo: PpoConfig::default(),
+        }
+    }
+}
+
+/// A failure of a training run (bad config, I/O, learner or simulator error).
+#[derive(Debug, thiserror::Error)]
+pub enum TrainError {
+    /// The config is inconsistent.
+    #[error("invalid training config: {0}")]
+    Config(String),
+    /// Reading or writing a run file failed.
+    #[error("{path}: {message}")]
+    Io {
+        /// The file.
+        path: PathBuf,
+        /// What went wrong.
+        message: String,
+    },
+    /// The simulator rejected its config.
+    #[error(transparent)]
+    Sim(#[from] quadsim::QuadsimError),
+    /// The networks rejected their config or a file.
+    #[error(transparent)]
+    Policy(#[from] policies::PolicyError),
+    /// The learner failed.
+    #[error(transparent)]
+    Rl(#[from] rl::RlError),
+}
+
+fn io_err(path: &Path, e: impl std::fmt::Display) -> TrainError {
+    TrainError::Io {
+        path: path.to_path_buf(),
+        message: e.to_string(),
+    }
+}
+
+impl TrainConfig {
+    /// Reads a TOML config (unknown fields are errors) and validates it.
+    pub fn from_toml_file(path: &Path) -> Result<Self, TrainError> {
+        let s = std::fs::read_to_string(path).map_err(|e| io_err(path, e))?;
+        let c: Self = toml::from_str(&s).map_err(|e| io_err(path, e))?;
+        c.validate()?;
+        Ok(c)
+    }
+
+    /// Serializes to TOML.
+    pub fn to_toml(&self) -> Result<String, TrainError> {
+        toml::to_string(self).map_err(|e| TrainError::Config(e.to_string()))
+    }
+
+    /// Checks the pieces and their agreement.
+    pub fn validate(&self) -> Result<(), TrainError> {
+        self.env.validate()?;
+        self.ppo.validate_for(self.num_envs)?;
+        if self.num_envs == 0 || self.hidden == 0 || self.value_hidden == 0 || self.bins == 0 {
+            return Err(TrainError::Config(
+                "num_envs, hidden, value_hidden and bins must be >= 1".into(),
+            ));
+        }
+        if self.total_steps == 0 {
+            return Err(TrainError::Config("total_steps must be >= 1".into()));
+        }
+        if self.architecture != Architecture::Fixed && self.env.conditioning.kind == ConditioningKind::None {
+            return Err(TrainError::Config(format!(
+                "architecture {} needs a conditioning kind (twr, view or twr_view), got none",
+                self.architecture
+            )));
+        }
+        self.policy_config(1)?.validate()?;
+        Ok(())
+    }
+
+    /// Whether the policy sees the conditioning (every architecture but `fixed`).
+    pub fn policy_sees_conditioning(&self) -> bool {
+        self.architecture != Architecture::Fixed
+    }
+
+    /// Declared conditioning ranges of the env's conditioning kind, in vector order.
+    pub fn cond_ranges(&self) -> Vec<CondRange> {
+        let c = &self.env.conditioning;
+        let twr = CondRange::new(c.twr_range[0] as f32, c.twr_range[1] as f32);
+        let view = CondRange::new(c.view_range_deg[0] as f32, c.view_range_deg[1] as f32);
+        match c.kind {
+            ConditioningKind::None => vec![],
+            ConditioningKind::Twr => vec![twr],
+            ConditioningKind::View => vec![view],
+            ConditioningKind::TwrView => vec![twr, view],
+        }
+    }
+
+    /// The policy network config for an observation of length `obs_dim`.
+    pub fn policy_config(&self, obs_dim: usize) -> Result<PolicyConfig, TrainError> {
+        let mut p = PolicyConfig::new(self.architecture, obs_dim, 4);
+        p.hidden = self.hidden;
+        p.log_std_init = self.log_std_init;
+        p.conditioning = if self.policy_sees_conditioning() {
+            let ranges = self.cond_ranges();
+            ConditioningSpec {
+                bins: vec![self.bins; ranges.len()],
+                ranges,
+            }
+        } else {
+            ConditioningSpec::none()
+        };
+        Ok(p)
+    }
+
+    /// The value network config (same inputs as the policy, no FiLM).
+    pub fn value_config(&self, obs_dim: usize) -> Result<ValueConfig, TrainError> {
+        let p = self.policy_config(obs_dim)?;
+        let mut v = ValueConfig::for_policy(&p);
+        v.hidden = self.value_hidden;
+        Ok(v)
+    }
+
+    /// A fixed-value reference config: `fixed` architecture trained at one TWR.
+    pub fn fixed_twr_reference(&self, twr: f64) -> Self {
+        let mut c = self.clone();
+        c.architecture = Architecture::Fixed;
+        c.env.conditioning.kind = ConditioningKind::Twr;
+        c.env.conditioning.sampling = ConditioningSampling::Fixed {
+            twr,
+            view_offset_deg: 0.0,
+        };
+        c
+    }
+}
+
+/// Builds the batched training environment for `cfg` (conditioning hidden from `fixed`).
+pub fn make_env(cfg: &TrainConfig) -> Result<RlRaceEnv, TrainError> {
+    let venv = RaceVecEnv::new(cfg.env.clone(), cfg.num_envs)?;
+    Ok(if cfg.policy_sees_conditioning() {
+        RlRaceEnv::new(venv)
+    } else {
+        RlRaceEnv::without_conditioning(venv)
+    })
+}
+
+/// Writes `text` to `path` atomically (temp file in the same folder + rename).
+pub fn write_atomic(path: &Path, text: &[u8]) -> Result<(), TrainError> {
+    let tmp = path.with_extension("tmp");
+    std::fs::write(&tmp, text).map_err(|e| io_err(&tmp, e))?;
+    std::fs::rename(&tmp, path).map_err(|e| io_err(path, e))
+}
+
+/// Options of [`run_training`] that are not part of the run's identity.
+#[derive(Clone, Debug, Default)]
+pub struct RunOptions {
+    /// Continue from `out/checkpoint.safetensors` (its config must equal this one).
+    pub resume: bool,
+    /// Show a progress bar.
+    pub progress_bar: bool,
+    /// Stop after this many updates of this call (the checkpoint is still written).
+    pub max_updates: Option<u64>,
+    /// Replace an existing run in `out` instead of refusing.
+    pub overwrite: bool,
+}
+
+/// What a finished (or paused) training call produced.
+#[derive(Debug)]
+pub struct RunResult {
+    /// The learner's summary of this call.
+    pub summary: TrainSummary,
+    /// Where the policy was written (only when the run reached `total_steps`).
+    pub policy_path: Option<PathBuf>,
+    /// Environment steps done so far in the run.
+    pub global_step: u64,
+}
+
+/// Trains `cfg` into the folder `out` (see the module docs for the files).
+pub fn run_training(cfg: &TrainConfig, out: &Path, opts: &RunOptions) -> Result<RunResult, TrainError> {
+    cfg.validate()?;
+    std::fs::create_dir_all(out).map_err(|e| io_err(out, e))?;
+    let cfg_path = out.join("train.toml");
+    let ckpt = out.join(CHECKPOINT_FILE);
+    let text = cfg.to_toml()?;
+    if opts.resume {
+        let old = TrainConfig::from_toml_file(&cfg_path)?;
+        if old != *cfg {
+            return Err(TrainError::Config(format!(
+                "--resume: the config differs from the run's {}; resume with the same config",
+                cfg_path.display()
+            )));
+        }
+    } else if ckpt.exists() && !opts.overwrite {
+        return Err(TrainError::Config(format!(
+            "{} already holds a run; pass --resume to continue it or --overwrite to replace it",
+            out.display()
+        )));
+    }
+    write_atomic(&cfg_path, text.as_bytes())?;
+    let env_text = toml::to_string(&cfg.env).map_err(|e| TrainError::Config(e.to_string()))?;
+    write_atomic(&out.join("env.toml"), env_text.as_bytes())?;
+
+    let mut env = make_env(cfg)?;
+    let spec = env.spec();
+    let policy = Policy::new(&cfg.policy_config(spec.obs_dim)?, cfg.seed)?;
+    let value = ValueNet::new(&cfg.value_config(spec.obs_dim)?, cfg.seed.wrapping_add(1))?;
+    let mut trainer = if opts.resume {
+        Trainer::resume(&ckpt, policy, value, spec)?
+    } else {
+        Trainer::new(cfg.ppo.clone(), policy, value, spec, cfg.seed)?
+    };
+    let topts = TrainOptions {
+        checkpoint_dir: Some(out.to_path_buf()),
+        checkpoint_every: cfg.checkpoint_every,
+        metrics_path: Some(out.join("metrics.jsonl")),
+        progress_bar: opts.progress_bar,
+        overwrite_checkpoint: opts.overwrite || opts.resume,
+        max_updates: opts.max_updates,
+    };
+    let summary = trainer.train(&mut env, cfg.total_steps, &topts)?;
+    let global_step = trainer.global_step();
+    let policy_path = if global_step >= cfg.total_steps {
+        let p = out.join("policy.safetensors");
+        trainer.policy().save(&p)?;
+        Some(p)
+    } else {
+        None
+    };
+    Ok(RunResult {
+        summary,
+        policy_path,
+        global_step,
+    })
+}
