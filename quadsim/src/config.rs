@@ -329,11 +329,20 @@ impl EnvConfig {
         Ok(c)
     }
 
-    /// Reads a TOML file and validates.
+    /// Reads a TOML file and validates. A relative `track = { file = ... }` path is taken
+    /// relative to the folder of this file.
     pub fn from_toml_file(path: impl AsRef<Path>) -> Result<Self> {
         let path = path.as_ref();
         let s = crate::error::read_file(path)?;
-        let c: Self = crate::error::from_toml(&s, Some(path.to_path_buf()))?;
+        let mut c: Self = crate::error::from_toml(&s, Some(path.to_path_buf()))?;
+        // a relative track path is relative to the config file's folder
+        if let TrackSource::File(t) = &c.track {
+            if t.is_relative() {
+                if let Some(dir) = path.parent() {
+                    c.track = TrackSource::File(dir.join(t));
+                }
+            }
+        }
         c.validate()?;
         Ok(c)
     }

@@ -41,6 +41,12 @@ pub enum QuadsimError {
         /// What is wrong.
         message: String,
     },
+    /// Writing an output failed.
+    #[error("write failed: {message}")]
+    Write {
+        /// What failed.
+        message: String,
+    },
     /// A slice passed to the simulator has the wrong length.
     #[error("wrong length for {what}: expected {expected}, got {got}")]
     Shape {

@@ -281,6 +281,11 @@ impl RaceVecEnv {
         }
     }
 
+    /// All envs, in index order.
+    pub fn envs(&self) -> &[RaceEnv] {
+        &self.envs
+    }
+
     /// Env `i`.
     pub fn env(&self, i: usize) -> &RaceEnv {
         &self.envs[i]
