@@ -11,9 +11,10 @@ use candle_core::{Device, Tensor};
 use policies::{ConditionedPolicy, ValueFunction};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
+use rl::fused::{ppo_output_grads, FusedMlp, MlpGrads, Workspace};
 use rl::loss::{clipped_surrogate, gaussian_entropy, gaussian_log_prob, value_loss};
 use rl::mlp::{Activation, MlpPolicy, MlpValue};
-use rl::optim::{clip_grad_norm, AdamW, AdamWConfig};
+use rl::optim::{adamw_update, clip_grad_norm, AdamW, AdamWConfig};
 use rl::{EnvSpec, PpoConfig, TrainOptions, Trainer, VecEnv};
 
 #[global_allocator]
@@ -71,7 +72,7 @@ impl VecEnv for NoiseEnv {
             *r = -actions[i * ACT].abs();
         }
         self.t += 1;
-        let end = self.t % 250 == 0;
+        let end = self.t.is_multiple_of(250);
         self.trunc.iter_mut().for_each(|x| *x = end);
     }
     fn observations(&self) -> &[f32] {
@@ -199,6 +200,17 @@ fn main() -> anyhow::Result<()> {
         f * 1e3, b * 1e3, g * 1e3, a * 1e3, total * 1e3, MB as f64 / total, flop_per_sample * MB as f64 / total / 1e9
     );
 
+    // Fused path: the same minibatch step on raw buffers (rl::fused), leaky-ReLU(0.2) nets.
+    let fused_rate = fused_step_rate(
+        &obs.flatten_all()?.to_vec1::<f32>()?,
+        &cond.flatten_all()?.to_vec1::<f32>()?,
+    )?;
+    println!(
+        "fused minibatch step (forward, closed-form loss grads, backward, clip, AdamW): {:.0} sample-epochs/s ({:.1} GFLOP/s effective)",
+        fused_rate,
+        fused_rate * flop_per_sample / 1e9
+    );
+
     // End-to-end through the Trainer (includes minibatch gathering and metrics).
     let n_envs = 16;
     let cfg = PpoConfig {
@@ -223,4 +235,87 @@ fn main() -> anyhow::Result<()> {
         median(env_rates)
     );
     Ok(())
+}
+
+fn mlp(sizes: [usize; 4], seed: u64) -> FusedMlp {
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    FusedMlp {
+        sizes,
+        w: std::array::from_fn(|k| {
+            let bound = (1.0 / sizes[k] as f32).sqrt();
+            (0..sizes[k] * sizes[k + 1])
+                .map(|_| rng.gen_range(-bound..bound))
+                .collect()
+        }),
+        b: std::array::from_fn(|k| vec![0.0; sizes[k + 1]]),
+        slope: 0.2,
+    }
+}
+
+/// Median sample-epochs/s of the fused minibatch step (12 repetitions after a warm-up).
+fn fused_step_rate(obs: &[f32], cond: &[f32]) -> anyhow::Result<f64> {
+    let inp = OBS + COND;
+    let mut x = vec![0.0f32; MB * inp];
+    for i in 0..MB {
+        x[i * inp..i * inp + OBS].copy_from_slice(&obs[i * OBS..(i + 1) * OBS]);
+        x[i * inp + OBS..(i + 1) * inp].copy_from_slice(&cond[i * COND..(i + 1) * COND]);
+    }
+    let mut pol = mlp([inp, 128, 128, ACT], 1);
+    let mut val = mlp([inp, 512, 512, 1], 2);
+    let mut log_std = vec![-0.5f32; ACT];
+    let mut rng = ChaCha8Rng::seed_from_u64(4);
+    let acts: Vec<f32> = (0..MB * ACT).map(|_| rng.gen_range(-1.0..1.0)).collect();
+    let old_lp: Vec<f32> = (0..MB).map(|_| rng.gen_range(-4.0..-2.0)).collect();
+    let adv: Vec<f32> = (0..MB).map(|_| rng.gen_range(-1.0..1.0)).collect();
+    let ret: Vec<f32> = (0..MB).map(|_| rng.gen_range(-1.0..1.0)).collect();
+    let (mut wp, mut wv) = (Workspace::default(), Workspace::default());
+    let (mut gp, mut gv) = (MlpGrads::default(), MlpGrads::default());
+    let (mut dm, mut dls, mut dv) = (vec![0.0; MB * ACT], vec![0.0; ACT], vec![0.0; MB]);
+    let cfg = AdamWConfig::default();
+    // moments: 6 buffers per net + log_std
+    let sizes: Vec<usize> = pol
+        .w
+        .iter()
+        .chain(&pol.b)
+        .chain(&val.w)
+        .chain(&val.b)
+        .map(|v| v.len())
+        .chain([ACT])
+        .collect();
+    let mut m: Vec<Vec<f32>> = sizes.iter().map(|&n| vec![0.0; n]).collect();
+    let mut v2: Vec<Vec<f32>> = m.clone();
+    let mut times = Vec::new();
+    for rep in 0..13u64 {
+        let t = Instant::now();
+        pol.forward(&x, MB, &mut wp);
+        val.forward(&x, MB, &mut wv);
+        ppo_output_grads(
+            &wp.y, &log_std, &acts, &old_lp, &adv, &wv.y, &ret, 0.2, 0.5, 0.0, &mut dm, &mut dls,
+            &mut dv,
+        );
+        pol.backward(&x, MB, &dm, &mut wp, &mut gp);
+        val.backward(&x, MB, &dv, &mut wv, &mut gv);
+        let mut grads: Vec<Vec<f32>> = Vec::with_capacity(13);
+        grads.extend(gp.w.iter().cloned());
+        grads.extend(gp.b.iter().cloned());
+        grads.extend(gv.w.iter().cloned());
+        grads.extend(gv.b.iter().cloned());
+        grads.push(dls.clone());
+        clip_grad_norm(&mut grads, 0.5);
+        let mut params: Vec<&mut Vec<f32>> = Vec::new();
+        let (pw, pb) = (&mut pol.w, &mut pol.b);
+        let (vw, vb) = (&mut val.w, &mut val.b);
+        params.extend(pw.iter_mut());
+        params.extend(pb.iter_mut());
+        params.extend(vw.iter_mut());
+        params.extend(vb.iter_mut());
+        params.push(&mut log_std);
+        for (k, p) in params.into_iter().enumerate() {
+            adamw_update(p, &grads[k], &mut m[k], &mut v2[k], rep + 1, 1e-4, &cfg);
+        }
+        if rep > 0 {
+            times.push(t.elapsed().as_secs_f64());
+        }
+    }
+    Ok(MB as f64 / median(times))
 }

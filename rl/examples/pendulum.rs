@@ -116,6 +116,7 @@ impl VecEnv for PendulumVec {
             self.write_obs(i, false);
         }
     }
+    #[allow(clippy::needless_range_loop)]
     fn step(&mut self, actions: &[f32]) {
         for i in 0..self.n {
             let u = (actions[i] as f64).clamp(-1.0, 1.0) * MAX_TORQUE;

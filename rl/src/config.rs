@@ -163,7 +163,7 @@ impl PpoConfig {
             return Err(RlError::config("num_envs", "the environment has no envs"));
         }
         let batch = self.n_steps * num_envs;
-        if batch % self.num_minibatches != 0 || batch < self.num_minibatches {
+        if !batch.is_multiple_of(self.num_minibatches) || batch < self.num_minibatches {
             return Err(RlError::config(
                 "num_minibatches",
                 format!(

@@ -33,6 +33,7 @@ pub mod config;
 pub mod env;
 pub mod error;
 pub mod eval;
+pub mod fused;
 pub mod gae;
 pub mod loss;
 pub mod metrics;

@@ -112,18 +112,7 @@ impl AdamW {
                 self.vars.len()
             )));
         }
-        self.step += 1;
-        let t = self.step as i32;
-        let (b1, b2) = (self.cfg.beta1 as f32, self.cfg.beta2 as f32);
-        let bc1 = 1.0 - self.cfg.beta1.powi(t);
-        let bc2 = 1.0 - self.cfg.beta2.powi(t);
-        // step size folded: lr / bc1 * m / (sqrt(v) / sqrt(bc2) + eps)
-        let step_size = (lr / bc1) as f32;
-        let inv_sqrt_bc2 = (1.0 / bc2.sqrt()) as f32;
-        let eps = self.cfg.eps as f32;
-        let decay = (1.0 - lr * self.cfg.weight_decay) as f32;
-        for (i, var) in self.vars.iter().enumerate() {
-            let g = &grads[i];
+        for (i, g) in grads.iter().enumerate() {
             if g.len() != self.m[i].len() {
                 return Err(RlError::ShapeMismatch(format!(
                     "AdamW gradient {i} has {} elements, variable has {}",
@@ -131,14 +120,20 @@ impl AdamW {
                     self.m[i].len()
                 )));
             }
+        }
+        self.step += 1;
+        for (i, var) in self.vars.iter().enumerate() {
+            let g = &grads[i];
             let mut w = var.as_tensor().flatten_all()?.to_vec1::<f32>()?;
-            let (m, v) = (&mut self.m[i], &mut self.v[i]);
-            for k in 0..w.len() {
-                let gk = g[k];
-                m[k] = b1 * m[k] + (1.0 - b1) * gk;
-                v[k] = b2 * v[k] + (1.0 - b2) * gk * gk;
-                w[k] = w[k] * decay - step_size * m[k] / (v[k].sqrt() * inv_sqrt_bc2 + eps);
-            }
+            adamw_update(
+                &mut w,
+                g,
+                &mut self.m[i],
+                &mut self.v[i],
+                self.step,
+                lr,
+                &self.cfg,
+            );
             let new = Tensor::from_vec(w, var.shape(), var.device())?;
             var.set(&new)?;
         }
@@ -154,6 +149,35 @@ impl AdamW {
             vs.push(Tensor::from_slice(&self.v[i], var.shape(), &Device::Cpu)?);
         }
         Ok((ms, vs))
+    }
+}
+
+/// One AdamW update of a flat parameter buffer `w` with gradient `g` and moments `m`, `v`, at
+/// step `step` (1-based, already incremented) and learning rate `lr` (the formula of [`AdamW`]).
+/// All four slices must have the same length.
+pub fn adamw_update(
+    w: &mut [f32],
+    g: &[f32],
+    m: &mut [f32],
+    v: &mut [f32],
+    step: u64,
+    lr: f64,
+    cfg: &AdamWConfig,
+) {
+    let t = step.min(i32::MAX as u64) as i32;
+    let (b1, b2) = (cfg.beta1 as f32, cfg.beta2 as f32);
+    let bc1 = 1.0 - cfg.beta1.powi(t);
+    let bc2 = 1.0 - cfg.beta2.powi(t);
+    // lr / bc1 * m / (sqrt(v) / sqrt(bc2) + eps)
+    let step_size = (lr / bc1) as f32;
+    let inv_sqrt_bc2 = (1.0 / bc2.sqrt()) as f32;
+    let eps = cfg.eps as f32;
+    let decay = (1.0 - lr * cfg.weight_decay) as f32;
+    for k in 0..w.len() {
+        let gk = g[k];
+        m[k] = b1 * m[k] + (1.0 - b1) * gk;
+        v[k] = b2 * v[k] + (1.0 - b2) * gk * gk;
+        w[k] = w[k] * decay - step_size * m[k] / (v[k].sqrt() * inv_sqrt_bc2 + eps);
     }
 }
 

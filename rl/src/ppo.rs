@@ -309,7 +309,7 @@ impl<P: ConditionedPolicy, V: ValueFunction> Trainer<P, V> {
                 bar.set_message(format!("return {r:.1}"));
             }
             if let Some(p) = &ckpt_path {
-                if opts.checkpoint_every > 0 && self.updates % opts.checkpoint_every == 0 {
+                if opts.checkpoint_every > 0 && self.updates.is_multiple_of(opts.checkpoint_every) {
                     self.save_checkpoint(p, env)?;
                 }
             }
