@@ -171,7 +171,9 @@ pub fn replay(
 /// Writes states as CSV with [`STATE_HEADER`].
 pub fn write_states<W: Write>(writer: W, states: &[(f64, QuadState)]) -> Result<()> {
     let mut w = csv::Writer::from_writer(writer);
-    let io = |e: csv::Error| QuadsimError::Write { message: e.to_string() };
+    let io = |e: csv::Error| QuadsimError::Write {
+        message: e.to_string(),
+    };
     w.write_record(STATE_HEADER).map_err(io)?;
     for (t, s) in states {
         let q = &s.q_world_body;

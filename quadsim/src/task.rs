@@ -75,6 +75,7 @@ pub struct EnvShared {
     camera_axis_body: Vector3<f64>,
     obs_dim: usize,
     cond_dim: usize,
+    a_max: f64,
 }
 
 impl EnvShared {
@@ -93,6 +94,7 @@ impl EnvShared {
             camera_axis_body: axis,
             obs_dim: cfg.observation.dim(),
             cond_dim: cfg.conditioning.kind.dim(),
+            a_max: (2.0 * (cfg.params.c_max() + cfg.params.gravity)).max(500.0),
             quad,
             track,
             gates,
@@ -339,13 +341,35 @@ impl RaceEnv {
         let mut passed = 0;
         let mut lap = None;
         let wbox = &sh.track.world_box;
+        // Gates that cannot be reached within this policy step are skipped: the displacement
+        // over T = substeps * dt is at most |v| T + a_max T^2 / 2 with
+        // a_max = max(500, 2 (c_max + g)) m/s^2 (far above thrust + gravity + drag at racing
+        // speeds; a residual model with forces beyond that would break the bound), plus 0.1 m.
+        // NaN distances keep the gate active. Tracks with more than 64 gates check all gates.
+        let horizon = sh.substeps as f64 * sh.dt;
+        let reach =
+            self.state.vel_world.norm() * horizon + 0.5 * sh.a_max * horizon * horizon + 0.1;
+        let cull = sh.gates.len() <= 64;
+        let mut active: u64 = 0;
+        if cull {
+            for (i, g) in sh.gates.iter().enumerate() {
+                let d = (g.center - self.state.pos_world).norm();
+                if d.is_nan() || d <= reach + g.half_outer * std::f64::consts::SQRT_2 {
+                    active |= 1 << i;
+                }
+            }
+        }
         for _ in 0..sh.substeps {
             let p0 = self.state.pos_world;
             sh.quad.step_ctbr(&mut self.state, c_app, &w_ref, sh.dt);
             let t0 = self.time;
             self.time += sh.dt;
             let p1 = self.state.pos_world;
-            for (i, g) in sh.gates.iter().enumerate() {
+            for i in 0..sh.gates.len() {
+                if cull && active & (1u64 << i) == 0 {
+                    continue;
+                }
+                let g = &sh.gates[i];
                 match g.crossing(&p0, &p1) {
                     Crossing::None => {}
                     Crossing::Forward { t } => {

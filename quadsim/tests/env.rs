@@ -415,3 +415,25 @@ fn resets_start_near_gates_or_start_and_inside_the_box() {
         );
     }
 }
+
+/// Gate culling (gates out of reach within a policy step are skipped) must not miss a fast
+/// crossing: at 40 m/s a drone 0.7 m before the gate passes it 17.5 ms into a 20 ms step,
+/// moving 4 cm per physics step.
+#[test]
+fn fast_pass_at_40_mps_is_detected() {
+    let cfg = EnvConfig {
+        track: TrackSource::Inline(line_track()),
+        ..EnvConfig::default()
+    };
+    let mut env = RaceEnv::new(cfg).unwrap();
+    let w = env.config().params.hover_motor_speed();
+    let a0 = (2.0 * 9.81 / env.c_max() - 1.0) as f32;
+    env.reset_to_state(flying([-0.7, 0.3, 2.3], [40.0, 0.0, 0.0], 0.0, w), 0);
+    let r = env.step(&[a0, 0.0, 0.0, 0.0]);
+    assert_eq!(r.gates_passed, 1);
+    assert!(!r.terminated);
+    // and a fast frame hit from the same distance
+    env.reset_to_state(flying([-0.7, 0.9, 2.0], [40.0, 0.0, 0.0], 0.0, w), 0);
+    let r = env.step(&[a0, 0.0, 0.0, 0.0]);
+    assert_eq!(r.crash, Some(CrashKind::Gate { gate: 0 }));
+}

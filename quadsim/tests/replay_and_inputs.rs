@@ -265,12 +265,20 @@ fn env_config_file_resolves_relative_track_path() {
     let dir = tempfile::tempdir().unwrap();
     std::fs::write(dir.path().join("t.toml"), VALID_TRACK).unwrap();
     let cfg = dir.path().join("env.toml");
-    std::fs::write(&cfg, "track = { file = \"t.toml\" }\nepisode_time_limit = 5.0\n").unwrap();
+    std::fs::write(
+        &cfg,
+        "track = { file = \"t.toml\" }\nepisode_time_limit = 5.0\n",
+    )
+    .unwrap();
     let c = EnvConfig::from_toml_file(&cfg).unwrap();
     let env = RaceEnv::new(c).unwrap();
     assert_eq!(env.track().gates.len(), 2);
     // a bad track inside names the track field
-    std::fs::write(dir.path().join("t.toml"), VALID_TRACK.replace("opening = 1.0", "opening = -1.0")).unwrap();
+    std::fs::write(
+        dir.path().join("t.toml"),
+        VALID_TRACK.replace("opening = 1.0", "opening = -1.0"),
+    )
+    .unwrap();
     let e = EnvConfig::from_toml_file(&cfg).unwrap_err().to_string();
     assert!(e.contains("track.gates[1].opening"), "{e}");
 }
