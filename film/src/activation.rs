@@ -48,7 +48,8 @@ impl Activation {
 
     /// Applies the activation to a tensor (differentiable).
     ///
-    /// Leaky ReLU is computed as `max(x, s * x)`, valid for `s` in `[0, 1]`.
+    /// Leaky ReLU is computed as `x * m`, `m = 1` where `x >= 0` and `s` elsewhere, with the
+    /// mask treated as a constant (its derivative is zero almost everywhere).
     ///
     /// # Shapes
     /// any -> same
@@ -56,7 +57,12 @@ impl Activation {
         match *self {
             Activation::Relu => xs.relu(),
             Activation::LeakyRelu { negative_slope } => {
-                xs.maximum(&(xs * f64::from(negative_slope))?)
+                // y = x * m with the constant slope mask m = (x >= 0 ? 1 : s). The mask is
+                // detached, so the backward pass is the single product `grad * m` (a
+                // `maximum`-based form costs ~10 full-size ops in candle's backward).
+                let s = f64::from(negative_slope);
+                let m = xs.ge(0.0)?.to_dtype(xs.dtype())?.affine(1.0 - s, s)?;
+                xs.mul(&m.detach())
             }
             Activation::Tanh => xs.tanh(),
             Activation::Identity => Ok(xs.clone()),
@@ -79,9 +85,9 @@ impl Activation {
     pub fn apply_slice(&self, xs: &mut [f32]) {
         match *self {
             Activation::Relu => xs.iter_mut().for_each(|x| *x = x.max(0.0)),
-            Activation::LeakyRelu { negative_slope } => xs
-                .iter_mut()
-                .for_each(|x| *x = x.max(negative_slope * *x)),
+            Activation::LeakyRelu { negative_slope } => {
+                xs.iter_mut().for_each(|x| *x = x.max(negative_slope * *x))
+            }
             Activation::Tanh => xs.iter_mut().for_each(|x| *x = x.tanh()),
             Activation::Identity => {}
         }

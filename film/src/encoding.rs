@@ -148,7 +148,7 @@ impl OneHotEncoder {
         for r in ranges {
             r.validate()?;
         }
-        if bins.iter().any(|&k| k == 0) {
+        if bins.contains(&0) {
             return Err(FilmError::InvalidConfig("bin counts must be >= 1".into()));
         }
         Ok(Self {
@@ -258,7 +258,10 @@ mod tests {
     fn continuous_maps_range_to_unit_interval() -> Result<()> {
         let e = ContinuousEncoder::new(&[CondRange::new(1.6, 4.5), CondRange::new(-45.0, 45.0)])
             .map_err(candle_core::Error::from)?;
-        let x = Tensor::new(&[[1.6f32, -45.0], [4.5, 45.0], [3.05, 0.0], [5.95, 90.0]], &Device::Cpu)?;
+        let x = Tensor::new(
+            &[[1.6f32, -45.0], [4.5, 45.0], [3.05, 0.0], [5.95, 90.0]],
+            &Device::Cpu,
+        )?;
         let y = e.encode(&x)?.to_vec2::<f32>()?;
         let want = [[-1.0, -1.0], [1.0, 1.0], [0.0, 0.0], [2.0, 2.0]];
         for (r, w) in y.iter().zip(want) {
@@ -275,7 +278,8 @@ mod tests {
     /// Range [0, 1] with K = 4: edges 0, 0.25, 0.5, 0.75, 1.
     #[test]
     fn one_hot_bin_edges() -> Result<()> {
-        let e = OneHotEncoder::new(&[CondRange::new(0.0, 1.0)], &[4]).map_err(candle_core::Error::from)?;
+        let e = OneHotEncoder::new(&[CondRange::new(0.0, 1.0)], &[4])
+            .map_err(candle_core::Error::from)?;
         let cases = [
             (-5.0, 0),
             (0.0, 0),
@@ -303,8 +307,11 @@ mod tests {
 
     #[test]
     fn one_hot_vector_and_joint_bins() -> Result<()> {
-        let e = OneHotEncoder::new(&[CondRange::new(0.0, 1.0), CondRange::new(-1.0, 1.0)], &[2, 3])
-            .map_err(candle_core::Error::from)?;
+        let e = OneHotEncoder::new(
+            &[CondRange::new(0.0, 1.0), CondRange::new(-1.0, 1.0)],
+            &[2, 3],
+        )
+        .map_err(candle_core::Error::from)?;
         assert_eq!((e.out_dim(), e.num_joint_bins()), (5, 6));
         let t = Tensor::new(&[[0.9f32, -1.0], [0.1, 0.9]], &Device::Cpu)?;
         assert_eq!(

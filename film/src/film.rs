@@ -13,10 +13,11 @@ pub trait ConditionedModule {
 }
 
 /// The network producing `(gamma - 1, beta)` from the conditioning.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
 #[serde(tag = "kind", rename_all = "snake_case", deny_unknown_fields)]
 pub enum GeneratorConfig {
     /// One linear map `cond_dim -> 2 width` (the reference implementation, ethanjperez/film).
+    #[default]
     Linear,
     /// An MLP: `hidden_layers` layers of `hidden` units with `activation`, then the linear
     /// output layer `hidden -> 2 width`.
@@ -28,12 +29,6 @@ pub enum GeneratorConfig {
         /// Nonlinearity after each hidden layer.
         activation: Activation,
     },
-}
-
-impl Default for GeneratorConfig {
-    fn default() -> Self {
-        GeneratorConfig::Linear
-    }
 }
 
 /// Configuration of a [`Film`] layer.
@@ -246,16 +241,25 @@ mod tests {
 
     fn setup(width: usize, cond: usize, dtype: DType) -> Result<(SeededVarMap, Film)> {
         let m = SeededVarMap::new(3);
-        let f = film(FilmConfig::new(width, cond), m.var_builder(dtype, &Device::Cpu))?;
+        let f = film(
+            FilmConfig::new(width, cond),
+            m.var_builder(dtype, &Device::Cpu),
+        )?;
         Ok((m, f))
     }
 
     #[test]
     fn fresh_film_is_identity() -> Result<()> {
         let (_, f) = setup(5, 2, DType::F32)?;
-        let h = Tensor::new(&[[1.0f32, -2.0, 3.0, 0.5, 0.0], [4.0, 5.0, -6.0, 7.0, 8.0]], &Device::Cpu)?;
+        let h = Tensor::new(
+            &[[1.0f32, -2.0, 3.0, 0.5, 0.0], [4.0, 5.0, -6.0, 7.0, 8.0]],
+            &Device::Cpu,
+        )?;
         let z = Tensor::new(&[[0.3f32, -0.7], [1.0, 2.0]], &Device::Cpu)?;
-        assert_eq!(f.forward_cond(&h, &z)?.to_vec2::<f32>()?, h.to_vec2::<f32>()?);
+        assert_eq!(
+            f.forward_cond(&h, &z)?.to_vec2::<f32>()?,
+            h.to_vec2::<f32>()?
+        );
         Ok(())
     }
 
@@ -263,8 +267,13 @@ mod tests {
     #[test]
     fn gamma_zero_outputs_beta() -> Result<()> {
         let (m, f) = setup(3, 1, DType::F32)?;
-        let bias = m.get_var("generator.out.bias").ok_or_else(|| candle_core::Error::Msg("no bias".into()))?;
-        bias.set(&Tensor::new(&[-1.0f32, -1.0, -1.0, 0.5, -2.0, 3.0], &Device::Cpu)?)?;
+        let bias = m
+            .get_var("generator.out.bias")
+            .ok_or_else(|| candle_core::Error::Msg("no bias".into()))?;
+        bias.set(&Tensor::new(
+            &[-1.0f32, -1.0, -1.0, 0.5, -2.0, 3.0],
+            &Device::Cpu,
+        )?)?;
         let h = Tensor::new(&[[9.0f32, -9.0, 1.0], [2.0, 2.0, 2.0]], &Device::Cpu)?;
         let z = Tensor::new(&[[0.1f32], [-4.0]], &Device::Cpu)?;
         let y = f.forward_cond(&h, &z)?.to_vec2::<f32>()?;
@@ -292,7 +301,9 @@ mod tests {
             // Give the zero-initialized output layer nonzero values so every path is exercised.
             for (name, v) in m.vars() {
                 let n = v.elem_count();
-                let vals: Vec<f64> = (0..n).map(|i| 0.3 * ((i as f64) * 1.7 + name.len() as f64).sin()).collect();
+                let vals: Vec<f64> = (0..n)
+                    .map(|i| 0.3 * ((i as f64) * 1.7 + name.len() as f64).sin())
+                    .collect();
                 v.set(&Tensor::from_vec(vals, v.shape(), &dev)?)?;
             }
             let h = Tensor::new(&[[0.5f64, -1.0, 2.0], [1.5, 0.2, -0.3]], &dev)?;
@@ -337,9 +348,15 @@ mod tests {
         let x = Tensor::new(&[[1.0f32, 2.0]], &dev)?;
         let z = Tensor::new(&[[10.0f32]], &dev)?;
         // fresh FiLM = identity, so y = pi_1([x, z]) = [1 + 10, 2 + 10]
-        assert_eq!(fs.forward_cond(&x, &z)?.to_vec2::<f32>()?, vec![vec![11.0, 12.0]]);
+        assert_eq!(
+            fs.forward_cond(&x, &z)?.to_vec2::<f32>()?,
+            vec![vec![11.0, 12.0]]
+        );
         let _unused: Option<Var> = m.get_var("film.generator.out.weight");
-        assert_eq!(m.names(), vec!["film.generator.out.weight", "film.generator.out.bias"]);
+        assert_eq!(
+            m.names(),
+            vec!["film.generator.out.weight", "film.generator.out.bias"]
+        );
         Ok(())
     }
 

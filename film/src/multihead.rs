@@ -31,7 +31,9 @@ impl MultiHeadConfig {
     /// Checks all sizes are `>= 1`.
     pub fn validate(&self) -> crate::Result<()> {
         if self.in_dim == 0 || self.out_dim == 0 || self.num_heads == 0 {
-            return Err(FilmError::InvalidConfig(format!("multihead sizes must be >= 1, got {self:?}")));
+            return Err(FilmError::InvalidConfig(format!(
+                "multihead sizes must be >= 1, got {self:?}"
+            )));
         }
         Ok(())
     }
@@ -74,7 +76,11 @@ pub fn multihead_with_init(
     vb: VarBuilder,
 ) -> Result<MultiHead> {
     cfg.validate()?;
-    let weight = vb.get_with_hints((cfg.num_heads, cfg.out_dim, cfg.in_dim), "weight", weight_init)?;
+    let weight = vb.get_with_hints(
+        (cfg.num_heads, cfg.out_dim, cfg.in_dim),
+        "weight",
+        weight_init,
+    )?;
     let bias = vb.get_with_hints((cfg.num_heads, cfg.out_dim), "bias", bias_init)?;
     Ok(MultiHead { weight, bias, cfg })
 }
@@ -140,7 +146,10 @@ impl MultiHead {
         }
         let all = self.forward_all(x)?;
         let m = self.cfg.out_dim;
-        let gidx = idx.reshape((b, 1, 1))?.broadcast_as((b, 1, m))?.contiguous()?;
+        let gidx = idx
+            .reshape((b, 1, 1))?
+            .broadcast_as((b, 1, m))?
+            .contiguous()?;
         all.gather(&gidx, 1)?.squeeze(1)
     }
 
@@ -161,8 +170,19 @@ mod tests {
     fn row_routing_equals_each_head_alone() -> Result<()> {
         let dev = Device::Cpu;
         let m = SeededVarMap::new(5);
-        let mh = multihead(MultiHeadConfig::new(3, 2, 4), m.var_builder(DType::F32, &dev))?;
-        let x = Tensor::new(&[[1.0f32, 2.0, 3.0], [-1.0, 0.5, 0.0], [0.2, 0.2, 0.2], [4.0, -3.0, 1.0]], &dev)?;
+        let mh = multihead(
+            MultiHeadConfig::new(3, 2, 4),
+            m.var_builder(DType::F32, &dev),
+        )?;
+        let x = Tensor::new(
+            &[
+                [1.0f32, 2.0, 3.0],
+                [-1.0, 0.5, 0.0],
+                [0.2, 0.2, 0.2],
+                [4.0, -3.0, 1.0],
+            ],
+            &dev,
+        )?;
         let heads = [2u32, 0, 3, 2];
         let y = mh.forward_select(&x, &heads)?.to_vec2::<f32>()?;
         for (r, &k) in heads.iter().enumerate() {
@@ -181,10 +201,15 @@ mod tests {
     fn gradients_only_reach_selected_heads() -> Result<()> {
         let dev = Device::Cpu;
         let m = SeededVarMap::new(5);
-        let mh = multihead(MultiHeadConfig::new(3, 2, 4), m.var_builder(DType::F32, &dev))?;
+        let mh = multihead(
+            MultiHeadConfig::new(3, 2, 4),
+            m.var_builder(DType::F32, &dev),
+        )?;
         let x = Tensor::new(&[[1.0f32, 2.0, 3.0], [-1.0, 0.5, 0.0]], &dev)?;
         let g = mh.forward_select(&x, &[1, 3])?.sum_all()?.backward()?;
-        let gw = g.get(mh.weight()).ok_or_else(|| candle_core::Error::Msg("no grad".into()))?;
+        let gw = g
+            .get(mh.weight())
+            .ok_or_else(|| candle_core::Error::Msg("no grad".into()))?;
         let norms = gw.sqr()?.sum((1, 2))?.to_vec1::<f32>()?;
         assert_eq!(norms[0], 0.0);
         assert_eq!(norms[2], 0.0);
@@ -195,7 +220,10 @@ mod tests {
     #[test]
     fn out_of_range_head_errors() -> Result<()> {
         let m = SeededVarMap::new(5);
-        let mh = multihead(MultiHeadConfig::new(3, 2, 4), m.var_builder(DType::F32, &Device::Cpu))?;
+        let mh = multihead(
+            MultiHeadConfig::new(3, 2, 4),
+            m.var_builder(DType::F32, &Device::Cpu),
+        )?;
         let x = Tensor::zeros((1, 3), DType::F32, &Device::Cpu)?;
         assert!(mh.forward_select(&x, &[4]).is_err());
         Ok(())

@@ -10,8 +10,8 @@
 use candle_core::{DType, Device, Module, Result, Tensor, Var};
 use candle_nn::Linear;
 use film::{
-    film as film_layer, film_star, ConditionedModule, ContinuousEncoder, Film, FilmConfig, FilmStar, MultiHead,
-    MultiHeadConfig, OneHotEncoder, SeededVarMap,
+    film as film_layer, film_star, ConditionedModule, ContinuousEncoder, Film, FilmConfig,
+    FilmStar, MultiHead, MultiHeadConfig, OneHotEncoder, SeededVarMap,
 };
 
 use crate::config::{Architecture, PolicyConfig};
@@ -196,7 +196,12 @@ impl NaiveC {
     pub fn new(cfg: &PolicyConfig, seed: u64) -> crate::Result<Self> {
         let core = PolicyCore::new(cfg, SeededVarMap::new(seed))?;
         let vb = core.vars.var_builder(DType::F32, &Device::Cpu);
-        let (n, c, w, a) = (cfg.obs_dim, cfg.encoded_cond_dim(), cfg.hidden, cfg.action_dim);
+        let (n, c, w, a) = (
+            cfg.obs_dim,
+            cfg.encoded_cond_dim(),
+            cfg.hidden,
+            cfg.action_dim,
+        );
         let fc1 = Dense::new(n + c, w, cfg.activation, vb.pp("fc1"))?;
         let fc2 = Dense::new(w, w, cfg.activation, vb.pp("fc2"))?;
         let out = output_linear(w, a, POLICY_OUT_GAIN, vb.pp("out"))?;
@@ -210,7 +215,8 @@ impl NaiveC {
 
     fn forward_encoded(&self, x: &Tensor, e: &Tensor, _z: &Tensor) -> Result<Tensor> {
         let xe = Tensor::cat(&[x, e], 1)?;
-        self.out.forward(&self.fc2.forward(&self.fc1.forward(&xe)?)?)
+        self.out
+            .forward(&self.fc2.forward(&self.fc1.forward(&xe)?)?)
     }
 }
 impl_policy_common!(NaiveC);
@@ -231,7 +237,12 @@ impl NaiveD {
     pub fn new(cfg: &PolicyConfig, seed: u64) -> crate::Result<Self> {
         let core = PolicyCore::new(cfg, SeededVarMap::new(seed))?;
         let vb = core.vars.var_builder(DType::F32, &Device::Cpu);
-        let (n, c, w, a) = (cfg.obs_dim, cfg.encoded_cond_dim(), cfg.hidden, cfg.action_dim);
+        let (n, c, w, a) = (
+            cfg.obs_dim,
+            cfg.encoded_cond_dim(),
+            cfg.hidden,
+            cfg.action_dim,
+        );
         let fc1 = Dense::new(n + c, w, cfg.activation, vb.pp("fc1"))?;
         let fc2 = Dense::new(w, w, cfg.activation, vb.pp("fc2"))?;
         let out = output_linear(w, a, POLICY_OUT_GAIN, vb.pp("out"))?;
@@ -245,7 +256,8 @@ impl NaiveD {
 
     fn forward_encoded(&self, x: &Tensor, e: &Tensor, _z: &Tensor) -> Result<Tensor> {
         let xe = Tensor::cat(&[x, e], 1)?;
-        self.out.forward(&self.fc2.forward(&self.fc1.forward(&xe)?)?)
+        self.out
+            .forward(&self.fc2.forward(&self.fc1.forward(&xe)?)?)
     }
 }
 impl_policy_common!(NaiveD);
@@ -322,7 +334,12 @@ impl FilmC {
     pub fn new(cfg: &PolicyConfig, seed: u64) -> crate::Result<Self> {
         let core = PolicyCore::new(cfg, SeededVarMap::new(seed))?;
         let vb = core.vars.var_builder(DType::F32, &Device::Cpu);
-        let (n, c, w, a) = (cfg.obs_dim, cfg.encoded_cond_dim(), cfg.hidden, cfg.action_dim);
+        let (n, c, w, a) = (
+            cfg.obs_dim,
+            cfg.encoded_cond_dim(),
+            cfg.hidden,
+            cfg.action_dim,
+        );
         let fc1 = Dense::new(n, w, cfg.activation, vb.pp("fc1"))?;
         let film = film_layer(
             FilmConfig::new(w, c).with_generator(cfg.film_generator),
@@ -478,7 +495,10 @@ impl Policy {
 
     /// The current value of the variable `name` (see the crate docs for the names).
     pub fn tensor(&self, name: &str) -> Option<Tensor> {
-        self.core().vars.get_var(name).map(|v| v.as_tensor().clone())
+        self.core()
+            .vars
+            .get_var(name)
+            .map(|v| v.as_tensor().clone())
     }
 }
 

@@ -160,7 +160,7 @@ impl ConditioningSpec {
         for r in &self.ranges {
             r.validate()?;
         }
-        if self.bins.iter().any(|&k| k == 0) {
+        if self.bins.contains(&0) {
             return Err(PolicyError::InvalidConfig("bin counts must be >= 1".into()));
         }
         Ok(())
@@ -248,7 +248,9 @@ impl PolicyConfig {
             )));
         }
         if !self.log_std_init.is_finite() {
-            return Err(PolicyError::InvalidConfig("log_std_init must be finite".into()));
+            return Err(PolicyError::InvalidConfig(
+                "log_std_init must be finite".into(),
+            ));
         }
         if matches!(
             self.architecture,
@@ -356,6 +358,9 @@ mod tests {
         assert!(bad.validate().is_err());
         bad.architecture = Architecture::Fixed;
         assert!(bad.validate().is_ok());
-        assert_eq!(ValueConfig::for_policy(&PolicyConfig::default()).hidden, 512);
+        assert_eq!(
+            ValueConfig::for_policy(&PolicyConfig::default()).hidden,
+            512
+        );
     }
 }

@@ -15,7 +15,7 @@ use film::{Activation, ContinuousEncoder, OneHotEncoder};
 
 use crate::arch::Policy;
 use crate::config::Architecture;
-use crate::kernels::{pad8, simd_available, DenseF32};
+use crate::kernels::{DenseF32, Kernel};
 use crate::{PolicyError, Result};
 
 #[derive(Debug, Clone)]
@@ -50,8 +50,9 @@ pub struct DeployPolicy {
     fc1: DenseF32,
     film: Option<FilmF32>,
     fc2: DenseF32,
-    out: DenseF32,
-    simd: bool,
+    /// The mean head; `multihead-d` has one per joint bin.
+    out: Vec<DenseF32>,
+    kernel: Kernel,
     // scratch (padded, pads stay zero)
     xin: Vec<f32>,
     enc: Vec<f32>,
@@ -60,6 +61,7 @@ pub struct DeployPolicy {
     gb: Vec<f32>,
     h1: Vec<f32>,
     h2: Vec<f32>,
+    yout: Vec<f32>,
 }
 
 fn dense(p: &Policy, prefix: &str) -> Result<DenseF32> {
@@ -99,9 +101,15 @@ impl DeployPolicy {
         let c = cfg.encoded_cond_dim();
         let concat_cond = matches!(
             arch,
-            Architecture::NaiveC | Architecture::NaiveD | Architecture::FilmStarC | Architecture::FilmStarD
+            Architecture::NaiveC
+                | Architecture::NaiveD
+                | Architecture::FilmStarC
+                | Architecture::FilmStarD
         );
-        let film = if matches!(arch, Architecture::FilmC | Architecture::FilmStarC | Architecture::FilmStarD) {
+        let film = if matches!(
+            arch,
+            Architecture::FilmC | Architecture::FilmStarC | Architecture::FilmStarD
+        ) {
             let mut hidden = Vec::new();
             let mut activation = Activation::Identity;
             if let film::GeneratorConfig::Mlp {
@@ -123,13 +131,38 @@ impl DeployPolicy {
         } else {
             None
         };
-        let out = dense(p, if arch == Architecture::MultiheadD { "heads" } else { "out" })?;
-        let gen_w = film
+        let out = if arch == Architecture::MultiheadD {
+            let wt = p
+                .tensor("heads.weight")
+                .ok_or_else(|| PolicyError::MissingTensor {
+                    path: "<policy>".into(),
+                    name: "heads.weight".into(),
+                })?;
+            let bt = p
+                .tensor("heads.bias")
+                .ok_or_else(|| PolicyError::MissingTensor {
+                    path: "<policy>".into(),
+                    name: "heads.bias".into(),
+                })?;
+            let h = wt.dim(0)?;
+            let mut heads = Vec::with_capacity(h);
+            for k in 0..h {
+                let wk = wt.get(k)?.flatten_all()?.to_vec1::<f32>()?;
+                let bk = bt.get(k)?.to_vec1::<f32>()?;
+                heads.push(DenseF32::new(&wk, &bk, a, w));
+            }
+            heads
+        } else {
+            vec![dense(p, "out")?]
+        };
+        let gen_pad = film
             .as_ref()
-            .and_then(|f| f.hidden.iter().map(|d| d.n_out()).max())
+            .and_then(|f| f.hidden.iter().map(|d| d.out_pad()).max())
             .unwrap_or(0);
+        let gb_pad = film.as_ref().map(|f| f.out.out_pad()).unwrap_or(0);
         let core = p.core();
         let fc1 = dense(p, "fc1")?;
+        let fc2 = dense(p, "fc2")?;
         Ok(Self {
             arch,
             obs_dim: n,
@@ -142,18 +175,19 @@ impl DeployPolicy {
             cont: core.continuous_encoder().clone(),
             onehot: core.one_hot_encoder().clone(),
             concat_cond,
-            xin: vec![0.0; fc1.stride()],
+            xin: vec![0.0; n + if concat_cond { c } else { 0 }],
+            h1: vec![0.0; fc1.out_pad()],
             fc1,
             film,
-            fc2: dense(p, "fc2")?,
+            h2: vec![0.0; fc2.out_pad()],
+            fc2,
+            yout: vec![0.0; out[0].out_pad()],
             out,
-            simd: simd_available(),
-            enc: vec![0.0; pad8(c.max(1))],
-            gen_a: vec![0.0; pad8(gen_w.max(1))],
-            gen_b: vec![0.0; pad8(gen_w.max(1))],
-            gb: vec![0.0; 2 * w],
-            h1: vec![0.0; pad8(w)],
-            h2: vec![0.0; pad8(w)],
+            kernel: Kernel::detect(),
+            enc: vec![0.0; c.max(1)],
+            gen_a: vec![0.0; gen_pad],
+            gen_b: vec![0.0; gen_pad],
+            gb: vec![0.0; gb_pad],
         })
     }
 
@@ -182,9 +216,20 @@ impl DeployPolicy {
         self.action_dim
     }
 
-    /// Uses the portable kernel even where AVX2+FMA is available (for testing and timing).
-    pub fn force_portable(&mut self, portable: bool) {
-        self.simd = !portable && simd_available();
+    /// The matrix kernel in use (the fastest one the CPU supports, unless set).
+    pub fn kernel(&self) -> Kernel {
+        self.kernel
+    }
+
+    /// Selects the matrix kernel (for testing and timing). Errors if the CPU lacks it.
+    pub fn set_kernel(&mut self, kernel: Kernel) -> Result<()> {
+        if !kernel.is_supported() {
+            return Err(PolicyError::InvalidConfig(format!(
+                "{kernel:?} kernel not supported by this CPU"
+            )));
+        }
+        self.kernel = kernel;
+        Ok(())
     }
 
     /// Mean action for one raw observation and raw conditioning row.
@@ -195,7 +240,11 @@ impl DeployPolicy {
         let (n, w, a) = (self.obs_dim, self.width, self.action_dim);
         let check = |what, expected, got| {
             if expected != got {
-                Err(PolicyError::Shape { what, expected, got })
+                Err(PolicyError::Shape {
+                    what,
+                    expected,
+                    got,
+                })
             } else {
                 Ok(())
             }
@@ -206,8 +255,8 @@ impl DeployPolicy {
         if uses_cond {
             check("deploy cond", self.cond_dim, cond.len())?;
         }
-        for i in 0..n {
-            self.xin[i] = (obs[i] - self.mean[i]) / self.std[i];
+        for (((x, &o), &m), &s) in self.xin.iter_mut().zip(obs).zip(&self.mean).zip(&self.std) {
+            *x = (o - m) / s;
         }
         let c = if !uses_cond {
             0
@@ -223,39 +272,40 @@ impl DeployPolicy {
         if self.concat_cond {
             self.xin[n..n + c].copy_from_slice(&self.enc[..c]);
         }
-        let simd = self.simd;
-        self.fc1.forward(&self.xin, &mut self.h1, simd);
+        let kernel = self.kernel;
+        self.fc1.forward(&self.xin, &mut self.h1, kernel);
         self.activation.apply_slice(&mut self.h1[..w]);
         if let Some(f) = &self.film {
             if f.hidden.is_empty() {
-                f.out.forward(&self.enc, &mut self.gb, simd);
+                f.out.forward(&self.enc, &mut self.gb, kernel);
             } else {
                 let (mut src, mut dst) = (&mut self.gen_a, &mut self.gen_b);
                 for (i, l) in f.hidden.iter().enumerate() {
                     let m = l.n_out();
                     if i == 0 {
-                        l.forward(&self.enc, &mut dst[..m], simd);
+                        l.forward(&self.enc, dst, kernel);
                     } else {
-                        l.forward(src, &mut dst[..m], simd);
+                        l.forward(src, dst, kernel);
                     }
                     f.activation.apply_slice(&mut dst[..m]);
                     std::mem::swap(&mut src, &mut dst);
                 }
-                f.out.forward(src, &mut self.gb, simd);
+                f.out.forward(src, &mut self.gb, kernel);
             }
             for i in 0..w {
                 let gamma = self.gb[i] + 1.0;
                 self.h1[i] = self.h1[i] * gamma + self.gb[w + i];
             }
         }
-        self.fc2.forward(&self.h1, &mut self.h2, simd);
+        self.fc2.forward(&self.h1, &mut self.h2, kernel);
         self.activation.apply_slice(&mut self.h2[..w]);
-        let row0 = if self.arch == Architecture::MultiheadD {
-            self.onehot.joint_bin(cond) * a
+        let head = if self.arch == Architecture::MultiheadD {
+            self.onehot.joint_bin(cond)
         } else {
             0
         };
-        self.out.forward_rows(&self.h2, action_out, row0, simd);
+        self.out[head].forward(&self.h2, &mut self.yout, kernel);
+        action_out.copy_from_slice(&self.yout[..a]);
         Ok(())
     }
 }

@@ -77,11 +77,21 @@ mod tests {
             Tensor::new(&[[0.0f32, 1.0]], &Device::Cpu)?,
             Tensor::new(&[0.0f32, 2.0f32.ln()], &Device::Cpu)?,
         );
-        let lp = d.log_prob(&Tensor::new(&[[1.0f32, 1.0]], &Device::Cpu)?)?.to_vec1::<f32>()?;
+        let lp = d
+            .log_prob(&Tensor::new(&[[1.0f32, 1.0]], &Device::Cpu)?)?
+            .to_vec1::<f32>()?;
         // dim0: -1.4189385; dim1 (sigma 2, x = mu): -ln 2 - 0.9189385
-        approx::assert_abs_diff_eq!(lp[0], -1.418_938_5 - 0.693_147_2 - 0.918_938_5, epsilon = 1e-5);
+        approx::assert_abs_diff_eq!(
+            lp[0],
+            -1.418_938_5 - std::f32::consts::LN_2 - 0.918_938_5,
+            epsilon = 1e-5
+        );
         let h = d.entropy()?.to_scalar::<f32>()?;
-        approx::assert_abs_diff_eq!(h, 2.0 * 1.418_938_5 + 0.693_147_2, epsilon = 1e-5);
+        approx::assert_abs_diff_eq!(
+            h,
+            2.0 * 1.418_938_5 + std::f32::consts::LN_2,
+            epsilon = 1e-5
+        );
         Ok(())
     }
 }

@@ -52,17 +52,21 @@ pub fn save_tensors(
     }
     let mut views = Vec::with_capacity(raw.len());
     for (name, shape, bytes) in &raw {
-        let view = TensorView::new(Dtype::F32, shape.clone(), bytes).map_err(|e| PolicyError::Format {
-            path: p2s(path),
-            reason: e.to_string(),
-        })?;
+        let view =
+            TensorView::new(Dtype::F32, shape.clone(), bytes).map_err(|e| PolicyError::Format {
+                path: p2s(path),
+                reason: e.to_string(),
+            })?;
         views.push((name.as_str(), view));
     }
     let data = safetensors::serialize(views, &Some(metadata)).map_err(|e| PolicyError::Format {
         path: p2s(path),
         reason: e.to_string(),
     })?;
-    let dir = path.parent().filter(|d| !d.as_os_str().is_empty()).unwrap_or(Path::new("."));
+    let dir = path
+        .parent()
+        .filter(|d| !d.as_os_str().is_empty())
+        .unwrap_or(Path::new("."));
     let file_name = path
         .file_name()
         .map(|f| f.to_string_lossy().into_owned())
@@ -167,10 +171,13 @@ fn restore(
     obs_dim: usize,
 ) -> Result<ObsNormalizer> {
     let get = |name: &str, shape: &[usize]| -> Result<&Tensor> {
-        let t = f.tensors.get(name).ok_or_else(|| PolicyError::MissingTensor {
-            path: p2s(path),
-            name: name.into(),
-        })?;
+        let t = f
+            .tensors
+            .get(name)
+            .ok_or_else(|| PolicyError::MissingTensor {
+                path: p2s(path),
+                name: name.into(),
+            })?;
         if t.dims() != shape {
             return Err(PolicyError::TensorShape {
                 path: p2s(path),
@@ -200,14 +207,23 @@ fn restore(
     ObsNormalizer::new(obs_dim, &mean, &std)
 }
 
-fn with_norm(vars: Vec<(String, candle_core::Var)>, norm: &ObsNormalizer) -> Result<Vec<(String, Tensor)>> {
+fn with_norm(
+    vars: Vec<(String, candle_core::Var)>,
+    norm: &ObsNormalizer,
+) -> Result<Vec<(String, Tensor)>> {
     let mut t: Vec<(String, Tensor)> = vars
         .into_iter()
         .map(|(n, v)| (n, v.as_tensor().clone()))
         .collect();
     let n = norm.mean().len();
-    t.push((OBS_NORM_MEAN.into(), Tensor::from_slice(norm.mean(), n, &Device::Cpu)?));
-    t.push((OBS_NORM_STD.into(), Tensor::from_slice(norm.std(), n, &Device::Cpu)?));
+    t.push((
+        OBS_NORM_MEAN.into(),
+        Tensor::from_slice(norm.mean(), n, &Device::Cpu)?,
+    ));
+    t.push((
+        OBS_NORM_STD.into(),
+        Tensor::from_slice(norm.std(), n, &Device::Cpu)?,
+    ));
     Ok(t)
 }
 
@@ -222,7 +238,8 @@ fn metadata(kind: &str, config: String) -> HashMap<String, String> {
 impl Policy {
     /// Saves weights, normalizer and config (in the metadata) to `path`, atomically.
     pub fn save(&self, path: impl AsRef<Path>) -> Result<()> {
-        let cfg = serde_json::to_string(self.config()).map_err(|e| PolicyError::InvalidConfig(e.to_string()))?;
+        let cfg = serde_json::to_string(self.config())
+            .map_err(|e| PolicyError::InvalidConfig(e.to_string()))?;
         let tensors = with_norm(self.named_vars(), self.core().normalizer())?;
         save_tensors(path, &tensors, metadata("policy", cfg))
     }
@@ -235,11 +252,12 @@ impl Policy {
         let path = path.as_ref();
         let f = load_tensors(path)?;
         let cfg_s = check_header(&f, path, "policy")?;
-        let cfg: PolicyConfig = serde_json::from_str(&cfg_s).map_err(|e| PolicyError::Metadata {
-            path: p2s(path),
-            key: "config",
-            reason: e.to_string(),
-        })?;
+        let cfg: PolicyConfig =
+            serde_json::from_str(&cfg_s).map_err(|e| PolicyError::Metadata {
+                path: p2s(path),
+                key: "config",
+                reason: e.to_string(),
+            })?;
         let mut p = Policy::new(&cfg, 0)?;
         let norm = restore(&f, path, &p.named_vars(), cfg.obs_dim)?;
         p.set_obs_normalizer(norm.mean(), norm.std())?;
@@ -265,7 +283,8 @@ impl Policy {
 impl ValueNet {
     /// Saves weights, normalizer and config to `path`, atomically.
     pub fn save(&self, path: impl AsRef<Path>) -> Result<()> {
-        let cfg = serde_json::to_string(self.config()).map_err(|e| PolicyError::InvalidConfig(e.to_string()))?;
+        let cfg = serde_json::to_string(self.config())
+            .map_err(|e| PolicyError::InvalidConfig(e.to_string()))?;
         let tensors = with_norm(self.named_vars(), self.normalizer())?;
         save_tensors(path, &tensors, metadata("value", cfg))
     }

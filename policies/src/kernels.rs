@@ -1,165 +1,227 @@
-//! Dense matrix-vector kernels for the deployment path (plain Rust, no allocation).
+//! Dense layer kernels for the deployment path (plain Rust, no allocation).
 //!
-//! Weights are stored row-major with each row padded to a multiple of 8 floats (zeros), and
-//! input buffers are padded the same way (zeros), so the SIMD loop has no tail. On x86-64 with
-//! AVX2 and FMA (checked once at construction) an explicit-intrinsics kernel runs eight rows
-//! at a time; elsewhere a portable loop with eight partial sums is used.
+//! A layer `y = W x + b` with `W (out, in)` is stored **transposed** (`in` rows of `out_pad`
+//! floats, `out_pad = out` rounded up to 16, padding zero), so the kernel is a sequence of
+//! `y += x_i * W^T[i, :]` updates vectorized along the outputs, with the outputs held in
+//! registers and no horizontal sums. Output buffers hold `out_pad` floats; the padded outputs
+//! are exactly 0. Three kernels, chosen once at construction by run-time CPU detection:
+//! AVX-512F, AVX2+FMA (explicit intrinsics) and a portable loop.
 
-/// Rounds `n` up to a multiple of 8.
-pub(crate) fn pad8(n: usize) -> usize {
-    n.div_ceil(8) * 8
+/// Rounds `n` up to a multiple of 16.
+pub(crate) fn pad16(n: usize) -> usize {
+    n.div_ceil(16) * 16
 }
 
-/// `y = W x + b` with `W (out, in)` stored padded.
+/// Which kernel to run.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Kernel {
+    /// AVX-512F, 16 lanes.
+    Avx512,
+    /// AVX2 + FMA, 8 lanes.
+    Avx2,
+    /// Portable Rust (auto-vectorized by the compiler for the build target).
+    Portable,
+}
+
+impl Kernel {
+    /// The fastest kernel this CPU supports.
+    pub fn detect() -> Self {
+        #[cfg(target_arch = "x86_64")]
+        {
+            if std::arch::is_x86_feature_detected!("avx512f") {
+                return Kernel::Avx512;
+            }
+            if std::arch::is_x86_feature_detected!("avx2")
+                && std::arch::is_x86_feature_detected!("fma")
+            {
+                return Kernel::Avx2;
+            }
+        }
+        Kernel::Portable
+    }
+
+    /// Whether this CPU can run `self`.
+    pub fn is_supported(&self) -> bool {
+        match self {
+            Kernel::Portable => true,
+            #[cfg(target_arch = "x86_64")]
+            Kernel::Avx512 => std::arch::is_x86_feature_detected!("avx512f"),
+            #[cfg(target_arch = "x86_64")]
+            Kernel::Avx2 => {
+                std::arch::is_x86_feature_detected!("avx2")
+                    && std::arch::is_x86_feature_detected!("fma")
+            }
+            #[cfg(not(target_arch = "x86_64"))]
+            _ => false,
+        }
+    }
+}
+
+/// `y = W x + b`, stored transposed and padded.
 #[derive(Debug, Clone)]
 pub(crate) struct DenseF32 {
-    w: Vec<f32>,
+    wt: Vec<f32>,
     b: Vec<f32>,
-    stride: usize,
+    n_in: usize,
     n_out: usize,
+    out_pad: usize,
 }
 
 impl DenseF32 {
     /// From a row-major `(out, in)` weight and an `out` bias.
     pub(crate) fn new(w: &[f32], b: &[f32], n_out: usize, n_in: usize) -> Self {
-        let stride = pad8(n_in);
-        let mut wp = vec![0f32; n_out * stride];
+        let out_pad = pad16(n_out);
+        let mut wt = vec![0f32; n_in * out_pad];
         for r in 0..n_out {
-            wp[r * stride..r * stride + n_in].copy_from_slice(&w[r * n_in..(r + 1) * n_in]);
+            for i in 0..n_in {
+                wt[i * out_pad + r] = w[r * n_in + i];
+            }
         }
+        let mut bp = vec![0f32; out_pad];
+        bp[..n_out].copy_from_slice(&b[..n_out]);
         Self {
-            w: wp,
-            b: b.to_vec(),
-            stride,
+            wt,
+            b: bp,
+            n_in,
             n_out,
+            out_pad,
         }
-    }
-
-    pub(crate) fn stride(&self) -> usize {
-        self.stride
     }
 
     pub(crate) fn n_out(&self) -> usize {
         self.n_out
     }
 
-    /// `y[..] = W[rows] x + b[rows]` for the row range `rows.start .. rows.start + y.len()`.
+    /// Length an output buffer must have.
+    pub(crate) fn out_pad(&self) -> usize {
+        self.out_pad
+    }
+
+    /// `y[..out_pad] = W x[..in] + b` (padded outputs are 0).
     ///
-    /// `x` must hold at least `stride` floats with zeros (or finite values) past `n_in`.
+    /// # Panics
+    /// If `x.len() < in` or `y.len() < out_pad` (buffer sizes are fixed at construction).
     #[inline]
-    pub(crate) fn forward_rows(&self, x: &[f32], y: &mut [f32], row0: usize, simd: bool) {
-        let n = y.len();
-        assert!(x.len() >= self.stride && row0 + n <= self.n_out);
-        let w = &self.w[row0 * self.stride..(row0 + n) * self.stride];
-        let b = &self.b[row0..row0 + n];
-        #[cfg(target_arch = "x86_64")]
-        {
-            if simd {
-                // SAFETY: `simd` is only true when AVX2 and FMA were detected at run time
-                // (`simd_available`); slice bounds are checked above and inside.
-                unsafe { avx2::matvec(w, b, &x[..self.stride], y, self.stride) };
-                return;
-            }
+    pub(crate) fn forward(&self, x: &[f32], y: &mut [f32], kernel: Kernel) {
+        let (x, y) = (&x[..self.n_in], &mut y[..self.out_pad]);
+        match kernel {
+            #[cfg(target_arch = "x86_64")]
+            // SAFETY: `Kernel::Avx512` is only selected after run-time detection of AVX-512F
+            // (`DeployPolicy` checks `is_supported`); slice lengths were fixed just above.
+            Kernel::Avx512 => unsafe { x86::avx512(&self.wt, &self.b, x, y) },
+            #[cfg(target_arch = "x86_64")]
+            // SAFETY: as above, for AVX2 + FMA.
+            Kernel::Avx2 => unsafe { x86::avx2(&self.wt, &self.b, x, y) },
+            _ => portable(&self.wt, &self.b, x, y),
         }
-        let _ = simd;
-        portable_matvec(w, b, &x[..self.stride], y, self.stride);
-    }
-
-    /// `y = W x + b` (all rows).
-    #[inline]
-    pub(crate) fn forward(&self, x: &[f32], y: &mut [f32], simd: bool) {
-        let n = self.n_out;
-        self.forward_rows(x, &mut y[..n], 0, simd);
     }
 }
 
-/// Whether the SIMD kernel can run on this CPU.
-pub(crate) fn simd_available() -> bool {
-    #[cfg(target_arch = "x86_64")]
-    {
-        std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma")
-    }
-    #[cfg(not(target_arch = "x86_64"))]
-    {
-        false
-    }
-}
-
-fn portable_matvec(w: &[f32], b: &[f32], x: &[f32], y: &mut [f32], stride: usize) {
-    for (r, yr) in y.iter_mut().enumerate() {
-        let row = &w[r * stride..(r + 1) * stride];
-        let mut acc = [0f32; 8];
-        for (wc, xc) in row.chunks_exact(8).zip(x.chunks_exact(8)) {
-            for l in 0..8 {
-                acc[l] += wc[l] * xc[l];
-            }
+fn portable(wt: &[f32], b: &[f32], x: &[f32], y: &mut [f32]) {
+    let n = y.len();
+    y.copy_from_slice(b);
+    for (i, &xi) in x.iter().enumerate() {
+        let row = &wt[i * n..(i + 1) * n];
+        for (yj, wj) in y.iter_mut().zip(row) {
+            *yj += xi * wj;
         }
-        *yr = b[r] + acc.iter().sum::<f32>();
     }
 }
 
 #[cfg(target_arch = "x86_64")]
-mod avx2 {
+mod x86 {
     use std::arch::x86_64::*;
 
-    #[inline]
-    #[target_feature(enable = "avx2,fma")]
-    unsafe fn hsum(v: __m256) -> f32 {
-        let lo = _mm256_castps256_ps128(v);
-        let hi = _mm256_extractf128_ps(v, 1);
-        let s = _mm_add_ps(lo, hi);
-        let s = _mm_add_ps(s, _mm_movehl_ps(s, s));
-        let s = _mm_add_ss(s, _mm_shuffle_ps(s, s, 1));
-        _mm_cvtss_f32(s)
-    }
-
-    #[inline]
-    #[target_feature(enable = "avx2,fma")]
-    unsafe fn rows<const R: usize>(w: *const f32, x: *const f32, stride: usize, out: &mut [f32; R]) {
-        let mut acc = [_mm256_setzero_ps(); R];
-        let mut i = 0;
-        while i < stride {
-            let xv = _mm256_loadu_ps(x.add(i));
-            for (r, a) in acc.iter_mut().enumerate() {
-                *a = _mm256_fmadd_ps(_mm256_loadu_ps(w.add(r * stride + i)), xv, *a);
+    /// # Safety
+    /// Requires AVX-512F; `y.len() % 16 == 0`, `b.len() == y.len()`, `wt.len() == x.len() * y.len()`.
+    #[target_feature(enable = "avx512f")]
+    pub(super) unsafe fn avx512(wt: &[f32], b: &[f32], x: &[f32], y: &mut [f32]) {
+        let n = y.len();
+        assert!(n.is_multiple_of(16) && b.len() == n && wt.len() == x.len() * n);
+        let (wp, bp, yp) = (wt.as_ptr(), b.as_ptr(), y.as_mut_ptr());
+        let mut o = 0;
+        while o + 128 <= n {
+            let mut acc = [_mm512_setzero_ps(); 8];
+            for (v, a) in acc.iter_mut().enumerate() {
+                *a = _mm512_loadu_ps(bp.add(o + 16 * v));
             }
-            i += 8;
+            for (i, &xi) in x.iter().enumerate() {
+                let xv = _mm512_set1_ps(xi);
+                let r = wp.add(i * n + o);
+                for (v, a) in acc.iter_mut().enumerate() {
+                    *a = _mm512_fmadd_ps(_mm512_loadu_ps(r.add(16 * v)), xv, *a);
+                }
+            }
+            for (v, a) in acc.iter().enumerate() {
+                _mm512_storeu_ps(yp.add(o + 16 * v), *a);
+            }
+            o += 128;
         }
-        for r in 0..R {
-            out[r] = hsum(acc[r]);
+        while o < n {
+            // One output vector: split the input sum over 4 chains to hide FMA latency.
+            let mut acc = [_mm512_setzero_ps(); 4];
+            let mut i = 0;
+            while i + 4 <= x.len() {
+                for (k, a) in acc.iter_mut().enumerate() {
+                    let xv = _mm512_set1_ps(x[i + k]);
+                    *a = _mm512_fmadd_ps(_mm512_loadu_ps(wp.add((i + k) * n + o)), xv, *a);
+                }
+                i += 4;
+            }
+            while i < x.len() {
+                let xv = _mm512_set1_ps(x[i]);
+                acc[0] = _mm512_fmadd_ps(_mm512_loadu_ps(wp.add(i * n + o)), xv, acc[0]);
+                i += 1;
+            }
+            let s = _mm512_add_ps(_mm512_add_ps(acc[0], acc[1]), _mm512_add_ps(acc[2], acc[3]));
+            _mm512_storeu_ps(yp.add(o), _mm512_add_ps(_mm512_loadu_ps(bp.add(o)), s));
+            o += 16;
         }
     }
 
     /// # Safety
-    /// Requires AVX2 and FMA. `w` holds `y.len() * stride` floats, `x` at least `stride`,
-    /// `b` at least `y.len()`, and `stride % 8 == 0`.
+    /// Requires AVX2 and FMA; `y.len() % 8 == 0`, `b.len() == y.len()`, `wt.len() == x.len() * y.len()`.
     #[target_feature(enable = "avx2,fma")]
-    pub(super) unsafe fn matvec(w: &[f32], b: &[f32], x: &[f32], y: &mut [f32], stride: usize) {
+    pub(super) unsafe fn avx2(wt: &[f32], b: &[f32], x: &[f32], y: &mut [f32]) {
         let n = y.len();
-        assert!(stride % 8 == 0 && w.len() >= n * stride && x.len() >= stride && b.len() >= n);
-        let (wp, xp) = (w.as_ptr(), x.as_ptr());
-        let mut r = 0;
-        while r + 8 <= n {
-            let mut o = [0f32; 8];
-            rows::<8>(wp.add(r * stride), xp, stride, &mut o);
-            for k in 0..8 {
-                y[r + k] = b[r + k] + o[k];
+        assert!(n.is_multiple_of(8) && b.len() == n && wt.len() == x.len() * n);
+        let (wp, bp, yp) = (wt.as_ptr(), b.as_ptr(), y.as_mut_ptr());
+        let mut o = 0;
+        while o + 64 <= n {
+            let mut acc = [_mm256_setzero_ps(); 8];
+            for (v, a) in acc.iter_mut().enumerate() {
+                *a = _mm256_loadu_ps(bp.add(o + 8 * v));
             }
-            r += 8;
-        }
-        while r + 4 <= n {
-            let mut o = [0f32; 4];
-            rows::<4>(wp.add(r * stride), xp, stride, &mut o);
-            for k in 0..4 {
-                y[r + k] = b[r + k] + o[k];
+            for (i, &xi) in x.iter().enumerate() {
+                let xv = _mm256_set1_ps(xi);
+                let r = wp.add(i * n + o);
+                for (v, a) in acc.iter_mut().enumerate() {
+                    *a = _mm256_fmadd_ps(_mm256_loadu_ps(r.add(8 * v)), xv, *a);
+                }
             }
-            r += 4;
+            for (v, a) in acc.iter().enumerate() {
+                _mm256_storeu_ps(yp.add(o + 8 * v), *a);
+            }
+            o += 64;
         }
-        while r < n {
-            let mut o = [0f32; 1];
-            rows::<1>(wp.add(r * stride), xp, stride, &mut o);
-            y[r] = b[r] + o[0];
-            r += 1;
+        while o < n {
+            let mut acc = [_mm256_setzero_ps(); 4];
+            let mut i = 0;
+            while i + 4 <= x.len() {
+                for (k, a) in acc.iter_mut().enumerate() {
+                    let xv = _mm256_set1_ps(x[i + k]);
+                    *a = _mm256_fmadd_ps(_mm256_loadu_ps(wp.add((i + k) * n + o)), xv, *a);
+                }
+                i += 4;
+            }
+            while i < x.len() {
+                let xv = _mm256_set1_ps(x[i]);
+                acc[0] = _mm256_fmadd_ps(_mm256_loadu_ps(wp.add(i * n + o)), xv, acc[0]);
+                i += 1;
+            }
+            let s = _mm256_add_ps(_mm256_add_ps(acc[0], acc[1]), _mm256_add_ps(acc[2], acc[3]));
+            _mm256_storeu_ps(yp.add(o), _mm256_add_ps(_mm256_loadu_ps(bp.add(o)), s));
+            o += 8;
         }
     }
 }
@@ -168,34 +230,44 @@ mod avx2 {
 mod tests {
     use super::*;
 
+    const KERNELS: [Kernel; 3] = [Kernel::Portable, Kernel::Avx2, Kernel::Avx512];
+
     /// W = [[1, 2, 3], [4, 5, 6]], b = [0.5, -1], x = [1, 1, 2] -> y = [9.5, 20].
     #[test]
-    fn hand_checked_both_kernels() {
+    fn hand_checked_all_kernels() {
         let d = DenseF32::new(&[1.0, 2.0, 3.0, 4.0, 5.0, 6.0], &[0.5, -1.0], 2, 3);
-        let mut x = vec![0f32; d.stride()];
-        x[..3].copy_from_slice(&[1.0, 1.0, 2.0]);
-        for simd in [false, simd_available()] {
-            let mut y = [0f32; 2];
-            d.forward(&x, &mut y, simd);
-            assert_eq!(y, [9.5, 20.0]);
+        for k in KERNELS.into_iter().filter(Kernel::is_supported) {
+            let mut y = vec![7f32; d.out_pad()];
+            d.forward(&[1.0, 1.0, 2.0], &mut y, k);
+            assert_eq!(&y[..2], &[9.5, 20.0]);
+            assert!(y[2..].iter().all(|&v| v == 0.0), "{k:?}: padding not zero");
         }
     }
 
     #[test]
-    fn simd_matches_portable_on_odd_sizes() {
-        for (n_out, n_in) in [(1, 1), (13, 31), (128, 128), (4, 130)] {
-            let w: Vec<f32> = (0..n_out * n_in).map(|i| ((i * 37 % 101) as f32 - 50.0) / 50.0).collect();
+    fn kernels_agree_on_odd_sizes() {
+        for (n_out, n_in) in [(1, 1), (13, 31), (128, 128), (4, 130), (256, 1), (300, 7)] {
+            let w: Vec<f32> = (0..n_out * n_in)
+                .map(|i| ((i * 37 % 101) as f32 - 50.0) / 50.0)
+                .collect();
             let b: Vec<f32> = (0..n_out).map(|i| i as f32 * 0.1).collect();
             let d = DenseF32::new(&w, &b, n_out, n_in);
-            let mut x = vec![0f32; d.stride()];
-            for (i, xi) in x.iter_mut().take(n_in).enumerate() {
-                *xi = ((i * 13 % 17) as f32 - 8.0) / 8.0;
+            let x: Vec<f32> = (0..n_in)
+                .map(|i| ((i * 13 % 17) as f32 - 8.0) / 8.0)
+                .collect();
+            let mut reference = vec![0f32; n_out];
+            for r in 0..n_out {
+                reference[r] = b[r] + (0..n_in).map(|i| w[r * n_in + i] * x[i]).sum::<f32>();
             }
-            let (mut y1, mut y2) = (vec![0f32; n_out], vec![0f32; n_out]);
-            d.forward(&x, &mut y1, false);
-            d.forward(&x, &mut y2, simd_available());
-            for (a, b) in y1.iter().zip(&y2) {
-                assert!((a - b).abs() <= 1e-4 * (1.0 + a.abs()), "{a} vs {b}");
+            for k in KERNELS.into_iter().filter(Kernel::is_supported) {
+                let mut y = vec![0f32; d.out_pad()];
+                d.forward(&x, &mut y, k);
+                for (a, e) in y.iter().zip(&reference) {
+                    assert!(
+                        (a - e).abs() <= 1e-4 * (1.0 + e.abs()),
+                        "{k:?} {n_out}x{n_in}: {a} vs {e}"
+                    );
+                }
             }
         }
     }

@@ -24,7 +24,12 @@ pub struct Dense {
 
 impl Dense {
     /// Builds (or loads) `weight (out, in)`, `bias (out,)` under `vb`.
-    pub fn new(in_dim: usize, out_dim: usize, activation: Activation, vb: VarBuilder) -> Result<Self> {
+    pub fn new(
+        in_dim: usize,
+        out_dim: usize,
+        activation: Activation,
+        vb: VarBuilder,
+    ) -> Result<Self> {
         Ok(Self {
             linear: candle_nn::linear(in_dim, out_dim, vb)?,
             activation,
@@ -127,7 +132,10 @@ impl ObsNormalizer {
         let (m, s) = if obs.dtype() == DType::F32 {
             (self.mean_t.clone(), self.std_t.clone())
         } else {
-            (self.mean_t.to_dtype(obs.dtype())?, self.std_t.to_dtype(obs.dtype())?)
+            (
+                self.mean_t.to_dtype(obs.dtype())?,
+                self.std_t.to_dtype(obs.dtype())?,
+            )
         };
         obs.broadcast_sub(&m)?.broadcast_div(&s)
     }

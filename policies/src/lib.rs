@@ -14,13 +14,16 @@ pub mod layers;
 pub mod policy;
 pub mod value;
 
-pub use arch::{FilmC, FilmStarC, FilmStarD, Fixed, MultiheadD, NaiveC, NaiveD, Policy, PolicyCore};
+pub use arch::{
+    FilmC, FilmStarC, FilmStarD, Fixed, MultiheadD, NaiveC, NaiveD, Policy, PolicyCore,
+};
 pub use config::{Architecture, ConditioningSpec, PolicyConfig, ValueConfig};
 pub use deploy::DeployPolicy;
 pub use distribution::DiagGaussian;
 pub use error::{PolicyError, Result};
 pub use film::{Activation, CondRange, GeneratorConfig};
 pub use io::{load_tensors, save_tensors, TensorFile};
+pub use kernels::Kernel;
 pub use layers::ObsNormalizer;
 pub use policy::{ConditionedPolicy, ValueFunction};
 pub use value::ValueNet;

@@ -39,7 +39,10 @@ pub trait ConditionedPolicy {
     /// # Shapes
     /// `obs: (b, obs_dim)`, `cond: (b, cond_dim)` -> mean `(b, action_dim)`, log-std `(action_dim,)`
     fn distribution(&self, obs: &Tensor, cond: &Tensor) -> Result<crate::DiagGaussian> {
-        Ok(crate::DiagGaussian::new(self.mean(obs, cond)?, self.log_std()))
+        Ok(crate::DiagGaussian::new(
+            self.mean(obs, cond)?,
+            self.log_std(),
+        ))
     }
 }
 

@@ -5,7 +5,9 @@ mod common;
 
 use candle_core::{Device, Tensor};
 use common::small_cfg;
-use policies::{Activation, Architecture, ConditionedPolicy, DeployPolicy, GeneratorConfig, Policy};
+use policies::{
+    Activation, Architecture, ConditionedPolicy, DeployPolicy, GeneratorConfig, Kernel, Policy,
+};
 use proptest::prelude::*;
 
 fn randomize(p: &mut Policy, seed: u64, obs_dim: usize) -> candle_core::Result<()> {
@@ -14,8 +16,12 @@ fn randomize(p: &mut Policy, seed: u64, obs_dim: usize) -> candle_core::Result<(
             .reshape(v.shape())?;
         v.set(&(v.as_tensor() + noise)?)?;
     }
-    let mean = common::pseudo(1, obs_dim, -1.0, 1.0, seed ^ 1).flatten_all()?.to_vec1::<f32>()?;
-    let std = common::pseudo(1, obs_dim, 0.2, 3.0, seed ^ 2).flatten_all()?.to_vec1::<f32>()?;
+    let mean = common::pseudo(1, obs_dim, -1.0, 1.0, seed ^ 1)
+        .flatten_all()?
+        .to_vec1::<f32>()?;
+    let std = common::pseudo(1, obs_dim, 0.2, 3.0, seed ^ 2)
+        .flatten_all()?
+        .to_vec1::<f32>()?;
     p.set_obs_normalizer(&mean, &std)
 }
 
@@ -49,13 +55,15 @@ proptest! {
         let zt = Tensor::from_slice(&z, (1, 2), &Device::Cpu).map_err(|e| fail(e.to_string()))?;
         let want = p.mean(&ot, &zt).and_then(|m| m.flatten_all()?.to_vec1::<f32>()).map_err(|e| fail(e.to_string()))?;
         let mut d = DeployPolicy::from_policy(&p).map_err(|e| fail(e.to_string()))?;
-        for portable in [false, true] {
-            d.force_portable(portable);
+        for kernel in [Kernel::Avx512, Kernel::Avx2, Kernel::Portable] {
+            if d.set_kernel(kernel).is_err() {
+                continue;
+            }
             let mut got = [0f32; 3];
             d.act(o, &z, &mut got).map_err(|e| fail(e.to_string()))?;
             let scale = want.iter().fold(1.0f32, |m, x| m.max(x.abs()));
             for (g, w) in got.iter().zip(&want) {
-                prop_assert!((g - w).abs() <= 1e-5 * scale, "{arch} portable={portable}: {got:?} vs {want:?}");
+                prop_assert!((g - w).abs() <= 1e-5 * scale, "{arch} {kernel:?}: {got:?} vs {want:?}");
             }
         }
     }

@@ -11,7 +11,8 @@ use policies::{
 fn perturb(p: &Policy) -> Result<()> {
     // Make FiLM generators nonzero so their tensors matter for the outputs.
     for (i, (_, v)) in p.named_vars().into_iter().enumerate() {
-        let noise = common::pseudo(1, v.elem_count(), -0.3, 0.3, i as u64 + 77).reshape(v.shape())?;
+        let noise =
+            common::pseudo(1, v.elem_count(), -0.3, 0.3, i as u64 + 77).reshape(v.shape())?;
         v.set(&(v.as_tensor() + noise)?)?;
     }
     Ok(())
@@ -24,8 +25,13 @@ fn save_load_bit_identical_all_architectures() -> Result<()> {
         let cfg = small_cfg(arch, 16);
         let mut p = Policy::new(&cfg, 5)?;
         perturb(&p)?;
-        p.set_obs_normalizer(&[0.1, -0.2, 0.3, 0.0, 1.0, 2.0, -3.0], &[1.0, 2.0, 0.5, 0.25, 3.0, 1.5, 0.7])?;
-        let path = dir.path().join(format!("{}.safetensors", arch.name().replace('*', "star")));
+        p.set_obs_normalizer(
+            &[0.1, -0.2, 0.3, 0.0, 1.0, 2.0, -3.0],
+            &[1.0, 2.0, 0.5, 0.25, 3.0, 1.5, 0.7],
+        )?;
+        let path = dir
+            .path()
+            .join(format!("{}.safetensors", arch.name().replace('*', "star")));
         p.save(&path)?;
         let q = Policy::load(&path)?;
         assert_eq!(q.config(), p.config());
@@ -35,7 +41,12 @@ fn save_load_bit_identical_all_architectures() -> Result<()> {
         let b = q.mean(&obs, &cond)?.to_vec2::<f32>()?;
         assert_eq!(a, b, "{arch}");
         assert_eq!(p.log_std().to_vec1::<f32>()?, q.log_std().to_vec1::<f32>()?);
-        let names = |p: &Policy| p.named_vars().into_iter().map(|(n, _)| n).collect::<Vec<_>>();
+        let names = |p: &Policy| {
+            p.named_vars()
+                .into_iter()
+                .map(|(n, _)| n)
+                .collect::<Vec<_>>()
+        };
         assert_eq!(names(&p), names(&q));
         assert!(Policy::load_expecting(&path, &cfg).is_ok());
     }
@@ -54,9 +65,15 @@ fn value_save_load_bit_identical() -> Result<()> {
     let w = ValueNet::load(&path)?;
     let obs = pseudo(9, 7, -4.0, 4.0, 1);
     let cond = cond_rows(9, 2);
-    assert_eq!(v.value(&obs, &cond)?.to_vec1::<f32>()?, w.value(&obs, &cond)?.to_vec1::<f32>()?);
+    assert_eq!(
+        v.value(&obs, &cond)?.to_vec1::<f32>()?,
+        w.value(&obs, &cond)?.to_vec1::<f32>()?
+    );
     // A value file is not a policy.
-    assert!(matches!(Policy::load(&path), Err(PolicyError::WrongKind { .. })));
+    assert!(matches!(
+        Policy::load(&path),
+        Err(PolicyError::WrongKind { .. })
+    ));
     Ok(())
 }
 
@@ -77,31 +94,47 @@ fn bad_files_give_errors() -> Result<()> {
     for (name, data) in [
         ("trunc.safetensors", bytes[..bytes.len() - 10].to_vec()),
         ("short.safetensors", bytes[..5].to_vec()),
-        ("garbage.safetensors", b"hello world, not a tensor file".to_vec()),
+        (
+            "garbage.safetensors",
+            b"hello world, not a tensor file".to_vec(),
+        ),
     ] {
         let path = dir.path().join(name);
         std::fs::write(&path, data)?;
         let e = Policy::load(&path);
-        assert!(matches!(e, Err(PolicyError::Format { .. })), "{name}: {e:?}");
+        assert!(
+            matches!(e, Err(PolicyError::Format { .. })),
+            "{name}: {e:?}"
+        );
     }
 
     // Different architecture / size than required.
     let mut other = cfg.clone();
     other.architecture = Architecture::FilmC;
     let e = Policy::load_expecting(&good, &other);
-    assert!(matches!(e, Err(PolicyError::ConfigMismatch { .. })), "{e:?}");
+    assert!(
+        matches!(e, Err(PolicyError::ConfigMismatch { .. })),
+        "{e:?}"
+    );
     let mut wider = cfg.clone();
     wider.hidden = 16;
-    assert!(matches!(Policy::load_expecting(&good, &wider), Err(PolicyError::ConfigMismatch { .. })));
+    assert!(matches!(
+        Policy::load_expecting(&good, &wider),
+        Err(PolicyError::ConfigMismatch { .. })
+    ));
 
     // A file with a tensor missing / misshapen / no metadata, written with the raw helpers.
     let f = policies::load_tensors(&good).map_err(candle_core::Error::from)?;
     let mut tensors: Vec<(String, candle_core::Tensor)> = f.tensors.clone().into_iter().collect();
     tensors.retain(|(n, _)| n != "fc2.bias");
     let missing = dir.path().join("missing.safetensors");
-    policies::save_tensors(&missing, &tensors, f.metadata.clone()).map_err(candle_core::Error::from)?;
+    policies::save_tensors(&missing, &tensors, f.metadata.clone())
+        .map_err(candle_core::Error::from)?;
     let e = Policy::load(&missing);
-    assert!(matches!(&e, Err(PolicyError::MissingTensor { name, .. }) if name == "fc2.bias"), "{e:?}");
+    assert!(
+        matches!(&e, Err(PolicyError::MissingTensor { name, .. }) if name == "fc2.bias"),
+        "{e:?}"
+    );
     let msg = e.err().map(|e| e.to_string()).unwrap_or_default();
     assert!(msg.contains("missing tensor `fc2.bias`"), "{msg}");
 
@@ -109,16 +142,25 @@ fn bad_files_give_errors() -> Result<()> {
     let mut meta = f.metadata.clone();
     let mut naive = cfg.clone();
     naive.architecture = Architecture::NaiveC;
-    meta.insert("config".into(), serde_json::to_string(&naive).unwrap_or_default());
+    meta.insert(
+        "config".into(),
+        serde_json::to_string(&naive).unwrap_or_default(),
+    );
     let relabeled = dir.path().join("relabeled.safetensors");
     let all: Vec<(String, candle_core::Tensor)> = f.tensors.clone().into_iter().collect();
     policies::save_tensors(&relabeled, &all, meta).map_err(candle_core::Error::from)?;
     let e = Policy::load(&relabeled);
-    assert!(matches!(e, Err(PolicyError::UnexpectedTensor { .. })), "{e:?}");
+    assert!(
+        matches!(e, Err(PolicyError::UnexpectedTensor { .. })),
+        "{e:?}"
+    );
 
     // A wider config in the metadata than the tensors: shape error.
     let mut meta = f.metadata.clone();
-    meta.insert("config".into(), serde_json::to_string(&wider).unwrap_or_default());
+    meta.insert(
+        "config".into(),
+        serde_json::to_string(&wider).unwrap_or_default(),
+    );
     let misshapen = dir.path().join("misshapen.safetensors");
     policies::save_tensors(&misshapen, &all, meta).map_err(candle_core::Error::from)?;
     let e = Policy::load(&misshapen);
@@ -126,6 +168,9 @@ fn bad_files_give_errors() -> Result<()> {
 
     let nometa = dir.path().join("nometa.safetensors");
     policies::save_tensors(&nometa, &all, Default::default()).map_err(candle_core::Error::from)?;
-    assert!(matches!(Policy::load(&nometa), Err(PolicyError::Metadata { .. })));
+    assert!(matches!(
+        Policy::load(&nometa),
+        Err(PolicyError::Metadata { .. })
+    ));
     Ok(())
 }

@@ -49,7 +49,9 @@ fn fixed_accepts_empty_conditioning() -> candle_core::Result<()> {
 fn wrong_shapes_error() -> candle_core::Result<()> {
     let p = Policy::new(&small_cfg(Architecture::FilmStarC, 8), 1)?;
     let obs = pseudo(4, 7, -1.0, 1.0, 0);
-    assert!(p.mean(&pseudo(4, 6, 0.0, 1.0, 0), &cond_rows(4, 0)).is_err());
+    assert!(p
+        .mean(&pseudo(4, 6, 0.0, 1.0, 0), &cond_rows(4, 0))
+        .is_err());
     assert!(p.mean(&obs, &pseudo(4, 1, 0.0, 1.0, 0)).is_err());
     assert!(p.mean(&obs, &cond_rows(3, 0)).is_err());
     Ok(())
@@ -67,7 +69,10 @@ fn same_seed_same_weights_and_stable_names() -> candle_core::Result<()> {
         assert_eq!(na, nb);
         assert_eq!(na.last().map(String::as_str), Some("log_std"));
         assert_eq!(na.first().map(String::as_str), Some("fc1.weight"));
-        let w = |p: &Policy| p.tensor("fc1.weight").and_then(|t| t.flatten_all().ok()?.to_vec1::<f32>().ok());
+        let w = |p: &Policy| {
+            p.tensor("fc1.weight")
+                .and_then(|t| t.flatten_all().ok()?.to_vec1::<f32>().ok())
+        };
         assert_eq!(w(&a), w(&b));
         assert_ne!(w(&a), w(&c));
     }

@@ -11,7 +11,10 @@ pub fn small_cfg(arch: Architecture, hidden: usize) -> PolicyConfig {
         obs_dim: 7,
         action_dim: 3,
         conditioning: ConditioningSpec {
-            ranges: vec![policies::CondRange::new(1.6, 4.5), policies::CondRange::new(-45.0, 45.0)],
+            ranges: vec![
+                policies::CondRange::new(1.6, 4.5),
+                policies::CondRange::new(-45.0, 45.0),
+            ],
             bins: vec![5, 3],
         },
         hidden,
@@ -21,10 +24,14 @@ pub fn small_cfg(arch: Architecture, hidden: usize) -> PolicyConfig {
 
 /// Deterministic pseudo-random tensor `(rows, cols)` with entries in `[lo, hi)`.
 pub fn pseudo(rows: usize, cols: usize, lo: f32, hi: f32, seed: u64) -> Tensor {
-    let mut s = seed.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+    let mut s = seed
+        .wrapping_mul(6364136223846793005)
+        .wrapping_add(1442695040888963407);
     let v: Vec<f32> = (0..rows * cols)
         .map(|_| {
-            s = s.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+            s = s
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
             lo + (hi - lo) * ((s >> 40) as f32 / (1u64 << 24) as f32)
         })
         .collect();
