@@ -22,7 +22,7 @@ use crate::control::RateController;
 use crate::error::Result;
 use crate::math::{normalize, quat_derivative, rotate, rotate_inv};
 use crate::params::QuadParams;
-use crate::residual::ResidualCoeffs;
+use crate::residual::{ResidualCoeffs, ResidualTerms};
 use nalgebra::{Matrix3x4, Quaternion, Vector3, Vector4};
 
 /// The 17-dimensional quadrotor state (also used for its time derivative).
@@ -125,7 +125,7 @@ pub struct Quadrotor {
     omega_min: f64,
     omega_max: f64,
     residual: ResidualCoeffs,
-    residual_on: bool,
+    residual_terms: ResidualTerms,
     controller: RateController,
 }
 
@@ -151,7 +151,7 @@ impl Quadrotor {
             k_mot_inv: 1.0 / params.motor_time_constant,
             omega_min: params.motor_omega_min,
             omega_max: params.motor_omega_max,
-            residual_on: params.residual != ResidualCoeffs::zero(),
+            residual_terms: params.residual.active_terms(),
             residual: params.residual.clone(),
             controller: RateController::new(&params),
             params,
@@ -175,9 +175,11 @@ impl Quadrotor {
         let f = w2 * self.thrust_coeff;
         let mut force_body = Vector3::new(0.0, 0.0, f.sum());
         let mut torque = self.torque_map * f;
-        if self.residual_on {
+        if self.residual_terms.any {
             let vel_body = rotate_inv(&s.q_world_body, &s.vel_world);
-            let (fr, tr) = self.residual.evaluate(&vel_body, 0.25 * w2.sum());
+            let (fr, tr) =
+                self.residual
+                    .evaluate_terms(&self.residual_terms, &vel_body, 0.25 * w2.sum());
             force_body += fr;
             torque += tr;
         }

@@ -80,39 +80,79 @@ impl ResidualCoeffs {
         Ok(())
     }
 
+    /// Which regressor groups have a non-zero coefficient (precomputed once by
+    /// [`crate::Quadrotor::new`] so that unused terms cost nothing).
+    pub fn active_terms(&self) -> ResidualTerms {
+        let nz = |c: &[f64]| c.iter().any(|x| *x != 0.0);
+        let fz = &self.fz;
+        ResidualTerms {
+            any: *self != Self::zero(),
+            fxy_nonlinear: nz(&self.fx[2..]) || nz(&self.fy[2..]),
+            fz_vhor: fz[1] != 0.0 || fz[4] != 0.0 || fz[5] != 0.0 || fz[8] != 0.0,
+            fz_other: fz[3] != 0.0 || fz[6] != 0.0 || fz[9] != 0.0,
+            torque: nz(&self.tx) || nz(&self.ty) || nz(&self.tz),
+        }
+    }
+
     /// Residual force (N) and torque (N m) in the body frame for body velocity `vel_body`
     /// (m/s) and mean squared motor speed `m_mean` ((rad/s)^2).
     #[inline(always)]
     pub fn evaluate(&self, vel_body: &Vector3<f64>, m_mean: f64) -> (Vector3<f64>, Vector3<f64>) {
+        self.evaluate_terms(&self.active_terms(), vel_body, m_mean)
+    }
+
+    /// [`Self::evaluate`] with precomputed [`ResidualTerms`]; skipped groups are exactly zero.
+    #[inline(always)]
+    pub fn evaluate_terms(
+        &self,
+        terms: &ResidualTerms,
+        vel_body: &Vector3<f64>,
+        m_mean: f64,
+    ) -> (Vector3<f64>, Vector3<f64>) {
         let (vx, vy, vz) = (vel_body.x, vel_body.y, vel_body.z);
         let vhor2 = vx * vx + vy * vy;
-        let c = &self.fz;
-        // the square root is only needed by the odd vhor regressors; skip it when unused
-        let vhor = if c[1] != 0.0 || c[4] != 0.0 || c[5] != 0.0 || c[8] != 0.0 {
-            vhor2.sqrt()
+        let (cx, cy, c) = (&self.fx, &self.fy, &self.fz);
+        // always-on part: constants, linear terms, vhor^2
+        let mut fx = cx[0] + cx[1] * vx;
+        let mut fy = cy[0] + cy[1] * vy;
+        let mut fz = c[0] + c[2] * vz + c[7] * vhor2;
+        if terms.fxy_nonlinear {
+            fx += vx * (cx[2] * vx.abs() + cx[3] * m_mean + cx[4] * vx * vx);
+            fy += vy * (cy[2] * vy.abs() + cy[3] * m_mean + cy[4] * vy * vy);
+        }
+        if terms.fz_vhor {
+            let vhor = vhor2.sqrt();
+            fz += c[1] * vhor + c[4] * vhor * vz + c[5] * vhor * m_mean + c[8] * vhor * vz * m_mean;
+        }
+        if terms.fz_other {
+            fz += c[3] * m_mean + c[6] * vz * m_mean + c[9] * vz * vz * vz;
+        }
+        let torque = if terms.torque {
+            Vector3::new(
+                self.tx[0] + vy * (self.tx[1] + self.tx[2] * m_mean),
+                self.ty[0] + vx * (self.ty[1] + self.ty[2] * m_mean),
+                self.tz[0] + self.tz[1] * vx + self.tz[2] * vy,
+            )
         } else {
-            0.0
+            Vector3::zeros()
         };
-        let c = &self.fx;
-        let fx = c[0] + vx * (c[1] + c[2] * vx.abs() + c[3] * m_mean + c[4] * vx * vx);
-        let c = &self.fy;
-        let fy = c[0] + vy * (c[1] + c[2] * vy.abs() + c[3] * m_mean + c[4] * vy * vy);
-        let c = &self.fz;
-        let fz = c[0]
-            + c[1] * vhor
-            + c[2] * vz
-            + c[3] * m_mean
-            + c[4] * vhor * vz
-            + c[5] * vhor * m_mean
-            + c[6] * vz * m_mean
-            + c[7] * vhor2
-            + c[8] * vhor * vz * m_mean
-            + c[9] * vz * vz * vz;
-        let tx = self.tx[0] + vy * (self.tx[1] + self.tx[2] * m_mean);
-        let ty = self.ty[0] + vx * (self.ty[1] + self.ty[2] * m_mean);
-        let tz = self.tz[0] + self.tz[1] * vx + self.tz[2] * vy;
-        (Vector3::new(fx, fy, fz), Vector3::new(tx, ty, tz))
+        (Vector3::new(fx, fy, fz), torque)
     }
+}
+
+/// Flags of the non-zero regressor groups of a [`ResidualCoeffs`].
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct ResidualTerms {
+    /// Any coefficient non-zero.
+    pub any: bool,
+    /// `vx|vx|, vx m_mean, vx^3` (and the `vy` ones).
+    pub fxy_nonlinear: bool,
+    /// The `fz` terms with `vhor` (needs a square root).
+    pub fz_vhor: bool,
+    /// `m_mean, vz m_mean, vz^3` in `fz`.
+    pub fz_other: bool,
+    /// Any torque coefficient.
+    pub torque: bool,
 }
 
 #[cfg(test)]
@@ -127,6 +167,42 @@ mod tests {
         // fx = -0.26, fy = -0.56, fz = -1.26 + 0.01 * 5
         assert_relative_eq!(f, Vector3::new(-0.26, -0.56, -1.26 + 0.05), epsilon = 1e-12);
         assert_eq!(t, Vector3::zeros());
+    }
+
+    #[test]
+    fn term_skipping_matches_the_full_polynomial() {
+        // all groups on: compare with the formula written out
+        let mut r = ResidualCoeffs::zero();
+        r.fx = [0.1, 0.2, 0.3, 0.4, 0.5];
+        r.fy = [0.5, 0.4, 0.3, 0.2, 0.1];
+        r.fz = [0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9, 1.0];
+        r.tx = [0.1, 0.2, 0.3];
+        r.ty = [0.3, 0.2, 0.1];
+        r.tz = [0.2, 0.1, 0.3];
+        let (vx, vy, vz, m) = (1.5f64, -0.5f64, 2.0f64, 0.25f64);
+        let vh = (vx * vx + vy * vy).sqrt();
+        let (f, t) = r.evaluate(&Vector3::new(vx, vy, vz), m);
+        let fx = 0.1 + 0.2 * vx + 0.3 * vx * vx.abs() + 0.4 * vx * m + 0.5 * vx.powi(3);
+        let fy = 0.5 + 0.4 * vy + 0.3 * vy * vy.abs() + 0.2 * vy * m + 0.1 * vy.powi(3);
+        let fz = 0.1
+            + 0.2 * vh
+            + 0.3 * vz
+            + 0.4 * m
+            + 0.5 * vh * vz
+            + 0.6 * vh * m
+            + 0.7 * vz * m
+            + 0.8 * vh * vh
+            + 0.9 * vh * vz * m
+            + 1.0 * vz.powi(3);
+        assert_relative_eq!(f, Vector3::new(fx, fy, fz), epsilon = 1e-12);
+        let tq = Vector3::new(
+            0.1 + 0.2 * vy + 0.3 * vy * m,
+            0.3 + 0.2 * vx + 0.1 * vx * m,
+            0.2 + 0.1 * vx + 0.3 * vy,
+        );
+        assert_relative_eq!(t, tq, epsilon = 1e-12);
+        let d = ResidualCoeffs::default().active_terms();
+        assert!(d.any && !d.fxy_nonlinear && !d.fz_vhor && !d.fz_other && !d.torque);
     }
 
     #[test]

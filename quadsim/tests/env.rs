@@ -152,6 +152,7 @@ fn episode_infos_report_return_and_length() {
         }
     }
     // 0.2 s = 10 steps: every env that did not crash is truncated now
+    assert!(!v.episode_infos().is_empty());
     for info in v.episode_infos() {
         assert!(!info.terminated);
         assert_eq!(info.length, 10);
