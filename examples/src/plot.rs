@@ -123,9 +123,12 @@ pub fn line_chart(
             .map_err(|e| err(path, e))?
             .label(s.name.clone())
             .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], color.stroke_width(2)));
-        chart
-            .draw_series(pts.into_iter().map(|p| Circle::new(p, 4, color.filled())))
-            .map_err(|e| err(path, e))?;
+        // Markers only on sparse curves (grids); dense ones (trajectories) are lines.
+        if pts.len() <= 60 {
+            chart
+                .draw_series(pts.into_iter().map(|p| Circle::new(p, 4, color.filled())))
+                .map_err(|e| err(path, e))?;
+        }
     }
     chart
         .configure_series_labels()

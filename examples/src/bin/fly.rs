@@ -1,0 +1,208 @@
+//! Fly one trained policy while turning the conditioning knob, and report what it did.
+//!
+//! ```sh
+//! # the shipped default: a film*-c Split-S policy conditioned on max TWR, flown for two laps
+//! # at each of TWR 4.5, 3.6, 2.7, 1.8 (the knob is turned as the drone passes gate 1)
+//! cargo run --release -p examples --bin fly
+//! # a time schedule, seconds:value (the knob turned mid-lap)
+//! cargo run --release -p examples --bin fly -- --schedule 0:4.5,6:1.8,12:3.0
+//! ```
+//! Writes `trajectory.csv`, `top_view.png` (track, gates and the path coloured by speed) and
+//! `speed_vs_progress.png` (speed over lap progress for each knob value, paper Fig. 6) into
+//! `--out`, and prints the lap time flown at each knob value.
+
+use std::path::PathBuf;
+
+use anyhow::{bail, Context, Result};
+use clap::Parser;
+use examples::cli::{parse_list, parse_track};
+use examples::eval::{eval_env_config, fly, FlightSettings, TrajectorySample};
+use examples::plot::{line_chart, track_top_view, GateGlyph, Series};
+use examples::run::LoadedPolicy;
+use examples::schedule::Schedule;
+use mimalloc::MiMalloc;
+use quadsim::{ConditioningKind, ConditioningSampling, RaceEnv};
+
+#[global_allocator]
+static GLOBAL: MiMalloc = MiMalloc;
+
+/// Where the shipped default policy lives (relative to the repository root).
+const DEFAULT_POLICY: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/assets/default");
+
+#[derive(Parser, Debug)]
+#[command(about = "Fly a trained policy with a conditioning schedule", long_about = None)]
+struct Args {
+    /// A run folder (policy.safetensors + env.toml) or a policy file. Default: the shipped
+    /// film*-c Split-S policy.
+    #[arg(long)]
+    policy: Option<PathBuf>,
+    /// Knob values, each flown for `--laps-per-value` laps, switched at the gate-1 pass.
+    /// For two-component conditioning write `twr/offset`. Default: 4.5,3.6,2.7,1.8 (TWR) or
+    /// -30,0,30 (view offset).
+    #[arg(long)]
+    values: Option<String>,
+    /// Laps flown at each value of `--values`.
+    #[arg(long, default_value_t = 2)]
+    laps_per_value: usize,
+    /// A time schedule `t:value,...` (seconds), instead of `--values`.
+    #[arg(long)]
+    schedule: Option<Schedule>,
+    /// Flight time limit (s).
+    #[arg(long, default_value_t = 60.0)]
+    max_time: f64,
+    /// Fly on another track (split-s, square, figure-8 or a file).
+    #[arg(long)]
+    track: Option<String>,
+    /// Output folder.
+    #[arg(long, default_value = "runs/fly")]
+    out: PathBuf,
+}
+
+fn parse_values(s: &str, dim: usize) -> Result<Vec<Vec<f32>>> {
+    let mut out = Vec::new();
+    for part in s.split(',').filter(|p| !p.trim().is_empty()) {
+        let v = parse_list(&part.replace('/', ",")).map_err(anyhow::Error::msg)?;
+        if v.len() != dim {
+            bail!("value `{part}` has {} components; this policy's conditioning has {dim}", v.len());
+        }
+        out.push(v.into_iter().map(|x| x as f32).collect());
+    }
+    if out.is_empty() {
+        bail!("--values is empty");
+    }
+    Ok(out)
+}
+
+fn main() -> Result<()> {
+    if std::env::var_os("RAYON_NUM_THREADS").is_none() {
+        std::env::set_var("RAYON_NUM_THREADS", "1");
+    }
+    let a = Args::parse();
+    let path = a.policy.clone().unwrap_or_else(|| PathBuf::from(DEFAULT_POLICY));
+    let mut lp = LoadedPolicy::load(&path).with_context(|| format!("loading {}", path.display()))?;
+    if let Some(t) = &a.track {
+        lp.env.track = parse_track(t);
+    }
+    let kind = lp.env.conditioning.kind;
+    let dim = kind.dim();
+    if a.laps_per_value == 0 {
+        bail!("--laps-per-value must be >= 1");
+    }
+    // The knob: either values switched at lap boundaries, or a time schedule.
+    let values = match (&a.schedule, &a.values) {
+        (Some(_), Some(_)) => bail!("give either --schedule or --values, not both"),
+        (Some(s), None) => {
+            if s.dim() != dim {
+                bail!("the schedule has {} components; this policy's conditioning has {dim}", s.dim());
+            }
+            None
+        }
+        (None, Some(v)) => Some(parse_values(v, dim)?),
+        (None, None) => Some(match kind {
+            ConditioningKind::Twr => parse_values("4.5,3.6,2.7,1.8", 1)?,
+            ConditioningKind::View => parse_values("-30,0,30", 1)?,
+            ConditioningKind::TwrView => parse_values("4.5/0,3.0/0,3.0/30", 2)?,
+            ConditioningKind::None => vec![vec![]],
+        }),
+    };
+    let total_laps = values.as_ref().map(|v| v.len() * a.laps_per_value).unwrap_or(usize::MAX);
+    let settings = FlightSettings {
+        laps: total_laps,
+        max_time_s: a.max_time,
+    };
+    let mut cfg = eval_env_config(&lp.env, &settings);
+    cfg.conditioning.sampling = ConditioningSampling::Uniform;
+    let mut env = RaceEnv::new(cfg).context("building the environment")?;
+    let mut samples: Vec<TrajectorySample> = Vec::new();
+    let lpv = a.laps_per_value;
+    let mut schedule = |t: f64, laps: usize| -> Vec<f32> {
+        match (&values, &a.schedule) {
+            (Some(v), _) => v[(laps / lpv).min(v.len() - 1)].clone(),
+            (None, Some(s)) => s.value_at(t).to_vec(),
+            (None, None) => vec![],
+        }
+    };
+    let mut actor = lp.actor();
+    let summary = fly(&mut env, &mut actor, &settings, &mut schedule, &mut |s| samples.push(s.clone()))?;
+
+    std::fs::create_dir_all(&a.out).with_context(|| format!("creating {}", a.out.display()))?;
+    let csv_path = a.out.join("trajectory.csv");
+    let mut w = csv::Writer::from_path(&csv_path).with_context(|| format!("creating {}", csv_path.display()))?;
+    for s in &samples {
+        w.serialize(s)?;
+    }
+    w.flush()?;
+
+    // Laps: lap k (0-based) runs between the k-th and (k+1)-th completed gate-1 passes; its
+    // knob value is the one in force on its first sample.
+    println!("policy {} ({}), track {}", lp.label, lp.policy.architecture(), env.track().name);
+    println!("{:>4} {:>14} {:>10} {:>12}", "lap", "knob", "lap [s]", "max v [m/s]");
+    let mut per_lap: Vec<(String, Vec<(f64, f64)>)> = Vec::new();
+    for (k, lap_t) in summary.lap_times.iter().enumerate() {
+        let lap_samples: Vec<&TrajectorySample> = samples.iter().filter(|s| s.laps == k).collect();
+        let first = lap_samples.first();
+        let knob = first
+            .map(|s| {
+                if s.cond1.is_nan() {
+                    format!("{:.2}", s.cond0)
+                } else {
+                    format!("{:.2}/{:.0}", s.cond0, s.cond1)
+                }
+            })
+            .unwrap_or_default();
+        let changed = lap_samples
+            .windows(2)
+            .any(|w| w[0].cond0 != w[1].cond0 || (w[0].cond1 != w[1].cond1 && !w[0].cond1.is_nan()));
+        let vmax = lap_samples.iter().map(|s| s.speed).fold(0.0, f64::max);
+        println!(
+            "{:>4} {:>14} {:>10.3} {:>12.2}{}",
+            k + 1,
+            knob,
+            lap_t,
+            vmax,
+            if changed { "  (knob turned during this lap)" } else { "" }
+        );
+        // The first lap of a flight includes only the part after the opening gate-1 pass.
+        per_lap.push((
+            format!("lap {} @ {knob}", k + 1),
+            lap_samples.iter().map(|s| (s.lap_progress, s.speed)).collect(),
+        ));
+    }
+    if summary.crashed {
+        println!("crashed at t = {:.2} s ({})", summary.flight_time, summary.crash.clone().unwrap_or_default());
+    } else if summary.lap_times.len() < total_laps && values.is_some() {
+        println!("time limit reached after {} laps", summary.lap_times.len());
+    }
+    println!(
+        "max speed {:.2} m/s, max acceleration {:.2} m/s^2, mean heading error {:.2} deg",
+        summary.max_speed, summary.max_accel, summary.mean_heading_error_deg
+    );
+
+    let gates: Vec<GateGlyph> = env
+        .track()
+        .gates
+        .iter()
+        .map(|g| GateGlyph {
+            x: g.center[0],
+            y: g.center[1],
+            yaw: g.heading_deg.to_radians(),
+            width: g.opening,
+        })
+        .collect();
+    let xyv: Vec<(f64, f64, f64)> = samples.iter().map(|s| (s.px, s.py, s.speed)).collect();
+    let top = a.out.join("top_view.png");
+    track_top_view(&top, &format!("{} - {}", env.track().name, lp.label), &gates, &xyv)?;
+    // Speed over lap progress: the last lap flown at each knob value (steady state).
+    let mut series: Vec<Series> = Vec::new();
+    for (name, pts) in per_lap.into_iter().rev() {
+        let knob = name.split(" @ ").nth(1).unwrap_or("").to_string();
+        if !series.iter().any(|s| s.name == knob) {
+            series.push(Series { name: knob, points: pts });
+        }
+    }
+    series.reverse();
+    let sp = a.out.join("speed_vs_progress.png");
+    line_chart(&sp, "Speed over lap progress per knob value", "lap progress [-]", "speed [m/s]", &series)?;
+    println!("wrote {}, {}, {}", csv_path.display(), top.display(), sp.display());
+    Ok(())
+}

@@ -1,0 +1,104 @@
+//! End-to-end smoke test of the drone-racing pipeline on a tiny case: a few PPO updates on the
+//! Square track with a tiny network give finite losses, a saved policy that loads, and an
+//! evaluation table row (issue 5). No full training here.
+
+use examples::eval::{csv_row, eval_point, FlightSettings};
+use examples::run::LoadedPolicy;
+use examples::train::{run_training, RunOptions, TrainConfig};
+use quadsim::{BuiltinTrack, TrackSource};
+
+fn tiny_config() -> TrainConfig {
+    let mut c = TrainConfig {
+        hidden: 16,
+        value_hidden: 32,
+        num_envs: 8,
+        total_steps: 3 * 8 * 32,
+        checkpoint_every: 1,
+        ..TrainConfig::default()
+    };
+    c.env.track = TrackSource::Builtin(BuiltinTrack::Square);
+    c.ppo.n_steps = 32;
+    c.ppo.n_epochs = 2;
+    c.ppo.num_minibatches = 2;
+    c
+}
+
+#[test]
+fn tiny_training_run_saves_a_policy_that_loads_and_flies() {
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = tiny_config();
+    let r = run_training(&cfg, dir.path(), &RunOptions::default()).unwrap();
+    let m = r.summary.last.expect("updates ran");
+    assert_eq!(m.update, 3);
+    for (name, x) in [
+        ("policy_loss", m.policy_loss),
+        ("value_loss", m.value_loss),
+        ("entropy", m.entropy),
+        ("approx_kl", m.approx_kl),
+    ] {
+        assert!(x.is_finite(), "{name} = {x}");
+    }
+    let path = r.policy_path.expect("run finished");
+    let lp = LoadedPolicy::load(dir.path()).unwrap();
+    assert_eq!(lp.path, path);
+    assert_eq!(lp.policy.architecture().to_string(), "film*-c");
+    let settings = FlightSettings {
+        laps: 1,
+        max_time_s: 2.0,
+    };
+    let s = eval_point(&lp.env, &[3.0], &mut lp.actor(), &settings).unwrap();
+    assert!(s.flight_time > 0.0 && s.flight_time <= 2.0 + 1e-9);
+    assert!(s.crashed || s.timed_out || !s.lap_times.is_empty());
+    assert!(s.max_speed.is_finite());
+    let row = csv_row(&lp.label, &s);
+    assert_eq!(row.split(',').count(), examples::eval::CSV_HEADER.split(',').count());
+}
+
+#[test]
+fn an_existing_run_is_not_overwritten_and_resume_checks_the_config() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut cfg = tiny_config();
+    cfg.total_steps = 2 * 8 * 32;
+    let opts = RunOptions {
+        max_updates: Some(1),
+        ..RunOptions::default()
+    };
+    let r = run_training(&cfg, dir.path(), &opts).unwrap();
+    assert!(r.policy_path.is_none(), "paused after one update");
+    // A fresh run into the same folder refuses.
+    let e = run_training(&cfg, dir.path(), &RunOptions::default()).unwrap_err();
+    assert!(e.to_string().contains("--resume"), "{e}");
+    // Resuming with another config refuses.
+    let mut other = cfg.clone();
+    other.seed = 99;
+    let resume = RunOptions {
+        resume: true,
+        ..RunOptions::default()
+    };
+    assert!(run_training(&other, dir.path(), &resume).is_err());
+    // Resuming with the same config finishes the run.
+    let r = run_training(&cfg, dir.path(), &resume).unwrap();
+    assert_eq!(r.global_step, cfg.total_steps);
+    assert!(r.policy_path.is_some());
+}
+
+#[test]
+fn fixed_reference_policies_do_not_see_the_conditioning() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut cfg = tiny_config().fixed_twr_reference(2.7);
+    cfg.total_steps = 8 * 32;
+    run_training(&cfg, dir.path(), &RunOptions::default()).unwrap();
+    let lp = LoadedPolicy::load(dir.path()).unwrap();
+    assert!(!lp.sees_conditioning());
+    let s = eval_point(
+        &lp.env,
+        &[2.7],
+        &mut lp.actor(),
+        &FlightSettings {
+            laps: 1,
+            max_time_s: 1.0,
+        },
+    )
+    .unwrap();
+    assert!(s.flight_time > 0.0);
+}
