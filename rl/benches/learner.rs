@@ -230,7 +230,40 @@ fn main() -> anyhow::Result<()> {
         env_rates.push(m.env_steps_per_s);
     }
     println!(
-        "Trainer update (batch 16384, 4 minibatches of 4096, 4 epochs): {:.0} sample-epochs/s (median of 3 updates); rollout incl. inference {:.0} env-steps/s",
+        "Trainer update, rl::mlp {act:?} nets (batch 16384, 4 minibatches of 4096, 4 epochs): {:.0} sample-epochs/s (median of 3 updates); rollout incl. inference {:.0} env-steps/s",
+        median(rates),
+        median(env_rates)
+    );
+
+    // The same through the `policies` networks: film*-c 2x128 policy, 2x512 value, LeakyReLU(0.2).
+    let pcfg = policies::PolicyConfig {
+        architecture: policies::Architecture::FilmStarC,
+        obs_dim: OBS,
+        action_dim: ACT,
+        conditioning: policies::ConditioningSpec::scalar(1.6, 4.5, 8),
+        hidden: 128,
+        ..Default::default()
+    };
+    let vcfg = policies::ValueConfig::for_policy(&pcfg);
+    let policy = policies::Policy::new(&pcfg, 1)?;
+    let value = policies::ValueNet::new(&vcfg, 2)?;
+    let cfg = PpoConfig {
+        n_steps: 1024,
+        n_epochs: 4,
+        num_minibatches: 4,
+        ..Default::default()
+    };
+    let mut env = NoiseEnv::new(n_envs);
+    let mut trainer = Trainer::new(cfg, policy, value, env.spec(), 0)?;
+    let (mut rates, mut env_rates) = (Vec::new(), Vec::new());
+    for k in 1..=3u64 {
+        let s = trainer.train(&mut env, k * 16384, &TrainOptions::default())?;
+        let m = s.last.expect("one update ran");
+        rates.push(m.learner_samples_per_s);
+        env_rates.push(m.env_steps_per_s);
+    }
+    println!(
+        "Trainer update, policies film*-c 128 + value 512 (same batch): {:.0} sample-epochs/s (median of 3 updates); rollout incl. inference {:.0} env-steps/s",
         median(rates),
         median(env_rates)
     );

@@ -32,8 +32,8 @@ pub struct UpdateMetrics {
     pub approx_kl: f64,
     /// Fraction of samples with `|r - 1| > clip_range`.
     pub clip_fraction: f64,
-    /// `1 - Var(R - V) / Var(R)` of the rollout's value estimates.
-    pub explained_variance: f64,
+    /// `1 - Var(R - V) / Var(R)` of the rollout's value estimates; `None` when `Var(R) = 0`.
+    pub explained_variance: Option<f64>,
     /// Mean global gradient norm before clipping.
     pub grad_norm: f64,
     /// Learning rate used in this update.

@@ -626,8 +626,8 @@ fn normalize_in_place(x: &mut [f32]) {
     }
 }
 
-/// `1 - Var(y - y_pred) / Var(y)`; NaN if `Var(y) = 0`.
-pub fn explained_variance(y_pred: &[f32], y: &[f32]) -> f64 {
+/// `1 - Var(y - y_pred) / Var(y)`; `None` if `Var(y) = 0` or `y` is empty.
+pub fn explained_variance(y_pred: &[f32], y: &[f32]) -> Option<f64> {
     let n = y.len() as f64;
     let var = |v: &mut dyn Iterator<Item = f64>| {
         let xs: Vec<f64> = v.collect();
@@ -636,10 +636,10 @@ pub fn explained_variance(y_pred: &[f32], y: &[f32]) -> f64 {
     };
     let vy = var(&mut y.iter().map(|&v| v as f64));
     let vr = var(&mut y.iter().zip(y_pred).map(|(&a, &b)| a as f64 - b as f64));
-    if vy == 0.0 {
-        f64::NAN
+    if vy == 0.0 || !vy.is_finite() {
+        None
     } else {
-        1.0 - vr / vy
+        Some(1.0 - vr / vy)
     }
 }
 
@@ -658,4 +658,29 @@ fn progress_bar(enabled: bool, total: u64, pos: u64) -> indicatif::ProgressBar {
     }
     bar.set_position(pos);
     bar
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn explained_variance_hand_values() {
+        let y = [1.0, 2.0, 3.0];
+        assert_eq!(explained_variance(&y, &y), Some(1.0));
+        // Predicting the mean explains nothing.
+        assert_eq!(explained_variance(&[2.0, 2.0, 2.0], &y), Some(0.0));
+        assert_eq!(explained_variance(&[0.0, 0.0], &[5.0, 5.0]), None);
+        assert_eq!(explained_variance(&[], &[]), None);
+    }
+
+    #[test]
+    fn advantage_normalization_is_zero_mean_unit_std() {
+        let mut x = [1.0f32, 2.0, 3.0, 6.0];
+        normalize_in_place(&mut x);
+        let mean: f32 = x.iter().sum::<f32>() / 4.0;
+        let var: f32 = x.iter().map(|v| (v - mean).powi(2)).sum::<f32>() / 4.0;
+        assert!(mean.abs() < 1e-6);
+        assert!((var - 1.0).abs() < 1e-5);
+    }
 }
