@@ -244,7 +244,7 @@ impl ThrustLimitMode {
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct ResetConfig {
-    /// Capacity of each per-gate ring buffer of states. Default 32.
+    /// Capacity of each per-gate ring buffer of states, in `[1, 100000]`. Default 32.
     pub buffer_size: usize,
     /// Probability of starting from the track's start pose (at rest, perturbed) instead of a
     /// gate buffer. Default 0.1.
@@ -386,8 +386,11 @@ impl EnvConfig {
             return Err(invalid("camera_axis_body", "must not be zero"));
         }
         let s = &self.reset;
-        if s.buffer_size == 0 {
-            return Err(invalid("reset.buffer_size", "must be >= 1"));
+        if s.buffer_size == 0 || s.buffer_size > 100_000 {
+            return Err(invalid(
+                "reset.buffer_size",
+                format!("must be in [1, 100000], got {}", s.buffer_size),
+            ));
         }
         check_finite("reset.start_probability", s.start_probability)?;
         if !(0.0..=1.0).contains(&s.start_probability) {

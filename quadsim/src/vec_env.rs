@@ -287,11 +287,17 @@ impl RaceVecEnv {
     }
 
     /// Env `i`.
+    ///
+    /// # Panics
+    /// If `i >= num_envs` (like slice indexing).
     pub fn env(&self, i: usize) -> &RaceEnv {
         &self.envs[i]
     }
 
     /// Env `i`, mutable. After changing its state, call [`Self::refresh`] to update the buffers.
+    ///
+    /// # Panics
+    /// If `i >= num_envs` (like slice indexing).
     pub fn env_mut(&mut self, i: usize) -> &mut RaceEnv {
         &mut self.envs[i]
     }

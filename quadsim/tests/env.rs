@@ -438,3 +438,54 @@ fn fast_pass_at_40_mps_is_detected() {
     let r = env.step(&[a0, 0.0, 0.0, 0.0]);
     assert_eq!(r.crash, Some(CrashKind::Gate { gate: 0 }));
 }
+
+mod prop {
+    use super::*;
+    use proptest::prelude::*;
+
+    proptest! {
+        #![proptest_config(ProptestConfig::with_cases(8))]
+
+        /// For random seeds, conditioning kinds and observation options, env `i` of a vector
+        /// env follows exactly the single env seeded with `(seed, i)`.
+        #[test]
+        fn vec_env_matches_singles_for_any_seed(seed in any::<u64>(), kind in 0usize..4, obs in 0usize..3) {
+            let kind = [ConditioningKind::None, ConditioningKind::Twr, ConditioningKind::View, ConditioningKind::TwrView][kind];
+            let observation = [ObservationConfig::default(), ObservationConfig::paper(), ObservationConfig { frame: ObsFrame::Body, gate: GateEncoding::Center, ..ObservationConfig::default() }][obs].clone();
+            let cfg = EnvConfig {
+                episode_time_limit: 0.3,
+                conditioning: ConditioningConfig { kind, ..ConditioningConfig::default() },
+                observation,
+                ..EnvConfig::default()
+            };
+            let n = 3;
+            let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 1);
+            let acts: Vec<Vec<f32>> = (0..40).map(|_| actions(&mut rng, 4 * n)).collect();
+            let mut v = RaceVecEnv::new(cfg.clone(), n).unwrap();
+            v.reset(seed);
+            let od = v.obs_dim();
+            let cd = v.cond_dim();
+            prop_assert_eq!(cd, kind.dim());
+            let mut singles: Vec<RaceEnv> = (0..n).map(|i| {
+                let mut e = RaceEnv::new(cfg.clone()).unwrap();
+                e.reset_with_stream(seed, i as u64);
+                e
+            }).collect();
+            let mut c = vec![0.0f32; cd];
+            for a in &acts {
+                v.step(a);
+                for (i, e) in singles.iter_mut().enumerate() {
+                    let r = e.step(&[a[4 * i], a[4 * i + 1], a[4 * i + 2], a[4 * i + 3]]);
+                    prop_assert_eq!(v.rewards()[i], r.reward);
+                    if r.terminated || r.truncated {
+                        prop_assert_eq!(&v.final_observations()[i * od..(i + 1) * od], &e.observation()[..]);
+                        e.reset_episode();
+                    }
+                    prop_assert_eq!(&v.observations()[i * od..(i + 1) * od], &e.observation()[..]);
+                    e.write_conditioning(&mut c);
+                    prop_assert_eq!(&v.conditioning()[i * cd..(i + 1) * cd], &c[..]);
+                }
+            }
+        }
+    }
+}
