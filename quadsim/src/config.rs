@@ -469,6 +469,7 @@ mass = 0.9
                 "reset.start_probability",
             ),
             ("[reward]\nprogres = 1.0", "progres"),
+            ("[reset]\nbuffer_size = 1000000000000", "reset.buffer_size"),
             (
                 "track = { file = \"/nonexistent/track.toml\" }",
                 "/nonexistent/track.toml",
