@@ -175,6 +175,15 @@ impl PpoConfig {
         Ok(())
     }
 
+    /// Parse a TOML document (unknown keys are errors, missing keys take their defaults) and
+    /// [`PpoConfig::validate`] it.
+    pub fn from_toml_str(text: &str) -> Result<Self> {
+        let cfg: PpoConfig =
+            toml::from_str(text).map_err(|e| RlError::config("toml", e.to_string()))?;
+        cfg.validate()?;
+        Ok(cfg)
+    }
+
     /// Samples per rollout, `n_steps * num_envs`.
     pub fn batch_size(&self, num_envs: usize) -> usize {
         self.n_steps * num_envs
@@ -331,6 +340,29 @@ mod tests {
         assert_eq!(ok.n_steps, 3);
         assert_eq!(ok.lr_schedule, LrSchedule::Constant);
         assert_eq!(ok.n_epochs, 10);
+    }
+
+    #[test]
+    fn toml_round_trip_and_errors() {
+        let cfg = PpoConfig::from_toml_str(
+            "n_steps = 64\ntarget_kl = 0.02\n[adam]\nweight_decay = 0.01\n",
+        )
+        .unwrap();
+        assert_eq!(cfg.n_steps, 64);
+        assert_eq!(cfg.target_kl, Some(0.02));
+        assert_eq!(cfg.adam.weight_decay, 0.01);
+        assert_eq!(cfg.gamma, 0.99);
+        assert!(matches!(
+            PpoConfig::from_toml_str("gama = 0.9"),
+            Err(RlError::InvalidConfig { field: "toml", .. })
+        ));
+        assert!(matches!(
+            PpoConfig::from_toml_str("learning_rate = -1.0"),
+            Err(RlError::InvalidConfig {
+                field: "learning_rate",
+                ..
+            })
+        ));
     }
 
     #[test]
