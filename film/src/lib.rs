@@ -6,12 +6,12 @@
 //!
 //! ```
 //! use candle_core::{DType, Device, Module, Tensor};
-//! use film::{ConditionedModule, ContinuousEncoder, CondRange, FilmConfig, SeededVarMap};
+//! use film::{film, ConditionedModule, ContinuousEncoder, CondRange, FilmConfig, SeededVarMap};
 //!
 //! let vars = SeededVarMap::new(42); // reproducible init (candle's CPU RNG cannot be seeded)
 //! let vb = vars.var_builder(DType::F32, &Device::Cpu);
 //! let fc1 = candle_nn::linear(10, 64, vb.pp("fc1")).unwrap();
-//! let mod1 = film::film(FilmConfig::new(64, 1), vb.pp("film")).unwrap();
+//! let mod1 = film(FilmConfig::new(64, 1), vb.pp("film")).unwrap();
 //! let enc = ContinuousEncoder::new(&[CondRange::new(1.6, 4.5)]).unwrap();
 //!
 //! let obs = Tensor::zeros((8, 10), DType::F32, &Device::Cpu).unwrap();
@@ -24,22 +24,19 @@
 //! Layers follow candle-nn: a config struct plus a constructor taking a `VarBuilder`
 //! ([`film()`], [`film_star`], [`multihead`]); single-input parts implement
 //! `candle_core::Module`, two-input layers implement [`ConditionedModule`].
-//!
-//! Note: the crate, a module and the constructor are all called `film`; import the
-//! constructor as `film::film(..)` (or `use film::film as film_layer`), since
-//! `use film::{film, ..}` also imports the module and shadows the crate name.
 
 pub mod activation;
 pub mod encoding;
 pub mod error;
-#[allow(clippy::module_inception)]
-pub mod film;
 pub mod init;
+pub mod modulation;
 pub mod multihead;
 
 pub use activation::Activation;
 pub use encoding::{CondRange, ContinuousEncoder, OneHotEncoder};
 pub use error::{FilmError, Result};
-pub use film::{film, film_star, ConditionedModule, Film, FilmConfig, FilmStar, GeneratorConfig};
 pub use init::SeededVarMap;
+pub use modulation::{
+    film, film_star, ConditionedModule, Film, FilmConfig, FilmStar, GeneratorConfig,
+};
 pub use multihead::{multihead, multihead_with_init, MultiHead, MultiHeadConfig};

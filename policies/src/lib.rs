@@ -1,7 +1,88 @@
-//! Conditioned policies for user-steerable control (Bauersfeld et al., "User-Conditioned
-//! Neural Control Policies for Mobile Robotics", ICRA 2023).
+//! Conditioned policies for user-steerable control (Bauersfeld, Kaufmann, Scaramuzza,
+//! "User-Conditioned Neural Control Policies for Mobile Robotics", ICRA 2023).
 //!
-//! (Full docs: see the architecture types in [`arch`].)
+//! - [`ConditionedPolicy`] / [`ValueFunction`]: the traits a learner (`rl`) programs against.
+//! - [`Policy`]: the seven architectures of the paper ([`Architecture`]), each its own type
+//!   ([`Fixed`], [`NaiveC`], [`NaiveD`], [`MultiheadD`], [`FilmC`], [`FilmStarC`], [`FilmStarD`]),
+//!   built from a [`PolicyConfig`] and a seed: `Policy::new(&cfg, seed)`.
+//! - [`ValueNet`]: the 4x wider value network without FiLM, `ValueNet::new(&ValueConfig, seed)`.
+//! - Save/load: [`Policy::save`] / [`Policy::load`] / [`Policy::load_expecting`], same for
+//!   [`ValueNet`]; raw named tensors (e.g. optimizer moments): [`save_tensors`] / [`load_tensors`].
+//! - [`DeployPolicy`]: the plain-Rust forward for the robot (no candle, no allocation per call).
+//!
+//! ```
+//! use candle_core::{Device, Tensor};
+//! use policies::{ConditionedPolicy, Policy, PolicyConfig, ValueConfig, ValueFunction, ValueNet};
+//!
+//! let cfg = PolicyConfig::default(); // film*-c, obs 18, action 4, TWR in [1.6, 4.5], width 128
+//! let pi = Policy::new(&cfg, 0).unwrap();
+//! let v = ValueNet::new(&ValueConfig::for_policy(&cfg), 1).unwrap();
+//! let obs = Tensor::zeros((5, 18), candle_core::DType::F32, &Device::Cpu).unwrap();
+//! let twr = Tensor::full(3.2f32, (5, 1), &Device::Cpu).unwrap(); // raw, physical units
+//! let dist = pi.distribution(&obs, &twr).unwrap();
+//! assert_eq!(dist.mean.dims(), &[5, 4]);
+//! assert_eq!(v.value(&obs, &twr).unwrap().dims(), &[5]);
+//! ```
+//!
+//! # Rebuilding a saved network elsewhere (e.g. in PyTorch)
+//!
+//! A file written by [`Policy::save`] is a safetensors file; all tensors are `F32`. Its
+//! metadata holds `format = "policies/v1"`, `kind = "policy"` (or `"value"`), and `config`,
+//! the JSON of the [`PolicyConfig`] (or [`ValueConfig`]), e.g.
+//! `{"architecture":"film*-c","obs_dim":18,"action_dim":4,"conditioning":{"ranges":[{"lo":1.6,"hi":4.5}],"bins":[14]},"hidden":128,"activation":{"kind":"leaky_relu","negative_slope":0.2},"log_std_init":-0.5,"film_generator":{"kind":"linear"}}`.
+//!
+//! Notation: `n = obs_dim`, `a = action_dim`, `w = hidden`, `d` = number of conditioning
+//! dimensions (`conditioning.ranges`), `K_i = conditioning.bins[i]`, `K = sum K_i`,
+//! `H = prod K_i`. A linear layer `L` with tensors `L.weight (out, in)` and `L.bias (out,)`
+//! computes `L(u) = u @ L.weight.T + L.bias` (exactly `torch.nn.Linear`). `f` is the
+//! activation of `config.activation`: `leaky_relu` with `negative_slope` (default 0.2,
+//! `torch.nn.functional.leaky_relu`), `relu`, `tanh` or `identity`. `[u, v]` is
+//! concatenation along the feature axis (`torch.cat([u, v], dim=1)`).
+//!
+//! **Inputs.** `o (b, n)`: raw observation; `z (b, d)`: raw conditioning in physical units.
+//!
+//! 1. Observation normalizer (all architectures and the value net):
+//!    `x = (o - obs_norm.mean) / obs_norm.std` with `obs_norm.mean (n,)`, `obs_norm.std (n,)`.
+//! 2. Conditioning encodings, from the declared ranges `[lo_i, hi_i]`:
+//!    - continuous `c(z)_i = z_i * s_i + t_i` with `s_i = 2 / (hi_i - lo_i)` and
+//!      `t_i = -lo_i * s_i - 1` (maps the range to `[-1, 1]`, no clamping), shape `(b, d)`;
+//!    - one-hot `h(z)`: per dimension the bin `k_i = clamp(floor((z_i - lo_i) / (hi_i - lo_i) * K_i), 0, K_i - 1)`
+//!      (NaN -> 0), one-hot over `K_i`, concatenated over dimensions, shape `(b, K)`;
+//!    - joint bin (multihead): `j = sum_i k_i * prod_{i' > i} K_{i'}` (first dimension most significant).
+//! 3. The networks (`e` = `c(z)` for `-c`, `h(z)` for `-d`):
+//!
+//! | architecture | forward | tensors (besides `log_std (a,)`) |
+//! |---|---|---|
+//! | `fixed` | `m = out(f(fc2(f(fc1(x)))))` (z ignored) | `fc1 (w, n)`, `fc2 (w, w)`, `out (a, w)` |
+//! | `naive-c` | `m = out(f(fc2(f(fc1([x, c(z)])))))` | `fc1 (w, n + d)`, `fc2 (w, w)`, `out (a, w)` |
+//! | `naive-d` | `m = out(f(fc2(f(fc1([x, h(z)])))))` | `fc1 (w, n + K)`, `fc2 (w, w)`, `out (a, w)` |
+//! | `multihead-d` | `t = f(fc2(f(fc1(x))))`, `m = t @ heads.weight[j].T + heads.bias[j]` | `fc1 (w, n)`, `fc2 (w, w)`, `heads.weight (H, a, w)`, `heads.bias (H, a)` |
+//! | `film-c` | `h1 = f(fc1(x))`, `g = G(c(z))`, `h1' = (1 + g[:, :w]) * h1 + g[:, w:]`, `m = out(f(fc2(h1')))` | `fc1 (w, n)`, `film.generator.out (2w, d)`, `fc2 (w, w)`, `out (a, w)` |
+//! | `film*-c` | `h1 = f(fc1([x, c(z)]))`, `g = G(c(z))`, `h1' = (1 + g[:, :w]) * h1 + g[:, w:]`, `m = out(f(fc2(h1')))` | `fc1 (w, n + d)`, `film.generator.out (2w, d)`, `fc2 (w, w)`, `out (a, w)` |
+//! | `film*-d` | as `film*-c` with `h(z)` for `c(z)` | `fc1 (w, n + K)`, `film.generator.out (2w, K)`, `fc2 (w, w)`, `out (a, w)` |
+//!
+//! (`fc1 (w, n)` means `fc1.weight (w, n)` and `fc1.bias (w,)`.) The FiLM generator `G` is
+//! `film.generator.out` for the default linear generator; with
+//! `film_generator = {"kind":"mlp","hidden":u,"hidden_layers":L,"activation":..}` it is
+//! `G = out(f_g(hidden{L-1}(... f_g(hidden0(e)))))` with extra tensors
+//! `film.generator.hidden{i}.weight (u, d or u)`, `.bias (u,)`.
+//!
+//! 4. The action distribution is `N(m, diag(exp(log_std))^2)`; the deployed action is the mean `m`.
+//!
+//! **Value network** ([`ValueNet`], `kind = "value"`): `V = out(f(fc2(f(fc1([x, c(z)])))))`
+//! squeezed to `(b,)`, tensors `fc1 (W, n + d)`, `fc2 (W, W)`, `out (1, W)`, `obs_norm.*`,
+//! where `W = hidden` (default 512) and `[x, c(z)] = x` when `cond_ranges` is empty.
+//!
+//! **Initialization** (from `ChaCha8Rng::seed_from_u64(seed)` via [`film::SeededVarMap`],
+//! variables drawn in the order listed by `named_vars()`, which is also the order above:
+//! `fc1`, `film.*`, `fc2`, `out`/`heads`, `log_std`): hidden weights `N(0, 2 / in)`, hidden
+//! biases `U(-1/sqrt(in), 1/sqrt(in))`; policy output (`out`, `heads`) weights
+//! `N(0, 0.01^2 / w)`, biases 0; value output weight `N(0, 1 / W)`, bias 0; FiLM generator
+//! output weight and bias 0 (a fresh FiLM layer is the identity); `log_std = log_std_init`.
+//!
+//! A loader that reads the tensors by these names, applies the normalizer and encoder as in
+//! steps 1-2 and the table in step 3 reproduces the actions of [`DeployPolicy::act`] and of the
+//! candle forward up to float rounding.
 
 pub mod arch;
 pub mod config;
