@@ -28,6 +28,8 @@
 //! println!("{}", stats.mean_return);
 //! # Ok(()) }
 //! ```
+#![warn(missing_docs)]
+
 pub mod checkpoint;
 pub mod config;
 pub mod env;
