@@ -203,8 +203,9 @@ struct Args {
     /// Show the progress bar.
     #[arg(long)]
     progress: bool,
-    /// Network implementation: `mlp` (rl::mlp, tanh) or `policies` (policies::Policy `fixed` +
-    /// policies::ValueNet, tanh).
+    /// Network implementation: `mlp` (rl::mlp, tanh), `policies` (policies::Policy `fixed` +
+    /// policies::ValueNet, tanh) or `policies-fused` (policies `fixed` tanh policy +
+    /// rl::fused::FusedValueNet, LeakyReLU(0.2)).
     #[arg(long, default_value = "mlp")]
     net: String,
 }
@@ -271,7 +272,24 @@ fn main() -> anyhow::Result<()> {
             let value = policies::ValueNet::new(&vcfg, p_seed.wrapping_add(1))?;
             run(&args, cfg, env, policy, value)
         }
-        other => anyhow::bail!("--net must be mlp or policies, got {other}"),
+        "policies-fused" => {
+            let pcfg = policies::PolicyConfig {
+                architecture: policies::Architecture::Fixed,
+                obs_dim: 3,
+                action_dim: 1,
+                conditioning: policies::ConditioningSpec::none(),
+                hidden: args.width,
+                activation: policies::Activation::Tanh,
+                log_std_init: args.log_std_init,
+                ..Default::default()
+            };
+            let p_seed = args.seed.wrapping_mul(2).wrapping_add(1);
+            let policy = policies::Policy::new(&pcfg, p_seed)?;
+            let value =
+                rl::fused::FusedValueNet::new(3, &[], args.width, 0.2, p_seed.wrapping_add(1))?;
+            run(&args, cfg, env, policy, value)
+        }
+        other => anyhow::bail!("--net must be mlp, policies or policies-fused, got {other}"),
     }
 }
 

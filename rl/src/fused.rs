@@ -7,6 +7,7 @@
 //! autograd in the tests below. It is a building block measured by `benches/learner.rs`; the
 //! [`crate::Trainer`] itself goes through the `policies` traits (candle autograd).
 
+use candle_core::Tensor;
 use gemm::Parallelism;
 
 /// `y = x W + b` layers with `LeakyReLU(slope)` between them (`slope = 0`: ReLU):
@@ -396,6 +397,319 @@ mod tests {
         }
         for (p, q) in gv.iter().zip(&dv) {
             assert_relative_eq!(p, q, epsilon = 1e-6);
+        }
+    }
+}
+
+/// The fused MLP as a candle custom op: `x.apply_op2(params, op)` with all weights packed in
+/// one flat `params` tensor `[W1, b1, W2, b2, W3, b3]`; differentiable w.r.t. `params` (the
+/// forward's activations are kept in the op for its backward).
+struct FusedMlpOp {
+    sizes: [usize; 4],
+    slope: f32,
+    cache: std::sync::Mutex<Option<(FusedMlp, Workspace)>>,
+}
+
+/// Number of parameters of a packed two-hidden-layer MLP with `sizes = [in, h1, h2, out]`.
+pub fn packed_len(sizes: [usize; 4]) -> usize {
+    (0..3).map(|k| sizes[k] * sizes[k + 1] + sizes[k + 1]).sum()
+}
+
+impl FusedMlp {
+    /// Unpack from the flat layout `[W1, b1, W2, b2, W3, b3]`.
+    pub fn from_packed(sizes: [usize; 4], slope: f32, p: &[f32]) -> Self {
+        let mut off = 0;
+        let mut take = |n: usize| {
+            let v = p[off..off + n].to_vec();
+            off += n;
+            v
+        };
+        let mut w: [Vec<f32>; 3] = Default::default();
+        let mut b: [Vec<f32>; 3] = Default::default();
+        for k in 0..3 {
+            w[k] = take(sizes[k] * sizes[k + 1]);
+            b[k] = take(sizes[k + 1]);
+        }
+        Self { sizes, w, b, slope }
+    }
+}
+
+impl MlpGrads {
+    /// Pack into the flat layout `[W1, b1, W2, b2, W3, b3]`.
+    pub fn packed(&self) -> Vec<f32> {
+        let mut out = Vec::new();
+        for k in 0..3 {
+            out.extend_from_slice(&self.w[k]);
+            out.extend_from_slice(&self.b[k]);
+        }
+        out
+    }
+}
+
+fn contiguous_f32<'a>(
+    s: &'a candle_core::CpuStorage,
+    l: &candle_core::Layout,
+) -> candle_core::Result<&'a [f32]> {
+    let data = match s {
+        candle_core::CpuStorage::F32(v) => v.as_slice(),
+        _ => candle_core::bail!("fused mlp: f32 only"),
+    };
+    match l.contiguous_offsets() {
+        Some((a, b)) => Ok(&data[a..b]),
+        None => candle_core::bail!("fused mlp: input must be contiguous"),
+    }
+}
+
+impl candle_core::CustomOp2 for FusedMlpOp {
+    fn name(&self) -> &'static str {
+        "fused-mlp2"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &candle_core::CpuStorage,
+        l1: &candle_core::Layout,
+        s2: &candle_core::CpuStorage,
+        l2: &candle_core::Layout,
+    ) -> candle_core::Result<(candle_core::CpuStorage, candle_core::Shape)> {
+        let x = contiguous_f32(s1, l1)?;
+        let p = contiguous_f32(s2, l2)?;
+        let (batch, inp) = l1.shape().dims2()?;
+        if inp != self.sizes[0] || p.len() != packed_len(self.sizes) {
+            candle_core::bail!(
+                "fused mlp: input {inp} / params {} do not match {:?}",
+                p.len(),
+                self.sizes
+            );
+        }
+        let net = FusedMlp::from_packed(self.sizes, self.slope, p);
+        let mut ws = Workspace::default();
+        net.forward(x, batch, &mut ws);
+        let y = ws.y.clone();
+        if let Ok(mut c) = self.cache.lock() {
+            *c = Some((net, ws));
+        }
+        Ok((
+            candle_core::CpuStorage::F32(y),
+            (batch, self.sizes[3]).into(),
+        ))
+    }
+
+    fn bwd(
+        &self,
+        arg1: &Tensor,
+        _arg2: &Tensor,
+        _res: &Tensor,
+        grad_res: &Tensor,
+    ) -> candle_core::Result<(Option<Tensor>, Option<Tensor>)> {
+        let x = arg1.flatten_all()?.to_vec1::<f32>()?;
+        let dy = grad_res.flatten_all()?.to_vec1::<f32>()?;
+        let batch = arg1.dim(0)?;
+        let mut guard = self
+            .cache
+            .lock()
+            .map_err(|_| candle_core::Error::Msg("fused mlp: poisoned cache".into()))?;
+        let Some((net, ws)) = guard.as_mut() else {
+            candle_core::bail!("fused mlp: backward without forward")
+        };
+        let mut g = MlpGrads::default();
+        net.backward(&x, batch, &dy, ws, &mut g);
+        let gp = Tensor::from_vec(g.packed(), packed_len(self.sizes), arg1.device())?;
+        Ok((None, Some(gp)))
+    }
+}
+
+/// A state-value function `V = MLP(concat((obs - mean) / std, enc(cond)))` on the fused
+/// two-hidden-layer kernels, LeakyReLU(`slope`) hidden activations, implementing
+/// [`policies::ValueFunction`] (a drop-in for `policies::ValueNet` in the trainer, about 2x
+/// faster at width 512; see `rl/BENCHMARKS.md`).
+///
+/// `enc(cond)_j = 2 (cond_j - lo_j) / (hi_j - lo_j) - 1` (the continuous encoding of
+/// `policies`). All weights live in one variable `packed` (`[W1, b1, W2, b2, W3, b3]`, `W`
+/// row-major `(in, out)`), initialized uniform `+-sqrt(1 / fan_in)`, biases 0, from ChaCha8(seed).
+/// The input gradient is not computed (inputs are data).
+pub struct FusedValueNet {
+    params: candle_core::Var,
+    sizes: [usize; 4],
+    slope: f32,
+    obs_dim: usize,
+    cond_lo: Tensor,
+    cond_scale: Tensor,
+    cond_dim: usize,
+    obs_mean: Tensor,
+    obs_std: Tensor,
+}
+
+impl FusedValueNet {
+    /// A value net over `obs_dim` observations and conditioning with ranges `cond_ranges`
+    /// (`(lo, hi)`, `hi > lo`), hidden width `hidden`.
+    pub fn new(
+        obs_dim: usize,
+        cond_ranges: &[(f32, f32)],
+        hidden: usize,
+        slope: f32,
+        seed: u64,
+    ) -> candle_core::Result<Self> {
+        use rand::{Rng, SeedableRng};
+        if cond_ranges
+            .iter()
+            .any(|&(lo, hi)| hi.partial_cmp(&lo) != Some(std::cmp::Ordering::Greater))
+        {
+            candle_core::bail!("FusedValueNet: every conditioning range needs hi > lo");
+        }
+        let cond_dim = cond_ranges.len();
+        let sizes = [obs_dim + cond_dim, hidden, hidden, 1];
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+        let mut p = Vec::with_capacity(packed_len(sizes));
+        for k in 0..3 {
+            let bound = (1.0 / sizes[k] as f32).sqrt();
+            p.extend((0..sizes[k] * sizes[k + 1]).map(|_| rng.gen_range(-1.0f32..1.0) * bound));
+            p.extend(std::iter::repeat_n(0.0f32, sizes[k + 1]));
+        }
+        let dev = candle_core::Device::Cpu;
+        let lo: Vec<f32> = cond_ranges.iter().map(|r| r.0).collect();
+        let sc: Vec<f32> = cond_ranges.iter().map(|r| 2.0 / (r.1 - r.0)).collect();
+        Ok(Self {
+            params: candle_core::Var::from_vec(p, packed_len(sizes), &dev)?,
+            sizes,
+            slope,
+            obs_dim,
+            cond_lo: Tensor::from_vec(lo, cond_dim, &dev)?,
+            cond_scale: Tensor::from_vec(sc, cond_dim, &dev)?,
+            cond_dim,
+            obs_mean: Tensor::zeros(obs_dim, candle_core::DType::F32, &dev)?,
+            obs_std: Tensor::ones(obs_dim, candle_core::DType::F32, &dev)?,
+        })
+    }
+
+    /// The network input `concat((obs - mean) / std, enc(cond))`.
+    ///
+    /// # Shapes
+    /// `obs: (b, obs_dim)`, `cond: (b, cond_dim)` -> `(b, obs_dim + cond_dim)`
+    pub fn input(&self, obs: &Tensor, cond: &Tensor) -> candle_core::Result<Tensor> {
+        let x = obs
+            .broadcast_sub(&self.obs_mean)?
+            .broadcast_div(&self.obs_std)?;
+        if self.cond_dim == 0 {
+            return x.contiguous();
+        }
+        let c = (cond
+            .broadcast_sub(&self.cond_lo)?
+            .broadcast_mul(&self.cond_scale)?
+            - 1.0)?;
+        Tensor::cat(&[&x, &c], 1)?.contiguous()
+    }
+
+    /// The packed parameters, `[W1, b1, W2, b2, W3, b3]`.
+    pub fn params(&self) -> &candle_core::Var {
+        &self.params
+    }
+
+    /// `[in, hidden, hidden, 1]`.
+    pub fn sizes(&self) -> [usize; 4] {
+        self.sizes
+    }
+}
+
+impl policies::ValueFunction for FusedValueNet {
+    fn value(&self, obs: &Tensor, cond: &Tensor) -> candle_core::Result<Tensor> {
+        let x = self.input(obs, cond)?;
+        let op = FusedMlpOp {
+            sizes: self.sizes,
+            slope: self.slope,
+            cache: std::sync::Mutex::new(None),
+        };
+        x.apply_op2(self.params.as_tensor(), op)?.squeeze(1)
+    }
+    fn named_vars(&self) -> Vec<(String, candle_core::Var)> {
+        vec![("packed".to_string(), self.params.clone())]
+    }
+    fn set_obs_normalizer(&mut self, mean: &[f32], std: &[f32]) -> candle_core::Result<()> {
+        if mean.len() != self.obs_dim || std.len() != self.obs_dim {
+            candle_core::bail!("normalizer length does not match obs_dim {}", self.obs_dim);
+        }
+        self.obs_mean = Tensor::from_slice(mean, self.obs_dim, &candle_core::Device::Cpu)?;
+        self.obs_std = Tensor::from_slice(std, self.obs_dim, &candle_core::Device::Cpu)?;
+        Ok(())
+    }
+}
+
+#[cfg(test)]
+mod value_tests {
+    use super::*;
+    use approx::assert_relative_eq;
+    use candle_core::Device;
+    use policies::ValueFunction;
+
+    /// Value and the gradient of `sum(V * r)` w.r.t. the packed parameters equal the same
+    /// network written with candle ops and differentiated by candle's autograd.
+    #[test]
+    fn fused_value_net_matches_candle() {
+        let dev = Device::Cpu;
+        let mut net = FusedValueNet::new(3, &[(1.0, 3.0)], 6, 0.2, 5).unwrap();
+        net.set_obs_normalizer(&[0.5, -1.0, 0.0], &[2.0, 1.0, 0.5])
+            .unwrap();
+        let obs = Tensor::new(
+            &[
+                [1.0f32, 2.0, -1.0],
+                [0.0, -3.0, 0.5],
+                [2.0, 0.1, 0.2],
+                [-1.0, 1.0, 1.0],
+            ],
+            &dev,
+        )
+        .unwrap();
+        let cond = Tensor::new(&[[1.5f32], [2.0], [3.0], [1.0]], &dev).unwrap();
+        let r = Tensor::new(&[1.0f32, -2.0, 0.5, 3.0], &dev).unwrap();
+        let v = net.value(&obs, &cond).unwrap();
+        let g = (&v * &r).unwrap().sum_all().unwrap().backward().unwrap();
+        let gp = g
+            .get(net.params().as_tensor())
+            .unwrap()
+            .to_vec1::<f32>()
+            .unwrap();
+
+        // Reference with candle ops on a copy of the parameters.
+        let p = net.params().as_tensor().to_vec1::<f32>().unwrap();
+        let pv = candle_core::Var::from_vec(p, packed_len(net.sizes()), &dev).unwrap();
+        let x = net.input(&obs, &cond).unwrap();
+        let s = net.sizes();
+        let mut off = 0;
+        let mut h = x;
+        for k in 0..3 {
+            let w = pv
+                .as_tensor()
+                .narrow(0, off, s[k] * s[k + 1])
+                .unwrap()
+                .reshape((s[k], s[k + 1]))
+                .unwrap();
+            off += s[k] * s[k + 1];
+            let b = pv.as_tensor().narrow(0, off, s[k + 1]).unwrap();
+            off += s[k + 1];
+            h = h.matmul(&w).unwrap().broadcast_add(&b).unwrap();
+            if k < 2 {
+                h = h.maximum(&(&h * 0.2).unwrap()).unwrap();
+            }
+        }
+        let v_ref = h.squeeze(1).unwrap();
+        for (a, b) in v
+            .to_vec1::<f32>()
+            .unwrap()
+            .iter()
+            .zip(v_ref.to_vec1::<f32>().unwrap())
+        {
+            assert_relative_eq!(*a, b, epsilon = 1e-5);
+        }
+        let g_ref = (&v_ref * &r)
+            .unwrap()
+            .sum_all()
+            .unwrap()
+            .backward()
+            .unwrap();
+        let gp_ref = g_ref.get(pv.as_tensor()).unwrap().to_vec1::<f32>().unwrap();
+        assert_eq!(gp.len(), gp_ref.len());
+        for (a, b) in gp.iter().zip(&gp_ref) {
+            assert_relative_eq!(*a, *b, epsilon = 1e-4);
         }
     }
 }
