@@ -115,3 +115,43 @@ fn film_star_c_resume_equals_uninterrupted() {
         .unwrap();
     assert_eq!(v1, v2);
 }
+
+#[test]
+fn fused_value_net_resume_equals_uninterrupted() {
+    let fused = || rl::fused::FusedValueNet::new(2, &[(-0.5, 0.5)], 16, 0.2, 4).unwrap();
+    let total = 4 * 64;
+    let mut env = PointEnv::new(4);
+    let mut full = Trainer::new(cfg(), nets(1).0, fused(), env.spec(), 9).unwrap();
+    full.train(&mut env, total, &TrainOptions::default())
+        .unwrap();
+
+    let dir = tempfile::tempdir().unwrap();
+    let mut env2 = PointEnv::new(4);
+    let mut a = Trainer::new(cfg(), nets(1).0, fused(), env2.spec(), 9).unwrap();
+    let opts = TrainOptions {
+        checkpoint_dir: Some(dir.path().into()),
+        max_updates: Some(2),
+        ..Default::default()
+    };
+    a.train(&mut env2, total, &opts).unwrap();
+    let mut env3 = PointEnv::new(4);
+    let path = dir.path().join(CHECKPOINT_FILE);
+    let mut b = Trainer::resume(&path, nets(1).0, fused(), env3.spec()).unwrap();
+    b.train(&mut env3, total, &TrainOptions::default()).unwrap();
+    let w = |t: &Trainer<Policy, rl::fused::FusedValueNet>| {
+        t.value().named_vars()[0]
+            .1
+            .as_tensor()
+            .to_vec1::<f32>()
+            .unwrap()
+    };
+    assert_eq!(w(&b), w(&full));
+    assert_ne!(
+        w(&b),
+        fused().named_vars()[0]
+            .1
+            .as_tensor()
+            .to_vec1::<f32>()
+            .unwrap()
+    );
+}
