@@ -22,7 +22,7 @@
 //! ```
 //!
 //! Layers follow candle-nn: a config struct plus a constructor taking a `VarBuilder`
-//! ([`film()`], [`film_star`], [`multihead`]); single-input parts implement
+//! ([`film()`], [`film_star`], [`multihead()`]); single-input parts implement
 //! `candle_core::Module`, two-input layers implement [`ConditionedModule`].
 
 pub mod activation;

@@ -52,8 +52,20 @@ fn main() -> candle_core::Result<()> {
         x.matmul(&wt)
     })?;
     t("linear (matmul + broadcast bias)", flop, || l.forward(&x))?;
+    t(
+        "matmul x.t() @ g (weight grad, lhs transposed) 512x4096x512",
+        flop,
+        || x.t()?.matmul(&x),
+    )?;
+    let xt = x.t()?.contiguous()?;
+    t("matmul xt (contiguous) @ g 512x4096x512", flop, || {
+        xt.matmul(&x)
+    })?;
+    t("transpose copy 4096x512 -> contiguous", 0.0, || {
+        x.t()?.contiguous()
+    })?;
     let a = Activation::default();
-    t("leaky_relu forward (mask form)", 0.0, || a.forward(&x))?;
+    t("leaky_relu forward (fused op)", 0.0, || a.forward(&x))?;
     t("relu forward", 0.0, || x.relu())?;
     t("elementwise mul", 0.0, || x.mul(&x))?;
     let v = candle_core::Var::from_tensor(&x)?;

@@ -116,6 +116,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         std::env::set_var("RAYON_NUM_THREADS", "2");
     }
     let threads = std::env::var("RAYON_NUM_THREADS").unwrap_or_default();
+    // BENCH_ONLY=train skips the batch-1/100 part (for profiling).
     let obs_dim: usize = std::env::var("BENCH_OBS_DIM")
         .ok()
         .and_then(|s| s.parse().ok())
@@ -134,8 +135,21 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         4 * cfg.hidden
     );
 
+    let only_train = std::env::var("BENCH_ONLY")
+        .map(|s| s == "train")
+        .unwrap_or(false);
+    if !only_train {
+        batch_one_and_hundred(&policy, obs_dim)?;
+    }
+    train_step(&policy, &value, obs_dim)
+}
+
+fn batch_one_and_hundred(
+    policy: &Policy,
+    obs_dim: usize,
+) -> Result<(), Box<dyn std::error::Error>> {
     // 1. deployment path, batch 1
-    let mut d = DeployPolicy::from_policy(&policy)?;
+    let mut d = DeployPolicy::from_policy(policy)?;
     let obs: Vec<f32> = (0..obs_dim).map(|i| (i as f32 * 0.37).sin()).collect();
     let mut action = [0f32; 4];
     let mut k = 0u32;
@@ -172,6 +186,14 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         println!("candle mean, batch {b}: {t} per forward");
     }
 
+    Ok(())
+}
+
+fn train_step(
+    policy: &Policy,
+    value: &ValueNet,
+    obs_dim: usize,
+) -> Result<(), Box<dyn std::error::Error>> {
     // 3. one training step at batch 4096
     let b = 4096;
     let o = rows(b, obs_dim, -1.0, 1.0, 5)?;

@@ -431,6 +431,10 @@ film_star_arch!(
 );
 
 /// Any of the seven architectures (what a learner or a deployment loader holds).
+///
+/// `clone()` is shallow, like a candle `Var`: the clone shares the weights (an optimizer step
+/// on one is seen by the other); the normalizer is copied. For an independent copy, save and
+/// load, or build a new policy and `set` its variables from this one's `named_vars()`.
 #[derive(Debug, Clone)]
 pub enum Policy {
     /// `fixed`
