@@ -1,0 +1,68 @@
+//! Writes one randomized policy file per architecture plus the expected mean actions, to check
+//! an independent reimplementation of the documented forward (`tools/reference_forward.py`).
+//!
+//! Run: `cargo run --release -p policies --example export_reference -- <out_dir>`
+
+use candle_core::{Device, Tensor};
+use policies::{
+    Architecture, CondRange, ConditionedPolicy, ConditioningSpec, DeployPolicy, GeneratorConfig,
+    Policy, PolicyConfig,
+};
+use rand::{Rng, SeedableRng};
+
+fn main() -> Result<(), Box<dyn std::error::Error>> {
+    let out = std::env::args()
+        .nth(1)
+        .unwrap_or_else(|| "reference_policies".into());
+    std::fs::create_dir_all(&out)?;
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(2023);
+    let mut cases = Vec::new();
+    for (i, arch) in Architecture::ALL.into_iter().enumerate() {
+        let cfg = PolicyConfig {
+            architecture: arch,
+            obs_dim: 9,
+            action_dim: 4,
+            conditioning: ConditioningSpec {
+                ranges: vec![CondRange::new(1.6, 4.5), CondRange::new(-45.0, 45.0)],
+                bins: vec![4, 3],
+            },
+            hidden: 24,
+            film_generator: if i % 2 == 0 {
+                GeneratorConfig::Linear
+            } else {
+                GeneratorConfig::Mlp {
+                    hidden: 6,
+                    hidden_layers: 1,
+                    activation: policies::Activation::Tanh,
+                }
+            },
+            ..PolicyConfig::default()
+        };
+        let mut p = Policy::new(&cfg, i as u64)?;
+        for (_, v) in p.named_vars() {
+            let noise: Vec<f32> = (0..v.elem_count())
+                .map(|_| rng.gen_range(-0.4..0.4))
+                .collect();
+            v.set(&(v.as_tensor() + Tensor::from_vec(noise, v.shape(), &Device::Cpu)?)?)?;
+        }
+        let mean: Vec<f32> = (0..9).map(|_| rng.gen_range(-1.0..1.0)).collect();
+        let std: Vec<f32> = (0..9).map(|_| rng.gen_range(0.5..2.0)).collect();
+        p.set_obs_normalizer(&mean, &std)?;
+        let file = format!("{out}/{}.safetensors", arch.name().replace('*', "star"));
+        p.save(&file)?;
+        let mut d = DeployPolicy::from_policy(&p)?;
+        for _ in 0..5 {
+            let obs: Vec<f32> = (0..9).map(|_| rng.gen_range(-3.0..3.0)).collect();
+            let cond = vec![rng.gen_range(1.0..5.0f32), rng.gen_range(-60.0..60.0f32)];
+            let mut act = vec![0f32; 4];
+            d.act(&obs, &cond, &mut act)?;
+            cases.push(serde_json::json!({"file": file, "obs": obs, "cond": cond, "action": act}));
+        }
+    }
+    std::fs::write(
+        format!("{out}/cases.json"),
+        serde_json::to_string_pretty(&cases)?,
+    )?;
+    println!("wrote {} cases to {out}/cases.json", cases.len());
+    Ok(())
+}
