@@ -14,6 +14,8 @@ use std::path::{Path, PathBuf};
 
 use policies::{Architecture, CondRange, ConditioningSpec, Policy, PolicyConfig, ValueConfig, ValueNet};
 use quadsim::{ConditioningKind, ConditioningSampling, EnvConfig, RaceVecEnv};
+use policies::ValueFunction;
+use rl::fused::FusedValueNet;
 use rl::{PpoConfig, TrainOptions, TrainSummary, Trainer, VecEnv, CHECKPOINT_FILE};
 use serde::{Deserialize, Serialize};
 
@@ -41,6 +43,9 @@ pub struct TrainConfig {
     pub seed: u64,
     /// Checkpoint every this many PPO updates (and at the end). Default 10.
     pub checkpoint_every: u64,
+    /// Implementation of the value network. Default `fused` (same function, 1.5-1.8x faster
+    /// training, `rl/BENCHMARKS.md`; LeakyReLU(0.2) only).
+    pub value_backend: ValueBackend,
     /// The racing task.
     pub env: EnvConfig,
     /// The learner.
@@ -59,9 +64,36 @@ impl Default for TrainConfig {
             total_steps: 10_000_000,
             seed: 0,
             checkpoint_every: 10,
-            env: EnvConfig::default(),
+            value_backend: ValueBackend::Fused,
+            env: default_training_env(),
             ppo: PpoConfig::default(),
         }
+    }
+}
+
+/// Which implementation computes the value network (it is used in training only).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum ValueBackend {
+    /// `policies::ValueNet` through candle autograd.
+    Candle,
+    /// `rl::fused::FusedValueNet`: hand-written forward/backward kernels, checked against candle.
+    Fused,
+}
+
+/// The simulator's default task with the thrust limit enforced by the clamp alone.
+///
+/// Why no `r_twr` penalty by default: an untrained policy commands about `c_max / 2`, above the
+/// limit at low TWR, and the exponential penalty then makes crashing at once the cheapest
+/// behaviour. Measured on Split-S, film*-c, seed 1, 100 envs: with the penalty
+/// (`twr_exponent = 2`) the mean episode length fell from 71 to 37 steps over the first 500k
+/// steps; with the clamp alone it rose from 71 to 362 steps by 775k steps. With the clamp,
+/// thrust above the user's limit buys nothing, so the knob acts through the dynamics; the
+/// penalty stays available (`env.thrust_limit = "penalty_and_clamp"`).
+pub fn default_training_env() -> EnvConfig {
+    EnvConfig {
+        thrust_limit: quadsim::ThrustLimitMode::Clamp,
+        ..EnvConfig::default()
     }
 }
 
@@ -258,12 +290,7 @@ pub fn run_training(cfg: &TrainConfig, out: &Path, opts: &RunOptions) -> Result<
     let mut env = make_env(cfg)?;
     let spec = env.spec();
     let policy = Policy::new(&cfg.policy_config(spec.obs_dim)?, cfg.seed)?;
-    let value = ValueNet::new(&cfg.value_config(spec.obs_dim)?, cfg.seed.wrapping_add(1))?;
-    let mut trainer = if opts.resume {
-        Trainer::resume(&ckpt, policy, value, spec)?
-    } else {
-        Trainer::new(cfg.ppo.clone(), policy, value, spec, cfg.seed)?
-    };
+    let value_seed = cfg.seed.wrapping_add(1);
     let topts = TrainOptions {
         checkpoint_dir: Some(out.to_path_buf()),
         checkpoint_every: cfg.checkpoint_every,
@@ -272,11 +299,30 @@ pub fn run_training(cfg: &TrainConfig, out: &Path, opts: &RunOptions) -> Result<
         overwrite_checkpoint: opts.overwrite || opts.resume,
         max_updates: opts.max_updates,
     };
-    let summary = trainer.train(&mut env, cfg.total_steps, &topts)?;
-    let global_step = trainer.global_step();
+    let (summary, global_step, policy) = match cfg.value_backend {
+        ValueBackend::Candle => {
+            let value = ValueNet::new(&cfg.value_config(spec.obs_dim)?, value_seed)?;
+            train_with(cfg, &ckpt, opts.resume, policy, value, &mut env, &topts)?
+        }
+        ValueBackend::Fused => {
+            let vc = cfg.value_config(spec.obs_dim)?;
+            let ranges: Vec<(f32, f32)> = vc.cond_ranges.iter().map(|r| (r.lo, r.hi)).collect();
+            let slope = match vc.activation {
+                policies::Activation::LeakyRelu { negative_slope } => negative_slope,
+                other => {
+                    return Err(TrainError::Config(format!(
+                        "value_backend = fused supports LeakyReLU only, got {other:?}"
+                    )))
+                }
+            };
+            let value = FusedValueNet::new(spec.obs_dim, &ranges, vc.hidden, slope, value_seed)
+                .map_err(|e| TrainError::Config(format!("building the fused value net: {e}")))?;
+            train_with(cfg, &ckpt, opts.resume, policy, value, &mut env, &topts)?
+        }
+    };
     let policy_path = if global_step >= cfg.total_steps {
         let p = out.join("policy.safetensors");
-        trainer.policy().save(&p)?;
+        policy.save(&p)?;
         Some(p)
     } else {
         None
@@ -286,4 +332,26 @@ pub fn run_training(cfg: &TrainConfig, out: &Path, opts: &RunOptions) -> Result<
         policy_path,
         global_step,
     })
+}
+
+/// Builds (or resumes) the trainer for one value-network type and trains.
+fn train_with<V: ValueFunction>(
+    cfg: &TrainConfig,
+    ckpt: &Path,
+    resume: bool,
+    policy: Policy,
+    value: V,
+    env: &mut RlRaceEnv,
+    topts: &TrainOptions,
+) -> Result<(TrainSummary, u64, Policy), TrainError> {
+    let spec = env.spec();
+    let mut trainer = if resume {
+        Trainer::resume(ckpt, policy, value, spec)?
+    } else {
+        Trainer::new(cfg.ppo.clone(), policy, value, spec, cfg.seed)?
+    };
+    let summary = trainer.train(env, cfg.total_steps, topts)?;
+    let step = trainer.global_step();
+    let (policy, _) = trainer.into_parts();
+    Ok((summary, step, policy))
 }

@@ -70,11 +70,17 @@ impl TrackSource {
 /// * `r_crash = crash` on a crash (which terminates);
 /// * `r_rate = body_rate * |omega|^2` (omega in rad/s at the end of the step).
 ///
-/// Why `twr_scale = 1`, `twr_exponent = 10`: with `lambda4 = 1` the penalty is exactly zero
-/// for any `c_cmd <= c_twr` (no cost for staying within the limit), and `lambda5 = 10` makes
-/// exceeding the limit by 10 % of `c_max` (4.5 m/s^2) cost `e - 1 = 1.72` per step, more
-/// than the progress a 20 m/s flight earns in one 20 ms step (0.4), while exceeding by
-/// 1 m/s^2 costs 0.25 per step: thrust above the user's limit never pays.
+/// Why `twr_scale = 1`, `twr_exponent = 1`: with `lambda4 = 1` the penalty is exactly zero
+/// for any `c_cmd <= c_twr` (no cost for staying within the limit) and grows like
+/// `lambda5 * excess / c_max` just above it; since training also clamps the applied thrust
+/// (`PenaltyAndClamp`), thrust above the limit never buys speed, so any positive slope teaches
+/// the policy to command within the limit. A steep exponent is harmful: an untrained policy
+/// commands `c_max / 2` on average, which at TWR 1.6 exceeds the limit by 15 % of `c_max`, and
+/// with `lambda5 = 10` its noisy tails cost up to `e^6.5 ~ 650` per step, so the cheapest
+/// behaviour found first is to crash at once (measured even with `lambda5 = 2`: the mean
+/// episode length of a Split-S film*-c run fell from 70 to 37 steps over its first 500k steps).
+/// With `lambda5 = 1` exceeding by 10 % of `c_max` costs 0.105 per step (a quarter of the
+/// progress reward of a 20 m/s flight, 0.4).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct RewardConfig {
@@ -86,7 +92,7 @@ pub struct RewardConfig {
     pub perception_exponent: f64,
     /// `lambda4`. Default 1.0 (see the type docs).
     pub twr_scale: f64,
-    /// `lambda5`. Default 10.0 (see the type docs).
+    /// `lambda5`. Default 1.0 (see the type docs).
     pub twr_exponent: f64,
     /// Crash penalty. Default 5.0 (paper eq. 3).
     pub crash: f64,
@@ -102,7 +108,7 @@ impl Default for RewardConfig {
             perception: 0.025,
             perception_exponent: -10.0,
             twr_scale: 1.0,
-            twr_exponent: 10.0,
+            twr_exponent: 1.0,
             crash: 5.0,
             body_rate: 0.0,
         }

@@ -1,0 +1,172 @@
+//! Reproduce the paper's architecture ablation (Sec. IV-B, Fig. 4 table) on one track: train
+//! (or load) each conditioned architecture and a fixed-TWR reference per evaluation point, fly
+//! each architecture at every reference's TWR, and print average and maximum lap time relative
+//! to the fixed-TWR reference, and the TWR points each architecture failed to complete.
+//!
+//! ```sh
+//! # evaluate runs that already exist in runs/ablation (train them with `train` or --train)
+//! cargo run --release -p examples --bin ablation -- --dir runs/ablation
+//! # train whatever is missing first (long: one full training per architecture and reference)
+//! cargo run --release -p examples --bin ablation -- --dir runs/ablation --train --steps 10000000
+//! ```
+//! Run folders: `<dir>/<arch>` (e.g. `film-star-c`) and `<dir>/fixed-twr-<x>`.
+
+use std::path::{Path, PathBuf};
+
+use anyhow::{bail, Context, Result};
+use clap::Parser;
+use examples::cli::{parse_list, parse_track};
+use examples::eval::{eval_point, FlightSettings, FlightSummary};
+use examples::run::LoadedPolicy;
+use examples::train::{run_training, RunOptions, TrainConfig};
+use mimalloc::MiMalloc;
+use policies::Architecture;
+use rayon::prelude::*;
+use rl::CHECKPOINT_FILE;
+
+#[global_allocator]
+static GLOBAL: MiMalloc = MiMalloc;
+
+#[derive(Parser, Debug)]
+#[command(about = "Reproduce the paper's conditioning-architecture ablation", long_about = None)]
+struct Args {
+    /// Folder holding (or receiving) one run per architecture and reference.
+    #[arg(long, default_value = "runs/ablation")]
+    dir: PathBuf,
+    /// Conditioned architectures to compare.
+    #[arg(long, default_value = "naive-c,naive-d,multihead-d,film-c,film*-c,film*-d")]
+    archs: String,
+    /// TWR points of the fixed-TWR references (the evaluation points).
+    #[arg(long, default_value = "1.8,2.7,3.6,4.5")]
+    fixed_twr: String,
+    /// Train runs that are missing (or resume unfinished ones) before evaluating.
+    #[arg(long)]
+    train: bool,
+    /// Base training config (TOML `TrainConfig`) for runs trained here.
+    #[arg(long)]
+    config: Option<PathBuf>,
+    /// Track for runs trained here (default: the config's, Split-S).
+    #[arg(long)]
+    track: Option<String>,
+    /// Environment steps per run trained here.
+    #[arg(long)]
+    steps: Option<u64>,
+    /// Seed for runs trained here.
+    #[arg(long)]
+    seed: Option<u64>,
+    /// Laps per evaluation flight.
+    #[arg(long, default_value_t = 3)]
+    laps: usize,
+    /// Maximum evaluation flight time (s).
+    #[arg(long, default_value_t = 40.0)]
+    max_time: f64,
+}
+
+/// Folder name of an architecture's run (`film*-c` -> `film-star-c`).
+fn arch_dir(a: Architecture) -> String {
+    a.to_string().replace('*', "-star")
+}
+
+fn ensure_run(dir: &Path, cfg: &TrainConfig, train: bool) -> Result<LoadedPolicy> {
+    if !dir.join("policy.safetensors").exists() {
+        if !train {
+            bail!("{} has no trained policy; train it (or pass --train)", dir.display());
+        }
+        let resume = dir.join(CHECKPOINT_FILE).exists();
+        eprintln!("training {} ({})", dir.display(), if resume { "resuming" } else { "fresh" });
+        let opts = RunOptions {
+            resume,
+            progress_bar: true,
+            ..RunOptions::default()
+        };
+        let r = run_training(cfg, dir, &opts)?;
+        eprintln!("  {} steps in {:.0} s", r.global_step, r.summary.wall_s);
+    }
+    LoadedPolicy::load(dir).with_context(|| format!("loading {}", dir.display()))
+}
+
+fn main() -> Result<()> {
+    if std::env::var_os("RAYON_NUM_THREADS").is_none() {
+        std::env::set_var("RAYON_NUM_THREADS", "2");
+    }
+    let a = Args::parse();
+    let mut base = match &a.config {
+        Some(p) => TrainConfig::from_toml_file(p)?,
+        None => TrainConfig::default(),
+    };
+    if let Some(t) = &a.track {
+        base.env.track = parse_track(t);
+    }
+    if let Some(s) = a.steps {
+        base.total_steps = s;
+    }
+    if let Some(s) = a.seed {
+        base.seed = s;
+    }
+    let archs: Vec<Architecture> = a
+        .archs
+        .split(',')
+        .filter(|s| !s.trim().is_empty())
+        .map(|s| s.trim().parse().map_err(anyhow::Error::msg))
+        .collect::<Result<_>>()?;
+    let points = parse_list(&a.fixed_twr).map_err(anyhow::Error::msg)?;
+    if points.is_empty() || archs.is_empty() {
+        bail!("need at least one architecture and one fixed-TWR point");
+    }
+    let settings = FlightSettings {
+        laps: a.laps,
+        max_time_s: a.max_time,
+    };
+
+    // References: each flown at its own TWR.
+    let mut reference: Vec<(f64, FlightSummary)> = Vec::new();
+    for &twr in &points {
+        let dir = a.dir.join(format!("fixed-twr-{twr}"));
+        let lp = ensure_run(&dir, &base.fixed_twr_reference(twr), a.train)?;
+        let s = eval_point(&lp.env, &[twr as f32], &mut lp.actor(), &settings)?;
+        reference.push((twr, s));
+    }
+    println!("fixed-TWR references ({} laps each):", a.laps);
+    for (twr, s) in &reference {
+        println!(
+            "  TWR {twr:.2}: lap {:.3} s{}",
+            s.mean_lap_time,
+            if s.lap_times.is_empty() { " (no lap: reference failed)" } else { "" }
+        );
+    }
+
+    println!();
+    println!(
+        "{:<13} {:>20} {:>20}  {}",
+        "architecture", "avg rel. lap [%]", "max rel. lap [%]", "failed TWR points"
+    );
+    for &arch in &archs {
+        let mut cfg = base.clone();
+        cfg.architecture = arch;
+        let dir = a.dir.join(arch_dir(arch));
+        let lp = ensure_run(&dir, &cfg, a.train)?;
+        let flights: Vec<FlightSummary> = points
+            .par_iter()
+            .map(|&twr| eval_point(&lp.env, &[twr as f32], &mut lp.actor(), &settings))
+            .collect::<Result<_, _>>()?;
+        let mut rel = Vec::new();
+        let mut failed = Vec::new();
+        for ((twr, r), f) in reference.iter().zip(&flights) {
+            if f.lap_times.len() < settings.laps {
+                failed.push(format!("{twr}"));
+            } else if !r.mean_lap_time.is_nan() {
+                rel.push(100.0 * (f.mean_lap_time - r.mean_lap_time) / r.mean_lap_time);
+            }
+        }
+        let avg = examples::eval::mean(&rel);
+        let max = rel.iter().copied().fold(f64::NAN, f64::max);
+        println!(
+            "{:<13} {:>20.2} {:>20.2}  {}",
+            arch.to_string(),
+            avg,
+            max,
+            if failed.is_empty() { "-".to_string() } else { failed.join(", ") }
+        );
+    }
+    Ok(())
+}
