@@ -11,13 +11,39 @@ use serde::{Deserialize, Serialize};
 use crate::FilmError;
 
 /// The declared range of one conditioning dimension, in its physical unit.
+///
+/// Serialized as `{"lo": 1.6, "hi": 4.5}`; deserialization also accepts the pair `[1.6, 4.5]`.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
+#[serde(try_from = "CondRangeRepr")]
 pub struct CondRange {
     /// Lower end (maps to -1 in the continuous encoding, to the first bin in one-hot).
     pub lo: f32,
     /// Upper end (maps to +1, to the last bin); must be `> lo`.
     pub hi: f32,
+}
+
+#[derive(Deserialize)]
+#[serde(untagged)]
+enum CondRangeRepr {
+    Pair([f32; 2]),
+    Map(CondRangeMap),
+}
+
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+struct CondRangeMap {
+    lo: f32,
+    hi: f32,
+}
+
+impl TryFrom<CondRangeRepr> for CondRange {
+    type Error = String;
+    fn try_from(r: CondRangeRepr) -> std::result::Result<Self, String> {
+        Ok(match r {
+            CondRangeRepr::Pair([lo, hi]) => CondRange { lo, hi },
+            CondRangeRepr::Map(m) => CondRange { lo: m.lo, hi: m.hi },
+        })
+    }
 }
 
 impl CondRange {
@@ -321,6 +347,21 @@ mod tests {
         // joint = k0 * 3 + k1
         assert_eq!(e.joint_bins(&t)?.to_vec1::<u32>()?, vec![3, 2]);
         Ok(())
+    }
+
+    #[test]
+    fn range_serde_forms() {
+        let a: Option<CondRange> = serde_json::from_str(r#"{"lo": 1.6, "hi": 4.5}"#).ok();
+        let b: Option<CondRange> = serde_json::from_str("[1.6, 4.5]").ok();
+        assert_eq!(a, Some(CondRange::new(1.6, 4.5)));
+        assert_eq!(a, b);
+        assert!(serde_json::from_str::<CondRange>(r#"{"lo": 1, "hi": 2, "x": 3}"#).is_err());
+        assert_eq!(
+            serde_json::to_string(&CondRange::new(1.0, 2.0))
+                .ok()
+                .as_deref(),
+            Some(r#"{"lo":1.0,"hi":2.0}"#)
+        );
     }
 
     #[test]
