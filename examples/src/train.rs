@@ -355,3 +355,35 @@ fn train_with<V: ValueFunction>(
     let (policy, _) = trainer.into_parts();
     Ok((summary, step, policy))
 }
+
+/// Writes the policy held in the run folder's checkpoint (weights and observation normalizer)
+/// to `out_file`, e.g. to evaluate a run that is still training. Returns the run's step count.
+pub fn export_checkpoint_policy(run: &Path, out_file: &Path) -> Result<u64, TrainError> {
+    let cfg = TrainConfig::from_toml_file(&run.join("train.toml"))?;
+    let ckpt = run.join(CHECKPOINT_FILE);
+    let env = make_env(&cfg)?;
+    let spec = env.spec();
+    let policy = Policy::new(&cfg.policy_config(spec.obs_dim)?, cfg.seed)?;
+    fn export<V: ValueFunction>(
+        ckpt: &Path,
+        policy: Policy,
+        value: V,
+        spec: rl::EnvSpec,
+        out_file: &Path,
+    ) -> Result<u64, TrainError> {
+        let mut tr = Trainer::resume(ckpt, policy, value, spec)?;
+        tr.push_normalizer()?;
+        tr.policy().save(out_file)?;
+        Ok(tr.global_step())
+    }
+    let vc = cfg.value_config(spec.obs_dim)?;
+    match cfg.value_backend {
+        ValueBackend::Candle => export(&ckpt, policy, ValueNet::new(&vc, 0)?, spec, out_file),
+        ValueBackend::Fused => {
+            let ranges: Vec<(f32, f32)> = vc.cond_ranges.iter().map(|r| (r.lo, r.hi)).collect();
+            let value = FusedValueNet::new(spec.obs_dim, &ranges, vc.hidden, 0.2, 0)
+                .map_err(|e| TrainError::Config(format!("building the fused value net: {e}")))?;
+            export(&ckpt, policy, value, spec, out_file)
+        }
+    }
+}

@@ -73,6 +73,10 @@ struct Args {
     /// Hide the progress bar.
     #[arg(long)]
     no_progress: bool,
+    /// Do not train: write the policy of the checkpoint in `--out` to this file (with the
+    /// run's env.toml beside `--out`, the file can be given to `eval` / `fly`).
+    #[arg(long)]
+    export_policy: Option<PathBuf>,
 }
 
 fn build_config(a: &Args) -> Result<TrainConfig> {
@@ -126,6 +130,11 @@ fn main() -> Result<()> {
         std::env::set_var("RAYON_NUM_THREADS", "2");
     }
     let args = Args::parse();
+    if let Some(file) = &args.export_policy {
+        let steps = examples::train::export_checkpoint_policy(&args.out, file)?;
+        println!("exported the policy at step {steps} to {}", file.display());
+        return Ok(());
+    }
     let cfg = if args.resume && args.config.is_none() && args.arch.is_none() {
         TrainConfig::from_toml_file(&args.out.join("train.toml"))
             .with_context(|| format!("--resume: reading the run config in {}", args.out.display()))?
