@@ -31,6 +31,7 @@ pub mod error;
 pub mod init;
 pub mod modulation;
 pub mod multihead;
+pub mod ops;
 
 pub use activation::Activation;
 pub use encoding::{CondRange, ContinuousEncoder, OneHotEncoder};

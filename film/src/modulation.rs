@@ -175,11 +175,25 @@ impl Film {
     pub fn gamma_beta(&self, z: &Tensor) -> Result<(Tensor, Tensor)> {
         let mut g = z.clone();
         for l in &self.hidden {
-            g = self.activation.forward(&l.forward(&g)?)?;
+            g = self.activation.forward(&crate::ops::linear(l, &g)?)?;
         }
-        let g = self.out.forward(&g)?;
-        let gamma = (g.narrow(1, 0, self.width)? + 1.0)?;
-        let beta = g.narrow(1, self.width, self.width)?;
+        // The output layer's rows `0..w` give `gamma - 1`, rows `w..2w` give `beta`. Splitting
+        // the (row-major, hence contiguous) weight instead of the `(b, 2w)` output keeps every
+        // large intermediate contiguous: candle's strided element-wise paths are ~10x slower.
+        let w = self.width;
+        let weight = self.out.weight();
+        let bias = self
+            .out
+            .bias()
+            .ok_or_else(|| candle_core::Error::Msg("FiLM generator output has no bias".into()))?;
+        let lin = |r0: usize| -> Result<Tensor> {
+            crate::ops::bias_add(
+                &g.matmul(&weight.narrow(0, r0, w)?.t()?)?,
+                &bias.narrow(0, r0, w)?,
+            )
+        };
+        let gamma = (lin(0)? + 1.0)?;
+        let beta = lin(w)?;
         Ok((gamma, beta))
     }
 }

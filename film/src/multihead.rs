@@ -115,7 +115,7 @@ impl MultiHead {
         let w = self.weight.reshape((num_heads * out_dim, in_dim))?;
         let y = x.matmul(&w.t()?)?;
         let bias = self.bias.reshape(num_heads * out_dim)?;
-        y.broadcast_add(&bias)?.reshape((b, num_heads, out_dim))
+        crate::ops::bias_add(&y, &bias)?.reshape((b, num_heads, out_dim))
     }
 
     /// Row `r` through head `heads[r]`. Errors if an index is `>= K`.

@@ -116,7 +116,8 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         std::env::set_var("RAYON_NUM_THREADS", "2");
     }
     let threads = std::env::var("RAYON_NUM_THREADS").unwrap_or_default();
-    // BENCH_ONLY=train skips the batch-1/100 part (for profiling).
+    // BENCH_ONLY=train skips the batch-1/100 part; BENCH_ONLY=policy_bwd runs only the
+    // policy forward+backward (profiling aids).
     let obs_dim: usize = std::env::var("BENCH_OBS_DIM")
         .ok()
         .and_then(|s| s.parse().ok())
@@ -135,9 +136,21 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         4 * cfg.hidden
     );
 
-    let only_train = std::env::var("BENCH_ONLY")
-        .map(|s| s == "train")
-        .unwrap_or(false);
+    let only = std::env::var("BENCH_ONLY").unwrap_or_default();
+    let only_train = only == "train";
+    if only == "policy_bwd" {
+        // Profiling aid: only the policy forward+backward at batch 4096.
+        let o = rows(4096, obs_dim, -1.0, 1.0, 5)?;
+        let z = rows(4096, 1, 1.6, 4.5, 6)?;
+        let acts = rows(4096, 4, -1.0, 1.0, 7)?;
+        let t = time(20, 3, || {
+            let _ = policy
+                .distribution(&o, &z)
+                .and_then(|d| d.log_prob(&acts)?.mean_all()?.backward());
+        });
+        println!("policy forward+backward, batch 4096: {t}");
+        return Ok(());
+    }
     if !only_train {
         batch_one_and_hundred(&policy, obs_dim)?;
     }

@@ -175,7 +175,7 @@ impl Fixed {
     }
 
     fn forward_encoded(&self, x: &Tensor, _e: &Tensor, _z: &Tensor) -> Result<Tensor> {
-        self.out.forward(&self.fc2.forward(&self.fc1.forward(x)?)?)
+        film::ops::linear(&self.out, &self.fc2.forward(&self.fc1.forward(x)?)?)
     }
 }
 impl_policy_common!(Fixed);
@@ -215,8 +215,7 @@ impl NaiveC {
 
     fn forward_encoded(&self, x: &Tensor, e: &Tensor, _z: &Tensor) -> Result<Tensor> {
         let xe = Tensor::cat(&[x, e], 1)?;
-        self.out
-            .forward(&self.fc2.forward(&self.fc1.forward(&xe)?)?)
+        film::ops::linear(&self.out, &self.fc2.forward(&self.fc1.forward(&xe)?)?)
     }
 }
 impl_policy_common!(NaiveC);
@@ -256,8 +255,7 @@ impl NaiveD {
 
     fn forward_encoded(&self, x: &Tensor, e: &Tensor, _z: &Tensor) -> Result<Tensor> {
         let xe = Tensor::cat(&[x, e], 1)?;
-        self.out
-            .forward(&self.fc2.forward(&self.fc1.forward(&xe)?)?)
+        film::ops::linear(&self.out, &self.fc2.forward(&self.fc1.forward(&xe)?)?)
     }
 }
 impl_policy_common!(NaiveD);
@@ -363,7 +361,7 @@ impl FilmC {
 
     fn forward_encoded(&self, x: &Tensor, e: &Tensor, _z: &Tensor) -> Result<Tensor> {
         let h1 = self.film.forward_cond(&self.fc1.forward(x)?, e)?;
-        self.out.forward(&self.fc2.forward(&h1)?)
+        film::ops::linear(&self.out, &self.fc2.forward(&h1)?)
     }
 }
 impl_policy_common!(FilmC);
@@ -408,7 +406,7 @@ macro_rules! film_star_arch {
 
             fn forward_encoded(&self, x: &Tensor, e: &Tensor, _z: &Tensor) -> Result<Tensor> {
                 let h1 = self.block1.forward_cond(x, e)?;
-                self.out.forward(&self.fc2.forward(&h1)?)
+                film::ops::linear(&self.out, &self.fc2.forward(&h1)?)
             }
         }
         impl_policy_common!($name);

@@ -39,7 +39,8 @@ impl Dense {
 
 impl Module for Dense {
     fn forward(&self, xs: &Tensor) -> Result<Tensor> {
-        self.activation.forward(&self.linear.forward(xs)?)
+        self.activation
+            .forward(&film::ops::linear(&self.linear, xs)?)
     }
 }
 

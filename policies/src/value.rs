@@ -88,9 +88,7 @@ impl ValueFunction for ValueNet {
             let e = self.cont.encode(cond)?.to_dtype(x.dtype())?;
             Tensor::cat(&[&x, &e], 1)?
         };
-        self.out
-            .forward(&self.fc2.forward(&self.fc1.forward(&input)?)?)?
-            .squeeze(1)
+        film::ops::linear(&self.out, &self.fc2.forward(&self.fc1.forward(&input)?)?)?.squeeze(1)
     }
 
     fn named_vars(&self) -> Vec<(String, Var)> {
