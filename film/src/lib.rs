@@ -24,6 +24,11 @@
 //! Layers follow candle-nn: a config struct plus a constructor taking a `VarBuilder`
 //! ([`film()`], [`film_star`], [`multihead()`]); single-input parts implement
 //! `candle_core::Module`, two-input layers implement [`ConditionedModule`].
+//!
+//! [`ops`] holds fused CPU ops with cheap backward passes ([`ops::bias_add`], [`ops::linear`];
+//! the leaky ReLU of [`Activation`] is fused too), used by the layers here; candle's
+//! broadcast-bias backward and `maximum`-based leaky ReLU were the measured bottlenecks of a
+//! training step (see `policies/BENCHMARKS.md`).
 
 pub mod activation;
 pub mod encoding;
