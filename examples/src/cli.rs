@@ -41,7 +41,9 @@ pub fn parse_cond_kind(s: &str) -> Result<ConditioningKind, String> {
         "view" => Ok(ConditioningKind::View),
         "twr-view" | "both" | "twr+view" => Ok(ConditioningKind::TwrView),
         "none" => Ok(ConditioningKind::None),
-        _ => Err(format!("unknown conditioning `{s}`; expected twr, view, twr-view or none")),
+        _ => Err(format!(
+            "unknown conditioning `{s}`; expected twr, view, twr-view or none"
+        )),
     }
 }
 
@@ -50,8 +52,14 @@ pub fn parse_range(s: &str) -> Result<[f64; 2], String> {
     let (a, b) = s
         .split_once(',')
         .ok_or_else(|| format!("expected `lo,hi`, got `{s}`"))?;
-    let lo: f64 = a.trim().parse().map_err(|_| format!("`{a}` is not a number"))?;
-    let hi: f64 = b.trim().parse().map_err(|_| format!("`{b}` is not a number"))?;
+    let lo: f64 = a
+        .trim()
+        .parse()
+        .map_err(|_| format!("`{a}` is not a number"))?;
+    let hi: f64 = b
+        .trim()
+        .parse()
+        .map_err(|_| format!("`{b}` is not a number"))?;
     if !(lo.is_finite() && hi.is_finite() && lo <= hi) {
         return Err(format!("need finite lo <= hi, got `{s}`"));
     }
@@ -78,8 +86,14 @@ mod tests {
 
     #[test]
     fn tracks_and_kinds_parse() {
-        assert_eq!(parse_track("Split-S"), TrackSource::Builtin(BuiltinTrack::SplitS));
-        assert_eq!(parse_track("figure_8"), TrackSource::Builtin(BuiltinTrack::Figure8));
+        assert_eq!(
+            parse_track("Split-S"),
+            TrackSource::Builtin(BuiltinTrack::SplitS)
+        );
+        assert_eq!(
+            parse_track("figure_8"),
+            TrackSource::Builtin(BuiltinTrack::Figure8)
+        );
         assert_eq!(parse_track("my.toml"), TrackSource::File("my.toml".into()));
         assert_eq!(track_name(&parse_track("square")), "square");
         assert_eq!(parse_cond_kind("both").unwrap(), ConditioningKind::TwrView);

@@ -202,7 +202,10 @@ pub fn fly(
             crash = r.crash.map(|c| format!("{c:?}"));
             break;
         }
-        if env.lap_times().len() >= settings.laps || env.time() >= settings.max_time_s || r.truncated {
+        if env.lap_times().len() >= settings.laps
+            || env.time() >= settings.max_time_s
+            || r.truncated
+        {
             break;
         }
     }
@@ -235,7 +238,13 @@ pub fn eval_point(
     };
     let mut env = RaceEnv::new(cfg)?;
     let c = cond.to_vec();
-    fly(&mut env, actor, settings, &mut |_, _| c.clone(), &mut |_| {})
+    fly(
+        &mut env,
+        actor,
+        settings,
+        &mut |_, _| c.clone(),
+        &mut |_| {},
+    )
 }
 
 /// The TWR component of a raw conditioning vector, if the kind has one.
@@ -265,26 +274,6 @@ pub fn linspace(lo: f64, hi: f64, n: usize) -> Vec<f64> {
         _ => (0..n)
             .map(|i| lo + (hi - lo) * i as f64 / (n - 1) as f64)
             .collect(),
-    }
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    #[test]
-    fn linspace_matches_the_papers_grid() {
-        let g = linspace(1.6, 4.5, 14);
-        assert_eq!(g.len(), 14);
-        assert!((g[0] - 1.6).abs() < 1e-12 && (g[13] - 4.5).abs() < 1e-12);
-        assert!((g[1] - g[0] - 2.9 / 13.0).abs() < 1e-12);
-        assert_eq!(linspace(0.0, 1.0, 1), vec![1.0]);
-    }
-
-    #[test]
-    fn mean_of_empty_is_nan() {
-        assert!(mean(&[]).is_nan());
-        assert_eq!(mean(&[1.0, 3.0]), 2.0);
     }
 }
 
@@ -330,4 +319,24 @@ pub fn csv_row(policy: &str, s: &FlightSummary) -> String {
         s.mean_heading_error_deg,
         s.flight_time
     )
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn linspace_matches_the_papers_grid() {
+        let g = linspace(1.6, 4.5, 14);
+        assert_eq!(g.len(), 14);
+        assert!((g[0] - 1.6).abs() < 1e-12 && (g[13] - 4.5).abs() < 1e-12);
+        assert!((g[1] - g[0] - 2.9 / 13.0).abs() < 1e-12);
+        assert_eq!(linspace(0.0, 1.0, 1), vec![1.0]);
+    }
+
+    #[test]
+    fn mean_of_empty_is_nan() {
+        assert!(mean(&[]).is_nan());
+        assert_eq!(mean(&[1.0, 3.0]), 2.0);
+    }
 }

@@ -122,7 +122,9 @@ pub fn line_chart(
             .draw_series(LineSeries::new(pts.clone(), color.stroke_width(2)))
             .map_err(|e| err(path, e))?
             .label(s.name.clone())
-            .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], color.stroke_width(2)));
+            .legend(move |(x, y)| {
+                PathElement::new(vec![(x, y), (x + 20, y)], color.stroke_width(2))
+            });
         // Markers only on sparse curves (grids); dense ones (trajectories) are lines.
         if pts.len() <= 60 {
             chart
@@ -179,7 +181,12 @@ pub fn track_top_view(
         .map(|g| (g.x, g.y))
         .chain(path_xyv.iter().map(|p| (p.0, p.1)))
         .filter(|(x, y)| x.is_finite() && y.is_finite());
-    let (mut x0, mut x1, mut y0, mut y1) = (f64::INFINITY, f64::NEG_INFINITY, f64::INFINITY, f64::NEG_INFINITY);
+    let (mut x0, mut x1, mut y0, mut y1) = (
+        f64::INFINITY,
+        f64::NEG_INFINITY,
+        f64::INFINITY,
+        f64::NEG_INFINITY,
+    );
     for (x, y) in xs {
         x0 = x0.min(x);
         x1 = x1.max(x);
@@ -217,7 +224,9 @@ pub fn track_top_view(
         .label_style(("sans-serif", 14))
         .draw()
         .map_err(|e| err(path, e))?;
-    let segments = path_xyv.windows(2).filter(|w| w[0].2.is_finite() && w[1].2.is_finite());
+    let segments = path_xyv
+        .windows(2)
+        .filter(|w| w[0].2.is_finite() && w[1].2.is_finite());
     chart
         .draw_series(segments.map(|w| {
             PathElement::new(
@@ -233,7 +242,10 @@ pub fn track_top_view(
         let a = (g.x - s * h, g.y + c * h);
         let b = (g.x + s * h, g.y - c * h);
         chart
-            .draw_series(std::iter::once(PathElement::new(vec![a, b], BLACK.stroke_width(5))))
+            .draw_series(std::iter::once(PathElement::new(
+                vec![a, b],
+                BLACK.stroke_width(5),
+            )))
             .map_err(|e| err(path, e))?;
         let arrow = (g.x + c * 0.8, g.y + s * 0.8);
         chart
@@ -287,8 +299,13 @@ mod tests {
             yaw: 0.5,
             width: 1.5,
         }];
-        track_top_view(&q, "t", &gates, &[(0.0, 0.0, 1.0), (1.0, 1.0, 5.0), (2.0, 0.0, f64::NAN)])
-            .unwrap();
+        track_top_view(
+            &q,
+            "t",
+            &gates,
+            &[(0.0, 0.0, 1.0), (1.0, 1.0, 5.0), (2.0, 0.0, f64::NAN)],
+        )
+        .unwrap();
         assert!(std::fs::read(&q).unwrap().starts_with(b"\x89PNG"));
     }
 

@@ -59,7 +59,9 @@ impl Schedule {
 
     /// Index of the breakpoint in force at time `t`.
     pub fn segment_at(&self, t: f64) -> usize {
-        self.points.partition_point(|(tp, _)| *tp <= t).saturating_sub(1)
+        self.points
+            .partition_point(|(tp, _)| *tp <= t)
+            .saturating_sub(1)
     }
 }
 

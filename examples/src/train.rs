@@ -12,9 +12,11 @@
 
 use std::path::{Path, PathBuf};
 
-use policies::{Architecture, CondRange, ConditioningSpec, Policy, PolicyConfig, ValueConfig, ValueNet};
-use quadsim::{ConditioningKind, ConditioningSampling, EnvConfig, RaceVecEnv};
 use policies::ValueFunction;
+use policies::{
+    Architecture, CondRange, ConditioningSpec, Policy, PolicyConfig, ValueConfig, ValueNet,
+};
+use quadsim::{ConditioningKind, ConditioningSampling, EnvConfig, RaceVecEnv};
 use rl::fused::FusedValueNet;
 use rl::{PpoConfig, TrainOptions, TrainSummary, Trainer, VecEnv, CHECKPOINT_FILE};
 use serde::{Deserialize, Serialize};
@@ -113,13 +115,31 @@ pub enum TrainError {
     },
     /// The simulator rejected its config.
     #[error(transparent)]
-    Sim(#[from] quadsim::QuadsimError),
+    Sim(Box<quadsim::QuadsimError>),
     /// The networks rejected their config or a file.
     #[error(transparent)]
-    Policy(#[from] policies::PolicyError),
+    Policy(Box<policies::PolicyError>),
     /// The learner failed.
     #[error(transparent)]
-    Rl(#[from] rl::RlError),
+    Rl(Box<rl::RlError>),
+}
+
+impl From<quadsim::QuadsimError> for TrainError {
+    fn from(e: quadsim::QuadsimError) -> Self {
+        Self::Sim(Box::new(e))
+    }
+}
+
+impl From<policies::PolicyError> for TrainError {
+    fn from(e: policies::PolicyError) -> Self {
+        Self::Policy(Box::new(e))
+    }
+}
+
+impl From<rl::RlError> for TrainError {
+    fn from(e: rl::RlError) -> Self {
+        Self::Rl(Box::new(e))
+    }
 }
 
 fn io_err(path: &Path, e: impl std::fmt::Display) -> TrainError {
@@ -155,7 +175,9 @@ impl TrainConfig {
         if self.total_steps == 0 {
             return Err(TrainError::Config("total_steps must be >= 1".into()));
         }
-        if self.architecture != Architecture::Fixed && self.env.conditioning.kind == ConditioningKind::None {
+        if self.architecture != Architecture::Fixed
+            && self.env.conditioning.kind == ConditioningKind::None
+        {
             return Err(TrainError::Config(format!(
                 "architecture {} needs a conditioning kind (twr, view or twr_view), got none",
                 self.architecture
@@ -263,7 +285,11 @@ pub struct RunResult {
 }
 
 /// Trains `cfg` into the folder `out` (see the module docs for the files).
-pub fn run_training(cfg: &TrainConfig, out: &Path, opts: &RunOptions) -> Result<RunResult, TrainError> {
+pub fn run_training(
+    cfg: &TrainConfig,
+    out: &Path,
+    opts: &RunOptions,
+) -> Result<RunResult, TrainError> {
     cfg.validate()?;
     std::fs::create_dir_all(out).map_err(|e| io_err(out, e))?;
     let cfg_path = out.join("train.toml");

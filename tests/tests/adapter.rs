@@ -18,7 +18,9 @@ fn adapter_buffers_equal_the_simulators() {
     assert_eq!(spec.cond_dim, 1);
     let mut ended = 0;
     for k in 0..200 {
-        let actions: Vec<f32> = (0..6 * 4).map(|i| (((i + k) % 7) as f32 / 3.0) - 1.0).collect();
+        let actions: Vec<f32> = (0..6 * 4)
+            .map(|i| (((i + k) % 7) as f32 / 3.0) - 1.0)
+            .collect();
         direct.step(&actions);
         adapted.step(&actions);
         assert_eq!(direct.observations(), adapted.observations());
@@ -37,17 +39,24 @@ fn adapter_buffers_equal_the_simulators() {
         }
         assert_eq!(direct.episode_infos().len(), adapted.episode_infos().len());
         for (d, a) in direct.episode_infos().iter().zip(adapted.episode_infos()) {
-            assert_eq!((d.env, d.length, d.terminated), (a.env, a.length, a.terminated));
+            assert_eq!(
+                (d.env, d.length, d.terminated),
+                (a.env, a.length, a.terminated)
+            );
             assert_eq!(d.episode_return, a.episode_return);
         }
         ended += adapted.episode_infos().len();
     }
-    assert!(ended > 0, "some episodes should end under these actions in 4 s");
+    assert!(
+        ended > 0,
+        "some episodes should end under these actions in 4 s"
+    );
 }
 
 #[test]
 fn hidden_conditioning_has_zero_width() {
-    let mut env = RlRaceEnv::without_conditioning(RaceVecEnv::new(EnvConfig::default(), 3).unwrap());
+    let mut env =
+        RlRaceEnv::without_conditioning(RaceVecEnv::new(EnvConfig::default(), 3).unwrap());
     env.reset(0);
     assert_eq!(env.spec().cond_dim, 0);
     assert!(env.conditioning().is_empty());

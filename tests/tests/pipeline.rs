@@ -51,7 +51,10 @@ fn tiny_training_run_saves_a_policy_that_loads_and_flies() {
     assert!(s.crashed || s.timed_out || !s.lap_times.is_empty());
     assert!(s.max_speed.is_finite());
     let row = csv_row(&lp.label, &s);
-    assert_eq!(row.split(',').count(), examples::eval::CSV_HEADER.split(',').count());
+    assert_eq!(
+        row.split(',').count(),
+        examples::eval::CSV_HEADER.split(',').count()
+    );
 }
 
 #[test]

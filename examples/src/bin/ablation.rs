@@ -34,7 +34,10 @@ struct Args {
     #[arg(long, default_value = "runs/ablation")]
     dir: PathBuf,
     /// Conditioned architectures to compare.
-    #[arg(long, default_value = "naive-c,naive-d,multihead-d,film-c,film*-c,film*-d")]
+    #[arg(
+        long,
+        default_value = "naive-c,naive-d,multihead-d,film-c,film*-c,film*-d"
+    )]
     archs: String,
     /// TWR points of the fixed-TWR references (the evaluation points).
     #[arg(long, default_value = "1.8,2.7,3.6,4.5")]
@@ -70,10 +73,17 @@ fn arch_dir(a: Architecture) -> String {
 fn ensure_run(dir: &Path, cfg: &TrainConfig, train: bool) -> Result<LoadedPolicy> {
     if !dir.join("policy.safetensors").exists() {
         if !train {
-            bail!("{} has no trained policy; train it (or pass --train)", dir.display());
+            bail!(
+                "{} has no trained policy; train it (or pass --train)",
+                dir.display()
+            );
         }
         let resume = dir.join(CHECKPOINT_FILE).exists();
-        eprintln!("training {} ({})", dir.display(), if resume { "resuming" } else { "fresh" });
+        eprintln!(
+            "training {} ({})",
+            dir.display(),
+            if resume { "resuming" } else { "fresh" }
+        );
         let opts = RunOptions {
             resume,
             progress_bar: true,
@@ -131,14 +141,18 @@ fn main() -> Result<()> {
         println!(
             "  TWR {twr:.2}: lap {:.3} s{}",
             s.mean_lap_time,
-            if s.lap_times.is_empty() { " (no lap: reference failed)" } else { "" }
+            if s.lap_times.is_empty() {
+                " (no lap: reference failed)"
+            } else {
+                ""
+            }
         );
     }
 
     println!();
     println!(
-        "{:<13} {:>20} {:>20}  {}",
-        "architecture", "avg rel. lap [%]", "max rel. lap [%]", "failed TWR points"
+        "{:<13} {:>20} {:>20}  failed TWR points",
+        "architecture", "avg rel. lap [%]", "max rel. lap [%]"
     );
     for &arch in &archs {
         let mut cfg = base.clone();
@@ -165,7 +179,11 @@ fn main() -> Result<()> {
             arch.to_string(),
             avg,
             max,
-            if failed.is_empty() { "-".to_string() } else { failed.join(", ") }
+            if failed.is_empty() {
+                "-".to_string()
+            } else {
+                failed.join(", ")
+            }
         );
     }
     Ok(())

@@ -14,7 +14,9 @@ use std::path::PathBuf;
 use anyhow::{bail, Context, Result};
 use clap::Parser;
 use examples::cli::{parse_list, parse_track};
-use examples::eval::{csv_row, default_grid, eval_point, FlightSettings, FlightSummary, CSV_HEADER};
+use examples::eval::{
+    csv_row, default_grid, eval_point, FlightSettings, FlightSummary, CSV_HEADER,
+};
 use examples::plot::{line_chart, Series};
 use examples::run::LoadedPolicy;
 use mimalloc::MiMalloc;
@@ -61,7 +63,7 @@ fn main() -> Result<()> {
         std::env::set_var("RAYON_NUM_THREADS", "2");
     }
     let a = Args::parse();
-    if a.laps == 0 || !(a.max_time > 0.0) {
+    if a.laps == 0 || a.max_time.is_nan() || a.max_time <= 0.0 {
         bail!("--laps must be >= 1 and --max-time > 0");
     }
     let mut loaded = Vec::new();
@@ -73,7 +75,9 @@ fn main() -> Result<()> {
         if let Some(t) = &a.track {
             lp.env.track = parse_track(t);
         }
-        lp.env.validate().with_context(|| format!("environment of {}", lp.label))?;
+        lp.env
+            .validate()
+            .with_context(|| format!("environment of {}", lp.label))?;
         loaded.push(lp);
     }
     let settings = FlightSettings {
@@ -82,18 +86,30 @@ fn main() -> Result<()> {
     };
     std::fs::create_dir_all(&a.out).with_context(|| format!("creating {}", a.out.display()))?;
     let csv_path = a.out.join("eval.csv");
-    let mut csv = std::fs::File::create(&csv_path).with_context(|| format!("creating {}", csv_path.display()))?;
+    let mut csv = std::fs::File::create(&csv_path)
+        .with_context(|| format!("creating {}", csv_path.display()))?;
     writeln!(csv, "{CSV_HEADER}")?;
     println!(
         "{:<24} {:>12} {:>5} {:>9} {:>7} {:>7} {:>9} {:>10} {:>9}",
-        "policy", "cond", "laps", "lap [s]", "crash", "timeout", "vmax m/s", "amax m/s2", "head deg"
+        "policy",
+        "cond",
+        "laps",
+        "lap [s]",
+        "crash",
+        "timeout",
+        "vmax m/s",
+        "amax m/s2",
+        "head deg"
     );
     let mut all: Vec<(String, ConditioningKind, Vec<FlightSummary>)> = Vec::new();
     for lp in &loaded {
         let grid: Vec<Vec<f32>> = match &a.values {
             Some(v) => {
                 let vals = parse_list(v).map_err(anyhow::Error::msg)?;
-                let base = default_grid(&lp.env, 1, 1).into_iter().next().unwrap_or_default();
+                let base = default_grid(&lp.env, 1, 1)
+                    .into_iter()
+                    .next()
+                    .unwrap_or_default();
                 vals.iter()
                     .map(|&x| {
                         let mut c = base.clone();
@@ -149,7 +165,12 @@ fn main() -> Result<()> {
             points: rows
                 .iter()
                 .filter(|s| s.cond.get(1).is_none_or(|v| *v == 0.0))
-                .map(|s| (s.cond.first().copied().unwrap_or(0.0) as f64, s.mean_lap_time))
+                .map(|s| {
+                    (
+                        s.cond.first().copied().unwrap_or(0.0) as f64,
+                        s.mean_lap_time,
+                    )
+                })
                 .collect(),
         })
         .collect();
@@ -158,7 +179,13 @@ fn main() -> Result<()> {
         .any(|(_, k, _)| matches!(k, ConditioningKind::Twr | ConditioningKind::TwrView));
     if twr_kinds {
         let p = a.out.join("laptime_vs_twr.png");
-        line_chart(&p, "Lap time vs max thrust-to-weight ratio", "max TWR [-]", "lap time [s]", &lap_series)?;
+        line_chart(
+            &p,
+            "Lap time vs max thrust-to-weight ratio",
+            "max TWR [-]",
+            "lap time [s]",
+            &lap_series,
+        )?;
         println!("wrote {}", p.display());
     }
     let view_series: Vec<Series> = all
@@ -180,7 +207,13 @@ fn main() -> Result<()> {
         .collect();
     if !view_series.is_empty() {
         let p = a.out.join("heading_error_vs_offset.png");
-        line_chart(&p, "Heading error vs desired viewing offset", "viewing offset [deg]", "mean heading error [deg]", &view_series)?;
+        line_chart(
+            &p,
+            "Heading error vs desired viewing offset",
+            "viewing offset [deg]",
+            "mean heading error [deg]",
+            &view_series,
+        )?;
         println!("wrote {}", p.display());
     }
     println!("wrote {}", csv_path.display());

@@ -63,7 +63,10 @@ fn parse_values(s: &str, dim: usize) -> Result<Vec<Vec<f32>>> {
     for part in s.split(',').filter(|p| !p.trim().is_empty()) {
         let v = parse_list(&part.replace('/', ",")).map_err(anyhow::Error::msg)?;
         if v.len() != dim {
-            bail!("value `{part}` has {} components; this policy's conditioning has {dim}", v.len());
+            bail!(
+                "value `{part}` has {} components; this policy's conditioning has {dim}",
+                v.len()
+            );
         }
         out.push(v.into_iter().map(|x| x as f32).collect());
     }
@@ -78,8 +81,12 @@ fn main() -> Result<()> {
         std::env::set_var("RAYON_NUM_THREADS", "1");
     }
     let a = Args::parse();
-    let path = a.policy.clone().unwrap_or_else(|| PathBuf::from(DEFAULT_POLICY));
-    let mut lp = LoadedPolicy::load(&path).with_context(|| format!("loading {}", path.display()))?;
+    let path = a
+        .policy
+        .clone()
+        .unwrap_or_else(|| PathBuf::from(DEFAULT_POLICY));
+    let mut lp =
+        LoadedPolicy::load(&path).with_context(|| format!("loading {}", path.display()))?;
     if let Some(t) = &a.track {
         lp.env.track = parse_track(t);
     }
@@ -93,7 +100,10 @@ fn main() -> Result<()> {
         (Some(_), Some(_)) => bail!("give either --schedule or --values, not both"),
         (Some(s), None) => {
             if s.dim() != dim {
-                bail!("the schedule has {} components; this policy's conditioning has {dim}", s.dim());
+                bail!(
+                    "the schedule has {} components; this policy's conditioning has {dim}",
+                    s.dim()
+                );
             }
             None
         }
@@ -105,7 +115,10 @@ fn main() -> Result<()> {
             ConditioningKind::None => vec![vec![]],
         }),
     };
-    let total_laps = values.as_ref().map(|v| v.len() * a.laps_per_value).unwrap_or(usize::MAX);
+    let total_laps = values
+        .as_ref()
+        .map(|v| v.len() * a.laps_per_value)
+        .unwrap_or(usize::MAX);
     let settings = FlightSettings {
         laps: total_laps,
         max_time_s: a.max_time,
@@ -123,11 +136,14 @@ fn main() -> Result<()> {
         }
     };
     let mut actor = lp.actor();
-    let summary = fly(&mut env, &mut actor, &settings, &mut schedule, &mut |s| samples.push(s.clone()))?;
+    let summary = fly(&mut env, &mut actor, &settings, &mut schedule, &mut |s| {
+        samples.push(s.clone())
+    })?;
 
     std::fs::create_dir_all(&a.out).with_context(|| format!("creating {}", a.out.display()))?;
     let csv_path = a.out.join("trajectory.csv");
-    let mut w = csv::Writer::from_path(&csv_path).with_context(|| format!("creating {}", csv_path.display()))?;
+    let mut w = csv::Writer::from_path(&csv_path)
+        .with_context(|| format!("creating {}", csv_path.display()))?;
     for s in &samples {
         w.serialize(s)?;
     }
@@ -135,8 +151,16 @@ fn main() -> Result<()> {
 
     // Laps: lap k (0-based) runs between the k-th and (k+1)-th completed gate-1 passes; its
     // knob value is the one in force on its first sample.
-    println!("policy {} ({}), track {}", lp.label, lp.policy.architecture(), env.track().name);
-    println!("{:>4} {:>14} {:>10} {:>12}", "lap", "knob", "lap [s]", "max v [m/s]");
+    println!(
+        "policy {} ({}), track {}",
+        lp.label,
+        lp.policy.architecture(),
+        env.track().name
+    );
+    println!(
+        "{:>4} {:>14} {:>10} {:>12}",
+        "lap", "knob", "lap [s]", "max v [m/s]"
+    );
     let mut per_lap: Vec<(String, Vec<(f64, f64)>)> = Vec::new();
     for (k, lap_t) in summary.lap_times.iter().enumerate() {
         let lap_samples: Vec<&TrajectorySample> = samples.iter().filter(|s| s.laps == k).collect();
@@ -150,9 +174,9 @@ fn main() -> Result<()> {
                 }
             })
             .unwrap_or_default();
-        let changed = lap_samples
-            .windows(2)
-            .any(|w| w[0].cond0 != w[1].cond0 || (w[0].cond1 != w[1].cond1 && !w[0].cond1.is_nan()));
+        let changed = lap_samples.windows(2).any(|w| {
+            w[0].cond0 != w[1].cond0 || (w[0].cond1 != w[1].cond1 && !w[0].cond1.is_nan())
+        });
         let vmax = lap_samples.iter().map(|s| s.speed).fold(0.0, f64::max);
         println!(
             "{:>4} {:>14} {:>10.3} {:>12.2}{}",
@@ -160,16 +184,27 @@ fn main() -> Result<()> {
             knob,
             lap_t,
             vmax,
-            if changed { "  (knob turned during this lap)" } else { "" }
+            if changed {
+                "  (knob turned during this lap)"
+            } else {
+                ""
+            }
         );
         // The first lap of a flight includes only the part after the opening gate-1 pass.
         per_lap.push((
             format!("lap {} @ {knob}", k + 1),
-            lap_samples.iter().map(|s| (s.lap_progress, s.speed)).collect(),
+            lap_samples
+                .iter()
+                .map(|s| (s.lap_progress, s.speed))
+                .collect(),
         ));
     }
     if summary.crashed {
-        println!("crashed at t = {:.2} s ({})", summary.flight_time, summary.crash.clone().unwrap_or_default());
+        println!(
+            "crashed at t = {:.2} s ({})",
+            summary.flight_time,
+            summary.crash.clone().unwrap_or_default()
+        );
     } else if summary.lap_times.len() < total_laps && values.is_some() {
         println!("time limit reached after {} laps", summary.lap_times.len());
     }
@@ -191,18 +226,37 @@ fn main() -> Result<()> {
         .collect();
     let xyv: Vec<(f64, f64, f64)> = samples.iter().map(|s| (s.px, s.py, s.speed)).collect();
     let top = a.out.join("top_view.png");
-    track_top_view(&top, &format!("{} - {}", env.track().name, lp.label), &gates, &xyv)?;
+    track_top_view(
+        &top,
+        &format!("{} - {}", env.track().name, lp.label),
+        &gates,
+        &xyv,
+    )?;
     // Speed over lap progress: the last lap flown at each knob value (steady state).
     let mut series: Vec<Series> = Vec::new();
     for (name, pts) in per_lap.into_iter().rev() {
         let knob = name.split(" @ ").nth(1).unwrap_or("").to_string();
         if !series.iter().any(|s| s.name == knob) {
-            series.push(Series { name: knob, points: pts });
+            series.push(Series {
+                name: knob,
+                points: pts,
+            });
         }
     }
     series.reverse();
     let sp = a.out.join("speed_vs_progress.png");
-    line_chart(&sp, "Speed over lap progress per knob value", "lap progress [-]", "speed [m/s]", &series)?;
-    println!("wrote {}, {}, {}", csv_path.display(), top.display(), sp.display());
+    line_chart(
+        &sp,
+        "Speed over lap progress per knob value",
+        "lap progress [-]",
+        "speed [m/s]",
+        &series,
+    )?;
+    println!(
+        "wrote {}, {}, {}",
+        csv_path.display(),
+        top.display(),
+        sp.display()
+    );
     Ok(())
 }

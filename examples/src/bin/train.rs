@@ -136,8 +136,9 @@ fn main() -> Result<()> {
         return Ok(());
     }
     let cfg = if args.resume && args.config.is_none() && args.arch.is_none() {
-        TrainConfig::from_toml_file(&args.out.join("train.toml"))
-            .with_context(|| format!("--resume: reading the run config in {}", args.out.display()))?
+        TrainConfig::from_toml_file(&args.out.join("train.toml")).with_context(|| {
+            format!("--resume: reading the run config in {}", args.out.display())
+        })?
     } else {
         build_config(&args)?
     };
