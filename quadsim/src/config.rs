@@ -303,6 +303,17 @@ pub struct EnvConfig {
     pub physics_dt: f64,
     /// Episode time limit (s), then `truncated`. Default 20 (more than two Split-S laps).
     pub episode_time_limit: f64,
+    /// Missed-gate radius (m): crossing the *next* gate's plane in its pass direction outside
+    /// its frame but within this in-plane l_inf distance of its center ends the episode as a
+    /// crash ([`crate::CrashKind::MissedGate`]). 0 disables the rule. Default 5.
+    ///
+    /// Why: the progress reward is a potential (distance to the next gate), so a policy that
+    /// flies past a gate outside its frame can sit just behind the gate, as close to its
+    /// center as it can get without crossing it backwards (a crash). Measured: a Split-S
+    /// film*-c run without this rule plateaued at 7.5M steps hovering 0.56 m behind gate 4.
+    /// Every path from a gate's approach side to its exit side crosses its plane, so with the
+    /// rule the exit side can only be reached through the opening (or beyond the radius).
+    pub miss_radius: f64,
     /// Camera optical axis in the body frame (normalized on use). Default `(1, 0, 0)`.
     pub camera_axis_body: [f64; 3],
     /// Resets.
@@ -321,6 +332,7 @@ impl Default for EnvConfig {
             policy_rate_hz: 50.0,
             physics_dt: 0.001,
             episode_time_limit: 20.0,
+            miss_radius: 5.0,
             camera_axis_body: [1.0, 0.0, 0.0],
             reset: ResetConfig::default(),
         }
@@ -387,6 +399,7 @@ impl EnvConfig {
             ));
         }
         check_positive("episode_time_limit", self.episode_time_limit)?;
+        check_non_negative("miss_radius", self.miss_radius)?;
         check_finite_slice("camera_axis_body", &self.camera_axis_body)?;
         if self.camera_axis_body.iter().map(|x| x * x).sum::<f64>() < 1e-12 {
             return Err(invalid("camera_axis_body", "must not be zero"));

@@ -10,7 +10,7 @@
 //! **Step**: `substeps` physics steps (RK4, default 20 x 1 ms), each followed by gate
 //! crossing tests on the segment between the two positions and the world box / floor test.
 //! Reward as in [`RewardConfig`]. A crash (floor, box, gate frame, backwards through a gate,
-//! non-finite state) sets `terminated`; reaching the time limit sets `truncated`.
+//! past the next gate beside its frame within `miss_radius`, non-finite state) sets `terminated`; reaching the time limit sets `truncated`.
 //!
 //! **Laps**: a lap is the time between two consecutive passes of gate 1 (index 0), pass
 //! times interpolated inside the physics step (flying laps).
@@ -42,6 +42,12 @@ pub enum CrashKind {
     },
     /// The state became non-finite.
     NonFinite,
+    /// Crossed the plane of the next gate `gate` (index) beside its frame, within
+    /// `EnvConfig::miss_radius`.
+    MissedGate {
+        /// Gate index (0-based).
+        gate: usize,
+    },
 }
 
 /// Result of one [`RaceEnv::step`].
@@ -396,6 +402,14 @@ impl RaceEnv {
                         crash = Some(CrashKind::Gate { gate: i });
                         break;
                     }
+                }
+            }
+            if crash.is_none() && cfg.miss_radius > 0.0 {
+                let g = &sh.gates[self.next_gate];
+                if g.missed(&p0, &p1, cfg.miss_radius) {
+                    crash = Some(CrashKind::MissedGate {
+                        gate: self.next_gate,
+                    });
                 }
             }
             if crash.is_some() {

@@ -384,9 +384,49 @@ impl GateGeom {
     }
 }
 
+impl GateGeom {
+    /// Whether the segment `p0 -> p1` crosses this gate's plane in the pass direction outside
+    /// the frame (`half_outer < l_inf <= radius`, in-plane l_inf distance to the center): a
+    /// missed gate. Same end-point convention as [`GateGeom::crossing`].
+    #[inline]
+    pub fn missed(&self, p0: &Vector3<f64>, p1: &Vector3<f64>, radius: f64) -> bool {
+        let x0 = self.normal.x * p0.x + self.normal.y * p0.y - self.offset;
+        let x1 = self.normal.x * p1.x + self.normal.y * p1.y - self.offset;
+        if !(x0 < 0.0 && x1 >= 0.0) {
+            return false;
+        }
+        let t = x0 / (x0 - x1);
+        let d = (p0 - self.center) + (p1 - p0) * t;
+        let linf = d.dot(&self.lateral).abs().max(d.z.abs());
+        linf > self.half_outer && linf <= radius
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_forward_crossing_beside_the_frame_is_a_miss_within_the_radius() {
+        let g = gate();
+        // 1.3 m beside the center (outside the 1.025 m outer half-width): missed at radius 5.
+        let (a, b) = (Vector3::new(-0.1, 1.3, 2.0), Vector3::new(0.1, 1.3, 2.0));
+        assert_eq!(g.crossing(&a, &b), Crossing::None);
+        assert!(g.missed(&a, &b, 5.0));
+        assert!(!g.missed(&a, &b, 1.2), "beyond the radius");
+        assert!(!g.missed(&b, &a, 5.0), "backwards is not a miss");
+        // Through the opening or the rim is not a miss (those are a pass / a collision).
+        assert!(!g.missed(
+            &Vector3::new(-0.1, 0.0, 2.0),
+            &Vector3::new(0.1, 0.0, 2.0),
+            5.0
+        ));
+        assert!(!g.missed(
+            &Vector3::new(-0.1, 0.9, 2.0),
+            &Vector3::new(0.1, 0.9, 2.0),
+            5.0
+        ));
+    }
 
     fn gate() -> GateGeom {
         GateGeom::new(&Gate::new([0.0, 0.0, 2.0], 0.0))

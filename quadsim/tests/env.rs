@@ -274,7 +274,27 @@ fn gate_frame_and_backward_crossings_crash() {
     env.reset_to_state(flying([0.2, 0.0, 2.0], [-20.0, 0.0, 0.0], 0.0, w), 0);
     let r = env.step(&[a0, 0.0, 0.0, 0.0]);
     assert_eq!(r.crash, Some(CrashKind::Gate { gate: 0 }));
-    // beside the gate: nothing
+    // beside the next gate, within the miss radius (default 5 m): a missed gate
+    env.reset_to_state(flying([-0.2, 3.0, 2.0], [20.0, 0.0, 0.0], 0.0, w), 0);
+    let r = env.step(&[a0, 0.0, 0.0, 0.0]);
+    assert!(r.terminated);
+    assert_eq!(r.crash, Some(CrashKind::MissedGate { gate: 0 }));
+    // beside the gate beyond the miss radius: nothing
+    env.reset_to_state(flying([-0.2, 6.0, 2.0], [20.0, 0.0, 0.0], 0.0, w), 0);
+    let r = env.step(&[a0, 0.0, 0.0, 0.0]);
+    assert!(!r.terminated && r.gates_passed == 0);
+}
+
+#[test]
+fn missed_gate_rule_can_be_disabled() {
+    let cfg = EnvConfig {
+        track: TrackSource::Inline(line_track()),
+        miss_radius: 0.0,
+        ..EnvConfig::default()
+    };
+    let mut env = RaceEnv::new(cfg).unwrap();
+    let w = env.config().params.hover_motor_speed();
+    let a0 = (2.0 * 9.81 / env.c_max() - 1.0) as f32;
     env.reset_to_state(flying([-0.2, 3.0, 2.0], [20.0, 0.0, 0.0], 0.0, w), 0);
     let r = env.step(&[a0, 0.0, 0.0, 0.0]);
     assert!(!r.terminated && r.gates_passed == 0);
@@ -299,8 +319,9 @@ fn thrust_clamp_and_penalty_follow_the_conditioning() {
     assert!(env.set_conditioning(&[1.0, 2.0]).is_err());
     assert!(env.set_conditioning(&[f32::NAN]).is_err());
 
-    // penalty only: r_twr = exp(10 (c_max - 2 g) / c_max) - 1 = exp(5.6) - 1 ~ 270
+    // penalty only, steep exponent: r_twr = exp(10 (c_max - 2 g) / c_max) - 1 = exp(5.6) - 1 ~ 270
     cfg.thrust_limit = ThrustLimitMode::Penalty;
+    cfg.reward.twr_exponent = 10.0;
     let mut env = RaceEnv::new(cfg).unwrap();
     env.reset_at_start();
     env.set_conditioning(&[2.0]).unwrap();
