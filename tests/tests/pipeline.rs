@@ -107,3 +107,28 @@ fn fixed_reference_policies_do_not_see_the_conditioning() {
     .unwrap();
     assert!(s.flight_time > 0.0);
 }
+
+#[test]
+fn shipped_training_configs_parse_and_validate() {
+    let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../examples/configs");
+    let mut files = vec![root.join("splits-filmstar-twr.toml")];
+    for e in std::fs::read_dir(root.join("experiments")).unwrap() {
+        files.push(e.unwrap().path());
+    }
+    assert!(files.len() >= 3);
+    for f in files {
+        let c = TrainConfig::from_toml_file(&f).unwrap_or_else(|e| panic!("{}: {e}", f.display()));
+        assert_eq!(c.architecture.to_string(), "film*-c", "{}", f.display());
+    }
+}
+
+#[test]
+fn unknown_fields_in_a_training_config_are_named() {
+    let dir = tempfile::tempdir().unwrap();
+    let p = dir.path().join("bad.toml");
+    std::fs::write(&p, "architecture = \"film*-c\"\nhiden = 64\n").unwrap();
+    let e = TrainConfig::from_toml_file(&p).unwrap_err().to_string();
+    assert!(e.contains("hiden"), "{e}");
+    std::fs::write(&p, "architecture = \"film**-c\"\n").unwrap();
+    assert!(TrainConfig::from_toml_file(&p).is_err());
+}
