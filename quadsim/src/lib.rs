@@ -28,7 +28,9 @@
 //!   run at every physics step. Thrust clamped to `[0, c_max]`, rates to `(10, 10, 4)` rad/s.
 //! * [`track`]: gates (center, heading, 1.5 m opening, 0.275 m rim), Split-S / Square / Figure-8
 //!   built in, TOML tracks; pass and collision by segment-plane crossing between consecutive
-//!   physics positions (no tunnelling at any speed); world box and floor.
+//!   physics positions (no tunnelling at any speed); world box and floor; a missed gate
+//!   (the next gate's plane crossed beside its frame within `EnvConfig::miss_radius`, default
+//!   5 m) ends the episode like a crash.
 //! * [`task`] ([`RaceEnv`]): action mapping, paper eq. (3) reward ([`RewardConfig`]), flying
 //!   lap timing, crash (`terminated`) vs time limit (`truncated`), resets from per-gate buffers
 //!   of recorded passing states with bounded perturbation ([`ResetConfig`]).
