@@ -150,7 +150,7 @@ fn main() -> Result<()> {
     w.flush()?;
 
     // Laps: lap k (0-based) runs between the k-th and (k+1)-th completed gate-1 passes; its
-    // knob value is the one in force on its first sample.
+    // knob value is the one in force on its first step after the opening pass.
     println!(
         "policy {} ({}), track {}",
         lp.label,
@@ -163,7 +163,10 @@ fn main() -> Result<()> {
     );
     let mut per_lap: Vec<(String, Vec<(f64, f64)>)> = Vec::new();
     for (k, lap_t) in summary.lap_times.iter().enumerate() {
-        let lap_samples: Vec<&TrajectorySample> = samples.iter().filter(|s| s.laps == k).collect();
+        // The first sample with `laps == k` is the step during which gate 1 was passed; its
+        // knob was set before the pass, so it belongs to the previous lap.
+        let lap_samples: Vec<&TrajectorySample> =
+            samples.iter().filter(|s| s.laps == k).skip(1).collect();
         let first = lap_samples.first();
         let knob = first
             .map(|s| {
