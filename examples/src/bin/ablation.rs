@@ -17,6 +17,7 @@ use anyhow::{bail, Context, Result};
 use clap::Parser;
 use examples::cli::{parse_list, parse_track};
 use examples::eval::{eval_point, FlightSettings, FlightSummary};
+use examples::plot::{line_chart, Series};
 use examples::run::LoadedPolicy;
 use examples::train::{run_training, RunOptions, TrainConfig};
 use mimalloc::MiMalloc;
@@ -154,6 +155,13 @@ fn main() -> Result<()> {
         "{:<13} {:>20} {:>20}  failed TWR points",
         "architecture", "avg rel. lap [%]", "max rel. lap [%]"
     );
+    let mut series = vec![Series {
+        name: "fixed TWR".into(),
+        points: reference
+            .iter()
+            .map(|(t, s)| (*t, s.mean_lap_time))
+            .collect(),
+    }];
     for &arch in &archs {
         let mut cfg = base.clone();
         cfg.architecture = arch;
@@ -172,6 +180,14 @@ fn main() -> Result<()> {
                 rel.push(100.0 * (f.mean_lap_time - r.mean_lap_time) / r.mean_lap_time);
             }
         }
+        series.push(Series {
+            name: arch.to_string(),
+            points: points
+                .iter()
+                .zip(&flights)
+                .map(|(t, f)| (*t, f.mean_lap_time))
+                .collect(),
+        });
         let avg = examples::eval::mean(&rel);
         let max = rel.iter().copied().fold(f64::NAN, f64::max);
         println!(
@@ -186,5 +202,14 @@ fn main() -> Result<()> {
             }
         );
     }
+    let png = a.dir.join("ablation_laptime.png");
+    line_chart(
+        &png,
+        "Lap time vs max TWR: architectures and fixed-TWR references",
+        "max TWR [-]",
+        "lap time [s]",
+        &series,
+    )?;
+    println!("wrote {}", png.display());
     Ok(())
 }
