@@ -331,18 +331,7 @@ pub fn run_training(
             train_with(cfg, &ckpt, opts.resume, policy, value, &mut env, &topts)?
         }
         ValueBackend::Fused => {
-            let vc = cfg.value_config(spec.obs_dim)?;
-            let ranges: Vec<(f32, f32)> = vc.cond_ranges.iter().map(|r| (r.lo, r.hi)).collect();
-            let slope = match vc.activation {
-                policies::Activation::LeakyRelu { negative_slope } => negative_slope,
-                other => {
-                    return Err(TrainError::Config(format!(
-                        "value_backend = fused supports LeakyReLU only, got {other:?}"
-                    )))
-                }
-            };
-            let value = FusedValueNet::new(spec.obs_dim, &ranges, vc.hidden, slope, value_seed)
-                .map_err(|e| TrainError::Config(format!("building the fused value net: {e}")))?;
+            let value = fused_value_net(&cfg.value_config(spec.obs_dim)?, value_seed)?;
             train_with(cfg, &ckpt, opts.resume, policy, value, &mut env, &topts)?
         }
     };
@@ -405,11 +394,21 @@ pub fn export_checkpoint_policy(run: &Path, out_file: &Path) -> Result<u64, Trai
     let vc = cfg.value_config(spec.obs_dim)?;
     match cfg.value_backend {
         ValueBackend::Candle => export(&ckpt, policy, ValueNet::new(&vc, 0)?, spec, out_file),
-        ValueBackend::Fused => {
-            let ranges: Vec<(f32, f32)> = vc.cond_ranges.iter().map(|r| (r.lo, r.hi)).collect();
-            let value = FusedValueNet::new(spec.obs_dim, &ranges, vc.hidden, 0.2, 0)
-                .map_err(|e| TrainError::Config(format!("building the fused value net: {e}")))?;
-            export(&ckpt, policy, value, spec, out_file)
-        }
+        ValueBackend::Fused => export(&ckpt, policy, fused_value_net(&vc, 0)?, spec, out_file),
     }
+}
+
+/// The fused value network for `vc` (LeakyReLU only).
+fn fused_value_net(vc: &ValueConfig, seed: u64) -> Result<FusedValueNet, TrainError> {
+    let ranges: Vec<(f32, f32)> = vc.cond_ranges.iter().map(|r| (r.lo, r.hi)).collect();
+    let slope = match vc.activation {
+        policies::Activation::LeakyRelu { negative_slope } => negative_slope,
+        other => {
+            return Err(TrainError::Config(format!(
+                "value_backend = fused supports LeakyReLU only, got {other:?}"
+            )))
+        }
+    };
+    FusedValueNet::new(vc.obs_dim, &ranges, vc.hidden, slope, seed)
+        .map_err(|e| TrainError::Config(format!("building the fused value net: {e}")))
 }
