@@ -342,16 +342,19 @@ fn fused_step_rate(obs: &[f32], cond: &[f32]) -> anyhow::Result<f64> {
     let mut m: Vec<Vec<f32>> = sizes.iter().map(|&n| vec![0.0; n]).collect();
     let mut v2: Vec<Vec<f32>> = m.clone();
     let mut times = Vec::new();
+    let (mut t_fwd, mut t_bwd, mut t_opt) = (Vec::new(), Vec::new(), Vec::new());
     for rep in 0..13u64 {
         let t = Instant::now();
         pol.forward(&x, MB, &mut wp);
         val.forward(&x, MB, &mut wv);
+        let t1 = Instant::now();
         ppo_output_grads(
             &wp.y, &log_std, &acts, &old_lp, &adv, &wv.y, &ret, 0.2, 0.5, 0.0, &mut dm, &mut dls,
             &mut dv,
         );
         pol.backward(&x, MB, &dm, &mut wp, &mut gp);
         val.backward(&x, MB, &dv, &mut wv, &mut gv);
+        let t2 = Instant::now();
         let mut grads: Vec<Vec<f32>> = Vec::with_capacity(13);
         grads.extend(gp.w.iter().cloned());
         grads.extend(gp.b.iter().cloned());
@@ -371,8 +374,18 @@ fn fused_step_rate(obs: &[f32], cond: &[f32]) -> anyhow::Result<f64> {
             adamw_update(p, &grads[k], &mut m[k], &mut v2[k], rep + 1, 1e-4, &cfg);
         }
         if rep > 0 {
-            times.push(t.elapsed().as_secs_f64());
+            let t3 = Instant::now();
+            times.push((t3 - t).as_secs_f64());
+            t_fwd.push((t1 - t).as_secs_f64() * 1e3);
+            t_bwd.push((t2 - t1).as_secs_f64() * 1e3);
+            t_opt.push((t3 - t2).as_secs_f64() * 1e3);
         }
     }
+    println!(
+        "fused minibatch step phases: forward {:.2} ms, loss grads + backward {:.2} ms, clip + AdamW {:.2} ms",
+        median(t_fwd),
+        median(t_bwd),
+        median(t_opt)
+    );
     Ok(MB as f64 / median(times))
 }

@@ -2,16 +2,32 @@
 //! and the closed-form PPO loss gradients at the network outputs.
 //!
 //! candle's autograd spends most of a 512-wide backward pass in elementwise passes and fresh
-//! allocations (see `rl/BENCHMARKS.md`); this path calls the `gemm` kernels directly, fuses bias
-//! and activation into one pass, and reuses its workspace. It is checked against candle's
-//! autograd in the tests below. It is a building block measured by `benches/learner.rs`; the
-//! [`crate::Trainer`] itself goes through the `policies` traits (candle autograd).
+//! allocations (see `rl/BENCHMARKS.md`). This path works on row blocks of [`CHUNK_ROWS`] rows:
+//! each block runs on one rayon worker, calls the single-threaded `gemm` kernels directly, and
+//! applies bias and activation while the block is still in that core's cache; each block writes
+//! its own partial weight gradient, and the partials are summed in block order. The blocking
+//! does not depend on the number of threads, so results are bit-identical for any
+//! `RAYON_NUM_THREADS`. Narrow output layers (`out <= 16`, the policy mean and the value) use
+//! plain loops instead of `gemm`, which is slow for a matrix-vector product. After the first
+//! call at a given batch size no memory is allocated. It is checked against candle's autograd
+//! in the tests below.
 
 use candle_core::Tensor;
 use gemm::Parallelism;
+use rayon::prelude::*;
+
+/// Rows per block of [`FusedMlp::forward`] / [`FusedMlp::backward`] (a 512-row block of a
+/// 512-wide layer is 1 MiB, within one core's L2 cache).
+pub const CHUNK_ROWS: usize = 512;
+
+/// Widest output layer computed with plain loops rather than `gemm`.
+const NARROW_OUT: usize = 16;
 
 /// `y = x W + b` layers with `LeakyReLU(slope)` between them (`slope = 0`: ReLU):
 /// `h1 = f(x W1 + b1)`, `h2 = f(h1 W2 + b2)`, `y = h2 W3 + b3`. Weights are row-major `(in, out)`.
+///
+/// The backward uses `f'(h) = 1` for `h > 0`, else `slope`, read off the stored activation
+/// (the sign of `f(u)` is the sign of `u` for `slope > 0`; for ReLU `h = 0` iff `u <= 0`).
 #[derive(Clone, Debug)]
 pub struct FusedMlp {
     /// `[in, h1, h2, out]`.
@@ -33,7 +49,17 @@ pub struct MlpGrads {
     pub b: [Vec<f32>; 3],
 }
 
-/// Activations kept between forward and backward (reused across calls).
+impl MlpGrads {
+    fn resize_like(&mut self, net: &FusedMlp) {
+        for k in 0..3 {
+            self.w[k].resize(net.w[k].len(), 0.0);
+            self.b[k].resize(net.b[k].len(), 0.0);
+        }
+    }
+}
+
+/// Activations kept between forward and backward, and the backward's scratch (reused across
+/// calls).
 #[derive(Clone, Debug, Default)]
 pub struct Workspace {
     h1: Vec<f32>,
@@ -42,13 +68,17 @@ pub struct Workspace {
     pub y: Vec<f32>,
     d2: Vec<f32>,
     d1: Vec<f32>,
+    /// One partial gradient per row block (for a narrow output layer its `w[2]` is held
+    /// transposed, `(out, h2)`).
+    partial: Vec<MlpGrads>,
+    /// `W3^T`, `(out, h2)`, for a narrow output layer.
+    w3t: Vec<f32>,
+    /// The summed `dW3^T` of a narrow output layer.
+    g3t: Vec<f32>,
 }
 
-fn par() -> Parallelism {
-    Parallelism::Rayon(0)
-}
-
-/// `dst (m, n) = [dst +] lhs (m, k) @ rhs (k, n)` with explicit row / column strides.
+/// `dst (m, n) = [dst +] lhs (m, k) @ rhs (k, n)` with explicit row / column strides, on the
+/// calling thread.
 #[allow(clippy::too_many_arguments)]
 fn mm(
     m: usize,
@@ -66,6 +96,15 @@ fn mm(
     assert!(dst.len() >= m * n, "mm dst too small");
     assert!(m == 0 || k == 0 || lhs.len() > (m - 1) * lhs_rs + (k - 1) * lhs_cs);
     assert!(n == 0 || k == 0 || rhs.len() > (k - 1) * rhs_rs + (n - 1) * rhs_cs);
+    if m == 0 || n == 0 {
+        return;
+    }
+    if k == 0 {
+        if !accumulate {
+            dst[..m * n].iter_mut().for_each(|v| *v = 0.0);
+        }
+        return;
+    }
     // SAFETY: the asserts above keep every accessed element in bounds; dst does not alias
     // lhs / rhs (distinct borrows).
     unsafe {
@@ -88,45 +127,121 @@ fn mm(
             false,
             false,
             false,
-            par(),
+            Parallelism::None,
         );
+    }
+}
+
+/// `h = f(x W + b)` for the `rows` rows of `x` (`(rows, k)`), `W: (k, n)`.
+fn dense_act(x: &[f32], rows: usize, k: usize, w: &[f32], b: &[f32], slope: f32, h: &mut [f32]) {
+    let n = b.len();
+    for row in h.chunks_exact_mut(n) {
+        row.copy_from_slice(b);
+    }
+    mm(rows, n, k, h, true, x, k, 1, w, n, 1);
+    for v in h.iter_mut() {
+        // Branch-free so that it vectorizes.
+        *v = if *v < 0.0 { *v * slope } else { *v };
+    }
+}
+
+/// `out[j] = sum_r d[r, j]` over the rows of `d` (`(rows, out.len())`).
+fn colsum(d: &[f32], out: &mut [f32]) {
+    out.iter_mut().for_each(|v| *v = 0.0);
+    for row in d.chunks_exact(out.len()) {
+        for (s, &v) in out.iter_mut().zip(row) {
+            *s += v;
+        }
+    }
+}
+
+/// `sum_j a[j] b[j]` with 16 independent partial sums (so that it vectorizes).
+fn dot(a: &[f32], b: &[f32]) -> f32 {
+    let mut acc = [0f32; 16];
+    let (ca, cb) = (a.chunks_exact(16), b.chunks_exact(16));
+    let tail: f32 = ca
+        .remainder()
+        .iter()
+        .zip(cb.remainder())
+        .map(|(x, y)| x * y)
+        .sum();
+    for (x, y) in ca.zip(cb) {
+        for l in 0..16 {
+            acc[l] += x[l] * y[l];
+        }
+    }
+    acc.iter().sum::<f32>() + tail
+}
+
+/// `y += alpha x`.
+fn axpy(y: &mut [f32], alpha: f32, x: &[f32]) {
+    for (y, &x) in y.iter_mut().zip(x) {
+        *y += alpha * x;
+    }
+}
+
+/// `dst (cols, rows) = src (rows, cols)^T`, both row-major.
+fn transpose(src: &[f32], rows: usize, cols: usize, dst: &mut Vec<f32>) {
+    dst.resize(rows * cols, 0.0);
+    for r in 0..rows {
+        for c in 0..cols {
+            dst[c * rows + r] = src[r * cols + c];
+        }
+    }
+}
+
+/// `d *= f'(h)` elementwise: `1` where `h > 0`, else `slope`.
+fn times_act_grad(d: &mut [f32], h: &[f32], slope: f32) {
+    for (d, &h) in d.iter_mut().zip(h) {
+        *d *= if h > 0.0 { 1.0 } else { slope };
     }
 }
 
 impl FusedMlp {
     /// Forward pass for `batch` rows of `x` (row-major `(batch, sizes[0])`); the output is left
-    /// in `ws.y` (`(batch, sizes[3])`).
+    /// in `ws.y` (`(batch, sizes[3])`). Row blocks run in parallel on rayon's pool.
     ///
     /// # Shapes
     /// `x: (batch, in)` -> `ws.y: (batch, out)`
     pub fn forward(&self, x: &[f32], batch: usize, ws: &mut Workspace) {
         let [i, a, b, o] = self.sizes;
+        assert!(
+            x.len() >= batch * i,
+            "fused mlp: x holds fewer than batch rows"
+        );
         ws.h1.resize(batch * a, 0.0);
         ws.h2.resize(batch * b, 0.0);
         ws.y.resize(batch * o, 0.0);
         let slope = self.slope;
-        let layer = |dst: &mut Vec<f32>, inp: &[f32], k: usize, n: usize, l: usize, act: bool| {
-            for row in dst.chunks_exact_mut(n) {
-                row.copy_from_slice(&self.b[l]);
-            }
-            mm(batch, n, k, dst, true, inp, k, 1, &self.w[l], n, 1);
-            if act {
-                for v in dst.iter_mut() {
-                    if *v < 0.0 {
-                        *v *= slope;
+        let (w, bias) = (&self.w, &self.b);
+        if o <= NARROW_OUT {
+            transpose(&w[2], b, o, &mut ws.w3t);
+        }
+        let w3t = &ws.w3t;
+        ws.h1
+            .par_chunks_mut(CHUNK_ROWS * a)
+            .zip(ws.h2.par_chunks_mut(CHUNK_ROWS * b))
+            .zip(ws.y.par_chunks_mut(CHUNK_ROWS * o))
+            .zip(x[..batch * i].par_chunks(CHUNK_ROWS * i))
+            .for_each(|(((h1, h2), y), x)| {
+                let rows = x.len() / i;
+                dense_act(x, rows, i, &w[0], &bias[0], slope, h1);
+                dense_act(h1, rows, a, &w[1], &bias[1], slope, h2);
+                if o <= NARROW_OUT {
+                    // y[r, k] = b3[k] + h2[r, :] . W3[:, k]
+                    for (yr, hr) in y.chunks_exact_mut(o).zip(h2.chunks_exact(b)) {
+                        for ((yk, &bk), wk) in yr.iter_mut().zip(&bias[2]).zip(w3t.chunks_exact(b))
+                        {
+                            *yk = bk + dot(hr, wk);
+                        }
                     }
+                } else {
+                    for yr in y.chunks_exact_mut(o) {
+                        yr.copy_from_slice(&bias[2]);
+                    }
+                    mm(rows, o, b, y, true, h2, b, 1, &w[2], o, 1);
                 }
-            }
-        };
-        let mut h1 = std::mem::take(&mut ws.h1);
-        let mut h2 = std::mem::take(&mut ws.h2);
-        let mut y = std::mem::take(&mut ws.y);
-        layer(&mut h1, x, i, a, 0, true);
-        layer(&mut h2, &h1, a, b, 1, true);
-        layer(&mut y, &h2, b, o, 2, false);
-        ws.h1 = h1;
-        ws.h2 = h2;
-        ws.y = y;
+            });
     }
 
     /// Backward pass of the last [`FusedMlp::forward`] on the same `x`, given `dy = dL/dy`;
@@ -143,56 +258,106 @@ impl FusedMlp {
         grads: &mut MlpGrads,
     ) {
         let [i, a, b, o] = self.sizes;
-        for k in 0..3 {
-            grads.w[k].resize(self.w[k].len(), 0.0);
-            grads.b[k].resize(self.b[k].len(), 0.0);
+        assert!(
+            x.len() >= batch * i,
+            "fused mlp: x holds fewer than batch rows"
+        );
+        assert!(
+            dy.len() >= batch * o,
+            "fused mlp: dy holds fewer than batch rows"
+        );
+        assert!(
+            ws.h1.len() == batch * a && ws.y.len() == batch * o,
+            "fused mlp: backward needs the forward of the same batch"
+        );
+        grads.resize_like(self);
+        let blocks = batch.div_ceil(CHUNK_ROWS);
+        if ws.partial.len() < blocks {
+            ws.partial.resize_with(blocks, MlpGrads::default);
         }
-        let slope = self.slope;
-        let colsum = |d: &[f32], n: usize, out: &mut [f32]| {
-            out.iter_mut().for_each(|v| *v = 0.0);
-            for row in d.chunks_exact(n) {
-                for (s, &v) in out.iter_mut().zip(row) {
-                    *s += v;
-                }
-            }
-        };
-        // Layer 3: dW3 = h2^T dy, db3 = colsum dy, d2 = (dy W3^T) * f'(h2).
-        mm(b, o, batch, &mut grads.w[2], false, &ws.h2, 1, b, dy, o, 1);
-        colsum(dy, o, &mut grads.b[2]);
+        for p in &mut ws.partial[..blocks] {
+            p.resize_like(self);
+        }
         ws.d2.resize(batch * b, 0.0);
-        mm(batch, b, o, &mut ws.d2, false, dy, o, 1, &self.w[2], 1, o);
-        for (d, &h) in ws.d2.iter_mut().zip(&ws.h2) {
-            if h < 0.0 || (h == 0.0 && slope == 0.0) {
-                *d *= slope;
-            }
-        }
-        // Layer 2.
-        mm(
-            a,
-            b,
-            batch,
-            &mut grads.w[1],
-            false,
-            &ws.h1,
-            1,
-            a,
-            &ws.d2,
-            b,
-            1,
-        );
-        colsum(&ws.d2, b, &mut grads.b[1]);
         ws.d1.resize(batch * a, 0.0);
-        mm(
-            batch, a, b, &mut ws.d1, false, &ws.d2, b, 1, &self.w[1], 1, b,
-        );
-        for (d, &h) in ws.d1.iter_mut().zip(&ws.h1) {
-            if h < 0.0 || (h == 0.0 && slope == 0.0) {
-                *d *= slope;
-            }
+        let slope = self.slope;
+        let w = &self.w;
+        let narrow = o <= NARROW_OUT;
+        if narrow {
+            transpose(&w[2], b, o, &mut ws.w3t);
         }
-        // Layer 1 (no input gradient needed).
-        mm(i, a, batch, &mut grads.w[0], false, x, 1, i, &ws.d1, a, 1);
-        colsum(&ws.d1, a, &mut grads.b[0]);
+        let w3t = &ws.w3t;
+        ws.partial[..blocks]
+            .par_iter_mut()
+            .zip(ws.d2.par_chunks_mut(CHUNK_ROWS * b))
+            .zip(ws.d1.par_chunks_mut(CHUNK_ROWS * a))
+            .zip(ws.h1.par_chunks(CHUNK_ROWS * a))
+            .zip(ws.h2.par_chunks(CHUNK_ROWS * b))
+            .zip(x[..batch * i].par_chunks(CHUNK_ROWS * i))
+            .zip(dy[..batch * o].par_chunks(CHUNK_ROWS * o))
+            .for_each(|((((((p, d2), d1), h1), h2), x), dy)| {
+                let rows = x.len() / i;
+                // Layer 3: dW3 = h2^T dy, db3 = colsum dy, d2 = (dy W3^T) * f'(h2).
+                if narrow {
+                    // dW3^T[k, :] += dy[r, k] h2[r, :], d2[r, :] = sum_k dy[r, k] W3^T[k, :].
+                    p.w[2].iter_mut().for_each(|v| *v = 0.0);
+                    for ((hr, dyr), d2r) in h2
+                        .chunks_exact(b)
+                        .zip(dy.chunks_exact(o))
+                        .zip(d2.chunks_exact_mut(b))
+                    {
+                        d2r.iter_mut().for_each(|v| *v = 0.0);
+                        for ((&g, gk), wk) in dyr
+                            .iter()
+                            .zip(p.w[2].chunks_exact_mut(b))
+                            .zip(w3t.chunks_exact(b))
+                        {
+                            axpy(gk, g, hr);
+                            axpy(d2r, g, wk);
+                        }
+                    }
+                    times_act_grad(d2, h2, slope);
+                } else {
+                    mm(b, o, rows, &mut p.w[2], false, h2, 1, b, dy, o, 1);
+                    mm(rows, b, o, d2, false, dy, o, 1, &w[2], 1, o);
+                    times_act_grad(d2, h2, slope);
+                }
+                colsum(dy, &mut p.b[2]);
+                // Layer 2.
+                mm(a, b, rows, &mut p.w[1], false, h1, 1, a, d2, b, 1);
+                colsum(d2, &mut p.b[1]);
+                mm(rows, a, b, d1, false, d2, b, 1, &w[1], 1, b);
+                times_act_grad(d1, h1, slope);
+                // Layer 1 (no input gradient needed).
+                mm(i, a, rows, &mut p.w[0], false, x, 1, i, d1, a, 1);
+                colsum(d1, &mut p.b[0]);
+            });
+        // Sum the partials in block order (each element independently: deterministic).
+        let partial = &ws.partial[..blocks];
+        for k in 0..3 {
+            let sum_into = |dst: &mut [f32], pick: &dyn Fn(&MlpGrads) -> &[f32], off: usize| {
+                let n = dst.len();
+                dst.copy_from_slice(&pick(&partial[0])[off..off + n]);
+                for p in &partial[1..] {
+                    for (d, &s) in dst.iter_mut().zip(&pick(p)[off..off + n]) {
+                        *d += s;
+                    }
+                }
+            };
+            let dst = if k == 2 && narrow {
+                ws.g3t.resize(grads.w[2].len(), 0.0);
+                &mut ws.g3t
+            } else {
+                &mut grads.w[k]
+            };
+            dst.par_chunks_mut(4096)
+                .enumerate()
+                .for_each(|(c, dst)| sum_into(dst, &|g| &g.w[k], c * 4096));
+            sum_into(&mut grads.b[k], &|g| &g.b[k], 0);
+        }
+        if narrow {
+            transpose(&ws.g3t, o, b, &mut grads.w[2]);
+        }
     }
 }
 
@@ -274,12 +439,8 @@ mod tests {
     }
 
     /// Forward and all weight gradients equal candle's autograd of `sum(y * r)`.
-    #[test]
-    fn matches_candle_autograd() {
+    fn check_against_candle(sizes: [usize; 4], batch: usize, slope: f32) {
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(0);
-        let sizes = [5, 7, 6, 3];
-        let batch = 9;
-        let slope = 0.2;
         let w: [Vec<f32>; 3] =
             std::array::from_fn(|k| rand_vec(&mut rng, sizes[k] * sizes[k + 1], 0.8));
         let b: [Vec<f32>; 3] = std::array::from_fn(|k| rand_vec(&mut rng, sizes[k + 1], 0.3));
@@ -342,6 +503,51 @@ mod tests {
                 assert_relative_eq!(p, q, epsilon = 1e-4);
             }
         }
+    }
+
+    #[test]
+    fn matches_candle_autograd() {
+        check_against_candle([5, 7, 6, 3], 9, 0.2);
+        check_against_candle([5, 7, 6, 3], 9, 0.0);
+    }
+
+    /// Several row blocks, the last one partial, and the `gemm` output-layer path (out > 16).
+    #[test]
+    fn matches_candle_autograd_across_blocks() {
+        check_against_candle([5, 7, 6, 1], 2 * CHUNK_ROWS + 77, 0.2);
+        check_against_candle([4, 9, 8, 20], CHUNK_ROWS + 3, 0.1);
+    }
+
+    /// The row blocking does not depend on the thread count: bit-identical results.
+    #[test]
+    fn bit_identical_for_any_thread_count() {
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(7);
+        let sizes = [6, 32, 24, 2];
+        let batch = 3 * CHUNK_ROWS + 5;
+        let net = FusedMlp {
+            sizes,
+            w: std::array::from_fn(|k| rand_vec(&mut rng, sizes[k] * sizes[k + 1], 0.5)),
+            b: std::array::from_fn(|k| rand_vec(&mut rng, sizes[k + 1], 0.2)),
+            slope: 0.2,
+        };
+        let x = rand_vec(&mut rng, batch * sizes[0], 1.0);
+        let dy = rand_vec(&mut rng, batch * sizes[3], 1.0);
+        let run = |threads: usize| {
+            let pool = rayon::ThreadPoolBuilder::new()
+                .num_threads(threads)
+                .build()
+                .unwrap();
+            pool.install(|| {
+                let mut ws = Workspace::default();
+                let mut g = MlpGrads::default();
+                net.forward(&x, batch, &mut ws);
+                net.backward(&x, batch, &dy, &mut ws, &mut g);
+                (ws.y.clone(), g.packed())
+            })
+        };
+        let one = run(1);
+        assert_eq!(one, run(3));
+        assert_eq!(one, run(2));
     }
 
     /// The closed-form output gradients equal candle's autograd through
