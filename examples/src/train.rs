@@ -14,7 +14,8 @@ use std::path::{Path, PathBuf};
 
 use policies::ValueFunction;
 use policies::{
-    Architecture, CondRange, ConditioningSpec, Policy, PolicyConfig, ValueConfig, ValueNet,
+    Architecture, CondRange, ConditioningSpec, ForwardBackend, Policy, PolicyConfig, ValueConfig,
+    ValueNet,
 };
 use quadsim::{ConditioningKind, ConditioningSampling, EnvConfig, RaceVecEnv};
 use rl::fused::FusedValueNet;
@@ -45,6 +46,11 @@ pub struct TrainConfig {
     pub seed: u64,
     /// Checkpoint every this many PPO updates (and at the end). Default 10.
     pub checkpoint_every: u64,
+    /// How the policy's mean is computed in training: `fused` (default; the fused trunk of
+    /// `policies::fused`, same function, ~5x faster learner, `BENCHMARKS.md`) or `candle`
+    /// (layer by layer; the shipped default policy was trained this way). Not saved with the
+    /// policy: evaluation and deployment use their own paths.
+    pub policy_backend: ForwardBackend,
     /// Implementation of the value network. Default `fused` (same function, 1.5-1.8x faster
     /// training, `rl/BENCHMARKS.md`; LeakyReLU(0.2) only).
     pub value_backend: ValueBackend,
@@ -66,6 +72,7 @@ impl Default for TrainConfig {
             total_steps: 10_000_000,
             seed: 0,
             checkpoint_every: 10,
+            policy_backend: ForwardBackend::Fused,
             value_backend: ValueBackend::Fused,
             env: default_training_env(),
             ppo: PpoConfig::default(),
@@ -315,7 +322,8 @@ pub fn run_training(
 
     let mut env = make_env(cfg)?;
     let spec = env.spec();
-    let policy = Policy::new(&cfg.policy_config(spec.obs_dim)?, cfg.seed)?;
+    let mut policy = Policy::new(&cfg.policy_config(spec.obs_dim)?, cfg.seed)?;
+    policy.set_forward_backend(cfg.policy_backend);
     let value_seed = cfg.seed.wrapping_add(1);
     let topts = TrainOptions {
         checkpoint_dir: Some(out.to_path_buf()),

@@ -168,6 +168,19 @@ impl Film {
         &self.out
     }
 
+    /// The generator's raw output `[gamma - 1 | beta]` for a batch of conditioning (one
+    /// contiguous `(b, 2w)` tensor: what a fused kernel consumes, see `policies::fused`).
+    ///
+    /// # Shapes
+    /// `z: (b, c)` -> `(b, 2w)`
+    pub fn generator_output(&self, z: &Tensor) -> Result<Tensor> {
+        let mut g = z.clone();
+        for l in &self.hidden {
+            g = self.activation.forward(&crate::ops::linear(l, &g)?)?;
+        }
+        crate::ops::linear(&self.out, &g)
+    }
+
     /// `(gamma, beta)` for a batch of conditioning.
     ///
     /// # Shapes

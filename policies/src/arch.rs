@@ -10,8 +10,8 @@
 use candle_core::{DType, Device, Module, Result, Tensor, Var};
 use candle_nn::Linear;
 use film::{
-    film as film_layer, film_star, ConditionedModule, ContinuousEncoder, Film, FilmConfig,
-    FilmStar, MultiHead, MultiHeadConfig, OneHotEncoder, SeededVarMap,
+    film as film_layer, film_star, Activation, ConditionedModule, ContinuousEncoder, Film,
+    FilmConfig, FilmStar, MultiHead, MultiHeadConfig, OneHotEncoder, SeededVarMap,
 };
 
 use crate::config::{Architecture, PolicyConfig};
@@ -21,6 +21,78 @@ use crate::PolicyError;
 
 /// Gain of the policy's output layer init (see [`output_linear`]).
 pub const POLICY_OUT_GAIN: f64 = 0.01;
+
+/// How a policy computes [`ConditionedPolicy::mean`]. Both give the same function (within
+/// `1e-5`, the summation order differs) and both are differentiable by candle's autograd.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum ForwardBackend {
+    /// candle ops, layer by layer: the reference, any activation and dtype.
+    #[default]
+    Candle,
+    /// The fused trunk of [`crate::fused`] (`gemm` on cache-sized row blocks, one op for
+    /// the whole `fc1 -> FiLM -> fc2 -> out` chain; about 5x faster to train at batch 4096).
+    /// Used where it applies: CPU, `f32`, ReLU / leaky-ReLU activation, every architecture but
+    /// `multihead-d`; elsewhere the candle path runs. The FiLM generator still runs in candle.
+    Fused,
+}
+
+/// The shape every architecture but `multihead-d` shares: `h1 = f(fc1(u))` with `u = x` or
+/// `[x, e]`, an optional FiLM `h1' = gamma(e) * h1 + beta(e)`, `mean = out(f(fc2(h1')))`.
+struct Trunk<'a> {
+    fc1: &'a Dense,
+    concat_cond: bool,
+    film: Option<&'a Film>,
+    fc2: &'a Dense,
+    out: &'a Linear,
+}
+
+impl Trunk<'_> {
+    /// The mean through [`crate::fused::fused_mlp`], or `None` where the fused path does not
+    /// apply (activation other than ReLU / leaky ReLU, not CPU `f32`).
+    fn fused_mean(&self, x: &Tensor, e: &Tensor) -> Result<Option<Tensor>> {
+        let slope = match (self.fc1.activation, self.fc2.activation) {
+            (Activation::Relu, Activation::Relu) => 0.0,
+            (
+                Activation::LeakyRelu { negative_slope: s1 },
+                Activation::LeakyRelu { negative_slope: s2 },
+            ) if s1 == s2 => s1,
+            _ => return Ok(None),
+        };
+        if !x.device().is_cpu() || x.dtype() != DType::F32 {
+            return Ok(None);
+        }
+        let u = if self.concat_cond {
+            Tensor::cat(&[x, e], 1)?
+        } else {
+            x.clone()
+        };
+        let linears = [&self.fc1.linear, &self.fc2.linear, self.out];
+        let mut parts = Vec::with_capacity(6);
+        let mut sizes = [u.dim(1)?, 0, 0, 0];
+        for (k, l) in linears.iter().enumerate() {
+            let (out_dim, in_dim) = l.weight().dims2()?;
+            if in_dim != sizes[k] {
+                candle_core::bail!(
+                    "fused trunk: layer {k} takes {in_dim} inputs, not {}",
+                    sizes[k]
+                );
+            }
+            sizes[k + 1] = out_dim;
+            parts.push(l.weight().t()?.flatten_all()?);
+            parts.push(match l.bias() {
+                Some(b) => b.clone(),
+                None => Tensor::zeros(out_dim, DType::F32, x.device())?,
+            });
+        }
+        let params = Tensor::cat(&parts, 0)?;
+        let modulation = match self.film {
+            Some(f) => Some(f.generator_output(e)?),
+            None => None,
+        };
+        crate::fused::fused_mlp(&u, &params, modulation.as_ref(), sizes, slope).map(Some)
+    }
+}
 
 /// State shared by every architecture: config, normalizer, log-std, the variable store and
 /// the encoders.
@@ -32,6 +104,7 @@ pub struct PolicyCore {
     vars: SeededVarMap,
     cont: ContinuousEncoder,
     onehot: OneHotEncoder,
+    backend: ForwardBackend,
 }
 
 impl PolicyCore {
@@ -45,6 +118,7 @@ impl PolicyCore {
             vars,
             cont: ContinuousEncoder::new(&cfg.conditioning.ranges)?,
             onehot: OneHotEncoder::new(&cfg.conditioning.ranges, &cfg.conditioning.bins)?,
+            backend: ForwardBackend::Candle,
         })
     }
 
@@ -71,6 +145,11 @@ impl PolicyCore {
     /// The frozen observation normalizer.
     pub fn normalizer(&self) -> &ObsNormalizer {
         &self.norm
+    }
+
+    /// How [`ConditionedPolicy::mean`] is computed.
+    pub fn forward_backend(&self) -> ForwardBackend {
+        self.backend
     }
 
     /// The continuous encoder of the conditioning.
@@ -116,6 +195,12 @@ macro_rules! impl_policy_common {
             pub fn core(&self) -> &PolicyCore {
                 &self.core
             }
+
+            /// Chooses how [`ConditionedPolicy::mean`] is computed (default
+            /// [`ForwardBackend::Candle`]).
+            pub fn set_forward_backend(&mut self, backend: ForwardBackend) {
+                self.core.backend = backend;
+            }
         }
         impl ConditionedPolicy for $t {
             fn obs_dim(&self) -> usize {
@@ -129,6 +214,11 @@ macro_rules! impl_policy_common {
             }
             fn mean(&self, obs: &Tensor, cond: &Tensor) -> Result<Tensor> {
                 let (x, e) = self.core.inputs(obs, cond)?;
+                if self.core.backend == ForwardBackend::Fused {
+                    if let Some(y) = self.trunk().and_then(|t| t.fused_mean(&x, &e).transpose()) {
+                        return y;
+                    }
+                }
                 self.forward_encoded(&x, &e, cond)
             }
             fn log_std(&self) -> Tensor {
@@ -174,6 +264,16 @@ impl Fixed {
         })
     }
 
+    fn trunk(&self) -> Option<Trunk<'_>> {
+        Some(Trunk {
+            fc1: &self.fc1,
+            concat_cond: false,
+            film: None,
+            fc2: &self.fc2,
+            out: &self.out,
+        })
+    }
+
     fn forward_encoded(&self, x: &Tensor, _e: &Tensor, _z: &Tensor) -> Result<Tensor> {
         film::ops::linear(&self.out, &self.fc2.forward(&self.fc1.forward(x)?)?)
     }
@@ -210,6 +310,16 @@ impl NaiveC {
             fc1,
             fc2,
             out,
+        })
+    }
+
+    fn trunk(&self) -> Option<Trunk<'_>> {
+        Some(Trunk {
+            fc1: &self.fc1,
+            concat_cond: true,
+            film: None,
+            fc2: &self.fc2,
+            out: &self.out,
         })
     }
 
@@ -250,6 +360,16 @@ impl NaiveD {
             fc1,
             fc2,
             out,
+        })
+    }
+
+    fn trunk(&self) -> Option<Trunk<'_>> {
+        Some(Trunk {
+            fc1: &self.fc1,
+            concat_cond: true,
+            film: None,
+            fc2: &self.fc2,
+            out: &self.out,
         })
     }
 
@@ -302,6 +422,11 @@ impl MultiheadD {
     /// The head bank.
     pub fn heads(&self) -> &MultiHead {
         &self.heads
+    }
+
+    /// The per-bin heads are not a single output layer: no fused trunk.
+    fn trunk(&self) -> Option<Trunk<'_>> {
+        None
     }
 
     fn forward_encoded(&self, x: &Tensor, _e: &Tensor, z: &Tensor) -> Result<Tensor> {
@@ -359,6 +484,16 @@ impl FilmC {
         &self.film
     }
 
+    fn trunk(&self) -> Option<Trunk<'_>> {
+        Some(Trunk {
+            fc1: &self.fc1,
+            concat_cond: false,
+            film: Some(&self.film),
+            fc2: &self.fc2,
+            out: &self.out,
+        })
+    }
+
     fn forward_encoded(&self, x: &Tensor, e: &Tensor, _z: &Tensor) -> Result<Tensor> {
         let h1 = self.film.forward_cond(&self.fc1.forward(x)?, e)?;
         film::ops::linear(&self.out, &self.fc2.forward(&h1)?)
@@ -402,6 +537,16 @@ macro_rules! film_star_arch {
             /// The FiLM layer.
             pub fn film(&self) -> &Film {
                 self.block1.film()
+            }
+
+            fn trunk(&self) -> Option<Trunk<'_>> {
+                Some(Trunk {
+                    fc1: self.block1.pre(),
+                    concat_cond: true,
+                    film: Some(self.block1.film()),
+                    fc2: &self.fc2,
+                    out: &self.out,
+                })
             }
 
             fn forward_encoded(&self, x: &Tensor, e: &Tensor, _z: &Tensor) -> Result<Tensor> {
@@ -488,6 +633,12 @@ impl Policy {
     /// The configuration.
     pub fn config(&self) -> &PolicyConfig {
         self.core().config()
+    }
+
+    /// Chooses how [`ConditionedPolicy::mean`] is computed (default
+    /// [`ForwardBackend::Candle`]); see [`ForwardBackend`].
+    pub fn set_forward_backend(&mut self, backend: ForwardBackend) {
+        dispatch!(self, p => p.set_forward_backend(backend))
     }
 
     /// The architecture.

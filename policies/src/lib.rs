@@ -91,6 +91,7 @@ pub mod config;
 pub mod deploy;
 pub mod distribution;
 pub mod error;
+pub mod fused;
 pub mod io;
 mod kernels;
 pub mod layers;
@@ -98,7 +99,8 @@ pub mod policy;
 pub mod value;
 
 pub use arch::{
-    FilmC, FilmStarC, FilmStarD, Fixed, MultiheadD, NaiveC, NaiveD, Policy, PolicyCore,
+    FilmC, FilmStarC, FilmStarD, Fixed, ForwardBackend, MultiheadD, NaiveC, NaiveD, Policy,
+    PolicyCore,
 };
 pub use config::{Architecture, ConditioningSpec, PolicyConfig, ValueConfig};
 pub use deploy::DeployPolicy;

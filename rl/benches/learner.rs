@@ -268,29 +268,36 @@ fn main() -> anyhow::Result<()> {
         median(env_rates)
     );
 
-    // Same policy, value on the fused kernels (rl::fused::FusedValueNet, LeakyReLU(0.2)).
-    let policy = policies::Policy::new(&pcfg, 1)?;
-    let value = rl::fused::FusedValueNet::new(OBS, &[(1.6, 4.5)], 512, 0.2, 2)?;
-    let cfg = PpoConfig {
-        n_steps: 1024,
-        n_epochs: 4,
-        num_minibatches: 4,
-        ..Default::default()
-    };
-    let mut env = NoiseEnv::new(n_envs);
-    let mut trainer = Trainer::new(cfg, policy, value, env.spec(), 0)?;
-    let (mut rates, mut env_rates) = (Vec::new(), Vec::new());
-    for k in 1..=3u64 {
-        let s = trainer.train(&mut env, k * 16384, &TrainOptions::default())?;
-        let m = s.last.expect("one update ran");
-        rates.push(m.learner_samples_per_s);
-        env_rates.push(m.env_steps_per_s);
+    // Same policy, value on the fused kernels (rl::fused::FusedValueNet, LeakyReLU(0.2)), then
+    // the policy's mean on the fused trunk too (policies::ForwardBackend::Fused).
+    for fused_policy in [false, true] {
+        let mut policy = policies::Policy::new(&pcfg, 1)?;
+        if fused_policy {
+            policy.set_forward_backend(policies::ForwardBackend::Fused);
+        }
+        let value = rl::fused::FusedValueNet::new(OBS, &[(1.6, 4.5)], 512, 0.2, 2)?;
+        let cfg = PpoConfig {
+            n_steps: 1024,
+            n_epochs: 4,
+            num_minibatches: 4,
+            ..Default::default()
+        };
+        let mut env = NoiseEnv::new(n_envs);
+        let mut trainer = Trainer::new(cfg, policy, value, env.spec(), 0)?;
+        let (mut rates, mut env_rates) = (Vec::new(), Vec::new());
+        for k in 1..=5u64 {
+            let s = trainer.train(&mut env, k * 16384, &TrainOptions::default())?;
+            let m = s.last.expect("one update ran");
+            rates.push(m.learner_samples_per_s);
+            env_rates.push(m.env_steps_per_s);
+        }
+        println!(
+            "Trainer update, policies film*-c 128 ({} policy) + rl::fused::FusedValueNet 512 (same batch): {:.0} sample-epochs/s (median of 5 updates); rollout incl. inference {:.0} env-steps/s",
+            if fused_policy { "fused" } else { "candle" },
+            median(rates),
+            median(env_rates)
+        );
     }
-    println!(
-        "Trainer update, policies film*-c 128 + rl::fused::FusedValueNet 512 (same batch): {:.0} sample-epochs/s (median of 3 updates); rollout incl. inference {:.0} env-steps/s",
-        median(rates),
-        median(env_rates)
-    );
     Ok(())
 }
 

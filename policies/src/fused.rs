@@ -1,0 +1,949 @@
+//! A fused forward / backward for the two-hidden-layer trunk every architecture but
+//! `multihead-d` shares, optionally with a FiLM modulation between the hidden layers, on raw
+//! `f32` buffers, and as a differentiable candle op.
+//!
+//! `h1 = f(x W1 + b1)`, `m = (1 + d) * h1 + beta` (or `m = h1` without modulation; `[d | beta]`
+//! is the FiLM generator's output, `gamma = 1 + d`), `h2 = f(m W2 + b2)`, `y = h2 W3 + b3`,
+//! with `f` a leaky ReLU (slope 0: ReLU).
+//!
+//! Why: candle's autograd spends most of a training step of these small networks in
+//! elementwise passes and fresh allocations (`rl/BENCHMARKS.md`). This path works on row
+//! blocks of [`CHUNK_ROWS`] rows: each block runs on one rayon worker, calls the
+//! single-threaded `gemm` kernels directly and applies bias, activation and modulation while
+//! the block is still in that core's cache; each block writes its own partial weight gradient,
+//! and the partials are summed in block order. The blocking does not depend on the number of
+//! threads, so results are bit-identical for any `RAYON_NUM_THREADS`. Narrow output layers
+//! (`out <= 16`: a policy mean, a value) use plain loops instead of `gemm`, which is slow for a
+//! matrix-vector product. Checked against candle's autograd in the tests below.
+//!
+//! In candle: [`fused_mlp`] (`x`, packed parameters, optional `[d | beta]`) -> `y`,
+//! differentiable w.r.t. the parameters and the modulation (the input is treated as data).
+
+use std::sync::Mutex;
+
+use candle_core::{CpuStorage, CustomOp2, CustomOp3, Layout, Result, Shape, Tensor};
+use gemm::Parallelism;
+use rayon::prelude::*;
+
+/// Rows per block of [`FusedMlp::forward`] / [`FusedMlp::backward`] (a 512-row block of a
+/// 512-wide layer is 1 MiB, within one core's L2 cache).
+pub const CHUNK_ROWS: usize = 512;
+
+/// Widest output layer computed with plain loops rather than `gemm`.
+const NARROW_OUT: usize = 16;
+
+/// The trunk's weights: `h1 = f(x W1 + b1)`, `m = (1 + d) * h1 + beta` (optional),
+/// `h2 = f(m W2 + b2)`, `y = h2 W3 + b3`, `f(u) = u` for `u >= 0`, else `slope * u`. Weights are
+/// row-major `(in, out)` (the transpose of a candle / PyTorch `Linear.weight`).
+///
+/// The backward uses `f'(h) = 1` for `h > 0`, else `slope`, read off the stored activation
+/// (the sign of `f(u)` is the sign of `u` for `slope > 0`; for ReLU `h = 0` iff `u <= 0`).
+#[derive(Clone, Debug)]
+pub struct FusedMlp {
+    /// `[in, h1, h2, out]`.
+    pub sizes: [usize; 4],
+    /// Weights `W_k`, row-major `(sizes[k], sizes[k+1])`.
+    pub w: [Vec<f32>; 3],
+    /// Biases `b_k`, `(sizes[k+1],)`.
+    pub b: [Vec<f32>; 3],
+    /// Negative slope of the leaky ReLU (0 = ReLU).
+    pub slope: f32,
+}
+
+/// Gradients of a [`FusedMlp`], same layout as its weights.
+#[derive(Clone, Debug, Default)]
+pub struct MlpGrads {
+    /// `dL/dW_k`.
+    pub w: [Vec<f32>; 3],
+    /// `dL/db_k`.
+    pub b: [Vec<f32>; 3],
+}
+
+impl MlpGrads {
+    fn resize_like(&mut self, net: &FusedMlp) {
+        for k in 0..3 {
+            self.w[k].resize(net.w[k].len(), 0.0);
+            self.b[k].resize(net.b[k].len(), 0.0);
+        }
+    }
+
+    /// Pack into the flat layout `[W1, b1, W2, b2, W3, b3]`.
+    pub fn packed(&self) -> Vec<f32> {
+        let mut out = Vec::new();
+        for k in 0..3 {
+            out.extend_from_slice(&self.w[k]);
+            out.extend_from_slice(&self.b[k]);
+        }
+        out
+    }
+}
+
+/// Activations kept between forward and backward, and the backward's scratch (reused across
+/// calls: after the first call at a given batch size nothing is allocated).
+#[derive(Clone, Debug, Default)]
+pub struct Workspace {
+    h1: Vec<f32>,
+    /// `(1 + d) * h1 + beta` (empty without modulation).
+    m: Vec<f32>,
+    h2: Vec<f32>,
+    /// Network output of the last forward, `(batch, out)`.
+    pub y: Vec<f32>,
+    d2: Vec<f32>,
+    d1: Vec<f32>,
+    /// `dL/d[d | beta]` of the last modulated backward, `(batch, 2 h1)`.
+    pub d_modulation: Vec<f32>,
+    /// Copies of the op's inputs kept for its backward (see [`fused_mlp`]).
+    x: Vec<f32>,
+    modulation: Vec<f32>,
+    /// One partial gradient per row block (for a narrow output layer its `w[2]` is held
+    /// transposed, `(out, h2)`).
+    partial: Vec<MlpGrads>,
+    /// `W3^T`, `(out, h2)`, for a narrow output layer.
+    w3t: Vec<f32>,
+    /// The summed `dW3^T` of a narrow output layer.
+    g3t: Vec<f32>,
+}
+
+/// `dst (m, n) = [dst +] lhs (m, k) @ rhs (k, n)` with explicit row / column strides, on the
+/// calling thread.
+#[allow(clippy::too_many_arguments)]
+fn mm(
+    m: usize,
+    n: usize,
+    k: usize,
+    dst: &mut [f32],
+    accumulate: bool,
+    lhs: &[f32],
+    lhs_rs: usize,
+    lhs_cs: usize,
+    rhs: &[f32],
+    rhs_rs: usize,
+    rhs_cs: usize,
+) {
+    assert!(dst.len() >= m * n, "mm dst too small");
+    if m == 0 || n == 0 {
+        return;
+    }
+    if k == 0 {
+        if !accumulate {
+            dst[..m * n].iter_mut().for_each(|v| *v = 0.0);
+        }
+        return;
+    }
+    assert!(
+        lhs.len() > (m - 1) * lhs_rs + (k - 1) * lhs_cs,
+        "mm lhs too small"
+    );
+    assert!(
+        rhs.len() > (k - 1) * rhs_rs + (n - 1) * rhs_cs,
+        "mm rhs too small"
+    );
+    // SAFETY: the asserts above keep every accessed element in bounds; dst does not alias
+    // lhs / rhs (distinct borrows).
+    unsafe {
+        gemm::gemm(
+            m,
+            n,
+            k,
+            dst.as_mut_ptr(),
+            1,
+            n as isize,
+            accumulate,
+            lhs.as_ptr(),
+            lhs_cs as isize,
+            lhs_rs as isize,
+            rhs.as_ptr(),
+            rhs_cs as isize,
+            rhs_rs as isize,
+            1.0,
+            1.0,
+            false,
+            false,
+            false,
+            Parallelism::None,
+        );
+    }
+}
+
+/// `h = f(x W + b)` for the `rows` rows of `x` (`(rows, k)`), `W: (k, n)`.
+fn dense_act(x: &[f32], rows: usize, k: usize, w: &[f32], b: &[f32], slope: f32, h: &mut [f32]) {
+    let n = b.len();
+    for row in h.chunks_exact_mut(n) {
+        row.copy_from_slice(b);
+    }
+    mm(rows, n, k, h, true, x, k, 1, w, n, 1);
+    for v in h.iter_mut() {
+        // Branch-free so that it vectorizes.
+        *v = if *v < 0.0 { *v * slope } else { *v };
+    }
+}
+
+/// `out[j] = sum_r d[r, j]` over the rows of `d` (`(rows, out.len())`).
+fn colsum(d: &[f32], out: &mut [f32]) {
+    out.iter_mut().for_each(|v| *v = 0.0);
+    for row in d.chunks_exact(out.len()) {
+        for (s, &v) in out.iter_mut().zip(row) {
+            *s += v;
+        }
+    }
+}
+
+/// `sum_j a[j] b[j]` with 16 independent partial sums (so that it vectorizes).
+fn dot(a: &[f32], b: &[f32]) -> f32 {
+    let mut acc = [0f32; 16];
+    let (ca, cb) = (a.chunks_exact(16), b.chunks_exact(16));
+    let tail: f32 = ca
+        .remainder()
+        .iter()
+        .zip(cb.remainder())
+        .map(|(x, y)| x * y)
+        .sum();
+    for (x, y) in ca.zip(cb) {
+        for l in 0..16 {
+            acc[l] += x[l] * y[l];
+        }
+    }
+    acc.iter().sum::<f32>() + tail
+}
+
+/// `y += alpha x`.
+fn axpy(y: &mut [f32], alpha: f32, x: &[f32]) {
+    for (y, &x) in y.iter_mut().zip(x) {
+        *y += alpha * x;
+    }
+}
+
+/// `dst (cols, rows) = src (rows, cols)^T`, both row-major.
+fn transpose(src: &[f32], rows: usize, cols: usize, dst: &mut Vec<f32>) {
+    dst.resize(rows * cols, 0.0);
+    for r in 0..rows {
+        for c in 0..cols {
+            dst[c * rows + r] = src[r * cols + c];
+        }
+    }
+}
+
+/// `d *= f'(h)` elementwise: `1` where `h > 0`, else `slope`.
+fn times_act_grad(d: &mut [f32], h: &[f32], slope: f32) {
+    for (d, &h) in d.iter_mut().zip(h) {
+        *d *= if h > 0.0 { 1.0 } else { slope };
+    }
+}
+
+/// The row blocks of a `(batch, cols)` buffer, or empty blocks when the buffer is unused
+/// (no modulation).
+fn blocks_or_empty(v: &[f32], cols: usize, blocks: usize) -> Vec<&[f32]> {
+    if v.is_empty() {
+        vec![&[][..]; blocks]
+    } else {
+        v.chunks(CHUNK_ROWS * cols).collect()
+    }
+}
+
+impl FusedMlp {
+    /// Unpack from the flat layout `[W1, b1, W2, b2, W3, b3]` (`p.len()` must be
+    /// [`packed_len`]`(sizes)`).
+    pub fn from_packed(sizes: [usize; 4], slope: f32, p: &[f32]) -> Self {
+        assert_eq!(p.len(), packed_len(sizes), "packed parameter length");
+        let mut off = 0;
+        let mut take = |n: usize| {
+            let v = p[off..off + n].to_vec();
+            off += n;
+            v
+        };
+        let mut w: [Vec<f32>; 3] = Default::default();
+        let mut b: [Vec<f32>; 3] = Default::default();
+        for k in 0..3 {
+            w[k] = take(sizes[k] * sizes[k + 1]);
+            b[k] = take(sizes[k + 1]);
+        }
+        Self { sizes, w, b, slope }
+    }
+
+    /// [`FusedMlp::from_packed`] into this network's buffers (no allocation once sized).
+    pub fn load_packed(&mut self, sizes: [usize; 4], slope: f32, p: &[f32]) {
+        assert_eq!(p.len(), packed_len(sizes), "packed parameter length");
+        let mut off = 0;
+        for k in 0..3 {
+            let nw = sizes[k] * sizes[k + 1];
+            copy_into(&mut self.w[k], &p[off..off + nw]);
+            off += nw;
+            copy_into(&mut self.b[k], &p[off..off + sizes[k + 1]]);
+            off += sizes[k + 1];
+        }
+        self.sizes = sizes;
+        self.slope = slope;
+    }
+
+    /// Forward pass for `batch` rows of `x` (row-major `(batch, sizes[0])`); the output is left
+    /// in `ws.y` (`(batch, sizes[3])`). Row blocks run in parallel on rayon's pool.
+    ///
+    /// # Shapes
+    /// `x: (batch, in)` -> `ws.y: (batch, out)`
+    pub fn forward(&self, x: &[f32], batch: usize, ws: &mut Workspace) {
+        self.forward_modulated(x, batch, None, ws);
+    }
+
+    /// [`FusedMlp::forward`] with the FiLM modulation `m = (1 + d) * h1 + beta` between the
+    /// hidden layers; `modulation` holds one row `[d (h1) | beta (h1)]` per sample (the FiLM
+    /// generator's output, `gamma = 1 + d`).
+    ///
+    /// # Shapes
+    /// `x: (batch, in)`, `modulation: (batch, 2 h1)` -> `ws.y: (batch, out)`
+    pub fn forward_modulated(
+        &self,
+        x: &[f32],
+        batch: usize,
+        modulation: Option<&[f32]>,
+        ws: &mut Workspace,
+    ) {
+        let [i, a, b, o] = self.sizes;
+        assert!(
+            x.len() >= batch * i,
+            "fused mlp: x holds fewer than batch rows"
+        );
+        if let Some(gb) = modulation {
+            assert!(gb.len() >= batch * 2 * a, "fused mlp: modulation too short");
+        }
+        ws.h1.resize(batch * a, 0.0);
+        ws.m.resize(if modulation.is_some() { batch * a } else { 0 }, 0.0);
+        ws.h2.resize(batch * b, 0.0);
+        ws.y.resize(batch * o, 0.0);
+        let slope = self.slope;
+        let (w, bias) = (&self.w, &self.b);
+        if o <= NARROW_OUT {
+            transpose(&w[2], b, o, &mut ws.w3t);
+        }
+        let w3t = &ws.w3t;
+        let blocks = batch.div_ceil(CHUNK_ROWS);
+        let mut m_blocks: Vec<&mut [f32]> = if ws.m.is_empty() {
+            (0..blocks).map(|_| &mut [][..]).collect()
+        } else {
+            ws.m.chunks_mut(CHUNK_ROWS * a).collect()
+        };
+        let gb_blocks = blocks_or_empty(modulation.unwrap_or(&[]), 2 * a, blocks);
+        ws.h1
+            .par_chunks_mut(CHUNK_ROWS * a)
+            .zip(m_blocks.par_iter_mut())
+            .zip(ws.h2.par_chunks_mut(CHUNK_ROWS * b))
+            .zip(ws.y.par_chunks_mut(CHUNK_ROWS * o))
+            .zip(x[..batch * i].par_chunks(CHUNK_ROWS * i))
+            .zip(gb_blocks.par_iter())
+            .for_each(|(((((h1, m), h2), y), x), gb)| {
+                let rows = x.len() / i;
+                dense_act(x, rows, i, &w[0], &bias[0], slope, h1);
+                let layer2_in: &[f32] = if m.is_empty() {
+                    h1
+                } else {
+                    for ((mr, hr), gbr) in m
+                        .chunks_exact_mut(a)
+                        .zip(h1.chunks_exact(a))
+                        .zip(gb.chunks_exact(2 * a))
+                    {
+                        let (g, be) = gbr.split_at(a);
+                        for (((mv, &h), &g), &be) in mr.iter_mut().zip(hr).zip(g).zip(be) {
+                            *mv = (1.0 + g) * h + be;
+                        }
+                    }
+                    m
+                };
+                dense_act(layer2_in, rows, a, &w[1], &bias[1], slope, h2);
+                if o <= NARROW_OUT {
+                    // y[r, k] = b3[k] + h2[r, :] . W3[:, k]
+                    for (yr, hr) in y.chunks_exact_mut(o).zip(h2.chunks_exact(b)) {
+                        for ((yk, &bk), wk) in yr.iter_mut().zip(&bias[2]).zip(w3t.chunks_exact(b))
+                        {
+                            *yk = bk + dot(hr, wk);
+                        }
+                    }
+                } else {
+                    for yr in y.chunks_exact_mut(o) {
+                        yr.copy_from_slice(&bias[2]);
+                    }
+                    mm(rows, o, b, y, true, h2, b, 1, &w[2], o, 1);
+                }
+            });
+    }
+
+    /// Backward pass of the last [`FusedMlp::forward`] on the same `x`, given `dy = dL/dy`;
+    /// writes (overwrites) `grads`.
+    ///
+    /// # Shapes
+    /// `x: (batch, in)`, `dy: (batch, out)`
+    pub fn backward(
+        &self,
+        x: &[f32],
+        batch: usize,
+        dy: &[f32],
+        ws: &mut Workspace,
+        grads: &mut MlpGrads,
+    ) {
+        self.backward_modulated(x, batch, None, dy, ws, grads);
+    }
+
+    /// Backward pass of the last [`FusedMlp::forward_modulated`] with the same `x` and
+    /// `modulation`; writes `grads` and, when modulated, `ws.d_modulation`
+    /// (`dL/dd = dm * h1`, `dL/dbeta = dm`).
+    ///
+    /// # Shapes
+    /// `x: (batch, in)`, `modulation: (batch, 2 h1)`, `dy: (batch, out)`
+    pub fn backward_modulated(
+        &self,
+        x: &[f32],
+        batch: usize,
+        modulation: Option<&[f32]>,
+        dy: &[f32],
+        ws: &mut Workspace,
+        grads: &mut MlpGrads,
+    ) {
+        let [i, a, b, o] = self.sizes;
+        assert!(
+            x.len() >= batch * i,
+            "fused mlp: x holds fewer than batch rows"
+        );
+        assert!(
+            dy.len() >= batch * o,
+            "fused mlp: dy holds fewer than batch rows"
+        );
+        assert!(
+            ws.h1.len() == batch * a
+                && ws.y.len() == batch * o
+                && ws.m.is_empty() == modulation.is_none(),
+            "fused mlp: backward needs the forward of the same batch and modulation"
+        );
+        if let Some(gb) = modulation {
+            assert!(gb.len() >= batch * 2 * a, "fused mlp: modulation too short");
+        }
+        grads.resize_like(self);
+        let blocks = batch.div_ceil(CHUNK_ROWS);
+        if ws.partial.len() < blocks {
+            ws.partial.resize_with(blocks, MlpGrads::default);
+        }
+        for p in &mut ws.partial[..blocks] {
+            p.resize_like(self);
+        }
+        ws.d2.resize(batch * b, 0.0);
+        ws.d1.resize(batch * a, 0.0);
+        ws.d_modulation.resize(
+            if modulation.is_some() {
+                batch * 2 * a
+            } else {
+                0
+            },
+            0.0,
+        );
+        let slope = self.slope;
+        let w = &self.w;
+        let narrow = o <= NARROW_OUT;
+        if narrow {
+            transpose(&w[2], b, o, &mut ws.w3t);
+        }
+        let w3t = &ws.w3t;
+        let m_blocks = blocks_or_empty(&ws.m, a, blocks);
+        let gb_blocks = blocks_or_empty(modulation.unwrap_or(&[]), 2 * a, blocks);
+        let mut dgb_blocks: Vec<&mut [f32]> = if ws.d_modulation.is_empty() {
+            (0..blocks).map(|_| &mut [][..]).collect()
+        } else {
+            ws.d_modulation.chunks_mut(CHUNK_ROWS * 2 * a).collect()
+        };
+        ws.partial[..blocks]
+            .par_iter_mut()
+            .zip(ws.d2.par_chunks_mut(CHUNK_ROWS * b))
+            .zip(ws.d1.par_chunks_mut(CHUNK_ROWS * a))
+            .zip(ws.h1.par_chunks(CHUNK_ROWS * a))
+            .zip(m_blocks.par_iter())
+            .zip(ws.h2.par_chunks(CHUNK_ROWS * b))
+            .zip(x[..batch * i].par_chunks(CHUNK_ROWS * i))
+            .zip(dy[..batch * o].par_chunks(CHUNK_ROWS * o))
+            .zip(gb_blocks.par_iter().zip(dgb_blocks.par_iter_mut()))
+            .for_each(|((((((((p, d2), d1), h1), m), h2), x), dy), (gb, dgb))| {
+                let rows = x.len() / i;
+                // Layer 3: dW3 = h2^T dy, db3 = colsum dy, d2 = (dy W3^T) * f'(h2).
+                if narrow {
+                    // dW3^T[k, :] += dy[r, k] h2[r, :], d2[r, :] = sum_k dy[r, k] W3^T[k, :].
+                    p.w[2].iter_mut().for_each(|v| *v = 0.0);
+                    for ((hr, dyr), d2r) in h2
+                        .chunks_exact(b)
+                        .zip(dy.chunks_exact(o))
+                        .zip(d2.chunks_exact_mut(b))
+                    {
+                        d2r.iter_mut().for_each(|v| *v = 0.0);
+                        for ((&g, gk), wk) in dyr
+                            .iter()
+                            .zip(p.w[2].chunks_exact_mut(b))
+                            .zip(w3t.chunks_exact(b))
+                        {
+                            axpy(gk, g, hr);
+                            axpy(d2r, g, wk);
+                        }
+                    }
+                } else {
+                    mm(b, o, rows, &mut p.w[2], false, h2, 1, b, dy, o, 1);
+                    mm(rows, b, o, d2, false, dy, o, 1, &w[2], 1, o);
+                }
+                times_act_grad(d2, h2, slope);
+                colsum(dy, &mut p.b[2]);
+                // Layer 2: its input is m (modulated) or h1.
+                let layer2_in: &[f32] = if m.is_empty() { h1 } else { m };
+                mm(a, b, rows, &mut p.w[1], false, layer2_in, 1, a, d2, b, 1);
+                colsum(d2, &mut p.b[1]);
+                // d1 = dL/d(layer-2 input)
+                mm(rows, a, b, d1, false, d2, b, 1, &w[1], 1, b);
+                if !m.is_empty() {
+                    // m = (1 + d) h1 + beta: dd = d1 h1, dbeta = d1, dh1 = d1 (1 + d).
+                    for (((d1r, hr), gbr), dgbr) in d1
+                        .chunks_exact_mut(a)
+                        .zip(h1.chunks_exact(a))
+                        .zip(gb.chunks_exact(2 * a))
+                        .zip(dgb.chunks_exact_mut(2 * a))
+                    {
+                        let (dg, dbe) = dgbr.split_at_mut(a);
+                        for ((((dv, &h), &g), dg), dbe) in d1r
+                            .iter_mut()
+                            .zip(hr)
+                            .zip(&gbr[..a])
+                            .zip(dg.iter_mut())
+                            .zip(dbe.iter_mut())
+                        {
+                            *dg = *dv * h;
+                            *dbe = *dv;
+                            *dv *= 1.0 + g;
+                        }
+                    }
+                }
+                times_act_grad(d1, h1, slope);
+                // Layer 1 (no input gradient needed).
+                mm(i, a, rows, &mut p.w[0], false, x, 1, i, d1, a, 1);
+                colsum(d1, &mut p.b[0]);
+            });
+        drop(dgb_blocks);
+        // Sum the partials in block order (each element independently: deterministic).
+        let partial = &ws.partial[..blocks];
+        for k in 0..3 {
+            let sum_into = |dst: &mut [f32], pick: &dyn Fn(&MlpGrads) -> &[f32], off: usize| {
+                let n = dst.len();
+                dst.copy_from_slice(&pick(&partial[0])[off..off + n]);
+                for p in &partial[1..] {
+                    for (d, &s) in dst.iter_mut().zip(&pick(p)[off..off + n]) {
+                        *d += s;
+                    }
+                }
+            };
+            let dst = if k == 2 && narrow {
+                ws.g3t.resize(grads.w[2].len(), 0.0);
+                &mut ws.g3t
+            } else {
+                &mut grads.w[k]
+            };
+            dst.par_chunks_mut(4096)
+                .enumerate()
+                .for_each(|(c, dst)| sum_into(dst, &|g| &g.w[k], c * 4096));
+            sum_into(&mut grads.b[k], &|g| &g.b[k], 0);
+        }
+        if narrow {
+            transpose(&ws.g3t, o, b, &mut grads.w[2]);
+        }
+    }
+}
+
+/// Number of parameters of a packed two-hidden-layer MLP with `sizes = [in, h1, h2, out]`.
+pub fn packed_len(sizes: [usize; 4]) -> usize {
+    (0..3).map(|k| sizes[k] * sizes[k + 1] + sizes[k + 1]).sum()
+}
+
+/// Networks and workspaces of finished ops, reused by later ones (so that a training loop
+/// neither allocates nor faults in fresh pages for every minibatch).
+static POOL: Mutex<Vec<(FusedMlp, Workspace)>> = Mutex::new(Vec::new());
+const MAX_POOLED: usize = 8;
+
+/// The fused trunk as a candle op; keeps its network, activations and input copies for its
+/// backward and returns them to [`POOL`] when candle drops the graph.
+struct TrunkOp {
+    sizes: [usize; 4],
+    slope: f32,
+    cache: Mutex<Option<(FusedMlp, Workspace)>>,
+}
+
+impl Drop for TrunkOp {
+    fn drop(&mut self) {
+        let cached = self.cache.get_mut().ok().and_then(|c| c.take());
+        if let (Some(entry), Ok(mut pool)) = (cached, POOL.lock()) {
+            if pool.len() < MAX_POOLED {
+                pool.push(entry);
+            }
+        }
+    }
+}
+
+fn contiguous_f32<'a>(s: &'a CpuStorage, l: &Layout) -> Result<&'a [f32]> {
+    let data = match s {
+        CpuStorage::F32(v) => v.as_slice(),
+        _ => candle_core::bail!("fused mlp: f32 only"),
+    };
+    match l.contiguous_offsets() {
+        Some((a, b)) => Ok(&data[a..b]),
+        None => candle_core::bail!("fused mlp: inputs must be contiguous"),
+    }
+}
+
+fn copy_into(dst: &mut Vec<f32>, src: &[f32]) {
+    dst.clear();
+    dst.extend_from_slice(src);
+}
+
+impl TrunkOp {
+    fn forward(
+        &self,
+        x: (&CpuStorage, &Layout),
+        p: (&CpuStorage, &Layout),
+        modulation: Option<(&CpuStorage, &Layout)>,
+    ) -> Result<(CpuStorage, Shape)> {
+        let (batch, inp) = x.1.shape().dims2()?;
+        let xs = contiguous_f32(x.0, x.1)?;
+        let ps = contiguous_f32(p.0, p.1)?;
+        if inp != self.sizes[0] || ps.len() != packed_len(self.sizes) {
+            candle_core::bail!(
+                "fused mlp: input width {inp} / {} parameters do not match sizes {:?}",
+                ps.len(),
+                self.sizes
+            );
+        }
+        let ms = match modulation {
+            Some((s, l)) => {
+                if l.shape().dims2()? != (batch, 2 * self.sizes[1]) {
+                    candle_core::bail!(
+                        "fused mlp: modulation {:?} is not ({batch}, {})",
+                        l.shape(),
+                        2 * self.sizes[1]
+                    );
+                }
+                Some(contiguous_f32(s, l)?)
+            }
+            None => None,
+        };
+        let (mut net, mut ws) = POOL
+            .lock()
+            .ok()
+            .and_then(|mut p| p.pop())
+            .unwrap_or_else(|| {
+                let empty = FusedMlp {
+                    sizes: [0; 4],
+                    w: Default::default(),
+                    b: Default::default(),
+                    slope: 0.0,
+                };
+                (empty, Workspace::default())
+            });
+        net.load_packed(self.sizes, self.slope, ps);
+        net.forward_modulated(xs, batch, ms, &mut ws);
+        copy_into(&mut ws.x, xs);
+        copy_into(&mut ws.modulation, ms.unwrap_or(&[]));
+        let y = ws.y.clone();
+        if let Ok(mut c) = self.cache.lock() {
+            *c = Some((net, ws));
+        }
+        Ok((CpuStorage::F32(y), (batch, self.sizes[3]).into()))
+    }
+
+    /// `(dL/dparams, dL/dmodulation)`.
+    fn backward(&self, modulated: bool, grad_y: &Tensor) -> Result<(Tensor, Option<Tensor>)> {
+        let dy = grad_y.flatten_all()?.to_vec1::<f32>()?;
+        let batch = grad_y.dim(0)?;
+        let mut guard = self
+            .cache
+            .lock()
+            .map_err(|_| candle_core::Error::Msg("fused mlp: poisoned cache".into()))?;
+        let Some((net, ws)) = guard.as_mut() else {
+            candle_core::bail!("fused mlp: backward without forward")
+        };
+        let mut g = MlpGrads::default();
+        let x = std::mem::take(&mut ws.x);
+        let m = std::mem::take(&mut ws.modulation);
+        net.backward_modulated(&x, batch, modulated.then_some(&m[..]), &dy, ws, &mut g);
+        ws.x = x;
+        ws.modulation = m;
+        let dev = grad_y.device();
+        let gp = Tensor::from_vec(g.packed(), packed_len(self.sizes), dev)?;
+        let dm = if modulated {
+            Some(Tensor::from_slice(
+                &ws.d_modulation,
+                (batch, 2 * self.sizes[1]),
+                dev,
+            )?)
+        } else {
+            None
+        };
+        Ok((gp, dm))
+    }
+}
+
+impl CustomOp2 for TrunkOp {
+    fn name(&self) -> &'static str {
+        "fused-mlp2"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        self.forward((s1, l1), (s2, l2), None)
+    }
+
+    fn bwd(
+        &self,
+        _arg1: &Tensor,
+        _arg2: &Tensor,
+        _res: &Tensor,
+        grad_res: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>)> {
+        let (gp, _) = self.backward(false, grad_res)?;
+        Ok((None, Some(gp)))
+    }
+}
+
+impl CustomOp3 for TrunkOp {
+    fn name(&self) -> &'static str {
+        "fused-film-mlp2"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+        s3: &CpuStorage,
+        l3: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        self.forward((s1, l1), (s2, l2), Some((s3, l3)))
+    }
+
+    fn bwd(
+        &self,
+        _arg1: &Tensor,
+        _arg2: &Tensor,
+        _arg3: &Tensor,
+        _res: &Tensor,
+        grad_res: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+        let (gp, dm) = self.backward(true, grad_res)?;
+        Ok((None, Some(gp), dm))
+    }
+}
+
+/// The fused trunk in candle: `y = h2 W3 + b3`, `h2 = f(m W2 + b2)` with
+/// `m = (1 + d) * f(x W1 + b1) + beta` (or `m = f(x W1 + b1)` when `modulation` is `None`);
+/// `params` is the flat `[W1, b1, W2, b2, W3, b3]` (`W` row-major `(in, out)`), `modulation` is
+/// `[d | beta]` (the FiLM generator's output, [`film::Film::generator_output`]).
+/// Differentiable w.r.t. `params` and `modulation`; `x` is treated as data (no gradient).
+/// CPU, `f32` only.
+///
+/// # Shapes
+/// `x: (b, sizes[0])`, `params: (packed_len(sizes),)`, `modulation: (b, 2 sizes[1])` ->
+/// `(b, sizes[3])`
+pub fn fused_mlp(
+    x: &Tensor,
+    params: &Tensor,
+    modulation: Option<&Tensor>,
+    sizes: [usize; 4],
+    slope: f32,
+) -> Result<Tensor> {
+    let op = TrunkOp {
+        sizes,
+        slope,
+        cache: Mutex::new(None),
+    };
+    let x = x.contiguous()?;
+    let params = params.contiguous()?;
+    match modulation {
+        Some(m) => x.apply_op3(&params, &m.contiguous()?, op),
+        None => x.apply_op2(&params, op),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use approx::assert_relative_eq;
+    use candle_core::{Device, Var};
+    use rand::{Rng, SeedableRng};
+
+    fn rand_vec(rng: &mut rand_chacha::ChaCha8Rng, n: usize, s: f32) -> Vec<f32> {
+        (0..n).map(|_| rng.gen_range(-s..s)).collect()
+    }
+
+    /// Forward and all gradients (weights and, when modulated, `[d | beta]`) equal
+    /// candle's autograd of `sum(y * r)` through the same network written with candle ops.
+    fn check_against_candle(sizes: [usize; 4], batch: usize, slope: f32, modulated: bool) {
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(0);
+        let a = sizes[1];
+        let w: [Vec<f32>; 3] =
+            std::array::from_fn(|k| rand_vec(&mut rng, sizes[k] * sizes[k + 1], 0.8));
+        let b: [Vec<f32>; 3] = std::array::from_fn(|k| rand_vec(&mut rng, sizes[k + 1], 0.3));
+        let x = rand_vec(&mut rng, batch * sizes[0], 1.0);
+        let r = rand_vec(&mut rng, batch * sizes[3], 1.0);
+        let gb = rand_vec(&mut rng, batch * 2 * a, 1.5);
+        let gb_opt = modulated.then_some(gb.as_slice());
+        let net = FusedMlp {
+            sizes,
+            w: w.clone(),
+            b: b.clone(),
+            slope,
+        };
+        let mut ws = Workspace::default();
+        net.forward_modulated(&x, batch, gb_opt, &mut ws);
+        let mut g = MlpGrads::default();
+        net.backward_modulated(&x, batch, gb_opt, &r, &mut ws, &mut g);
+
+        let dev = Device::Cpu;
+        let wv: Vec<Var> = (0..3)
+            .map(|k| Var::from_slice(&w[k], (sizes[k], sizes[k + 1]), &dev).unwrap())
+            .collect();
+        let bv: Vec<Var> = (0..3)
+            .map(|k| Var::from_slice(&b[k], sizes[k + 1], &dev).unwrap())
+            .collect();
+        let gbv = Var::from_slice(&gb, (batch, 2 * a), &dev).unwrap();
+        let leaky = |h: Tensor| h.maximum(&(&h * slope as f64).unwrap()).unwrap();
+        let mut h = Tensor::from_slice(&x, (batch, sizes[0]), &dev).unwrap();
+        for k in 0..3 {
+            h = h
+                .matmul(wv[k].as_tensor())
+                .unwrap()
+                .broadcast_add(bv[k].as_tensor())
+                .unwrap();
+            if k < 2 {
+                h = leaky(h);
+            }
+            if k == 0 && modulated {
+                let gamma = (gbv.as_tensor().narrow(1, 0, a).unwrap() + 1.0).unwrap();
+                let beta = gbv.as_tensor().narrow(1, a, a).unwrap();
+                h = ((h * gamma).unwrap() + beta).unwrap();
+            }
+        }
+        let y = h.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        for (p, q) in y.iter().zip(&ws.y) {
+            assert_relative_eq!(p, q, epsilon = 1e-4, max_relative = 1e-4);
+        }
+        let rt = Tensor::from_slice(&r, (batch, sizes[3]), &dev).unwrap();
+        let loss = (h * rt).unwrap().sum_all().unwrap();
+        let grads = loss.backward().unwrap();
+        let close = |want: &Tensor, got: &[f32]| {
+            let want = want.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+            assert_eq!(want.len(), got.len());
+            for (p, q) in want.iter().zip(got) {
+                assert_relative_eq!(p, q, epsilon = 1e-3, max_relative = 1e-4);
+            }
+        };
+        for k in 0..3 {
+            close(grads.get(wv[k].as_tensor()).unwrap(), &g.w[k]);
+            close(grads.get(bv[k].as_tensor()).unwrap(), &g.b[k]);
+        }
+        if modulated {
+            close(grads.get(gbv.as_tensor()).unwrap(), &ws.d_modulation);
+        }
+    }
+
+    #[test]
+    fn matches_candle_autograd() {
+        for modulated in [false, true] {
+            check_against_candle([5, 7, 6, 3], 9, 0.2, modulated);
+            check_against_candle([5, 7, 6, 3], 9, 0.0, modulated);
+        }
+    }
+
+    /// Several row blocks, the last one partial, and the `gemm` output-layer path (out > 16).
+    #[test]
+    fn matches_candle_autograd_across_blocks() {
+        for modulated in [false, true] {
+            check_against_candle([5, 7, 6, 1], 2 * CHUNK_ROWS + 77, 0.2, modulated);
+            check_against_candle([4, 9, 8, 20], CHUNK_ROWS + 3, 0.1, modulated);
+        }
+    }
+
+    /// The row blocking does not depend on the thread count: bit-identical results.
+    #[test]
+    fn bit_identical_for_any_thread_count() {
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(7);
+        let sizes = [6, 32, 24, 2];
+        let batch = 3 * CHUNK_ROWS + 5;
+        let net = FusedMlp {
+            sizes,
+            w: std::array::from_fn(|k| rand_vec(&mut rng, sizes[k] * sizes[k + 1], 0.5)),
+            b: std::array::from_fn(|k| rand_vec(&mut rng, sizes[k + 1], 0.2)),
+            slope: 0.2,
+        };
+        let x = rand_vec(&mut rng, batch * sizes[0], 1.0);
+        let dy = rand_vec(&mut rng, batch * sizes[3], 1.0);
+        let gb = rand_vec(&mut rng, batch * 2 * sizes[1], 1.0);
+        let run = |threads: usize| {
+            let pool = rayon::ThreadPoolBuilder::new()
+                .num_threads(threads)
+                .build()
+                .unwrap();
+            pool.install(|| {
+                let mut ws = Workspace::default();
+                let mut g = MlpGrads::default();
+                net.forward_modulated(&x, batch, Some(&gb), &mut ws);
+                net.backward_modulated(&x, batch, Some(&gb), &dy, &mut ws, &mut g);
+                (ws.y.clone(), g.packed(), ws.d_modulation.clone())
+            })
+        };
+        let one = run(1);
+        assert_eq!(one, run(3));
+        assert_eq!(one, run(2));
+    }
+
+    /// The candle op gives the kernel's output and its gradients reach `params` and
+    /// `modulation` through candle's autograd.
+    #[test]
+    fn candle_op_matches_kernel() {
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(3);
+        let sizes = [3, 5, 4, 2];
+        let batch = 6;
+        let p = rand_vec(&mut rng, packed_len(sizes), 0.7);
+        let x = rand_vec(&mut rng, batch * 3, 1.0);
+        let gb = rand_vec(&mut rng, batch * 10, 1.0);
+        let r = rand_vec(&mut rng, batch * 2, 1.0);
+        let dev = Device::Cpu;
+        let pv = Var::from_slice(&p, p.len(), &dev).unwrap();
+        let gbv = Var::from_slice(&gb, (batch, 10), &dev).unwrap();
+        let xt = Tensor::from_slice(&x, (batch, 3), &dev).unwrap();
+        let y = fused_mlp(&xt, pv.as_tensor(), Some(gbv.as_tensor()), sizes, 0.2).unwrap();
+        let rt = Tensor::from_slice(&r, (batch, 2), &dev).unwrap();
+        let grads = (&y * &rt).unwrap().sum_all().unwrap().backward().unwrap();
+
+        let net = FusedMlp::from_packed(sizes, 0.2, &p);
+        let mut ws = Workspace::default();
+        let mut g = MlpGrads::default();
+        net.forward_modulated(&x, batch, Some(&gb), &mut ws);
+        net.backward_modulated(&x, batch, Some(&gb), &r, &mut ws, &mut g);
+        assert_eq!(y.flatten_all().unwrap().to_vec1::<f32>().unwrap(), ws.y);
+        let gp = grads.get(pv.as_tensor()).unwrap().to_vec1::<f32>().unwrap();
+        assert_eq!(gp, g.packed());
+        let dgb = grads
+            .get(gbv.as_tensor())
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .to_vec1::<f32>()
+            .unwrap();
+        assert_eq!(dgb, ws.d_modulation);
+    }
+
+    #[test]
+    fn candle_op_rejects_mismatched_inputs() {
+        let dev = Device::Cpu;
+        let sizes = [3, 5, 4, 2];
+        let x = Tensor::zeros((4, 3), candle_core::DType::F32, &dev).unwrap();
+        let short = Tensor::zeros(packed_len(sizes) - 1, candle_core::DType::F32, &dev).unwrap();
+        assert!(fused_mlp(&x, &short, None, sizes, 0.2).is_err());
+        let p = Tensor::zeros(packed_len(sizes), candle_core::DType::F32, &dev).unwrap();
+        let bad_gb = Tensor::zeros((4, 9), candle_core::DType::F32, &dev).unwrap();
+        assert!(fused_mlp(&x, &p, Some(&bad_gb), sizes, 0.2).is_err());
+        let wide = Tensor::zeros((4, 4), candle_core::DType::F32, &dev).unwrap();
+        assert!(fused_mlp(&wide, &p, None, sizes, 0.2).is_err());
+    }
+}
