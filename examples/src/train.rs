@@ -47,12 +47,12 @@ pub struct TrainConfig {
     /// Checkpoint every this many PPO updates (and at the end). Default 10.
     pub checkpoint_every: u64,
     /// How the policy's mean is computed in training: `fused` (default; the fused trunk of
-    /// `policies::fused`, same function, ~5x faster learner, `BENCHMARKS.md`) or `candle`
+    /// `policies::fused`, the same function, faster learner: `BENCHMARKS.md`) or `candle`
     /// (layer by layer; the shipped default policy was trained this way). Not saved with the
     /// policy: evaluation and deployment use their own paths.
     pub policy_backend: ForwardBackend,
-    /// Implementation of the value network. Default `fused` (same function, 1.5-1.8x faster
-    /// training, `rl/BENCHMARKS.md`; LeakyReLU(0.2) only).
+    /// Implementation of the value network. Default `fused` (the same function, faster
+    /// training, `BENCHMARKS.md`; LeakyReLU only).
     pub value_backend: ValueBackend,
     /// The racing task.
     pub env: EnvConfig,

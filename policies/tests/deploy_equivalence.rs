@@ -10,21 +10,6 @@ use policies::{
 };
 use proptest::prelude::*;
 
-fn randomize(p: &mut Policy, seed: u64, obs_dim: usize) -> candle_core::Result<()> {
-    for (i, (_, v)) in p.named_vars().into_iter().enumerate() {
-        let noise = common::pseudo(1, v.elem_count(), -0.5, 0.5, seed ^ (i as u64 * 7919))
-            .reshape(v.shape())?;
-        v.set(&(v.as_tensor() + noise)?)?;
-    }
-    let mean = common::pseudo(1, obs_dim, -1.0, 1.0, seed ^ 1)
-        .flatten_all()?
-        .to_vec1::<f32>()?;
-    let std = common::pseudo(1, obs_dim, 0.2, 3.0, seed ^ 2)
-        .flatten_all()?
-        .to_vec1::<f32>()?;
-    p.set_obs_normalizer(&mean, &std)
-}
-
 proptest! {
     #![proptest_config(ProptestConfig::with_cases(64))]
     #[test]
@@ -48,7 +33,7 @@ proptest! {
         }
         let fail = |e: String| TestCaseError::fail(e);
         let mut p = Policy::new(&cfg, seed).map_err(|e| fail(e.to_string()))?;
-        randomize(&mut p, seed, obs_dim).map_err(|e| fail(e.to_string()))?;
+        common::randomize(&mut p, seed, obs_dim).map_err(|e| fail(e.to_string()))?;
         let o = &obs[..obs_dim];
         let z = [twr, yaw];
         let ot = Tensor::from_slice(o, (1, obs_dim), &Device::Cpu).map_err(|e| fail(e.to_string()))?;

@@ -11,21 +11,6 @@ use policies::{
 };
 use proptest::prelude::*;
 
-fn randomize(p: &mut Policy, seed: u64, obs_dim: usize) -> candle_core::Result<()> {
-    for (i, (_, v)) in p.named_vars().into_iter().enumerate() {
-        let noise = common::pseudo(1, v.elem_count(), -0.5, 0.5, seed ^ (i as u64 * 7919))
-            .reshape(v.shape())?;
-        v.set(&(v.as_tensor() + noise)?)?;
-    }
-    let mean = common::pseudo(1, obs_dim, -1.0, 1.0, seed ^ 1)
-        .flatten_all()?
-        .to_vec1::<f32>()?;
-    let std = common::pseudo(1, obs_dim, 0.2, 3.0, seed ^ 2)
-        .flatten_all()?
-        .to_vec1::<f32>()?;
-    p.set_obs_normalizer(&mean, &std)
-}
-
 /// Mean and `d sum(mean * r) / d var` for every variable, in `named_vars` order.
 fn mean_and_grads(
     p: &Policy,
@@ -68,7 +53,7 @@ proptest! {
         let batch = [1, 9, 600][batch_i];
         let fail = |e: String| TestCaseError::fail(e);
         let mut p = Policy::new(&cfg, seed).map_err(|e| fail(e.to_string()))?;
-        randomize(&mut p, seed, obs_dim).map_err(|e| fail(e.to_string()))?;
+        common::randomize(&mut p, seed, obs_dim).map_err(|e| fail(e.to_string()))?;
         let obs = common::pseudo(batch, obs_dim, -3.0, 3.0, seed ^ 3);
         let cond = common::cond_rows(batch, seed ^ 4);
         let r = common::pseudo(batch, cfg.action_dim, -1.0, 1.0, seed ^ 5);
@@ -98,7 +83,7 @@ fn fused_path_is_taken_where_it_applies() {
     let cond = common::cond_rows(batch, 12);
     let run = |arch: Architecture, backend: ForwardBackend| {
         let mut p = Policy::new(&small_cfg(arch, 64), 5).unwrap();
-        randomize(&mut p, 5, 7).unwrap();
+        common::randomize(&mut p, 5, 7).unwrap();
         p.set_forward_backend(backend);
         p.mean(&obs, &cond)
             .unwrap()

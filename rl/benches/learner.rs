@@ -211,31 +211,14 @@ fn main() -> anyhow::Result<()> {
         fused_rate * flop_per_sample / 1e9
     );
 
-    // End-to-end through the Trainer (includes minibatch gathering and metrics).
-    let n_envs = 16;
-    let cfg = PpoConfig {
-        n_steps: 1024,
-        n_epochs: 4,
-        num_minibatches: 4, // 16384 / 4 = 4096 per minibatch
-        ..Default::default()
-    };
-    let mut env = NoiseEnv::new(n_envs);
-    let mut trainer = Trainer::new(cfg, policy, value, env.spec(), 0)?;
-    let mut rates = Vec::new();
-    let mut env_rates = Vec::new();
-    for k in 1..=3u64 {
-        let s = trainer.train(&mut env, k * 16384, &TrainOptions::default())?;
-        let m = s.last.expect("one update ran");
-        rates.push(m.learner_samples_per_s);
-        env_rates.push(m.env_steps_per_s);
-    }
-    println!(
-        "Trainer update, rl::mlp {act:?} nets (batch 16384, 4 minibatches of 4096, 4 epochs): {:.0} sample-epochs/s (median of 3 updates); rollout incl. inference {:.0} env-steps/s",
-        median(rates),
-        median(env_rates)
-    );
+    // End-to-end through the Trainer (includes minibatch gathering and metrics): batch 16384
+    // = 16 envs x 1024 steps, 4 minibatches of 4096, 4 epochs.
+    let (r, e) = trainer_rates(policy, value)?;
+    println!("Trainer update, rl::mlp {act:?} nets: {r:.0} sample-epochs/s (median of {UPDATES} updates); rollout incl. inference {e:.0} env-steps/s");
 
-    // The same through the `policies` networks: film*-c 2x128 policy, 2x512 value, LeakyReLU(0.2).
+    // The same through the `policies` networks: film*-c 2x128 policy, 2x512 value, LeakyReLU(0.2),
+    // then with the value on the fused kernels (rl::fused::FusedValueNet), then with the policy's
+    // mean on the fused trunk too (policies::ForwardBackend::Fused).
     let pcfg = policies::PolicyConfig {
         architecture: policies::Architecture::FilmStarC,
         obs_dim: OBS,
@@ -245,60 +228,59 @@ fn main() -> anyhow::Result<()> {
         ..Default::default()
     };
     let vcfg = policies::ValueConfig::for_policy(&pcfg);
-    let policy = policies::Policy::new(&pcfg, 1)?;
-    let value = policies::ValueNet::new(&vcfg, 2)?;
+    let fused_value = || rl::fused::FusedValueNet::new(OBS, &[(1.6, 4.5)], 512, 0.2, 2);
+    let policy = |backend| -> anyhow::Result<policies::Policy> {
+        let mut p = policies::Policy::new(&pcfg, 1)?;
+        p.set_forward_backend(backend);
+        Ok(p)
+    };
+    use policies::ForwardBackend::{Candle, Fused};
+    let runs = [
+        (
+            "candle policy + candle ValueNet",
+            trainer_rates(policy(Candle)?, policies::ValueNet::new(&vcfg, 2)?)?,
+        ),
+        (
+            "candle policy + FusedValueNet",
+            trainer_rates(policy(Candle)?, fused_value()?)?,
+        ),
+        (
+            "fused policy + FusedValueNet",
+            trainer_rates(policy(Fused)?, fused_value()?)?,
+        ),
+    ];
+    for (what, (r, e)) in runs {
+        println!("Trainer update, policies film*-c 128, value 512, {what}: {r:.0} sample-epochs/s (median of {UPDATES} updates); rollout incl. inference {e:.0} env-steps/s");
+    }
+    Ok(())
+}
+
+/// Updates timed per `Trainer` configuration (the median is reported).
+const UPDATES: u64 = 5;
+
+/// Median learner sample-epochs/s and env steps/s over [`UPDATES`] trainer updates on the
+/// noise env (16 envs x 1024 steps, 4 epochs of 4 minibatches of 4096).
+fn trainer_rates<P, V>(policy: P, value: V) -> anyhow::Result<(f64, f64)>
+where
+    P: ConditionedPolicy,
+    V: ValueFunction,
+{
     let cfg = PpoConfig {
         n_steps: 1024,
         n_epochs: 4,
         num_minibatches: 4,
         ..Default::default()
     };
-    let mut env = NoiseEnv::new(n_envs);
+    let mut env = NoiseEnv::new(16);
     let mut trainer = Trainer::new(cfg, policy, value, env.spec(), 0)?;
     let (mut rates, mut env_rates) = (Vec::new(), Vec::new());
-    for k in 1..=3u64 {
+    for k in 1..=UPDATES {
         let s = trainer.train(&mut env, k * 16384, &TrainOptions::default())?;
         let m = s.last.expect("one update ran");
         rates.push(m.learner_samples_per_s);
         env_rates.push(m.env_steps_per_s);
     }
-    println!(
-        "Trainer update, policies film*-c 128 + value 512 (same batch): {:.0} sample-epochs/s (median of 3 updates); rollout incl. inference {:.0} env-steps/s",
-        median(rates),
-        median(env_rates)
-    );
-
-    // Same policy, value on the fused kernels (rl::fused::FusedValueNet, LeakyReLU(0.2)), then
-    // the policy's mean on the fused trunk too (policies::ForwardBackend::Fused).
-    for fused_policy in [false, true] {
-        let mut policy = policies::Policy::new(&pcfg, 1)?;
-        if fused_policy {
-            policy.set_forward_backend(policies::ForwardBackend::Fused);
-        }
-        let value = rl::fused::FusedValueNet::new(OBS, &[(1.6, 4.5)], 512, 0.2, 2)?;
-        let cfg = PpoConfig {
-            n_steps: 1024,
-            n_epochs: 4,
-            num_minibatches: 4,
-            ..Default::default()
-        };
-        let mut env = NoiseEnv::new(n_envs);
-        let mut trainer = Trainer::new(cfg, policy, value, env.spec(), 0)?;
-        let (mut rates, mut env_rates) = (Vec::new(), Vec::new());
-        for k in 1..=5u64 {
-            let s = trainer.train(&mut env, k * 16384, &TrainOptions::default())?;
-            let m = s.last.expect("one update ran");
-            rates.push(m.learner_samples_per_s);
-            env_rates.push(m.env_steps_per_s);
-        }
-        println!(
-            "Trainer update, policies film*-c 128 ({} policy) + rl::fused::FusedValueNet 512 (same batch): {:.0} sample-epochs/s (median of 5 updates); rollout incl. inference {:.0} env-steps/s",
-            if fused_policy { "fused" } else { "candle" },
-            median(rates),
-            median(env_rates)
-        );
-    }
-    Ok(())
+    Ok((median(rates), median(env_rates)))
 }
 
 fn mlp(sizes: [usize; 4], seed: u64) -> FusedMlp {

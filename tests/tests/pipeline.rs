@@ -132,3 +132,58 @@ fn unknown_fields_in_a_training_config_are_named() {
     std::fs::write(&p, "architecture = \"film**-c\"\n").unwrap();
     assert!(TrainConfig::from_toml_file(&p).is_err());
 }
+
+/// `policy_backend = "fused"` (the default) trains the same function as `"candle"`: one PPO
+/// update from the same seed leaves every policy weight equal within float-rounding noise,
+/// while the two runs are not bit-identical (so the fused path did run).
+#[test]
+fn fused_and_candle_policy_backends_train_alike() {
+    use policies::ConditionedPolicy;
+    let mut cfg = tiny_config();
+    cfg.total_steps = 8 * 32; // one update
+    let train = |backend: policies::ForwardBackend| {
+        let dir = tempfile::tempdir().unwrap();
+        let mut c = cfg.clone();
+        c.policy_backend = backend;
+        run_training(&c, dir.path(), &RunOptions::default()).unwrap();
+        let lp = LoadedPolicy::load(dir.path()).unwrap();
+        lp.policy
+            .named_vars()
+            .into_iter()
+            .map(|(n, v)| {
+                (
+                    n,
+                    v.as_tensor()
+                        .flatten_all()
+                        .unwrap()
+                        .to_vec1::<f32>()
+                        .unwrap(),
+                )
+            })
+            .collect::<Vec<_>>()
+    };
+    let candle = train(policies::ForwardBackend::Candle);
+    let fused = train(policies::ForwardBackend::Fused);
+    assert_eq!(
+        cfg.policy_backend,
+        policies::ForwardBackend::Fused,
+        "default"
+    );
+    let mut max_diff = 0.0f32;
+    for ((n, a), (m, b)) in candle.iter().zip(&fused) {
+        assert_eq!(n, m);
+        for (x, y) in a.iter().zip(b) {
+            max_diff = max_diff.max((x - y).abs());
+        }
+    }
+    assert!(max_diff < 1e-4, "weights differ by {max_diff}");
+    assert!(max_diff > 0.0, "bit-identical: the fused path did not run");
+    // `policy_backend` is a named config choice.
+    let dir = tempfile::tempdir().unwrap();
+    let p = dir.path().join("c.toml");
+    std::fs::write(&p, "policy_backend = \"candle\"\n").unwrap();
+    let c = TrainConfig::from_toml_file(&p).unwrap();
+    assert_eq!(c.policy_backend, policies::ForwardBackend::Candle);
+    std::fs::write(&p, "policy_backend = \"fast\"\n").unwrap();
+    assert!(TrainConfig::from_toml_file(&p).is_err());
+}

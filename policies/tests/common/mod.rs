@@ -2,7 +2,7 @@
 #![allow(dead_code)]
 
 use candle_core::{Device, Tensor};
-use policies::{Architecture, ConditioningSpec, PolicyConfig};
+use policies::{Architecture, ConditionedPolicy, ConditioningSpec, Policy, PolicyConfig};
 
 /// A small config (fast tests) of `arch` with TWR-and-yaw vector conditioning.
 pub fn small_cfg(arch: Architecture, hidden: usize) -> PolicyConfig {
@@ -43,4 +43,21 @@ pub fn cond_rows(rows: usize, seed: u64) -> Tensor {
     let a = pseudo(rows, 1, 1.2, 5.0, seed);
     let b = pseudo(rows, 1, -60.0, 60.0, seed ^ 0xabc);
     Tensor::cat(&[&a, &b], 1).expect("same rows")
+}
+
+/// Adds `U(-0.5, 0.5)` noise to every variable of `p` (so that FiLM layers are not the
+/// identity and outputs are not tiny) and sets a random observation normalizer.
+pub fn randomize(p: &mut Policy, seed: u64, obs_dim: usize) -> candle_core::Result<()> {
+    for (i, (_, v)) in p.named_vars().into_iter().enumerate() {
+        let noise =
+            pseudo(1, v.elem_count(), -0.5, 0.5, seed ^ (i as u64 * 7919)).reshape(v.shape())?;
+        v.set(&(v.as_tensor() + noise)?)?;
+    }
+    let mean = pseudo(1, obs_dim, -1.0, 1.0, seed ^ 1)
+        .flatten_all()?
+        .to_vec1::<f32>()?;
+    let std = pseudo(1, obs_dim, 0.2, 3.0, seed ^ 2)
+        .flatten_all()?
+        .to_vec1::<f32>()?;
+    p.set_obs_normalizer(&mean, &std)
 }
