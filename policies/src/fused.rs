@@ -241,8 +241,10 @@ fn blocks_or_empty(v: &[f32], cols: usize, blocks: usize) -> Vec<&[f32]> {
 }
 
 impl FusedMlp {
-    /// Unpack from the flat layout `[W1, b1, W2, b2, W3, b3]` (`p.len()` must be
-    /// [`packed_len`]`(sizes)`).
+    /// Unpack from the flat layout `[W1, b1, W2, b2, W3, b3]`.
+    ///
+    /// # Panics
+    /// If `p.len() != packed_len(sizes)`.
     pub fn from_packed(sizes: [usize; 4], slope: f32, p: &[f32]) -> Self {
         assert_eq!(p.len(), packed_len(sizes), "packed parameter length");
         let mut off = 0;
@@ -261,6 +263,9 @@ impl FusedMlp {
     }
 
     /// [`FusedMlp::from_packed`] into this network's buffers (no allocation once sized).
+    ///
+    /// # Panics
+    /// If `p.len() != packed_len(sizes)`.
     pub fn load_packed(&mut self, sizes: [usize; 4], slope: f32, p: &[f32]) {
         assert_eq!(p.len(), packed_len(sizes), "packed parameter length");
         let mut off = 0;
@@ -290,6 +295,9 @@ impl FusedMlp {
     ///
     /// # Shapes
     /// `x: (batch, in)`, `modulation: (batch, 2 h1)` -> `ws.y: (batch, out)`
+    ///
+    /// # Panics
+    /// If `x` or `modulation` hold fewer than `batch` rows.
     pub fn forward_modulated(
         &self,
         x: &[f32],
@@ -387,6 +395,10 @@ impl FusedMlp {
     ///
     /// # Shapes
     /// `x: (batch, in)`, `modulation: (batch, 2 h1)`, `dy: (batch, out)`
+    ///
+    /// # Panics
+    /// If a buffer holds fewer than `batch` rows, or `ws` does not hold the forward of the same
+    /// batch size and modulation.
     pub fn backward_modulated(
         &self,
         x: &[f32],
@@ -554,7 +566,9 @@ pub fn packed_len(sizes: [usize; 4]) -> usize {
 /// Networks and workspaces of finished ops, reused by later ones (so that a training loop
 /// neither allocates nor faults in fresh pages for every minibatch).
 static POOL: Mutex<Vec<(FusedMlp, Workspace)>> = Mutex::new(Vec::new());
-const MAX_POOLED: usize = 8;
+/// At most this many pooled entries (one entry of a 512-wide trunk at batch 4096 holds about
+/// 45 MiB; a PPO minibatch has two ops, policy and value, alive at a time).
+const MAX_POOLED: usize = 4;
 
 /// The fused trunk as a candle op; keeps its network, activations and input copies for its
 /// backward and returns them to [`POOL`] when candle drops the graph.

@@ -145,8 +145,8 @@ mod tests {
 
 /// A state-value function `V = MLP(concat((obs - mean) / std, enc(cond)))` on the fused
 /// two-hidden-layer kernels, LeakyReLU(`slope`) hidden activations, implementing
-/// [`policies::ValueFunction`] (a drop-in for `policies::ValueNet` in the trainer, about 2x
-/// faster at width 512; see `rl/BENCHMARKS.md`).
+/// [`policies::ValueFunction`] (a drop-in for `policies::ValueNet` in the trainer: with a
+/// candle policy the trainer's update is 1.4-1.6x faster at width 512, `BENCHMARKS.md`).
 ///
 /// `enc(cond)_j = 2 (cond_j - lo_j) / (hi_j - lo_j) - 1` (the continuous encoding of
 /// `policies`). All weights live in one variable `packed` (`[W1, b1, W2, b2, W3, b3]`, `W`

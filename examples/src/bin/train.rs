@@ -12,8 +12,9 @@ use std::path::PathBuf;
 use anyhow::{Context, Result};
 use clap::Parser;
 use examples::cli::{parse_cond_kind, parse_range, parse_track};
-use examples::train::{run_training, RunOptions, TrainConfig};
+use examples::train::{run_training, RunOptions, TrainConfig, ValueBackend};
 use mimalloc::MiMalloc;
+use policies::ForwardBackend;
 use quadsim::ConditioningSampling;
 
 #[global_allocator]
@@ -142,6 +143,15 @@ fn main() -> Result<()> {
     } else {
         build_config(&args)?
     };
+    // With both networks on the fused kernels candle runs only small elementwise ops, and its
+    // worker pool spins on the core the kernels want: one candle thread gave 10-15 % more
+    // learner throughput in four paired runs (rl/BENCHMARKS.md). Set before candle's first op.
+    if cfg.policy_backend == ForwardBackend::Fused
+        && cfg.value_backend == ValueBackend::Fused
+        && std::env::var_os("CANDLE_NUM_THREADS").is_none()
+    {
+        std::env::set_var("CANDLE_NUM_THREADS", "1");
+    }
     eprintln!(
         "training {} on {:?}, conditioning {:?}, {} steps, seed {}, into {}",
         cfg.architecture,
