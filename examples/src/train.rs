@@ -320,6 +320,12 @@ pub fn run_training(
     let env_text = toml::to_string(&cfg.env).map_err(|e| TrainError::Config(e.to_string()))?;
     write_atomic(&out.join("env.toml"), env_text.as_bytes())?;
 
+    let metrics_path = out.join("metrics.jsonl");
+    if !opts.resume && metrics_path.exists() {
+        // A fresh run (a replaced one, or one that died before its first checkpoint) starts a
+        // fresh log instead of appending to the old run's lines.
+        std::fs::remove_file(&metrics_path).map_err(|e| io_err(&metrics_path, e))?;
+    }
     let mut env = make_env(cfg)?;
     let spec = env.spec();
     let mut policy = Policy::new(&cfg.policy_config(spec.obs_dim)?, cfg.seed)?;
@@ -328,7 +334,7 @@ pub fn run_training(
     let topts = TrainOptions {
         checkpoint_dir: Some(out.to_path_buf()),
         checkpoint_every: cfg.checkpoint_every,
-        metrics_path: Some(out.join("metrics.jsonl")),
+        metrics_path: Some(metrics_path),
         progress_bar: opts.progress_bar,
         overwrite_checkpoint: opts.overwrite || opts.resume,
         max_updates: opts.max_updates,
@@ -373,10 +379,40 @@ fn train_with<V: ValueFunction>(
     } else {
         Trainer::new(cfg.ppo.clone(), policy, value, spec, cfg.seed)?
     };
+    if resume {
+        if let Some(p) = &topts.metrics_path {
+            trim_metrics(p, trainer.updates())?;
+        }
+    }
     let summary = trainer.train(env, cfg.total_steps, topts)?;
     let step = trainer.global_step();
     let (policy, _) = trainer.into_parts();
     Ok((summary, step, policy))
+}
+
+/// Keeps the lines of the metrics log `path` up to update `last_update` (the checkpoint a run
+/// resumes from) and drops the rest: updates after the last checkpoint are run again on resume,
+/// and a line torn by a kill is not valid JSON. No file: nothing to do.
+pub fn trim_metrics(path: &Path, last_update: u64) -> Result<(), TrainError> {
+    let text = match std::fs::read_to_string(path) {
+        Ok(t) => t,
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(()),
+        Err(e) => return Err(io_err(path, e)),
+    };
+    let mut kept = String::with_capacity(text.len());
+    for line in text.lines() {
+        let update = serde_json::from_str::<serde_json::Value>(line)
+            .ok()
+            .and_then(|v| v.get("update").and_then(|u| u.as_u64()));
+        if update.is_some_and(|u| u <= last_update) {
+            kept.push_str(line);
+            kept.push('\n');
+        }
+    }
+    if kept.len() != text.len() {
+        write_atomic(path, kept.as_bytes())?;
+    }
+    Ok(())
 }
 
 /// Writes the policy held in the run folder's checkpoint (weights and observation normalizer)

@@ -187,3 +187,46 @@ fn fused_and_candle_policy_backends_train_alike() {
     std::fs::write(&p, "policy_backend = \"fast\"\n").unwrap();
     assert!(TrainConfig::from_toml_file(&p).is_err());
 }
+
+/// Regression: `--overwrite` appended the new run's metrics to the old run's `metrics.jsonl`,
+/// and a resumed run logged again the updates after its last checkpoint. Now a fresh run
+/// starts a fresh log and a resume drops the lines after the checkpoint (and a torn line).
+#[test]
+fn metrics_log_has_each_update_once_after_resume_and_overwrite() {
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = tiny_config(); // 3 updates, a checkpoint after each
+    let log = dir.path().join("metrics.jsonl");
+    let updates = |p: &std::path::Path| -> Vec<u64> {
+        std::fs::read_to_string(p)
+            .unwrap()
+            .lines()
+            .map(|l| {
+                serde_json::from_str::<serde_json::Value>(l).unwrap()["update"]
+                    .as_u64()
+                    .unwrap()
+            })
+            .collect()
+    };
+    let stop_after_2 = RunOptions {
+        max_updates: Some(2),
+        ..RunOptions::default()
+    };
+    run_training(&cfg, dir.path(), &stop_after_2).unwrap();
+    assert_eq!(updates(&log), [1, 2]);
+    // As if the process had logged update 3 and died mid-line before checkpointing it.
+    let mut text = std::fs::read_to_string(&log).unwrap();
+    text.push_str("{\"update\":3,\"global_step\":768}\n{\"upda");
+    std::fs::write(&log, text).unwrap();
+    let resume = RunOptions {
+        resume: true,
+        ..RunOptions::default()
+    };
+    run_training(&cfg, dir.path(), &resume).unwrap();
+    assert_eq!(updates(&log), [1, 2, 3]);
+    let overwrite = RunOptions {
+        overwrite: true,
+        ..RunOptions::default()
+    };
+    run_training(&cfg, dir.path(), &overwrite).unwrap();
+    assert_eq!(updates(&log), [1, 2, 3]);
+}
