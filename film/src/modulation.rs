@@ -174,11 +174,17 @@ impl Film {
     /// # Shapes
     /// `z: (b, c)` -> `(b, 2w)`
     pub fn generator_output(&self, z: &Tensor) -> Result<Tensor> {
+        crate::ops::linear(&self.out, &self.generator_features(z)?)
+    }
+
+    /// The input of the generator's output layer: `z` through the hidden layers (`z` itself
+    /// for a linear generator).
+    fn generator_features(&self, z: &Tensor) -> Result<Tensor> {
         let mut g = z.clone();
         for l in &self.hidden {
             g = self.activation.forward(&crate::ops::linear(l, &g)?)?;
         }
-        crate::ops::linear(&self.out, &g)
+        Ok(g)
     }
 
     /// `(gamma, beta)` for a batch of conditioning.
@@ -186,10 +192,7 @@ impl Film {
     /// # Shapes
     /// `z: (b, c)` -> `((b, w), (b, w))`
     pub fn gamma_beta(&self, z: &Tensor) -> Result<(Tensor, Tensor)> {
-        let mut g = z.clone();
-        for l in &self.hidden {
-            g = self.activation.forward(&crate::ops::linear(l, &g)?)?;
-        }
+        let g = self.generator_features(z)?;
         // The output layer's rows `0..w` give `gamma - 1`, rows `w..2w` give `beta`. Splitting
         // the (row-major, hence contiguous) weight instead of the `(b, 2w)` output keeps every
         // large intermediate contiguous: candle's strided element-wise paths are ~10x slower.

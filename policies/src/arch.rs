@@ -31,7 +31,8 @@ pub enum ForwardBackend {
     #[default]
     Candle,
     /// The fused trunk of [`crate::fused`] (`gemm` on cache-sized row blocks, one op for
-    /// the whole `fc1 -> FiLM -> fc2 -> out` chain; about 5x faster to train at batch 4096).
+    /// the whole `fc1 -> FiLM -> fc2 -> out` chain; with the fused value net the PPO update of
+    /// the racing recipe is 1.2x faster than with this policy on candle, `BENCHMARKS.md`).
     /// Used where it applies: CPU, `f32`, ReLU / leaky-ReLU activation, every architecture but
     /// `multihead-d`; elsewhere the candle path runs. The FiLM generator still runs in candle.
     Fused,

@@ -246,20 +246,19 @@ impl FusedMlp {
     /// # Panics
     /// If `p.len() != packed_len(sizes)`.
     pub fn from_packed(sizes: [usize; 4], slope: f32, p: &[f32]) -> Self {
-        assert_eq!(p.len(), packed_len(sizes), "packed parameter length");
-        let mut off = 0;
-        let mut take = |n: usize| {
-            let v = p[off..off + n].to_vec();
-            off += n;
-            v
-        };
-        let mut w: [Vec<f32>; 3] = Default::default();
-        let mut b: [Vec<f32>; 3] = Default::default();
-        for k in 0..3 {
-            w[k] = take(sizes[k] * sizes[k + 1]);
-            b[k] = take(sizes[k + 1]);
+        let mut net = Self::empty();
+        net.load_packed(sizes, slope, p);
+        net
+    }
+
+    /// A network with no layers (sizes 0), to be filled by [`FusedMlp::load_packed`].
+    fn empty() -> Self {
+        Self {
+            sizes: [0; 4],
+            w: Default::default(),
+            b: Default::default(),
+            slope: 0.0,
         }
-        Self { sizes, w, b, slope }
     }
 
     /// [`FusedMlp::from_packed`] into this network's buffers (no allocation once sized).
@@ -639,15 +638,7 @@ impl TrunkOp {
             .lock()
             .ok()
             .and_then(|mut p| p.pop())
-            .unwrap_or_else(|| {
-                let empty = FusedMlp {
-                    sizes: [0; 4],
-                    w: Default::default(),
-                    b: Default::default(),
-                    slope: 0.0,
-                };
-                (empty, Workspace::default())
-            });
+            .unwrap_or_else(|| (FusedMlp::empty(), Workspace::default()));
         net.load_packed(self.sizes, self.slope, ps);
         net.forward_modulated(xs, batch, ms, &mut ws);
         copy_into(&mut ws.x, xs);
