@@ -12,13 +12,11 @@
 
 use std::path::{Path, PathBuf};
 
-use policies::ValueFunction;
 use policies::{
     Architecture, CondRange, ConditioningSpec, ForwardBackend, Policy, PolicyConfig, ValueConfig,
     ValueNet,
 };
 use quadsim::{ConditioningKind, ConditioningSampling, EnvConfig, RaceVecEnv};
-use rl::fused::FusedValueNet;
 use rl::{PpoConfig, TrainOptions, TrainSummary, Trainer, VecEnv, CHECKPOINT_FILE};
 use serde::{Deserialize, Serialize};
 
@@ -51,9 +49,10 @@ pub struct TrainConfig {
     /// (layer by layer; the shipped default policy was trained this way). Not saved with the
     /// policy: evaluation and deployment use their own paths.
     pub policy_backend: ForwardBackend,
-    /// Implementation of the value network. Default `fused` (the same function, faster
-    /// training, `BENCHMARKS.md`; LeakyReLU only).
-    pub value_backend: ValueBackend,
+    /// How the value network is computed in training: `fused` (default) or `candle`. With
+    /// both backends `fused` the learner runs its whole update on raw buffers (`rl`'s flat
+    /// path: no candle autograd, `BENCHMARKS.md`); any other choice runs through candle.
+    pub value_backend: ForwardBackend,
     /// The racing task.
     pub env: EnvConfig,
     /// The learner.
@@ -73,21 +72,11 @@ impl Default for TrainConfig {
             seed: 0,
             checkpoint_every: 10,
             policy_backend: ForwardBackend::Fused,
-            value_backend: ValueBackend::Fused,
+            value_backend: ForwardBackend::Fused,
             env: default_training_env(),
             ppo: PpoConfig::default(),
         }
     }
-}
-
-/// Which implementation computes the value network (it is used in training only).
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(rename_all = "snake_case")]
-pub enum ValueBackend {
-    /// `policies::ValueNet` through candle autograd.
-    Candle,
-    /// `rl::fused::FusedValueNet`: hand-written forward/backward kernels, checked against candle.
-    Fused,
 }
 
 /// The simulator's default task with the thrust limit enforced by the clamp alone.
@@ -339,16 +328,9 @@ pub fn run_training(
         overwrite_checkpoint: opts.overwrite || opts.resume,
         max_updates: opts.max_updates,
     };
-    let (summary, global_step, policy) = match cfg.value_backend {
-        ValueBackend::Candle => {
-            let value = ValueNet::new(&cfg.value_config(spec.obs_dim)?, value_seed)?;
-            train_with(cfg, &ckpt, opts.resume, policy, value, &mut env, &topts)?
-        }
-        ValueBackend::Fused => {
-            let value = fused_value_net(&cfg.value_config(spec.obs_dim)?, value_seed)?;
-            train_with(cfg, &ckpt, opts.resume, policy, value, &mut env, &topts)?
-        }
-    };
+    let value = value_net(cfg, spec.obs_dim, value_seed)?;
+    let (summary, global_step, policy) =
+        train_with(cfg, &ckpt, opts.resume, policy, value, &mut env, &topts)?;
     let policy_path = if global_step >= cfg.total_steps {
         let p = out.join("policy.safetensors");
         policy.save(&p)?;
@@ -363,13 +345,20 @@ pub fn run_training(
     })
 }
 
-/// Builds (or resumes) the trainer for one value-network type and trains.
-fn train_with<V: ValueFunction>(
+/// The run's value network on its configured backend.
+fn value_net(cfg: &TrainConfig, obs_dim: usize, seed: u64) -> Result<ValueNet, TrainError> {
+    let mut value = ValueNet::new(&cfg.value_config(obs_dim)?, seed)?;
+    value.set_forward_backend(cfg.value_backend);
+    Ok(value)
+}
+
+/// Builds (or resumes) the trainer and trains.
+fn train_with(
     cfg: &TrainConfig,
     ckpt: &Path,
     resume: bool,
     policy: Policy,
-    value: V,
+    value: ValueNet,
     env: &mut RlRaceEnv,
     topts: &TrainOptions,
 ) -> Result<(TrainSummary, u64, Policy), TrainError> {
@@ -423,36 +412,9 @@ pub fn export_checkpoint_policy(run: &Path, out_file: &Path) -> Result<u64, Trai
     let env = make_env(&cfg)?;
     let spec = env.spec();
     let policy = Policy::new(&cfg.policy_config(spec.obs_dim)?, cfg.seed)?;
-    fn export<V: ValueFunction>(
-        ckpt: &Path,
-        policy: Policy,
-        value: V,
-        spec: rl::EnvSpec,
-        out_file: &Path,
-    ) -> Result<u64, TrainError> {
-        let mut tr = Trainer::resume(ckpt, policy, value, spec)?;
-        tr.push_normalizer()?;
-        tr.policy().save(out_file)?;
-        Ok(tr.global_step())
-    }
-    let vc = cfg.value_config(spec.obs_dim)?;
-    match cfg.value_backend {
-        ValueBackend::Candle => export(&ckpt, policy, ValueNet::new(&vc, 0)?, spec, out_file),
-        ValueBackend::Fused => export(&ckpt, policy, fused_value_net(&vc, 0)?, spec, out_file),
-    }
-}
-
-/// The fused value network for `vc` (LeakyReLU only).
-fn fused_value_net(vc: &ValueConfig, seed: u64) -> Result<FusedValueNet, TrainError> {
-    let ranges: Vec<(f32, f32)> = vc.cond_ranges.iter().map(|r| (r.lo, r.hi)).collect();
-    let slope = match vc.activation {
-        policies::Activation::LeakyRelu { negative_slope } => negative_slope,
-        other => {
-            return Err(TrainError::Config(format!(
-                "value_backend = fused supports LeakyReLU only, got {other:?}"
-            )))
-        }
-    };
-    FusedValueNet::new(vc.obs_dim, &ranges, vc.hidden, slope, seed)
-        .map_err(|e| TrainError::Config(format!("building the fused value net: {e}")))
+    let value = value_net(&cfg, spec.obs_dim, 0)?;
+    let mut tr = Trainer::resume(&ckpt, policy, value, spec)?;
+    tr.push_normalizer()?;
+    tr.policy().save(out_file)?;
+    Ok(tr.global_step())
 }

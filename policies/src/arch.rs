@@ -10,12 +10,14 @@
 use candle_core::{DType, Device, Module, Result, Tensor, Var};
 use candle_nn::Linear;
 use film::{
-    film as film_layer, film_star, Activation, ConditionedModule, ContinuousEncoder, Film,
+    film as film_layer, film_star, ConditionedModule, ContinuousEncoder, Film,
     FilmConfig, FilmStar, MultiHead, MultiHeadConfig, OneHotEncoder, SeededVarMap,
 };
 
 use crate::config::{Architecture, PolicyConfig};
+use crate::flat::{FlatEncoder, FlatNet};
 use crate::layers::{check_2d, output_linear, Dense, ObsNormalizer};
+use crate::trunk::{FlatContext, Trunk};
 use crate::policy::ConditionedPolicy;
 use crate::PolicyError;
 
@@ -36,63 +38,6 @@ pub enum ForwardBackend {
     /// Used where it applies: CPU, `f32`, ReLU / leaky-ReLU activation, every architecture but
     /// `multihead-d`; elsewhere the candle path runs. The FiLM generator still runs in candle.
     Fused,
-}
-
-/// The shape every architecture but `multihead-d` shares: `h1 = f(fc1(u))` with `u = x` or
-/// `[x, e]`, an optional FiLM `h1' = gamma(e) * h1 + beta(e)`, `mean = out(f(fc2(h1')))`.
-struct Trunk<'a> {
-    fc1: &'a Dense,
-    concat_cond: bool,
-    film: Option<&'a Film>,
-    fc2: &'a Dense,
-    out: &'a Linear,
-}
-
-impl Trunk<'_> {
-    /// The mean through [`crate::fused::fused_mlp`], or `None` where the fused path does not
-    /// apply (activation other than ReLU / leaky ReLU, not CPU `f32`).
-    fn fused_mean(&self, x: &Tensor, e: &Tensor) -> Result<Option<Tensor>> {
-        let slope = match (self.fc1.activation, self.fc2.activation) {
-            (Activation::Relu, Activation::Relu) => 0.0,
-            (
-                Activation::LeakyRelu { negative_slope: s1 },
-                Activation::LeakyRelu { negative_slope: s2 },
-            ) if s1 == s2 => s1,
-            _ => return Ok(None),
-        };
-        if !x.device().is_cpu() || x.dtype() != DType::F32 {
-            return Ok(None);
-        }
-        let u = if self.concat_cond {
-            Tensor::cat(&[x, e], 1)?
-        } else {
-            x.clone()
-        };
-        let linears = [&self.fc1.linear, &self.fc2.linear, self.out];
-        let mut parts = Vec::with_capacity(6);
-        let mut sizes = [u.dim(1)?, 0, 0, 0];
-        for (k, l) in linears.iter().enumerate() {
-            let (out_dim, in_dim) = l.weight().dims2()?;
-            if in_dim != sizes[k] {
-                candle_core::bail!(
-                    "fused trunk: layer {k} takes {in_dim} inputs, not {}",
-                    sizes[k]
-                );
-            }
-            sizes[k + 1] = out_dim;
-            parts.push(l.weight().t()?.flatten_all()?);
-            parts.push(match l.bias() {
-                Some(b) => b.clone(),
-                None => Tensor::zeros(out_dim, DType::F32, x.device())?,
-            });
-        }
-        let params = Tensor::cat(&parts, 0)?;
-        let modulation = match self.film {
-            Some(f) => Some(f.generator_output(e)?),
-            None => None,
-        };
-        crate::fused::fused_mlp(&u, &params, modulation.as_ref(), sizes, slope).map(Some)
-    }
 }
 
 /// State shared by every architecture: config, normalizer, log-std, the variable store and
@@ -163,6 +108,22 @@ impl PolicyCore {
         &self.onehot
     }
 
+    /// The encoder and normalizer as the raw-buffer view needs them.
+    fn flat_context(&self) -> FlatContext<'_> {
+        let encoder = match self.cfg.architecture {
+            Architecture::Fixed => None,
+            a if a.is_discrete() => Some(FlatEncoder::OneHot(self.onehot.clone())),
+            _ => Some(FlatEncoder::Continuous(self.cont.clone())),
+        };
+        FlatContext {
+            obs_dim: self.cfg.obs_dim,
+            cond_dim: self.cfg.cond_dim(),
+            encoder,
+            norm: &self.norm,
+            log_std: Some(&self.log_std),
+        }
+    }
+
     fn inputs(&self, obs: &Tensor, cond: &Tensor) -> Result<(Tensor, Tensor)> {
         let b = check_2d(obs, self.cfg.obs_dim, "policy obs")?;
         let x = self.norm.forward(obs)?;
@@ -216,7 +177,7 @@ macro_rules! impl_policy_common {
             fn mean(&self, obs: &Tensor, cond: &Tensor) -> Result<Tensor> {
                 let (x, e) = self.core.inputs(obs, cond)?;
                 if self.core.backend == ForwardBackend::Fused {
-                    if let Some(y) = self.trunk().and_then(|t| t.fused_mean(&x, &e).transpose()) {
+                    if let Some(y) = self.trunk().and_then(|t| t.fused_forward(&x, &e).transpose()) {
                         return y;
                     }
                 }
@@ -231,6 +192,15 @@ macro_rules! impl_policy_common {
             fn set_obs_normalizer(&mut self, mean: &[f32], std: &[f32]) -> Result<()> {
                 self.core.norm = ObsNormalizer::new(self.core.cfg.obs_dim, mean, std)?;
                 Ok(())
+            }
+            fn flat_net(&self) -> Result<Option<FlatNet>> {
+                if self.core.backend != ForwardBackend::Fused {
+                    return Ok(None);
+                }
+                match self.trunk() {
+                    Some(t) => t.flat_net(self.core.flat_context()),
+                    None => Ok(None),
+                }
             }
         }
     };
@@ -677,5 +647,8 @@ impl ConditionedPolicy for Policy {
     }
     fn set_obs_normalizer(&mut self, mean: &[f32], std: &[f32]) -> Result<()> {
         dispatch!(self, p => p.set_obs_normalizer(mean, std))
+    }
+    fn flat_net(&self) -> Result<Option<FlatNet>> {
+        dispatch!(self, p => p.flat_net())
     }
 }

@@ -95,11 +95,13 @@ pub mod config;
 pub mod deploy;
 pub mod distribution;
 pub mod error;
+pub mod flat;
 pub mod fused;
 pub mod io;
 mod kernels;
 pub mod layers;
 pub mod policy;
+mod trunk;
 pub mod value;
 
 pub use arch::{

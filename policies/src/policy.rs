@@ -33,6 +33,14 @@ pub trait ConditionedPolicy {
     /// Freeze the observation normalization `(obs - mean) / std` (each of length `obs_dim`).
     fn set_obs_normalizer(&mut self, mean: &[f32], std: &[f32]) -> Result<()>;
 
+    /// A raw-buffer copy of the network (weights, `log_std`, normalizer, encoder) for learners
+    /// that run their own forward, backward and optimizer step ([`crate::flat`]), or `None`
+    /// (the default) where the network has no such form. The copy does not follow later
+    /// changes of the variables; [`crate::flat::FlatNet::write_to_vars`] writes it back.
+    fn flat_net(&self) -> Result<Option<crate::flat::FlatNet>> {
+        Ok(None)
+    }
+
     /// The action distribution `N(mean(obs, cond), diag(exp(log_std))^2)`, with
     /// `log_prob`, `entropy` and `sample` (see [`crate::DiagGaussian`]).
     ///
@@ -57,4 +65,10 @@ pub trait ValueFunction {
     fn named_vars(&self) -> Vec<(String, Var)>;
     /// Freeze the observation normalization `(obs - mean) / std` (each of length `obs_dim`).
     fn set_obs_normalizer(&mut self, mean: &[f32], std: &[f32]) -> Result<()>;
+    /// A raw-buffer copy of the network for learners that run their own forward and backward
+    /// ([`crate::flat`]); its output is the value `(b, 1)`. `None` (the default) where the
+    /// network has no such form.
+    fn flat_net(&self) -> Result<Option<crate::flat::FlatNet>> {
+        Ok(None)
+    }
 }

@@ -4,9 +4,12 @@ use candle_core::{DType, Device, Module, Result, Tensor, Var};
 use candle_nn::Linear;
 use film::{ContinuousEncoder, SeededVarMap};
 
+use crate::arch::ForwardBackend;
 use crate::config::ValueConfig;
+use crate::flat::{FlatEncoder, FlatNet};
 use crate::layers::{check_2d, output_linear, Dense, ObsNormalizer};
 use crate::policy::ValueFunction;
+use crate::trunk::{FlatContext, Trunk};
 use crate::PolicyError;
 
 /// `V(o, z) = out(f(fc2(f(fc1([x, c(z)])))))` with `x = (o - mu) / sigma` and `c(z)` the
@@ -16,11 +19,16 @@ use crate::PolicyError;
 /// `out.weight (1, W)` (init `N(0, 1/W)`), `out.bias (1,)` (0), plus the non-trainable
 /// `obs_norm.mean (n,)`, `obs_norm.std (n,)` in saved files.
 ///
+/// [`ValueNet::set_forward_backend`]`(`[`ForwardBackend::Fused`]`)` computes the same function
+/// on the fused kernels (ReLU / leaky ReLU; training only, not saved) and gives learners its
+/// raw-buffer view ([`ValueFunction::flat_net`]).
+///
 /// # Shapes
 /// `obs: (b, n)`, `cond: (b, d)` -> `(b,)`
 #[derive(Debug, Clone)]
 pub struct ValueNet {
     cfg: ValueConfig,
+    backend: ForwardBackend,
     norm: ObsNormalizer,
     vars: SeededVarMap,
     cont: ContinuousEncoder,
@@ -41,6 +49,7 @@ impl ValueNet {
         let out = output_linear(w, 1, 1.0, vb.pp("out"))?;
         Ok(Self {
             cfg: cfg.clone(),
+            backend: ForwardBackend::Candle,
             norm: ObsNormalizer::identity(n)?,
             vars,
             cont: ContinuousEncoder::new(&cfg.cond_ranges)?,
@@ -60,6 +69,26 @@ impl ValueNet {
         &self.norm
     }
 
+    /// Chooses how [`ValueFunction::value`] is computed (default [`ForwardBackend::Candle`]).
+    pub fn set_forward_backend(&mut self, backend: ForwardBackend) {
+        self.backend = backend;
+    }
+
+    /// How [`ValueFunction::value`] is computed.
+    pub fn forward_backend(&self) -> ForwardBackend {
+        self.backend
+    }
+
+    fn trunk(&self) -> Trunk<'_> {
+        Trunk {
+            fc1: &self.fc1,
+            concat_cond: self.cfg.cond_dim() > 0,
+            film: None,
+            fc2: &self.fc2,
+            out: &self.out,
+        }
+    }
+
     pub(crate) fn var_store(&self) -> &SeededVarMap {
         &self.vars
     }
@@ -73,8 +102,8 @@ impl ValueFunction for ValueNet {
     fn value(&self, obs: &Tensor, cond: &Tensor) -> Result<Tensor> {
         let b = check_2d(obs, self.cfg.obs_dim, "value obs")?;
         let x = self.norm.forward(obs)?;
-        let input = if self.cfg.cond_dim() == 0 {
-            x
+        let e = if self.cfg.cond_dim() == 0 {
+            None
         } else {
             let bc = check_2d(cond, self.cfg.cond_dim(), "value cond")?;
             if bc != b {
@@ -85,8 +114,20 @@ impl ValueFunction for ValueNet {
                 }
                 .into());
             }
-            let e = self.cont.encode(cond)?.to_dtype(x.dtype())?;
-            Tensor::cat(&[&x, &e], 1)?
+            Some(self.cont.encode(cond)?.to_dtype(x.dtype())?)
+        };
+        if self.backend == ForwardBackend::Fused {
+            let e_or_empty = match &e {
+                Some(e) => e.clone(),
+                None => Tensor::zeros((b, 0), x.dtype(), x.device())?,
+            };
+            if let Some(v) = self.trunk().fused_forward(&x, &e_or_empty)? {
+                return v.squeeze(1);
+            }
+        }
+        let input = match e {
+            Some(e) => Tensor::cat(&[&x, &e], 1)?,
+            None => x,
         };
         film::ops::linear(&self.out, &self.fc2.forward(&self.fc1.forward(&input)?)?)?.squeeze(1)
     }
@@ -98,5 +139,20 @@ impl ValueFunction for ValueNet {
     fn set_obs_normalizer(&mut self, mean: &[f32], std: &[f32]) -> Result<()> {
         self.norm = ObsNormalizer::new(self.cfg.obs_dim, mean, std)?;
         Ok(())
+    }
+
+    fn flat_net(&self) -> Result<Option<FlatNet>> {
+        if self.backend != ForwardBackend::Fused {
+            return Ok(None);
+        }
+        let encoder =
+            (self.cfg.cond_dim() > 0).then(|| FlatEncoder::Continuous(self.cont.clone()));
+        self.trunk().flat_net(FlatContext {
+            obs_dim: self.cfg.obs_dim,
+            cond_dim: self.cfg.cond_dim(),
+            encoder,
+            norm: &self.norm,
+            log_std: None,
+        })
     }
 }

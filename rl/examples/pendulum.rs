@@ -203,10 +203,10 @@ struct Args {
     /// Show the progress bar.
     #[arg(long)]
     progress: bool,
-    /// Network implementation: `mlp` (rl::mlp, tanh), `policies` (policies::Policy `fixed` +
-    /// policies::ValueNet, tanh) or `policies-fused` (policies `fixed` tanh policy +
-    /// rl::fused::FusedValueNet, LeakyReLU(0.2)).
-    #[arg(long, default_value = "mlp")]
+    /// Network implementation: `flat` (policies::Policy `fixed` + policies::ValueNet,
+    /// LeakyReLU(0.2), both on the fused backend: the learner's raw-buffer path), `policies`
+    /// (the same networks with tanh, through candle's autograd) or `mlp` (rl::mlp, tanh).
+    #[arg(long, default_value = "flat")]
     net: String,
 }
 
@@ -250,14 +250,22 @@ fn main() -> anyhow::Result<()> {
             let value = MlpValue::new(3, 0, &w, Activation::Tanh, p_seed.wrapping_add(1))?;
             run(&args, cfg, env, policy, value)
         }
-        "policies" => {
+        "policies" | "flat" => {
+            let flat = args.net == "flat";
+            let activation = if flat {
+                policies::Activation::LeakyRelu {
+                    negative_slope: 0.2,
+                }
+            } else {
+                policies::Activation::Tanh
+            };
             let pcfg = policies::PolicyConfig {
                 architecture: policies::Architecture::Fixed,
                 obs_dim: 3,
                 action_dim: 1,
                 conditioning: policies::ConditioningSpec::none(),
                 hidden: args.width,
-                activation: policies::Activation::Tanh,
+                activation,
                 log_std_init: args.log_std_init,
                 ..Default::default()
             };
@@ -265,31 +273,18 @@ fn main() -> anyhow::Result<()> {
                 obs_dim: 3,
                 cond_ranges: vec![],
                 hidden: args.width,
-                activation: policies::Activation::Tanh,
+                activation,
             };
             let p_seed = args.seed.wrapping_mul(2).wrapping_add(1);
-            let policy = policies::Policy::new(&pcfg, p_seed)?;
-            let value = policies::ValueNet::new(&vcfg, p_seed.wrapping_add(1))?;
+            let mut policy = policies::Policy::new(&pcfg, p_seed)?;
+            let mut value = policies::ValueNet::new(&vcfg, p_seed.wrapping_add(1))?;
+            if flat {
+                policy.set_forward_backend(policies::ForwardBackend::Fused);
+                value.set_forward_backend(policies::ForwardBackend::Fused);
+            }
             run(&args, cfg, env, policy, value)
         }
-        "policies-fused" => {
-            let pcfg = policies::PolicyConfig {
-                architecture: policies::Architecture::Fixed,
-                obs_dim: 3,
-                action_dim: 1,
-                conditioning: policies::ConditioningSpec::none(),
-                hidden: args.width,
-                activation: policies::Activation::Tanh,
-                log_std_init: args.log_std_init,
-                ..Default::default()
-            };
-            let p_seed = args.seed.wrapping_mul(2).wrapping_add(1);
-            let policy = policies::Policy::new(&pcfg, p_seed)?;
-            let value =
-                rl::fused::FusedValueNet::new(3, &[], args.width, 0.2, p_seed.wrapping_add(1))?;
-            run(&args, cfg, env, policy, value)
-        }
-        other => anyhow::bail!("--net must be mlp, policies or policies-fused, got {other}"),
+        other => anyhow::bail!("--net must be flat, policies or mlp, got {other}"),
     }
 }
 

@@ -35,7 +35,7 @@ pub mod config;
 pub mod env;
 pub mod error;
 pub mod eval;
-pub mod fused;
+pub(crate) mod flat;
 pub mod gae;
 pub mod loss;
 pub mod metrics;

@@ -79,6 +79,161 @@ pub fn value_loss(
     sq.mean_all()? * 0.5
 }
 
+/// One minibatch of rollout data as [`ppo_output_grads`] reads it.
+///
+/// # Shapes
+/// `actions: (B, d)`, `old_logp, advantages, old_values, returns: (B,)`
+#[derive(Clone, Copy, Debug)]
+pub struct PpoTargets<'a> {
+    /// Actions taken in the rollout.
+    pub actions: &'a [f32],
+    /// Their log-probability under the rollout's policy.
+    pub old_logp: &'a [f32],
+    /// Advantages (already normalized if the config asks for it).
+    pub advantages: &'a [f32],
+    /// The rollout's value estimates (for the clipped value loss).
+    pub old_values: &'a [f32],
+    /// Value targets.
+    pub returns: &'a [f32],
+}
+
+/// The coefficients of PPO's loss.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct PpoCoefs {
+    /// Ratio clip `eps`.
+    pub clip: f32,
+    /// Value clip `c` (`None`: unclipped value loss).
+    pub clip_vf: Option<f32>,
+    /// Value-loss weight `c_v`.
+    pub vf_coef: f32,
+    /// Entropy weight `c_e`.
+    pub ent_coef: f32,
+}
+
+/// The loss terms and statistics of one minibatch (from [`ppo_output_grads`]).
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct PpoTerms {
+    /// Clipped surrogate loss `-mean min(r A, clip(r) A)`.
+    pub policy_loss: f64,
+    /// Value loss `0.5 mean (V - R)^2` (or its clipped form).
+    pub value_loss: f64,
+    /// Approximate KL `mean((r - 1) - ln r)` (Schulman's k3 estimator).
+    pub approx_kl: f64,
+    /// Fraction of samples with `|r - 1| > eps`.
+    pub clip_fraction: f64,
+}
+
+/// The gradients of PPO's loss at the network outputs, in closed form, for a minibatch of
+/// size `B`: `L = -mean min(r A, clip(r) A) + c_v value_loss - c_e H` with the diagonal
+/// Gaussian `ln p = -0.5 |z|^2 - sum ln sigma - 0.5 d ln(2 pi)`, `z = (a - mu) / sigma`,
+/// `r = exp(ln p - ln p_old)`.
+///
+/// - `g_i = dL/d ln p_i = -A_i r_i / B` where the unclipped term is the minimum (see
+///   [`clipped_surrogate`]), else 0;
+/// - `dL/dmu_ij = g_i z_ij / sigma_j`, `dL/d ln sigma_j = sum_i g_i (z_ij^2 - 1) - c_e`;
+/// - `dL/dV_i = c_v (V_i - R_i) / B`; with the value clip `c`, `0` where the clipped error
+///   `V_old + clip(V - V_old, -c, c) - R` is the larger one (there `V` is outside the clip
+///   interval and the clipped term does not depend on it).
+///
+/// The same function as the candle expressions above, differentiated by hand (checked against
+/// candle's autograd in the tests). Writes `d_mean (B, d)`, `d_log_std (d,)`, `d_values (B,)`.
+///
+/// # Panics
+/// If the slices do not have the lengths of the shapes above.
+pub fn ppo_output_grads(
+    t: &PpoTargets<'_>,
+    mean: &[f32],
+    log_std: &[f32],
+    values: &[f32],
+    c: &PpoCoefs,
+    d_mean: &mut [f32],
+    d_log_std: &mut [f32],
+    d_values: &mut [f32],
+) -> PpoTerms {
+    let d = log_std.len();
+    let bsz = t.old_logp.len();
+    assert!(
+        mean.len() == bsz * d
+            && t.actions.len() == bsz * d
+            && d_mean.len() == bsz * d
+            && d_log_std.len() == d
+            && [t.advantages.len(), t.old_values.len(), t.returns.len()]
+                .iter()
+                .chain([values.len(), d_values.len()].iter())
+                .all(|&n| n == bsz),
+        "ppo_output_grads: slice lengths do not match B = {bsz}, d = {d}"
+    );
+    let inv_b = 1.0 / bsz.max(1) as f32;
+    let mut inv_sigma = [0f32; 16];
+    let inv_sigma_v: Vec<f32>;
+    let inv_sigma: &[f32] = if d <= 16 {
+        for (s, l) in inv_sigma.iter_mut().zip(log_std) {
+            *s = (-l).exp();
+        }
+        &inv_sigma[..d]
+    } else {
+        inv_sigma_v = log_std.iter().map(|l| (-l).exp()).collect();
+        &inv_sigma_v
+    };
+    let log_norm: f32 = log_std.iter().sum::<f32>() + d as f32 * HALF_LN_2PI as f32;
+    d_log_std.iter_mut().for_each(|g| *g = -c.ent_coef);
+    let (mut pg, mut vl, mut kl, mut clipped) = (0.0f64, 0.0f64, 0.0f64, 0usize);
+    for i in 0..bsz {
+        let row = i * d..(i + 1) * d;
+        let mut q = 0.0f32;
+        for ((z, &a), (&m, &is)) in d_mean[row.clone()]
+            .iter_mut()
+            .zip(&t.actions[row.clone()])
+            .zip(mean[row.clone()].iter().zip(inv_sigma))
+        {
+            *z = (a - m) * is; // holds z until the gradient replaces it
+            q += *z * *z;
+        }
+        let log_ratio = -0.5 * q - log_norm - t.old_logp[i];
+        let r = log_ratio.exp();
+        let a = t.advantages[i];
+        let unclipped_is_min = if a >= 0.0 {
+            r <= 1.0 + c.clip
+        } else {
+            r >= 1.0 - c.clip
+        };
+        let rc = r.clamp(1.0 - c.clip, 1.0 + c.clip);
+        pg -= (r * a).min(rc * a) as f64;
+        kl += (r as f64 - 1.0) - log_ratio as f64;
+        if (r - 1.0).abs() > c.clip {
+            clipped += 1;
+        }
+        let g = if unclipped_is_min { -a * r * inv_b } else { 0.0 };
+        for ((dm, gl), &is) in d_mean[row].iter_mut().zip(d_log_std.iter_mut()).zip(inv_sigma) {
+            let z = *dm;
+            *dm = g * z * is;
+            *gl += g * (z * z - 1.0);
+        }
+        let err = values[i] - t.returns[i];
+        let (sq, grad_err) = match c.clip_vf {
+            None => (err * err, err),
+            Some(cv) => {
+                let v_old = t.old_values[i];
+                let err_c = v_old + (values[i] - v_old).clamp(-cv, cv) - t.returns[i];
+                if err * err >= err_c * err_c {
+                    (err * err, err)
+                } else {
+                    (err_c * err_c, 0.0)
+                }
+            }
+        };
+        vl += sq as f64;
+        d_values[i] = c.vf_coef * grad_err * inv_b;
+    }
+    let n = bsz.max(1) as f64;
+    PpoTerms {
+        policy_loss: pg / n,
+        value_loss: 0.5 * vl / n,
+        approx_kl: kl / n,
+        clip_fraction: clipped as f64 / n,
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -115,6 +270,88 @@ mod tests {
         assert_relative_eq!(g[2], 0.375, epsilon = 1e-6);
         assert_relative_eq!(g[3], -0.55, epsilon = 1e-6);
         assert_relative_eq!(loss, -0.275, epsilon = 1e-6);
+    }
+
+
+    fn rand_vec(rng: &mut rand_chacha::ChaCha8Rng, n: usize, s: f32) -> Vec<f32> {
+        use rand::Rng;
+        (0..n).map(|_| rng.gen_range(-s..s)).collect()
+    }
+
+    /// The closed-form output gradients equal candle's autograd through [`clipped_surrogate`],
+    /// [`value_loss`] (with and without the value clip) and the entropy, and the loss terms
+    /// equal the candle ones.
+    #[test]
+    fn output_grads_match_candle_autograd() {
+        use rand::SeedableRng;
+        for clip_vf in [None, Some(0.3f32)] {
+            let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(1);
+            let (bsz, d) = (64, 3);
+            let mean = rand_vec(&mut rng, bsz * d, 1.0);
+            let ls = rand_vec(&mut rng, d, 0.5);
+            let act = rand_vec(&mut rng, bsz * d, 1.5);
+            let old: Vec<f32> = rand_vec(&mut rng, bsz, 1.0).iter().map(|v| v - 3.0).collect();
+            let adv = rand_vec(&mut rng, bsz, 2.0);
+            let val = rand_vec(&mut rng, bsz, 1.0);
+            let old_val = rand_vec(&mut rng, bsz, 1.0);
+            let ret = rand_vec(&mut rng, bsz, 1.0);
+            let c = PpoCoefs {
+                clip: 0.2,
+                clip_vf,
+                vf_coef: 0.5,
+                ent_coef: 0.01,
+            };
+            let t = PpoTargets {
+                actions: &act,
+                old_logp: &old,
+                advantages: &adv,
+                old_values: &old_val,
+                returns: &ret,
+            };
+            let (mut dm, mut dls, mut dv) = (vec![0.0; bsz * d], vec![0.0; d], vec![0.0; bsz]);
+            let terms = ppo_output_grads(&t, &mean, &ls, &val, &c, &mut dm, &mut dls, &mut dv);
+
+            let dev = Device::Cpu;
+            let mv = Var::from_slice(&mean, (bsz, d), &dev).unwrap();
+            let lv = Var::from_slice(&ls, d, &dev).unwrap();
+            let vv = Var::from_slice(&val, bsz, &dev).unwrap();
+            let t1 = |x: &[f32]| Tensor::from_slice(x, x.len(), &dev).unwrap();
+            let at = Tensor::from_slice(&act, (bsz, d), &dev).unwrap();
+            let lp = gaussian_log_prob(&at, mv.as_tensor(), lv.as_tensor()).unwrap();
+            let (pg, ratio) = clipped_surrogate(&lp, &t1(&old), &t1(&adv), 0.2).unwrap();
+            let vl = value_loss(
+                vv.as_tensor(),
+                &t1(&old_val),
+                &t1(&ret),
+                clip_vf.map(f64::from),
+            )
+            .unwrap();
+            let ent = gaussian_entropy(lv.as_tensor()).unwrap();
+            let loss = ((&pg + (&vl * 0.5).unwrap()).unwrap() - (ent * 0.01).unwrap()).unwrap();
+            assert_relative_eq!(pg.to_scalar::<f32>().unwrap() as f64, terms.policy_loss, epsilon = 1e-5);
+            assert_relative_eq!(vl.to_scalar::<f32>().unwrap() as f64, terms.value_loss, epsilon = 1e-5);
+            let r = ratio.to_vec1::<f32>().unwrap();
+            let kl = r.iter().map(|&x| (x as f64 - 1.0) - (x as f64).ln()).sum::<f64>() / bsz as f64;
+            assert_relative_eq!(kl, terms.approx_kl, epsilon = 1e-5);
+            let cf = r.iter().filter(|&&x| (x - 1.0).abs() > 0.2).count() as f64 / bsz as f64;
+            assert_relative_eq!(cf, terms.clip_fraction);
+            assert!(terms.clip_fraction > 0.0 && terms.clip_fraction < 1.0, "both branches hit");
+            let g = loss.backward().unwrap();
+            let flat = |v: &Var| g.get(v.as_tensor()).unwrap().flatten_all().unwrap().to_vec1::<f32>().unwrap();
+            for (p, q) in flat(&mv).iter().zip(&dm) {
+                assert_relative_eq!(p, q, epsilon = 1e-5);
+            }
+            for (p, q) in flat(&lv).iter().zip(&dls) {
+                assert_relative_eq!(p, q, epsilon = 1e-4);
+            }
+            let gv = flat(&vv);
+            for (p, q) in gv.iter().zip(&dv) {
+                assert_relative_eq!(p, q, epsilon = 1e-6);
+            }
+            if clip_vf.is_some() {
+                assert!(dv.iter().any(|&x| x == 0.0), "some values clipped");
+            }
+        }
     }
 
     #[test]

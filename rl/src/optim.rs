@@ -98,6 +98,11 @@ impl AdamW {
         })
     }
 
+    /// The hyper-parameters.
+    pub fn config(&self) -> &AdamWConfig {
+        &self.cfg
+    }
+
     /// The optimized variables, in order.
     pub fn vars(&self) -> &[Var] {
         &self.vars

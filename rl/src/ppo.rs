@@ -14,14 +14,15 @@ use rand_distr::{Distribution, StandardNormal};
 use crate::config::PpoConfig;
 use crate::env::{EnvSpec, VecEnv};
 use crate::error::{Result, RlError};
+use crate::flat::{clip_global_norm, FlatBuffers, FlatNets};
 use crate::gae::compute_gae;
 use crate::loss::{
     clipped_surrogate, gaussian_entropy, gaussian_log_prob, gaussian_log_prob_from_noise,
-    value_loss,
+    ppo_output_grads, value_loss, PpoCoefs, PpoTargets,
 };
 use crate::metrics::{MetricsWriter, UpdateMetrics};
 use crate::normalize::{RewardScaler, RunningMeanStd};
-use crate::optim::{clip_grad_norm, AdamW};
+use crate::optim::{adamw_update, clip_grad_norm, AdamW};
 
 /// How many finished episodes the running return / length means cover.
 pub const EPISODE_WINDOW: usize = 100;
@@ -120,6 +121,7 @@ pub struct Trainer<P: ConditionedPolicy, V: ValueFunction> {
     pub(crate) pending_env_state: Option<Vec<u8>>,
     pub(crate) resumed_from: Option<PathBuf>,
     buf: Rollout,
+    flat: FlatBuffers,
 }
 
 impl<P: ConditionedPolicy, V: ValueFunction> Trainer<P, V> {
@@ -186,6 +188,7 @@ impl<P: ConditionedPolicy, V: ValueFunction> Trainer<P, V> {
             pending_env_state: None,
             resumed_from: None,
             buf: Rollout::default(),
+            flat: FlatBuffers::default(),
         })
     }
 
@@ -325,15 +328,35 @@ impl<P: ConditionedPolicy, V: ValueFunction> Trainer<P, V> {
         Ok(summary)
     }
 
+    /// Whether updates run on raw buffers ([`crate::flat`]): both networks give a flat view.
+    /// Otherwise they run through candle's autograd.
+    pub fn uses_flat_path(&self) -> Result<bool> {
+        Ok(self.flat_nets()?.is_some())
+    }
+
+    /// The flat views of both networks, matched to the optimizer's variables, or `None` where
+    /// either network has none.
+    fn flat_nets(&self) -> Result<Option<FlatNets>> {
+        let (Some(p), Some(v)) = (self.policy.flat_net()?, self.value.flat_net()?) else {
+            return Ok(None);
+        };
+        let lens: Vec<usize> = self.opt.vars().iter().map(|v| v.elem_count()).collect();
+        Ok(Some(FlatNets::new(p, v, &self.var_names, &lens)?))
+    }
+
     /// One rollout of `n_steps` per env followed by `n_epochs` of minibatch optimization.
     fn update<E: VecEnv>(&mut self, env: &mut E, total_steps: u64) -> Result<UpdateMetrics> {
         let lr = self.cfg.lr_at(self.global_step, total_steps);
         self.push_normalizer()?;
+        let mut nets = self.flat_nets()?;
         let t_roll = Instant::now();
-        let episodes = self.rollout(env)?;
+        let episodes = self.rollout(env, nets.as_ref())?;
         let rollout_s = t_roll.elapsed().as_secs_f64();
         let t_upd = Instant::now();
-        let mut m = self.optimize(lr)?;
+        let mut m = match nets.as_mut() {
+            Some(nets) => self.optimize_flat(nets, lr)?,
+            None => self.optimize(lr)?,
+        };
         m.update_s = t_upd.elapsed().as_secs_f64();
         self.updates += 1;
         m.update = self.updates;
@@ -357,7 +380,7 @@ impl<P: ConditionedPolicy, V: ValueFunction> Trainer<P, V> {
 
     /// Collect `n_steps` steps of every env into the rollout buffer and compute GAE. Returns the
     /// number of episodes that ended.
-    fn rollout<E: VecEnv>(&mut self, env: &mut E) -> Result<u64> {
+    fn rollout<E: VecEnv>(&mut self, env: &mut E, nets: Option<&FlatNets>) -> Result<u64> {
         let EnvSpec {
             num_envs: n,
             obs_dim,
@@ -365,8 +388,10 @@ impl<P: ConditionedPolicy, V: ValueFunction> Trainer<P, V> {
             cond_dim,
         } = self.spec;
         let mut buf = std::mem::take(&mut self.buf);
+        let mut fb = std::mem::take(&mut self.flat);
         buf.clear();
         let log_std = self.policy.log_std().to_vec1::<f32>()?;
+        let (mut mean, mut values) = (Vec::new(), Vec::new());
         let std: Vec<f32> = log_std.iter().map(|l| l.exp()).collect();
         let mut actions = vec![0.0f32; n * ad];
         let mut z = vec![0.0f32; ad];
@@ -380,14 +405,22 @@ impl<P: ConditionedPolicy, V: ValueFunction> Trainer<P, V> {
             if self.cfg.normalize_obs {
                 self.obs_rms.update(obs);
             }
-            let obs_t = Self::tensor2(obs, n, obs_dim)?;
-            let cond_t = Self::tensor2(cond, n, cond_dim)?;
-            let mean = self
-                .policy
-                .mean(&obs_t, &cond_t)?
-                .flatten_all()?
-                .to_vec1::<f32>()?;
-            let values = self.value.value(&obs_t, &cond_t)?.to_vec1::<f32>()?;
+            match nets {
+                Some(nets) => {
+                    flat_forward(&nets.policy, obs, cond, n, &mut fb.step_p, &mut fb.ws_p, &mut mean);
+                    flat_forward(&nets.value, obs, cond, n, &mut fb.step_v, &mut fb.ws_v, &mut values);
+                }
+                None => {
+                    let obs_t = Self::tensor2(obs, n, obs_dim)?;
+                    let cond_t = Self::tensor2(cond, n, cond_dim)?;
+                    mean = self
+                        .policy
+                        .mean(&obs_t, &cond_t)?
+                        .flatten_all()?
+                        .to_vec1::<f32>()?;
+                    values = self.value.value(&obs_t, &cond_t)?.to_vec1::<f32>()?;
+                }
+            }
             check_len("policy mean", mean.len(), n * ad)?;
             check_len("value", values.len(), n)?;
             buf.obs.extend_from_slice(obs);
@@ -446,13 +479,7 @@ impl<P: ConditionedPolicy, V: ValueFunction> Trainer<P, V> {
                     o.extend_from_slice(&fo[i * obs_dim..(i + 1) * obs_dim]);
                     c.extend_from_slice(&fc[i * cond_dim..(i + 1) * cond_dim]);
                 }
-                let v = self
-                    .value
-                    .value(
-                        &Self::tensor2(&o, rows.len(), obs_dim)?,
-                        &Self::tensor2(&c, rows.len(), cond_dim)?,
-                    )?
-                    .to_vec1::<f32>()?;
+                let v = self.values_of(nets, &mut fb, &o, &c, rows.len())?;
                 for (k, &i) in rows.iter().enumerate() {
                     fv[i] = v[k];
                 }
@@ -460,9 +487,9 @@ impl<P: ConditionedPolicy, V: ValueFunction> Trainer<P, V> {
             buf.final_values.extend_from_slice(&fv);
             self.global_step += n as u64;
         }
-        let obs_t = Self::tensor2(env.observations(), n, obs_dim)?;
-        let cond_t = Self::tensor2(env.conditioning(), n, cond_dim)?;
-        buf.last_values = self.value.value(&obs_t, &cond_t)?.to_vec1::<f32>()?;
+        buf.last_values =
+            self.values_of(nets, &mut fb, env.observations(), env.conditioning(), n)?;
+        self.flat = fb;
         let len = buf.rewards.len();
         buf.advantages.resize(len, 0.0);
         buf.returns.resize(len, 0.0);
@@ -480,6 +507,181 @@ impl<P: ConditionedPolicy, V: ValueFunction> Trainer<P, V> {
         );
         self.buf = buf;
         Ok(episodes)
+    }
+
+    /// Values of `rows` raw rows, on the flat value net where there is one.
+    fn values_of(
+        &self,
+        nets: Option<&FlatNets>,
+        fb: &mut FlatBuffers,
+        obs: &[f32],
+        cond: &[f32],
+        rows: usize,
+    ) -> Result<Vec<f32>> {
+        let (obs_dim, cond_dim) = (self.spec.obs_dim, self.spec.cond_dim);
+        check_len("value input observations", obs.len(), rows * obs_dim)?;
+        check_len("value input conditioning", cond.len(), rows * cond_dim)?;
+        let mut out = Vec::with_capacity(rows);
+        match nets {
+            Some(nets) => {
+                flat_forward(&nets.value, obs, cond, rows, &mut fb.step_v, &mut fb.ws_v, &mut out);
+            }
+            None => {
+                out = self
+                    .value
+                    .value(
+                        &Self::tensor2(obs, rows, obs_dim)?,
+                        &Self::tensor2(cond, rows, cond_dim)?,
+                    )?
+                    .to_vec1::<f32>()?;
+            }
+        }
+        Ok(out)
+    }
+
+    /// [`Trainer::optimize`] on raw buffers ([`crate::flat`]): the same loss, minibatches and
+    /// AdamW, with the packed parameters and moments copied back into the variables and the
+    /// optimizer at the end.
+    fn optimize_flat(&mut self, nets: &mut FlatNets, lr: f64) -> Result<UpdateMetrics> {
+        let EnvSpec {
+            num_envs: n,
+            action_dim: ad,
+            ..
+        } = self.spec;
+        let batch = self.cfg.n_steps * n;
+        let mb = batch / self.cfg.num_minibatches;
+        let buf = std::mem::take(&mut self.buf);
+        let mut fb = std::mem::take(&mut self.flat);
+        let log_std_range = nets.policy.log_std_range().ok_or_else(|| {
+            RlError::ShapeMismatch("the policy's flat view carries no log_std".into())
+        })?;
+        if log_std_range.len() != ad || nets.policy.output_dim() != ad || nets.value.output_dim() != 1 {
+            return Err(RlError::ShapeMismatch(format!(
+                "flat views: policy output {} / log_std {} / value output {}, expected {ad} / {ad} / 1",
+                nets.policy.output_dim(),
+                log_std_range.len(),
+                nets.value.output_dim()
+            )));
+        }
+        fb.load_moments(nets, &self.opt.m, &self.opt.v);
+        nets.policy.prepare(&buf.obs, &buf.cond, batch, &mut fb.full_p);
+        nets.value.prepare(&buf.obs, &buf.cond, batch, &mut fb.full_v);
+        let mut idx: Vec<usize> = (0..batch).collect();
+        let mut m = UpdateMetrics {
+            learning_rate: lr,
+            explained_variance: explained_variance(&buf.values, &buf.returns),
+            ..Default::default()
+        };
+        let (mut n_mb, mut kl_sum, mut clip_sum) = (0usize, 0.0f64, 0.0f64);
+        let mut a = vec![0.0f32; mb * ad];
+        let (mut lp, mut adv, mut ret, mut ov) = (
+            vec![0.0f32; mb],
+            vec![0.0f32; mb],
+            vec![0.0f32; mb],
+            vec![0.0f32; mb],
+        );
+        fb.d_mean.resize(mb * ad, 0.0);
+        fb.d_log_std.resize(ad, 0.0);
+        fb.d_values.resize(mb, 0.0);
+        let coefs = PpoCoefs {
+            clip: self.cfg.clip_range,
+            clip_vf: self.cfg.clip_range_vf,
+            vf_coef: self.cfg.vf_coef,
+            ent_coef: self.cfg.ent_coef,
+        };
+        let adam = *self.opt.config();
+        'epochs: for _epoch in 0..self.cfg.n_epochs {
+            idx.shuffle(&mut self.rng);
+            for chunk in idx.chunks_exact(mb) {
+                for (k, &i) in chunk.iter().enumerate() {
+                    a[k * ad..(k + 1) * ad].copy_from_slice(&buf.actions[i * ad..(i + 1) * ad]);
+                    lp[k] = buf.logp[i];
+                    adv[k] = buf.advantages[i];
+                    ret[k] = buf.returns[i];
+                    ov[k] = buf.values[i];
+                }
+                if self.cfg.normalize_advantage && mb > 1 {
+                    normalize_in_place(&mut adv);
+                }
+                fb.mb_p.gather(&fb.full_p, chunk);
+                fb.mb_v.gather(&fb.full_v, chunk);
+                let mean = nets.policy.forward(&fb.mb_p, &mut fb.ws_p);
+                let values = nets.value.forward(&fb.mb_v, &mut fb.ws_v);
+                let targets = PpoTargets {
+                    actions: &a,
+                    old_logp: &lp,
+                    advantages: &adv,
+                    old_values: &ov,
+                    returns: &ret,
+                };
+                let terms = ppo_output_grads(
+                    &targets,
+                    mean,
+                    &nets.policy.params()[log_std_range.clone()],
+                    values,
+                    &coefs,
+                    &mut fb.d_mean,
+                    &mut fb.d_log_std,
+                    &mut fb.d_values,
+                );
+                if let Some(t) = self.cfg.target_kl {
+                    if terms.approx_kl > 1.5 * t as f64 {
+                        break 'epochs;
+                    }
+                }
+                nets.policy
+                    .backward(&fb.mb_p, &fb.d_mean, &mut fb.ws_p, &mut fb.grad_p);
+                fb.grad_p[log_std_range.clone()].copy_from_slice(&fb.d_log_std);
+                nets.value
+                    .backward(&fb.mb_v, &fb.d_values, &mut fb.ws_v, &mut fb.grad_v);
+                let gn = clip_global_norm(&mut fb.grad_p, &mut fb.grad_v, self.cfg.max_grad_norm);
+                self.opt.step += 1;
+                let step = self.opt.step;
+                let FlatBuffers {
+                    grad_p,
+                    grad_v,
+                    m_p,
+                    v_p,
+                    m_v,
+                    v_v,
+                    ..
+                } = &mut fb;
+                nets.policy
+                    .update_params(|w| adamw_update(w, grad_p, m_p, v_p, step, lr, &adam));
+                nets.value
+                    .update_params(|w| adamw_update(w, grad_v, m_v, v_v, step, lr, &adam));
+                n_mb += 1;
+                kl_sum += terms.approx_kl;
+                clip_sum += terms.clip_fraction;
+                m.policy_loss += terms.policy_loss;
+                m.value_loss += terms.value_loss;
+                m.grad_norm += gn as f64;
+            }
+            m.epochs += 1;
+        }
+        if n_mb > 0 {
+            let k = n_mb as f64;
+            m.policy_loss /= k;
+            m.value_loss /= k;
+            m.grad_norm /= k;
+            m.approx_kl = kl_sum / k;
+            m.clip_fraction = clip_sum / k;
+        }
+        // Back into the variables and the optimizer's per-variable moments.
+        for (i, (net, seg)) in nets.slots.iter().enumerate() {
+            let var = &self.opt.vars()[i];
+            let mut data = vec![0.0f32; seg.len()];
+            seg.packed_to_var(&nets.net(*net).params()[seg.range()], &mut data);
+            var.set(&Tensor::from_vec(data, var.shape(), var.device())?)?;
+        }
+        fb.store_moments(nets, &mut self.opt.m, &mut self.opt.v);
+        let ls = &nets.policy.params()[log_std_range];
+        m.entropy = ls.iter().map(|&l| l as f64).sum::<f64>()
+            + ls.len() as f64 * (0.5 + crate::loss::HALF_LN_2PI);
+        m.action_std = ls.iter().map(|l| l.exp() as f64).sum::<f64>() / ls.len().max(1) as f64;
+        self.buf = buf;
+        self.flat = fb;
+        Ok(m)
     }
 
     /// `n_epochs` passes of shuffled minibatches over the rollout buffer.
@@ -603,6 +805,22 @@ impl<P: ConditionedPolicy, V: ValueFunction> Trainer<P, V> {
     pub fn checkpoint_path(&self) -> Option<&Path> {
         self.resumed_from.as_deref()
     }
+}
+
+/// Prepares `rows` raw rows for `net` and runs its forward; the outputs land in `out`.
+fn flat_forward(
+    net: &policies::flat::FlatNet,
+    obs: &[f32],
+    cond: &[f32],
+    rows: usize,
+    inp: &mut policies::flat::FlatInputs,
+    ws: &mut policies::flat::FlatWorkspace,
+    out: &mut Vec<f32>,
+) {
+    net.prepare(obs, cond, rows, inp);
+    let y = net.forward(inp, ws);
+    out.clear();
+    out.extend_from_slice(y);
 }
 
 fn check_len(what: &str, got: usize, want: usize) -> Result<()> {

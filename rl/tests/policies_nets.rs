@@ -5,8 +5,8 @@ mod common;
 
 use common::PointEnv;
 use policies::{
-    Architecture, CondRange, ConditionedPolicy, ConditioningSpec, Policy, PolicyConfig,
-    ValueConfig, ValueFunction, ValueNet,
+    Architecture, CondRange, ConditionedPolicy, ConditioningSpec, ForwardBackend, Policy,
+    PolicyConfig, ValueConfig, ValueFunction, ValueNet,
 };
 use rl::{PpoConfig, TrainOptions, Trainer, VecEnv, CHECKPOINT_FILE};
 
@@ -116,18 +116,90 @@ fn film_star_c_resume_equals_uninterrupted() {
     assert_eq!(v1, v2);
 }
 
+/// Policy and value of `arch` on `backend` (the flat path runs when both are `Fused`).
+fn arch_nets(arch: Architecture, backend: ForwardBackend, seed: u64) -> (Policy, ValueNet) {
+    let pcfg = PolicyConfig {
+        architecture: arch,
+        obs_dim: 2,
+        action_dim: 1,
+        // `fixed` ignores the conditioning it is declared with.
+        conditioning: ConditioningSpec::scalar(-0.5, 0.5, 4),
+        hidden: 8,
+        ..Default::default()
+    };
+    let vcfg = ValueConfig {
+        obs_dim: 2,
+        cond_ranges: vec![CondRange::new(-0.5, 0.5)],
+        hidden: 16,
+        ..Default::default()
+    };
+    let mut p = Policy::new(&pcfg, seed).unwrap();
+    p.set_forward_backend(backend);
+    let mut v = ValueNet::new(&vcfg, seed + 1).unwrap();
+    v.set_forward_backend(backend);
+    (p, v)
+}
+
+/// The architectures the flat path covers (every one but multihead-d).
+const FLAT_ARCHS: [Architecture; 6] = [
+    Architecture::Fixed,
+    Architecture::NaiveC,
+    Architecture::NaiveD,
+    Architecture::FilmC,
+    Architecture::FilmStarC,
+    Architecture::FilmStarD,
+];
+
+/// The raw-buffer update trains the same function as candle's autograd: one update (4
+/// minibatch steps) from the same seed leaves every weight of both networks equal within
+/// float-rounding noise, for every architecture the flat path covers.
 #[test]
-fn fused_value_net_resume_equals_uninterrupted() {
-    let fused = || rl::fused::FusedValueNet::new(2, &[(-0.5, 0.5)], 16, 0.2, 4).unwrap();
-    let total = 4 * 64;
+fn flat_path_matches_candle_autograd_for_every_architecture() {
+    for arch in FLAT_ARCHS {
+        let run = |backend| {
+            let (p, v) = arch_nets(arch, backend, 3);
+            let mut env = PointEnv::new(4);
+            let mut t = Trainer::new(cfg(), p, v, env.spec(), 5).unwrap();
+            assert_eq!(
+                t.uses_flat_path().unwrap(),
+                backend == ForwardBackend::Fused,
+                "{arch}"
+            );
+            t.train(&mut env, 64, &TrainOptions::default()).unwrap();
+            let (p, v) = t.into_parts();
+            weights(&p, &v)
+        };
+        let (flat, candle) = (run(ForwardBackend::Fused), run(ForwardBackend::Candle));
+        let (p0, v0) = arch_nets(arch, ForwardBackend::Candle, 3);
+        let init = weights(&p0, &v0);
+        let mut moved = 0;
+        for ((f, c), i) in flat.iter().zip(&candle).zip(&init) {
+            for ((a, b), z) in f.iter().zip(c).zip(i) {
+                assert!(
+                    (a - b).abs() <= 1e-4 * (1.0 + b.abs()),
+                    "{arch}: flat {a} vs candle {b}"
+                );
+                moved += usize::from(a != z);
+            }
+        }
+        assert!(moved > 0, "{arch}: the update changed the weights");
+    }
+}
+
+/// On the flat path a resumed run equals the uninterrupted one (weights, moments and the
+/// optimizer's step go through the same checkpoint as on the candle path).
+#[test]
+fn flat_path_resume_equals_uninterrupted() {
+    let total = 5 * 64;
     let mut env = PointEnv::new(4);
-    let mut full = Trainer::new(cfg(), nets(1).0, fused(), env.spec(), 9).unwrap();
+    let (p, v) = arch_nets(Architecture::FilmStarC, ForwardBackend::Fused, 1);
+    let mut full = Trainer::new(cfg(), p, v, env.spec(), 7).unwrap();
     full.train(&mut env, total, &TrainOptions::default())
         .unwrap();
-
     let dir = tempfile::tempdir().unwrap();
     let mut env2 = PointEnv::new(4);
-    let mut a = Trainer::new(cfg(), nets(1).0, fused(), env2.spec(), 9).unwrap();
+    let (p, v) = arch_nets(Architecture::FilmStarC, ForwardBackend::Fused, 1);
+    let mut a = Trainer::new(cfg(), p, v, env2.spec(), 7).unwrap();
     let opts = TrainOptions {
         checkpoint_dir: Some(dir.path().into()),
         max_updates: Some(2),
@@ -135,23 +207,40 @@ fn fused_value_net_resume_equals_uninterrupted() {
     };
     a.train(&mut env2, total, &opts).unwrap();
     let mut env3 = PointEnv::new(4);
-    let path = dir.path().join(CHECKPOINT_FILE);
-    let mut b = Trainer::resume(&path, nets(1).0, fused(), env3.spec()).unwrap();
+    let (p, v) = arch_nets(Architecture::FilmStarC, ForwardBackend::Fused, 40);
+    let mut b = Trainer::resume(&dir.path().join(CHECKPOINT_FILE), p, v, env3.spec()).unwrap();
+    assert!(b.uses_flat_path().unwrap());
     b.train(&mut env3, total, &TrainOptions::default()).unwrap();
-    let w = |t: &Trainer<Policy, rl::fused::FusedValueNet>| {
-        t.value().named_vars()[0]
-            .1
-            .as_tensor()
-            .to_vec1::<f32>()
-            .unwrap()
-    };
-    assert_eq!(w(&b), w(&full));
-    assert_ne!(
-        w(&b),
-        fused().named_vars()[0]
-            .1
-            .as_tensor()
-            .to_vec1::<f32>()
-            .unwrap()
+    assert_eq!(
+        weights(b.policy(), b.value()),
+        weights(full.policy(), full.value())
     );
+}
+
+/// Equal seeds give bit-identical flat-path runs for any thread count (minibatches of 1024
+/// rows span two row blocks of the kernels).
+#[test]
+fn flat_path_is_bit_identical_for_any_thread_count() {
+    let run = |threads: usize| {
+        let pool = rayon::ThreadPoolBuilder::new()
+            .num_threads(threads)
+            .build()
+            .unwrap();
+        pool.install(|| {
+            let (p, v) = arch_nets(Architecture::FilmStarC, ForwardBackend::Fused, 2);
+            let mut env = PointEnv::new(8);
+            let c = PpoConfig {
+                n_steps: 256,
+                n_epochs: 2,
+                num_minibatches: 2,
+                ..cfg()
+            };
+            let mut t = Trainer::new(c, p, v, env.spec(), 11).unwrap();
+            t.train(&mut env, 2 * 2048, &TrainOptions::default()).unwrap();
+            weights(t.policy(), t.value())
+        })
+    };
+    let one = run(1);
+    assert_eq!(one, run(2));
+    assert_eq!(one, run(3));
 }

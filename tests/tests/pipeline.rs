@@ -91,7 +91,7 @@ fn fixed_reference_policies_do_not_see_the_conditioning() {
     let mut cfg = tiny_config().fixed_twr_reference(2.7);
     cfg.total_steps = 8 * 32;
     // Also covers the candle value network (the other tests use the fused default).
-    cfg.value_backend = examples::train::ValueBackend::Candle;
+    cfg.value_backend = policies::ForwardBackend::Candle;
     run_training(&cfg, dir.path(), &RunOptions::default()).unwrap();
     let lp = LoadedPolicy::load(dir.path()).unwrap();
     assert!(!lp.sees_conditioning());

@@ -12,7 +12,7 @@ use std::path::PathBuf;
 use anyhow::{Context, Result};
 use clap::Parser;
 use examples::cli::{parse_cond_kind, parse_range, parse_track};
-use examples::train::{run_training, RunOptions, TrainConfig, ValueBackend};
+use examples::train::{run_training, RunOptions, TrainConfig};
 use mimalloc::MiMalloc;
 use policies::ForwardBackend;
 use quadsim::ConditioningSampling;
@@ -127,8 +127,11 @@ fn build_config(a: &Args) -> Result<TrainConfig> {
 
 fn main() -> Result<()> {
     // candle re-reads /proc/cpuinfo on every matmul unless this is set (DESIGN.md section 7).
+    // Set before candle's first matmul (unset, it re-reads /proc/cpuinfo on every call);
+    // the default is every core this machine has.
     if std::env::var_os("RAYON_NUM_THREADS").is_none() {
-        std::env::set_var("RAYON_NUM_THREADS", "2");
+        let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
+        std::env::set_var("RAYON_NUM_THREADS", cores.to_string());
     }
     let args = Args::parse();
     if let Some(file) = &args.export_policy {
@@ -147,7 +150,7 @@ fn main() -> Result<()> {
     // worker pool spins on the core the kernels want: one candle thread gave 10-15 % more
     // learner throughput in four paired runs (rl/BENCHMARKS.md). Set before candle's first op.
     if cfg.policy_backend == ForwardBackend::Fused
-        && cfg.value_backend == ValueBackend::Fused
+        && cfg.value_backend == ForwardBackend::Fused
         && std::env::var_os("CANDLE_NUM_THREADS").is_none()
     {
         std::env::set_var("CANDLE_NUM_THREADS", "1");

@@ -1,0 +1,531 @@
+//! Conditioned two-hidden-layer networks on raw `f32` buffers: the training view of
+//! [`crate::Policy`] and [`crate::ValueNet`] for learners that run their own forward, backward
+//! and optimizer step without candle's autograd (`rl`'s fast PPO update does).
+//!
+//! For a raw observation `o (b, n)` and raw conditioning `z (b, d)` a [`FlatNet`] computes
+//!
+//! - `x = (o - mu) / sigma` (the network's frozen observation normalizer),
+//! - `e = enc(z)`: the continuous or one-hot encoding of the crate docs (absent for `fixed`
+//!   and for a value net without conditioning),
+//! - `u = [x, e]` where the architecture concatenates the conditioning, else `u = x`,
+//! - `[dg | beta] = e G + g`: the linear FiLM generator, where the architecture has one,
+//! - `y = W3^T f(W2^T m + b2) + b3` with `m = (1 + dg) * f(W1^T u + b1) + beta` (or
+//!   `m = f(W1^T u + b1)` without FiLM): the fused trunk of [`crate::fused::FusedMlp`].
+//!
+//! All trainable numbers live in one packed vector ([`FlatNet::params`]):
+//! `[W1, b1, W2, b2, W3, b3, G, g, log_std]` (the last three only where the network has
+//! them), weights row-major `(in, out)`, the transpose of the candle `Linear.weight`. Each
+//! [`ParamSegment`] names the candle variable a range of it comes from, so a learner can copy
+//! results back into the variables and optimizer moments kept by name.
+//!
+//! `log_std` is carried, not used: [`FlatNet::forward`] returns the mean and
+//! [`FlatNet::backward`] leaves the `log_std` range of the gradient untouched (its gradient
+//! is the learner's, in closed form).
+//!
+//! Built by [`crate::ConditionedPolicy::flat_net`] / [`crate::ValueFunction::flat_net`] for
+//! every architecture but `multihead-d`, with ReLU or leaky-ReLU hidden layers and the linear
+//! FiLM generator, when the network's forward backend is [`crate::ForwardBackend::Fused`];
+//! checked against candle's autograd for every parameter in `tests/flat.rs`.
+
+use std::ops::Range;
+
+use candle_core::{Result, Tensor, Var};
+use film::{ContinuousEncoder, OneHotEncoder};
+
+use crate::fused::{packed_len, FusedMlp, MlpGrads, Workspace};
+
+/// The conditioning encoding of a [`FlatNet`].
+#[derive(Debug, Clone)]
+pub enum FlatEncoder {
+    /// `c(z)_i = z_i s_i + t_i` (maps each declared range to `[-1, 1]`).
+    Continuous(ContinuousEncoder),
+    /// One-hot over equal-width bins of each range.
+    OneHot(OneHotEncoder),
+}
+
+impl FlatEncoder {
+    fn out_dim(&self) -> usize {
+        match self {
+            FlatEncoder::Continuous(c) => c.out_dim(),
+            FlatEncoder::OneHot(h) => h.out_dim(),
+        }
+    }
+
+    fn encode_row(&self, z: &[f32], out: &mut [f32]) {
+        match self {
+            FlatEncoder::Continuous(c) => c.encode_row(z, out),
+            FlatEncoder::OneHot(h) => h.encode_row(z, out),
+        }
+    }
+}
+
+/// Where one named variable lives in [`FlatNet::params`].
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct ParamSegment {
+    /// The variable's name in `named_vars()` (e.g. `fc1.weight`).
+    pub name: String,
+    /// First element in the packed vector.
+    pub offset: usize,
+    /// The variable's shape (candle layout).
+    pub var_dims: Vec<usize>,
+    /// Whether the packed copy is the transpose of the `(rows, cols)` variable (weights are).
+    pub transposed: bool,
+}
+
+impl ParamSegment {
+    /// Number of elements.
+    pub fn len(&self) -> usize {
+        self.var_dims.iter().product()
+    }
+
+    /// Whether the segment has no elements.
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+
+    /// The range of the packed vector.
+    pub fn range(&self) -> Range<usize> {
+        self.offset..self.offset + self.len()
+    }
+
+    /// Writes the variable-layout values `var` (row-major `var_dims`) into the packed layout
+    /// `packed` (the segment's own range, `len()` elements).
+    pub fn var_to_packed(&self, var: &[f32], packed: &mut [f32]) {
+        if self.transposed {
+            let (r, c) = (self.var_dims[0], self.var_dims[1]);
+            for i in 0..r {
+                for j in 0..c {
+                    packed[j * r + i] = var[i * c + j];
+                }
+            }
+        } else {
+            packed.copy_from_slice(var);
+        }
+    }
+
+    /// The inverse of [`ParamSegment::var_to_packed`].
+    pub fn packed_to_var(&self, packed: &[f32], var: &mut [f32]) {
+        if self.transposed {
+            let (r, c) = (self.var_dims[0], self.var_dims[1]);
+            for i in 0..r {
+                for j in 0..c {
+                    var[i * c + j] = packed[j * r + i];
+                }
+            }
+        } else {
+            var.copy_from_slice(packed);
+        }
+    }
+}
+
+/// Network inputs prepared from raw observations and conditioning: `u (rows, in)` and, for
+/// FiLM, `e (rows, enc)`. Buffers are reused across calls.
+#[derive(Debug, Clone, Default)]
+pub struct FlatInputs {
+    /// Trunk input rows `u`.
+    pub u: Vec<f32>,
+    /// Encoded conditioning rows `e` (empty without FiLM).
+    pub e: Vec<f32>,
+    /// Number of rows.
+    pub rows: usize,
+}
+
+impl FlatInputs {
+    /// Copies the rows `idx` of `src` into `self` (a minibatch).
+    pub fn gather(&mut self, src: &FlatInputs, idx: &[usize]) {
+        let ucols = if src.rows == 0 { 0 } else { src.u.len() / src.rows };
+        let ecols = if src.rows == 0 { 0 } else { src.e.len() / src.rows };
+        self.rows = idx.len();
+        gather_rows(&src.u, ucols, idx, &mut self.u);
+        gather_rows(&src.e, ecols, idx, &mut self.e);
+    }
+}
+
+fn gather_rows(src: &[f32], cols: usize, idx: &[usize], dst: &mut Vec<f32>) {
+    dst.resize(idx.len() * cols, 0.0);
+    if cols == 0 {
+        return;
+    }
+    for (d, &i) in dst.chunks_exact_mut(cols).zip(idx) {
+        d.copy_from_slice(&src[i * cols..(i + 1) * cols]);
+    }
+}
+
+/// Activations and scratch of a [`FlatNet`] between forward and backward (reused: after the
+/// first call at a batch size nothing is allocated).
+#[derive(Debug, Clone, Default)]
+pub struct FlatWorkspace {
+    trunk: Workspace,
+    modulation: Vec<f32>,
+    grads: MlpGrads,
+}
+
+/// A conditioned two-hidden-layer network on raw buffers (see the module docs).
+#[derive(Debug, Clone)]
+pub struct FlatNet {
+    obs_dim: usize,
+    cond_dim: usize,
+    encoder: Option<FlatEncoder>,
+    concat_cond: bool,
+    film: bool,
+    enc_dim: usize,
+    obs_mean: Vec<f32>,
+    obs_std: Vec<f32>,
+    sizes: [usize; 4],
+    slope: f32,
+    params: Vec<f32>,
+    segments: Vec<ParamSegment>,
+    log_std: Option<Range<usize>>,
+    trunk: FusedMlp,
+}
+
+/// What a network hands to [`FlatNet::from_parts`]: its layers as candle tensors, by the
+/// names of its variables.
+pub struct FlatNetParts<'a> {
+    /// Raw observation width `n`.
+    pub obs_dim: usize,
+    /// Raw conditioning width `d` (rows of `cond` have this many values; ignored when
+    /// `encoder` is `None`).
+    pub cond_dim: usize,
+    /// The conditioning encoding (`None`: conditioning ignored).
+    pub encoder: Option<FlatEncoder>,
+    /// Whether `e` is concatenated to the trunk input.
+    pub concat_cond: bool,
+    /// Observation normalizer mean and std (`n` each).
+    pub obs_mean: &'a [f32],
+    /// See `obs_mean`.
+    pub obs_std: &'a [f32],
+    /// Negative slope of the hidden activation (0: ReLU).
+    pub slope: f32,
+    /// `(name prefix, weight (out, in), bias (out,))` of `fc1`, `fc2`, `out`.
+    pub layers: [(&'a str, &'a Tensor, &'a Tensor); 3],
+    /// The linear FiLM generator `(name prefix, weight (2 h1, enc), bias (2 h1,))`.
+    pub film: Option<(&'a str, &'a Tensor, &'a Tensor)>,
+    /// `(name, log_std (a,))`, carried in the packed vector.
+    pub log_std: Option<(&'a str, &'a Tensor)>,
+}
+
+fn dims2(t: &Tensor) -> Result<(usize, usize)> {
+    t.dims2()
+}
+
+impl FlatNet {
+    /// Packs a network from its candle tensors. Errors if the shapes do not chain
+    /// (`fc1` takes `n` or `n + enc` inputs, `fc2` takes `fc1`'s outputs, ...).
+    pub fn from_parts(p: FlatNetParts<'_>) -> Result<Self> {
+        let enc_dim = p.encoder.as_ref().map_or(0, FlatEncoder::out_dim);
+        if p.obs_mean.len() != p.obs_dim || p.obs_std.len() != p.obs_dim {
+            candle_core::bail!("flat net: normalizer length differs from obs_dim {}", p.obs_dim);
+        }
+        let in_dim = p.obs_dim + if p.concat_cond { enc_dim } else { 0 };
+        let mut sizes = [in_dim, 0, 0, 0];
+        let mut params = Vec::new();
+        let mut segments = Vec::new();
+        let push = |params: &mut Vec<f32>,
+                    segments: &mut Vec<ParamSegment>,
+                    name: String,
+                    t: &Tensor,
+                    transposed: bool|
+         -> Result<()> {
+            let data = t.flatten_all()?.to_vec1::<f32>()?;
+            let seg = ParamSegment {
+                name,
+                offset: params.len(),
+                var_dims: t.dims().to_vec(),
+                transposed,
+            };
+            params.resize(params.len() + data.len(), 0.0);
+            let r = seg.range();
+            seg.var_to_packed(&data, &mut params[r]);
+            segments.push(seg);
+            Ok(())
+        };
+        for (k, (name, w, b)) in p.layers.iter().enumerate() {
+            let (out, inp) = dims2(w)?;
+            if inp != sizes[k] || b.dims() != [out] {
+                candle_core::bail!(
+                    "flat net: layer {name} is {out}x{inp} with bias {:?}, expected {} inputs",
+                    b.dims(),
+                    sizes[k]
+                );
+            }
+            sizes[k + 1] = out;
+            push(&mut params, &mut segments, format!("{name}.weight"), w, true)?;
+            push(&mut params, &mut segments, format!("{name}.bias"), b, false)?;
+        }
+        if let Some((name, w, b)) = p.film {
+            let (out, inp) = dims2(w)?;
+            if out != 2 * sizes[1] || inp != enc_dim || b.dims() != [out] {
+                candle_core::bail!(
+                    "flat net: FiLM generator {name} is {out}x{inp}, expected {}x{enc_dim}",
+                    2 * sizes[1]
+                );
+            }
+            push(&mut params, &mut segments, format!("{name}.weight"), w, true)?;
+            push(&mut params, &mut segments, format!("{name}.bias"), b, false)?;
+        }
+        let log_std = match p.log_std {
+            Some((name, t)) => {
+                let start = params.len();
+                push(&mut params, &mut segments, name.to_string(), t, false)?;
+                Some(start..params.len())
+            }
+            None => None,
+        };
+        let trunk = FusedMlp::from_packed(sizes, p.slope, &params[..packed_len(sizes)]);
+        Ok(Self {
+            obs_dim: p.obs_dim,
+            cond_dim: p.cond_dim,
+            encoder: p.encoder,
+            concat_cond: p.concat_cond,
+            film: p.film.is_some(),
+            enc_dim,
+            obs_mean: p.obs_mean.to_vec(),
+            obs_std: p.obs_std.to_vec(),
+            sizes,
+            slope: p.slope,
+            params,
+            segments,
+            log_std,
+            trunk,
+        })
+    }
+
+    /// The packed parameters (see the module docs for the layout).
+    pub fn params(&self) -> &[f32] {
+        &self.params
+    }
+
+    /// Changes the packed parameters in place through `f` (e.g. an optimizer step), then
+    /// refreshes the trunk's copy.
+    pub fn update_params(&mut self, f: impl FnOnce(&mut [f32])) {
+        f(&mut self.params);
+        let n = packed_len(self.sizes);
+        self.trunk.load_packed(self.sizes, self.slope, &self.params[..n]);
+    }
+
+    /// Where each named variable lives in [`FlatNet::params`], in packing order.
+    pub fn segments(&self) -> &[ParamSegment] {
+        &self.segments
+    }
+
+    /// The range of `log_std` in the packed vector, if carried.
+    pub fn log_std_range(&self) -> Option<Range<usize>> {
+        self.log_std.clone()
+    }
+
+    /// `[in, h1, h2, out]` of the trunk.
+    pub fn sizes(&self) -> [usize; 4] {
+        self.sizes
+    }
+
+    /// Output width (action dimension of a policy, 1 for a value net).
+    pub fn output_dim(&self) -> usize {
+        self.sizes[3]
+    }
+
+    /// Raw observation width.
+    pub fn obs_dim(&self) -> usize {
+        self.obs_dim
+    }
+
+    /// Raw conditioning width.
+    pub fn cond_dim(&self) -> usize {
+        self.cond_dim
+    }
+
+    /// Multiply-adds of one forward per row (for throughput figures).
+    pub fn forward_macs_per_row(&self) -> usize {
+        let [i, a, b, o] = self.sizes;
+        i * a + a * b + b * o
+    }
+
+    /// Normalizes and encodes `rows` raw rows (`obs (rows, n)`, `cond (rows, d)`) into `out`.
+    ///
+    /// # Panics
+    /// If `obs` or `cond` hold fewer than `rows` rows.
+    pub fn prepare(&self, obs: &[f32], cond: &[f32], rows: usize, out: &mut FlatInputs) {
+        let n = self.obs_dim;
+        let d = self.cond_dim;
+        let enc = self.encoder.as_ref();
+        let k = enc.map_or(0, FlatEncoder::out_dim);
+        assert!(obs.len() >= rows * n, "flat net: obs holds fewer than rows");
+        if enc.is_some() {
+            assert!(cond.len() >= rows * d, "flat net: cond holds fewer than rows");
+        }
+        let in_dim = self.sizes[0];
+        out.rows = rows;
+        out.u.resize(rows * in_dim, 0.0);
+        out.e.resize(if self.film { rows * k } else { 0 }, 0.0);
+        for r in 0..rows {
+            let ur = &mut out.u[r * in_dim..(r + 1) * in_dim];
+            for ((u, &o), (&m, &s)) in ur[..n]
+                .iter_mut()
+                .zip(&obs[r * n..(r + 1) * n])
+                .zip(self.obs_mean.iter().zip(&self.obs_std))
+            {
+                *u = (o - m) / s;
+            }
+            if let Some(enc) = enc {
+                let z = &cond[r * d..(r + 1) * d];
+                if self.concat_cond {
+                    enc.encode_row(z, &mut ur[n..]);
+                }
+                if self.film {
+                    enc.encode_row(z, &mut out.e[r * k..(r + 1) * k]);
+                }
+            }
+        }
+    }
+
+    /// Forward pass; returns the outputs `(rows, out)` (kept in `ws` for the backward).
+    ///
+    /// # Shapes
+    /// `inp.u: (rows, in)`, `inp.e: (rows, enc)` -> `(rows, out)`
+    pub fn forward<'w>(&self, inp: &FlatInputs, ws: &'w mut FlatWorkspace) -> &'w [f32] {
+        let rows = inp.rows;
+        let modulation = if self.film {
+            self.modulation(inp, &mut ws.modulation);
+            Some(&ws.modulation[..])
+        } else {
+            None
+        };
+        self.trunk
+            .forward_modulated(&inp.u, rows, modulation, &mut ws.trunk);
+        &ws.trunk.y
+    }
+
+    /// `[dg | beta] = e G + g` for every row.
+    fn modulation(&self, inp: &FlatInputs, out: &mut Vec<f32>) {
+        let (g_w, g_b) = self.generator();
+        let w2 = g_b.len();
+        let k = self.enc_dim;
+        out.resize(inp.rows * w2, 0.0);
+        for (row, e) in out.chunks_exact_mut(w2).zip(inp.e.chunks_exact(k.max(1))) {
+            row.copy_from_slice(g_b);
+            for (j, &ej) in e.iter().enumerate().take(k) {
+                if ej != 0.0 {
+                    for (r, &gw) in row.iter_mut().zip(&g_w[j * w2..(j + 1) * w2]) {
+                        *r += ej * gw;
+                    }
+                }
+            }
+        }
+    }
+
+    /// The generator's packed `(G (enc, 2 h1), g (2 h1))`.
+    fn generator(&self) -> (&[f32], &[f32]) {
+        let start = packed_len(self.sizes);
+        let w2 = 2 * self.sizes[1];
+        let k = self.enc_dim;
+        let g_w = &self.params[start..start + k * w2];
+        let g_b = &self.params[start + k * w2..start + k * w2 + w2];
+        (g_w, g_b)
+    }
+
+    /// Backward pass of the last [`FlatNet::forward`] on the same `inp`, given `dy = dL/dy`
+    /// `(rows, out)`; overwrites `grad` (the packed layout, [`FlatNet::params`]'s length) with
+    /// `dL/dparams`, except its `log_std` range, which is left as it was.
+    ///
+    /// # Panics
+    /// If `grad` is not as long as the packed parameters, or `ws` does not hold the forward of
+    /// `inp`.
+    pub fn backward(&self, inp: &FlatInputs, dy: &[f32], ws: &mut FlatWorkspace, grad: &mut [f32]) {
+        assert_eq!(grad.len(), self.params.len(), "flat net: gradient length");
+        let rows = inp.rows;
+        let modulation = self.film.then_some(&ws.modulation[..]);
+        self.trunk
+            .backward_modulated(&inp.u, rows, modulation, dy, &mut ws.trunk, &mut ws.grads);
+        let mut off = 0;
+        for k in 0..3 {
+            for src in [&ws.grads.w[k], &ws.grads.b[k]] {
+                grad[off..off + src.len()].copy_from_slice(src);
+                off += src.len();
+            }
+        }
+        if self.film {
+            let w2 = 2 * self.sizes[1];
+            let k = self.enc_dim;
+            let (d_w, rest) = grad[off..].split_at_mut(k * w2);
+            let d_b = &mut rest[..w2];
+            d_w.iter_mut().for_each(|v| *v = 0.0);
+            d_b.iter_mut().for_each(|v| *v = 0.0);
+            for (dm, e) in ws
+                .trunk
+                .d_modulation
+                .chunks_exact(w2)
+                .zip(inp.e.chunks_exact(k.max(1)))
+            {
+                for (s, &v) in d_b.iter_mut().zip(dm) {
+                    *s += v;
+                }
+                for (j, &ej) in e.iter().enumerate().take(k) {
+                    if ej != 0.0 {
+                        for (s, &v) in d_w[j * w2..(j + 1) * w2].iter_mut().zip(dm) {
+                            *s += ej * v;
+                        }
+                    }
+                }
+            }
+        }
+    }
+
+    /// Copies the packed parameters into the candle variables of the same names (`vars` as
+    /// `named_vars()` lists them). Errors if a segment has no variable of its name and shape.
+    pub fn write_to_vars(&self, vars: &[(String, Var)]) -> Result<()> {
+        for seg in &self.segments {
+            let Some((_, var)) = vars.iter().find(|(n, _)| *n == seg.name) else {
+                candle_core::bail!("flat net: no variable named {}", seg.name);
+            };
+            if var.dims() != seg.var_dims.as_slice() {
+                candle_core::bail!(
+                    "flat net: variable {} is {:?}, the packed copy {:?}",
+                    seg.name,
+                    var.dims(),
+                    seg.var_dims
+                );
+            }
+            let mut data = vec![0.0f32; seg.len()];
+            seg.packed_to_var(&self.params[seg.range()], &mut data);
+            var.set(&Tensor::from_vec(data, seg.var_dims.as_slice(), var.device())?)?;
+        }
+        Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn segment_transpose_round_trip() {
+        let seg = ParamSegment {
+            name: "w".into(),
+            offset: 0,
+            var_dims: vec![2, 3],
+            transposed: true,
+        };
+        let var = [1.0, 2.0, 3.0, 4.0, 5.0, 6.0];
+        let mut packed = [0.0; 6];
+        seg.var_to_packed(&var, &mut packed);
+        // (2, 3) row-major -> its transpose (3, 2) row-major.
+        assert_eq!(packed, [1.0, 4.0, 2.0, 5.0, 3.0, 6.0]);
+        let mut back = [0.0; 6];
+        seg.packed_to_var(&packed, &mut back);
+        assert_eq!(back, var);
+    }
+
+    #[test]
+    fn gather_copies_rows() {
+        let src = FlatInputs {
+            u: vec![0.0, 1.0, 10.0, 11.0, 20.0, 21.0],
+            e: vec![0.5, 1.5, 2.5],
+            rows: 3,
+        };
+        let mut dst = FlatInputs::default();
+        dst.gather(&src, &[2, 0]);
+        assert_eq!(dst.rows, 2);
+        assert_eq!(dst.u, vec![20.0, 21.0, 0.0, 1.0]);
+        assert_eq!(dst.e, vec![2.5, 0.5]);
+    }
+}
