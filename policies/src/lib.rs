@@ -9,10 +9,14 @@
 //! - Save/load: [`Policy::save`] / [`Policy::load`] / [`Policy::load_expecting`], same for
 //!   [`ValueNet`]; raw named tensors (e.g. optimizer moments): [`save_tensors`] / [`load_tensors`].
 //! - [`DeployPolicy`]: the plain-Rust forward for the robot (no candle, no allocation per call).
-//! - Training speed: [`Policy::set_forward_backend`]`(`[`ForwardBackend::Fused`]`)` computes the
-//!   same mean through [`fused`], one differentiable op for the whole `fc1 -> FiLM -> fc2 ->
-//!   out` trunk on hand-blocked `gemm` calls (every architecture but `multihead-d`, ReLU /
-//!   leaky ReLU); [`fused::fused_mlp`] is the op itself, reusable for other MLPs.
+//! - Training speed: [`Policy::set_forward_backend`]`(`[`ForwardBackend::Fused`]`)` (and the
+//!   same on [`ValueNet`]) computes the same function through [`fused`], one differentiable op
+//!   for the whole `fc1 -> FiLM -> fc2 -> out` trunk on hand-blocked `gemm` calls (every
+//!   architecture but `multihead-d`, ReLU / leaky ReLU, linear FiLM generator), and gives
+//!   learners the raw-buffer view [`flat::FlatNet`] ([`ConditionedPolicy::flat_net`],
+//!   [`ValueFunction::flat_net`]): packed parameters, forward and backward without candle's
+//!   autograd, as `rl`'s fast PPO update uses them; [`fused::fused_mlp`] is the op itself,
+//!   reusable for other MLPs.
 //!
 //! ```
 //! use candle_core::{Device, Tensor};

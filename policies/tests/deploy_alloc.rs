@@ -1,23 +1,38 @@
 //! `DeployPolicy::act` makes zero heap allocations per call (counting global allocator).
+//!
+//! The count is per thread: allocations of other threads (the test harness's, a loaded
+//! machine's timers) made the process-wide count fail now and then under load.
 
 use std::alloc::{GlobalAlloc, Layout, System};
-use std::sync::atomic::{AtomicUsize, Ordering};
+use std::cell::Cell;
 
 use policies::{Architecture, DeployPolicy, Policy, PolicyConfig};
 
 struct Counting;
-static ALLOCS: AtomicUsize = AtomicUsize::new(0);
+
+thread_local! {
+    static ALLOCS: Cell<usize> = const { Cell::new(0) };
+}
+
+fn count() {
+    // `try_with`: the slot may be gone while the thread shuts down.
+    let _ = ALLOCS.try_with(|c| c.set(c.get() + 1));
+}
+
+fn allocs() -> usize {
+    ALLOCS.with(Cell::get)
+}
 
 unsafe impl GlobalAlloc for Counting {
     unsafe fn alloc(&self, l: Layout) -> *mut u8 {
-        ALLOCS.fetch_add(1, Ordering::Relaxed);
+        count();
         System.alloc(l)
     }
     unsafe fn dealloc(&self, p: *mut u8, l: Layout) {
         System.dealloc(p, l)
     }
     unsafe fn realloc(&self, p: *mut u8, l: Layout, n: usize) -> *mut u8 {
-        ALLOCS.fetch_add(1, Ordering::Relaxed);
+        count();
         System.realloc(p, l, n)
     }
 }
@@ -35,11 +50,11 @@ fn act_allocates_nothing() -> candle_core::Result<()> {
         let obs = [0.3f32; 18];
         let mut a = [0f32; 4];
         d.act(&obs, &[3.0], &mut a)?; // warm-up (feature detection cache etc.)
-        let before = ALLOCS.load(Ordering::SeqCst);
+        let before = allocs();
         for i in 0..1000 {
             d.act(&obs, &[1.6 + (i as f32) * 0.003], &mut a)?;
         }
-        let after = ALLOCS.load(Ordering::SeqCst);
+        let after = allocs();
         assert_eq!(after - before, 0, "{arch} allocated");
     }
     Ok(())

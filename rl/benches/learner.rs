@@ -4,7 +4,8 @@
 //! raw-buffer path and on candle's autograd, next to the f32 matmul GFLOP/s measured in the
 //! same process. A sample-epoch is one sample through one epoch.
 //!
-//! `cargo bench -p rl --bench learner -- [threads]`
+//! `cargo bench -p rl --bench learner -- [threads] [value width]` (no width: 256 on both
+//! paths and 512 on the raw-buffer path)
 //! (`RAYON_NUM_THREADS` is set from `threads`, default: every core, before the first matmul.)
 
 use std::time::Instant;
@@ -130,10 +131,15 @@ fn main() -> anyhow::Result<()> {
     let g_sq = matmul_gflops(4096, 512, 512, 20)?;
     let g_pol = matmul_gflops(mb, 128, 128, 50)?;
     println!("f32 matmul GFLOP/s (candle / gemm): 4096x512x512 {g_sq:.1}, {mb}x128x128 {g_pol:.1}");
-    for (value_width, backends) in [
-        (256, &[ForwardBackend::Fused, ForwardBackend::Candle][..]),
-        (512, &[ForwardBackend::Fused][..]),
-    ] {
+    let widths: Vec<(usize, &[ForwardBackend])> = match args.get(2).map(|w| w.parse::<usize>()) {
+        Some(Ok(w)) => vec![(w, &[ForwardBackend::Fused][..])],
+        Some(Err(e)) => anyhow::bail!("value width: {e}"),
+        None => vec![
+            (256, &[ForwardBackend::Fused, ForwardBackend::Candle][..]),
+            (512, &[ForwardBackend::Fused][..]),
+        ],
+    };
+    for (value_width, backends) in widths {
         for &backend in backends {
             let (policy, value) = nets(value_width, backend)?;
             let macs = (OBS + COND) * 128 + 128 * 128 + 128 * ACT + COND * 256

@@ -68,6 +68,10 @@ pub struct CheckpointMeta {
     pub var_names: Vec<String>,
     /// How many of `var_names` belong to the policy.
     pub n_policy_vars: usize,
+    /// The current rate of [`crate::LrSchedule::AdaptiveKl`] (absent for other schedules and
+    /// in checkpoints written before it existed).
+    #[serde(default)]
+    pub adaptive_lr: Option<f64>,
 }
 
 fn spec_tuple(s: EnvSpec) -> (usize, usize, usize, usize) {
@@ -124,6 +128,8 @@ impl<P: ConditionedPolicy, V: ValueFunction> Trainer<P, V> {
             recent: self.recent.iter().copied().collect(),
             var_names: self.var_names.clone(),
             n_policy_vars: self.n_policy_vars,
+            adaptive_lr: matches!(self.cfg.lr_schedule, crate::LrSchedule::AdaptiveKl { .. })
+                .then_some(self.adaptive_lr),
         };
         t.insert("meta".into(), u8_tensor(&serde_json::to_vec(&meta)?)?);
         if let Some(dir) = path.parent() {
@@ -247,6 +253,9 @@ impl<P: ConditionedPolicy, V: ValueFunction> Trainer<P, V> {
             tr.opt.v[i] = three[2].flatten_all()?.to_vec1::<f32>()?;
         }
         tr.opt.step = meta.adam_step;
+        if let Some(lr) = meta.adaptive_lr {
+            tr.adaptive_lr = lr;
+        }
         tr.obs_rms = RunningMeanStd {
             mean: obs_mean,
             var: obs_var,

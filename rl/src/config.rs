@@ -6,7 +6,7 @@ use crate::error::{Result, RlError};
 use crate::optim::AdamWConfig;
 
 /// Learning-rate schedule over the training run.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(rename_all = "kebab-case")]
 pub enum LrSchedule {
     /// `lr(t) = learning_rate`.
@@ -14,6 +14,40 @@ pub enum LrSchedule {
     /// Linear annealing to zero: `lr(t) = learning_rate * (1 - steps_done / total_steps)`,
     /// evaluated at the start of each update (as Stable-Baselines3 / CleanRL).
     Linear,
+    /// KL-adaptive (as rsl_rl's `adaptive` schedule, used by legged_gym): starts at
+    /// `learning_rate`; after each minibatch's approximate KL `k` (the k3 estimator of
+    /// [`crate::loss::PpoTerms::approx_kl`], before its step) the rate is divided by 1.5 when
+    /// `k > 2 target_kl` and multiplied by 1.5 when `k < target_kl / 2`, kept in
+    /// `[1e-5, 1e-2]`. The current rate is part of the checkpoint.
+    /// TOML: `lr_schedule = { adaptive-kl = { target_kl = 0.01 } }`.
+    AdaptiveKl {
+        /// The KL the rate steers to, > 0.
+        target_kl: f32,
+    },
+}
+
+impl LrSchedule {
+    /// Smallest and largest rate of [`LrSchedule::AdaptiveKl`].
+    pub const ADAPTIVE_BOUNDS: (f64, f64) = (1e-5, 1e-2);
+
+    /// The adaptive rate after a minibatch with approximate KL `kl` (unchanged for the other
+    /// schedules).
+    pub fn adapt(&self, lr: f64, kl: f64) -> f64 {
+        match *self {
+            LrSchedule::AdaptiveKl { target_kl } => {
+                let t = target_kl as f64;
+                let (lo, hi) = Self::ADAPTIVE_BOUNDS;
+                if kl > 2.0 * t {
+                    (lr / 1.5).max(lo)
+                } else if kl < 0.5 * t {
+                    (lr * 1.5).min(hi)
+                } else {
+                    lr
+                }
+            }
+            _ => lr,
+        }
+    }
 }
 
 /// PPO configuration (Schulman et al. 2017, clipped surrogate objective).
@@ -151,6 +185,9 @@ impl PpoConfig {
         if let Some(k) = self.target_kl {
             finite_pos("target_kl", k as f64)?;
         }
+        if let LrSchedule::AdaptiveKl { target_kl } = self.lr_schedule {
+            finite_pos("lr_schedule.adaptive-kl.target_kl", target_kl as f64)?;
+        }
         finite_pos("obs_norm_eps", self.obs_norm_eps)?;
         self.adam.validate()
     }
@@ -192,7 +229,8 @@ impl PpoConfig {
     /// Learning rate at the start of an update, after `steps_done` of `total_steps` env steps.
     pub fn lr_at(&self, steps_done: u64, total_steps: u64) -> f64 {
         match self.lr_schedule {
-            LrSchedule::Constant => self.learning_rate,
+            // The adaptive rate is the trainer's state; this is its start.
+            LrSchedule::Constant | LrSchedule::AdaptiveKl { .. } => self.learning_rate,
             LrSchedule::Linear => {
                 let frac = if total_steps == 0 {
                     1.0
@@ -374,5 +412,22 @@ mod tests {
         assert_eq!(cfg.lr_at(0, 100), 1e-3);
         assert!((cfg.lr_at(25, 100) - 7.5e-4).abs() < 1e-12);
         assert_eq!(cfg.lr_at(200, 100), 0.0);
+    }
+
+    /// target 0.01: KL 0.03 > 0.02 divides by 1.5, KL 0.004 < 0.005 multiplies, KL 0.01
+    /// keeps; the bounds hold; the TOML form parses.
+    #[test]
+    fn adaptive_kl_schedule_hand_values() {
+        let s = LrSchedule::AdaptiveKl { target_kl: 0.01 };
+        assert!((s.adapt(3e-4, 0.03) - 2e-4).abs() < 1e-15);
+        assert!((s.adapt(2e-4, 0.004) - 3e-4).abs() < 1e-15);
+        assert_eq!(s.adapt(3e-4, 0.01), 3e-4);
+        assert_eq!(s.adapt(1e-5, 1.0), 1e-5);
+        assert_eq!(s.adapt(9e-3, 0.0), 1e-2);
+        assert_eq!(LrSchedule::Linear.adapt(3e-4, 1.0), 3e-4);
+        let cfg = PpoConfig::from_toml_str("lr_schedule = { adaptive-kl = { target_kl = 0.02 } }").unwrap();
+        assert_eq!(cfg.lr_schedule, LrSchedule::AdaptiveKl { target_kl: 0.02 });
+        assert_eq!(cfg.lr_at(500, 1000), cfg.learning_rate);
+        assert!(PpoConfig::from_toml_str("lr_schedule = { adaptive-kl = { target_kl = -1.0 } }").is_err());
     }
 }

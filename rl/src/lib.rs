@@ -8,6 +8,13 @@
 //!   exportable moments and global gradient-norm clipping ([`optim`]), learning-rate schedule,
 //!   optional KL early stop, running observation normalization ([`normalize`]), optional reward
 //!   scaling, atomic checkpoints ([`checkpoint`]) and JSONL metrics ([`metrics`]).
+//!   When both networks give a raw-buffer view (`policies::flat::FlatNet`, e.g. `policies`
+//!   networks on `ForwardBackend::Fused`) the whole update runs on raw buffers: closed-form
+//!   loss gradients at the outputs ([`loss::ppo_output_grads`]), backward through the fused
+//!   kernels, clipping and AdamW on the packed parameters, and the rollout's inference on the
+//!   same kernels ([`Trainer::uses_flat_path`]); otherwise through candle's autograd. Both
+//!   paths compute the same update (tested to 1e-4 for every architecture) and share the
+//!   checkpoint format.
 //! - [`evaluate`]: deterministic or stochastic evaluation over whole episodes.
 //! - [`mlp`]: a small MLP policy / value implementing the `policies` traits, for tests and the
 //!   Pendulum reference task (`cargo run --release -p rl --example pendulum`).

@@ -72,6 +72,11 @@ struct Rollout {
     terminated: Vec<bool>,
     truncated: Vec<bool>,
     final_values: Vec<f32>,
+    /// Flat path: the rows (`step * num_envs + env`) whose final observation is still to be
+    /// valued, and those observations and their conditioning.
+    final_rows: Vec<usize>,
+    final_obs: Vec<f32>,
+    final_cond: Vec<f32>,
     last_values: Vec<f32>,
     advantages: Vec<f32>,
     returns: Vec<f32>,
@@ -88,6 +93,9 @@ impl Rollout {
         self.terminated.clear();
         self.truncated.clear();
         self.final_values.clear();
+        self.final_rows.clear();
+        self.final_obs.clear();
+        self.final_cond.clear();
     }
 }
 
@@ -120,6 +128,8 @@ pub struct Trainer<P: ConditionedPolicy, V: ValueFunction> {
     /// Env state waiting to be restored into the env at the next `train` call.
     pub(crate) pending_env_state: Option<Vec<u8>>,
     pub(crate) resumed_from: Option<PathBuf>,
+    /// The current rate of [`crate::LrSchedule::AdaptiveKl`] (unused by other schedules).
+    pub(crate) adaptive_lr: f64,
     buf: Rollout,
     flat: FlatBuffers,
 }
@@ -164,6 +174,7 @@ impl<P: ConditionedPolicy, V: ValueFunction> Trainer<P, V> {
             }
         }
         let opt = AdamW::new(vars, cfg.adam)?;
+        let adaptive_lr = cfg.learning_rate;
         let reward_scaler = cfg
             .scale_rewards
             .then(|| RewardScaler::new(spec.num_envs, cfg.gamma as f64));
@@ -187,6 +198,7 @@ impl<P: ConditionedPolicy, V: ValueFunction> Trainer<P, V> {
             env_ready: false,
             pending_env_state: None,
             resumed_from: None,
+            adaptive_lr,
             buf: Rollout::default(),
             flat: FlatBuffers::default(),
         })
@@ -346,7 +358,10 @@ impl<P: ConditionedPolicy, V: ValueFunction> Trainer<P, V> {
 
     /// One rollout of `n_steps` per env followed by `n_epochs` of minibatch optimization.
     fn update<E: VecEnv>(&mut self, env: &mut E, total_steps: u64) -> Result<UpdateMetrics> {
-        let lr = self.cfg.lr_at(self.global_step, total_steps);
+        let lr = match self.cfg.lr_schedule {
+            crate::LrSchedule::AdaptiveKl { .. } => self.adaptive_lr,
+            _ => self.cfg.lr_at(self.global_step, total_steps),
+        };
         self.push_normalizer()?;
         let mut nets = self.flat_nets()?;
         let t_roll = Instant::now();
@@ -406,9 +421,11 @@ impl<P: ConditionedPolicy, V: ValueFunction> Trainer<P, V> {
                 self.obs_rms.update(obs);
             }
             match nets {
+                // The value of every step is computed after the rollout, in one batch.
                 Some(nets) => {
                     flat_forward(&nets.policy, obs, cond, n, &mut fb.step_p, &mut fb.ws_p, &mut mean);
-                    flat_forward(&nets.value, obs, cond, n, &mut fb.step_v, &mut fb.ws_v, &mut values);
+                    values.clear();
+                    values.resize(n, 0.0);
                 }
                 None => {
                     let obs_t = Self::tensor2(obs, n, obs_dim)?;
@@ -473,15 +490,27 @@ impl<P: ConditionedPolicy, V: ValueFunction> Trainer<P, V> {
                 let fc = env.final_conditioning();
                 check_len("final_observations", fo.len(), n * obs_dim)?;
                 check_len("final_conditioning", fc.len(), n * cond_dim)?;
-                let mut o = Vec::with_capacity(rows.len() * obs_dim);
-                let mut c = Vec::with_capacity(rows.len() * cond_dim);
-                for &i in &rows {
-                    o.extend_from_slice(&fo[i * obs_dim..(i + 1) * obs_dim]);
-                    c.extend_from_slice(&fc[i * cond_dim..(i + 1) * cond_dim]);
-                }
-                let v = self.values_of(nets, &mut fb, &o, &c, rows.len())?;
-                for (k, &i) in rows.iter().enumerate() {
-                    fv[i] = v[k];
+                if nets.is_some() {
+                    // Valued after the rollout, in one batch.
+                    let base = buf.final_values.len();
+                    for &i in &rows {
+                        buf.final_rows.push(base + i);
+                        buf.final_obs
+                            .extend_from_slice(&fo[i * obs_dim..(i + 1) * obs_dim]);
+                        buf.final_cond
+                            .extend_from_slice(&fc[i * cond_dim..(i + 1) * cond_dim]);
+                    }
+                } else {
+                    let mut o = Vec::with_capacity(rows.len() * obs_dim);
+                    let mut c = Vec::with_capacity(rows.len() * cond_dim);
+                    for &i in &rows {
+                        o.extend_from_slice(&fo[i * obs_dim..(i + 1) * obs_dim]);
+                        c.extend_from_slice(&fc[i * cond_dim..(i + 1) * cond_dim]);
+                    }
+                    let v = self.values_of(nets, &mut fb, &o, &c, rows.len())?;
+                    for (k, &i) in rows.iter().enumerate() {
+                        fv[i] = v[k];
+                    }
                 }
             }
             buf.final_values.extend_from_slice(&fv);
@@ -489,6 +518,23 @@ impl<P: ConditionedPolicy, V: ValueFunction> Trainer<P, V> {
         }
         buf.last_values =
             self.values_of(nets, &mut fb, env.observations(), env.conditioning(), n)?;
+        if let Some(nets) = nets {
+            // The values of all steps in one batched forward (row blocks on every core); the
+            // inputs stay in `fb.full_v` for the optimization phase of this update.
+            let batch = buf.rewards.len();
+            nets.value
+                .prepare(&buf.obs, &buf.cond, batch, &mut fb.full_v);
+            buf.values.clear();
+            buf.values
+                .extend_from_slice(nets.value.forward(&fb.full_v, &mut fb.ws_v));
+            if !buf.final_rows.is_empty() {
+                let k = buf.final_rows.len();
+                let v = self.values_of(Some(nets), &mut fb, &buf.final_obs, &buf.final_cond, k)?;
+                for (&row, v) in buf.final_rows.iter().zip(v) {
+                    buf.final_values[row] = v;
+                }
+            }
+        }
         self.flat = fb;
         let len = buf.rewards.len();
         buf.advantages.resize(len, 0.0);
@@ -507,6 +553,17 @@ impl<P: ConditionedPolicy, V: ValueFunction> Trainer<P, V> {
         );
         self.buf = buf;
         Ok(episodes)
+    }
+
+    /// The rate for the next minibatch step after one with approximate KL `kl` (the
+    /// adaptive schedule's state follows it; other schedules keep `lr`).
+    fn adapt_lr(&mut self, lr: f64, kl: f64) -> f64 {
+        if let crate::LrSchedule::AdaptiveKl { .. } = self.cfg.lr_schedule {
+            self.adaptive_lr = self.cfg.lr_schedule.adapt(lr, kl);
+            self.adaptive_lr
+        } else {
+            lr
+        }
     }
 
     /// Values of `rows` raw rows, on the flat value net where there is one.
@@ -542,7 +599,7 @@ impl<P: ConditionedPolicy, V: ValueFunction> Trainer<P, V> {
     /// [`Trainer::optimize`] on raw buffers ([`crate::flat`]): the same loss, minibatches and
     /// AdamW, with the packed parameters and moments copied back into the variables and the
     /// optimizer at the end.
-    fn optimize_flat(&mut self, nets: &mut FlatNets, lr: f64) -> Result<UpdateMetrics> {
+    fn optimize_flat(&mut self, nets: &mut FlatNets, mut lr: f64) -> Result<UpdateMetrics> {
         let EnvSpec {
             num_envs: n,
             action_dim: ad,
@@ -565,7 +622,13 @@ impl<P: ConditionedPolicy, V: ValueFunction> Trainer<P, V> {
         }
         fb.load_moments(nets, &self.opt.m, &self.opt.v);
         nets.policy.prepare(&buf.obs, &buf.cond, batch, &mut fb.full_p);
-        nets.value.prepare(&buf.obs, &buf.cond, batch, &mut fb.full_v);
+        // `fb.full_v` holds the value inputs of this rollout (prepared by `rollout`).
+        if fb.full_v.rows != batch {
+            return Err(RlError::ShapeMismatch(format!(
+                "flat update: {} prepared value rows for a batch of {batch}",
+                fb.full_v.rows
+            )));
+        }
         let mut idx: Vec<usize> = (0..batch).collect();
         let mut m = UpdateMetrics {
             learning_rate: lr,
@@ -629,6 +692,7 @@ impl<P: ConditionedPolicy, V: ValueFunction> Trainer<P, V> {
                         break 'epochs;
                     }
                 }
+                lr = self.adapt_lr(lr, terms.approx_kl);
                 nets.policy
                     .backward(&fb.mb_p, &fb.d_mean, &mut fb.ws_p, &mut fb.grad_p);
                 fb.grad_p[log_std_range.clone()].copy_from_slice(&fb.d_log_std);
@@ -685,7 +749,7 @@ impl<P: ConditionedPolicy, V: ValueFunction> Trainer<P, V> {
     }
 
     /// `n_epochs` passes of shuffled minibatches over the rollout buffer.
-    fn optimize(&mut self, lr: f64) -> Result<UpdateMetrics> {
+    fn optimize(&mut self, mut lr: f64) -> Result<UpdateMetrics> {
         let EnvSpec {
             num_envs: n,
             obs_dim,
@@ -756,6 +820,7 @@ impl<P: ConditionedPolicy, V: ValueFunction> Trainer<P, V> {
                         break 'epochs;
                     }
                 }
+                lr = self.adapt_lr(lr, kl);
                 let values = self.value.value(&obs_t, &cond_t)?;
                 let v_loss = value_loss(
                     &values,

@@ -187,34 +187,51 @@ fn flat_path_matches_candle_autograd_for_every_architecture() {
 }
 
 /// On the flat path a resumed run equals the uninterrupted one (weights, moments and the
-/// optimizer's step go through the same checkpoint as on the candle path).
+/// optimizer's step go through the same checkpoint as on the candle path), with the linear
+/// and with the KL-adaptive learning rate (whose current rate is in the checkpoint).
 #[test]
 fn flat_path_resume_equals_uninterrupted() {
-    let total = 5 * 64;
-    let mut env = PointEnv::new(4);
-    let (p, v) = arch_nets(Architecture::FilmStarC, ForwardBackend::Fused, 1);
-    let mut full = Trainer::new(cfg(), p, v, env.spec(), 7).unwrap();
-    full.train(&mut env, total, &TrainOptions::default())
-        .unwrap();
-    let dir = tempfile::tempdir().unwrap();
-    let mut env2 = PointEnv::new(4);
-    let (p, v) = arch_nets(Architecture::FilmStarC, ForwardBackend::Fused, 1);
-    let mut a = Trainer::new(cfg(), p, v, env2.spec(), 7).unwrap();
-    let opts = TrainOptions {
-        checkpoint_dir: Some(dir.path().into()),
-        max_updates: Some(2),
-        ..Default::default()
-    };
-    a.train(&mut env2, total, &opts).unwrap();
-    let mut env3 = PointEnv::new(4);
-    let (p, v) = arch_nets(Architecture::FilmStarC, ForwardBackend::Fused, 40);
-    let mut b = Trainer::resume(&dir.path().join(CHECKPOINT_FILE), p, v, env3.spec()).unwrap();
-    assert!(b.uses_flat_path().unwrap());
-    b.train(&mut env3, total, &TrainOptions::default()).unwrap();
-    assert_eq!(
-        weights(b.policy(), b.value()),
-        weights(full.policy(), full.value())
-    );
+    for schedule in [
+        rl::LrSchedule::Linear,
+        rl::LrSchedule::AdaptiveKl { target_kl: 0.002 },
+    ] {
+        let c = PpoConfig {
+            lr_schedule: schedule,
+            ..cfg()
+        };
+        let total = 5 * 64;
+        let mut env = PointEnv::new(4);
+        let (p, v) = arch_nets(Architecture::FilmStarC, ForwardBackend::Fused, 1);
+        let mut full = Trainer::new(c.clone(), p, v, env.spec(), 7).unwrap();
+        let s = full
+            .train(&mut env, total, &TrainOptions::default())
+            .unwrap();
+        if schedule != rl::LrSchedule::Linear {
+            let lr = s.last.unwrap().learning_rate;
+            assert_ne!(lr, c.learning_rate, "the adaptive rate moved");
+        }
+        let dir = tempfile::tempdir().unwrap();
+        let mut env2 = PointEnv::new(4);
+        let (p, v) = arch_nets(Architecture::FilmStarC, ForwardBackend::Fused, 1);
+        let mut a = Trainer::new(c.clone(), p, v, env2.spec(), 7).unwrap();
+        let opts = TrainOptions {
+            checkpoint_dir: Some(dir.path().into()),
+            max_updates: Some(2),
+            ..Default::default()
+        };
+        a.train(&mut env2, total, &opts).unwrap();
+        let mut env3 = PointEnv::new(4);
+        let (p, v) = arch_nets(Architecture::FilmStarC, ForwardBackend::Fused, 40);
+        let mut b =
+            Trainer::resume(&dir.path().join(CHECKPOINT_FILE), p, v, env3.spec()).unwrap();
+        assert!(b.uses_flat_path().unwrap());
+        b.train(&mut env3, total, &TrainOptions::default()).unwrap();
+        assert_eq!(
+            weights(b.policy(), b.value()),
+            weights(full.policy(), full.value()),
+            "{schedule:?}"
+        );
+    }
 }
 
 /// Equal seeds give bit-identical flat-path runs for any thread count (minibatches of 1024
