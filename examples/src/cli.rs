@@ -4,6 +4,16 @@ use std::path::PathBuf;
 
 use quadsim::{BuiltinTrack, ConditioningKind, TrackSource};
 
+/// Sets `RAYON_NUM_THREADS` to the number of cores this machine has, unless the user set it.
+/// Call first thing in `main`: candle reads it before its first matmul (left unset, it
+/// re-reads /proc/cpuinfo on every matmul), and rayon sizes its pool from it.
+pub fn default_threads_to_all_cores() {
+    if std::env::var_os("RAYON_NUM_THREADS").is_none() {
+        let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
+        std::env::set_var("RAYON_NUM_THREADS", cores.to_string());
+    }
+}
+
 /// Parses a track argument: a built-in name (`split-s`, `square`, `figure-8`, case and
 /// `-`/`_` insensitive) or else a path to a track TOML file.
 pub fn parse_track(s: &str) -> TrackSource {

@@ -2,7 +2,7 @@
 //! deployment path and of the candle path, batch-100 candle forward, and one training step
 //! (policy + value forward, backward and AdamW) at batch 4096. Prints figures; asserts nothing.
 //!
-//! Run: `cargo bench -p policies --bench policy_bench` (env `RAYON_NUM_THREADS`, default 2,
+//! Run: `cargo bench -p policies --bench policy_bench` (env `RAYON_NUM_THREADS`, default: every core,
 //! is set before the first candle matmul, DESIGN.md section 7).
 
 use std::alloc::{GlobalAlloc, Layout};
@@ -113,7 +113,8 @@ fn rows(b: usize, n: usize, lo: f32, hi: f32, seed: u32) -> candle_core::Result<
 
 fn main() -> Result<(), Box<dyn std::error::Error>> {
     if std::env::var("RAYON_NUM_THREADS").is_err() {
-        std::env::set_var("RAYON_NUM_THREADS", "2");
+        let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
+        std::env::set_var("RAYON_NUM_THREADS", cores.to_string());
     }
     let threads = std::env::var("RAYON_NUM_THREADS").unwrap_or_default();
     // BENCH_ONLY=train skips the batch-1/100 part; BENCH_ONLY=policy_bwd runs only the

@@ -168,13 +168,14 @@ fn mm(
 /// `h = f(x W + b)` for the `rows` rows of `x` (`(rows, k)`), `W: (k, n)`.
 fn dense_act(x: &[f32], rows: usize, k: usize, w: &[f32], b: &[f32], slope: f32, h: &mut [f32]) {
     let n = b.len();
+    mm(rows, n, k, h, false, x, k, 1, w, n, 1);
+    // Bias and activation in one pass (`x W + b`: one addition, the same as adding `x W`
+    // to a bias-initialized destination). Branch-free so that it vectorizes.
     for row in h.chunks_exact_mut(n) {
-        row.copy_from_slice(b);
-    }
-    mm(rows, n, k, h, true, x, k, 1, w, n, 1);
-    for v in h.iter_mut() {
-        // Branch-free so that it vectorizes.
-        *v = if *v < 0.0 { *v * slope } else { *v };
+        for (v, &bj) in row.iter_mut().zip(b) {
+            let u = *v + bj;
+            *v = if u < 0.0 { u * slope } else { u };
+        }
     }
 }
 
@@ -223,10 +224,16 @@ fn transpose(src: &[f32], rows: usize, cols: usize, dst: &mut Vec<f32>) {
     }
 }
 
-/// `d *= f'(h)` elementwise: `1` where `h > 0`, else `slope`.
-fn times_act_grad(d: &mut [f32], h: &[f32], slope: f32) {
-    for (d, &h) in d.iter_mut().zip(h) {
-        *d *= if h > 0.0 { 1.0 } else { slope };
+
+/// `d *= f'(h)` elementwise, and `out[j] = sum_r d[r, j]` of the result, in one pass.
+fn times_act_grad_colsum(d: &mut [f32], h: &[f32], slope: f32, out: &mut [f32]) {
+    out.iter_mut().for_each(|v| *v = 0.0);
+    let n = out.len();
+    for (dr, hr) in d.chunks_exact_mut(n).zip(h.chunks_exact(n)) {
+        for ((dv, &hv), s) in dr.iter_mut().zip(hr).zip(out.iter_mut()) {
+            *dv *= if hv > 0.0 { 1.0 } else { slope };
+            *s += *dv;
+        }
     }
 }
 
@@ -492,12 +499,11 @@ impl FusedMlp {
                     mm(b, o, rows, &mut p.w[2], false, h2, 1, b, dy, o, 1);
                     mm(rows, b, o, d2, false, dy, o, 1, &w[2], 1, o);
                 }
-                times_act_grad(d2, h2, slope);
                 colsum(dy, &mut p.b[2]);
+                times_act_grad_colsum(d2, h2, slope, &mut p.b[1]);
                 // Layer 2: its input is m (modulated) or h1.
                 let layer2_in: &[f32] = if m.is_empty() { h1 } else { m };
                 mm(a, b, rows, &mut p.w[1], false, layer2_in, 1, a, d2, b, 1);
-                colsum(d2, &mut p.b[1]);
                 // d1 = dL/d(layer-2 input)
                 mm(rows, a, b, d1, false, d2, b, 1, &w[1], 1, b);
                 if !m.is_empty() {
@@ -522,10 +528,9 @@ impl FusedMlp {
                         }
                     }
                 }
-                times_act_grad(d1, h1, slope);
+                times_act_grad_colsum(d1, h1, slope, &mut p.b[0]);
                 // Layer 1 (no input gradient needed).
                 mm(i, a, rows, &mut p.w[0], false, x, 1, i, d1, a, 1);
-                colsum(d1, &mut p.b[0]);
             });
         drop(dgb_blocks);
         // Sum the partials in block order (each element independently: deterministic).

@@ -97,9 +97,7 @@ fn ensure_run(dir: &Path, cfg: &TrainConfig, train: bool) -> Result<LoadedPolicy
 }
 
 fn main() -> Result<()> {
-    if std::env::var_os("RAYON_NUM_THREADS").is_none() {
-        std::env::set_var("RAYON_NUM_THREADS", "2");
-    }
+    examples::cli::default_threads_to_all_cores();
     let a = Args::parse();
     let mut base = match &a.config {
         Some(p) => TrainConfig::from_toml_file(p)?,

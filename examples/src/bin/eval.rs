@@ -59,9 +59,7 @@ struct Args {
 }
 
 fn main() -> Result<()> {
-    if std::env::var_os("RAYON_NUM_THREADS").is_none() {
-        std::env::set_var("RAYON_NUM_THREADS", "2");
-    }
+    examples::cli::default_threads_to_all_cores();
     let a = Args::parse();
     if a.laps == 0 || a.max_time.is_nan() || a.max_time <= 0.0 {
         bail!("--laps must be >= 1 and --max-time > 0");

@@ -126,13 +126,7 @@ fn build_config(a: &Args) -> Result<TrainConfig> {
 }
 
 fn main() -> Result<()> {
-    // candle re-reads /proc/cpuinfo on every matmul unless this is set (DESIGN.md section 7).
-    // Set before candle's first matmul (unset, it re-reads /proc/cpuinfo on every call);
-    // the default is every core this machine has.
-    if std::env::var_os("RAYON_NUM_THREADS").is_none() {
-        let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
-        std::env::set_var("RAYON_NUM_THREADS", cores.to_string());
-    }
+    examples::cli::default_threads_to_all_cores();
     let args = Args::parse();
     if let Some(file) = &args.export_policy {
         let steps = examples::train::export_checkpoint_policy(&args.out, file)?;
