@@ -18,7 +18,7 @@ use crate::flat::{clip_global_norm, FlatBuffers, FlatNets};
 use crate::gae::compute_gae;
 use crate::loss::{
     clipped_surrogate, gaussian_entropy, gaussian_log_prob, gaussian_log_prob_from_noise,
-    ppo_output_grads, value_loss, PpoCoefs, PpoTargets,
+    ppo_output_grads, value_loss, PpoCoefs, PpoTargets, PpoTerms,
 };
 use crate::metrics::{MetricsWriter, UpdateMetrics};
 use crate::normalize::{RewardScaler, RunningMeanStd};
@@ -635,14 +635,8 @@ impl<P: ConditionedPolicy, V: ValueFunction> Trainer<P, V> {
             explained_variance: explained_variance(&buf.values, &buf.returns),
             ..Default::default()
         };
-        let (mut n_mb, mut kl_sum, mut clip_sum) = (0usize, 0.0f64, 0.0f64);
-        let mut a = vec![0.0f32; mb * ad];
-        let (mut lp, mut adv, mut ret, mut ov) = (
-            vec![0.0f32; mb],
-            vec![0.0f32; mb],
-            vec![0.0f32; mb],
-            vec![0.0f32; mb],
-        );
+        let mut sums = MinibatchSums::default();
+        let mut tg = MinibatchTargets::default();
         fb.d_mean.resize(mb * ad, 0.0);
         fb.d_log_std.resize(ad, 0.0);
         fb.d_values.resize(mb, 0.0);
@@ -656,29 +650,13 @@ impl<P: ConditionedPolicy, V: ValueFunction> Trainer<P, V> {
         'epochs: for _epoch in 0..self.cfg.n_epochs {
             idx.shuffle(&mut self.rng);
             for chunk in idx.chunks_exact(mb) {
-                for (k, &i) in chunk.iter().enumerate() {
-                    a[k * ad..(k + 1) * ad].copy_from_slice(&buf.actions[i * ad..(i + 1) * ad]);
-                    lp[k] = buf.logp[i];
-                    adv[k] = buf.advantages[i];
-                    ret[k] = buf.returns[i];
-                    ov[k] = buf.values[i];
-                }
-                if self.cfg.normalize_advantage && mb > 1 {
-                    normalize_in_place(&mut adv);
-                }
+                tg.gather(&buf, chunk, ad, self.cfg.normalize_advantage);
                 fb.mb_p.gather(&fb.full_p, chunk);
                 fb.mb_v.gather(&fb.full_v, chunk);
                 let mean = nets.policy.forward(&fb.mb_p, &mut fb.ws_p);
                 let values = nets.value.forward(&fb.mb_v, &mut fb.ws_v);
-                let targets = PpoTargets {
-                    actions: &a,
-                    old_logp: &lp,
-                    advantages: &adv,
-                    old_values: &ov,
-                    returns: &ret,
-                };
                 let terms = ppo_output_grads(
-                    &targets,
+                    &tg.as_targets(),
                     mean,
                     &nets.policy.params()[log_std_range.clone()],
                     values,
@@ -714,23 +692,11 @@ impl<P: ConditionedPolicy, V: ValueFunction> Trainer<P, V> {
                     .update_params(|w| adamw_update(w, grad_p, m_p, v_p, step, lr, &adam));
                 nets.value
                     .update_params(|w| adamw_update(w, grad_v, m_v, v_v, step, lr, &adam));
-                n_mb += 1;
-                kl_sum += terms.approx_kl;
-                clip_sum += terms.clip_fraction;
-                m.policy_loss += terms.policy_loss;
-                m.value_loss += terms.value_loss;
-                m.grad_norm += gn as f64;
+                sums.add(&terms, gn);
             }
             m.epochs += 1;
         }
-        if n_mb > 0 {
-            let k = n_mb as f64;
-            m.policy_loss /= k;
-            m.value_loss /= k;
-            m.grad_norm /= k;
-            m.approx_kl = kl_sum / k;
-            m.clip_fraction = clip_sum / k;
-        }
+        sums.write_means(&mut m);
         // Back into the variables and the optimizer's per-variable moments.
         for (i, (net, seg)) in nets.slots.iter().enumerate() {
             let var = &self.opt.vars()[i];
@@ -765,16 +731,10 @@ impl<P: ConditionedPolicy, V: ValueFunction> Trainer<P, V> {
             explained_variance: explained_variance(&buf.values, &buf.returns),
             ..Default::default()
         };
-        let (mut n_mb, mut kl_sum, mut clip_sum) = (0usize, 0.0f64, 0.0f64);
+        let mut sums = MinibatchSums::default();
+        let mut tg = MinibatchTargets::default();
         let mut o = vec![0.0f32; mb * obs_dim];
         let mut c = vec![0.0f32; mb * cond_dim];
-        let mut a = vec![0.0f32; mb * ad];
-        let (mut lp, mut adv, mut ret, mut ov) = (
-            vec![0.0f32; mb],
-            vec![0.0f32; mb],
-            vec![0.0f32; mb],
-            vec![0.0f32; mb],
-        );
         let clip = self.cfg.clip_range as f64;
         'epochs: for _epoch in 0..self.cfg.n_epochs {
             idx.shuffle(&mut self.rng);
@@ -784,23 +744,23 @@ impl<P: ConditionedPolicy, V: ValueFunction> Trainer<P, V> {
                         .copy_from_slice(&buf.obs[i * obs_dim..(i + 1) * obs_dim]);
                     c[k * cond_dim..(k + 1) * cond_dim]
                         .copy_from_slice(&buf.cond[i * cond_dim..(i + 1) * cond_dim]);
-                    a[k * ad..(k + 1) * ad].copy_from_slice(&buf.actions[i * ad..(i + 1) * ad]);
-                    lp[k] = buf.logp[i];
-                    adv[k] = buf.advantages[i];
-                    ret[k] = buf.returns[i];
-                    ov[k] = buf.values[i];
                 }
-                if self.cfg.normalize_advantage && mb > 1 {
-                    normalize_in_place(&mut adv);
-                }
+                tg.gather(&buf, chunk, ad, self.cfg.normalize_advantage);
+                let (a, lp, adv, ret, ov) = (
+                    &tg.actions,
+                    &tg.old_logp,
+                    &tg.advantages,
+                    &tg.returns,
+                    &tg.old_values,
+                );
                 let dev = Device::Cpu;
                 let obs_t = Tensor::from_slice(&o, (mb, obs_dim), &dev)?;
                 let cond_t = Tensor::from_slice(&c, (mb, cond_dim), &dev)?;
-                let act_t = Tensor::from_slice(&a, (mb, ad), &dev)?;
-                let old_lp_t = Tensor::from_slice(&lp, mb, &dev)?;
-                let adv_t = Tensor::from_slice(&adv, mb, &dev)?;
-                let ret_t = Tensor::from_slice(&ret, mb, &dev)?;
-                let ov_t = Tensor::from_slice(&ov, mb, &dev)?;
+                let act_t = Tensor::from_slice(a, (mb, ad), &dev)?;
+                let old_lp_t = Tensor::from_slice(lp, mb, &dev)?;
+                let adv_t = Tensor::from_slice(adv, mb, &dev)?;
+                let ret_t = Tensor::from_slice(ret, mb, &dev)?;
+                let ov_t = Tensor::from_slice(ov, mb, &dev)?;
 
                 let mean = self.policy.mean(&obs_t, &cond_t)?;
                 let log_std = self.policy.log_std();
@@ -841,23 +801,17 @@ impl<P: ConditionedPolicy, V: ValueFunction> Trainer<P, V> {
                 }
                 let gn = clip_grad_norm(&mut flat, self.cfg.max_grad_norm);
                 self.opt.step(&flat, lr)?;
-                n_mb += 1;
-                kl_sum += kl;
-                clip_sum += cf;
-                m.policy_loss += pg_loss.to_scalar::<f32>()? as f64;
-                m.value_loss += v_loss.to_scalar::<f32>()? as f64;
-                m.grad_norm += gn as f64;
+                let terms = PpoTerms {
+                    policy_loss: pg_loss.to_scalar::<f32>()? as f64,
+                    value_loss: v_loss.to_scalar::<f32>()? as f64,
+                    approx_kl: kl,
+                    clip_fraction: cf,
+                };
+                sums.add(&terms, gn);
             }
             m.epochs += 1;
         }
-        if n_mb > 0 {
-            let k = n_mb as f64;
-            m.policy_loss /= k;
-            m.value_loss /= k;
-            m.grad_norm /= k;
-            m.approx_kl = kl_sum / k;
-            m.clip_fraction = clip_sum / k;
-        }
+        sums.write_means(&mut m);
         let log_std = self.policy.log_std();
         m.entropy = gaussian_entropy(&log_std)?.to_scalar::<f32>()? as f64;
         let ls = log_std.to_vec1::<f32>()?;
@@ -869,6 +823,84 @@ impl<P: ConditionedPolicy, V: ValueFunction> Trainer<P, V> {
     /// Path this trainer was resumed from or last checkpointed to, if any.
     pub fn checkpoint_path(&self) -> Option<&Path> {
         self.resumed_from.as_deref()
+    }
+}
+
+/// One minibatch's rows of the rollout's targets (reused across minibatches).
+#[derive(Default)]
+struct MinibatchTargets {
+    actions: Vec<f32>,
+    old_logp: Vec<f32>,
+    advantages: Vec<f32>,
+    returns: Vec<f32>,
+    old_values: Vec<f32>,
+}
+
+impl MinibatchTargets {
+    /// Copies rows `idx` of the rollout (actions `ad` wide), normalizing the advantages when
+    /// asked (and the minibatch has more than one row).
+    fn gather(&mut self, buf: &Rollout, idx: &[usize], ad: usize, normalize_advantage: bool) {
+        let mb = idx.len();
+        self.actions.resize(mb * ad, 0.0);
+        for v in [
+            &mut self.old_logp,
+            &mut self.advantages,
+            &mut self.returns,
+            &mut self.old_values,
+        ] {
+            v.resize(mb, 0.0);
+        }
+        for (k, &i) in idx.iter().enumerate() {
+            self.actions[k * ad..(k + 1) * ad].copy_from_slice(&buf.actions[i * ad..(i + 1) * ad]);
+            self.old_logp[k] = buf.logp[i];
+            self.advantages[k] = buf.advantages[i];
+            self.returns[k] = buf.returns[i];
+            self.old_values[k] = buf.values[i];
+        }
+        if normalize_advantage && mb > 1 {
+            normalize_in_place(&mut self.advantages);
+        }
+    }
+
+    fn as_targets(&self) -> PpoTargets<'_> {
+        PpoTargets {
+            actions: &self.actions,
+            old_logp: &self.old_logp,
+            advantages: &self.advantages,
+            old_values: &self.old_values,
+            returns: &self.returns,
+        }
+    }
+}
+
+/// Sums of the per-minibatch loss terms of one update, averaged into its metrics.
+#[derive(Default)]
+struct MinibatchSums {
+    n: usize,
+    terms: PpoTerms,
+    grad_norm: f64,
+}
+
+impl MinibatchSums {
+    fn add(&mut self, t: &PpoTerms, grad_norm: f32) {
+        self.n += 1;
+        self.terms.policy_loss += t.policy_loss;
+        self.terms.value_loss += t.value_loss;
+        self.terms.approx_kl += t.approx_kl;
+        self.terms.clip_fraction += t.clip_fraction;
+        self.grad_norm += grad_norm as f64;
+    }
+
+    /// Writes the means over the minibatches (nothing when none ran).
+    fn write_means(&self, m: &mut UpdateMetrics) {
+        if self.n > 0 {
+            let k = self.n as f64;
+            m.policy_loss = self.terms.policy_loss / k;
+            m.value_loss = self.terms.value_loss / k;
+            m.grad_norm = self.grad_norm / k;
+            m.approx_kl = self.terms.approx_kl / k;
+            m.clip_fraction = self.terms.clip_fraction / k;
+        }
     }
 }
 
