@@ -298,7 +298,7 @@ pub fn default_grid(cfg: &EnvConfig, twr_points: usize, view_points: usize) -> V
     }
 }
 
-/// Header of the evaluation CSV written by [`write_csv_row`].
+/// Header of the evaluation CSV written by [`csv_row`].
 pub const CSV_HEADER: &str = "policy,cond0,cond1,laps,mean_lap_time_s,lap_times_s,crashed,crash,timed_out,max_speed_mps,max_accel_mps2,mean_heading_error_deg,flight_time_s";
 
 /// One CSV row of an evaluation flight.

@@ -10,15 +10,15 @@
 use candle_core::{DType, Device, Module, Result, Tensor, Var};
 use candle_nn::Linear;
 use film::{
-    film as film_layer, film_star, ConditionedModule, ContinuousEncoder, Film,
-    FilmConfig, FilmStar, MultiHead, MultiHeadConfig, OneHotEncoder, SeededVarMap,
+    film as film_layer, film_star, ConditionedModule, ContinuousEncoder, Film, FilmConfig,
+    FilmStar, MultiHead, MultiHeadConfig, OneHotEncoder, SeededVarMap,
 };
 
 use crate::config::{Architecture, PolicyConfig};
 use crate::flat::{FlatEncoder, FlatNet};
 use crate::layers::{check_2d, output_linear, Dense, ObsNormalizer};
-use crate::trunk::{FlatContext, Trunk};
 use crate::policy::ConditionedPolicy;
+use crate::trunk::{FlatContext, Trunk};
 use crate::PolicyError;
 
 /// Gain of the policy's output layer init (see [`output_linear`]).
@@ -177,7 +177,10 @@ macro_rules! impl_policy_common {
             fn mean(&self, obs: &Tensor, cond: &Tensor) -> Result<Tensor> {
                 let (x, e) = self.core.inputs(obs, cond)?;
                 if self.core.backend == ForwardBackend::Fused {
-                    if let Some(y) = self.trunk().and_then(|t| t.fused_forward(&x, &e).transpose()) {
+                    if let Some(y) = self
+                        .trunk()
+                        .and_then(|t| t.fused_forward(&x, &e).transpose())
+                    {
                         return y;
                     }
                 }

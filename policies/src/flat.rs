@@ -132,9 +132,12 @@ pub struct FlatInputs {
 
 impl FlatInputs {
     /// Copies the rows `idx` of `src` into `self` (a minibatch).
+    ///
+    /// # Panics
+    /// If an index is not a row of `src`.
     pub fn gather(&mut self, src: &FlatInputs, idx: &[usize]) {
-        let ucols = if src.rows == 0 { 0 } else { src.u.len() / src.rows };
-        let ecols = if src.rows == 0 { 0 } else { src.e.len() / src.rows };
+        let ucols = src.u.len().checked_div(src.rows).unwrap_or(0);
+        let ecols = src.e.len().checked_div(src.rows).unwrap_or(0);
         self.rows = idx.len();
         gather_rows(&src.u, ucols, idx, &mut self.u);
         gather_rows(&src.e, ecols, idx, &mut self.e);
@@ -215,7 +218,10 @@ impl FlatNet {
     pub fn from_parts(p: FlatNetParts<'_>) -> Result<Self> {
         let enc_dim = p.encoder.as_ref().map_or(0, FlatEncoder::out_dim);
         if p.obs_mean.len() != p.obs_dim || p.obs_std.len() != p.obs_dim {
-            candle_core::bail!("flat net: normalizer length differs from obs_dim {}", p.obs_dim);
+            candle_core::bail!(
+                "flat net: normalizer length differs from obs_dim {}",
+                p.obs_dim
+            );
         }
         let in_dim = p.obs_dim + if p.concat_cond { enc_dim } else { 0 };
         let mut sizes = [in_dim, 0, 0, 0];
@@ -250,7 +256,13 @@ impl FlatNet {
                 );
             }
             sizes[k + 1] = out;
-            push(&mut params, &mut segments, format!("{name}.weight"), w, true)?;
+            push(
+                &mut params,
+                &mut segments,
+                format!("{name}.weight"),
+                w,
+                true,
+            )?;
             push(&mut params, &mut segments, format!("{name}.bias"), b, false)?;
         }
         if let Some((name, w, b)) = p.film {
@@ -261,7 +273,13 @@ impl FlatNet {
                     2 * sizes[1]
                 );
             }
-            push(&mut params, &mut segments, format!("{name}.weight"), w, true)?;
+            push(
+                &mut params,
+                &mut segments,
+                format!("{name}.weight"),
+                w,
+                true,
+            )?;
             push(&mut params, &mut segments, format!("{name}.bias"), b, false)?;
         }
         let log_std = match p.log_std {
@@ -301,7 +319,8 @@ impl FlatNet {
     pub fn update_params(&mut self, f: impl FnOnce(&mut [f32])) {
         f(&mut self.params);
         let n = packed_len(self.sizes);
-        self.trunk.load_packed(self.sizes, self.slope, &self.params[..n]);
+        self.trunk
+            .load_packed(self.sizes, self.slope, &self.params[..n]);
     }
 
     /// Where each named variable lives in [`FlatNet::params`], in packing order.
@@ -351,7 +370,10 @@ impl FlatNet {
         let k = enc.map_or(0, FlatEncoder::out_dim);
         assert!(obs.len() >= rows * n, "flat net: obs holds fewer than rows");
         if enc.is_some() {
-            assert!(cond.len() >= rows * d, "flat net: cond holds fewer than rows");
+            assert!(
+                cond.len() >= rows * d,
+                "flat net: cond holds fewer than rows"
+            );
         }
         let in_dim = self.sizes[0];
         out.rows = rows;
@@ -487,7 +509,11 @@ impl FlatNet {
             }
             let mut data = vec![0.0f32; seg.len()];
             seg.packed_to_var(&self.params[seg.range()], &mut data);
-            var.set(&Tensor::from_vec(data, seg.var_dims.as_slice(), var.device())?)?;
+            var.set(&Tensor::from_vec(
+                data,
+                seg.var_dims.as_slice(),
+                var.device(),
+            )?)?;
         }
         Ok(())
     }

@@ -224,7 +224,6 @@ fn transpose(src: &[f32], rows: usize, cols: usize, dst: &mut Vec<f32>) {
     }
 }
 
-
 /// `d *= f'(h)` elementwise, and `out[j] = sum_r d[r, j]` of the result, in one pass.
 fn times_act_grad_colsum(d: &mut [f32], h: &[f32], slope: f32, out: &mut [f32]) {
     out.iter_mut().for_each(|v| *v = 0.0);

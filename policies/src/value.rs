@@ -145,8 +145,7 @@ impl ValueFunction for ValueNet {
         if self.backend != ForwardBackend::Fused {
             return Ok(None);
         }
-        let encoder =
-            (self.cfg.cond_dim() > 0).then(|| FlatEncoder::Continuous(self.cont.clone()));
+        let encoder = (self.cfg.cond_dim() > 0).then(|| FlatEncoder::Continuous(self.cont.clone()));
         self.trunk().flat_net(FlatContext {
             obs_dim: self.cfg.obs_dim,
             cond_dim: self.cfg.cond_dim(),

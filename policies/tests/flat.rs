@@ -81,12 +81,22 @@ fn assert_close_grads(
             .ok_or_else(|| TestCaseError::fail(format!("no variable {name}")))?;
         let scale = w.iter().fold(1.0f32, |s, x| s.max(x.abs()));
         for (a, b) in g.iter().zip(w) {
-            prop_assert!((a - b).abs() <= 3e-5 * scale, "{}: grad {} vs {}", name, a, b);
+            prop_assert!(
+                (a - b).abs() <= 3e-5 * scale,
+                "{}: grad {} vs {}",
+                name,
+                a,
+                b
+            );
         }
     }
     // every variable has a segment
     for (name, _) in want {
-        prop_assert!(got.iter().any(|(n, _)| n == name), "variable {} has no segment", name);
+        prop_assert!(
+            got.iter().any(|(n, _)| n == name),
+            "variable {} has no segment",
+            name
+        );
     }
     Ok(())
 }

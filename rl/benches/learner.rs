@@ -142,8 +142,13 @@ fn main() -> anyhow::Result<()> {
     for (value_width, backends) in widths {
         for &backend in backends {
             let (policy, value) = nets(value_width, backend)?;
-            let macs = (OBS + COND) * 128 + 128 * 128 + 128 * ACT + COND * 256
-                + (OBS + COND) * value_width + value_width * value_width + value_width;
+            let macs = (OBS + COND) * 128
+                + 128 * 128
+                + 128 * ACT
+                + COND * 256
+                + (OBS + COND) * value_width
+                + value_width * value_width
+                + value_width;
             // forward 2 FLOP per MAC; backward about twice the forward.
             let flop = 6.0 * macs as f64;
             let (r, e) = trainer_rates(policy, value)?;
@@ -158,7 +163,10 @@ fn main() -> anyhow::Result<()> {
 }
 
 /// The recipe's networks: film*-c 2x128 policy and a 2x`value_width` value net, LeakyReLU(0.2).
-fn nets(value_width: usize, backend: ForwardBackend) -> anyhow::Result<(policies::Policy, policies::ValueNet)> {
+fn nets(
+    value_width: usize,
+    backend: ForwardBackend,
+) -> anyhow::Result<(policies::Policy, policies::ValueNet)> {
     let pcfg = policies::PolicyConfig {
         architecture: policies::Architecture::FilmStarC,
         obs_dim: OBS,

@@ -425,9 +425,13 @@ mod tests {
         assert_eq!(s.adapt(1e-5, 1.0), 1e-5);
         assert_eq!(s.adapt(9e-3, 0.0), 1e-2);
         assert_eq!(LrSchedule::Linear.adapt(3e-4, 1.0), 3e-4);
-        let cfg = PpoConfig::from_toml_str("lr_schedule = { adaptive-kl = { target_kl = 0.02 } }").unwrap();
+        let cfg = PpoConfig::from_toml_str("lr_schedule = { adaptive-kl = { target_kl = 0.02 } }")
+            .unwrap();
         assert_eq!(cfg.lr_schedule, LrSchedule::AdaptiveKl { target_kl: 0.02 });
         assert_eq!(cfg.lr_at(500, 1000), cfg.learning_rate);
-        assert!(PpoConfig::from_toml_str("lr_schedule = { adaptive-kl = { target_kl = -1.0 } }").is_err());
+        assert!(
+            PpoConfig::from_toml_str("lr_schedule = { adaptive-kl = { target_kl = -1.0 } }")
+                .is_err()
+        );
     }
 }

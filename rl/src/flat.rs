@@ -33,7 +33,12 @@ impl FlatNets {
     /// Matches the trainer's variable names (`policy.<name>`, `value.<name>`) to the
     /// segments of the two views. Errors unless every variable has exactly one segment of its
     /// size and every segment is used.
-    pub fn new(policy: FlatNet, value: FlatNet, var_names: &[String], var_lens: &[usize]) -> Result<Self> {
+    pub fn new(
+        policy: FlatNet,
+        value: FlatNet,
+        var_names: &[String],
+        var_lens: &[usize],
+    ) -> Result<Self> {
         let mut slots = Vec::with_capacity(var_names.len());
         let mut used = 0usize;
         for (name, &len) in var_names.iter().zip(var_lens) {
@@ -42,7 +47,9 @@ impl FlatNets {
             } else if let Some(s) = name.strip_prefix("value.") {
                 (Net::Value, s, value.segments())
             } else {
-                return Err(RlError::ShapeMismatch(format!("variable {name} has no network prefix")));
+                return Err(RlError::ShapeMismatch(format!(
+                    "variable {name} has no network prefix"
+                )));
             };
             let seg = segs.iter().find(|s| s.name == short).ok_or_else(|| {
                 RlError::ShapeMismatch(format!("the flat view has no segment for {name}"))
@@ -144,7 +151,11 @@ pub(crate) fn clip_global_norm(a: &mut [f32], b: &mut [f32], max_norm: f32) -> f
         // Eight partial sums in f64, so that the loop vectorizes and stays accurate.
         let mut acc = [0f64; 8];
         let chunks = g.chunks_exact(8);
-        let tail: f64 = chunks.remainder().iter().map(|&x| (x as f64) * (x as f64)).sum();
+        let tail: f64 = chunks
+            .remainder()
+            .iter()
+            .map(|&x| (x as f64) * (x as f64))
+            .sum();
         for c in chunks {
             for l in 0..8 {
                 acc[l] += (c[l] as f64) * (c[l] as f64);

@@ -1,7 +1,7 @@
 //! PPO (Schulman et al. 2017) for user-conditioned policies, over a tensor-free batched
 //! vector-environment trait.
 //!
-//! - [`env`]: the [`VecEnv`] trait any simulator implements (flat `f32` buffers, separate
+//! - [`env`](mod@env): the [`VecEnv`] trait any simulator implements (flat `f32` buffers, separate
 //!   `terminated` / `truncated`, same-step autoreset with final observations, per-env
 //!   conditioning).
 //! - [`Trainer`]: rollouts, [`gae::compute_gae`], the clipped surrogate ([`loss`]), AdamW with

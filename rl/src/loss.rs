@@ -110,6 +110,20 @@ pub struct PpoCoefs {
     pub ent_coef: f32,
 }
 
+/// Where [`ppo_output_grads`] writes the gradients at the network outputs.
+///
+/// # Shapes
+/// `d_mean: (B, d)`, `d_log_std: (d,)`, `d_values: (B,)`
+#[derive(Debug)]
+pub struct PpoOutputGrads<'a> {
+    /// `dL/dmu`.
+    pub d_mean: &'a mut [f32],
+    /// `dL/d ln sigma`.
+    pub d_log_std: &'a mut [f32],
+    /// `dL/dV`.
+    pub d_values: &'a mut [f32],
+}
+
 /// The loss terms and statistics of one minibatch (from [`ppo_output_grads`]).
 #[derive(Clone, Copy, Debug, Default, PartialEq)]
 pub struct PpoTerms {
@@ -136,7 +150,10 @@ pub struct PpoTerms {
 ///   interval and the clipped term does not depend on it).
 ///
 /// The same function as the candle expressions above, differentiated by hand (checked against
-/// candle's autograd in the tests). Writes `d_mean (B, d)`, `d_log_std (d,)`, `d_values (B,)`.
+/// candle's autograd in the tests) into `g`.
+///
+/// # Shapes
+/// `mean: (B, d)`, `log_std: (d,)`, `values: (B,)`; `t` and `g` as their types say
 ///
 /// # Panics
 /// If the slices do not have the lengths of the shapes above.
@@ -146,10 +163,13 @@ pub fn ppo_output_grads(
     log_std: &[f32],
     values: &[f32],
     c: &PpoCoefs,
-    d_mean: &mut [f32],
-    d_log_std: &mut [f32],
-    d_values: &mut [f32],
+    g: PpoOutputGrads<'_>,
 ) -> PpoTerms {
+    let PpoOutputGrads {
+        d_mean,
+        d_log_std,
+        d_values,
+    } = g;
     let d = log_std.len();
     let bsz = t.old_logp.len();
     assert!(
@@ -203,8 +223,16 @@ pub fn ppo_output_grads(
         if (r - 1.0).abs() > c.clip {
             clipped += 1;
         }
-        let g = if unclipped_is_min { -a * r * inv_b } else { 0.0 };
-        for ((dm, gl), &is) in d_mean[row].iter_mut().zip(d_log_std.iter_mut()).zip(inv_sigma) {
+        let g = if unclipped_is_min {
+            -a * r * inv_b
+        } else {
+            0.0
+        };
+        for ((dm, gl), &is) in d_mean[row]
+            .iter_mut()
+            .zip(d_log_std.iter_mut())
+            .zip(inv_sigma)
+        {
             let z = *dm;
             *dm = g * z * is;
             *gl += g * (z * z - 1.0);
@@ -272,7 +300,6 @@ mod tests {
         assert_relative_eq!(loss, -0.275, epsilon = 1e-6);
     }
 
-
     fn rand_vec(rng: &mut rand_chacha::ChaCha8Rng, n: usize, s: f32) -> Vec<f32> {
         use rand::Rng;
         (0..n).map(|_| rng.gen_range(-s..s)).collect()
@@ -290,7 +317,10 @@ mod tests {
             let mean = rand_vec(&mut rng, bsz * d, 1.0);
             let ls = rand_vec(&mut rng, d, 0.5);
             let act = rand_vec(&mut rng, bsz * d, 1.5);
-            let old: Vec<f32> = rand_vec(&mut rng, bsz, 1.0).iter().map(|v| v - 3.0).collect();
+            let old: Vec<f32> = rand_vec(&mut rng, bsz, 1.0)
+                .iter()
+                .map(|v| v - 3.0)
+                .collect();
             let adv = rand_vec(&mut rng, bsz, 2.0);
             let val = rand_vec(&mut rng, bsz, 1.0);
             let old_val = rand_vec(&mut rng, bsz, 1.0);
@@ -309,7 +339,12 @@ mod tests {
                 returns: &ret,
             };
             let (mut dm, mut dls, mut dv) = (vec![0.0; bsz * d], vec![0.0; d], vec![0.0; bsz]);
-            let terms = ppo_output_grads(&t, &mean, &ls, &val, &c, &mut dm, &mut dls, &mut dv);
+            let grads = PpoOutputGrads {
+                d_mean: &mut dm,
+                d_log_std: &mut dls,
+                d_values: &mut dv,
+            };
+            let terms = ppo_output_grads(&t, &mean, &ls, &val, &c, grads);
 
             let dev = Device::Cpu;
             let mv = Var::from_slice(&mean, (bsz, d), &dev).unwrap();
@@ -328,16 +363,38 @@ mod tests {
             .unwrap();
             let ent = gaussian_entropy(lv.as_tensor()).unwrap();
             let loss = ((&pg + (&vl * 0.5).unwrap()).unwrap() - (ent * 0.01).unwrap()).unwrap();
-            assert_relative_eq!(pg.to_scalar::<f32>().unwrap() as f64, terms.policy_loss, epsilon = 1e-5);
-            assert_relative_eq!(vl.to_scalar::<f32>().unwrap() as f64, terms.value_loss, epsilon = 1e-5);
+            assert_relative_eq!(
+                pg.to_scalar::<f32>().unwrap() as f64,
+                terms.policy_loss,
+                epsilon = 1e-5
+            );
+            assert_relative_eq!(
+                vl.to_scalar::<f32>().unwrap() as f64,
+                terms.value_loss,
+                epsilon = 1e-5
+            );
             let r = ratio.to_vec1::<f32>().unwrap();
-            let kl = r.iter().map(|&x| (x as f64 - 1.0) - (x as f64).ln()).sum::<f64>() / bsz as f64;
+            let kl = r
+                .iter()
+                .map(|&x| (x as f64 - 1.0) - (x as f64).ln())
+                .sum::<f64>()
+                / bsz as f64;
             assert_relative_eq!(kl, terms.approx_kl, epsilon = 1e-5);
             let cf = r.iter().filter(|&&x| (x - 1.0).abs() > 0.2).count() as f64 / bsz as f64;
             assert_relative_eq!(cf, terms.clip_fraction);
-            assert!(terms.clip_fraction > 0.0 && terms.clip_fraction < 1.0, "both branches hit");
+            assert!(
+                terms.clip_fraction > 0.0 && terms.clip_fraction < 1.0,
+                "both branches hit"
+            );
             let g = loss.backward().unwrap();
-            let flat = |v: &Var| g.get(v.as_tensor()).unwrap().flatten_all().unwrap().to_vec1::<f32>().unwrap();
+            let flat = |v: &Var| {
+                g.get(v.as_tensor())
+                    .unwrap()
+                    .flatten_all()
+                    .unwrap()
+                    .to_vec1::<f32>()
+                    .unwrap()
+            };
             for (p, q) in flat(&mv).iter().zip(&dm) {
                 assert_relative_eq!(p, q, epsilon = 1e-5);
             }
@@ -349,7 +406,7 @@ mod tests {
                 assert_relative_eq!(p, q, epsilon = 1e-6);
             }
             if clip_vf.is_some() {
-                assert!(dv.iter().any(|&x| x == 0.0), "some values clipped");
+                assert!(dv.contains(&0.0), "some values clipped");
             }
         }
     }

@@ -18,7 +18,7 @@ use crate::flat::{clip_global_norm, FlatBuffers, FlatNets};
 use crate::gae::compute_gae;
 use crate::loss::{
     clipped_surrogate, gaussian_entropy, gaussian_log_prob, gaussian_log_prob_from_noise,
-    ppo_output_grads, value_loss, PpoCoefs, PpoTargets, PpoTerms,
+    ppo_output_grads, value_loss, PpoCoefs, PpoOutputGrads, PpoTargets, PpoTerms,
 };
 use crate::metrics::{MetricsWriter, UpdateMetrics};
 use crate::normalize::{RewardScaler, RunningMeanStd};
@@ -340,7 +340,8 @@ impl<P: ConditionedPolicy, V: ValueFunction> Trainer<P, V> {
         Ok(summary)
     }
 
-    /// Whether updates run on raw buffers ([`crate::flat`]): both networks give a flat view.
+    /// Whether updates run on raw buffers (see the crate docs): both networks give a flat view
+    /// (`policies::flat::FlatNet`).
     /// Otherwise they run through candle's autograd.
     pub fn uses_flat_path(&self) -> Result<bool> {
         Ok(self.flat_nets()?.is_some())
@@ -423,7 +424,15 @@ impl<P: ConditionedPolicy, V: ValueFunction> Trainer<P, V> {
             match nets {
                 // The value of every step is computed after the rollout, in one batch.
                 Some(nets) => {
-                    flat_forward(&nets.policy, obs, cond, n, &mut fb.step_p, &mut fb.ws_p, &mut mean);
+                    flat_forward(
+                        &nets.policy,
+                        obs,
+                        cond,
+                        n,
+                        &mut fb.step_p,
+                        &mut fb.ws_p,
+                        &mut mean,
+                    );
                     values.clear();
                     values.resize(n, 0.0);
                 }
@@ -581,7 +590,15 @@ impl<P: ConditionedPolicy, V: ValueFunction> Trainer<P, V> {
         let mut out = Vec::with_capacity(rows);
         match nets {
             Some(nets) => {
-                flat_forward(&nets.value, obs, cond, rows, &mut fb.step_v, &mut fb.ws_v, &mut out);
+                flat_forward(
+                    &nets.value,
+                    obs,
+                    cond,
+                    rows,
+                    &mut fb.step_v,
+                    &mut fb.ws_v,
+                    &mut out,
+                );
             }
             None => {
                 out = self
@@ -612,7 +629,10 @@ impl<P: ConditionedPolicy, V: ValueFunction> Trainer<P, V> {
         let log_std_range = nets.policy.log_std_range().ok_or_else(|| {
             RlError::ShapeMismatch("the policy's flat view carries no log_std".into())
         })?;
-        if log_std_range.len() != ad || nets.policy.output_dim() != ad || nets.value.output_dim() != 1 {
+        if log_std_range.len() != ad
+            || nets.policy.output_dim() != ad
+            || nets.value.output_dim() != 1
+        {
             return Err(RlError::ShapeMismatch(format!(
                 "flat views: policy output {} / log_std {} / value output {}, expected {ad} / {ad} / 1",
                 nets.policy.output_dim(),
@@ -621,7 +641,8 @@ impl<P: ConditionedPolicy, V: ValueFunction> Trainer<P, V> {
             )));
         }
         fb.load_moments(nets, &self.opt.m, &self.opt.v);
-        nets.policy.prepare(&buf.obs, &buf.cond, batch, &mut fb.full_p);
+        nets.policy
+            .prepare(&buf.obs, &buf.cond, batch, &mut fb.full_p);
         // `fb.full_v` holds the value inputs of this rollout (prepared by `rollout`).
         if fb.full_v.rows != batch {
             return Err(RlError::ShapeMismatch(format!(
@@ -661,9 +682,11 @@ impl<P: ConditionedPolicy, V: ValueFunction> Trainer<P, V> {
                     &nets.policy.params()[log_std_range.clone()],
                     values,
                     &coefs,
-                    &mut fb.d_mean,
-                    &mut fb.d_log_std,
-                    &mut fb.d_values,
+                    PpoOutputGrads {
+                        d_mean: &mut fb.d_mean,
+                        d_log_std: &mut fb.d_log_std,
+                        d_values: &mut fb.d_values,
+                    },
                 );
                 if let Some(t) = self.cfg.target_kl {
                     if terms.approx_kl > 1.5 * t as f64 {

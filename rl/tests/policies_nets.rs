@@ -222,8 +222,7 @@ fn flat_path_resume_equals_uninterrupted() {
         a.train(&mut env2, total, &opts).unwrap();
         let mut env3 = PointEnv::new(4);
         let (p, v) = arch_nets(Architecture::FilmStarC, ForwardBackend::Fused, 40);
-        let mut b =
-            Trainer::resume(&dir.path().join(CHECKPOINT_FILE), p, v, env3.spec()).unwrap();
+        let mut b = Trainer::resume(&dir.path().join(CHECKPOINT_FILE), p, v, env3.spec()).unwrap();
         assert!(b.uses_flat_path().unwrap());
         b.train(&mut env3, total, &TrainOptions::default()).unwrap();
         assert_eq!(
@@ -253,7 +252,8 @@ fn flat_path_is_bit_identical_for_any_thread_count() {
                 ..cfg()
             };
             let mut t = Trainer::new(c, p, v, env.spec(), 11).unwrap();
-            t.train(&mut env, 2 * 2048, &TrainOptions::default()).unwrap();
+            t.train(&mut env, 2 * 2048, &TrainOptions::default())
+                .unwrap();
             weights(t.policy(), t.value())
         })
     };
