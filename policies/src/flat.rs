@@ -32,7 +32,7 @@ use std::ops::Range;
 use candle_core::{Result, Tensor, Var};
 use film::{ContinuousEncoder, OneHotEncoder};
 
-use crate::fused::{packed_len, FusedMlp, MlpGrads, Workspace};
+use crate::fused::{packed_len, transpose_into, FusedMlp, MlpGrads, Workspace};
 
 /// The conditioning encoding of a [`FlatNet`].
 #[derive(Debug, Clone)]
@@ -92,12 +92,7 @@ impl ParamSegment {
     /// `packed` (the segment's own range, `len()` elements).
     pub fn var_to_packed(&self, var: &[f32], packed: &mut [f32]) {
         if self.transposed {
-            let (r, c) = (self.var_dims[0], self.var_dims[1]);
-            for i in 0..r {
-                for j in 0..c {
-                    packed[j * r + i] = var[i * c + j];
-                }
-            }
+            transpose_into(var, self.var_dims[0], self.var_dims[1], packed);
         } else {
             packed.copy_from_slice(var);
         }
@@ -106,12 +101,8 @@ impl ParamSegment {
     /// The inverse of [`ParamSegment::var_to_packed`].
     pub fn packed_to_var(&self, packed: &[f32], var: &mut [f32]) {
         if self.transposed {
-            let (r, c) = (self.var_dims[0], self.var_dims[1]);
-            for i in 0..r {
-                for j in 0..c {
-                    var[i * c + j] = packed[j * r + i];
-                }
-            }
+            // The packed copy is `(cols, rows)`: transposing it back gives the variable.
+            transpose_into(packed, self.var_dims[1], self.var_dims[0], var);
         } else {
             var.copy_from_slice(packed);
         }

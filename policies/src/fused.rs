@@ -217,6 +217,11 @@ fn axpy(y: &mut [f32], alpha: f32, x: &[f32]) {
 /// `dst (cols, rows) = src (rows, cols)^T`, both row-major.
 fn transpose(src: &[f32], rows: usize, cols: usize, dst: &mut Vec<f32>) {
     dst.resize(rows * cols, 0.0);
+    transpose_into(src, rows, cols, dst);
+}
+
+/// [`transpose`] into a slice of exactly `rows * cols` elements.
+pub(crate) fn transpose_into(src: &[f32], rows: usize, cols: usize, dst: &mut [f32]) {
     for r in 0..rows {
         for c in 0..cols {
             dst[c * rows + r] = src[r * cols + c];

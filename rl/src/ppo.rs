@@ -433,8 +433,6 @@ impl<P: ConditionedPolicy, V: ValueFunction> Trainer<P, V> {
                         &mut fb.ws_p,
                         &mut mean,
                     );
-                    values.clear();
-                    values.resize(n, 0.0);
                 }
                 None => {
                     let obs_t = Self::tensor2(obs, n, obs_dim)?;
@@ -445,10 +443,10 @@ impl<P: ConditionedPolicy, V: ValueFunction> Trainer<P, V> {
                         .flatten_all()?
                         .to_vec1::<f32>()?;
                     values = self.value.value(&obs_t, &cond_t)?.to_vec1::<f32>()?;
+                    check_len("value", values.len(), n)?;
                 }
             }
             check_len("policy mean", mean.len(), n * ad)?;
-            check_len("value", values.len(), n)?;
             buf.obs.extend_from_slice(obs);
             buf.cond.extend_from_slice(cond);
             for i in 0..n {
@@ -459,7 +457,10 @@ impl<P: ConditionedPolicy, V: ValueFunction> Trainer<P, V> {
                 buf.logp.push(gaussian_log_prob_from_noise(&z, &log_std));
             }
             buf.actions.extend_from_slice(&actions);
-            buf.values.extend_from_slice(&values);
+            if nets.is_none() {
+                // (the flat path values the whole rollout after the loop)
+                buf.values.extend_from_slice(&values);
+            }
             env.step(&actions);
             let rewards = env.rewards();
             let term = env.terminated();
