@@ -4,8 +4,22 @@
 //! quadrotor, so the join lives here. The two crates use the same flat-buffer layout and
 //! same-step autoreset semantics; this adapter only forwards, and converts episode records.
 
-use quadsim::RaceVecEnv;
-use rl::{EnvSpec, EpisodeInfo, VecEnv};
+use bincode::Options;
+use quadsim::{RaceVecEnv, RaceVecEnvSnapshot};
+use rl::{EnvSpec, EnvStateError, EpisodeInfo, VecEnv};
+
+/// Largest env state accepted by [`RlRaceEnv::load_state`] (bytes): far above what any
+/// sensible vector env saves (about 50 kB per env at the default 32 states per reset buffer
+/// on a 10-gate track), and a bound on what a corrupted length field can make bincode
+/// allocate.
+const MAX_ENV_STATE_BYTES: u64 = 1 << 30;
+
+/// The binary format of the env state: bincode (fixed-width integers, `f64` bit-exact).
+fn state_codec() -> impl Options {
+    bincode::DefaultOptions::new()
+        .with_fixint_encoding()
+        .with_limit(MAX_ENV_STATE_BYTES)
+}
 
 /// A [`RaceVecEnv`] implementing [`rl::VecEnv`].
 #[derive(Debug)]
@@ -109,5 +123,20 @@ impl VecEnv for RlRaceEnv {
     }
     fn episode_infos(&self) -> &[EpisodeInfo] {
         &self.infos
+    }
+    /// The simulator's [`RaceVecEnv::snapshot`] (every env's state and random streams), so a
+    /// resumed training run continues exactly.
+    fn save_state(&self) -> Option<Vec<u8>> {
+        state_codec().serialize(&self.inner.snapshot()).ok()
+    }
+    fn load_state(&mut self, state: &[u8]) -> Result<(), EnvStateError> {
+        let snap: RaceVecEnvSnapshot = state_codec()
+            .deserialize(state)
+            .map_err(|e| EnvStateError(format!("unreadable racing env state: {e}")))?;
+        self.inner
+            .restore(&snap)
+            .map_err(|e| EnvStateError(e.to_string()))?;
+        self.infos.clear();
+        Ok(())
     }
 }

@@ -25,9 +25,13 @@ use crate::error::{
     check_finite, check_finite_slice, check_non_negative, check_positive, invalid, Result,
 };
 use crate::params::QuadParams;
+use crate::perturb::{ModelError, ObservationNoise, Randomization};
 use crate::track::{BuiltinTrack, Track};
 use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};
+
+/// Largest total command latency accepted (physics steps).
+pub const MAX_LATENCY_STEPS: usize = 100_000;
 
 /// Where the track comes from.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -318,6 +322,18 @@ pub struct EnvConfig {
     pub camera_axis_body: [f64; 3],
     /// Resets.
     pub reset: ResetConfig,
+    /// Command latency (physics steps, so 20 = 20 ms at the default `physics_dt`): the
+    /// policy's command reaches the rate controller this much later ([`crate::perturb`]).
+    /// Default 0. At most 100000.
+    pub action_latency_steps: usize,
+    /// Observation noise ([`crate::perturb`]). Default off.
+    pub observation_noise: ObservationNoise,
+    /// Fixed difference between the simulated plant and `params`, the model the controller
+    /// and the action mapping use ([`crate::perturb`]). Default none.
+    pub model_error: ModelError,
+    /// Per-episode domain randomization of the plant and the latency ([`crate::perturb`]).
+    /// Default off.
+    pub randomization: Randomization,
 }
 
 impl Default for EnvConfig {
@@ -335,6 +351,10 @@ impl Default for EnvConfig {
             miss_radius: 5.0,
             camera_axis_body: [1.0, 0.0, 0.0],
             reset: ResetConfig::default(),
+            action_latency_steps: 0,
+            observation_noise: ObservationNoise::default(),
+            model_error: ModelError::default(),
+            randomization: Randomization::default(),
         }
     }
 }
@@ -363,6 +383,16 @@ impl EnvConfig {
         }
         c.validate()?;
         Ok(c)
+    }
+
+    /// The configuration without training-only randomization (the per-episode plant and
+    /// latency draws); model error, fixed latency and observation noise are kept. What an
+    /// evaluation of a policy trained with randomization should fly.
+    pub fn without_randomization(&self) -> Self {
+        Self {
+            randomization: Randomization::default(),
+            ..self.clone()
+        }
     }
 
     /// Number of physics steps per policy step, `round(1 / (policy_rate_hz * physics_dt))`.
@@ -423,11 +453,25 @@ impl EnvConfig {
         check_non_negative("reset.velocity_noise", s.velocity_noise)?;
         check_non_negative("reset.attitude_noise", s.attitude_noise)?;
         check_non_negative("reset.rate_noise", s.rate_noise)?;
+        let max_latency = self.action_latency_steps + self.randomization.action_latency_steps[1];
+        if max_latency > MAX_LATENCY_STEPS {
+            return Err(invalid(
+                "action_latency_steps",
+                format!(
+                    "total latency (fixed + randomized maximum) must be at most \
+                     {MAX_LATENCY_STEPS} physics steps, got {max_latency}"
+                ),
+            ));
+        }
+        self.observation_noise
+            .validate()
+            .map_err(|e| prefix(e, "observation_noise."))?;
+        crate::perturb::validate_plants(&self.params, &self.model_error, &self.randomization)?;
         Ok(())
     }
 }
 
-fn prefix(e: crate::QuadsimError, p: &str) -> crate::QuadsimError {
+pub(crate) fn prefix(e: crate::QuadsimError, p: &str) -> crate::QuadsimError {
     match e {
         crate::QuadsimError::InvalidValue { field, reason } => crate::QuadsimError::InvalidValue {
             field: format!("{p}{field}"),

@@ -26,7 +26,7 @@ use crate::residual::{ResidualCoeffs, ResidualTerms};
 use nalgebra::{Matrix3x4, Quaternion, Vector3, Vector4};
 
 /// The 17-dimensional quadrotor state (also used for its time derivative).
-#[derive(Clone, Copy, Debug, PartialEq)]
+#[derive(Clone, Copy, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct QuadState {
     /// World position `p` (m).
     pub pos_world: Vector3<f64>,
@@ -133,6 +133,22 @@ impl Quadrotor {
     /// Validates `params` and precomputes the model.
     pub fn new(params: QuadParams) -> Result<Self> {
         params.validate()?;
+        let controller = RateController::new(&params);
+        Ok(Self::build(params, controller))
+    }
+
+    /// A plant whose rate controller was built for other parameters: the rigid body,
+    /// motors and residual follow `plant`, the controller (gains, inertia, mass, allocation)
+    /// follows `controller_model`. This is a robot whose model is wrong
+    /// ([`crate::perturb`]). Both are validated.
+    pub fn with_controller_model(plant: QuadParams, controller_model: &QuadParams) -> Result<Self> {
+        plant.validate()?;
+        controller_model.validate()?;
+        Ok(Self::build(plant, RateController::new(controller_model)))
+    }
+
+    /// Builds without validating (the caller has validated `params`, or a range containing it).
+    pub(crate) fn build(params: QuadParams, controller: RateController) -> Self {
         let j = Vector3::from(params.inertia);
         let mut torque_map = Matrix3x4::zeros();
         for i in 0..4 {
@@ -141,7 +157,7 @@ impl Quadrotor {
             torque_map[(1, i)] = -r[0];
             torque_map[(2, i)] = params.kappa * params.rotor_yaw_signs[i];
         }
-        Ok(Self {
+        Self {
             mass_inv: 1.0 / params.mass,
             inertia: j,
             inertia_inv: j.map(|x| 1.0 / x),
@@ -153,9 +169,9 @@ impl Quadrotor {
             omega_max: params.motor_omega_max,
             residual_terms: params.residual.active_terms(),
             residual: params.residual.clone(),
-            controller: RateController::new(&params),
+            controller,
             params,
-        })
+        }
     }
 
     /// The parameters this model was built from.

@@ -69,6 +69,49 @@ impl ResidualCoeffs {
         }
     }
 
+    /// Every coefficient equal to `x` (e.g. a set of factors for [`Self::scaled_by`]).
+    pub fn filled(x: f64) -> Self {
+        Self {
+            fx: [x; 5],
+            fy: [x; 5],
+            fz: [x; 10],
+            tx: [x; 3],
+            ty: [x; 3],
+            tz: [x; 3],
+        }
+    }
+
+    /// Calls `f` on every coefficient, rows in the order `fx, fy, fz, tx, ty, tz`.
+    pub fn for_each_mut(&mut self, mut f: impl FnMut(&mut f64)) {
+        for row in [
+            &mut self.fx[..],
+            &mut self.fy[..],
+            &mut self.fz[..],
+            &mut self.tx[..],
+            &mut self.ty[..],
+            &mut self.tz[..],
+        ] {
+            row.iter_mut().for_each(&mut f);
+        }
+    }
+
+    /// The coefficients multiplied elementwise by `factors`.
+    pub fn scaled_by(&self, factors: &Self) -> Self {
+        let mul = |a: &[f64], b: &[f64], out: &mut [f64]| {
+            for ((o, x), s) in out.iter_mut().zip(a).zip(b) {
+                *o = x * s;
+            }
+        };
+        let mut r = self.clone();
+        mul(&self.fx, &factors.fx, &mut r.fx);
+        mul(&self.fy, &factors.fy, &mut r.fy);
+        mul(&self.fz, &factors.fz, &mut r.fz);
+        mul(&self.tx, &factors.tx, &mut r.tx);
+        mul(&self.ty, &factors.ty, &mut r.ty);
+        mul(&self.tz, &factors.tz, &mut r.tz);
+        r
+    }
+
     /// Rejects NaN / infinite coefficients.
     pub fn validate(&self) -> Result<()> {
         check_finite_slice("residual.fx", &self.fx)?;

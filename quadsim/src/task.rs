@@ -19,14 +19,23 @@ use crate::conditioning::{
     uniform, Conditioning, ConditioningConfig, ConditioningKind, ConditioningSampling,
 };
 use crate::config::{EnvConfig, GateEncoding, ObsFrame, RewardConfig, ThrustLimitMode, Toggle};
+use crate::control::RateController;
 use crate::dynamics::{QuadState, Quadrotor};
-use crate::error::{QuadsimError, Result};
+use crate::error::{invalid, QuadsimError, Result};
 use crate::math::{quat_from_axis_angle, quat_from_yaw, rotate, rotate_inv, rotation_matrix};
+use crate::perturb::PlantFactors;
 use crate::track::{Crossing, GateGeom, Track};
 use nalgebra::{Vector3, Vector4};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
+use rand_distr::StandardNormal;
+use serde::{Deserialize, Serialize};
+use std::collections::VecDeque;
 use std::sync::Arc;
+
+/// Salt of the seed of each env's second random stream (observation noise and domain
+/// randomization), so that switching those on leaves the other random draws as they were.
+const AUX_SEED_SALT: u64 = 0x6E6F_6973_655F_646F;
 
 /// Why an episode terminated.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -71,7 +80,12 @@ pub struct StepResult {
 #[derive(Debug)]
 pub struct EnvShared {
     cfg: EnvConfig,
+    /// The plant with the fixed model error and the model's controller: every episode's
+    /// vehicle when randomization is off.
     quad: Quadrotor,
+    plant0: PlantFactors,
+    randomize: bool,
+    noisy: bool,
     track: Track,
     gates: Vec<GateGeom>,
     substeps: usize,
@@ -89,7 +103,9 @@ impl EnvShared {
     pub fn new(cfg: EnvConfig) -> Result<Self> {
         cfg.validate()?;
         let track = cfg.track.load()?;
-        let quad = Quadrotor::new(cfg.params.clone())?;
+        let plant0 = PlantFactors::from_model_error(&cfg.model_error);
+        let (plant, ctrl) = plant0.apply(&cfg.params);
+        let quad = Quadrotor::with_controller_model(plant, &ctrl)?;
         let gates = track.gates.iter().map(GateGeom::new).collect();
         let axis = Vector3::from(cfg.camera_axis_body).normalize();
         Ok(Self {
@@ -101,6 +117,9 @@ impl EnvShared {
             obs_dim: cfg.observation.dim(),
             cond_dim: cfg.conditioning.kind.dim(),
             a_max: (2.0 * (cfg.params.c_max() + cfg.params.gravity)).max(500.0),
+            randomize: cfg.randomization.is_active(),
+            noisy: cfg.observation_noise.is_active(),
+            plant0,
             quad,
             track,
             gates,
@@ -110,7 +129,7 @@ impl EnvShared {
 }
 
 /// A fixed-capacity ring buffer of states.
-#[derive(Clone, Debug)]
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 struct StateRing {
     items: Vec<QuadState>,
     next: usize,
@@ -128,10 +147,36 @@ impl StateRing {
     }
 }
 
+/// A body-rate command as the controller receives it: mass-normalized thrust (m/s^2) and
+/// rate set-point (rad/s).
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+struct Command {
+    c: f64,
+    omega_ref: Vector3<f64>,
+}
+
+/// One draw of the observation noise ([`crate::perturb`]): position (m), body velocity
+/// (m/s), attitude axis-angle (rad), body rates (rad/s).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Serialize, Deserialize)]
+struct NoiseDraw {
+    position: Vector3<f64>,
+    velocity: Vector3<f64>,
+    attitude: Vector3<f64>,
+    body_rates: Vector3<f64>,
+}
+
 /// One racing environment. See the module docs.
 #[derive(Clone, Debug)]
 pub struct RaceEnv {
     sh: Arc<EnvShared>,
+    /// This episode's vehicle (the shared one unless randomized).
+    quad: Quadrotor,
+    plant: PlantFactors,
+    latency: usize,
+    /// Commands of the last policy steps, newest last (only with latency).
+    commands: VecDeque<Command>,
+    noise: NoiseDraw,
+    aux_rng: ChaCha8Rng,
     state: QuadState,
     time: f64,
     steps: u32,
@@ -162,6 +207,12 @@ impl RaceEnv {
     pub fn from_shared(sh: Arc<EnvShared>, seed: u64, stream: u64) -> Self {
         let hover = sh.cfg.params.hover_motor_speed();
         let mut env = Self {
+            quad: sh.quad.clone(),
+            plant: sh.plant0.clone(),
+            latency: sh.cfg.action_latency_steps,
+            commands: VecDeque::new(),
+            noise: NoiseDraw::default(),
+            aux_rng: ChaCha8Rng::seed_from_u64(seed ^ AUX_SEED_SALT),
             state: QuadState::at_rest(Vector3::zeros(), hover),
             time: 0.0,
             steps: 0,
@@ -201,6 +252,9 @@ impl RaceEnv {
         let mut rng = ChaCha8Rng::seed_from_u64(seed);
         rng.set_stream(stream);
         self.rng = rng;
+        let mut aux = ChaCha8Rng::seed_from_u64(seed ^ AUX_SEED_SALT);
+        aux.set_stream(stream);
+        self.aux_rng = aux;
         self.seed_buffers();
         self.reset_episode();
     }
@@ -302,6 +356,18 @@ impl RaceEnv {
     }
 
     fn begin_episode(&mut self, s: QuadState, gate: usize) {
+        if self.sh.randomize {
+            self.draw_plant();
+        }
+        if self.latency > 0 {
+            let hover = Command {
+                c: self.sh.cfg.params.gravity,
+                omega_ref: Vector3::zeros(),
+            };
+            self.commands.clear();
+            self.commands
+                .extend(std::iter::repeat(hover).take(self.command_capacity()));
+        }
         self.state = s;
         self.time = 0.0;
         self.steps = 0;
@@ -316,6 +382,54 @@ impl RaceEnv {
         self.episode_return = 0.0;
         self.done = false;
         self.heading_error = self.compute_heading_error();
+        self.draw_noise();
+    }
+
+    /// Draws this episode's plant and latency from the randomization ranges.
+    fn draw_plant(&mut self) {
+        let cfg = &self.sh.cfg;
+        let r = &cfg.randomization;
+        self.plant = PlantFactors::sample(&cfg.model_error, r, &mut self.aux_rng);
+        let [lo, hi] = r.action_latency_steps;
+        let extra = if lo == hi {
+            lo
+        } else {
+            self.aux_rng.gen_range(lo..=hi)
+        };
+        self.latency = cfg.action_latency_steps + extra;
+        self.rebuild_quad();
+    }
+
+    fn rebuild_quad(&mut self) {
+        let (plant, ctrl) = self.plant.apply(&self.sh.cfg.params);
+        // validated for every factor in the ranges by EnvConfig::validate
+        self.quad = Quadrotor::build(plant, RateController::new(&ctrl));
+    }
+
+    /// Commands kept for the latency pipeline: the oldest one still needed is
+    /// `ceil(latency / substeps)` policy steps old.
+    fn command_capacity(&self) -> usize {
+        self.latency / self.sh.substeps + 2
+    }
+
+    fn draw_noise(&mut self) {
+        if !self.sh.noisy {
+            return;
+        }
+        let n = self.sh.cfg.observation_noise;
+        let rng = &mut self.aux_rng;
+        let mut v = |sd: f64| {
+            if sd == 0.0 {
+                return Vector3::zeros();
+            }
+            Vector3::from_fn(|_, _| sd * rng.sample::<f64, _>(StandardNormal))
+        };
+        self.noise = NoiseDraw {
+            position: v(n.position),
+            velocity: v(n.velocity),
+            attitude: v(n.attitude),
+            body_rates: v(n.body_rates),
+        };
     }
 
     /// Applies one action (policy step). See the module docs. After an episode ended the
@@ -328,7 +442,7 @@ impl RaceEnv {
         let cfg = &sh.cfg;
         let a = action.map(|x| if x.is_nan() { 0.0 } else { x.clamp(-1.0, 1.0) });
         let c_req = (a[0] as f64 + 1.0) * 0.5 * sh.c_max;
-        let rate_max = sh.quad.controller().rate_max();
+        let rate_max = self.quad.controller().rate_max();
         let w_ref = Vector3::new(
             a[1] as f64 * rate_max.x,
             a[2] as f64 * rate_max.y,
@@ -365,9 +479,30 @@ impl RaceEnv {
                 }
             }
         }
-        for _ in 0..sh.substeps {
+        if self.latency > 0 {
+            self.commands.push_back(Command {
+                c: c_app,
+                omega_ref: w_ref,
+            });
+            if self.commands.len() > self.command_capacity() {
+                self.commands.pop_front();
+            }
+        }
+        for j in 0..sh.substeps {
             let p0 = self.state.pos_world;
-            sh.quad.step_ctbr(&mut self.state, c_app, &w_ref, sh.dt);
+            if self.latency == 0 {
+                self.quad.step_ctbr(&mut self.state, c_app, &w_ref, sh.dt);
+            } else {
+                // the command issued `age` policy steps ago is the one due at tick j
+                let age = if j >= self.latency {
+                    0
+                } else {
+                    (self.latency - j).div_ceil(sh.substeps)
+                };
+                let cmd = self.commands[self.commands.len() - 1 - age];
+                self.quad
+                    .step_ctbr(&mut self.state, cmd.c, &cmd.omega_ref, sh.dt);
+            }
             let t0 = self.time;
             self.time += sh.dt;
             let p1 = self.state.pos_world;
@@ -461,6 +596,7 @@ impl RaceEnv {
         self.c_requested = c_req;
         self.episode_return += reward;
         self.done = terminated || truncated;
+        self.draw_noise();
         StepResult {
             reward: reward as f32,
             terminated,
@@ -492,7 +628,7 @@ impl RaceEnv {
     /// `out`: `obs_dim`.
     pub fn write_observation(&self, out: &mut [f32]) {
         let o = &self.sh.cfg.observation;
-        let s = &self.state;
+        let s = &self.observed_state();
         let q = &s.q_world_body;
         let mut k = 0;
         let mut put = |out: &mut [f32], v: f64| {
@@ -502,7 +638,7 @@ impl RaceEnv {
         for i in 0..3 {
             put(out, s.pos_world[i]);
         }
-        let vb = rotate_inv(q, &s.vel_world);
+        let vb = rotate_inv(q, &s.vel_world) + self.noise.velocity;
         for i in 0..3 {
             put(out, vb[i]);
         }
@@ -560,6 +696,21 @@ impl RaceEnv {
             }
         }
         debug_assert_eq!(k, self.sh.obs_dim);
+    }
+
+    /// The state estimate the observation is computed from: the true state with this step's
+    /// observation noise on position, attitude and body rates (the body-velocity noise is
+    /// added in the body frame by [`Self::write_observation`]).
+    fn observed_state(&self) -> QuadState {
+        let mut s = self.state;
+        if self.sh.noisy {
+            let n = &self.noise;
+            s.pos_world += n.position;
+            s.q_world_body *= quat_from_axis_angle(&n.attitude);
+            crate::math::normalize(&mut s.q_world_body);
+            s.omega_body += n.body_rates;
+        }
+        s
     }
 
     /// The observation as a new vector (convenience; [`Self::write_observation`] does not allocate).
@@ -672,9 +823,11 @@ impl RaceEnv {
     pub fn config(&self) -> &EnvConfig {
         &self.sh.cfg
     }
-    /// The quadrotor model.
+    /// The vehicle flown in this episode: the plant (the model times this episode's
+    /// [`PlantFactors`]) with its rate controller. The plain model when no model error or
+    /// randomization is configured.
     pub fn quadrotor(&self) -> &Quadrotor {
-        &self.sh.quad
+        &self.quad
     }
     /// Maximum mass-normalized thrust `c_max` (m/s^2).
     pub fn c_max(&self) -> f64 {
@@ -696,6 +849,120 @@ impl RaceEnv {
     pub fn motor_speeds(&self) -> Vector4<f64> {
         self.state.motor_speeds
     }
+    /// This episode's plant factors ([`crate::perturb`]).
+    pub fn plant_factors(&self) -> &PlantFactors {
+        &self.plant
+    }
+    /// This episode's command latency (physics steps).
+    pub fn action_latency_steps(&self) -> usize {
+        self.latency
+    }
+
+    /// Everything that changes while the env runs (vehicle state, episode bookkeeping, both
+    /// random streams, reset buffers, this episode's plant, latency pipeline and noise
+    /// draw), for an exact resume: [`Self::restore`] on an env built from the same config
+    /// continues bit for bit.
+    pub fn snapshot(&self) -> RaceEnvSnapshot {
+        RaceEnvSnapshot {
+            state: self.state,
+            time: self.time,
+            steps: self.steps,
+            next_gate: self.next_gate,
+            d_prev: self.d_prev,
+            prev_action: self.prev_action,
+            c_applied: self.c_applied,
+            c_requested: self.c_requested,
+            heading_error: self.heading_error,
+            twr: self.cond.twr,
+            view_offset_deg: self.cond.view_offset_deg,
+            sampling: self.sampling,
+            rng: self.rng.clone(),
+            aux_rng: self.aux_rng.clone(),
+            buffers: self.buffers.clone(),
+            lap_times: self.lap_times.clone(),
+            last_gate0_time: self.last_gate0_time,
+            gates_passed: self.gates_passed,
+            episode_return: self.episode_return,
+            done: self.done,
+            plant: self.plant.clone(),
+            latency: self.latency,
+            commands: self.commands.iter().copied().collect(),
+            noise: self.noise,
+        }
+    }
+
+    /// Restores a [`Self::snapshot`]; errors (and leaves `self` unchanged) if it does not
+    /// fit this env's config (gate count, buffer capacity, latency pipeline).
+    pub fn restore(&mut self, snap: &RaceEnvSnapshot) -> Result<()> {
+        let bad = |why: String| invalid("env state", why);
+        let gates = self.sh.gates.len();
+        if snap.buffers.len() != gates || snap.next_gate >= gates {
+            return Err(bad(format!(
+                "saved for a track with {} gates (next gate {}), this track has {gates}",
+                snap.buffers.len(),
+                snap.next_gate
+            )));
+        }
+        let cap = self.sh.cfg.reset.buffer_size;
+        if let Some(b) = snap
+            .buffers
+            .iter()
+            .find(|b| b.cap != cap || b.items.is_empty() || b.items.len() > cap || b.next >= cap)
+        {
+            return Err(bad(format!(
+                "a reset buffer of capacity {} with {} states, this config's capacity is {cap}",
+                b.cap,
+                b.items.len()
+            )));
+        }
+        let want = if snap.latency > 0 {
+            snap.latency / self.sh.substeps + 2
+        } else {
+            0
+        };
+        if snap.commands.len() != want {
+            return Err(bad(format!(
+                "{} queued commands for a latency of {} steps (expected {want})",
+                snap.commands.len(),
+                snap.latency
+            )));
+        }
+        let old_plant = std::mem::replace(&mut self.plant, snap.plant.clone());
+        if self.plant != old_plant {
+            let (plant, ctrl) = self.plant.apply(&self.sh.cfg.params);
+            if let Err(e) = plant.validate().and_then(|_| ctrl.validate()) {
+                self.plant = old_plant;
+                return Err(bad(format!("its plant is not valid: {e}")));
+            }
+            self.rebuild_quad();
+        }
+        self.state = snap.state;
+        self.time = snap.time;
+        self.steps = snap.steps;
+        self.next_gate = snap.next_gate;
+        self.d_prev = snap.d_prev;
+        self.prev_action = snap.prev_action;
+        self.c_applied = snap.c_applied;
+        self.c_requested = snap.c_requested;
+        self.heading_error = snap.heading_error;
+        self.cond = Conditioning {
+            twr: snap.twr,
+            view_offset_deg: snap.view_offset_deg,
+        };
+        self.sampling = snap.sampling;
+        self.rng = snap.rng.clone();
+        self.aux_rng = snap.aux_rng.clone();
+        self.buffers = snap.buffers.clone();
+        self.lap_times = snap.lap_times.clone();
+        self.last_gate0_time = snap.last_gate0_time;
+        self.gates_passed = snap.gates_passed;
+        self.episode_return = snap.episode_return;
+        self.done = snap.done;
+        self.latency = snap.latency;
+        self.commands = snap.commands.iter().copied().collect();
+        self.noise = snap.noise;
+        Ok(())
+    }
 
     /// Steps with an action slice, checking its length.
     pub fn try_step(&mut self, action: &[f32]) -> Result<StepResult> {
@@ -706,6 +973,36 @@ impl RaceEnv {
         })?;
         Ok(self.step(&a))
     }
+}
+
+/// The mutable state of a [`RaceEnv`] ([`RaceEnv::snapshot`]); serde-serializable, fields
+/// private.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct RaceEnvSnapshot {
+    state: QuadState,
+    time: f64,
+    steps: u32,
+    next_gate: usize,
+    d_prev: f64,
+    prev_action: [f32; 4],
+    c_applied: f64,
+    c_requested: f64,
+    heading_error: f64,
+    twr: f64,
+    view_offset_deg: f64,
+    sampling: ConditioningSampling,
+    rng: ChaCha8Rng,
+    aux_rng: ChaCha8Rng,
+    buffers: Vec<StateRing>,
+    lap_times: Vec<f64>,
+    last_gate0_time: Option<f64>,
+    gates_passed: u32,
+    episode_return: f64,
+    done: bool,
+    plant: PlantFactors,
+    latency: usize,
+    commands: Vec<Command>,
+    noise: NoiseDraw,
 }
 
 fn clamp_into_box(track: &Track, p: Vector3<f64>) -> Vector3<f64> {

@@ -18,8 +18,9 @@
 
 use crate::conditioning::ConditioningSampling;
 use crate::config::EnvConfig;
-use crate::error::{QuadsimError, Result};
-use crate::task::{EnvShared, RaceEnv, StepResult};
+use crate::error::{invalid, QuadsimError, Result};
+use crate::task::{EnvShared, RaceEnv, RaceEnvSnapshot, StepResult};
+use serde::{Deserialize, Serialize};
 use rayon::prelude::*;
 use std::sync::Arc;
 
@@ -310,6 +311,75 @@ impl RaceVecEnv {
         }
         self.write_all_conditioning();
     }
+
+    /// The state of every env ([`RaceEnv::snapshot`]) and the config they run, for an
+    /// exact resume with [`Self::restore`].
+    pub fn snapshot(&self) -> RaceVecEnvSnapshot {
+        RaceVecEnvSnapshot {
+            version: SNAPSHOT_VERSION,
+            config_toml: config_fingerprint(self.envs[0].config()),
+            envs: self.envs.iter().map(RaceEnv::snapshot).collect(),
+        }
+    }
+
+    /// Restores a [`Self::snapshot`] taken from a vector env with the same config and
+    /// number of envs; all or nothing. The observation and conditioning buffers are
+    /// rewritten; the last step's rewards, flags and episode records are cleared.
+    pub fn restore(&mut self, snap: &RaceVecEnvSnapshot) -> Result<()> {
+        if snap.version != SNAPSHOT_VERSION {
+            return Err(invalid(
+                "env state",
+                format!(
+                    "snapshot version {} (this build reads {SNAPSHOT_VERSION})",
+                    snap.version
+                ),
+            ));
+        }
+        if snap.envs.len() != self.envs.len() {
+            return Err(invalid(
+                "env state",
+                format!(
+                    "saved with {} envs, this vector env has {}",
+                    snap.envs.len(),
+                    self.envs.len()
+                ),
+            ));
+        }
+        if snap.config_toml != config_fingerprint(self.envs[0].config()) {
+            return Err(invalid(
+                "env state",
+                "saved with a different env config (was env.toml edited?)",
+            ));
+        }
+        let mut envs = self.envs.clone();
+        for (i, (e, st)) in envs.iter_mut().zip(&snap.envs).enumerate() {
+            e.restore(st)
+                .map_err(|err| invalid("env state", format!("env {i}: {err}")))?;
+        }
+        self.envs = envs;
+        self.refresh();
+        self.rewards.fill(0.0);
+        self.terminated.fill(false);
+        self.truncated.fill(false);
+        self.infos.clear();
+        Ok(())
+    }
+}
+
+/// Format version of [`RaceVecEnvSnapshot`].
+const SNAPSHOT_VERSION: u32 = 1;
+
+fn config_fingerprint(cfg: &EnvConfig) -> String {
+    toml::to_string(cfg).unwrap_or_else(|e| format!("unserializable config: {e}"))
+}
+
+/// The state of a [`RaceVecEnv`] ([`RaceVecEnv::snapshot`]): serde-serializable (use a
+/// binary format that keeps `f64` exact, such as bincode).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct RaceVecEnvSnapshot {
+    version: u32,
+    config_toml: String,
+    envs: Vec<RaceEnvSnapshot>,
 }
 
 #[derive(Clone, Copy, Debug)]

@@ -1,0 +1,431 @@
+//! Model error, command latency, observation noise, domain randomization and the env
+//! snapshot, each checked against an independent computation.
+
+use approx::assert_relative_eq;
+use nalgebra::Vector3;
+use quadsim::math::rotation_matrix;
+use quadsim::*;
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+
+/// A model without residual aerodynamics (so constant-thrust motion is a parabola).
+fn no_residual() -> QuadParams {
+    QuadParams {
+        residual: ResidualCoeffs::zero(),
+        ..QuadParams::default()
+    }
+}
+
+fn cfg_with(f: impl FnOnce(&mut EnvConfig)) -> EnvConfig {
+    let mut c = EnvConfig {
+        params: no_residual(),
+        episode_time_limit: 2.0,
+        ..EnvConfig::default()
+    };
+    c.conditioning.sampling = ConditioningSampling::Fixed {
+        twr: 4.5,
+        view_offset_deg: 0.0,
+    };
+    f(&mut c);
+    c
+}
+
+/// An env at rest in open air above the Split-S start, motors at the model's hover speed.
+fn env_in_open_air(cfg: EnvConfig) -> RaceEnv {
+    let mut env = RaceEnv::new(cfg).unwrap();
+    let hover = env.config().params.hover_motor_speed();
+    env.reset_to_state(QuadState::at_rest(Vector3::new(0.0, 0.0, 5.0), hover), 0);
+    env
+}
+
+/// Vertical acceleration (m/s^2) of a plant under a constant collective command `c`, no
+/// drag: `s_cl m_model c / (s_m m_model) - g`.
+fn run_vertical(model_error: ModelError, steps: usize) -> (f64, f64, f64) {
+    let mut env = env_in_open_air(cfg_with(|c| c.model_error = model_error));
+    let c_max = env.c_max();
+    let g = env.config().params.gravity;
+    let a0 = (2.0 * g / c_max - 1.0) as f32;
+    let c = (a0 as f64 + 1.0) * 0.5 * c_max;
+    for _ in 0..steps {
+        let r = env.step(&[a0, 0.0, 0.0, 0.0]);
+        assert!(!r.terminated);
+    }
+    (env.state().vel_world.z, env.state().pos_world.z, c)
+}
+
+#[test]
+fn heavier_or_weaker_plant_sinks_at_the_analytic_rate() {
+    let g = 9.81;
+    let t = 0.5;
+    for (err, s_cl, s_m) in [
+        (ModelError::default(), 1.0, 1.0),
+        (
+            ModelError {
+                mass: 1.1,
+                ..ModelError::default()
+            },
+            1.0,
+            1.1,
+        ),
+        (
+            ModelError {
+                thrust_coeff: 0.9,
+                ..ModelError::default()
+            },
+            0.9,
+            1.0,
+        ),
+    ] {
+        let (vz, z, c) = run_vertical(err, 25);
+        let a = s_cl * c / s_m - g;
+        // (1e-7: the start motor speed is the hover speed, the command c differs from g by
+        // the f32 rounding of the action, a motor transient of order 1e-8 m/s)
+        assert_relative_eq!(vz, a * t, epsilon = 1e-7);
+        assert_relative_eq!(z, 5.0 + 0.5 * a * t * t, epsilon = 1e-7);
+    }
+    // the heavier plant does sink, by g (1/1.1 - 1) t^2 / 2 = 0.111 m in 0.5 s
+    let (_, z, _) = run_vertical(
+        ModelError {
+            mass: 1.1,
+            ..ModelError::default()
+        },
+        25,
+    );
+    assert!(z < 4.9, "{z}");
+}
+
+#[test]
+fn model_error_changes_the_plant_not_the_controller_or_action_map() {
+    let cfg = cfg_with(|c| {
+        c.params = QuadParams::default();
+        c.model_error.mass = 1.1;
+        c.model_error.residual.fx = 0.0;
+        c.model_error.rate_gains = [2.0, 1.0, 1.0];
+    });
+    let model = cfg.params.clone();
+    let env = RaceEnv::new(cfg).unwrap();
+    let q = env.quadrotor();
+    assert_eq!(q.params().mass, model.mass * 1.1);
+    assert_eq!(q.params().residual.fx, [0.0; 5]);
+    assert_eq!(q.params().residual.fy, model.residual.fy);
+    // action mapping and controller saturation keep the model's c_max
+    assert_eq!(env.c_max(), model.c_max());
+    assert_eq!(q.controller().c_max(), model.c_max());
+}
+
+/// The env's trajectory with latency `l` equals ticks of `Quadrotor::step_ctbr` where the
+/// command of policy step `k` is active from tick `k S + l` on, and the hover command before.
+#[test]
+fn latency_delays_each_command_by_exactly_l_physics_steps() {
+    for l in [1usize, 7, 20, 45] {
+        let cfg = cfg_with(|c| {
+            c.params = QuadParams::default();
+            c.action_latency_steps = l;
+        });
+        let mut env = env_in_open_air(cfg.clone());
+        assert_eq!(env.action_latency_steps(), l);
+        let quad = Quadrotor::new(cfg.params.clone()).unwrap();
+        let s_per = cfg.substeps();
+        let dt = cfg.physics_dt;
+        let rate_max = quad.controller().rate_max();
+        let mut rng = ChaCha8Rng::seed_from_u64(l as u64);
+        let mut cmds: Vec<(f64, Vector3<f64>)> = Vec::new();
+        let mut manual = *env.state();
+        for k in 0..12 {
+            let a = [
+                -0.45 + 0.2 * (rng.gen::<f32>() - 0.5),
+                0.4 * (rng.gen::<f32>() - 0.5),
+                0.4 * (rng.gen::<f32>() - 0.5),
+                0.4 * (rng.gen::<f32>() - 0.5),
+            ];
+            cmds.push((
+                (a[0] as f64 + 1.0) * 0.5 * env.c_max(),
+                Vector3::new(
+                    a[1] as f64 * rate_max.x,
+                    a[2] as f64 * rate_max.y,
+                    a[3] as f64 * rate_max.z,
+                ),
+            ));
+            let r = env.step(&a);
+            assert!(!r.terminated);
+            for j in 0..s_per {
+                let t = k * s_per + j;
+                let (c, w) = if t >= l {
+                    cmds[(t - l) / s_per]
+                } else {
+                    (cfg.params.gravity, Vector3::zeros())
+                };
+                quad.step_ctbr(&mut manual, c, &w, dt);
+            }
+            assert_eq!(*env.state(), manual, "latency {l}, step {k}");
+        }
+    }
+}
+
+#[test]
+fn observation_noise_has_the_configured_spread_and_leaves_the_flight_alone() {
+    let sd = 0.05;
+    let run = |noise: ObservationNoise| {
+        let mut env = env_in_open_air(cfg_with(|c| {
+            c.params = QuadParams::default();
+            c.observation_noise = noise;
+            c.episode_time_limit = 100.0;
+        }));
+        env.reset_with_stream(9, 0);
+        let hover = env.config().params.hover_motor_speed();
+        env.reset_to_state(QuadState::at_rest(Vector3::new(0.0, 0.0, 5.0), hover), 0);
+        let mut rows = Vec::new();
+        for k in 0..600 {
+            // gentle oscillating commands, no crash
+            let a = [-0.56, 0.05 * ((k as f32) * 0.1).sin(), 0.0, 0.0];
+            let r = env.step(&a);
+            rows.push((env.observation(), *env.state(), r.reward));
+        }
+        rows
+    };
+    let clean = run(ObservationNoise::default());
+    for (which, noise) in [
+        (
+            "position",
+            ObservationNoise {
+                position: sd,
+                ..Default::default()
+            },
+        ),
+        (
+            "velocity",
+            ObservationNoise {
+                velocity: sd,
+                ..Default::default()
+            },
+        ),
+        (
+            "body_rates",
+            ObservationNoise {
+                body_rates: sd,
+                ..Default::default()
+            },
+        ),
+        (
+            "attitude",
+            ObservationNoise {
+                attitude: sd,
+                ..Default::default()
+            },
+        ),
+    ] {
+        let noisy = run(noise);
+        let mut diffs = Vec::new();
+        for ((o0, s0, r0), (o1, s1, r1)) in clean.iter().zip(&noisy) {
+            // the true flight and its reward do not see the noise
+            assert_eq!(s0, s1, "{which}");
+            assert_eq!(r0, r1, "{which}");
+            match which {
+                "position" => diffs.extend((0..3).map(|i| (o1[i] - o0[i]) as f64)),
+                "velocity" => diffs.extend((3..6).map(|i| (o1[i] - o0[i]) as f64)),
+                "body_rates" => diffs.extend((15..18).map(|i| (o1[i] - o0[i]) as f64)),
+                _ => {
+                    // angle between the observed and the true attitude: E[angle^2] = 3 sd^2
+                    let r_obs = nalgebra::Matrix3::from_row_slice(
+                        &o1[6..15].iter().map(|x| *x as f64).collect::<Vec<_>>(),
+                    );
+                    let r_true = rotation_matrix(&s1.q_world_body);
+                    let c = (((r_true.transpose() * r_obs).trace() - 1.0) / 2.0).clamp(-1.0, 1.0);
+                    diffs.push(c.acos() / 3f64.sqrt());
+                }
+            }
+        }
+        let n = diffs.len() as f64;
+        let rms = (diffs.iter().map(|d| d * d).sum::<f64>() / n).sqrt();
+        assert!((rms / sd - 1.0).abs() < 0.1, "{which}: rms {rms} vs {sd}");
+        if which != "attitude" {
+            let mean = diffs.iter().sum::<f64>() / n;
+            assert!(mean.abs() < 4.0 * sd / n.sqrt(), "{which}: mean {mean}");
+        }
+    }
+}
+
+#[test]
+fn randomization_draws_a_plant_per_episode_without_touching_other_draws() {
+    let base = EnvConfig {
+        episode_time_limit: 1.0,
+        ..EnvConfig::default()
+    };
+    let rnd = EnvConfig {
+        randomization: Randomization {
+            mass: [0.9, 1.1],
+            residual: [0.0, 2.0],
+            action_latency_steps: [0, 30],
+            ..Randomization::default()
+        },
+        ..base.clone()
+    };
+    let mut a = RaceEnv::new(base).unwrap();
+    let mut b = RaceEnv::new(rnd).unwrap();
+    a.reset_with_stream(5, 3);
+    b.reset_with_stream(5, 3);
+    let model_mass = a.config().params.mass;
+    let mut masses = Vec::new();
+    let mut latencies = Vec::new();
+    for _ in 0..40 {
+        // the conditioning and the reset state come from the main stream, unchanged
+        assert_eq!(a.conditioning(), b.conditioning());
+        assert_eq!(a.state(), b.state());
+        assert_eq!(a.quadrotor().params().mass, model_mass);
+        let m = b.quadrotor().params().mass;
+        assert!((0.9 * model_mass..=1.1 * model_mass).contains(&m));
+        assert_relative_eq!(b.plant_factors().mass, m / model_mass, epsilon = 1e-15);
+        masses.push(m);
+        latencies.push(b.action_latency_steps());
+        a.reset_episode();
+        b.reset_episode();
+    }
+    masses.dedup();
+    assert!(masses.len() > 30, "a new plant every episode");
+    assert!(latencies.iter().all(|l| *l <= 30));
+    assert!(latencies.iter().any(|l| *l != latencies[0]));
+}
+
+#[test]
+fn eval_config_drops_randomization_but_keeps_model_error() {
+    let cfg = EnvConfig {
+        model_error: ModelError {
+            mass: 1.05,
+            ..ModelError::default()
+        },
+        action_latency_steps: 3,
+        randomization: Randomization {
+            mass: [0.9, 1.1],
+            ..Randomization::default()
+        },
+        ..EnvConfig::default()
+    };
+    let e = cfg.without_randomization();
+    assert!(!e.randomization.is_active());
+    assert_eq!(e.model_error, cfg.model_error);
+    assert_eq!(e.action_latency_steps, 3);
+}
+
+fn everything_on() -> EnvConfig {
+    EnvConfig {
+        episode_time_limit: 1.0,
+        observation_noise: ObservationNoise {
+            position: 0.02,
+            velocity: 0.05,
+            attitude: 0.01,
+            body_rates: 0.05,
+        },
+        action_latency_steps: 3,
+        randomization: Randomization {
+            mass: [0.9, 1.1],
+            inertia: [0.8, 1.2],
+            motor_time_constant: [0.5, 1.5],
+            residual: [0.0, 2.0],
+            action_latency_steps: [0, 30],
+            ..Randomization::default()
+        },
+        ..EnvConfig::default()
+    }
+}
+
+fn record(env: &mut RaceVecEnv, rng: &mut ChaCha8Rng, steps: usize) -> Vec<(Vec<f32>, Vec<f32>)> {
+    (0..steps)
+        .map(|_| {
+            let a: Vec<f32> = (0..env.num_envs() * 4)
+                .map(|k| {
+                    if k % 4 == 0 {
+                        -0.45 + 0.3 * (rng.gen::<f32>() - 0.5)
+                    } else {
+                        0.3 * (rng.gen::<f32>() - 0.5)
+                    }
+                })
+                .collect();
+            env.step(&a);
+            let mut flags: Vec<f32> = env.rewards().to_vec();
+            flags.extend(env.terminated().iter().map(|t| *t as u8 as f32));
+            flags.extend(env.truncated().iter().map(|t| *t as u8 as f32));
+            // final observations are defined only where an episode ended
+            let od = env.obs_dim();
+            for i in 0..env.num_envs() {
+                if env.terminated()[i] || env.truncated()[i] {
+                    flags.extend_from_slice(&env.final_observations()[i * od..(i + 1) * od]);
+                }
+            }
+            (env.observations().to_vec(), flags)
+        })
+        .collect()
+}
+
+#[test]
+fn snapshot_restore_continues_bit_for_bit_with_everything_on() {
+    let cfg = everything_on();
+    let mut env = RaceVecEnv::new(cfg.clone(), 6).unwrap();
+    env.reset(11);
+    let mut rng = ChaCha8Rng::seed_from_u64(1);
+    record(&mut env, &mut rng, 70);
+    let snap = env.snapshot();
+    let bytes = bincode::serialize(&snap).unwrap();
+    let mut rng_after = rng.clone();
+    let want = record(&mut env, &mut rng, 120);
+
+    let mut fresh = RaceVecEnv::new(cfg.clone(), 6).unwrap();
+    fresh.reset(999);
+    let back: RaceVecEnvSnapshot = bincode::deserialize(&bytes).unwrap();
+    assert_eq!(back, snap);
+    fresh.restore(&back).unwrap();
+    let got = record(&mut fresh, &mut rng_after, 120);
+    assert_eq!(got, want);
+}
+
+#[test]
+fn snapshot_refuses_another_config_or_size_and_changes_nothing() {
+    let cfg = everything_on();
+    let env = RaceVecEnv::new(cfg.clone(), 3).unwrap();
+    let snap = env.snapshot();
+    let mut other = RaceVecEnv::new(
+        EnvConfig {
+            action_latency_steps: 4,
+            ..cfg.clone()
+        },
+        3,
+    )
+    .unwrap();
+    let before = other.observations().to_vec();
+    let e = other.restore(&snap).unwrap_err().to_string();
+    assert!(e.contains("different env config"), "{e}");
+    assert_eq!(other.observations(), &before[..]);
+    let mut bigger = RaceVecEnv::new(cfg, 4).unwrap();
+    let e = bigger.restore(&snap).unwrap_err().to_string();
+    assert!(e.contains("3 envs"), "{e}");
+}
+
+#[test]
+fn snapshot_of_corrupted_bytes_is_an_error_not_a_panic() {
+    let env = RaceVecEnv::new(everything_on(), 2).unwrap();
+    let bytes = bincode::serialize(&env.snapshot()).unwrap();
+    let mut rng = ChaCha8Rng::seed_from_u64(4);
+    for _ in 0..200 {
+        let mut b = bytes.clone();
+        let cut = rng.gen_range(0..b.len());
+        if rng.gen::<bool>() {
+            b.truncate(cut);
+        } else {
+            b[cut] ^= 1 << rng.gen_range(0..8);
+        }
+        // bincode's size limit stops absurd lengths before they allocate
+        let opts = bincode::DefaultOptions::new()
+            .with_fixint_encoding()
+            .allow_trailing_bytes()
+            .with_limit(bytes.len() as u64 * 2);
+        use bincode::Options;
+        if let Ok(snap) = opts.deserialize::<RaceVecEnvSnapshot>(&b) {
+            let mut e = RaceVecEnv::new(everything_on(), 2).unwrap();
+            if e.restore(&snap).is_ok() {
+                // whatever was restored can be stepped
+                for _ in 0..60 {
+                    e.step(&[-0.5, 0.0, 0.0, 0.0].repeat(2));
+                }
+            }
+        }
+    }
+}
