@@ -4,6 +4,7 @@ pub mod adapter;
 pub mod cli;
 pub mod eval;
 pub mod plot;
+pub mod robustness;
 pub mod run;
 pub mod schedule;
 pub mod train;

@@ -144,6 +144,86 @@ pub fn line_chart(
     Ok(())
 }
 
+/// Grouped horizontal bars: one group per category (y axis, first at the top), one bar per
+/// series in each group; `values[s][c]` is series `s` at category `c` (non-finite: no bar).
+/// E.g. the crash rate of several policies under each perturbation.
+pub fn bar_chart(
+    path: &Path,
+    title: &str,
+    value_label: &str,
+    categories: &[String],
+    series_names: &[String],
+    values: &[Vec<f64>],
+) -> Result<(), PlotError> {
+    register_font();
+    if values.len() != series_names.len() || values.iter().any(|v| v.len() != categories.len()) {
+        return Err(err(
+            path,
+            "bar chart: values do not match the categories and series",
+        ));
+    }
+    let finite = values.iter().flatten().copied().filter(|v| v.is_finite());
+    let (lo, hi) = finite.fold((0.0f64, 0.0f64), |(a, b), v| (a.min(v), b.max(v)));
+    let (x0, x1) = padded_range(lo, if hi > lo { hi } else { lo + 1.0 });
+    let n = categories.len().max(1);
+    let height = (120 + 26 * n * series_names.len().max(1)).clamp(400, 1600) as u32;
+    let root = BitMapBackend::new(path, (900, height)).into_drawing_area();
+    root.fill(&WHITE).map_err(|e| err(path, e))?;
+    let cats = categories.to_vec();
+    // category c sits at y = n - 1 - c, so the first category is at the top
+    let mut chart = ChartBuilder::on(&root)
+        .caption(title, ("sans-serif", 22))
+        .margin(12)
+        .x_label_area_size(45)
+        .y_label_area_size(170)
+        .build_cartesian_2d(x0..x1, -0.5f64..(n as f64 - 0.5))
+        .map_err(|e| err(path, e))?;
+    chart
+        .configure_mesh()
+        .disable_y_mesh()
+        .y_labels(n)
+        .y_label_formatter(&|y| {
+            let i = y.round();
+            if (y - i).abs() < 1e-6 && i >= 0.0 && (i as usize) < cats.len() {
+                cats[cats.len() - 1 - i as usize].clone()
+            } else {
+                String::new()
+            }
+        })
+        .x_desc(value_label)
+        .label_style(("sans-serif", 14))
+        .draw()
+        .map_err(|e| err(path, e))?;
+    let k = series_names.len().max(1) as f64;
+    let width = 0.8 / k;
+    for (si, (name, vals)) in series_names.iter().zip(values).enumerate() {
+        let color = palette(si);
+        let bars = vals
+            .iter()
+            .enumerate()
+            .filter(|(_, v)| v.is_finite())
+            .map(|(c, v)| {
+                let y = (n - 1 - c) as f64 + 0.4 - (si as f64 + 1.0) * width;
+                Rectangle::new([(0.0, y), (*v, y + width * 0.9)], color.filled())
+            });
+        chart
+            .draw_series(bars)
+            .map_err(|e| err(path, e))?
+            .label(name.clone())
+            .legend(move |(x, y)| Rectangle::new([(x, y - 5), (x + 15, y + 5)], color.filled()));
+    }
+    chart
+        .configure_series_labels()
+        .background_style(WHITE.mix(0.85))
+        .border_style(BLACK)
+        .label_font(("sans-serif", 15))
+        .position(SeriesLabelPosition::LowerRight)
+        .draw()
+        .map_err(|e| err(path, e))?;
+    root.present().map_err(|e| err(path, e))?;
+    Ok(())
+}
+
 /// A gate seen from above: a segment of length `width` through `(x, y)`, perpendicular to
 /// the pass direction `yaw` (rad, from world +x, counter-clockwise).
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -307,6 +387,27 @@ mod tests {
         )
         .unwrap();
         assert!(std::fs::read(&q).unwrap().starts_with(b"\x89PNG"));
+    }
+
+    #[test]
+    fn bar_chart_writes_a_png_and_rejects_mismatched_data() {
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("bars.png");
+        let cats: Vec<String> = ["nominal", "mass +10%", "latency"]
+            .map(String::from)
+            .to_vec();
+        let names = vec!["a".to_string(), "b".to_string()];
+        bar_chart(
+            &p,
+            "t",
+            "x",
+            &cats,
+            &names,
+            &[vec![0.0, 7.1, f64::NAN], vec![-1.0, 2.0, 3.0]],
+        )
+        .unwrap();
+        assert!(std::fs::metadata(&p).unwrap().len() > 1000);
+        assert!(bar_chart(&p, "t", "x", &cats, &names, &[vec![0.0; 3]]).is_err());
     }
 
     #[test]

@@ -18,7 +18,8 @@ pub struct LoadedPolicy {
     pub path: PathBuf,
     /// The network.
     pub policy: Policy,
-    /// The environment it was trained in.
+    /// The environment it was trained in, without the training-only randomization
+    /// ([`EnvConfig::without_randomization`]): what evaluation and flight use.
     pub env: EnvConfig,
 }
 
@@ -36,10 +37,12 @@ impl LoadedPolicy {
         };
         let policy = Policy::load(&file)?;
         let env_path = dir.join("env.toml");
-        let env = EnvConfig::from_toml_file(&env_path).map_err(|e| TrainError::Io {
-            path: env_path.clone(),
-            message: format!("the environment config of this policy: {e}"),
-        })?;
+        let env = EnvConfig::from_toml_file(&env_path)
+            .map_err(|e| TrainError::Io {
+                path: env_path.clone(),
+                message: format!("the environment config of this policy: {e}"),
+            })?
+            .without_randomization();
         let expect = env.observation.dim();
         if policy.obs_dim() != expect {
             return Err(TrainError::Config(format!(

@@ -42,6 +42,13 @@
 //!   autoreset keeping the final observation; env `i` owns a ChaCha8 RNG seeded from
 //!   `(seed, stream i)`, so results are identical for any thread count.
 //! * [`replay`] and the `quadsim-replay` binary: open-loop replay of motor or CTBR commands.
+//! * [`perturb`]: the simulator wrong on purpose, all off by default: a fixed model error
+//!   (the integrated plant's mass, inertia, thrust and torque coefficients, motor time
+//!   constant and residual rows times factors, while the controller and action mapping keep
+//!   the model's values), per-episode domain randomization of those factors and of the
+//!   latency, a command latency in physics steps, and Gaussian observation noise. Its module
+//!   docs list what is *not* modelled (blade flapping beyond the residual fit, ground effect,
+//!   battery sag, rotor inertia, wind, sensor models beyond white noise).
 //!
 //! ## Observation (default `obs_dim` = 46; conditioning is NOT included)
 //!

@@ -203,6 +203,10 @@ pub struct Randomization {
     pub residual: [f64; 2],
     /// Extra command latency (physics steps), integer range, inclusive. Default `[0, 0]`.
     pub action_latency_steps: [usize; 2],
+    /// Extra observation noise while randomizing (training), independent of and added to
+    /// `EnvConfig::observation_noise` (standard deviations combine as `sqrt(a^2 + b^2)`).
+    /// Default none.
+    pub observation_noise: ObservationNoise,
 }
 
 impl Default for Randomization {
@@ -216,6 +220,7 @@ impl Default for Randomization {
             rate_gains: [1.0; 2],
             residual: [1.0; 2],
             action_latency_steps: [0; 2],
+            observation_noise: ObservationNoise::default(),
         }
     }
 }
@@ -254,7 +259,9 @@ impl Randomization {
                 format!("range [{lo}, {hi}] has lo > hi"),
             ));
         }
-        Ok(())
+        self.observation_noise
+            .validate()
+            .map_err(|e| crate::config::prefix(e, "observation_noise."))
     }
 
     /// Three corners of the ranges as fixed factor sets: all low, all high, and heaviest
@@ -274,7 +281,10 @@ impl Randomization {
         [
             ("lower", at(0, self.mass[0], self.thrust_coeff[0])),
             ("upper", at(1, self.mass[1], self.thrust_coeff[1])),
-            ("heaviest-weakest", at(0, self.mass[1], self.thrust_coeff[0])),
+            (
+                "heaviest-weakest",
+                at(0, self.mass[1], self.thrust_coeff[0]),
+            ),
         ]
     }
 }
@@ -294,6 +304,17 @@ pub struct ObservationNoise {
 }
 
 impl ObservationNoise {
+    /// Independent noise of both: each deviation `sqrt(a^2 + b^2)`.
+    pub fn combined(&self, other: &Self) -> Self {
+        let c = |a: f64, b: f64| a.hypot(b);
+        Self {
+            position: c(self.position, other.position),
+            velocity: c(self.velocity, other.velocity),
+            attitude: c(self.attitude, other.attitude),
+            body_rates: c(self.body_rates, other.body_rates),
+        }
+    }
+
     /// Whether any noise is on.
     pub fn is_active(&self) -> bool {
         *self != Self::default()
@@ -465,7 +486,10 @@ mod tests {
         };
         let (p, c) = PlantFactors::from_model_error(&e).apply(&m);
         assert_eq!(p.mass, m.mass * 1.1);
-        assert_eq!(p.inertia, [m.inertia[0] * 1.2, m.inertia[1], m.inertia[2] * 0.8]);
+        assert_eq!(
+            p.inertia,
+            [m.inertia[0] * 1.2, m.inertia[1], m.inertia[2] * 0.8]
+        );
         assert_eq!(p.thrust_coeff, m.thrust_coeff * 0.9);
         assert_eq!(p.kappa, m.kappa * 0.5);
         assert_eq!(p.motor_time_constant, m.motor_time_constant * 1.5);

@@ -23,7 +23,7 @@ use crate::control::RateController;
 use crate::dynamics::{QuadState, Quadrotor};
 use crate::error::{invalid, QuadsimError, Result};
 use crate::math::{quat_from_axis_angle, quat_from_yaw, rotate, rotate_inv, rotation_matrix};
-use crate::perturb::PlantFactors;
+use crate::perturb::{ObservationNoise, PlantFactors};
 use crate::track::{Crossing, GateGeom, Track};
 use nalgebra::{Vector3, Vector4};
 use rand::{Rng, SeedableRng};
@@ -85,6 +85,8 @@ pub struct EnvShared {
     quad: Quadrotor,
     plant0: PlantFactors,
     randomize: bool,
+    /// Observation noise in effect (the env's and, when randomizing, the randomization's).
+    noise_sd: ObservationNoise,
     noisy: bool,
     track: Track,
     gates: Vec<GateGeom>,
@@ -104,6 +106,9 @@ impl EnvShared {
         cfg.validate()?;
         let track = cfg.track.load()?;
         let plant0 = PlantFactors::from_model_error(&cfg.model_error);
+        let noise_sd = cfg
+            .observation_noise
+            .combined(&cfg.randomization.observation_noise);
         let (plant, ctrl) = plant0.apply(&cfg.params);
         let quad = Quadrotor::with_controller_model(plant, &ctrl)?;
         let gates = track.gates.iter().map(GateGeom::new).collect();
@@ -118,7 +123,8 @@ impl EnvShared {
             cond_dim: cfg.conditioning.kind.dim(),
             a_max: (2.0 * (cfg.params.c_max() + cfg.params.gravity)).max(500.0),
             randomize: cfg.randomization.is_active(),
-            noisy: cfg.observation_noise.is_active(),
+            noise_sd,
+            noisy: noise_sd.is_active(),
             plant0,
             quad,
             track,
@@ -416,7 +422,7 @@ impl RaceEnv {
         if !self.sh.noisy {
             return;
         }
-        let n = self.sh.cfg.observation_noise;
+        let n = self.sh.noise_sd;
         let rng = &mut self.aux_rng;
         let mut v = |sd: f64| {
             if sd == 0.0 {

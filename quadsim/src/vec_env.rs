@@ -20,8 +20,8 @@ use crate::conditioning::ConditioningSampling;
 use crate::config::EnvConfig;
 use crate::error::{invalid, QuadsimError, Result};
 use crate::task::{EnvShared, RaceEnv, RaceEnvSnapshot, StepResult};
-use serde::{Deserialize, Serialize};
 use rayon::prelude::*;
+use serde::{Deserialize, Serialize};
 use std::sync::Arc;
 
 /// Statistics of one finished episode (same fields as `rl::EpisodeInfo`).

@@ -1,0 +1,175 @@
+//! Robustness evaluation: fly policies on their conditioning grid under each case of a
+//! perturbation set (model error, latency, observation noise) and compare with the nominal
+//! model.
+//!
+//! ```sh
+//! cargo run --release -p examples --bin robustness -- --policy examples/assets/default \
+//!     --perturbations examples/configs/perturbations.toml --out runs/robustness
+//! ```
+//! Prints a table per policy and a side-by-side markdown table; writes `robustness.csv`
+//! (every flight), `robustness.md`, `crashes.png` and `laptime_change.png` to `--out`.
+
+use std::io::Write;
+use std::path::PathBuf;
+
+use anyhow::{bail, Context, Result};
+use clap::Parser;
+use examples::eval::{csv_row, default_grid, FlightSettings, CSV_HEADER};
+use examples::plot::bar_chart;
+use examples::robustness::{fly_cases, markdown_table, summarize, PerturbationSet};
+use examples::run::LoadedPolicy;
+use mimalloc::MiMalloc;
+
+#[global_allocator]
+static GLOBAL: MiMalloc = MiMalloc;
+
+#[derive(Parser, Debug)]
+#[command(
+    about = "Fly policies under a set of model errors, latencies and sensor noise",
+    long_about = None
+)]
+struct Args {
+    /// A run folder (policy.safetensors + env.toml) or a policy file; repeat for several.
+    #[arg(long, required = true)]
+    policy: Vec<PathBuf>,
+    /// Labels for the policies, in order (default: folder or file names).
+    #[arg(long)]
+    label: Vec<String>,
+    /// The perturbation set (TOML `[[case]]` tables).
+    #[arg(long, default_value = "examples/configs/perturbations.toml")]
+    perturbations: PathBuf,
+    /// Number of TWR grid points over the training range.
+    #[arg(long, default_value_t = 14)]
+    twr_points: usize,
+    /// Number of viewing-offset grid points over the training range.
+    #[arg(long, default_value_t = 7)]
+    view_points: usize,
+    /// Laps per flight.
+    #[arg(long, default_value_t = 3)]
+    laps: usize,
+    /// Maximum flight time (s).
+    #[arg(long, default_value_t = 40.0)]
+    max_time: f64,
+    /// Output folder.
+    #[arg(long, default_value = "runs/robustness")]
+    out: PathBuf,
+}
+
+fn main() -> Result<()> {
+    examples::cli::default_threads_to_all_cores();
+    let a = Args::parse();
+    if a.laps == 0 || !(a.max_time.is_finite() && a.max_time > 0.0) {
+        bail!("--laps must be >= 1 and --max-time a positive number of seconds");
+    }
+    let settings = FlightSettings {
+        laps: a.laps,
+        max_time_s: a.max_time,
+    };
+    std::fs::create_dir_all(&a.out).with_context(|| format!("creating {}", a.out.display()))?;
+    let csv_path = a.out.join("robustness.csv");
+    let mut csv = std::fs::File::create(&csv_path)
+        .with_context(|| format!("creating {}", csv_path.display()))?;
+    writeln!(csv, "case,{CSV_HEADER}")?;
+    let mut tables = Vec::new();
+    let mut case_names = Vec::new();
+    for (i, p) in a.policy.iter().enumerate() {
+        let mut lp = LoadedPolicy::load(p).with_context(|| format!("loading {}", p.display()))?;
+        if let Some(l) = a.label.get(i) {
+            lp.label = l.clone();
+        }
+        let set = PerturbationSet::from_toml_file(&a.perturbations, &lp.env)
+            .map_err(anyhow::Error::msg)?;
+        let grid = default_grid(&lp.env, a.twr_points, a.view_points);
+        let t0 = std::time::Instant::now();
+        let flown = fly_cases(&lp.env, &set, &grid, &settings, &|| lp.actor())
+            .with_context(|| format!("flying {}", lp.label))?;
+        for cf in &flown {
+            for f in &cf.flights {
+                writeln!(csv, "{},{}", cf.case.name, csv_row(&lp.label, f))?;
+            }
+        }
+        let sums = summarize(&flown);
+        println!(
+            "\n{} ({} cases x {} points, {:.1} s)",
+            lp.label,
+            flown.len(),
+            grid.len(),
+            t0.elapsed().as_secs_f64()
+        );
+        println!(
+            "{:<22} {:>8} {:>8} {:>12} {:>12}",
+            "case", "crashed", "timeout", "mean dt [%]", "max dt [%]"
+        );
+        for s in &sums {
+            println!(
+                "{:<22} {:>8} {:>8} {:>12.2} {:>12.2}",
+                s.name, s.crashed, s.timed_out, s.mean_change_pct, s.max_change_pct
+            );
+        }
+        let failing: Vec<&str> = sums
+            .iter()
+            .filter(|s| !s.all_raced())
+            .map(|s| s.name.as_str())
+            .collect();
+        println!(
+            "{}: {} of {} cases raced at every point{}",
+            lp.label,
+            sums.len() - failing.len(),
+            sums.len(),
+            if failing.is_empty() {
+                String::new()
+            } else {
+                format!("; failing: {}", failing.join(", "))
+            }
+        );
+        if case_names.is_empty() {
+            case_names = sums.iter().map(|s| s.name.clone()).collect();
+        } else if case_names != sums.iter().map(|s| s.name.clone()).collect::<Vec<_>>() {
+            bail!("the policies were flown on different case lists");
+        }
+        tables.push((lp.label.clone(), sums));
+    }
+    let md = markdown_table(&tables);
+    println!("\n{md}");
+    let md_path = a.out.join("robustness.md");
+    std::fs::write(&md_path, &md).with_context(|| format!("writing {}", md_path.display()))?;
+    let names: Vec<String> = tables.iter().map(|(l, _)| l.clone()).collect();
+    let crash_pct: Vec<Vec<f64>> = tables
+        .iter()
+        .map(|(_, s)| {
+            s.iter()
+                .map(|c| 100.0 * (c.crashed + c.timed_out) as f64 / c.points.max(1) as f64)
+                .collect()
+        })
+        .collect();
+    let change: Vec<Vec<f64>> = tables
+        .iter()
+        .map(|(_, s)| s.iter().map(|c| c.mean_change_pct).collect())
+        .collect();
+    let p1 = a.out.join("crashes.png");
+    bar_chart(
+        &p1,
+        "Grid points not raced (crash or timeout) per perturbation",
+        "points not raced [%]",
+        &case_names,
+        &names,
+        &crash_pct,
+    )?;
+    let p2 = a.out.join("laptime_change.png");
+    bar_chart(
+        &p2,
+        "Mean lap-time change vs the nominal model (raced points)",
+        "lap-time change [%]",
+        &case_names,
+        &names,
+        &change,
+    )?;
+    println!(
+        "wrote {}, {}, {}, {}",
+        csv_path.display(),
+        md_path.display(),
+        p1.display(),
+        p2.display()
+    );
+    Ok(())
+}
