@@ -53,11 +53,23 @@ pub struct TrainConfig {
     /// both backends `fused` the learner runs its whole update on raw buffers (`rl`'s flat
     /// path: no candle autograd, `BENCHMARKS.md`); any other choice runs through candle.
     pub value_backend: ForwardBackend,
+    /// Start from this trained policy (a policy file, or a run folder holding
+    /// `policy.safetensors`) instead of a fresh one: fine-tuning, e.g. with domain
+    /// randomization. Its network config must equal this run's (log-std init aside); its
+    /// observation normalizer seeds the running statistics with weight
+    /// [`INIT_POLICY_OBS_COUNT`]. The value network starts fresh: see
+    /// `ppo.policy_warmup_updates`. A relative path is relative to the working directory.
+    /// Default none.
+    pub init_policy: Option<PathBuf>,
     /// The racing task.
     pub env: EnvConfig,
     /// The learner.
     pub ppo: PpoConfig,
 }
+
+/// Weight (in observations) of the statistics a fine-tuned policy's normalizer brings: the
+/// new run's observations move them at the rate of a run that had already seen ten million.
+pub const INIT_POLICY_OBS_COUNT: f64 = 1e7;
 
 impl Default for TrainConfig {
     fn default() -> Self {
@@ -73,9 +85,29 @@ impl Default for TrainConfig {
             checkpoint_every: 10,
             policy_backend: ForwardBackend::Fused,
             value_backend: ForwardBackend::Fused,
+            init_policy: None,
             env: default_training_env(),
             ppo: PpoConfig::default(),
         }
+    }
+}
+
+/// Overwrites `base` with `over`, recursing into tables present in both that share a key
+/// (a struct given in part). Tables with no key in common replace each other: they are
+/// different variants of an enum (`track = { file = ... }` over `{ builtin = ... }`).
+fn merge_toml(base: &mut toml::Value, over: toml::Value) {
+    match (base, over) {
+        (toml::Value::Table(b), toml::Value::Table(o)) if o.keys().any(|k| b.contains_key(k)) => {
+            for (k, v) in o {
+                match b.get_mut(&k) {
+                    Some(slot) => merge_toml(slot, v),
+                    None => {
+                        b.insert(k, v);
+                    }
+                }
+            }
+        }
+        (slot, v) => *slot = v,
     }
 }
 
@@ -149,9 +181,30 @@ impl TrainConfig {
     /// Reads a TOML config (unknown fields are errors) and validates it.
     pub fn from_toml_file(path: &Path) -> Result<Self, TrainError> {
         let s = std::fs::read_to_string(path).map_err(|e| io_err(path, e))?;
-        let c: Self = toml::from_str(&s).map_err(|e| io_err(path, e))?;
+        let c = Self::parse_toml(&s).map_err(|e| io_err(path, e))?;
         c.validate()?;
         Ok(c)
+    }
+
+    /// Parses TOML. The fields an `[env]` table leaves out take the values of
+    /// [`default_training_env`] (not of the simulator's `EnvConfig::default`), exactly as when
+    /// the whole table is left out.
+    ///
+    /// Regression: a config with any `[env.*]` table (e.g. `[env.reset]`) used to fall back to
+    /// the simulator's defaults for the rest of the env, silently switching the thrust limit
+    /// from `clamp` to `penalty_and_clamp`.
+    pub fn parse_toml(s: &str) -> Result<Self, toml::de::Error> {
+        // first for its error messages (with line numbers), then over the training defaults
+        let plain: Self = toml::from_str(s)?;
+        let mut table: toml::Table = toml::from_str(s)?;
+        let Some(user_env) = table.remove("env") else {
+            return Ok(plain);
+        };
+        let mut env = toml::Value::try_from(default_training_env())
+            .map_err(|e| <toml::de::Error as serde::de::Error>::custom(e.to_string()))?;
+        merge_toml(&mut env, user_env);
+        table.insert("env".into(), env);
+        Self::deserialize(toml::Value::Table(table))
     }
 
     /// Serializes to TOML.
@@ -317,7 +370,10 @@ pub fn run_training(
     }
     let mut env = make_env(cfg)?;
     let spec = env.spec();
-    let mut policy = Policy::new(&cfg.policy_config(spec.obs_dim)?, cfg.seed)?;
+    let mut policy = match &cfg.init_policy {
+        Some(p) => initial_policy(p, &cfg.policy_config(spec.obs_dim)?)?,
+        None => Policy::new(&cfg.policy_config(spec.obs_dim)?, cfg.seed)?,
+    };
     policy.set_forward_backend(cfg.policy_backend);
     let value_seed = cfg.seed.wrapping_add(1);
     let topts = TrainOptions {
@@ -345,6 +401,34 @@ pub fn run_training(
     })
 }
 
+/// Loads the policy a fine-tuning run starts from and checks it fits the run's config.
+fn initial_policy(path: &Path, want: &policies::PolicyConfig) -> Result<Policy, TrainError> {
+    let file = if path.is_dir() {
+        path.join("policy.safetensors")
+    } else {
+        path.to_path_buf()
+    };
+    let p = Policy::load(&file)?;
+    let got = p.config();
+    let same = policies::PolicyConfig {
+        log_std_init: got.log_std_init,
+        ..want.clone()
+    };
+    if *got != same {
+        return Err(TrainError::Config(format!(
+            "init_policy {}: its network ({} {}x, {:?}) differs from this run's ({} {}x, {:?})",
+            file.display(),
+            got.architecture,
+            got.hidden,
+            got.conditioning,
+            want.architecture,
+            want.hidden,
+            want.conditioning
+        )));
+    }
+    Ok(p)
+}
+
 /// The run's value network on its configured backend.
 fn value_net(cfg: &TrainConfig, obs_dim: usize, seed: u64) -> Result<ValueNet, TrainError> {
     let mut value = ValueNet::new(&cfg.value_config(obs_dim)?, seed)?;
@@ -366,7 +450,22 @@ fn train_with(
     let mut trainer = if resume {
         Trainer::resume(ckpt, policy, value, spec)?
     } else {
-        Trainer::new(cfg.ppo.clone(), policy, value, spec, cfg.seed)?
+        let init_norm = cfg.init_policy.as_ref().map(|_| {
+            let n = policy.core().normalizer();
+            let mean: Vec<f64> = n.mean().iter().map(|&m| m as f64).collect();
+            let eps = cfg.ppo.obs_norm_eps;
+            let var: Vec<f64> = n
+                .std()
+                .iter()
+                .map(|&s| ((s as f64).powi(2) - eps).max(0.0))
+                .collect();
+            (mean, var)
+        });
+        let mut t = Trainer::new(cfg.ppo.clone(), policy, value, spec, cfg.seed)?;
+        if let Some((mean, var)) = &init_norm {
+            t.seed_obs_statistics(mean, var, INIT_POLICY_OBS_COUNT)?;
+        }
+        t
     };
     if resume {
         if let Some(p) = &topts.metrics_path {

@@ -99,6 +99,10 @@ pub struct PpoConfig {
     /// Divide rewards by the running std of the discounted return
     /// ([`crate::normalize::RewardScaler`]). Default false.
     pub scale_rewards: bool,
+    /// For the first this many updates of a run only the value network learns (the policy's
+    /// learning rate is 0): for fine-tuning a trained policy with a fresh value network, whose
+    /// first, poor value estimates would otherwise give the policy noisy advantages. Default 0.
+    pub policy_warmup_updates: u64,
 }
 
 impl Default for PpoConfig {
@@ -122,6 +126,7 @@ impl Default for PpoConfig {
             normalize_obs: true,
             obs_norm_eps: 1e-8,
             scale_rewards: false,
+            policy_warmup_updates: 0,
         }
     }
 }

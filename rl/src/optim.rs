@@ -110,6 +110,12 @@ impl AdamW {
 
     /// Apply one update with the flat gradients `grads[i]` of `vars[i]` at learning rate `lr`.
     pub fn step(&mut self, grads: &[Vec<f32>], lr: f64) -> Result<()> {
+        self.step_with(grads, |_| lr)
+    }
+
+    /// Like [`Self::step`] with a learning rate per variable, `lr_of(i)` for `vars[i]` (0
+    /// freezes a variable; its moments still follow its gradients).
+    pub fn step_with(&mut self, grads: &[Vec<f32>], lr_of: impl Fn(usize) -> f64) -> Result<()> {
         if grads.len() != self.vars.len() {
             return Err(RlError::ShapeMismatch(format!(
                 "AdamW got {} gradients for {} variables",
@@ -136,7 +142,7 @@ impl AdamW {
                 &mut self.m[i],
                 &mut self.v[i],
                 self.step,
-                lr,
+                lr_of(i),
                 &self.cfg,
             );
             let new = Tensor::from_vec(w, var.shape(), var.device())?;

@@ -242,6 +242,40 @@ impl<P: ConditionedPolicy, V: ValueFunction> Trainer<P, V> {
         self.seed
     }
 
+    /// Starts the running observation statistics at `mean`, `var` with weight `count` instead
+    /// of nothing: for fine-tuning a policy whose normalizer came from an earlier run (the
+    /// next rollout freezes these statistics into both networks, so the policy sees its
+    /// inputs scaled as it was trained). Only before the first update.
+    pub fn seed_obs_statistics(&mut self, mean: &[f64], var: &[f64], count: f64) -> Result<()> {
+        let n = self.spec.obs_dim;
+        if self.updates > 0 || self.global_step > 0 {
+            return Err(RlError::config(
+                "obs statistics",
+                "can only be seeded before the first update",
+            ));
+        }
+        if mean.len() != n || var.len() != n {
+            return Err(RlError::ShapeMismatch(format!(
+                "obs statistics of length {} / {} for {n} observations",
+                mean.len(),
+                var.len()
+            )));
+        }
+        if mean.iter().any(|m| !m.is_finite())
+            || var.iter().any(|v| !(v.is_finite() && *v >= 0.0))
+            || !(count.is_finite() && count > 0.0)
+        {
+            return Err(RlError::config(
+                "obs statistics",
+                "need finite means, finite variances >= 0 and a count > 0",
+            ));
+        }
+        self.obs_rms.mean = mean.to_vec();
+        self.obs_rms.var = var.to_vec();
+        self.obs_rms.count = count;
+        Ok(())
+    }
+
     /// Freeze the current running observation statistics into both networks
     /// (`set_obs_normalizer(mean, sqrt(var + eps))`). No-op when `normalize_obs` is off.
     pub fn push_normalizer(&mut self) -> Result<()> {
@@ -567,6 +601,15 @@ impl<P: ConditionedPolicy, V: ValueFunction> Trainer<P, V> {
 
     /// The rate for the next minibatch step after one with approximate KL `kl` (the
     /// adaptive schedule's state follows it; other schedules keep `lr`).
+    /// The policy's learning rate: 0 during the configured warm-up updates.
+    fn policy_lr(&self, lr: f64) -> f64 {
+        if self.updates < self.cfg.policy_warmup_updates {
+            0.0
+        } else {
+            lr
+        }
+    }
+
     fn adapt_lr(&mut self, lr: f64, kl: f64) -> f64 {
         if let crate::LrSchedule::AdaptiveKl { .. } = self.cfg.lr_schedule {
             self.adaptive_lr = self.cfg.lr_schedule.adapt(lr, kl);
@@ -712,8 +755,9 @@ impl<P: ConditionedPolicy, V: ValueFunction> Trainer<P, V> {
                     v_v,
                     ..
                 } = &mut fb;
+                let lr_p = self.policy_lr(lr);
                 nets.policy
-                    .update_params(|w| adamw_update(w, grad_p, m_p, v_p, step, lr, &adam));
+                    .update_params(|w| adamw_update(w, grad_p, m_p, v_p, step, lr_p, &adam));
                 nets.value
                     .update_params(|w| adamw_update(w, grad_v, m_v, v_v, step, lr, &adam));
                 sums.add(&terms, gn);
@@ -824,7 +868,9 @@ impl<P: ConditionedPolicy, V: ValueFunction> Trainer<P, V> {
                     });
                 }
                 let gn = clip_grad_norm(&mut flat, self.cfg.max_grad_norm);
-                self.opt.step(&flat, lr)?;
+                let (lr_p, n_p) = (self.policy_lr(lr), self.n_policy_vars);
+                self.opt
+                    .step_with(&flat, |i| if i < n_p { lr_p } else { lr })?;
                 let terms = PpoTerms {
                     policy_loss: pg_loss.to_scalar::<f32>()? as f64,
                     value_loss: v_loss.to_scalar::<f32>()? as f64,

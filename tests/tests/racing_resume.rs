@@ -70,7 +70,10 @@ fn in_pool<T: Send>(threads: usize, f: impl FnOnce() -> T + Send) -> T {
 fn stopped_and_resumed_racing_run_equals_the_uninterrupted_one() {
     let cfg = tiny_racing_config();
     let whole = tempfile::tempdir().unwrap();
-    in_pool(1, || run_training(&cfg, whole.path(), &RunOptions::default())).unwrap();
+    in_pool(1, || {
+        run_training(&cfg, whole.path(), &RunOptions::default())
+    })
+    .unwrap();
 
     let parts = tempfile::tempdir().unwrap();
     let stop_after_2 = RunOptions {
@@ -84,7 +87,10 @@ fn stopped_and_resumed_racing_run_equals_the_uninterrupted_one() {
     };
     in_pool(3, || run_training(&cfg, parts.path(), &resume)).unwrap();
 
-    let (a, b) = (learning_figures(whole.path()), learning_figures(parts.path()));
+    let (a, b) = (
+        learning_figures(whole.path()),
+        learning_figures(parts.path()),
+    );
     assert_eq!(a.len(), 5);
     assert_eq!(a, b);
     let policy = |d: &Path| std::fs::read(d.join("policy.safetensors")).unwrap();

@@ -1,0 +1,54 @@
+//! A training config's `[env]` tables fill in from the training defaults, not the
+//! simulator's (regression: `[env.reset]` alone switched the thrust limit to the penalty).
+
+use examples::train::{default_training_env, TrainConfig};
+use quadsim::{BuiltinTrack, ThrustLimitMode, TrackSource};
+
+#[test]
+fn partial_env_tables_keep_the_training_defaults() {
+    let c = TrainConfig::parse_toml("[env.reset]\nstart_probability = 0.3\n").unwrap();
+    assert_eq!(c.env.thrust_limit, ThrustLimitMode::Clamp);
+    assert_eq!(c.env.reset.start_probability, 0.3);
+    assert_eq!(
+        c.env.reset.buffer_size,
+        default_training_env().reset.buffer_size
+    );
+    let none = TrainConfig::parse_toml("seed = 3\n").unwrap();
+    assert_eq!(none.env, default_training_env());
+    let explicit = TrainConfig::parse_toml("[env]\nthrust_limit = \"penalty_and_clamp\"\n").unwrap();
+    assert_eq!(explicit.env.thrust_limit, ThrustLimitMode::PenaltyAndClamp);
+}
+
+#[test]
+fn enum_tables_replace_instead_of_merging() {
+    let c = TrainConfig::parse_toml("[env]\ntrack = { builtin = \"square\" }\n").unwrap();
+    assert_eq!(c.env.track, TrackSource::Builtin(BuiltinTrack::Square));
+    let f = TrainConfig::parse_toml("[env.track]\nfile = \"my_track.toml\"\n").unwrap();
+    assert_eq!(f.env.track, TrackSource::File("my_track.toml".into()));
+    let fixed = TrainConfig::parse_toml(
+        "[env.conditioning]\nsampling = { fixed = { twr = 3.0, view_offset_deg = 0.0 } }\n",
+    )
+    .unwrap();
+    assert_eq!(fixed.env.conditioning.twr_range, default_training_env().conditioning.twr_range);
+}
+
+#[test]
+fn typos_in_env_tables_are_still_named() {
+    let e = TrainConfig::parse_toml("[env.reset]\nstart_probabilty = 0.3\n")
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("start_probabilty"), "{e}");
+}
+
+#[test]
+fn shipped_recipes_train_with_the_clamp_alone() {
+    let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../examples/configs");
+    for f in [
+        "splits-filmstar-twr.toml",
+        "splits-filmstar-twr-robust.toml",
+        "splits-filmstar-twr-robust-finetune.toml",
+    ] {
+        let c = TrainConfig::from_toml_file(&dir.join(f)).unwrap();
+        assert_eq!(c.env.thrust_limit, ThrustLimitMode::Clamp, "{f}");
+    }
+}
