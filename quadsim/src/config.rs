@@ -8,6 +8,7 @@
 //! physics_dt = 0.001
 //! episode_time_limit = 20.0
 //! thrust_limit = "penalty_and_clamp"
+//! action_latency_steps = 0             # command delay, physics steps (crate::perturb)
 //! [conditioning]
 //! kind = "twr"
 //! twr_range = [1.6, 4.5]
@@ -18,6 +19,13 @@
 //! gate = "corners"
 //! [params]
 //! mass = 0.807
+//! # the simulator wrong on purpose (crate::perturb); all off by default
+//! [observation_noise]                   # standard deviations
+//! position = 0.0
+//! [model_error]                         # plant = model x factors
+//! mass = 1.0
+//! [randomization]                       # per-episode factor ranges (training)
+//! mass = [1.0, 1.0]
 //! ```
 
 use crate::conditioning::ConditioningConfig;
@@ -514,6 +522,45 @@ mass = 0.9
         assert_eq!(c.observation.dim(), 3 + 3 + 9 + 3 + 3 + 3);
         let back = toml::to_string(&c).unwrap();
         assert_eq!(EnvConfig::from_toml_str(&back).unwrap(), c);
+    }
+
+    #[test]
+    fn perturbation_sections_parse_roundtrip_and_validate() {
+        let s = r#"
+action_latency_steps = 20
+[observation_noise]
+position = 0.05
+[model_error]
+mass = 1.1
+residual = { fx = 2.0 }
+[randomization]
+inertia = [0.8, 1.2]
+action_latency_steps = [0, 10]
+"#;
+        let c = EnvConfig::from_toml_str(s).unwrap();
+        assert_eq!(c.action_latency_steps, 20);
+        assert_eq!(c.observation_noise.position, 0.05);
+        assert_eq!(c.model_error.mass, 1.1);
+        assert_eq!(c.model_error.residual.fx, 2.0);
+        assert_eq!(c.model_error.residual.fy, 1.0);
+        assert_eq!(c.randomization.inertia, [0.8, 1.2]);
+        let back = toml::to_string(&c).unwrap();
+        assert_eq!(EnvConfig::from_toml_str(&back).unwrap(), c);
+        for (bad, field) in [
+            ("action_latency_steps = 200000", "action_latency_steps"),
+            (
+                "[observation_noise]\nvelocity = -1.0",
+                "observation_noise.velocity",
+            ),
+            (
+                "[model_error]\nthrust_coeff = 0.0",
+                "model_error.thrust_coeff",
+            ),
+            ("[randomization]\nmass = [1.1, 0.9]", "randomization.mass"),
+        ] {
+            let e = EnvConfig::from_toml_str(bad).unwrap_err().to_string();
+            assert!(e.contains(field), "{bad}: {e}");
+        }
     }
 
     #[test]

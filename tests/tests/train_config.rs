@@ -15,7 +15,8 @@ fn partial_env_tables_keep_the_training_defaults() {
     );
     let none = TrainConfig::parse_toml("seed = 3\n").unwrap();
     assert_eq!(none.env, default_training_env());
-    let explicit = TrainConfig::parse_toml("[env]\nthrust_limit = \"penalty_and_clamp\"\n").unwrap();
+    let explicit =
+        TrainConfig::parse_toml("[env]\nthrust_limit = \"penalty_and_clamp\"\n").unwrap();
     assert_eq!(explicit.env.thrust_limit, ThrustLimitMode::PenaltyAndClamp);
 }
 
@@ -29,7 +30,10 @@ fn enum_tables_replace_instead_of_merging() {
         "[env.conditioning]\nsampling = { fixed = { twr = 3.0, view_offset_deg = 0.0 } }\n",
     )
     .unwrap();
-    assert_eq!(fixed.env.conditioning.twr_range, default_training_env().conditioning.twr_range);
+    assert_eq!(
+        fixed.env.conditioning.twr_range,
+        default_training_env().conditioning.twr_range
+    );
 }
 
 #[test]
