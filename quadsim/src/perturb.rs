@@ -187,6 +187,9 @@ fn check_factor(field: &str, s: f64, zero_ok: bool) -> Result<()> {
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct Randomization {
+    /// Probability that an episode is randomized; the others fly the plant of
+    /// [`ModelError`] with the fixed latency. Default 1.
+    pub probability: f64,
     /// Mass factor range. Default `[1, 1]`.
     pub mass: [f64; 2],
     /// Inertia factor range, drawn per axis. Default `[1, 1]`.
@@ -212,6 +215,7 @@ pub struct Randomization {
 impl Default for Randomization {
     fn default() -> Self {
         Self {
+            probability: 1.0,
             mass: [1.0; 2],
             inertia: [1.0; 2],
             thrust_coeff: [1.0; 2],
@@ -228,7 +232,11 @@ impl Default for Randomization {
 impl Randomization {
     /// Whether anything is randomized.
     pub fn is_active(&self) -> bool {
-        *self != Self::default()
+        let off = Self {
+            probability: self.probability,
+            ..Self::default()
+        };
+        *self != off && self.probability > 0.0
     }
 
     fn factor_ranges(&self) -> [(&'static str, [f64; 2], bool); 7] {
@@ -245,6 +253,13 @@ impl Randomization {
 
     /// Checks the ranges (field names relative to `randomization.`).
     pub fn validate(&self) -> Result<()> {
+        check_finite("probability", self.probability)?;
+        if !(0.0..=1.0).contains(&self.probability) {
+            return Err(invalid(
+                "probability",
+                format!("must be in [0, 1], got {}", self.probability),
+            ));
+        }
         for (n, [lo, hi], zero_ok) in self.factor_ranges() {
             check_factor(&format!("{n}[0]"), lo, zero_ok)?;
             check_factor(&format!("{n}[1]"), hi, zero_ok)?;

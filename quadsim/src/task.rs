@@ -395,6 +395,12 @@ impl RaceEnv {
     fn draw_plant(&mut self) {
         let cfg = &self.sh.cfg;
         let r = &cfg.randomization;
+        if r.probability < 1.0 && self.aux_rng.gen::<f64>() >= r.probability {
+            self.plant = self.sh.plant0.clone();
+            self.latency = cfg.action_latency_steps;
+            self.quad = self.sh.quad.clone();
+            return;
+        }
         self.plant = PlantFactors::sample(&cfg.model_error, r, &mut self.aux_rng);
         let [lo, hi] = r.action_latency_steps;
         let extra = if lo == hi {

@@ -287,6 +287,37 @@ fn randomization_draws_a_plant_per_episode_without_touching_other_draws() {
 }
 
 #[test]
+fn randomization_probability_leaves_that_share_of_episodes_nominal() {
+    let cfg = EnvConfig {
+        episode_time_limit: 1.0,
+        randomization: Randomization {
+            probability: 0.25,
+            mass: [0.9, 1.1],
+            ..Randomization::default()
+        },
+        ..EnvConfig::default()
+    };
+    let mut env = RaceEnv::new(cfg).unwrap();
+    let n = 2000;
+    let mut nominal = 0;
+    for _ in 0..n {
+        env.reset_episode();
+        if env.plant_factors().mass == 1.0 {
+            nominal += 1;
+            assert_eq!(env.quadrotor().params().mass, env.config().params.mass);
+        }
+    }
+    // binomial(2000, 0.75): mean 1500, sd 19
+    assert!((1420..=1580).contains(&nominal), "{nominal}");
+    let never = Randomization {
+        probability: 0.0,
+        mass: [0.9, 1.1],
+        ..Randomization::default()
+    };
+    assert!(!never.is_active());
+}
+
+#[test]
 fn eval_config_drops_randomization_but_keeps_model_error() {
     let cfg = EnvConfig {
         model_error: ModelError {
