@@ -17,6 +17,7 @@ use quadsim::conditioning::ConditioningSampling;
 use quadsim::config::{EnvConfig, ThrustLimitMode};
 use quadsim::task::RaceEnv;
 use serde::Serialize;
+use std::ops::ControlFlow;
 
 /// Anything that maps an observation and a raw conditioning vector to an action in `[-1, 1]^4`.
 pub trait Actor {
@@ -129,6 +130,19 @@ pub fn eval_env_config(base: &EnvConfig, settings: &FlightSettings) -> EnvConfig
     cfg
 }
 
+/// The environment of a flight whose knob the caller turns through [`fly`]'s `schedule`
+/// (set before every step): the evaluation config of `base` ([`eval_env_config`]) with
+/// `Uniform` sampling, which a flight never draws from (it starts with
+/// [`RaceEnv::reset_at_start`], keeping the knob).
+pub fn flight_env(
+    base: &EnvConfig,
+    settings: &FlightSettings,
+) -> Result<RaceEnv, quadsim::QuadsimError> {
+    let mut cfg = eval_env_config(base, settings);
+    cfg.conditioning.sampling = ConditioningSampling::Uniform;
+    RaceEnv::new(cfg)
+}
+
 /// Fraction of the current lap flown: `(k + f) / n` with `k` the gates passed since gate 1,
 /// `f = 1 - d(p, g_next) / d(g_prev, g_next)` clamped to `[0, 1]`.
 pub fn lap_progress(env: &RaceEnv) -> f64 {
@@ -145,14 +159,32 @@ pub fn lap_progress(env: &RaceEnv) -> f64 {
     (k as f64 + f) / n as f64
 }
 
-/// Flies one evaluation flight from the start pose. `schedule(t)` gives the conditioning in
-/// force at flight time `t`; `on_sample` sees every policy step (for trajectories).
+/// Flies one evaluation flight from the start pose. `schedule(t, laps)` gives the conditioning
+/// in force at flight time `t` (s) after `laps` completed laps; `on_sample` sees every policy
+/// step (for trajectories).
 pub fn fly(
     env: &mut RaceEnv,
     actor: &mut dyn Actor,
     settings: &FlightSettings,
     schedule: &mut dyn FnMut(f64, usize) -> Vec<f32>,
     on_sample: &mut dyn FnMut(&TrajectorySample),
+) -> Result<FlightSummary, quadsim::QuadsimError> {
+    fly_until(env, actor, settings, schedule, &mut |s, _| {
+        on_sample(s);
+        ControlFlow::Continue(())
+    })
+}
+
+/// [`fly`] for callers that watch the environment and may end the flight early: `on_step` sees
+/// every policy step's sample and the environment after it, and stops the flight by returning
+/// `ControlFlow::Break` (the summary then covers the steps flown). Real-time flight paces itself
+/// here (`fly --serve`).
+pub fn fly_until(
+    env: &mut RaceEnv,
+    actor: &mut dyn Actor,
+    settings: &FlightSettings,
+    schedule: &mut dyn FnMut(f64, usize) -> Vec<f32>,
+    on_step: &mut dyn FnMut(&TrajectorySample, &RaceEnv) -> ControlFlow<()>,
 ) -> Result<FlightSummary, quadsim::QuadsimError> {
     let first = schedule(0.0, 0);
     env.set_conditioning(&first)?;
@@ -180,7 +212,7 @@ pub fn fly(
         let he = env.heading_error().to_degrees();
         heading_sum += he;
         steps += 1;
-        on_sample(&TrajectorySample {
+        let sample = TrajectorySample {
             t: env.time(),
             px: s.pos_world.x,
             py: s.pos_world.y,
@@ -196,7 +228,8 @@ pub fn fly(
             laps: env.lap_times().len(),
             lap_progress: lap_progress(env),
             heading_error_deg: he,
-        });
+        };
+        let flow = on_step(&sample, env);
         if r.terminated {
             crashed = true;
             crash = r.crash.map(|c| format!("{c:?}"));
@@ -205,6 +238,7 @@ pub fn fly(
         if env.lap_times().len() >= settings.laps
             || env.time() >= settings.max_time_s
             || r.truncated
+            || flow.is_break()
         {
             break;
         }

@@ -10,6 +10,10 @@ use quadsim::EnvConfig;
 use crate::eval::Actor;
 use crate::train::TrainError;
 
+/// The shipped default run folder (`examples/assets/default`): a film*-c Split-S policy
+/// conditioned on max TWR in `[1.6, 4.5]` (README.md).
+pub const DEFAULT_POLICY_DIR: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/assets/default");
+
 /// A trained policy ready to fly.
 pub struct LoadedPolicy {
     /// Display name (the run folder or file stem, or a user label).
@@ -63,6 +67,12 @@ impl LoadedPolicy {
             policy,
             env,
         })
+    }
+
+    /// Loads `path` as [`Self::load`] does, or the shipped default ([`DEFAULT_POLICY_DIR`])
+    /// when `None`.
+    pub fn load_or_default(path: Option<&Path>) -> Result<Self, TrainError> {
+        Self::load(path.unwrap_or_else(|| Path::new(DEFAULT_POLICY_DIR)))
     }
 
     /// Whether the network reads the conditioning (all but `fixed`).
