@@ -1,11 +1,13 @@
 //! Glue between `quadsim` and `rl`, shared by the example binaries: the vector-environment
-//! adapter, evaluation flights over conditioning grids, conditioning schedules and plots.
+//! adapter, evaluation flights over conditioning grids, conditioning schedules, plots, and
+//! the live-flight server of `fly --serve`.
 pub mod adapter;
 pub mod cli;
 pub mod eval;
 pub mod plot;
 pub mod run;
 pub mod schedule;
+pub mod serve;
 pub mod train;
 
 pub use adapter::RlRaceEnv;

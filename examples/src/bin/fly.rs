@@ -10,24 +10,28 @@
 //! Writes `trajectory.csv`, `top_view.png` (track, gates and the path coloured by speed) and
 //! `speed_vs_progress.png` (speed over lap progress for each knob value, paper Fig. 6) into
 //! `--out`, and prints the lap time flown at each knob value.
+//!
+//! ```sh
+//! # fly in real time and turn the knob from a web page (examples::serve)
+//! cargo run --release -p examples --bin fly -- --serve 127.0.0.1:8080
+//! ```
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 
 use anyhow::{bail, Context, Result};
 use clap::Parser;
 use examples::cli::{parse_list, parse_track};
-use examples::eval::{eval_env_config, fly, FlightSettings, TrajectorySample};
+use examples::eval::{flight_env, fly, FlightSettings, TrajectorySample};
 use examples::plot::{line_chart, track_top_view, GateGlyph, Series};
-use examples::run::LoadedPolicy;
+use examples::run::{LoadedPolicy, DEFAULT_POLICY_DIR};
 use examples::schedule::Schedule;
+use examples::serve::live::LiveSettings;
+use examples::serve::{parse_addr, serve, ServeOptions};
 use mimalloc::MiMalloc;
-use quadsim::{ConditioningKind, ConditioningSampling, RaceEnv};
+use quadsim::ConditioningKind;
 
 #[global_allocator]
 static GLOBAL: MiMalloc = MiMalloc;
-
-/// Where the shipped default policy lives (relative to the repository root).
-const DEFAULT_POLICY: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/assets/default");
 
 #[derive(Parser, Debug)]
 #[command(about = "Fly a trained policy with a conditioning schedule", long_about = None)]
@@ -47,15 +51,22 @@ struct Args {
     /// A time schedule `t:value,...` (seconds), instead of `--values`.
     #[arg(long)]
     schedule: Option<Schedule>,
-    /// Flight time limit (s).
-    #[arg(long, default_value_t = 60.0)]
-    max_time: f64,
+    /// Flight time limit (s). Default 60, or 600 with `--serve` (a new flight then starts).
+    #[arg(long)]
+    max_time: Option<f64>,
     /// Fly on another track (split-s, square, figure-8 or a file).
     #[arg(long)]
     track: Option<String>,
     /// Output folder.
     #[arg(long, default_value = "runs/fly")]
     out: PathBuf,
+    /// Fly in real time and serve a page with one slider per knob at this address
+    /// (`host:port`, or a port on 127.0.0.1; port 0 picks a free one).
+    #[arg(long, value_parser = parse_addr, conflicts_with_all = ["values", "schedule", "laps_per_value"])]
+    serve: Option<std::net::SocketAddr>,
+    /// With `--serve`: allow a non-loopback address (anyone who reaches it can turn the knob).
+    #[arg(long, requires = "serve")]
+    allow_remote: bool,
 }
 
 fn parse_values(s: &str, dim: usize) -> Result<Vec<Vec<f32>>> {
@@ -81,14 +92,33 @@ fn main() -> Result<()> {
         std::env::set_var("RAYON_NUM_THREADS", "1");
     }
     let a = Args::parse();
-    let path = a
-        .policy
-        .clone()
-        .unwrap_or_else(|| PathBuf::from(DEFAULT_POLICY));
-    let mut lp =
-        LoadedPolicy::load(&path).with_context(|| format!("loading {}", path.display()))?;
+    let mut lp = LoadedPolicy::load_or_default(a.policy.as_deref()).with_context(|| {
+        format!(
+            "loading {}",
+            a.policy
+                .as_deref()
+                .unwrap_or(Path::new(DEFAULT_POLICY_DIR))
+                .display()
+        )
+    })?;
     if let Some(t) = &a.track {
         lp.env.track = parse_track(t);
+    }
+    if let Some(t) = a.max_time {
+        if !(t.is_finite() && t > 0.0) {
+            bail!("--max-time must be a positive number of seconds, got {t}");
+        }
+    }
+    if let Some(addr) = a.serve {
+        let opts = ServeOptions {
+            addr,
+            allow_remote: a.allow_remote,
+            live: LiveSettings {
+                max_flight_s: a.max_time.unwrap_or(600.0),
+                ..LiveSettings::default()
+            },
+        };
+        return Ok(serve(lp, &opts)?);
     }
     let kind = lp.env.conditioning.kind;
     let dim = kind.dim();
@@ -121,11 +151,9 @@ fn main() -> Result<()> {
         .unwrap_or(usize::MAX);
     let settings = FlightSettings {
         laps: total_laps,
-        max_time_s: a.max_time,
+        max_time_s: a.max_time.unwrap_or(60.0),
     };
-    let mut cfg = eval_env_config(&lp.env, &settings);
-    cfg.conditioning.sampling = ConditioningSampling::Uniform;
-    let mut env = RaceEnv::new(cfg).context("building the environment")?;
+    let mut env = flight_env(&lp.env, &settings).context("building the environment")?;
     let mut samples: Vec<TrajectorySample> = Vec::new();
     let lpv = a.laps_per_value;
     let mut schedule = |t: f64, laps: usize| -> Vec<f32> {
