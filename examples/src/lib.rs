@@ -1,5 +1,6 @@
 //! Glue between `quadsim` and `rl`, shared by the example binaries: the vector-environment
-//! adapter, evaluation flights over conditioning grids, conditioning schedules and plots.
+//! adapter, evaluation flights over conditioning grids, conditioning schedules, plots, and
+//! the live-flight server of `fly --serve`.
 pub mod adapter;
 pub mod cli;
 pub mod eval;
@@ -7,6 +8,7 @@ pub mod plot;
 pub mod robustness;
 pub mod run;
 pub mod schedule;
+pub mod serve;
 pub mod train;
 
 pub use adapter::RlRaceEnv;
