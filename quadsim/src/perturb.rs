@@ -204,6 +204,10 @@ pub struct Randomization {
     pub rate_gains: [f64; 2],
     /// Residual coefficient factor range, drawn per coefficient. Default `[1, 1]`.
     pub residual: [f64; 2],
+    /// One more factor for every residual coefficient at once, drawn once per episode (so
+    /// that "much less / much more drag on every axis", down to none, is drawn as often as
+    /// any other value). Default `[1, 1]`.
+    pub residual_all: [f64; 2],
     /// Extra command latency (physics steps), integer range, inclusive. Default `[0, 0]`.
     pub action_latency_steps: [usize; 2],
     /// Extra observation noise while randomizing (training), independent of and added to
@@ -223,6 +227,7 @@ impl Default for Randomization {
             motor_time_constant: [1.0; 2],
             rate_gains: [1.0; 2],
             residual: [1.0; 2],
+            residual_all: [1.0; 2],
             action_latency_steps: [0; 2],
             observation_noise: ObservationNoise::default(),
         }
@@ -239,7 +244,7 @@ impl Randomization {
         *self != off && self.probability > 0.0
     }
 
-    fn factor_ranges(&self) -> [(&'static str, [f64; 2], bool); 7] {
+    fn factor_ranges(&self) -> [(&'static str, [f64; 2], bool); 8] {
         [
             ("mass", self.mass, false),
             ("inertia", self.inertia, false),
@@ -248,6 +253,7 @@ impl Randomization {
             ("motor_time_constant", self.motor_time_constant, false),
             ("rate_gains", self.rate_gains, false),
             ("residual", self.residual, true),
+            ("residual_all", self.residual_all, true),
         ]
     }
 
@@ -291,7 +297,7 @@ impl Randomization {
             torque_coeff: self.torque_coeff[k],
             motor_time_constant: self.motor_time_constant[k],
             rate_gains: [self.rate_gains[k]; 3],
-            residual: ResidualCoeffs::filled(self.residual[k]),
+            residual: ResidualCoeffs::filled(self.residual[k] * self.residual_all[k]),
         };
         [
             ("lower", at(0, self.mass[0], self.thrust_coeff[0])),
@@ -408,6 +414,8 @@ impl PlantFactors {
             *s *= draw(rand.rate_gains);
         }
         f.residual.for_each_mut(|s| *s *= draw(rand.residual));
+        let all = draw(rand.residual_all);
+        f.residual.for_each_mut(|s| *s *= all);
         f
     }
 

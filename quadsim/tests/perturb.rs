@@ -282,6 +282,24 @@ fn randomization_draws_a_plant_per_episode_without_touching_other_draws() {
     }
     masses.dedup();
     assert!(masses.len() > 30, "a new plant every episode");
+    // residual_all scales every coefficient of an episode by one common factor
+    let mut c = RaceEnv::new(EnvConfig {
+        randomization: Randomization {
+            residual_all: [0.0, 2.0],
+            ..Randomization::default()
+        },
+        ..EnvConfig::default()
+    })
+    .unwrap();
+    let model = c.config().params.residual.clone();
+    for _ in 0..20 {
+        c.reset_episode();
+        let r = &c.quadrotor().params().residual;
+        let s = r.fx[1] / model.fx[1];
+        assert!((0.0..=2.0).contains(&s));
+        assert_relative_eq!(r.fy[1], model.fy[1] * s, epsilon = 1e-12);
+        assert_relative_eq!(r.fz[2], model.fz[2] * s, epsilon = 1e-12);
+    }
     assert!(latencies.iter().all(|l| *l <= 30));
     assert!(latencies.iter().any(|l| *l != latencies[0]));
 }
