@@ -372,7 +372,7 @@ impl RaceEnv {
             };
             self.commands.clear();
             self.commands
-                .extend(std::iter::repeat(hover).take(self.command_capacity()));
+                .extend(std::iter::repeat_n(hover, self.command_capacity()));
         }
         self.state = s;
         self.time = 0.0;
