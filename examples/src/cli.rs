@@ -76,9 +76,11 @@ pub fn parse_range(s: &str) -> Result<[f64; 2], String> {
     Ok([lo, hi])
 }
 
-/// Parses a comma-separated list of finite numbers.
+/// Parses a comma-separated list of finite numbers (empty items are skipped). A list with no
+/// number at all (`""`, `","`) is an error: it would evaluate nothing and print NaN figures.
 pub fn parse_list(s: &str) -> Result<Vec<f64>, String> {
-    s.split(',')
+    let v: Vec<f64> = s
+        .split(',')
         .filter(|x| !x.trim().is_empty())
         .map(|x| {
             x.trim()
@@ -87,7 +89,13 @@ pub fn parse_list(s: &str) -> Result<Vec<f64>, String> {
                 .filter(|v| v.is_finite())
                 .ok_or_else(|| format!("`{x}` is not a finite number"))
         })
-        .collect()
+        .collect::<Result<_, _>>()?;
+    if v.is_empty() {
+        return Err(format!(
+            "`{s}` holds no number; expected e.g. `1.8,2.7,3.6`"
+        ));
+    }
+    Ok(v)
 }
 
 #[cfg(test)]
@@ -117,5 +125,9 @@ mod tests {
         assert!(parse_range("1").is_err());
         assert_eq!(parse_list("1.8,2.7,").unwrap(), vec![1.8, 2.7]);
         assert!(parse_list("1,x").is_err());
+        // `eval --values ,` printed a table of NaN
+        assert!(parse_list(",").is_err());
+        assert!(parse_list("").is_err());
+        assert!(parse_list("nan").is_err());
     }
 }

@@ -20,14 +20,47 @@ use serde::Serialize;
 
 /// Anything that maps an observation and a raw conditioning vector to an action in `[-1, 1]^4`.
 pub trait Actor {
-    /// Writes the action for `obs` under conditioning `cond` into `action`.
-    fn act(&mut self, obs: &[f32], cond: &[f32], action: &mut [f32]);
+    /// Writes the action for `obs` under conditioning `cond` into `action`. An error (e.g. a
+    /// failed inference) ends the flight with that error: it is never flown as a zero action.
+    fn act(&mut self, obs: &[f32], cond: &[f32], action: &mut [f32]) -> Result<(), EvalError>;
 }
 
 impl<F: FnMut(&[f32], &[f32], &mut [f32])> Actor for F {
-    fn act(&mut self, obs: &[f32], cond: &[f32], action: &mut [f32]) {
-        self(obs, cond, action)
+    fn act(&mut self, obs: &[f32], cond: &[f32], action: &mut [f32]) -> Result<(), EvalError> {
+        self(obs, cond, action);
+        Ok(())
     }
+}
+
+/// Longest evaluation flight (s) [`FlightSettings::validate`] accepts: an hour, 180,000 policy
+/// steps at 50 Hz (a `fly` trajectory of about 20 MB).
+pub const MAX_FLIGHT_TIME_S: f64 = 3600.0;
+
+/// Why an evaluation flight could not be flown.
+#[derive(Debug, thiserror::Error)]
+pub enum EvalError {
+    /// The simulator rejected its config or a conditioning value.
+    #[error(transparent)]
+    Sim(#[from] quadsim::QuadsimError),
+    /// The policy failed to compute an action.
+    #[error("policy inference failed at t = {t:.3} s: {message}")]
+    Inference {
+        /// Flight time of the failed step (s).
+        t: f64,
+        /// What the network said.
+        message: String,
+    },
+    /// The policy produced a non-finite action.
+    #[error("the policy's action is not finite at t = {t:.3} s ({action:?}); the policy file is corrupt or diverged")]
+    NonFiniteAction {
+        /// Flight time (s).
+        t: f64,
+        /// The action.
+        action: Vec<f32>,
+    },
+    /// The flight settings are out of range.
+    #[error("invalid flight settings: {0}")]
+    Settings(String),
 }
 
 /// How an evaluation flight is flown.
@@ -37,6 +70,23 @@ pub struct FlightSettings {
     pub laps: usize,
     /// Stop after this much flight time (s); fewer laps than `laps` is then a timeout.
     pub max_time_s: f64,
+}
+
+impl FlightSettings {
+    /// Errors unless `laps >= 1` and `max_time_s` is finite, positive and at most
+    /// [`MAX_FLIGHT_TIME_S`] (a NaN time printed NaN tables; 1e9 s grew memory without end).
+    pub fn validate(&self) -> Result<(), EvalError> {
+        if self.laps == 0 {
+            return Err(EvalError::Settings("laps must be >= 1".into()));
+        }
+        if !(self.max_time_s > 0.0 && self.max_time_s <= MAX_FLIGHT_TIME_S) {
+            return Err(EvalError::Settings(format!(
+                "max time must be in (0, {MAX_FLIGHT_TIME_S}] s, got {}",
+                self.max_time_s
+            )));
+        }
+        Ok(())
+    }
 }
 
 impl Default for FlightSettings {
@@ -153,7 +203,8 @@ pub fn fly(
     settings: &FlightSettings,
     schedule: &mut dyn FnMut(f64, usize) -> Vec<f32>,
     on_sample: &mut dyn FnMut(&TrajectorySample),
-) -> Result<FlightSummary, quadsim::QuadsimError> {
+) -> Result<FlightSummary, EvalError> {
+    settings.validate()?;
     let first = schedule(0.0, 0);
     env.set_conditioning(&first)?;
     env.reset_at_start();
@@ -170,7 +221,13 @@ pub fn fly(
         env.set_conditioning(&c)?;
         env.write_observation(&mut obs);
         env.write_conditioning(&mut cond);
-        actor.act(&obs, &cond, &mut action);
+        actor.act(&obs, &cond, &mut action)?;
+        if action.iter().any(|a| !a.is_finite()) {
+            return Err(EvalError::NonFiniteAction {
+                t,
+                action: action.to_vec(),
+            });
+        }
         let v0 = env.state().vel_world;
         let r = env.step(&action);
         let s = env.state();
@@ -230,7 +287,7 @@ pub fn eval_point(
     cond: &[f32],
     actor: &mut dyn Actor,
     settings: &FlightSettings,
-) -> Result<FlightSummary, quadsim::QuadsimError> {
+) -> Result<FlightSummary, EvalError> {
     let mut cfg = eval_env_config(base, settings);
     cfg.conditioning.sampling = ConditioningSampling::Fixed {
         twr: twr_of(base, cond).unwrap_or(base.conditioning.twr_range[1]),

@@ -3,6 +3,7 @@
 pub mod adapter;
 pub mod cli;
 pub mod eval;
+pub mod lock;
 pub mod plot;
 pub mod run;
 pub mod schedule;

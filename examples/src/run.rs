@@ -7,7 +7,7 @@ use candle_core::{Device, Tensor};
 use policies::{ConditionedPolicy, Policy};
 use quadsim::EnvConfig;
 
-use crate::eval::Actor;
+use crate::eval::{Actor, EvalError};
 use crate::train::TrainError;
 
 /// A trained policy ready to fly.
@@ -50,6 +50,7 @@ impl LoadedPolicy {
                 expect
             )));
         }
+        check_conditioning_layout(&policy, &env, &file, &env_path)?;
         let label = if path.is_dir() {
             path.file_name()
         } else {
@@ -65,6 +66,45 @@ impl LoadedPolicy {
         })
     }
 
+    /// Checks a conditioning value against the range the policy was trained on (the ranges
+    /// stored in the policy file). Outside the range by more than [`FAR_OUTSIDE`] times its
+    /// width the result would be extrapolation with no meaning: an error naming the component.
+    /// Merely outside: `Ok(Some(warning))`. Inside (or `fixed`, which ignores it): `Ok(None)`.
+    pub fn check_conditioning(&self, cond: &[f32]) -> Result<Option<String>, TrainError> {
+        let ranges = &self.policy.config().conditioning.ranges;
+        if ranges.is_empty() {
+            return Ok(None);
+        }
+        if cond.len() != ranges.len() {
+            return Err(TrainError::Config(format!(
+                "{}: conditioning {cond:?} has {} components, the policy takes {}",
+                self.path.display(),
+                cond.len(),
+                ranges.len()
+            )));
+        }
+        let mut warnings = Vec::new();
+        for (i, (&c, r)) in cond.iter().zip(ranges).enumerate() {
+            let (lo, hi) = (r.lo, r.hi);
+            let width = (hi - lo).max(f32::EPSILON * hi.abs().max(1.0));
+            if !c.is_finite() || c < lo - FAR_OUTSIDE * width || c > hi + FAR_OUTSIDE * width {
+                return Err(TrainError::Config(format!(
+                    "{}: conditioning component {i} = {c} is far outside the trained range \
+                     [{lo}, {hi}] (at most {FAR_OUTSIDE} range widths outside is flown); the \
+                     policy's response there means nothing",
+                    self.path.display()
+                )));
+            }
+            if c < lo || c > hi {
+                warnings.push(format!(
+                    "conditioning component {i} = {c} is outside the trained range [{lo}, {hi}]: \
+                     extrapolating"
+                ));
+            }
+        }
+        Ok((!warnings.is_empty()).then(|| warnings.join("; ")))
+    }
+
     /// Whether the network reads the conditioning (all but `fixed`).
     pub fn sees_conditioning(&self) -> bool {
         self.policy.cond_dim() > 0
@@ -78,13 +118,44 @@ impl LoadedPolicy {
     }
 }
 
+/// How far outside its trained range (in range widths) [`LoadedPolicy::check_conditioning`]
+/// still flies a conditioning value (with a warning).
+pub const FAR_OUTSIDE: f32 = 0.5;
+
+/// Errors unless the conditioning the environment of `env_path` produces (its kind's size and
+/// training ranges) is the one the policy was trained with.
+fn check_conditioning_layout(
+    policy: &Policy,
+    env: &EnvConfig,
+    file: &Path,
+    env_path: &Path,
+) -> Result<(), TrainError> {
+    let cfg = policy.config();
+    if !cfg.architecture.uses_conditioning() {
+        return Ok(());
+    }
+    let kind = env.conditioning.kind;
+    if kind.dim() != cfg.cond_dim() {
+        return Err(TrainError::Config(format!(
+            "{}: the policy takes {} conditioning values but {} describes {:?} conditioning \
+             ({} values); this env.toml does not belong to this policy",
+            file.display(),
+            cfg.cond_dim(),
+            env_path.display(),
+            kind,
+            kind.dim()
+        )));
+    }
+    Ok(())
+}
+
 /// Deterministic actor over a candle [`Policy`] (batch 1).
 pub struct PolicyActor<'a> {
     policy: &'a Policy,
 }
 
 impl Actor for PolicyActor<'_> {
-    fn act(&mut self, obs: &[f32], cond: &[f32], action: &mut [f32]) {
+    fn act(&mut self, obs: &[f32], cond: &[f32], action: &mut [f32]) -> Result<(), EvalError> {
         let d = self.policy.cond_dim();
         let cond = &cond[..d.min(cond.len())];
         let run = || -> candle_core::Result<Vec<f32>> {
@@ -92,14 +163,21 @@ impl Actor for PolicyActor<'_> {
             let c = Tensor::from_slice(cond, (1, cond.len()), &Device::Cpu)?;
             self.policy.mean(&o, &c)?.flatten_all()?.to_vec1::<f32>()
         };
-        match run() {
-            Ok(a) => {
-                for (dst, src) in action.iter_mut().zip(a) {
-                    *dst = src.clamp(-1.0, 1.0);
-                }
-            }
-            // Sizes are checked at load time; a failure here leaves a hover-ish zero action.
-            Err(_) => action.iter_mut().for_each(|x| *x = 0.0),
+        // An error is the flight's error: flying a zero action instead made a broken policy
+        // look like an ordinary crash.
+        let a = run().map_err(|e| EvalError::Inference {
+            t: f64::NAN,
+            message: e.to_string(),
+        })?;
+        if a.len() != action.len() {
+            return Err(EvalError::Inference {
+                t: f64::NAN,
+                message: format!("{} action values, expected {}", a.len(), action.len()),
+            });
         }
+        for (dst, src) in action.iter_mut().zip(a) {
+            *dst = src.clamp(-1.0, 1.0);
+        }
+        Ok(())
     }
 }

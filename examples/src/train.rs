@@ -9,6 +9,13 @@
 //! | `metrics.jsonl` | one line of `rl::UpdateMetrics` per PPO update |
 //! | `checkpoint.safetensors` | full learner state, written atomically every `checkpoint_every` updates |
 //! | `policy.safetensors` | the trained policy (weights, normalizer, config), written at the end |
+//! | `.lock` | the pid of the trainer working in the folder; held locked while it runs ([`crate::lock`]) |
+//!
+//! Every file is written atomically ([`policies::write_atomic`]); the temporaries a killed
+//! trainer leaves are removed when the next one takes the folder's lock. A relative track file is
+//! stored as an absolute path, so `eval` and `--resume` work from any folder. On resume only
+//! [`RESUMABLE_FIELDS`] may change; any other difference between the run's config (as recorded
+//! in its checkpoint) and the one given is refused, naming the fields.
 
 use std::path::{Path, PathBuf};
 
@@ -16,11 +23,12 @@ use policies::{
     Architecture, CondRange, ConditioningSpec, ForwardBackend, Policy, PolicyConfig, ValueConfig,
     ValueNet,
 };
-use quadsim::{ConditioningKind, ConditioningSampling, EnvConfig, RaceVecEnv};
+use quadsim::{ConditioningKind, ConditioningSampling, EnvConfig, RaceVecEnv, TrackSource};
 use rl::{PpoConfig, TrainOptions, TrainSummary, Trainer, VecEnv, CHECKPOINT_FILE};
 use serde::{Deserialize, Serialize};
 
 use crate::adapter::RlRaceEnv;
+use crate::lock::RunLock;
 
 /// Everything that defines a training run.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -95,12 +103,33 @@ pub fn default_training_env() -> EnvConfig {
     }
 }
 
+/// Most parallel environments a run may ask for (the paper uses 100).
+pub const MAX_NUM_ENVS: usize = 100_000;
+
+/// The fields of a [`TrainConfig`] that a resumed run may change: how long it runs, how often it
+/// checkpoints and which (equivalent) forward path computes the networks. Everything else
+/// defines the run, and a resume that changes it is refused.
+pub const RESUMABLE_FIELDS: [&str; 4] = [
+    "total_steps",
+    "checkpoint_every",
+    "policy_backend",
+    "value_backend",
+];
+
 /// A failure of a training run (bad config, I/O, learner or simulator error).
 #[derive(Debug, thiserror::Error)]
 pub enum TrainError {
     /// The config is inconsistent.
     #[error("invalid training config: {0}")]
     Config(String),
+    /// Another process holds the run folder's lock.
+    #[error("run folder {} is in use by another trainer ({holder}); wait for it to finish or stop it, or choose another --out", dir.display())]
+    Locked {
+        /// The run folder.
+        dir: PathBuf,
+        /// What the lock file says about its holder (`pid N`).
+        holder: String,
+    },
     /// Reading or writing a run file failed.
     #[error("{path}: {message}")]
     Io {
@@ -146,11 +175,27 @@ fn io_err(path: &Path, e: impl std::fmt::Display) -> TrainError {
 }
 
 impl TrainConfig {
-    /// Reads a TOML config (unknown fields are errors) and validates it.
+    /// Reads a TOML config (unknown fields are errors) and validates it. A relative
+    /// `track = { file = ... }` is taken relative to the folder of this file (as in
+    /// [`EnvConfig::from_toml_file`]) and made absolute.
     pub fn from_toml_file(path: &Path) -> Result<Self, TrainError> {
         let s = std::fs::read_to_string(path).map_err(|e| io_err(path, e))?;
-        let c: Self = toml::from_str(&s).map_err(|e| io_err(path, e))?;
-        c.validate()?;
+        let mut c: Self = toml::from_str(&s).map_err(|e| io_err(path, e))?;
+        if let TrackSource::File(t) = &c.env.track {
+            if t.is_relative() {
+                if let Some(dir) = path.parent() {
+                    c.env.track = TrackSource::File(dir.join(t));
+                }
+            }
+        }
+        let c = c.with_absolute_paths()?;
+        c.validate().map_err(|e| match e {
+            TrainError::Config(m) => TrainError::Config(format!("{}: {m}", path.display())),
+            other => TrainError::Io {
+                path: path.to_path_buf(),
+                message: other.to_string(),
+            },
+        })?;
         Ok(c)
     }
 
@@ -161,13 +206,19 @@ impl TrainConfig {
 
     /// Checks the pieces and their agreement.
     pub fn validate(&self) -> Result<(), TrainError> {
-        self.env.validate()?;
-        self.ppo.validate_for(self.num_envs)?;
         if self.num_envs == 0 || self.hidden == 0 || self.value_hidden == 0 || self.bins == 0 {
             return Err(TrainError::Config(
                 "num_envs, hidden, value_hidden and bins must be >= 1".into(),
             ));
         }
+        if self.num_envs > MAX_NUM_ENVS {
+            return Err(TrainError::Config(format!(
+                "num_envs = {} is more than the limit {MAX_NUM_ENVS} (the paper uses 100)",
+                self.num_envs
+            )));
+        }
+        self.env.validate()?;
+        self.ppo.validate_for(self.num_envs)?;
         if self.total_steps == 0 {
             return Err(TrainError::Config("total_steps must be >= 1".into()));
         }
@@ -181,6 +232,29 @@ impl TrainConfig {
         }
         self.policy_config(1)?.validate()?;
         Ok(())
+    }
+
+    /// Rough peak memory of a training run (bytes) for an observation of length `obs_dim`: the
+    /// rollout of `n_steps * num_envs` samples (observation, conditioning, action and six
+    /// scalars per sample, the observation and conditioning held three times: raw and as the
+    /// two networks' prepared inputs), plus 8 KiB of simulator state per environment.
+    pub fn memory_estimate_bytes(&self, obs_dim: usize) -> u128 {
+        let samples = self.ppo.n_steps as u128 * self.num_envs as u128;
+        let cond = self.cond_ranges().len() as u128;
+        let per_sample = 4 * (3 * (obs_dim as u128 + cond) + 4 + 6);
+        samples * per_sample + self.num_envs as u128 * 8192
+    }
+
+    /// Makes a relative track file path absolute (against the current folder), so the config
+    /// means the same file when read from another folder.
+    pub fn with_absolute_paths(mut self) -> Result<Self, TrainError> {
+        if let TrackSource::File(p) = &self.env.track {
+            if p.is_relative() {
+                let abs = std::path::absolute(p).map_err(|e| io_err(p, e))?;
+                self.env.track = TrackSource::File(abs);
+            }
+        }
+        Ok(self)
     }
 
     /// Whether the policy sees the conditioning (every architecture but `fixed`).
@@ -249,11 +323,47 @@ pub fn make_env(cfg: &TrainConfig) -> Result<RlRaceEnv, TrainError> {
     })
 }
 
-/// Writes `text` to `path` atomically (temp file in the same folder + rename).
+/// Writes `text` to `path` atomically ([`policies::write_atomic`]).
 pub fn write_atomic(path: &Path, text: &[u8]) -> Result<(), TrainError> {
-    let tmp = path.with_extension("tmp");
-    std::fs::write(&tmp, text).map_err(|e| io_err(&tmp, e))?;
-    std::fs::rename(&tmp, path).map_err(|e| io_err(path, e))
+    Ok(policies::write_atomic(path, text)?)
+}
+
+/// The dotted names of the fields in which two configs differ (`ppo.learning_rate`,
+/// `env.track`, ...), leaving out the top-level fields in `ignore`.
+pub fn config_diff(a: &TrainConfig, b: &TrainConfig, ignore: &[&str]) -> Vec<String> {
+    fn walk(prefix: &str, a: &toml::Value, b: &toml::Value, out: &mut Vec<String>) {
+        match (a, b) {
+            (toml::Value::Table(x), toml::Value::Table(y)) => {
+                let mut keys: Vec<&String> = x.keys().chain(y.keys()).collect();
+                keys.sort();
+                keys.dedup();
+                for k in keys {
+                    let name = if prefix.is_empty() {
+                        k.clone()
+                    } else {
+                        format!("{prefix}.{k}")
+                    };
+                    match (x.get(k), y.get(k)) {
+                        (Some(u), Some(v)) => walk(&name, u, v, out),
+                        _ => out.push(name),
+                    }
+                }
+            }
+            (u, v) if u != v => out.push(prefix.to_string()),
+            _ => {}
+        }
+    }
+    let (Ok(x), Ok(y)) = (toml::Value::try_from(a), toml::Value::try_from(b)) else {
+        return vec!["<config>".into()];
+    };
+    let mut out = Vec::new();
+    walk("", &x, &y, &mut out);
+    out.retain(|f| {
+        !ignore
+            .iter()
+            .any(|i| f == i || f.starts_with(&format!("{i}.")))
+    });
+    out
 }
 
 /// Options of [`run_training`] that are not part of the run's identity.
@@ -281,22 +391,41 @@ pub struct RunResult {
 }
 
 /// Trains `cfg` into the folder `out` (see the module docs for the files).
+///
+/// Takes the folder's lock first ([`RunLock`]: a second trainer on the same folder gets
+/// [`TrainError::Locked`]) and removes temporaries a killed trainer left. On resume, `cfg` may
+/// differ from the run's `train.toml` and from the config recorded in its checkpoint only in
+/// [`RESUMABLE_FIELDS`]; a changed `total_steps` is applied (and written to `train.toml`).
 pub fn run_training(
     cfg: &TrainConfig,
     out: &Path,
     opts: &RunOptions,
 ) -> Result<RunResult, TrainError> {
+    let cfg = &cfg.clone().with_absolute_paths()?;
     cfg.validate()?;
     std::fs::create_dir_all(out).map_err(|e| io_err(out, e))?;
+    let _lock = RunLock::acquire(out)?;
+    remove_stale_files(out)?;
     let cfg_path = out.join("train.toml");
     let ckpt = out.join(CHECKPOINT_FILE);
     let text = cfg.to_toml()?;
     if opts.resume {
         let old = TrainConfig::from_toml_file(&cfg_path)?;
-        if old != *cfg {
+        let diff = config_diff(&old, cfg, &RESUMABLE_FIELDS);
+        if !diff.is_empty() {
             return Err(TrainError::Config(format!(
-                "--resume: the config differs from the run's {}; resume with the same config",
-                cfg_path.display()
+                "--resume: the config differs from the run's {} in {}; a resumed run may change \
+                 only {}",
+                cfg_path.display(),
+                diff.join(", "),
+                RESUMABLE_FIELDS.join(", ")
+            )));
+        }
+        if !ckpt.exists() {
+            return Err(TrainError::Config(format!(
+                "--resume: {} has no checkpoint yet (the run stopped before its first); start it \
+                 again with --overwrite",
+                out.display()
             )));
         }
     } else if ckpt.exists() && !opts.overwrite {
@@ -305,21 +434,45 @@ pub fn run_training(
             out.display()
         )));
     }
+
+    let mut env = make_env(cfg)?;
+    let spec = env.spec();
+    let needed = cfg.memory_estimate_bytes(spec.obs_dim);
+    if let Some(avail) = available_memory_bytes() {
+        if needed > avail as u128 {
+            return Err(TrainError::Config(format!(
+                "num_envs = {} with ppo.n_steps = {} needs about {:.1} GiB for its rollout, more \
+                 than the {:.1} GiB of memory available; use fewer envs or steps",
+                cfg.num_envs,
+                cfg.ppo.n_steps,
+                needed as f64 / 1073741824.0,
+                avail as f64 / 1073741824.0
+            )));
+        }
+    }
+    let mut policy = Policy::new(&cfg.policy_config(spec.obs_dim)?, cfg.seed)?;
+    policy.set_forward_backend(cfg.policy_backend);
+    let value_seed = cfg.seed.wrapping_add(1);
+    let value = value_net(cfg, spec.obs_dim, value_seed)?;
+    let mut trainer = if opts.resume {
+        let tr = Trainer::resume(&ckpt, policy, value, spec)?;
+        check_resumed(cfg, &tr, &ckpt)?;
+        tr
+    } else {
+        Trainer::new(cfg.ppo.clone(), policy, value, spec, cfg.seed)?
+    };
+
     write_atomic(&cfg_path, text.as_bytes())?;
     let env_text = toml::to_string(&cfg.env).map_err(|e| TrainError::Config(e.to_string()))?;
     write_atomic(&out.join("env.toml"), env_text.as_bytes())?;
-
     let metrics_path = out.join("metrics.jsonl");
-    if !opts.resume && metrics_path.exists() {
+    if opts.resume {
+        trim_metrics(&metrics_path, trainer.updates())?;
+    } else if metrics_path.exists() {
         // A fresh run (a replaced one, or one that died before its first checkpoint) starts a
         // fresh log instead of appending to the old run's lines.
         std::fs::remove_file(&metrics_path).map_err(|e| io_err(&metrics_path, e))?;
     }
-    let mut env = make_env(cfg)?;
-    let spec = env.spec();
-    let mut policy = Policy::new(&cfg.policy_config(spec.obs_dim)?, cfg.seed)?;
-    policy.set_forward_backend(cfg.policy_backend);
-    let value_seed = cfg.seed.wrapping_add(1);
     let topts = TrainOptions {
         checkpoint_dir: Some(out.to_path_buf()),
         checkpoint_every: cfg.checkpoint_every,
@@ -328,9 +481,10 @@ pub fn run_training(
         overwrite_checkpoint: opts.overwrite || opts.resume,
         max_updates: opts.max_updates,
     };
-    let value = value_net(cfg, spec.obs_dim, value_seed)?;
-    let (summary, global_step, policy) =
-        train_with(cfg, &ckpt, opts.resume, policy, value, &mut env, &topts)?;
+    trainer.set_run_config(text);
+    let summary = trainer.train(&mut env, cfg.total_steps, &topts)?;
+    let global_step = trainer.global_step();
+    let (policy, _) = trainer.into_parts();
     let policy_path = if global_step >= cfg.total_steps {
         let p = out.join("policy.safetensors");
         policy.save(&p)?;
@@ -345,38 +499,74 @@ pub fn run_training(
     })
 }
 
+/// Refuses a resume whose config differs from the one recorded in the checkpoint (a hand-edited
+/// `train.toml`) outside [`RESUMABLE_FIELDS`]. Checkpoints that predate the record are checked
+/// on what they hold: the PPO settings and the seed.
+fn check_resumed(
+    cfg: &TrainConfig,
+    tr: &Trainer<Policy, ValueNet>,
+    ckpt: &Path,
+) -> Result<(), TrainError> {
+    let diff = match tr.resumed_run_config() {
+        Some(text) => {
+            let recorded: TrainConfig = toml::from_str(text).map_err(|e| TrainError::Io {
+                path: ckpt.to_path_buf(),
+                message: format!("the run config recorded in the checkpoint: {e}"),
+            })?;
+            config_diff(&recorded, cfg, &RESUMABLE_FIELDS)
+        }
+        None => {
+            let mut recorded = cfg.clone();
+            recorded.ppo = tr.config().clone();
+            recorded.seed = tr.seed();
+            config_diff(&recorded, cfg, &RESUMABLE_FIELDS)
+        }
+    };
+    if diff.is_empty() {
+        Ok(())
+    } else {
+        Err(TrainError::Config(format!(
+            "--resume: the run's config was changed after it started ({} differ from the config \
+             recorded in {}); a resumed run may change only {}: undo the edit, or start a new run",
+            diff.join(", "),
+            ckpt.display(),
+            RESUMABLE_FIELDS.join(", ")
+        )))
+    }
+}
+
+/// Removes what an interrupted write left in a locked run folder: temporaries of
+/// [`policies::write_atomic`] and those of earlier versions (`checkpoint.safetensors.tmp`,
+/// `train.tmp`, `env.tmp`, `metrics.tmp`).
+fn remove_stale_files(out: &Path) -> Result<(), TrainError> {
+    policies::remove_stale_temporaries(out)?;
+    for name in [
+        "checkpoint.safetensors.tmp",
+        "train.tmp",
+        "env.tmp",
+        "metrics.tmp",
+    ] {
+        let p = out.join(name);
+        if p.is_file() {
+            std::fs::remove_file(&p).map_err(|e| io_err(&p, e))?;
+        }
+    }
+    Ok(())
+}
+
+/// `MemAvailable` of `/proc/meminfo` (bytes); `None` where it cannot be read.
+fn available_memory_bytes() -> Option<u64> {
+    let text = std::fs::read_to_string("/proc/meminfo").ok()?;
+    let line = text.lines().find(|l| l.starts_with("MemAvailable:"))?;
+    let kib: u64 = line.split_whitespace().nth(1)?.parse().ok()?;
+    Some(kib * 1024)
+}
+
 /// The run's value network on its configured backend.
 fn value_net(cfg: &TrainConfig, obs_dim: usize, seed: u64) -> Result<ValueNet, TrainError> {
     let mut value = ValueNet::new(&cfg.value_config(obs_dim)?, seed)?;
     value.set_forward_backend(cfg.value_backend);
     Ok(value)
-}
-
-/// Builds (or resumes) the trainer and trains.
-fn train_with(
-    cfg: &TrainConfig,
-    ckpt: &Path,
-    resume: bool,
-    policy: Policy,
-    value: ValueNet,
-    env: &mut RlRaceEnv,
-    topts: &TrainOptions,
-) -> Result<(TrainSummary, u64, Policy), TrainError> {
-    let spec = env.spec();
-    let mut trainer = if resume {
-        Trainer::resume(ckpt, policy, value, spec)?
-    } else {
-        Trainer::new(cfg.ppo.clone(), policy, value, spec, cfg.seed)?
-    };
-    if resume {
-        if let Some(p) = &topts.metrics_path {
-            trim_metrics(p, trainer.updates())?;
-        }
-    }
-    let summary = trainer.train(env, cfg.total_steps, topts)?;
-    let step = trainer.global_step();
-    let (policy, _) = trainer.into_parts();
-    Ok((summary, step, policy))
 }
 
 /// Keeps the lines of the metrics log `path` up to update `last_update` (the checkpoint a run
@@ -406,9 +596,14 @@ pub fn trim_metrics(path: &Path, last_update: u64) -> Result<(), TrainError> {
 
 /// Writes the policy held in the run folder's checkpoint (weights and observation normalizer)
 /// to `out_file`, e.g. to evaluate a run that is still training. Returns the run's step count.
+///
+/// `out_file` must be a policy output path: named `*.safetensors`, not the run's checkpoint,
+/// and, if it exists, a policy file (so an export never overwrites a checkpoint, a value
+/// network or any other file).
 pub fn export_checkpoint_policy(run: &Path, out_file: &Path) -> Result<u64, TrainError> {
-    let cfg = TrainConfig::from_toml_file(&run.join("train.toml"))?;
     let ckpt = run.join(CHECKPOINT_FILE);
+    check_policy_output_path(out_file, &ckpt)?;
+    let cfg = TrainConfig::from_toml_file(&run.join("train.toml"))?;
     let env = make_env(&cfg)?;
     let spec = env.spec();
     let policy = Policy::new(&cfg.policy_config(spec.obs_dim)?, cfg.seed)?;
@@ -417,4 +612,38 @@ pub fn export_checkpoint_policy(run: &Path, out_file: &Path) -> Result<u64, Trai
     tr.push_normalizer()?;
     tr.policy().save(out_file)?;
     Ok(tr.global_step())
+}
+
+/// Errors unless `out_file` may receive an exported policy (see [`export_checkpoint_policy`]).
+fn check_policy_output_path(out_file: &Path, ckpt: &Path) -> Result<(), TrainError> {
+    let refuse = |why: String| {
+        Err(TrainError::Config(format!(
+            "--export-policy {}: {why}",
+            out_file.display()
+        )))
+    };
+    if out_file.extension().and_then(|e| e.to_str()) != Some("safetensors") {
+        return refuse("a policy file must be named *.safetensors".into());
+    }
+    let same = |a: &Path, b: &Path| match (std::fs::canonicalize(a), std::fs::canonicalize(b)) {
+        (Ok(x), Ok(y)) => x == y,
+        _ => false,
+    };
+    if same(out_file, ckpt) || out_file.file_name() == ckpt.file_name() {
+        return refuse(format!(
+            "that is the run's checkpoint name ({CHECKPOINT_FILE}); overwriting it would end the run"
+        ));
+    }
+    if out_file.is_dir() {
+        return refuse("is a folder".into());
+    }
+    if out_file.exists() {
+        let kind = policies::load_tensors(out_file)
+            .ok()
+            .and_then(|f| f.metadata.get("kind").cloned());
+        if kind.as_deref() != Some("policy") {
+            return refuse("exists and is not a policy file; refusing to overwrite it".into());
+        }
+    }
+    Ok(())
 }

@@ -163,8 +163,45 @@ impl ConditioningSpec {
         if self.bins.contains(&0) {
             return Err(PolicyError::InvalidConfig("bin counts must be >= 1".into()));
         }
+        check_size("conditioning dimensions", self.ranges.len(), MAX_COND_DIM)?;
+        for (i, &b) in self.bins.iter().enumerate() {
+            check_size(&format!("conditioning.bins[{i}]"), b, MAX_BINS)?;
+        }
         Ok(())
     }
+}
+
+/// Largest hidden width a config may ask for (the paper uses 128 / 512). Checked by
+/// [`PolicyConfig::validate`] and [`ValueConfig::validate`] before anything is allocated, so a
+/// file whose metadata claims a width of 2e9 is an error, not an allocation abort.
+pub const MAX_WIDTH: usize = 16_384;
+/// Largest observation length a config may ask for.
+pub const MAX_OBS_DIM: usize = 16_384;
+/// Largest action length a config may ask for.
+pub const MAX_ACTION_DIM: usize = 1_024;
+/// Largest number of raw conditioning dimensions.
+pub const MAX_COND_DIM: usize = 64;
+/// Largest one-hot bin count of one conditioning dimension.
+pub const MAX_BINS: usize = 4_096;
+/// Largest total parameter count of one network (about 1 GB of `f32` with its gradient and
+/// AdamW moments); the networks of this workspace have about 0.3 M.
+pub const MAX_PARAMS: usize = 64_000_000;
+
+/// Checks `value <= max` for a size field.
+fn check_size(field: &str, value: usize, max: usize) -> crate::Result<()> {
+    if value > max {
+        return Err(PolicyError::InvalidConfig(format!(
+            "{field} = {value} is larger than the limit {max}"
+        )));
+    }
+    Ok(())
+}
+
+/// Parameter count of a two-hidden-layer MLP `n -> w -> w -> out` (weights and biases), in
+/// `u128` so no size can overflow it.
+fn mlp_params(n: usize, w: usize, out: usize) -> u128 {
+    let (n, w, out) = (n as u128, w as u128, out as u128);
+    n * w + w + w * w + w + w * out + out
 }
 
 /// Configuration of a policy network (two hidden layers, DESIGN.md section 2).
@@ -241,6 +278,49 @@ impl PolicyConfig {
                 self.obs_dim, self.action_dim, self.hidden
             )));
         }
+        check_size("obs_dim", self.obs_dim, MAX_OBS_DIM)?;
+        check_size("action_dim", self.action_dim, MAX_ACTION_DIM)?;
+        check_size("hidden", self.hidden, MAX_WIDTH)?;
+        let (w, a, e) = (
+            self.hidden as u128,
+            self.action_dim as u128,
+            self.encoded_cond_dim() as u128,
+        );
+        // Trunk `(n + e) -> w -> w` (the encoding concatenated at most), the output heads
+        // (multihead-d: one `w -> a` head per joint bin) and the FiLM generator `e -> 2w`.
+        let heads = if self.architecture == Architecture::MultiheadD {
+            self.conditioning
+                .bins
+                .iter()
+                .fold(1u128, |acc, &b| acc.saturating_mul(b as u128))
+        } else {
+            1
+        };
+        let generator = match self.film_generator {
+            GeneratorConfig::Linear => e * 2 * w + 2 * w,
+            GeneratorConfig::Mlp {
+                hidden,
+                hidden_layers,
+                ..
+            } => {
+                check_size("film_generator.hidden", hidden, MAX_WIDTH)?;
+                check_size("film_generator.hidden_layers", hidden_layers, 64)?;
+                let h = hidden as u128;
+                e * h
+                    + h
+                    + (hidden_layers as u128).saturating_sub(1) * (h * h + h)
+                    + h * 2 * w
+                    + 2 * w
+            }
+        };
+        let params = mlp_params(self.obs_dim + self.encoded_cond_dim(), self.hidden, 0)
+            + heads * (w * a + a)
+            + generator;
+        if params > MAX_PARAMS as u128 {
+            return Err(PolicyError::InvalidConfig(format!(
+                "the network would have about {params} parameters, more than the limit {MAX_PARAMS}"
+            )));
+        }
         if self.architecture.uses_conditioning() && self.cond_dim() == 0 {
             return Err(PolicyError::InvalidConfig(format!(
                 "{} needs at least one conditioning dimension",
@@ -260,13 +340,10 @@ impl PolicyConfig {
                 .with_generator(self.film_generator)
                 .validate()?;
         }
-        if self.architecture == Architecture::MultiheadD {
-            let heads: usize = self.conditioning.bins.iter().product();
-            if heads > 4096 {
-                return Err(PolicyError::InvalidConfig(format!(
-                    "multihead-d would need {heads} heads (product of bins); at most 4096"
-                )));
-            }
+        if self.architecture == Architecture::MultiheadD && heads > 4096 {
+            return Err(PolicyError::InvalidConfig(format!(
+                "multihead-d would need {heads} heads (product of bins); at most 4096"
+            )));
         }
         Ok(())
     }
@@ -325,6 +402,15 @@ impl ValueConfig {
             return Err(PolicyError::InvalidConfig(format!(
                 "obs_dim and hidden must be >= 1 (got {}, {})",
                 self.obs_dim, self.hidden
+            )));
+        }
+        check_size("obs_dim", self.obs_dim, MAX_OBS_DIM)?;
+        check_size("hidden", self.hidden, MAX_WIDTH)?;
+        check_size("cond_ranges", self.cond_ranges.len(), MAX_COND_DIM)?;
+        let params = mlp_params(self.obs_dim + self.cond_dim(), self.hidden, 1);
+        if params > MAX_PARAMS as u128 {
+            return Err(PolicyError::InvalidConfig(format!(
+                "the value network would have about {params} parameters, more than the limit {MAX_PARAMS}"
             )));
         }
         Ok(())

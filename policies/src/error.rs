@@ -92,6 +92,18 @@ pub enum PolicyError {
         /// The dtype in the file.
         dtype: String,
     },
+    /// A tensor in the file holds a NaN or infinite entry (a diverged or corrupted network).
+    #[error("{path}: tensor `{name}` holds a non-finite value ({value} at flat index {index}); the file is corrupt or the training that wrote it diverged")]
+    NonFinite {
+        /// The file.
+        path: String,
+        /// The tensor name.
+        name: String,
+        /// Flat (row-major) index of the first non-finite entry.
+        index: usize,
+        /// That entry.
+        value: f32,
+    },
     /// An error from the `film` layers.
     #[error(transparent)]
     Film(#[from] film::FilmError),

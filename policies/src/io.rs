@@ -6,14 +6,18 @@
 //! - every trainable variable under its name (see the crate docs), plus `obs_norm.mean (n,)`
 //!   and `obs_norm.std (n,)`.
 //!
-//! Writes are atomic: the bytes go to a temporary file in the same directory which is then
-//! renamed over the target, so a reader never sees half a file.
+//! Writes are atomic ([`write_atomic`]): the bytes go to a temporary file in the same directory
+//! which is then renamed over the target, so a reader never sees half a file; temporaries of a
+//! killed writer are removed by [`remove_stale_temporaries`].
+//!
+//! Loading refuses a NaN or infinite entry in any tensor, and (through the configs' `validate`)
+//! sizes beyond [`crate::config::MAX_WIDTH`] and the other limits before allocating.
 //!
 //! A learner can checkpoint extra state (e.g. AdamW moments) with [`save_tensors`] /
 //! [`load_tensors`] under its own names and metadata, in a separate file or alongside.
 
 use std::collections::HashMap;
-use std::path::Path;
+use std::path::{Path, PathBuf};
 
 use candle_core::{DType, Device, Tensor};
 use safetensors::tensor::TensorView;
@@ -44,25 +48,62 @@ pub fn save_tensors(
     metadata: HashMap<String, String>,
 ) -> Result<()> {
     let path = path.as_ref();
-    let mut raw: Vec<(String, Vec<usize>, Vec<u8>)> = Vec::with_capacity(tensors.len());
+    let f32s: Vec<(String, Tensor)> = tensors
+        .iter()
+        .map(|(n, t)| Ok((n.clone(), t.to_dtype(DType::F32)?)))
+        .collect::<Result<_>>()?;
+    let data = serialize_tensors(path, &f32s, Some(metadata))?;
+    write_atomic(path, &data)
+}
+
+/// The safetensors bytes of `tensors` (dtypes `F32`, `F64` and `U8` are kept as they are) with
+/// optional `metadata`; `path` only names the file in errors.
+pub fn serialize_tensors(
+    path: &Path,
+    tensors: &[(String, Tensor)],
+    metadata: Option<HashMap<String, String>>,
+) -> Result<Vec<u8>> {
+    let fmt = |reason: String| PolicyError::Format {
+        path: p2s(path),
+        reason,
+    };
+    let mut raw: Vec<(&str, Dtype, Vec<usize>, Vec<u8>)> = Vec::with_capacity(tensors.len());
     for (name, t) in tensors {
-        let v = t.to_dtype(DType::F32)?.flatten_all()?.to_vec1::<f32>()?;
-        let bytes: Vec<u8> = v.iter().flat_map(|x| x.to_le_bytes()).collect();
-        raw.push((name.clone(), t.dims().to_vec(), bytes));
+        let flat = t.flatten_all()?;
+        let (dtype, bytes): (Dtype, Vec<u8>) = match t.dtype() {
+            DType::F32 => (
+                Dtype::F32,
+                flat.to_vec1::<f32>()?
+                    .iter()
+                    .flat_map(|x| x.to_le_bytes())
+                    .collect(),
+            ),
+            DType::F64 => (
+                Dtype::F64,
+                flat.to_vec1::<f64>()?
+                    .iter()
+                    .flat_map(|x| x.to_le_bytes())
+                    .collect(),
+            ),
+            DType::U8 => (Dtype::U8, flat.to_vec1::<u8>()?),
+            other => return Err(fmt(format!("tensor `{name}`: unsupported dtype {other:?}"))),
+        };
+        raw.push((name.as_str(), dtype, t.dims().to_vec(), bytes));
     }
     let mut views = Vec::with_capacity(raw.len());
-    for (name, shape, bytes) in &raw {
-        let view =
-            TensorView::new(Dtype::F32, shape.clone(), bytes).map_err(|e| PolicyError::Format {
-                path: p2s(path),
-                reason: e.to_string(),
-            })?;
-        views.push((name.as_str(), view));
+    for (name, dtype, shape, bytes) in &raw {
+        let view = TensorView::new(*dtype, shape.clone(), bytes).map_err(|e| fmt(e.to_string()))?;
+        views.push((*name, view));
     }
-    let data = safetensors::serialize(views, &Some(metadata)).map_err(|e| PolicyError::Format {
-        path: p2s(path),
-        reason: e.to_string(),
-    })?;
+    safetensors::serialize(views, &metadata).map_err(|e| fmt(e.to_string()))
+}
+
+/// Suffix of the temporary files of [`write_atomic`]: `.<file name>.tmp.<pid>`.
+const TMP_MARK: &str = ".tmp.";
+
+/// The temporary file [`write_atomic`] uses for `path` in this process:
+/// `<dir>/.<file name>.tmp.<pid>` (hidden, in the same folder so the rename is atomic).
+pub fn temp_path_for(path: &Path) -> PathBuf {
     let dir = path
         .parent()
         .filter(|d| !d.as_os_str().is_empty())
@@ -70,17 +111,77 @@ pub fn save_tensors(
     let file_name = path
         .file_name()
         .map(|f| f.to_string_lossy().into_owned())
-        .unwrap_or_else(|| "checkpoint".into());
-    let tmp = dir.join(format!(".{file_name}.tmp.{}", std::process::id()));
+        .unwrap_or_else(|| "file".into());
+    dir.join(format!(".{file_name}{TMP_MARK}{}", std::process::id()))
+}
+
+/// Writes `data` to `path` atomically: the bytes go to [`temp_path_for`]`(path)`, are flushed
+/// to disk, and the temporary file is renamed over `path`, so a reader (or a process killed
+/// mid-write) never sees half a file. On failure the temporary file is removed; one left by a
+/// killed process is removed by [`remove_stale_temporaries`].
+///
+/// This is the workspace's one atomic write (policy files, checkpoints, run-folder configs).
+pub fn write_atomic(path: impl AsRef<Path>, data: &[u8]) -> Result<()> {
+    use std::io::Write;
+    let path = path.as_ref();
+    let tmp = temp_path_for(path);
     let io = |e| PolicyError::Io {
         path: p2s(path),
         source: e,
     };
-    std::fs::write(&tmp, &data).map_err(io)?;
-    std::fs::rename(&tmp, path).map_err(|e| {
+    let written = (|| {
+        let mut f = std::fs::File::create(&tmp)?;
+        f.write_all(data)?;
+        f.sync_all()?;
+        std::fs::rename(&tmp, path)
+    })();
+    written.map_err(|e| {
         let _ = std::fs::remove_file(&tmp);
         io(e)
     })
+}
+
+/// Whether process `pid` is alive (Linux: `/proc/<pid>` exists; elsewhere: assumed dead unless
+/// it is this process, so only call this on a folder the caller has locked).
+fn process_alive(pid: u32) -> bool {
+    if pid == std::process::id() {
+        return true;
+    }
+    if cfg!(target_os = "linux") {
+        Path::new("/proc").join(pid.to_string()).exists()
+    } else {
+        false
+    }
+}
+
+/// Removes the temporaries [`write_atomic`] left in `dir` when its process was killed mid-write
+/// (`.<name>.tmp.<pid>` of a process that is no longer alive); returns the removed paths. Files
+/// of other names are never touched.
+pub fn remove_stale_temporaries(dir: impl AsRef<Path>) -> Result<Vec<PathBuf>> {
+    let dir = dir.as_ref();
+    let io = |e| PolicyError::Io {
+        path: p2s(dir),
+        source: e,
+    };
+    let mut removed = Vec::new();
+    for entry in std::fs::read_dir(dir).map_err(io)? {
+        let entry = entry.map_err(io)?;
+        let name = entry.file_name().to_string_lossy().into_owned();
+        let Some(rest) = name.strip_prefix('.') else {
+            continue;
+        };
+        let Some((_, pid)) = rest.rsplit_once(TMP_MARK) else {
+            continue;
+        };
+        let Ok(pid) = pid.parse::<u32>() else {
+            continue;
+        };
+        if !process_alive(pid) && entry.file_type().map_err(io)?.is_file() {
+            std::fs::remove_file(entry.path()).map_err(io)?;
+            removed.push(entry.path());
+        }
+    }
+    Ok(removed)
 }
 
 /// A loaded file: its tensors (in file order) and metadata.
@@ -93,7 +194,9 @@ pub struct TensorFile {
 }
 
 /// Reads every tensor and the metadata of a safetensors file. Errors on I/O failure, a
-/// truncated or otherwise invalid file, or a tensor that is not `F32`.
+/// truncated or otherwise invalid file, a tensor that is not `F32`, or a NaN / infinite entry
+/// ([`PolicyError::NonFinite`], naming the tensor: a network with such a weight computes NaN
+/// actions, which would look like an ordinary crash).
 pub fn load_tensors(path: impl AsRef<Path>) -> Result<TensorFile> {
     let path = path.as_ref();
     let bytes = std::fs::read(path).map_err(|e| PolicyError::Io {
@@ -122,6 +225,14 @@ pub fn load_tensors(path: impl AsRef<Path>) -> Result<TensorFile> {
             .chunks_exact(4)
             .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
             .collect();
+        if let Some((index, value)) = data.iter().enumerate().find(|(_, x)| !x.is_finite()) {
+            return Err(PolicyError::NonFinite {
+                path: p2s(path),
+                name,
+                index,
+                value: *value,
+            });
+        }
         let t = Tensor::from_vec(data, view.shape(), &Device::Cpu)?;
         tensors.insert(name, t);
     }

@@ -117,7 +117,10 @@ pub use deploy::DeployPolicy;
 pub use distribution::DiagGaussian;
 pub use error::{PolicyError, Result};
 pub use film::{Activation, CondRange, GeneratorConfig};
-pub use io::{load_tensors, save_tensors, TensorFile};
+pub use io::{
+    load_tensors, remove_stale_temporaries, save_tensors, serialize_tensors, temp_path_for,
+    write_atomic, TensorFile,
+};
 pub use kernels::Kernel;
 pub use layers::ObsNormalizer;
 pub use policy::{ConditionedPolicy, ValueFunction};

@@ -389,6 +389,8 @@ impl EnvConfig {
         }
         check_positive("policy_rate_hz", self.policy_rate_hz)?;
         check_positive("physics_dt", self.physics_dt)?;
+        // RK4 stability and a bounded step count (QuadParams::max_stable_dt, MIN_PHYSICS_DT).
+        self.params.check_dt("physics_dt", self.physics_dt)?;
         let ratio = 1.0 / (self.policy_rate_hz * self.physics_dt);
         if ratio < 0.999 || (ratio - ratio.round()).abs() > 1e-6 * ratio {
             return Err(invalid(
@@ -396,6 +398,12 @@ impl EnvConfig {
                 format!(
                     "1 / (policy_rate_hz * physics_dt) must be a positive integer, got {ratio}"
                 ),
+            ));
+        }
+        if ratio > 100_000.0 {
+            return Err(invalid(
+                "physics_dt",
+                format!("{ratio:.0} physics steps per policy step; at most 100000"),
             ));
         }
         check_positive("episode_time_limit", self.episode_time_limit)?;

@@ -99,6 +99,19 @@ pub(crate) fn check_non_negative(field: &str, v: f64) -> Result<()> {
     }
 }
 
+/// Checks that `v` is finite and in `[lo, hi]` (the range in which the value means something).
+pub(crate) fn check_range(field: &str, v: f64, lo: f64, hi: f64) -> Result<()> {
+    check_finite(field, v)?;
+    if (lo..=hi).contains(&v) {
+        Ok(())
+    } else {
+        Err(invalid(
+            field,
+            format!("must be in [{lo:e}, {hi:e}], got {v:e}"),
+        ))
+    }
+}
+
 /// Checks that every component is finite.
 pub(crate) fn check_finite_slice(field: &str, v: &[f64]) -> Result<()> {
     for (i, x) in v.iter().enumerate() {

@@ -18,11 +18,21 @@
 //! about body +z.
 
 use crate::error::{
-    check_finite, check_finite_slice, check_non_negative, check_positive, invalid, Result,
+    check_finite, check_finite_slice, check_non_negative, check_positive, check_range, invalid,
+    Result,
 };
 use crate::residual::ResidualCoeffs;
 use serde::{Deserialize, Serialize};
 use std::path::Path;
+
+/// Largest `|z| = dt |lambda|` on the negative real axis for which classic RK4 is stable:
+/// its amplification factor `R(z) = 1 + z + z^2/2 + z^3/6 + z^4/24` has `|R(z)| <= 1` exactly
+/// for `z` in `[-2.785, 0]` (Hairer and Wanner, *Solving ODEs II*, Sec. IV.2, Fig. 2.1).
+pub const RK4_REAL_STABILITY: f64 = 2.785;
+
+/// Smallest physics step (s) the simulator accepts. Below it the step count, not the physics,
+/// decides the run time: 1e-5 s is 2,000 RK4 steps per 50 Hz policy step.
+pub const MIN_PHYSICS_DT: f64 = 1e-5;
 
 /// Initial state used by the replay tool (and by [`crate::dynamics::QuadState::from_initial`]).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -169,15 +179,84 @@ impl QuadParams {
         (self.mass * self.gravity / (4.0 * self.thrust_coeff)).sqrt()
     }
 
-    /// Rejects non-physical values with an error naming the field.
-    pub fn validate(&self) -> Result<()> {
-        check_positive("mass", self.mass)?;
-        for (i, j) in self.inertia.iter().enumerate() {
-            check_positive(&format!("inertia[{i}]"), *j)?;
+    /// Largest physics step (s) that the model integrates stably with RK4, halved as a margin:
+    ///
+    /// ```text
+    /// dt_max = 1/2 min( 2.785 k_mot,            motor lag, lambda = -1 / k_mot
+    ///                   2 / max_i K_i,           rate loop, controller sampled once per step
+    ///                   2.785 m / max|d_lin| )   linear drag, lambda = -d_lin / m
+    /// ```
+    ///
+    /// `2.785` is [`RK4_REAL_STABILITY`]. The rate-loop term: per axis the controller holds
+    /// `omega_dot_cmd = K (omega_ref - omega)` over a step, and the sampled loop
+    /// `e_{k+1} = (1 - dt K) e_k` (ideal motors) is stable for `dt K < 2`; with the motor lag in
+    /// the loop the RK4-discretized linearization (`e' = a, a' = (-K e_k - a) / k_mot`) stays
+    /// stable up to 0.074 s for the defaults (K = 41 1/s, k_mot = 0.033 s), above both bounds.
+    /// `d_lin` are the residual's linear drag coefficients (`fx[1]`, `fy[1]`, `fz[2]`, N s/m).
+    /// Defaults: `1/2 min(0.0919, 0.0488, 5.35) = 0.0244` s. Beyond the bound the state grows
+    /// without limit (measured: `quadsim-replay --dt 0.1` on a hover command gave z = 31.8 m
+    /// after 2 s instead of 1.90 m), so [`crate::EnvConfig::validate`] and
+    /// [`crate::replay::replay`] refuse a larger step.
+    pub fn max_stable_dt(&self) -> f64 {
+        let k_max = self.rate_gains.iter().copied().fold(0.0, f64::max);
+        let r = &self.residual;
+        let d_lin = [r.fx[1], r.fy[1], r.fz[2]]
+            .iter()
+            .fold(0.0f64, |m, d| m.max(d.abs()));
+        let mut dt = RK4_REAL_STABILITY * self.motor_time_constant;
+        if k_max > 0.0 {
+            dt = dt.min(2.0 / k_max);
         }
-        check_non_negative("gravity", self.gravity)?;
+        if d_lin > 0.0 {
+            dt = dt.min(RK4_REAL_STABILITY * self.mass / d_lin);
+        }
+        0.5 * dt
+    }
+
+    /// Errors unless `dt` (s, named `field` in the error) is in
+    /// `[MIN_PHYSICS_DT, max_stable_dt()]` (see [`Self::max_stable_dt`]).
+    pub fn check_dt(&self, field: &str, dt: f64) -> Result<()> {
+        check_positive(field, dt)?;
+        let max = self.max_stable_dt();
+        if dt < MIN_PHYSICS_DT {
+            return Err(invalid(
+                field,
+                format!("{dt} s is below the smallest physics step {MIN_PHYSICS_DT} s"),
+            ));
+        }
+        if dt > max {
+            return Err(invalid(
+                field,
+                format!(
+                    "{dt} s is too large for RK4 with these parameters: at most {max:.3e} s \
+                     (half the stability bound of the fastest mode: motor time constant {} s, \
+                     max rate gain {} 1/s)",
+                    self.motor_time_constant,
+                    self.rate_gains.iter().copied().fold(0.0, f64::max)
+                ),
+            ));
+        }
+        Ok(())
+    }
+
+    /// Rejects non-physical values with an error naming the field.
+    ///
+    /// Beyond finiteness and sign, each quantity must lie in a range where a quadrotor model
+    /// means something (a 1e-300 kg mass or a 1e-6 s motor gives NaN or 1e15 m states):
+    /// mass `[1e-3, 1e3]` kg, inertia `[1e-9, 1e3]` kg m^2, gravity `[0, 100]` m/s^2, rotor
+    /// positions within 10 m, motor time constant `[1e-4, 10]` s, motor speeds up to 1e5 rad/s,
+    /// rate gains up to 1e4 1/s, body-rate limits up to 100 rad/s.
+    pub fn validate(&self) -> Result<()> {
+        check_range("mass", self.mass, 1e-3, 1e3)?;
+        for (i, j) in self.inertia.iter().enumerate() {
+            check_range(&format!("inertia[{i}]"), *j, 1e-9, 1e3)?;
+        }
+        check_range("gravity", self.gravity, 0.0, 100.0)?;
         for (i, r) in self.rotor_positions.iter().enumerate() {
             check_finite_slice(&format!("rotor_positions[{i}]"), r)?;
+            for (k, x) in r.iter().enumerate() {
+                check_range(&format!("rotor_positions[{i}][{k}]"), *x, -10.0, 10.0)?;
+            }
         }
         for (i, s) in self.rotor_yaw_signs.iter().enumerate() {
             if *s != 1.0 && *s != -1.0 {
@@ -190,8 +269,10 @@ impl QuadParams {
         check_positive("thrust_coeff", self.thrust_coeff)?;
         check_finite("kappa", self.kappa)?;
         check_positive("motor_time_constant", self.motor_time_constant)?;
+        check_range("motor_time_constant", self.motor_time_constant, 1e-4, 10.0)?;
         check_non_negative("motor_omega_min", self.motor_omega_min)?;
         check_positive("motor_omega_max", self.motor_omega_max)?;
+        check_range("motor_omega_max", self.motor_omega_max, 0.0, 1e5)?;
         if self.motor_omega_min > self.motor_omega_max {
             return Err(invalid(
                 "motor_omega_min",
@@ -204,9 +285,11 @@ impl QuadParams {
         check_positive("motor_thrust_max", self.motor_thrust_max)?;
         for (i, w) in self.body_rate_max.iter().enumerate() {
             check_positive(&format!("body_rate_max[{i}]"), *w)?;
+            check_range(&format!("body_rate_max[{i}]"), *w, 0.0, 100.0)?;
         }
         for (i, k) in self.rate_gains.iter().enumerate() {
             check_positive(&format!("rate_gains[{i}]"), *k)?;
+            check_range(&format!("rate_gains[{i}]"), *k, 0.0, 1e4)?;
         }
         if self.max_total_thrust() <= self.mass * self.gravity {
             return Err(invalid(

@@ -42,9 +42,16 @@ impl ReplayMode {
     }
 }
 
+/// Most RK4 steps one replay may take (all intervals together): about 10 s of CPU time. A
+/// time gap of 1e7 s at `dt = 1e-3` would need 1e10 steps (hours); the replay refuses it
+/// before integrating, naming the row.
+pub const MAX_REPLAY_STEPS: u64 = 50_000_000;
+
 /// One command row.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct CommandRow {
+    /// 1-based line of the row in the input (the header is line 1); 0 if not from a file.
+    pub line: u64,
     /// Time (s).
     pub t: f64,
     /// Four command values (meaning by [`ReplayMode`]).
@@ -128,6 +135,7 @@ pub fn parse_commands<R: Read>(reader: R, mode: ReplayMode) -> Result<Vec<Comman
             ));
         }
         rows.push(CommandRow {
+            line,
             t: v[0],
             cmd: [v[1], v[2], v[3], v[4]],
         });
@@ -139,6 +147,12 @@ pub fn parse_commands<R: Read>(reader: R, mode: ReplayMode) -> Result<Vec<Comman
 }
 
 /// Integrates `rows` from `init` (module docs); returns `(t_k, state at t_k)` for every row.
+///
+/// Errors, before integrating anything, if `dt` is outside
+/// `[MIN_PHYSICS_DT, QuadParams::max_stable_dt()]` (an unstable or endless integration) or the
+/// rows need more than [`MAX_REPLAY_STEPS`] steps in total (naming the row where the budget
+/// runs out); and, while integrating, as soon as the state stops being finite (naming the row),
+/// so a non-finite state is never returned.
 pub fn replay(
     quad: &Quadrotor,
     init: QuadState,
@@ -146,15 +160,41 @@ pub fn replay(
     mode: ReplayMode,
     dt: f64,
 ) -> Result<Vec<(f64, QuadState)>> {
-    crate::error::check_positive("dt", dt)?;
+    quad.params().check_dt("dt", dt)?;
+    let steps_of = |k: usize| -> f64 {
+        let span = rows[k + 1].t - rows[k].t;
+        ((span / dt) - 1e-9).ceil().max(1.0)
+    };
+    let mut total = 0.0f64;
+    for k in 0..rows.len().saturating_sub(1) {
+        total += steps_of(k);
+        if total > MAX_REPLAY_STEPS as f64 {
+            return Err(csv_err(
+                rows[k + 1].line,
+                format!(
+                    "replaying up to t = {} s at dt = {dt} s needs more than {MAX_REPLAY_STEPS} \
+                     RK4 steps (the gap from t = {} s alone needs {:.3e}); shorten the gaps or \
+                     use a larger --dt",
+                    rows[k + 1].t,
+                    rows[k].t,
+                    steps_of(k)
+                ),
+            ));
+        }
+    }
+    if !init.is_finite() {
+        return Err(crate::error::invalid(
+            "initial",
+            "initial state is not finite",
+        ));
+    }
     let mut out = Vec::with_capacity(rows.len());
     let mut s = init;
     for (k, row) in rows.iter().enumerate() {
         out.push((row.t, s));
         let Some(next) = rows.get(k + 1) else { break };
-        let span = next.t - row.t;
-        let n = ((span / dt) - 1e-9).ceil().max(1.0) as usize;
-        let h = span / n as f64;
+        let n = steps_of(k) as usize;
+        let h = (next.t - row.t) / n as f64;
         let c = row.cmd;
         for _ in 0..n {
             match mode {
@@ -163,6 +203,16 @@ pub fn replay(
                     quad.step_ctbr(&mut s, c[0], &Vector3::new(c[1], c[2], c[3]), h);
                 }
             }
+        }
+        if !s.is_finite() {
+            return Err(csv_err(
+                next.line,
+                format!(
+                    "the state became non-finite at t = {} s holding the command of line {}; \
+                     nothing is written",
+                    next.t, row.line
+                ),
+            ));
         }
     }
     Ok(out)

@@ -201,3 +201,109 @@ proptest! {
         prop_assert!((s.q_world_body.coords - q0.coords).norm() < 1e-12);
     }
 }
+
+/// Mutation testing (issue 15) found that deleting the `-` of the pitch row of the allocation
+/// matrix (`control.rs:27`) survived every test: the round trip `A^-1 A = I` holds for either
+/// sign. Pinned by hand values: motors 1 and 4 (front, x = +0.0775 m) at 2 N, the rear ones at
+/// 1 N give `tau_y = -sum x_i f_i = -0.155` N m (nose down is negative pitch torque).
+#[test]
+fn allocation_pitch_row_has_the_sign_of_r_cross_f() {
+    let p = QuadParams::default();
+    let a = quadsim::control::allocation_matrix(&p);
+    let w = a * Vector4::new(2.0, 1.0, 1.0, 2.0);
+    assert_relative_eq!(w[0], 6.0, epsilon = 1e-12);
+    assert_relative_eq!(w[1], 0.0, epsilon = 1e-12);
+    assert_relative_eq!(w[2], -0.155, epsilon = 1e-12);
+    // yaw: motors 1, 2 (s = +1) at 2 N, 3, 4 (s = -1) at 1 N: kappa * (2 + 2 - 1 - 1)
+    let w = a * Vector4::new(2.0, 2.0, 1.0, 1.0);
+    assert_relative_eq!(w[3], 0.022 * 2.0, epsilon = 1e-12);
+}
+
+/// The closed loop tracks a pitch-rate and a yaw-rate set-point (the roll axis is checked by
+/// the replay test): a wrong sign in the controller's pitch or yaw allocation drives the rate
+/// the other way. 0.3 s of 2 rad/s from rest ends above 1.5 rad/s on the commanded axis only.
+#[test]
+fn rate_controller_tracks_pitch_and_yaw_set_points() {
+    let q = quad();
+    let p = q.params().clone();
+    for axis in [1usize, 2] {
+        let mut s = QuadState::at_rest(Vector3::zeros(), p.hover_motor_speed());
+        let mut w_ref = Vector3::zeros();
+        w_ref[axis] = 2.0;
+        for _ in 0..300 {
+            q.step_ctbr(&mut s, p.gravity, &w_ref, 1e-3);
+        }
+        assert!(s.omega_body[axis] > 1.5, "axis {axis}: {:?}", s.omega_body);
+        for other in (0..3).filter(|&k| k != axis) {
+            assert!(
+                s.omega_body[other].abs() < 0.05,
+                "axis {axis}: {:?}",
+                s.omega_body
+            );
+        }
+    }
+}
+
+/// Mutation testing found that flipping the sign of the gyroscopic term of the rate controller
+/// (`control.rs:92`) survived: at zero rates it vanishes. With `omega_ref = omega` the
+/// proportional term is zero and the commanded torque must be exactly `omega x J omega`:
+/// for `omega = (1, 2, 0.5)` rad/s and `J = diag(2.5, 2.1, 4.3) g m^2` that is
+/// `(2.2, -0.9, -0.8) 1e-3` N m, worked by hand.
+#[test]
+fn rate_controller_feeds_forward_the_gyroscopic_torque() {
+    let p = QuadParams::default();
+    let c = quadsim::control::RateController::new(&p);
+    let omega = Vector3::new(1.0, 2.0, 0.5);
+    let cmd = c.motor_commands(p.gravity, &omega, &omega);
+    let f = cmd.map(|w| p.thrust_coeff * w * w);
+    let w = quadsim::control::allocation_matrix(&p) * f;
+    assert_relative_eq!(w[0], p.mass * p.gravity, epsilon = 1e-9);
+    assert_relative_eq!(w[1], 2.2e-3, epsilon = 1e-9);
+    assert_relative_eq!(w[2], -0.9e-3, epsilon = 1e-9);
+    assert_relative_eq!(w[3], -0.8e-3, epsilon = 1e-9);
+}
+
+/// Mutation testing found `RateController::c_max` could return 0 or 1 unnoticed. It is the
+/// platform's `4 motor_thrust_max / m` = 36 / 0.807 = 44.61 m/s^2, and thrust above it is
+/// saturated to it.
+#[test]
+fn rate_controller_c_max_is_the_platforms() {
+    let p = QuadParams::default();
+    let c = quadsim::control::RateController::new(&p);
+    assert_relative_eq!(c.c_max(), 36.0 / 0.807, epsilon = 1e-9);
+    assert_relative_eq!(c.c_max(), p.c_max(), epsilon = 1e-12);
+    assert_relative_eq!(c.rate_max(), Vector3::new(10.0, 10.0, 4.0));
+}
+
+/// Mutation testing found `QuadState::is_finite` with `&&` turned into `||` survived: one
+/// non-finite component anywhere must make the state non-finite.
+#[test]
+fn quad_state_is_finite_checks_every_component() {
+    let good = QuadState::at_rest(Vector3::new(1.0, 2.0, 3.0), 1000.0);
+    assert!(good.is_finite());
+    for bad in [f64::NAN, f64::INFINITY] {
+        let mut cases = Vec::new();
+        for k in 0..3 {
+            let mut s = good;
+            s.pos_world[k] = bad;
+            cases.push(s);
+            let mut s = good;
+            s.vel_world[k] = bad;
+            cases.push(s);
+            let mut s = good;
+            s.omega_body[k] = bad;
+            cases.push(s);
+        }
+        for k in 0..4 {
+            let mut s = good;
+            s.motor_speeds[k] = bad;
+            cases.push(s);
+            let mut s = good;
+            s.q_world_body.coords[k] = bad;
+            cases.push(s);
+        }
+        for (i, s) in cases.iter().enumerate() {
+            assert!(!s.is_finite(), "case {i} with {bad}");
+        }
+    }
+}

@@ -6,15 +6,19 @@
 //! - `obs_rms.mean`, `obs_rms.var` (f64), and `ret_rms.mean`, `ret_rms.var`, `ret_rms.returns`
 //!   (f64) when reward scaling is on;
 //! - `env_state` (u8): the env's [`VecEnv::save_state`] bytes, if it supports it;
-//! - `meta` (u8): UTF-8 JSON of [`CheckpointMeta`] (config, env sizes, counters, RNG state).
+//! - `meta` (u8): UTF-8 JSON of [`CheckpointMeta`] (config, env sizes, counters, RNG state);
+//! - `run_config` (u8): the caller's UTF-8 run description ([`Trainer::set_run_config`]), if set.
 //!
-//! The file is written to `<path>.tmp` and renamed over `<path>`, so a crash never leaves a
-//! half-written checkpoint. Loading checks the format tag, env sizes and every variable's name
-//! and shape, and reports a [`RlError::CorruptCheckpoint`] or [`RlError::CheckpointMismatch`];
-//! loading never writes.
+//! The file is written with [`policies::write_atomic`] (a hidden temporary file renamed over
+//! `<path>`), so a crash never leaves a half-written checkpoint; a temporary left by a kill is
+//! removed by [`policies::remove_stale_temporaries`]. Saving refuses a state with a non-finite
+//! parameter or moment ([`RlError::Diverged`]), so the file on disk stays the last good one.
+//! Loading checks the format tag, env sizes, every variable's name and shape, and that every
+//! float is finite, and reports a [`RlError::CorruptCheckpoint`] or
+//! [`RlError::CheckpointMismatch`]; loading never writes.
 
 use std::collections::{HashMap, VecDeque};
-use std::path::{Path, PathBuf};
+use std::path::Path;
 
 use candle_core::{DType, Device, Tensor};
 use policies::{ConditionedPolicy, ValueFunction};
@@ -74,6 +78,15 @@ pub struct CheckpointMeta {
     pub adaptive_lr: Option<f64>,
 }
 
+/// The first NaN / infinite entry of a float tensor (`None` for other dtypes or all finite).
+fn first_non_finite(t: &Tensor) -> Result<Option<(usize, f64)>> {
+    let v: Vec<f64> = match t.dtype() {
+        DType::F32 | DType::F64 => t.flatten_all()?.to_dtype(DType::F64)?.to_vec1::<f64>()?,
+        _ => return Ok(None),
+    };
+    Ok(v.iter().copied().enumerate().find(|(_, x)| !x.is_finite()))
+}
+
 fn spec_tuple(s: EnvSpec) -> (usize, usize, usize, usize) {
     (s.num_envs, s.obs_dim, s.action_dim, s.cond_dim)
 }
@@ -90,6 +103,8 @@ impl<P: ConditionedPolicy, V: ValueFunction> Trainer<P, V> {
     /// Write a checkpoint of the whole training state to `path` (temp file + rename). The
     /// parent folder is created if needed.
     pub fn save_checkpoint<E: VecEnv>(&self, path: &Path, env: &E) -> Result<()> {
+        // A checkpoint is the last good state of a run: never overwrite it with a diverged one.
+        self.check_finite_state()?;
         let mut t: HashMap<String, Tensor> = HashMap::new();
         let (ms, vs) = self.opt.moments_as_tensors()?;
         for (i, name) in self.var_names.iter().enumerate() {
@@ -132,16 +147,18 @@ impl<P: ConditionedPolicy, V: ValueFunction> Trainer<P, V> {
                 .then_some(self.adaptive_lr),
         };
         t.insert("meta".into(), u8_tensor(&serde_json::to_vec(&meta)?)?);
+        if let Some(text) = &self.run_config {
+            t.insert("run_config".into(), u8_tensor(text.as_bytes())?);
+        }
         if let Some(dir) = path.parent() {
             if !dir.as_os_str().is_empty() {
                 std::fs::create_dir_all(dir).map_err(|e| RlError::io(dir, e))?;
             }
         }
-        let mut tmp = path.as_os_str().to_owned();
-        tmp.push(".tmp");
-        let tmp = PathBuf::from(tmp);
-        candle_core::safetensors::save(&t, &tmp)?;
-        std::fs::rename(&tmp, path).map_err(|e| RlError::io(path, e))?;
+        let mut named: Vec<(String, Tensor)> = t.into_iter().collect();
+        named.sort_by(|a, b| a.0.cmp(&b.0));
+        let data = policies::serialize_tensors(path, &named, None)?;
+        policies::write_atomic(path, &data)?;
         Ok(())
     }
 
@@ -167,6 +184,16 @@ impl<P: ConditionedPolicy, V: ValueFunction> Trainer<P, V> {
                 .get(name)
                 .ok_or_else(|| corrupt(format!("missing tensor `{name}`")))
         };
+        let mut names: Vec<&String> = tensors.keys().collect();
+        names.sort();
+        for name in names {
+            if let Some((index, value)) = first_non_finite(&tensors[name])? {
+                return Err(corrupt(format!(
+                    "tensor `{name}` holds a non-finite value ({value} at flat index {index}); \
+                     a checkpoint of a diverged run cannot be resumed"
+                )));
+            }
+        }
         let meta_t = get("meta")?;
         if meta_t.dtype() != DType::U8 {
             return Err(corrupt("`meta` is not u8".into()));
@@ -242,6 +269,14 @@ impl<P: ConditionedPolicy, V: ValueFunction> Trainer<P, V> {
         if meta.ep_return.len() != spec.num_envs || meta.ep_length.len() != spec.num_envs {
             return Err(corrupt("episode trackers have the wrong length".into()));
         }
+        let run_config = match tensors.get("run_config") {
+            Some(t) if t.dtype() == DType::U8 => Some(
+                String::from_utf8(t.to_vec1::<u8>()?)
+                    .map_err(|_| corrupt("`run_config` is not UTF-8".into()))?,
+            ),
+            Some(_) => return Err(corrupt("`run_config` is not u8".into())),
+            None => None,
+        };
         let env_state = match tensors.get("env_state") {
             Some(t) if t.dtype() == DType::U8 => Some(t.to_vec1::<u8>()?),
             Some(_) => return Err(corrupt("`env_state` is not u8".into())),
@@ -269,6 +304,7 @@ impl<P: ConditionedPolicy, V: ValueFunction> Trainer<P, V> {
         tr.ep_length = meta.ep_length;
         tr.recent = VecDeque::from(meta.recent);
         tr.pending_env_state = env_state;
+        tr.run_config = run_config;
         tr.env_ready = false;
         tr.resumed_from = Some(path.to_path_buf());
         tr.push_normalizer()?;

@@ -36,6 +36,18 @@ pub enum RlError {
     /// A fresh (not resumed) run would overwrite an existing checkpoint.
     #[error("refusing to overwrite existing checkpoint {0} from a fresh run (resume it, or set `overwrite_checkpoint`)")]
     CheckpointExists(PathBuf),
+    /// Training diverged: a loss, gradient or parameter became NaN or infinite. The run stops;
+    /// its checkpoint (if any) is the last one written before the divergence.
+    #[error("training diverged at update {update}: {what}; the last good checkpoint is kept (lower the learning rate or check the environment's rewards, then resume or restart)")]
+    Diverged {
+        /// The update (1-based) whose result was not finite.
+        update: u64,
+        /// Which quantity was not finite.
+        what: String,
+    },
+    /// An error from the `policies` crate (saving or writing a file).
+    #[error(transparent)]
+    Policy(Box<policies::PolicyError>),
     /// The environment cannot save or restore its state.
     #[error("environment state: {0}")]
     EnvState(String),
@@ -54,6 +66,12 @@ pub enum RlError {
     /// A tensor operation failed.
     #[error("candle: {0}")]
     Candle(#[from] candle_core::Error),
+}
+
+impl From<policies::PolicyError> for RlError {
+    fn from(e: policies::PolicyError) -> Self {
+        RlError::Policy(Box::new(e))
+    }
 }
 
 /// `Result` with [`RlError`].

@@ -130,6 +130,8 @@ pub struct Trainer<P: ConditionedPolicy, V: ValueFunction> {
     pub(crate) resumed_from: Option<PathBuf>,
     /// The current rate of [`crate::LrSchedule::AdaptiveKl`] (unused by other schedules).
     pub(crate) adaptive_lr: f64,
+    /// The caller's description of the run, stored verbatim in the checkpoint.
+    pub(crate) run_config: Option<String>,
     buf: Rollout,
     flat: FlatBuffers,
 }
@@ -198,6 +200,7 @@ impl<P: ConditionedPolicy, V: ValueFunction> Trainer<P, V> {
             env_ready: false,
             pending_env_state: None,
             resumed_from: None,
+            run_config: None,
             adaptive_lr,
             buf: Rollout::default(),
             flat: FlatBuffers::default(),
@@ -319,6 +322,10 @@ impl<P: ConditionedPolicy, V: ValueFunction> Trainer<P, V> {
             if let Some(w) = metrics.as_mut() {
                 w.write(&m)?;
             }
+            // Stop at the first non-finite update: its line is logged (as `null`s), the
+            // checkpoint on disk stays the last good one, and the caller gets an error.
+            check_finite_metrics(&m)?;
+            self.check_finite_state()?;
             bar.set_position(self.global_step.min(total_steps));
             if let Some(r) = m.ep_return_mean {
                 bar.set_message(format!("return {r:.1}"));
@@ -844,6 +851,43 @@ impl<P: ConditionedPolicy, V: ValueFunction> Trainer<P, V> {
         Ok(m)
     }
 
+    /// Attaches the caller's description of the run (e.g. its full config as TOML): stored
+    /// verbatim in every checkpoint, and given back by [`Trainer::resumed_run_config`] after a
+    /// resume, so the caller can refuse a resume whose config was edited.
+    pub fn set_run_config(&mut self, text: impl Into<String>) {
+        self.run_config = Some(text.into());
+    }
+
+    /// The run description of [`Trainer::set_run_config`]: after [`Trainer::resume`], the one
+    /// stored in the checkpoint (`None` if the writer set none).
+    pub fn resumed_run_config(&self) -> Option<&str> {
+        self.run_config.as_deref()
+    }
+
+    /// Errors with [`RlError::Diverged`] unless every parameter and AdamW moment is finite.
+    pub fn check_finite_state(&self) -> Result<()> {
+        for (i, var) in self.opt.vars().iter().enumerate() {
+            let v = var.as_tensor().flatten_all()?.to_vec1::<f32>()?;
+            let moments = [
+                ("", v.as_slice()),
+                ("AdamW first moment of ", &self.opt.m[i]),
+                ("AdamW second moment of ", &self.opt.v[i]),
+            ];
+            for (what, xs) in moments {
+                if let Some(j) = xs.iter().position(|x| !x.is_finite()) {
+                    return Err(RlError::Diverged {
+                        update: self.updates,
+                        what: format!(
+                            "{what}parameter `{}` is {} at flat index {j}",
+                            self.var_names[i], xs[j]
+                        ),
+                    });
+                }
+            }
+        }
+        Ok(())
+    }
+
     /// Path this trainer was resumed from or last checkpointed to, if any.
     pub fn checkpoint_path(&self) -> Option<&Path> {
         self.resumed_from.as_deref()
@@ -942,6 +986,25 @@ fn flat_forward(
     let y = net.forward(inp, ws);
     out.clear();
     out.extend_from_slice(y);
+}
+
+/// Errors with [`RlError::Diverged`] if a loss or the gradient norm of `m` is not finite.
+fn check_finite_metrics(m: &UpdateMetrics) -> Result<()> {
+    for (what, x) in [
+        ("policy_loss", m.policy_loss),
+        ("value_loss", m.value_loss),
+        ("entropy", m.entropy),
+        ("approx_kl", m.approx_kl),
+        ("grad_norm", m.grad_norm),
+    ] {
+        if !x.is_finite() {
+            return Err(RlError::Diverged {
+                update: m.update,
+                what: format!("{what} = {x}"),
+            });
+        }
+    }
+    Ok(())
 }
 
 fn check_len(what: &str, got: usize, want: usize) -> Result<()> {

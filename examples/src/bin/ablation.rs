@@ -71,6 +71,9 @@ fn arch_dir(a: Architecture) -> String {
     a.to_string().replace('*', "-star")
 }
 
+/// Loads (training first if asked) the run in `dir` for the slot of `cfg.architecture`, and
+/// refuses a policy file of another architecture placed in that slot (a film*-c file in the
+/// `naive-c` folder was reported as naive-c).
 fn ensure_run(dir: &Path, cfg: &TrainConfig, train: bool) -> Result<LoadedPolicy> {
     if !dir.join("policy.safetensors").exists() {
         if !train {
@@ -93,7 +96,18 @@ fn ensure_run(dir: &Path, cfg: &TrainConfig, train: bool) -> Result<LoadedPolicy
         let r = run_training(cfg, dir, &opts)?;
         eprintln!("  {} steps in {:.0} s", r.global_step, r.summary.wall_s);
     }
-    LoadedPolicy::load(dir).with_context(|| format!("loading {}", dir.display()))
+    let lp = LoadedPolicy::load(dir).with_context(|| format!("loading {}", dir.display()))?;
+    let found = lp.policy.config().architecture;
+    if found != cfg.architecture {
+        bail!(
+            "{} holds a {found} policy, but this folder is the {} slot of the ablation; move it \
+             to {} or retrain the slot",
+            lp.path.display(),
+            cfg.architecture,
+            dir.with_file_name(arch_dir(found)).display()
+        );
+    }
+    Ok(lp)
 }
 
 fn main() -> Result<()> {
@@ -126,6 +140,7 @@ fn main() -> Result<()> {
         laps: a.laps,
         max_time_s: a.max_time,
     };
+    settings.validate()?;
 
     // References: each flown at its own TWR.
     let mut reference: Vec<(f64, FlightSummary)> = Vec::new();

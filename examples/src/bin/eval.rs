@@ -61,8 +61,15 @@ struct Args {
 fn main() -> Result<()> {
     examples::cli::default_threads_to_all_cores();
     let a = Args::parse();
-    if a.laps == 0 || a.max_time.is_nan() || a.max_time <= 0.0 {
-        bail!("--laps must be >= 1 and --max-time > 0");
+    let settings = FlightSettings {
+        laps: a.laps,
+        max_time_s: a.max_time,
+    };
+    settings
+        .validate()
+        .context("--laps must be >= 1 and --max-time in (0, 3600] s")?;
+    if a.twr_points == 0 || a.twr_points > 1000 || a.view_points == 0 || a.view_points > 1000 {
+        bail!("--twr-points and --view-points must be in [1, 1000]");
     }
     let mut loaded = Vec::new();
     for (i, p) in a.policy.iter().enumerate() {
@@ -78,10 +85,6 @@ fn main() -> Result<()> {
             .with_context(|| format!("environment of {}", lp.label))?;
         loaded.push(lp);
     }
-    let settings = FlightSettings {
-        laps: a.laps,
-        max_time_s: a.max_time,
-    };
     std::fs::create_dir_all(&a.out).with_context(|| format!("creating {}", a.out.display()))?;
     let csv_path = a.out.join("eval.csv");
     let mut csv = std::fs::File::create(&csv_path)
@@ -120,6 +123,14 @@ fn main() -> Result<()> {
             }
             None => default_grid(&lp.env, a.twr_points, a.view_points),
         };
+        for c in &grid {
+            if let Some(w) = lp
+                .check_conditioning(c)
+                .with_context(|| format!("--values for {}", lp.label))?
+            {
+                eprintln!("warning: {}: {w}", lp.label);
+            }
+        }
         let results: Vec<Result<FlightSummary, _>> = grid
             .par_iter()
             .map(|c| eval_point(&lp.env, c, &mut lp.actor(), &settings))

@@ -123,6 +123,20 @@ fn main() -> Result<()> {
         laps: total_laps,
         max_time_s: a.max_time,
     };
+    settings
+        .validate()
+        .context("--max-time must be in (0, 3600] s")?;
+    // Every knob value the flight will use, against the policy's trained range.
+    let knob_values: Vec<Vec<f32>> = match (&values, &a.schedule) {
+        (Some(v), _) => v.clone(),
+        (None, Some(s)) => s.points().iter().map(|(_, v)| v.clone()).collect(),
+        (None, None) => vec![],
+    };
+    for v in &knob_values {
+        if let Some(w) = lp.check_conditioning(v).context("the knob values")? {
+            eprintln!("warning: {w}");
+        }
+    }
     let mut cfg = eval_env_config(&lp.env, &settings);
     cfg.conditioning.sampling = ConditioningSampling::Uniform;
     let mut env = RaceEnv::new(cfg).context("building the environment")?;

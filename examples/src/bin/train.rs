@@ -9,10 +9,10 @@
 
 use std::path::PathBuf;
 
-use anyhow::{Context, Result};
+use anyhow::{bail, Context, Result};
 use clap::Parser;
 use examples::cli::{parse_cond_kind, parse_range, parse_track};
-use examples::train::{run_training, RunOptions, TrainConfig};
+use examples::train::{config_diff, run_training, RunOptions, TrainConfig, RESUMABLE_FIELDS};
 use mimalloc::MiMalloc;
 use policies::ForwardBackend;
 use quadsim::ConditioningSampling;
@@ -62,7 +62,8 @@ struct Args {
     /// Output folder for the run.
     #[arg(long, default_value = "runs/train")]
     out: PathBuf,
-    /// Continue the run in `--out` from its checkpoint.
+    /// Continue the run in `--out` from its checkpoint. `--steps` may extend (or shorten) it;
+    /// any other flag must agree with the run's `train.toml` or the resume is refused.
     #[arg(long)]
     resume: bool,
     /// Replace an existing run in `--out`.
@@ -75,16 +76,24 @@ struct Args {
     #[arg(long)]
     no_progress: bool,
     /// Do not train: write the policy of the checkpoint in `--out` to this file (with the
-    /// run's env.toml beside `--out`, the file can be given to `eval` / `fly`).
+    /// run's env.toml beside `--out`, the file can be given to `eval` / `fly`). Must be a
+    /// `*.safetensors` path that is not the checkpoint and holds no other kind of file.
     #[arg(long)]
     export_policy: Option<PathBuf>,
 }
 
 fn build_config(a: &Args) -> Result<TrainConfig> {
-    let mut c = match &a.config {
+    let c = match &a.config {
         Some(p) => TrainConfig::from_toml_file(p)?,
         None => TrainConfig::default(),
     };
+    let c = apply_flags(c, a)?;
+    c.validate()?;
+    Ok(c)
+}
+
+/// `c` with the flags given on the command line applied.
+fn apply_flags(mut c: TrainConfig, a: &Args) -> Result<TrainConfig> {
     if let Some(s) = &a.arch {
         c.architecture = s.parse().map_err(anyhow::Error::msg)?;
     }
@@ -121,8 +130,41 @@ fn build_config(a: &Args) -> Result<TrainConfig> {
     if let Some(v) = a.value_hidden {
         c.value_hidden = v;
     }
-    c.validate()?;
-    Ok(c)
+    Ok(c.with_absolute_paths()?)
+}
+
+/// The config of a resumed run: the run's `train.toml` with the flags (or `--config` file)
+/// given applied. Only `RESUMABLE_FIELDS` (e.g. `--steps`) may change; a flag that would change
+/// anything else (`--envs`, `--seed`, `--arch`, ...) is refused, naming the field, instead of
+/// being silently ignored.
+fn resume_config(a: &Args) -> Result<TrainConfig> {
+    let path = a.out.join("train.toml");
+    let stored = TrainConfig::from_toml_file(&path)
+        .with_context(|| format!("--resume: reading the run config in {}", a.out.display()))?;
+    let asked = match &a.config {
+        Some(_) => build_config(a)?,
+        None => apply_flags(stored.clone(), a)?,
+    };
+    let diff = config_diff(&stored, &asked, &RESUMABLE_FIELDS);
+    if !diff.is_empty() {
+        bail!(
+            "--resume: the flags or --config would change {} of the run in {} (see {}); a \
+             resumed run keeps its settings and may change only {}. Start a new run (another \
+             --out, or --overwrite) to change them",
+            diff.join(", "),
+            a.out.display(),
+            path.display(),
+            RESUMABLE_FIELDS.join(", ")
+        );
+    }
+    if asked.total_steps != stored.total_steps {
+        eprintln!(
+            "--resume: total steps {} -> {} (applied)",
+            stored.total_steps, asked.total_steps
+        );
+    }
+    asked.validate()?;
+    Ok(asked)
 }
 
 fn main() -> Result<()> {
@@ -133,10 +175,8 @@ fn main() -> Result<()> {
         println!("exported the policy at step {steps} to {}", file.display());
         return Ok(());
     }
-    let cfg = if args.resume && args.config.is_none() && args.arch.is_none() {
-        TrainConfig::from_toml_file(&args.out.join("train.toml")).with_context(|| {
-            format!("--resume: reading the run config in {}", args.out.display())
-        })?
+    let cfg = if args.resume {
+        resume_config(&args)?
     } else {
         build_config(&args)?
     };

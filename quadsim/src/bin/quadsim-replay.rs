@@ -7,7 +7,7 @@ use anyhow::Context;
 use clap::{Parser, ValueEnum};
 use quadsim::replay::{parse_commands, replay, write_states, ReplayMode};
 use quadsim::{QuadParams, QuadState, Quadrotor};
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 
 #[derive(Clone, Copy, Debug, ValueEnum)]
 enum Mode {
@@ -39,8 +39,23 @@ struct Args {
     dt: f64,
 }
 
+/// Whether `a` and `b` name the same file (also through links or `./` spellings). A file that
+/// does not exist yet cannot be the input.
+fn same_file(a: &Path, b: &Path) -> bool {
+    match (std::fs::canonicalize(a), std::fs::canonicalize(b)) {
+        (Ok(x), Ok(y)) => x == y,
+        _ => false,
+    }
+}
+
 fn main() -> anyhow::Result<()> {
     let args = Args::parse();
+    if same_file(&args.input, &args.output) {
+        anyhow::bail!(
+            "--output {} is the input file; choose another output path",
+            args.output.display()
+        );
+    }
     let params = match &args.params {
         Some(p) => QuadParams::from_toml_file(p)?,
         None => QuadParams::default(),
@@ -55,11 +70,31 @@ fn main() -> anyhow::Result<()> {
         .with_context(|| format!("opening {}", args.input.display()))?;
     let rows = parse_commands(std::io::BufReader::new(input), mode)
         .with_context(|| format!("reading {}", args.input.display()))?;
-    let states = replay(&quad, init, &rows, mode, args.dt)?;
-    let out = std::fs::File::create(&args.output)
-        .with_context(|| format!("creating {}", args.output.display()))?;
-    write_states(std::io::BufWriter::new(out), &states)
-        .with_context(|| format!("writing {}", args.output.display()))?;
+    let states = replay(&quad, init, &rows, mode, args.dt)
+        .with_context(|| format!("replaying {}", args.input.display()))?;
+    // Write next to the output and rename: a failed run never leaves a half-written file.
+    let tmp = args.output.with_file_name(format!(
+        ".{}.tmp.{}",
+        args.output
+            .file_name()
+            .map(|f| f.to_string_lossy().into_owned())
+            .unwrap_or_default(),
+        std::process::id()
+    ));
+    let written = std::fs::File::create(&tmp)
+        .with_context(|| format!("creating {}", tmp.display()))
+        .and_then(|out| {
+            write_states(std::io::BufWriter::new(out), &states)
+                .with_context(|| format!("writing {}", args.output.display()))
+        })
+        .and_then(|()| {
+            std::fs::rename(&tmp, &args.output)
+                .with_context(|| format!("renaming into {}", args.output.display()))
+        });
+    if written.is_err() {
+        let _ = std::fs::remove_file(&tmp);
+    }
+    written?;
     eprintln!("wrote {} states to {}", states.len(), args.output.display());
     Ok(())
 }
