@@ -105,6 +105,20 @@ impl LoadedPolicy {
         Ok((!warnings.is_empty()).then(|| warnings.join("; ")))
     }
 
+    /// Errors unless the policy file holds `expected` (the architecture stored in the file, not
+    /// the folder name, decides what the policy is).
+    pub fn expect_architecture(&self, expected: policies::Architecture) -> Result<(), TrainError> {
+        let found = self.policy.config().architecture;
+        if found == expected {
+            Ok(())
+        } else {
+            Err(TrainError::Config(format!(
+                "{} holds a {found} policy, expected {expected}",
+                self.path.display()
+            )))
+        }
+    }
+
     /// Whether the network reads the conditioning (all but `fixed`).
     pub fn sees_conditioning(&self) -> bool {
         self.policy.cond_dim() > 0

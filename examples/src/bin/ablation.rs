@@ -97,16 +97,14 @@ fn ensure_run(dir: &Path, cfg: &TrainConfig, train: bool) -> Result<LoadedPolicy
         eprintln!("  {} steps in {:.0} s", r.global_step, r.summary.wall_s);
     }
     let lp = LoadedPolicy::load(dir).with_context(|| format!("loading {}", dir.display()))?;
-    let found = lp.policy.config().architecture;
-    if found != cfg.architecture {
-        bail!(
-            "{} holds a {found} policy, but this folder is the {} slot of the ablation; move it \
-             to {} or retrain the slot",
-            lp.path.display(),
-            cfg.architecture,
-            dir.with_file_name(arch_dir(found)).display()
-        );
-    }
+    lp.expect_architecture(cfg.architecture).with_context(|| {
+        format!(
+            "{} is the {} slot of the ablation; move the file to the slot of its architecture \
+             or retrain this one",
+            dir.display(),
+            cfg.architecture
+        )
+    })?;
     Ok(lp)
 }
 
