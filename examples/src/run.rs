@@ -42,7 +42,7 @@ impl LoadedPolicy {
         })?;
         let expect = env.observation.dim();
         if policy.obs_dim() != expect {
-            return Err(TrainError::Config(format!(
+            return Err(TrainError::Mismatch(format!(
                 "{}: the policy takes {} observations but {} describes {}",
                 file.display(),
                 policy.obs_dim(),
@@ -76,7 +76,7 @@ impl LoadedPolicy {
             return Ok(None);
         }
         if cond.len() != ranges.len() {
-            return Err(TrainError::Config(format!(
+            return Err(TrainError::Mismatch(format!(
                 "{}: conditioning {cond:?} has {} components, the policy takes {}",
                 self.path.display(),
                 cond.len(),
@@ -88,7 +88,7 @@ impl LoadedPolicy {
             let (lo, hi) = (r.lo, r.hi);
             let width = (hi - lo).max(f32::EPSILON * hi.abs().max(1.0));
             if !c.is_finite() || c < lo - FAR_OUTSIDE * width || c > hi + FAR_OUTSIDE * width {
-                return Err(TrainError::Config(format!(
+                return Err(TrainError::Mismatch(format!(
                     "{}: conditioning component {i} = {c} is far outside the trained range \
                      [{lo}, {hi}] (at most {FAR_OUTSIDE} range widths outside is flown); the \
                      policy's response there means nothing",
@@ -112,7 +112,7 @@ impl LoadedPolicy {
         if found == expected {
             Ok(())
         } else {
-            Err(TrainError::Config(format!(
+            Err(TrainError::Mismatch(format!(
                 "{} holds a {found} policy, expected {expected}",
                 self.path.display()
             )))
@@ -150,7 +150,7 @@ fn check_conditioning_layout(
     }
     let kind = env.conditioning.kind;
     if kind.dim() != cfg.cond_dim() {
-        return Err(TrainError::Config(format!(
+        return Err(TrainError::Mismatch(format!(
             "{}: the policy takes {} conditioning values but {} describes {:?} conditioning \
              ({} values); this env.toml does not belong to this policy",
             file.display(),

@@ -122,6 +122,10 @@ pub enum TrainError {
     /// The config is inconsistent.
     #[error("invalid training config: {0}")]
     Config(String),
+    /// A policy file and what it is used with disagree (its `env.toml`, a conditioning value,
+    /// the architecture slot it was placed in).
+    #[error("{0}")]
+    Mismatch(String),
     /// Another process holds the run folder's lock.
     #[error("run folder {} is in use by another trainer ({holder}); wait for it to finish or stop it, or choose another --out", dir.display())]
     Locked {
@@ -617,7 +621,7 @@ pub fn export_checkpoint_policy(run: &Path, out_file: &Path) -> Result<u64, Trai
 /// Errors unless `out_file` may receive an exported policy (see [`export_checkpoint_policy`]).
 fn check_policy_output_path(out_file: &Path, ckpt: &Path) -> Result<(), TrainError> {
     let refuse = |why: String| {
-        Err(TrainError::Config(format!(
+        Err(TrainError::Mismatch(format!(
             "--export-policy {}: {why}",
             out_file.display()
         )))

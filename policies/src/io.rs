@@ -242,6 +242,19 @@ pub fn load_tensors(path: impl AsRef<Path>) -> Result<TensorFile> {
     })
 }
 
+/// A config the file's metadata describes but [`PolicyConfig::validate`] refuses (e.g. a width
+/// beyond [`crate::config::MAX_WIDTH`]) as a metadata error naming the file.
+fn in_file(e: PolicyError, path: &Path) -> PolicyError {
+    match e {
+        PolicyError::InvalidConfig(reason) => PolicyError::Metadata {
+            path: p2s(path),
+            key: "config",
+            reason,
+        },
+        other => other,
+    }
+}
+
 fn meta_get<'a>(f: &'a TensorFile, path: &Path, key: &'static str) -> Result<&'a str> {
     f.metadata
         .get(key)
@@ -369,7 +382,7 @@ impl Policy {
                 key: "config",
                 reason: e.to_string(),
             })?;
-        let mut p = Policy::new(&cfg, 0)?;
+        let mut p = Policy::new(&cfg, 0).map_err(|e| in_file(e, path))?;
         let norm = restore(&f, path, &p.named_vars(), cfg.obs_dim)?;
         p.set_obs_normalizer(norm.mean(), norm.std())?;
         Ok(p)
@@ -410,7 +423,7 @@ impl ValueNet {
             key: "config",
             reason: e.to_string(),
         })?;
-        let mut v = ValueNet::new(&cfg, 0)?;
+        let mut v = ValueNet::new(&cfg, 0).map_err(|e| in_file(e, path))?;
         let norm = restore(&f, path, &v.var_store().vars(), cfg.obs_dim)?;
         v.set_normalizer(norm);
         Ok(v)

@@ -104,7 +104,9 @@ fn absurd_sizes_in_the_metadata_are_refused_before_allocating() {
         policies::save_tensors(&bad, &tensors, meta).expect("save");
         let e = Policy::load(&bad).expect_err("refused");
         assert!(
-            matches!(e, PolicyError::InvalidConfig(_)) && e.to_string().contains(field),
+            matches!(e, PolicyError::Metadata { key: "config", .. })
+                && e.to_string().contains(field)
+                && e.to_string().contains(".safetensors"),
             "{field}: {e}"
         );
     }
