@@ -221,7 +221,10 @@ pub fn fly(
         env.set_conditioning(&c)?;
         env.write_observation(&mut obs);
         env.write_conditioning(&mut cond);
-        actor.act(&obs, &cond, &mut action)?;
+        actor.act(&obs, &cond, &mut action).map_err(|e| match e {
+            EvalError::Inference { message, .. } => EvalError::Inference { t, message },
+            other => other,
+        })?;
         if action.iter().any(|a| !a.is_finite()) {
             return Err(EvalError::NonFiniteAction {
                 t,

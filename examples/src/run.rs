@@ -178,7 +178,7 @@ impl Actor for PolicyActor<'_> {
             self.policy.mean(&o, &c)?.flatten_all()?.to_vec1::<f32>()
         };
         // An error is the flight's error: flying a zero action instead made a broken policy
-        // look like an ordinary crash.
+        // look like an ordinary crash. (`fly` fills in the flight time.)
         let a = run().map_err(|e| EvalError::Inference {
             t: f64::NAN,
             message: e.to_string(),

@@ -405,6 +405,43 @@ impl GateGeom {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use approx::assert_relative_eq;
+
+    /// Mutation testing (issue 15) found that deleting the `-` of `Gate::lateral` survived: for
+    /// axis-aligned headings the flipped axis is still perpendicular. At 30 deg the lateral
+    /// axis is `z x normal = (-sin 30, cos 30, 0)`, worked by hand.
+    #[test]
+    fn gate_lateral_axis_is_z_cross_normal() {
+        for heading in [30.0, 135.0, -60.0] {
+            let g = Gate::new([0.0, 0.0, 1.0], heading);
+            let (s, c) = f64::to_radians(heading).sin_cos();
+            assert_relative_eq!(g.normal(), Vector3::new(c, s, 0.0), epsilon = 1e-12);
+            assert_relative_eq!(g.lateral(), Vector3::new(-s, c, 0.0), epsilon = 1e-12);
+            assert_relative_eq!(
+                g.lateral(),
+                Vector3::z().cross(&g.normal()),
+                epsilon = 1e-12
+            );
+        }
+    }
+
+    /// Mutation testing found that swapping signs in `Gate::corners` survived. For a 2 m
+    /// opening at (1, 2, 3) heading 90 deg (lateral = -x) the corners are, in the documented
+    /// order (+y,+z), (-y,+z), (-y,-z), (+y,-z): (0, 2, 4), (2, 2, 4), (2, 2, 2), (0, 2, 2).
+    #[test]
+    fn gate_corners_by_hand() {
+        let mut g = Gate::new([1.0, 2.0, 3.0], 90.0);
+        g.opening = 2.0;
+        let want = [
+            Vector3::new(0.0, 2.0, 4.0),
+            Vector3::new(2.0, 2.0, 4.0),
+            Vector3::new(2.0, 2.0, 2.0),
+            Vector3::new(0.0, 2.0, 2.0),
+        ];
+        for (c, w) in g.corners().iter().zip(want) {
+            assert_relative_eq!(*c, w, epsilon = 1e-12);
+        }
+    }
 
     #[test]
     fn a_forward_crossing_beside_the_frame_is_a_miss_within_the_radius() {

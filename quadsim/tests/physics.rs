@@ -307,3 +307,46 @@ fn quad_state_is_finite_checks_every_component() {
         }
     }
 }
+
+/// Mutation testing found `Quadrotor::params` returning the default parameters survived (every
+/// test used the defaults). The model keeps the parameters it was built from.
+#[test]
+fn quadrotor_keeps_its_own_parameters() {
+    let p = QuadParams {
+        mass: 1.1,
+        ..QuadParams::default()
+    };
+    let q = Quadrotor::new(p.clone()).unwrap();
+    assert_eq!(q.params(), &p);
+}
+
+/// Mutation testing found that the residual's inputs and signs were unchecked at rest: the
+/// default residual vanishes at zero velocity and has no `m_mean` or torque terms. By hand,
+/// identity attitude, hover motors `w`:
+/// - moving at `v = (1, 0, 0)` m/s the linear drag gives `v_dot.x = -0.26 / 0.807` m/s^2;
+/// - `fz[3] = 1e-7` N/(rad/s)^2 adds `1e-7 * mean(Omega^2) = 1e-7 w^2` N of lift;
+/// - `tx[0] = 1e-3` N m gives `omega_dot.x = 1e-3 / 2.5e-3 = 0.4` rad/s^2.
+#[test]
+fn residual_force_and_torque_enter_the_derivative_with_their_signs() {
+    let p = QuadParams::default();
+    let w = p.hover_motor_speed();
+    let cmd = Vector4::repeat(w);
+    let q = Quadrotor::new(p.clone()).unwrap();
+    let mut s = QuadState::at_rest(Vector3::zeros(), w);
+    s.vel_world = Vector3::new(1.0, 0.0, 0.0);
+    let d = q.derivative(&s, &cmd);
+    assert_relative_eq!(d.vel_world.x, -0.26 / 0.807, epsilon = 1e-12);
+
+    let mut r = ResidualCoeffs::zero();
+    r.fz[3] = 1e-7;
+    r.tx[0] = 1e-3;
+    let q = Quadrotor::new(QuadParams {
+        residual: r,
+        ..p.clone()
+    })
+    .unwrap();
+    let s = QuadState::at_rest(Vector3::zeros(), w);
+    let d = q.derivative(&s, &cmd);
+    assert_relative_eq!(d.vel_world.z, 1e-7 * w * w / 0.807, epsilon = 1e-9);
+    assert_relative_eq!(d.omega_body.x, 0.4, epsilon = 1e-9);
+}
