@@ -425,6 +425,28 @@ mod tests {
         }
     }
 
+    /// Mutation testing found `WorldBox::contains` returning `true` survived (no quadsim test
+    /// left the box). Inclusive on every face, outside beyond any one of them.
+    #[test]
+    fn world_box_contains_is_inclusive_per_axis() {
+        let b = WorldBox {
+            min: [-1.0, -2.0, 0.0],
+            max: [1.0, 2.0, 3.0],
+        };
+        assert!(b.contains(&Vector3::new(0.0, 0.0, 1.0)));
+        assert!(
+            b.contains(&Vector3::new(1.0, -2.0, 0.0)),
+            "faces are inside"
+        );
+        for k in 0..3 {
+            for (edge, step) in [(b.min[k], -1e-9), (b.max[k], 1e-9)] {
+                let mut p = Vector3::new(0.0, 0.0, 1.0);
+                p[k] = edge + step;
+                assert!(!b.contains(&p), "axis {k} at {}", p[k]);
+            }
+        }
+    }
+
     /// Mutation testing found that swapping signs in `Gate::corners` survived. For a 2 m
     /// opening at (1, 2, 3) heading 90 deg (lateral = -x) the corners are, in the documented
     /// order (+y,+z), (-y,+z), (-y,-z), (+y,-z): (0, 2, 4), (2, 2, 4), (2, 2, 2), (0, 2, 2).
