@@ -447,6 +447,47 @@ mod tests {
         }
     }
 
+    /// Mutation testing found that deleting any minus sign of the Split-S layout survived: no
+    /// test pinned the built-in tracks. Golden values (the layout of `Track::split_s`'s docs,
+    /// from the paper's Split-S: gates 4 and 5 stacked at (-4.3, -5.6), the split-S itself);
+    /// every gate and the start lie inside the world box.
+    #[test]
+    fn builtin_split_s_layout_is_pinned() {
+        let t = Track::split_s();
+        let want = [
+            ([-0.60, -0.86, 3.68], -20.0),
+            ([9.00, 6.45, 1.05], 0.0),
+            ([8.85, -3.80, 1.05], -130.0),
+            ([-4.30, -5.60, 3.40], 180.0),
+            ([-4.30, -5.60, 1.42], 0.0),
+            ([4.50, -0.45, 1.05], 80.0),
+            ([-1.95, 6.81, 1.05], -150.0),
+        ];
+        assert_eq!(t.gates.len(), want.len());
+        for (g, (c, h)) in t.gates.iter().zip(want) {
+            assert_eq!((g.center, g.heading_deg), (c, h));
+        }
+        assert_eq!(t.start.position, [-5.0, 4.7, 0.61]);
+        assert_eq!(t.start.yaw_deg, -45.0);
+        assert_eq!(t.world_box.min, [-10.0, -8.0, 0.05]);
+        assert_eq!(t.world_box.max, [14.0, 9.0, 6.0]);
+        for b in [
+            BuiltinTrack::SplitS,
+            BuiltinTrack::Square,
+            BuiltinTrack::Figure8,
+        ] {
+            let t = Track::builtin(b);
+            t.validate().expect("a built-in track validates");
+            for g in &t.gates {
+                assert!(t.world_box.contains(&g.center_vec()), "{b:?}");
+            }
+            assert!(
+                t.world_box.contains(&Vector3::from(t.start.position)),
+                "{b:?}"
+            );
+        }
+    }
+
     /// Mutation testing found that swapping signs in `Gate::corners` survived. For a 2 m
     /// opening at (1, 2, 3) heading 90 deg (lateral = -x) the corners are, in the documented
     /// order (+y,+z), (-y,+z), (-y,-z), (+y,-z): (0, 2, 4), (2, 2, 4), (2, 2, 2), (0, 2, 2).

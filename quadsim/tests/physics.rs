@@ -350,3 +350,17 @@ fn residual_force_and_torque_enter_the_derivative_with_their_signs() {
     assert_relative_eq!(d.vel_world.z, 1e-7 * w * w / 0.807, epsilon = 1e-9);
     assert_relative_eq!(d.omega_body.x, 0.4, epsilon = 1e-9);
 }
+
+/// Mutation testing found `Quadrotor::thrust` unchecked (0, 1, -1 or `c_l + Omega^2` all
+/// survived). At hover speed the four rotors carry the weight: `4 c_l w^2 = m g`; at twice
+/// the speed, four times that.
+#[test]
+fn quadrotor_thrust_is_c_l_times_the_sum_of_squared_speeds() {
+    let q = quad();
+    let p = q.params().clone();
+    let w = p.hover_motor_speed();
+    let s = QuadState::at_rest(Vector3::zeros(), w);
+    assert_relative_eq!(q.thrust(&s), p.mass * p.gravity, epsilon = 1e-9);
+    let s = QuadState::at_rest(Vector3::zeros(), 2.0 * w);
+    assert_relative_eq!(q.thrust(&s), 4.0 * p.mass * p.gravity, epsilon = 1e-9);
+}
