@@ -452,7 +452,7 @@ mod tests {
     /// from the paper's Split-S: gates 4 and 5 stacked at (-4.3, -5.6), the split-S itself);
     /// every gate and the start lie inside the world box.
     #[test]
-    fn builtin_split_s_layout_is_pinned() {
+    fn builtin_track_layouts_are_pinned() {
         let t = Track::split_s();
         let want = [
             ([-0.60, -0.86, 3.68], -20.0),
