@@ -471,6 +471,47 @@ mod tests {
         assert_eq!(t.start.yaw_deg, -45.0);
         assert_eq!(t.world_box.min, [-10.0, -8.0, 0.05]);
         assert_eq!(t.world_box.max, [14.0, 9.0, 6.0]);
+        // Square and Figure-8, as their docs describe them.
+        let sq = Track::square();
+        let want_sq = [
+            ([5.0, -5.0, 2.0], 45.0),
+            ([5.0, 5.0, 2.0], 135.0),
+            ([-5.0, 5.0, 2.0], -135.0),
+            ([-5.0, -5.0, 2.0], -45.0),
+        ];
+        assert_eq!(sq.gates.len(), 4);
+        for (g, (c, h)) in sq.gates.iter().zip(want_sq) {
+            assert_eq!((g.center, g.heading_deg), (c, h));
+        }
+        assert_eq!(
+            (sq.start.position, sq.start.yaw_deg),
+            ([0.0, -6.5, 0.5], 0.0)
+        );
+        assert_eq!(
+            (sq.world_box.min, sq.world_box.max),
+            ([-10.0, -10.0, 0.05], [10.0, 10.0, 6.0])
+        );
+        let f8 = Track::figure8();
+        let want_f8 = [
+            ([4.5, -3.5, 2.0], 0.0),
+            ([8.0, 0.0, 2.0], 90.0),
+            ([4.5, 3.5, 2.0], 180.0),
+            ([-4.5, -3.5, 2.0], 180.0),
+            ([-8.0, 0.0, 2.0], 90.0),
+            ([-4.5, 3.5, 2.0], 0.0),
+        ];
+        assert_eq!(f8.gates.len(), 6);
+        for (g, (c, h)) in f8.gates.iter().zip(want_f8) {
+            assert_eq!((g.center, g.heading_deg), (c, h));
+        }
+        assert_eq!(
+            (f8.start.position, f8.start.yaw_deg),
+            ([0.0, -4.5, 0.5], 0.0)
+        );
+        assert_eq!(
+            (f8.world_box.min, f8.world_box.max),
+            ([-12.0, -8.0, 0.05], [12.0, 8.0, 6.0])
+        );
         for b in [
             BuiltinTrack::SplitS,
             BuiltinTrack::Square,
@@ -486,6 +527,26 @@ mod tests {
                 "{b:?}"
             );
         }
+    }
+
+    /// Mutation testing found that `<` -> `<=` and `>` -> `>=` in `GateGeom::crossing` survived:
+    /// a segment that *starts* on the plane must not cross it (the previous segment, which
+    /// ended on it, already did), in either direction, so one pass is counted once.
+    #[test]
+    fn a_segment_starting_on_the_gate_plane_does_not_cross_it_again() {
+        let g = GateGeom::new(&Gate::new([0.0, 0.0, 2.0], 0.0));
+        let (before, on, after) = (
+            Vector3::new(-0.1, 0.0, 2.0),
+            Vector3::new(0.0, 0.0, 2.0),
+            Vector3::new(0.1, 0.0, 2.0),
+        );
+        assert!(matches!(g.crossing(&before, &on), Crossing::Forward { .. }));
+        assert_eq!(g.crossing(&on, &after), Crossing::None);
+        assert!(matches!(
+            g.crossing(&after, &on),
+            Crossing::Collision { .. }
+        ));
+        assert_eq!(g.crossing(&on, &before), Crossing::None);
     }
 
     /// Mutation testing found that swapping signs in `Gate::corners` survived. For a 2 m
