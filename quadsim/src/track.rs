@@ -549,6 +549,43 @@ mod tests {
         assert_eq!(g.crossing(&on, &before), Crossing::None);
     }
 
+    /// Mutation testing found that `GateGeom::missed` was checked only for a gate at the origin
+    /// heading 0 (where `normal.y` and the plane offset vanish, and a straight segment makes the
+    /// interpolation irrelevant). Gate at (3, 4, 2) heading 60 deg; points `c + a n + y l`:
+    /// from (a, y) = (-0.2, 1.0) to (0.2, 2.0) the plane is crossed at y = 1.5 (t = 1/2), a miss
+    /// for radius 1.6 but not 1.4; through the opening, backwards or starting on the plane, no
+    /// miss.
+    #[test]
+    fn missed_gate_at_an_oblique_heading_interpolates_the_crossing() {
+        let oblique = Gate::new([3.0, 4.0, 2.0], 60.0);
+        let g = GateGeom::new(&oblique);
+        let (n, l, c) = (oblique.normal(), oblique.lateral(), oblique.center_vec());
+        let at = |a: f64, y: f64| c + n * a + l * y;
+        let (p0, p1) = (at(-0.2, 1.0), at(0.2, 2.0));
+        assert!(g.missed(&p0, &p1, 1.6));
+        assert!(!g.missed(&p0, &p1, 1.4), "the crossing is at y = 1.5");
+        assert!(!g.missed(&p1, &p0, 1.6), "backwards");
+        assert!(
+            !g.missed(&at(-0.2, 0.1), &at(0.2, 0.1), 5.0),
+            "through the opening"
+        );
+        // on the plane exactly (heading 0 at the origin: no round-off in the plane distance)
+        let g0 = gate();
+        let on = Vector3::new(0.0, 1.5, 2.0);
+        assert!(
+            !g0.missed(&on, &Vector3::new(0.2, 1.5, 2.0), 5.0),
+            "starts on the plane"
+        );
+        assert!(
+            g0.missed(&Vector3::new(-0.2, 1.5, 2.0), &on, 5.0),
+            "ends on it"
+        );
+        // on the outer edge of the rim is a collision, not a miss
+        let edge = g0.half_outer;
+        let (a, b) = (Vector3::new(-0.1, edge, 2.0), Vector3::new(0.1, edge, 2.0));
+        assert!(!g0.missed(&a, &b, 5.0), "on the rim's outer edge");
+    }
+
     /// Mutation testing found that swapping signs in `Gate::corners` survived. For a 2 m
     /// opening at (1, 2, 3) heading 90 deg (lateral = -x) the corners are, in the documented
     /// order (+y,+z), (-y,+z), (-y,-z), (+y,-z): (0, 2, 4), (2, 2, 4), (2, 2, 2), (0, 2, 2).
