@@ -547,6 +547,9 @@ mod tests {
             Crossing::Collision { .. }
         ));
         assert_eq!(g.crossing(&on, &before), Crossing::None);
+        // exactly on the opening's edge is the frame: a collision, not a pass
+        let (a, b) = (Vector3::new(-0.1, 0.75, 2.0), Vector3::new(0.1, 0.75, 2.0));
+        assert!(matches!(g.crossing(&a, &b), Crossing::Collision { .. }));
     }
 
     /// Mutation testing found that `GateGeom::missed` was checked only for a gate at the origin
