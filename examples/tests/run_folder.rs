@@ -53,6 +53,23 @@ fn metric_updates(run: &Path) -> Vec<u64> {
         .collect()
 }
 
+/// [`metric_updates`] of the complete lines only (a kill may tear the last one).
+fn complete_metric_updates(run: &Path) -> Vec<u64> {
+    let text = std::fs::read_to_string(run.join("metrics.jsonl")).unwrap_or_default();
+    let complete = match text.rfind('\n') {
+        Some(i) => &text[..=i],
+        None => "",
+    };
+    complete
+        .lines()
+        .map(|l| {
+            let v: serde_json::Value =
+                serde_json::from_str(l).expect("every complete line is JSON");
+            v["update"].as_u64().expect("update index")
+        })
+        .collect()
+}
+
 fn temporaries(run: &Path) -> Vec<String> {
     std::fs::read_dir(run)
         .expect("list")
@@ -64,24 +81,34 @@ fn temporaries(run: &Path) -> Vec<String> {
 /// Kill a tiny run (SIGKILL) at pseudo-random moments, resume it each time, and check that the
 /// finished folder is whole: metrics hold every update exactly once and in order, every line
 /// is JSON, the checkpoint resumes at the last update, the policy loads, no temporary is left.
+///
+/// The moments are chosen by progress, not by the clock, so the test interrupts the run however
+/// fast the machine is: each attempt is killed 0-3 ms after its metrics log has grown by a
+/// pseudo-random 1-40 lines (most often while the checkpoint that follows the log line is
+/// being written), or 0-20 ms after the start on every fourth attempt.
 #[test]
 fn killed_at_random_moments_and_resumed_the_run_loses_nothing() {
     let dir = tempfile::tempdir().expect("temp dir");
-    let total_updates = 150u64;
+    let total_updates = 300u64;
     let cfg = tiny_config(dir.path(), total_updates * 128);
     let out = dir.path().join("run");
     let (cfg_s, out_s) = (cfg.to_str().unwrap(), out.to_str().unwrap());
-    // xorshift: reproducible kill moments, 10..400 ms into each attempt
+    // xorshift: reproducible choices
     let mut state = 0x9E37_79B9_7F4A_7C15u64;
-    let mut next_ms = || {
+    let mut next = |n: u64| {
         state ^= state << 13;
         state ^= state >> 7;
         state ^= state << 17;
-        10 + state % 390
+        state % n
+    };
+    let lines = |p: &Path| {
+        std::fs::read(p.join("metrics.jsonl"))
+            .map(|b| b.iter().filter(|&&c| c == b'\n').count() as u64)
+            .unwrap_or(0)
     };
     let mut kills = 0;
     let mut finished = false;
-    for _attempt in 0..60 {
+    for attempt in 0..200 {
         let resume = out.join("checkpoint.safetensors").exists();
         let mut args = vec!["--config", cfg_s, "--out", out_s];
         if resume {
@@ -89,17 +116,31 @@ fn killed_at_random_moments_and_resumed_the_run_loses_nothing() {
         } else if out.join("train.toml").exists() {
             args.push("--overwrite");
         }
+        let want_kill = kills < 8;
+        let target = lines(&out) + 1 + next(40);
+        let early = attempt % 4 == 3;
+        let early_ms = next(20);
+        let grace_ms = next(4);
+        let t0 = Instant::now();
         let mut child = train(&args).spawn().expect("spawn");
-        let deadline = Instant::now() + Duration::from_millis(next_ms());
         let mut status = None;
-        while Instant::now() < deadline {
+        loop {
             if let Some(s) = child.try_wait().expect("wait") {
                 status = Some(s);
                 break;
             }
-            std::thread::sleep(Duration::from_millis(2));
+            let due = if early {
+                t0.elapsed() >= Duration::from_millis(early_ms)
+            } else {
+                lines(&out) >= target
+            };
+            if want_kill && due {
+                std::thread::sleep(Duration::from_millis(grace_ms));
+                break;
+            }
+            std::thread::sleep(Duration::from_micros(300));
         }
-        match status {
+        match status.or_else(|| child.try_wait().expect("wait")) {
             Some(s) => {
                 let o = child.wait_with_output().expect("output");
                 assert!(s.success(), "attempt failed: {}", stderr(&o));
@@ -112,17 +153,16 @@ fn killed_at_random_moments_and_resumed_the_run_loses_nothing() {
                 kills += 1;
             }
         }
-        // between attempts the folder is consistent up to the checkpoint
-        if out.join("checkpoint.safetensors").exists() {
-            let ups = metric_updates(&out);
-            for (i, u) in ups.iter().enumerate() {
-                assert!(*u >= 1 && (i == 0 || *u == ups[i - 1] + 1), "{ups:?}");
-            }
+        // between attempts the metrics are contiguous (lines after the checkpoint, and a line
+        // torn by the kill, are dropped by the next resume)
+        let ups = complete_metric_updates(&out);
+        for (i, u) in ups.iter().enumerate() {
+            assert!(*u == i as u64 + 1, "attempt {attempt}: {ups:?}");
         }
     }
     assert!(finished, "the run never finished");
     assert!(
-        kills >= 2,
+        kills >= 4,
         "only {kills} kills: the test did not interrupt the run"
     );
     let ups = metric_updates(&out);
