@@ -4,6 +4,7 @@
 pub mod adapter;
 pub mod cli;
 pub mod eval;
+pub mod lock;
 pub mod plot;
 pub mod robustness;
 pub mod run;

@@ -20,7 +20,7 @@
 //! out, and the lap-time change against the same policy's nominal flight at the same point,
 //! `100 (t_case / t_nominal - 1)` %, averaged (and maximised) over the points both complete.
 
-use crate::eval::{eval_point, mean, Actor, FlightSettings, FlightSummary};
+use crate::eval::{eval_point, mean, Actor, EvalError, FlightSettings, FlightSummary};
 use quadsim::{EnvConfig, ModelError, ObservationNoise};
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
@@ -125,7 +125,7 @@ pub fn fly_cases<A: Actor>(
     grid: &[Vec<f32>],
     settings: &FlightSettings,
     make_actor: &(dyn Fn() -> A + Sync),
-) -> Result<Vec<CaseFlights>, quadsim::QuadsimError> {
+) -> Result<Vec<CaseFlights>, EvalError> {
     let cases: Vec<Perturbation> = std::iter::once(Perturbation::nominal())
         .chain(set.cases.iter().cloned())
         .collect();

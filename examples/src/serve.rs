@@ -80,6 +80,9 @@ pub enum ServeError {
     /// The environment could not be built or refused a knob value.
     #[error("simulator: {0}")]
     Sim(#[from] QuadsimError),
+    /// The flight failed (the policy's inference, or its actions).
+    #[error("flight: {0}")]
+    Flight(#[from] crate::eval::EvalError),
     /// The flight loop panicked.
     #[error("the flight loop panicked")]
     FlightPanicked,

@@ -405,6 +405,207 @@ impl GateGeom {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use approx::assert_relative_eq;
+
+    /// Mutation testing (issue 15) found that deleting the `-` of `Gate::lateral` survived: for
+    /// axis-aligned headings the flipped axis is still perpendicular. At 30 deg the lateral
+    /// axis is `z x normal = (-sin 30, cos 30, 0)`, worked by hand.
+    #[test]
+    fn gate_lateral_axis_is_z_cross_normal() {
+        for heading in [30.0, 135.0, -60.0] {
+            let g = Gate::new([0.0, 0.0, 1.0], heading);
+            let (s, c) = f64::to_radians(heading).sin_cos();
+            assert_relative_eq!(g.normal(), Vector3::new(c, s, 0.0), epsilon = 1e-12);
+            assert_relative_eq!(g.lateral(), Vector3::new(-s, c, 0.0), epsilon = 1e-12);
+            assert_relative_eq!(
+                g.lateral(),
+                Vector3::z().cross(&g.normal()),
+                epsilon = 1e-12
+            );
+        }
+    }
+
+    /// Mutation testing found `WorldBox::contains` returning `true` survived (no quadsim test
+    /// left the box). Inclusive on every face, outside beyond any one of them.
+    #[test]
+    fn world_box_contains_is_inclusive_per_axis() {
+        let b = WorldBox {
+            min: [-1.0, -2.0, 0.0],
+            max: [1.0, 2.0, 3.0],
+        };
+        assert!(b.contains(&Vector3::new(0.0, 0.0, 1.0)));
+        assert!(
+            b.contains(&Vector3::new(1.0, -2.0, 0.0)),
+            "faces are inside"
+        );
+        for k in 0..3 {
+            for (edge, step) in [(b.min[k], -1e-9), (b.max[k], 1e-9)] {
+                let mut p = Vector3::new(0.0, 0.0, 1.0);
+                p[k] = edge + step;
+                assert!(!b.contains(&p), "axis {k} at {}", p[k]);
+            }
+        }
+    }
+
+    /// Mutation testing found that deleting any minus sign of the Split-S layout survived: no
+    /// test pinned the built-in tracks. Golden values (the layout of `Track::split_s`'s docs,
+    /// from the paper's Split-S: gates 4 and 5 stacked at (-4.3, -5.6), the split-S itself);
+    /// every gate and the start lie inside the world box.
+    #[test]
+    fn builtin_track_layouts_are_pinned() {
+        let t = Track::split_s();
+        let want = [
+            ([-0.60, -0.86, 3.68], -20.0),
+            ([9.00, 6.45, 1.05], 0.0),
+            ([8.85, -3.80, 1.05], -130.0),
+            ([-4.30, -5.60, 3.40], 180.0),
+            ([-4.30, -5.60, 1.42], 0.0),
+            ([4.50, -0.45, 1.05], 80.0),
+            ([-1.95, 6.81, 1.05], -150.0),
+        ];
+        assert_eq!(t.gates.len(), want.len());
+        for (g, (c, h)) in t.gates.iter().zip(want) {
+            assert_eq!((g.center, g.heading_deg), (c, h));
+        }
+        assert_eq!(t.start.position, [-5.0, 4.7, 0.61]);
+        assert_eq!(t.start.yaw_deg, -45.0);
+        assert_eq!(t.world_box.min, [-10.0, -8.0, 0.05]);
+        assert_eq!(t.world_box.max, [14.0, 9.0, 6.0]);
+        // Square and Figure-8, as their docs describe them.
+        let sq = Track::square();
+        let want_sq = [
+            ([5.0, -5.0, 2.0], 45.0),
+            ([5.0, 5.0, 2.0], 135.0),
+            ([-5.0, 5.0, 2.0], -135.0),
+            ([-5.0, -5.0, 2.0], -45.0),
+        ];
+        assert_eq!(sq.gates.len(), 4);
+        for (g, (c, h)) in sq.gates.iter().zip(want_sq) {
+            assert_eq!((g.center, g.heading_deg), (c, h));
+        }
+        assert_eq!(
+            (sq.start.position, sq.start.yaw_deg),
+            ([0.0, -6.5, 0.5], 0.0)
+        );
+        assert_eq!(
+            (sq.world_box.min, sq.world_box.max),
+            ([-10.0, -10.0, 0.05], [10.0, 10.0, 6.0])
+        );
+        let f8 = Track::figure8();
+        let want_f8 = [
+            ([4.5, -3.5, 2.0], 0.0),
+            ([8.0, 0.0, 2.0], 90.0),
+            ([4.5, 3.5, 2.0], 180.0),
+            ([-4.5, -3.5, 2.0], 180.0),
+            ([-8.0, 0.0, 2.0], 90.0),
+            ([-4.5, 3.5, 2.0], 0.0),
+        ];
+        assert_eq!(f8.gates.len(), 6);
+        for (g, (c, h)) in f8.gates.iter().zip(want_f8) {
+            assert_eq!((g.center, g.heading_deg), (c, h));
+        }
+        assert_eq!(
+            (f8.start.position, f8.start.yaw_deg),
+            ([0.0, -4.5, 0.5], 0.0)
+        );
+        assert_eq!(
+            (f8.world_box.min, f8.world_box.max),
+            ([-12.0, -8.0, 0.05], [12.0, 8.0, 6.0])
+        );
+        for b in [
+            BuiltinTrack::SplitS,
+            BuiltinTrack::Square,
+            BuiltinTrack::Figure8,
+        ] {
+            let t = Track::builtin(b);
+            t.validate().expect("a built-in track validates");
+            for g in &t.gates {
+                assert!(t.world_box.contains(&g.center_vec()), "{b:?}");
+            }
+            assert!(
+                t.world_box.contains(&Vector3::from(t.start.position)),
+                "{b:?}"
+            );
+        }
+    }
+
+    /// Mutation testing found that `<` -> `<=` and `>` -> `>=` in `GateGeom::crossing` survived:
+    /// a segment that *starts* on the plane must not cross it (the previous segment, which
+    /// ended on it, already did), in either direction, so one pass is counted once.
+    #[test]
+    fn a_segment_starting_on_the_gate_plane_does_not_cross_it_again() {
+        let g = GateGeom::new(&Gate::new([0.0, 0.0, 2.0], 0.0));
+        let (before, on, after) = (
+            Vector3::new(-0.1, 0.0, 2.0),
+            Vector3::new(0.0, 0.0, 2.0),
+            Vector3::new(0.1, 0.0, 2.0),
+        );
+        assert!(matches!(g.crossing(&before, &on), Crossing::Forward { .. }));
+        assert_eq!(g.crossing(&on, &after), Crossing::None);
+        assert!(matches!(
+            g.crossing(&after, &on),
+            Crossing::Collision { .. }
+        ));
+        assert_eq!(g.crossing(&on, &before), Crossing::None);
+        // exactly on the opening's edge is the frame: a collision, not a pass
+        let (a, b) = (Vector3::new(-0.1, 0.75, 2.0), Vector3::new(0.1, 0.75, 2.0));
+        assert!(matches!(g.crossing(&a, &b), Crossing::Collision { .. }));
+    }
+
+    /// Mutation testing found that `GateGeom::missed` was checked only for a gate at the origin
+    /// heading 0 (where `normal.y` and the plane offset vanish, and a straight segment makes the
+    /// interpolation irrelevant). Gate at (3, 4, 2) heading 60 deg; points `c + a n + y l`:
+    /// from (a, y) = (-0.2, 1.0) to (0.2, 2.0) the plane is crossed at y = 1.5 (t = 1/2), a miss
+    /// for radius 1.6 but not 1.4; through the opening, backwards or starting on the plane, no
+    /// miss.
+    #[test]
+    fn missed_gate_at_an_oblique_heading_interpolates_the_crossing() {
+        let oblique = Gate::new([3.0, 4.0, 2.0], 60.0);
+        let g = GateGeom::new(&oblique);
+        let (n, l, c) = (oblique.normal(), oblique.lateral(), oblique.center_vec());
+        let at = |a: f64, y: f64| c + n * a + l * y;
+        let (p0, p1) = (at(-0.2, 1.0), at(0.2, 2.0));
+        assert!(g.missed(&p0, &p1, 1.6));
+        assert!(!g.missed(&p0, &p1, 1.4), "the crossing is at y = 1.5");
+        assert!(!g.missed(&p1, &p0, 1.6), "backwards");
+        assert!(
+            !g.missed(&at(-0.2, 0.1), &at(0.2, 0.1), 5.0),
+            "through the opening"
+        );
+        // on the plane exactly (heading 0 at the origin: no round-off in the plane distance)
+        let g0 = gate();
+        let on = Vector3::new(0.0, 1.5, 2.0);
+        assert!(
+            !g0.missed(&on, &Vector3::new(0.2, 1.5, 2.0), 5.0),
+            "starts on the plane"
+        );
+        assert!(
+            g0.missed(&Vector3::new(-0.2, 1.5, 2.0), &on, 5.0),
+            "ends on it"
+        );
+        // on the outer edge of the rim is a collision, not a miss
+        let edge = g0.half_outer;
+        let (a, b) = (Vector3::new(-0.1, edge, 2.0), Vector3::new(0.1, edge, 2.0));
+        assert!(!g0.missed(&a, &b, 5.0), "on the rim's outer edge");
+    }
+
+    /// Mutation testing found that swapping signs in `Gate::corners` survived. For a 2 m
+    /// opening at (1, 2, 3) heading 90 deg (lateral = -x) the corners are, in the documented
+    /// order (+y,+z), (-y,+z), (-y,-z), (+y,-z): (0, 2, 4), (2, 2, 4), (2, 2, 2), (0, 2, 2).
+    #[test]
+    fn gate_corners_by_hand() {
+        let mut g = Gate::new([1.0, 2.0, 3.0], 90.0);
+        g.opening = 2.0;
+        let want = [
+            Vector3::new(0.0, 2.0, 4.0),
+            Vector3::new(2.0, 2.0, 4.0),
+            Vector3::new(2.0, 2.0, 2.0),
+            Vector3::new(0.0, 2.0, 2.0),
+        ];
+        for (c, w) in g.corners().iter().zip(want) {
+            assert_relative_eq!(*c, w, epsilon = 1e-12);
+        }
+    }
 
     #[test]
     fn a_forward_crossing_beside_the_frame_is_a_miss_within_the_radius() {

@@ -153,6 +153,20 @@ fn main() -> Result<()> {
         laps: total_laps,
         max_time_s: a.max_time.unwrap_or(60.0),
     };
+    settings
+        .validate()
+        .context("--max-time must be in (0, 3600] s")?;
+    // Every knob value the flight will use, against the policy's trained range.
+    let knob_values: Vec<Vec<f32>> = match (&values, &a.schedule) {
+        (Some(v), _) => v.clone(),
+        (None, Some(s)) => s.points().iter().map(|(_, v)| v.clone()).collect(),
+        (None, None) => vec![],
+    };
+    for v in &knob_values {
+        if let Some(w) = lp.check_conditioning(v).context("the knob values")? {
+            eprintln!("warning: {w}");
+        }
+    }
     let mut env = flight_env(&lp.env, &settings).context("building the environment")?;
     let mut samples: Vec<TrajectorySample> = Vec::new();
     let lpv = a.laps_per_value;

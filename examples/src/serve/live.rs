@@ -17,7 +17,9 @@ use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use quadsim::math::rotate;
-use quadsim::{QuadsimError, RaceEnv};
+use quadsim::RaceEnv;
+
+use crate::eval::EvalError;
 use tokio::sync::{broadcast, watch};
 
 use super::pacing::Pacer;
@@ -89,7 +91,7 @@ pub fn run(
     env: &mut RaceEnv,
     settings: &LiveSettings,
     links: &LiveLinks,
-) -> Result<(), QuadsimError> {
+) -> Result<(), EvalError> {
     let period = Duration::from_secs_f64(1.0 / env.config().policy_rate_hz);
     let flight_settings = FlightSettings {
         laps: usize::MAX,
