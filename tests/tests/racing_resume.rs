@@ -4,6 +4,7 @@
 //! noise) travels in the checkpoint.
 
 use examples::train::{run_training, RunOptions, TrainConfig};
+use policies::{ConditionedPolicy, Policy};
 use quadsim::{BuiltinTrack, ObservationNoise, Randomization, TrackSource};
 use std::path::Path;
 
@@ -93,6 +94,17 @@ fn stopped_and_resumed_racing_run_equals_the_uninterrupted_one() {
     );
     assert_eq!(a.len(), 5);
     assert_eq!(a, b);
-    let policy = |d: &Path| std::fs::read(d.join("policy.safetensors")).unwrap();
+    // the same final network: every weight and the normalizer, bit for bit
+    let policy = |d: &Path| {
+        let p = Policy::load(d.join("policy.safetensors")).unwrap();
+        let mut w: Vec<(String, Vec<f32>)> = p
+            .named_vars()
+            .into_iter()
+            .map(|(n, v)| (n, v.as_tensor().flatten_all().unwrap().to_vec1().unwrap()))
+            .collect();
+        w.sort_by(|a, b| a.0.cmp(&b.0));
+        let n = p.core().normalizer();
+        (w, n.mean().to_vec(), n.std().to_vec())
+    };
     assert_eq!(policy(whole.path()), policy(parts.path()));
 }
