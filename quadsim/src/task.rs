@@ -365,12 +365,14 @@ impl RaceEnv {
         if self.sh.randomize {
             self.draw_plant();
         }
+        // (cleared also when this episode has no latency: a snapshot holds exactly the
+        // pipeline its latency needs)
+        self.commands.clear();
         if self.latency > 0 {
             let hover = Command {
                 c: self.sh.cfg.params.gravity,
                 omega_ref: Vector3::zeros(),
             };
-            self.commands.clear();
             self.commands
                 .extend(std::iter::repeat_n(hover, self.command_capacity()));
         }

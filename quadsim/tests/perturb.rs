@@ -426,6 +426,35 @@ fn snapshot_restore_continues_bit_for_bit_with_everything_on() {
     assert_eq!(got, want);
 }
 
+/// Regression: an env whose randomized latency went from > 0 to 0 kept its old command
+/// pipeline, and its snapshot was then refused on restore.
+#[test]
+fn snapshot_restores_after_the_latency_drops_to_zero() {
+    let cfg = EnvConfig {
+        episode_time_limit: 1.0,
+        randomization: Randomization {
+            action_latency_steps: [0, 2],
+            ..Randomization::default()
+        },
+        ..EnvConfig::default()
+    };
+    let mut env = RaceEnv::new(cfg.clone()).unwrap();
+    let mut seen = (false, false);
+    for _ in 0..200 {
+        let before = env.action_latency_steps();
+        env.reset_episode();
+        if before > 0 && env.action_latency_steps() == 0 {
+            seen.0 = true;
+            let snap = env.snapshot();
+            let mut other = RaceEnv::new(cfg.clone()).unwrap();
+            other.restore(&snap).unwrap();
+            assert_eq!(other.snapshot(), snap);
+            seen.1 = true;
+        }
+    }
+    assert!(seen.0 && seen.1, "a latency drop to 0 was drawn");
+}
+
 #[test]
 fn snapshot_refuses_another_config_or_size_and_changes_nothing() {
     let cfg = everything_on();
