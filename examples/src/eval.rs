@@ -132,6 +132,8 @@ pub struct TrajectorySample {
     pub lap_progress: f64,
     /// Camera heading error, deg.
     pub heading_error_deg: f64,
+    /// Achieved viewing yaw offset, deg: see [`view_yaw_deg`].
+    pub view_yaw_deg: f64,
 }
 
 /// The outcome of one evaluation flight.
@@ -288,6 +290,7 @@ pub fn fly_until(
             laps: env.lap_times().len(),
             lap_progress: lap_progress(env),
             heading_error_deg: he,
+            view_yaw_deg: view_yaw_deg(env),
         };
         let flow = on_step(&sample, env);
         if r.terminated {
@@ -316,6 +319,25 @@ pub fn fly_until(
         mean_heading_error_deg: heading_sum / steps.max(1) as f64,
         flight_time: env.time(),
     })
+}
+
+/// The viewing offset the drone actually flies, deg: the yaw (about world +z, positive left) from
+/// the horizontal direction to the next gate's center to the horizontal projection of the camera
+/// axis, in (-180, 180]. It is the horizontal part of the heading error: a policy that follows
+/// the knob flies `view_yaw_deg` close to the commanded offset, while the heading error also
+/// holds the camera's elevation error (the tilt the drone needs to accelerate). NaN when either
+/// direction is vertical.
+pub fn view_yaw_deg(env: &RaceEnv) -> f64 {
+    let s = env.state();
+    let to_gate = nalgebra::Vector3::from(env.track().gates[env.next_gate()].center) - s.pos_world;
+    let cam_body = nalgebra::Vector3::from(env.config().camera_axis_body);
+    let cam = quadsim::math::rotate(&s.q_world_body, &cam_body);
+    let (gx, gy, cx, cy) = (to_gate.x, to_gate.y, cam.x, cam.y);
+    if gx.hypot(gy) < 1e-9 || cx.hypot(cy) < 1e-9 {
+        return f64::NAN;
+    }
+    // signed angle from g to c in the horizontal plane
+    (gx * cy - gy * cx).atan2(gx * cx + gy * cy).to_degrees()
 }
 
 /// Builds an evaluation env for `base` and flies one flight at a constant conditioning.
@@ -372,22 +394,28 @@ pub fn linspace(lo: f64, hi: f64, n: usize) -> Vec<f64> {
 }
 
 /// The default evaluation grid for a conditioning kind, as raw conditioning vectors:
-/// TWR: 14 evenly spaced points in the TWR range (paper Fig. 4); view: 7 points in the view
-/// range (paper Fig. 7); both: the TWR sweep at offset 0 followed by the view sweep at the
-/// highest TWR.
+/// TWR: `twr_points` evenly spaced points in the TWR range (paper Fig. 4); view: `view_points`
+/// points in the view range (paper Fig. 7); both: the product grid, TWR-major (for each TWR
+/// every offset, in increasing order).
 pub fn default_grid(cfg: &EnvConfig, twr_points: usize, view_points: usize) -> Vec<Vec<f32>> {
-    use quadsim::conditioning::ConditioningKind as K;
     let c = &cfg.conditioning;
     let twr = linspace(c.twr_range[0], c.twr_range[1], twr_points);
     let view = linspace(c.view_range_deg[0], c.view_range_deg[1], view_points);
-    match c.kind {
+    grid_from(cfg, &twr, &view)
+}
+
+/// The grid of raw conditioning vectors for explicit TWR values and viewing offsets (deg):
+/// kinds use the lists they have (`Twr`: `twr`; `View`: `view`; `TwrView`: the product,
+/// TWR-major; `None`: one empty vector) and ignore the other.
+pub fn grid_from(cfg: &EnvConfig, twr: &[f64], view: &[f64]) -> Vec<Vec<f32>> {
+    use quadsim::conditioning::ConditioningKind as K;
+    match cfg.conditioning.kind {
         K::None => vec![vec![]],
         K::Twr => twr.iter().map(|&t| vec![t as f32]).collect(),
         K::View => view.iter().map(|&v| vec![v as f32]).collect(),
         K::TwrView => twr
             .iter()
-            .map(|&t| vec![t as f32, 0.0])
-            .chain(view.iter().map(|&v| vec![c.twr_range[1] as f32, v as f32]))
+            .flat_map(|&t| view.iter().map(move |&v| vec![t as f32, v as f32]))
             .collect(),
     }
 }
@@ -432,5 +460,73 @@ mod tests {
     fn mean_of_empty_is_nan() {
         assert!(mean(&[]).is_nan());
         assert_eq!(mean(&[1.0, 3.0]), 2.0);
+    }
+
+    #[test]
+    fn twr_view_grid_is_the_product_twr_major() {
+        let mut cfg = EnvConfig::default();
+        cfg.conditioning.kind = quadsim::ConditioningKind::TwrView;
+        let g = default_grid(&cfg, 2, 3);
+        assert_eq!(
+            g,
+            vec![
+                vec![1.6, -45.0],
+                vec![1.6, 0.0],
+                vec![1.6, 45.0],
+                vec![4.5, -45.0],
+                vec![4.5, 0.0],
+                vec![4.5, 45.0]
+            ]
+        );
+        cfg.conditioning.kind = quadsim::ConditioningKind::View;
+        assert_eq!(grid_from(&cfg, &[2.0, 3.0], &[-10.0]), vec![vec![-10.0]]);
+        cfg.conditioning.kind = quadsim::ConditioningKind::Twr;
+        assert_eq!(
+            grid_from(&cfg, &[2.0, 3.0], &[-10.0]),
+            vec![vec![2.0], vec![3.0]]
+        );
+    }
+
+    /// Hand-checkable: the drone 10 m behind a gate on the gate's own line, facing it, flies a
+    /// yaw offset of 0; yawed 30 deg left (about +z) it flies +30; pitched 40 deg nose-down it
+    /// still flies 0 yaw while its heading error is 40 deg.
+    #[test]
+    fn view_yaw_is_the_signed_horizontal_camera_offset() {
+        use quadsim::math::{quat_from_yaw, rotate};
+        let mut env = RaceEnv::new(EnvConfig::default()).expect("env");
+        env.reset(0);
+        let gate = env.track().gates[env.next_gate()].clone();
+        let yaw = gate.heading_deg.to_radians();
+        let dir = nalgebra::Vector3::new(yaw.cos(), yaw.sin(), 0.0);
+        let mut s = *env.state();
+        s.pos_world = nalgebra::Vector3::from(gate.center) - 10.0 * dir;
+        s.vel_world = nalgebra::Vector3::zeros();
+        for (extra_yaw_deg, pitch_deg, want_yaw, want_err) in [
+            (0.0, 0.0, 0.0, 0.0),
+            (30.0, 0.0, 30.0, 30.0),
+            (-20.0, 0.0, -20.0, 20.0),
+            (0.0, 40.0, 0.0, 40.0),
+        ] {
+            let q_yaw = quat_from_yaw(yaw + f64::to_radians(extra_yaw_deg));
+            // nose-down pitch: rotation about the body y axis by +pitch
+            let body_y = rotate(&q_yaw, &nalgebra::Vector3::y());
+            let q_pitch = nalgebra::UnitQuaternion::from_axis_angle(
+                &nalgebra::Unit::new_normalize(body_y),
+                f64::to_radians(pitch_deg),
+            );
+            s.q_world_body =
+                (q_pitch * nalgebra::UnitQuaternion::from_quaternion(q_yaw)).into_inner();
+            env.set_state(s);
+            let got = view_yaw_deg(&env);
+            assert!(
+                (got - want_yaw).abs() < 1e-9,
+                "yaw {extra_yaw_deg}, pitch {pitch_deg}: {got}"
+            );
+            let err = env.heading_error().to_degrees();
+            assert!(
+                (err - want_err).abs() < 1e-5,
+                "yaw {extra_yaw_deg}, pitch {pitch_deg}: heading error {err}"
+            );
+        }
     }
 }

@@ -15,7 +15,7 @@ use anyhow::{bail, Context, Result};
 use clap::Parser;
 use examples::cli::{parse_list, parse_track};
 use examples::eval::{
-    csv_row, default_grid, eval_point, FlightSettings, FlightSummary, CSV_HEADER,
+    csv_row, eval_point, grid_from, linspace, FlightSettings, FlightSummary, CSV_HEADER,
 };
 use examples::plot::{line_chart, Series};
 use examples::run::LoadedPolicy;
@@ -38,9 +38,15 @@ struct Args {
     /// Fly on this track instead of the training track (split-s, square, figure-8 or a file).
     #[arg(long)]
     track: Option<String>,
-    /// Explicit values of the first conditioning component (e.g. `1.8,2.7,3.6,4.5`).
+    /// Explicit values of the first conditioning component: TWR for `twr` and `twr-view`
+    /// policies (e.g. `1.8,2.7,3.6,4.5`), the viewing offset (deg) for `view` policies.
     #[arg(long)]
     values: Option<String>,
+    /// Explicit viewing offsets (deg) for `twr-view` policies (e.g. `-45,0,45`); the grid is then
+    /// every TWR at every offset. With `--values` and without `--views` a `twr-view` policy
+    /// flies at offset 0.
+    #[arg(long)]
+    views: Option<String>,
     /// Number of TWR grid points over the training range.
     #[arg(long, default_value_t = 14)]
     twr_points: usize,
@@ -56,6 +62,28 @@ struct Args {
     /// Output folder for eval.csv and the plots.
     #[arg(long, default_value = "runs/eval")]
     out: PathBuf,
+}
+
+/// The conditioning grid one policy is flown on, from `--values`, `--views` and the point counts.
+fn eval_grid(env: &quadsim::EnvConfig, a: &Args) -> Result<Vec<Vec<f32>>> {
+    let list = |s: &Option<String>| -> Result<Option<Vec<f64>>> {
+        s.as_deref()
+            .map(|v| parse_list(v).map_err(anyhow::Error::msg))
+            .transpose()
+    };
+    let (values, views) = (list(&a.values)?, list(&a.views)?);
+    let c = &env.conditioning;
+    let twr = match (c.kind, &values) {
+        (ConditioningKind::Twr | ConditioningKind::TwrView, Some(v)) => v.clone(),
+        _ => linspace(c.twr_range[0], c.twr_range[1], a.twr_points),
+    };
+    let view = match (c.kind, &values, &views) {
+        (ConditioningKind::View, Some(v), _) => v.clone(),
+        (_, _, Some(v)) => v.clone(),
+        (ConditioningKind::TwrView, Some(_), None) => vec![0.0],
+        _ => linspace(c.view_range_deg[0], c.view_range_deg[1], a.view_points),
+    };
+    Ok(grid_from(env, &twr, &view))
 }
 
 fn main() -> Result<()> {
@@ -102,27 +130,9 @@ fn main() -> Result<()> {
         "amax m/s2",
         "head deg"
     );
-    let mut all: Vec<(String, ConditioningKind, Vec<FlightSummary>)> = Vec::new();
+    let mut all: Vec<Evaluated> = Vec::new();
     for lp in &loaded {
-        let grid: Vec<Vec<f32>> = match &a.values {
-            Some(v) => {
-                let vals = parse_list(v).map_err(anyhow::Error::msg)?;
-                let base = default_grid(&lp.env, 1, 1)
-                    .into_iter()
-                    .next()
-                    .unwrap_or_default();
-                vals.iter()
-                    .map(|&x| {
-                        let mut c = base.clone();
-                        if let Some(c0) = c.first_mut() {
-                            *c0 = x as f32;
-                        }
-                        c
-                    })
-                    .collect()
-            }
-            None => default_grid(&lp.env, a.twr_points, a.view_points),
-        };
+        let grid = eval_grid(&lp.env, &a)?;
         for c in &grid {
             if let Some(w) = lp
                 .check_conditioning(c)
@@ -166,65 +176,146 @@ fn main() -> Result<()> {
         );
         all.push((lp.label.clone(), lp.env.conditioning.kind, rows));
     }
-    // Plots: lap time over the first conditioning component; heading error over the view offset.
-    let lap_series: Vec<Series> = all
-        .iter()
-        .map(|(label, _, rows)| Series {
-            name: label.clone(),
+    print_view_summary(&all);
+    write_plots(&a.out, &all)?;
+    println!("wrote {}", csv_path.display());
+    Ok(())
+}
+
+/// One evaluated policy: label, conditioning kind, one summary per grid point.
+type Evaluated = (String, ConditioningKind, Vec<FlightSummary>);
+
+/// `(twr, view offset)` of a summary's conditioning for a kind (NaN where the kind has none).
+fn knobs(kind: ConditioningKind, s: &FlightSummary) -> (f64, f64) {
+    let c = |i: usize| s.cond.get(i).map_or(f64::NAN, |&x| x as f64);
+    match kind {
+        ConditioningKind::Twr => (c(0), f64::NAN),
+        ConditioningKind::View => (f64::NAN, c(0)),
+        ConditioningKind::TwrView => (c(0), c(1)),
+        ConditioningKind::None => (f64::NAN, f64::NAN),
+    }
+}
+
+/// Groups `rows` into series keyed by one knob (`by`), x and y chosen by the caller; the key
+/// is written into each series name as `label name=key` when there is more than one group.
+fn grouped_series(label: &str, rows: &[(f64, f64, f64)], key_name: &str) -> Vec<Series> {
+    let mut keys: Vec<f64> = Vec::new();
+    for &(k, _, _) in rows {
+        if !keys.iter().any(|&x| x == k || (x.is_nan() && k.is_nan())) {
+            keys.push(k);
+        }
+    }
+    keys.iter()
+        .map(|&k| Series {
+            name: if keys.len() > 1 {
+                format!("{label} {key_name}={k:.3}")
+            } else {
+                label.to_string()
+            },
             points: rows
                 .iter()
-                .filter(|s| s.cond.get(1).is_none_or(|v| *v == 0.0))
-                .map(|s| {
-                    (
-                        s.cond.first().copied().unwrap_or(0.0) as f64,
-                        s.mean_lap_time,
-                    )
-                })
+                .filter(|r| r.0 == k || (k.is_nan() && r.0.is_nan()))
+                .map(|r| (r.1, r.2))
                 .collect(),
         })
-        .collect();
-    let twr_kinds = all
-        .iter()
-        .any(|(_, k, _)| matches!(k, ConditioningKind::Twr | ConditioningKind::TwrView));
-    if twr_kinds {
-        let p = a.out.join("laptime_vs_twr.png");
-        line_chart(
-            &p,
+        .collect()
+}
+
+/// For policies with a viewing knob: each point's lap time relative to the same policy's at
+/// offset 0 and the same TWR (the paper's "no visible difference in lap time"), and its mean
+/// heading error.
+fn print_view_summary(all: &[Evaluated]) {
+    for (label, kind, rows) in all {
+        if !matches!(kind, ConditioningKind::View | ConditioningKind::TwrView) {
+            continue;
+        }
+        println!("{label}: lap time against offset 0 at the same TWR, and heading error");
+        println!(
+            "{:>8} {:>10} {:>9} {:>10} {:>9}",
+            "twr", "offset", "lap [s]", "vs 0 [%]", "head deg"
+        );
+        for s in rows {
+            let (t, v) = knobs(*kind, s);
+            let at_zero = rows.iter().find(|r| {
+                let (t0, v0) = knobs(*kind, r);
+                v0 == 0.0 && (t0 == t || (t.is_nan() && t0.is_nan()))
+            });
+            let rel = at_zero
+                .filter(|r| !r.crashed && r.mean_lap_time.is_finite())
+                .map_or(f64::NAN, |r| {
+                    100.0 * (s.mean_lap_time / r.mean_lap_time - 1.0)
+                });
+            println!(
+                "{t:>8.3} {v:>10.2} {:>9.3} {rel:>+10.2} {:>9.2}{}",
+                s.mean_lap_time,
+                s.mean_heading_error_deg,
+                if s.crashed { "  crash" } else { "" }
+            );
+        }
+    }
+}
+
+/// Lap time against TWR (paper Fig. 4; a line per viewing offset for two-knob policies), heading
+/// error and lap time against the viewing offset (paper Fig. 7; a line per TWR).
+fn write_plots(out: &std::path::Path, all: &[Evaluated]) -> Result<()> {
+    let mut lap_vs_twr = Vec::new();
+    let mut head_vs_view = Vec::new();
+    let mut lap_vs_view = Vec::new();
+    for (label, kind, rows) in all {
+        let k: Vec<(f64, f64)> = rows.iter().map(|s| knobs(*kind, s)).collect();
+        if matches!(kind, ConditioningKind::Twr | ConditioningKind::TwrView) {
+            let r: Vec<_> = rows
+                .iter()
+                .zip(&k)
+                .map(|(s, &(t, v))| (v, t, s.mean_lap_time))
+                .collect();
+            lap_vs_twr.extend(grouped_series(label, &r, "view"));
+        }
+        if matches!(kind, ConditioningKind::View | ConditioningKind::TwrView) {
+            let r: Vec<_> = rows
+                .iter()
+                .zip(&k)
+                .map(|(s, &(t, v))| (t, v, s.mean_heading_error_deg))
+                .collect();
+            head_vs_view.extend(grouped_series(label, &r, "twr"));
+            let r: Vec<_> = rows
+                .iter()
+                .zip(&k)
+                .map(|(s, &(t, v))| (t, v, s.mean_lap_time))
+                .collect();
+            lap_vs_view.extend(grouped_series(label, &r, "twr"));
+        }
+    }
+    let charts = [
+        (
+            "laptime_vs_twr.png",
             "Lap time vs max thrust-to-weight ratio",
             "max TWR [-]",
             "lap time [s]",
-            &lap_series,
-        )?;
-        println!("wrote {}", p.display());
-    }
-    let view_series: Vec<Series> = all
-        .iter()
-        .filter(|(_, k, _)| matches!(k, ConditioningKind::View | ConditioningKind::TwrView))
-        .map(|(label, k, rows)| Series {
-            name: label.clone(),
-            points: rows
-                .iter()
-                .filter_map(|s| {
-                    let v = match k {
-                        ConditioningKind::View => s.cond.first(),
-                        _ => s.cond.get(1),
-                    }?;
-                    Some((*v as f64, s.mean_heading_error_deg))
-                })
-                .collect(),
-        })
-        .collect();
-    if !view_series.is_empty() {
-        let p = a.out.join("heading_error_vs_offset.png");
-        line_chart(
-            &p,
+            &lap_vs_twr,
+        ),
+        (
+            "heading_error_vs_offset.png",
             "Heading error vs desired viewing offset",
             "viewing offset [deg]",
             "mean heading error [deg]",
-            &view_series,
-        )?;
+            &head_vs_view,
+        ),
+        (
+            "laptime_vs_offset.png",
+            "Lap time vs desired viewing offset",
+            "viewing offset [deg]",
+            "lap time [s]",
+            &lap_vs_view,
+        ),
+    ];
+    for (file, title, x, y, series) in charts {
+        if series.is_empty() {
+            continue;
+        }
+        let p = out.join(file);
+        line_chart(&p, title, x, y, series)?;
         println!("wrote {}", p.display());
     }
-    println!("wrote {}", csv_path.display());
     Ok(())
 }

@@ -9,7 +9,9 @@
 //! ```
 //! Writes `trajectory.csv`, `top_view.png` (track, gates and the path coloured by speed) and
 //! `speed_vs_progress.png` (speed over lap progress for each knob value, paper Fig. 6) into
-//! `--out`, and prints the lap time flown at each knob value.
+//! `--out`, and prints the lap time, mean heading error and mean yaw offset flown at each knob
+//! value. Policies with a viewing knob also get `view_vs_time.png`: the commanded offset, the
+//! yaw offset flown ([`examples::eval::view_yaw_deg`]) and the heading error over time.
 //!
 //! ```sh
 //! # fly in real time and turn the knob from a web page (examples::serve)
@@ -200,8 +202,8 @@ fn main() -> Result<()> {
         env.track().name
     );
     println!(
-        "{:>4} {:>14} {:>10} {:>12}",
-        "lap", "knob", "lap [s]", "max v [m/s]"
+        "{:>4} {:>14} {:>10} {:>12} {:>9} {:>9}",
+        "lap", "knob", "lap [s]", "max v [m/s]", "head deg", "yaw deg"
     );
     let mut per_lap: Vec<(String, Vec<(f64, f64)>)> = Vec::new();
     for (k, lap_t) in summary.lap_times.iter().enumerate() {
@@ -223,12 +225,17 @@ fn main() -> Result<()> {
             w[0].cond0 != w[1].cond0 || (w[0].cond1 != w[1].cond1 && !w[0].cond1.is_nan())
         });
         let vmax = lap_samples.iter().map(|s| s.speed).fold(0.0, f64::max);
+        let n = lap_samples.len().max(1) as f64;
+        let head = lap_samples.iter().map(|s| s.heading_error_deg).sum::<f64>() / n;
+        let yaw = lap_samples.iter().map(|s| s.view_yaw_deg).sum::<f64>() / n;
         println!(
-            "{:>4} {:>14} {:>10.3} {:>12.2}{}",
+            "{:>4} {:>14} {:>10.3} {:>12.2} {:>9.2} {:>9.2}{}",
             k + 1,
             knob,
             lap_t,
             vmax,
+            head,
+            yaw,
             if changed {
                 "  (knob turned during this lap)"
             } else {
@@ -303,5 +310,38 @@ fn main() -> Result<()> {
         top.display(),
         sp.display()
     );
+    if matches!(kind, ConditioningKind::View | ConditioningKind::TwrView) {
+        // The viewing knob over time: commanded offset, the yaw offset flown, the heading error.
+        let offset = |s: &TrajectorySample| {
+            if kind == ConditioningKind::View {
+                s.cond0
+            } else {
+                s.cond1
+            }
+        };
+        let series = vec![
+            Series {
+                name: "commanded offset".into(),
+                points: samples.iter().map(|s| (s.t, offset(s) as f64)).collect(),
+            },
+            Series {
+                name: "yaw offset flown".into(),
+                points: samples.iter().map(|s| (s.t, s.view_yaw_deg)).collect(),
+            },
+            Series {
+                name: "heading error".into(),
+                points: samples.iter().map(|s| (s.t, s.heading_error_deg)).collect(),
+            },
+        ];
+        let vp = a.out.join("view_vs_time.png");
+        line_chart(
+            &vp,
+            "Viewing direction over the flight",
+            "time [s]",
+            "angle [deg]",
+            &series,
+        )?;
+        println!("wrote {}", vp.display());
+    }
     Ok(())
 }
