@@ -12,6 +12,24 @@
 //!
 //! A kind without TWR means no thrust limit (the TWR is the platform's physical maximum);
 //! a kind without view means offset 0.
+//!
+//! # The viewing direction and the heading error
+//! Let `g = (c - p) / |c - p|` be the unit vector from the drone's position `p` to the center
+//! `c` of the next gate (world frame) and `R_z(psi)` the rotation by the viewing offset `psi`
+//! (`view_offset_deg`) about the world `+z` axis (positive turns the view to the left, seen
+//! from above). The commanded viewing direction is `w = R_z(psi) g`: the offset turns the view
+//! about the vertical and keeps the gate's elevation. With `a = R_world_body a_body` the camera's
+//! optical axis (`EnvConfig::camera_axis_body`, body `+x` by default), the heading error is the
+//! angle between the two,
+//!
+//! `delta_cam = angle(a, w) = atan2(|a x w|, a . w)`, in `[0, pi]` rad,
+//!
+//! the `delta_cam` of the perception reward `r_perc = lambda2 exp(lambda3 delta_cam^4)`
+//! ([`crate::RewardConfig`]). It holds a yaw part (the drone faces elsewhere) and an elevation
+//! part (the drone tilts its thrust axis to accelerate, and a body-fixed camera tilts with it):
+//! a camera perpendicular to the thrust axis cannot be closer to `w` than
+//! `asin(|w . z_body|)`, so accelerating toward the viewing direction costs heading error no
+//! policy can avoid.
 
 use crate::error::{check_finite, invalid, Result};
 use rand::Rng;

@@ -77,7 +77,9 @@ impl TrackSource {
 ///
 /// `r = r_prog + r_perc - r_twr - r_crash - r_rate` per policy step with
 /// * `r_prog = progress * (d_prev - d_now)`, `d` the distance (m) to the next gate center;
-/// * `r_perc = perception * exp(perception_exponent * delta_cam^4)`, `delta_cam` (rad);
+/// * `r_perc = perception * exp(perception_exponent * delta_cam^4)
+///   + perception_progress * exp(perception_exponent * delta_cam^4) * max(0, d_prev - d_now)`,
+///   `delta_cam` (rad, defined in [`crate::conditioning`]);
 /// * `r_twr = max(twr_scale * exp(twr_exponent * (c_cmd - c_twr) / c_max) - 1, 0)`;
 /// * `r_crash = crash` on a crash (which terminates);
 /// * `r_rate = body_rate * |omega|^2` (omega in rad/s at the end of the step).
@@ -102,6 +104,15 @@ pub struct RewardConfig {
     pub perception: f64,
     /// `lambda3` (1/rad^4). Default -10.
     pub perception_exponent: f64,
+    /// Perception reward per metre of progress (1/m), not in the paper: the progress made
+    /// this step, when positive, is paid again scaled by `exp(lambda3 delta_cam^4)`, so aiming
+    /// the camera pays only while racing. Default 0 (off).
+    ///
+    /// Why: the paper's term pays `lambda2` per step wherever the drone is, so a strong
+    /// one pays for hovering with the camera on the gate. Measured (Split-S, film*-c on the
+    /// viewing offset, the fast recipe, 20M steps): `perception = 0.1` and `0.25` learned to
+    /// creep at 4-8 m/s with 4-12 deg heading error and never completed three laps in 40 s.
+    pub perception_progress: f64,
     /// `lambda4`. Default 1.0 (see the type docs).
     pub twr_scale: f64,
     /// `lambda5`. Default 1.0 (see the type docs).
@@ -119,6 +130,7 @@ impl Default for RewardConfig {
             progress: 1.0,
             perception: 0.025,
             perception_exponent: -10.0,
+            perception_progress: 0.0,
             twr_scale: 1.0,
             twr_exponent: 1.0,
             crash: 5.0,
@@ -418,6 +430,7 @@ impl EnvConfig {
             ("reward.progress", r.progress),
             ("reward.perception", r.perception),
             ("reward.perception_exponent", r.perception_exponent),
+            ("reward.perception_progress", r.perception_progress),
             ("reward.twr_scale", r.twr_scale),
             ("reward.twr_exponent", r.twr_exponent),
             ("reward.crash", r.crash),

@@ -471,6 +471,8 @@ impl RaceEnv {
         let rw: &RewardConfig = &cfg.reward;
 
         let mut reward = 0.0;
+        // metres flown toward the next gate this step (across a gate pass: to it, then to the next)
+        let mut progress_m = 0.0;
         let mut crash = None;
         let mut passed = 0;
         let mut lap = None;
@@ -530,7 +532,9 @@ impl RaceEnv {
                     Crossing::Forward { t } => {
                         if i == self.next_gate {
                             let pp = p0 + (p1 - p0) * t;
-                            reward += rw.progress * (self.d_prev - (g.center - pp).norm());
+                            let d_pass = (g.center - pp).norm();
+                            reward += rw.progress * (self.d_prev - d_pass);
+                            progress_m += self.d_prev - d_pass;
                             let tp = t0 + t * sh.dt;
                             if i == 0 {
                                 if let Some(t_last) = self.last_gate0_time {
@@ -585,10 +589,15 @@ impl RaceEnv {
         let d_now = (sh.gates[self.next_gate].center - self.state.pos_world).norm();
         if d_now.is_finite() {
             reward += rw.progress * (self.d_prev - d_now);
+            progress_m += self.d_prev - d_now;
         }
         self.d_prev = d_now;
         self.heading_error = self.compute_heading_error();
-        reward += rw.perception * (rw.perception_exponent * self.heading_error.powi(4)).exp();
+        let aim = (rw.perception_exponent * self.heading_error.powi(4)).exp();
+        reward += rw.perception * aim;
+        if rw.perception_progress != 0.0 && progress_m.is_finite() {
+            reward += rw.perception_progress * aim * progress_m.max(0.0);
+        }
         if cfg.thrust_limit.penalizes() {
             reward -= (rw.twr_scale * (rw.twr_exponent * (c_req - c_twr) / sh.c_max).exp() - 1.0)
                 .max(0.0);

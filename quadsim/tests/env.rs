@@ -510,3 +510,57 @@ mod prop {
         }
     }
 }
+
+/// The perception terms are what `RewardConfig` documents: `lambda2 exp(lambda3 delta^4)` per
+/// step, and `perception_progress exp(lambda3 delta^4) max(0, progress)` paid only while the
+/// drone closes on the next gate (flying away or hovering earns no perception-progress reward).
+#[test]
+fn perception_rewards_follow_their_equations() {
+    let base = EnvConfig {
+        track: TrackSource::Inline(line_track()),
+        params: QuadParams {
+            residual: ResidualCoeffs::zero(),
+            ..QuadParams::default()
+        },
+        reward: quadsim::RewardConfig {
+            perception: 0.0,
+            ..Default::default()
+        },
+        ..EnvConfig::default()
+    };
+    let reward_of = |cfg: &EnvConfig, vel: [f64; 3], yaw: f64| {
+        let mut env = RaceEnv::new(cfg.clone()).unwrap();
+        let hover_w = env.config().params.hover_motor_speed();
+        env.reset_to_state(flying([-5.0, 0.0, 2.0], vel, yaw, hover_w), 0);
+        env.set_conditioning(&[4.5]).unwrap();
+        let a0 = (9.81 / env.c_max() * 2.0 - 1.0) as f32;
+        let r = env.step(&[a0, 0.0, 0.0, 0.0]);
+        assert!(!r.terminated);
+        (r.reward as f64, env.heading_error())
+    };
+    let aim = |delta: f64| (-10.0 * delta.powi(4)).exp();
+    // progress only: the reward is the metres closed on gate 0 (10 m/s for 20 ms, about 0.2 m)
+    let (progress, delta) = reward_of(&base, [10.0, 0.0, 0.0], 0.0);
+    assert!((progress - 0.2).abs() < 0.01, "{progress}");
+    assert!(delta < 0.05, "{delta}");
+    // the paper's term adds lambda2 * aim
+    let mut paper = base.clone();
+    paper.reward.perception = 0.025;
+    let (r, d) = reward_of(&paper, [10.0, 0.0, 0.0], 0.0);
+    assert_relative_eq!(r, progress + 0.025 * aim(d), epsilon = 1e-6);
+    // the progress-scaled term pays 0.5 * aim per metre closed
+    let mut scaled = base.clone();
+    scaled.reward.perception_progress = 0.5;
+    let (r, d) = reward_of(&scaled, [10.0, 0.0, 0.0], 0.0);
+    assert_relative_eq!(r, progress * (1.0 + 0.5 * aim(d)), epsilon = 1e-6);
+    // camera turned away (yaw 90 deg): aim = exp(-10 (pi/2)^4) ~ 0, nothing extra
+    let (r0, _) = reward_of(&base, [10.0, 0.0, 0.0], std::f64::consts::FRAC_PI_2);
+    let (r, d) = reward_of(&scaled, [10.0, 0.0, 0.0], std::f64::consts::FRAC_PI_2);
+    assert!(d > 1.5);
+    assert_relative_eq!(r, r0, epsilon = 1e-6);
+    // flying away from the gate while looking at it: negative progress, no perception reward
+    let (r0, _) = reward_of(&base, [-10.0, 0.0, 0.0], 0.0);
+    let (r, _) = reward_of(&scaled, [-10.0, 0.0, 0.0], 0.0);
+    assert!(r0 < -0.15);
+    assert_relative_eq!(r, r0, epsilon = 1e-6);
+}
