@@ -10,6 +10,8 @@
 //!   acceleration, gravity included in the motion it produces), m/s^2;
 //! - `mean_heading_error_deg`: mean over policy steps of the angle between the camera axis and the
 //!   user's viewing direction to the next gate (the `delta_cam` of the perception reward), deg;
+//! - `mean_yaw_error_deg`: mean over policy steps of its horizontal part, the yaw error
+//!   [`RaceEnv::yaw_error`] (what the drone can hold at no cost in thrust), deg;
 //! - `crashed` (terminated: floor, box, gate frame) and `timed_out` (flight time ran out before
 //!   `laps` laps were flown).
 
@@ -157,6 +159,8 @@ pub struct FlightSummary {
     pub max_accel: f64,
     /// Mean camera heading error, deg.
     pub mean_heading_error_deg: f64,
+    /// Mean yaw error (the heading error's horizontal part), deg.
+    pub mean_yaw_error_deg: f64,
     /// Flight time, s.
     pub flight_time: f64,
 }
@@ -246,6 +250,7 @@ pub fn fly_until(
     let mut cond = vec![0f32; env.cond_dim()];
     let mut action = [0f32; 4];
     let (mut max_speed, mut max_accel, mut heading_sum, mut steps) = (0f64, 0f64, 0f64, 0usize);
+    let mut yaw_sum = 0f64;
     let mut crash = None;
     let mut crashed = false;
     let dt = 1.0 / env.config().policy_rate_hz;
@@ -273,6 +278,7 @@ pub fn fly_until(
         max_accel = max_accel.max((v - v0).norm() / dt);
         let he = env.heading_error().to_degrees();
         heading_sum += he;
+        yaw_sum += env.yaw_error().to_degrees();
         steps += 1;
         let sample = TrajectorySample {
             t: env.time(),
@@ -317,27 +323,19 @@ pub fn fly_until(
         max_speed,
         max_accel,
         mean_heading_error_deg: heading_sum / steps.max(1) as f64,
+        mean_yaw_error_deg: yaw_sum / steps.max(1) as f64,
         flight_time: env.time(),
     })
 }
 
-/// The viewing offset the drone actually flies, deg: the yaw (about world +z, positive left) from
-/// the horizontal direction to the next gate's center to the horizontal projection of the camera
-/// axis, in (-180, 180]. It is the horizontal part of the heading error: a policy that follows
-/// the knob flies `view_yaw_deg` close to the commanded offset, while the heading error also
-/// holds the camera's elevation error (the tilt the drone needs to accelerate). NaN when either
-/// direction is vertical.
+/// The viewing offset the drone actually flies, deg ([`RaceEnv::view_yaw`]): the yaw from the
+/// horizontal direction to the next gate to the camera axis' horizontal projection, positive
+/// left. It is the horizontal part of the heading error: a policy that follows the knob flies
+/// `view_yaw_deg` close to the commanded offset, while the heading error also holds the
+/// camera's elevation error (the tilt the drone needs to accelerate). NaN when either direction
+/// is vertical.
 pub fn view_yaw_deg(env: &RaceEnv) -> f64 {
-    let s = env.state();
-    let to_gate = nalgebra::Vector3::from(env.track().gates[env.next_gate()].center) - s.pos_world;
-    let cam_body = nalgebra::Vector3::from(env.config().camera_axis_body);
-    let cam = quadsim::math::rotate(&s.q_world_body, &cam_body);
-    let (gx, gy, cx, cy) = (to_gate.x, to_gate.y, cam.x, cam.y);
-    if gx.hypot(gy) < 1e-9 || cx.hypot(cy) < 1e-9 {
-        return f64::NAN;
-    }
-    // signed angle from g to c in the horizontal plane
-    (gx * cy - gy * cx).atan2(gx * cx + gy * cy).to_degrees()
+    env.view_yaw().to_degrees()
 }
 
 /// Builds an evaluation env for `base` and flies one flight at a constant conditioning.
@@ -421,13 +419,13 @@ pub fn grid_from(cfg: &EnvConfig, twr: &[f64], view: &[f64]) -> Vec<Vec<f32>> {
 }
 
 /// Header of the evaluation CSV written by [`csv_row`].
-pub const CSV_HEADER: &str = "policy,cond0,cond1,laps,mean_lap_time_s,lap_times_s,crashed,crash,timed_out,max_speed_mps,max_accel_mps2,mean_heading_error_deg,flight_time_s";
+pub const CSV_HEADER: &str = "policy,cond0,cond1,laps,mean_lap_time_s,lap_times_s,crashed,crash,timed_out,max_speed_mps,max_accel_mps2,mean_heading_error_deg,flight_time_s,mean_yaw_error_deg";
 
 /// One CSV row of an evaluation flight.
 pub fn csv_row(policy: &str, s: &FlightSummary) -> String {
     let laps: Vec<String> = s.lap_times.iter().map(|t| format!("{t:.3}")).collect();
     format!(
-        "{policy},{},{},{},{:.4},{},{},{},{},{:.3},{:.3},{:.3},{:.3}",
+        "{policy},{},{},{},{:.4},{},{},{},{},{:.3},{:.3},{:.3},{:.3},{:.3}",
         s.cond.first().map(|x| x.to_string()).unwrap_or_default(),
         s.cond.get(1).map(|x| x.to_string()).unwrap_or_default(),
         s.lap_times.len(),
@@ -439,7 +437,8 @@ pub fn csv_row(policy: &str, s: &FlightSummary) -> String {
         s.max_speed,
         s.max_accel,
         s.mean_heading_error_deg,
-        s.flight_time
+        s.flight_time,
+        s.mean_yaw_error_deg
     )
 }
 

@@ -113,6 +113,9 @@ pub struct RewardConfig {
     /// viewing offset, the fast recipe, 20M steps): `perception = 0.1` and `0.25` learned to
     /// creep at 4-8 m/s with 4-12 deg heading error and never completed three laps in 40 s.
     pub perception_progress: f64,
+    /// Which angle `delta` the perception terms score. Default `Camera` (the paper's
+    /// `delta_cam`).
+    pub perception_angle: PerceptionAngle,
     /// `lambda4`. Default 1.0 (see the type docs).
     pub twr_scale: f64,
     /// `lambda5`. Default 1.0 (see the type docs).
@@ -124,6 +127,23 @@ pub struct RewardConfig {
     pub body_rate: f64,
 }
 
+/// The angle the perception reward scores ([`RewardConfig::perception_angle`]).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "snake_case")]
+pub enum PerceptionAngle {
+    /// `delta_cam`, the full angle between the camera axis and the viewing direction
+    /// ([`crate::conditioning`]), paper eq. (3).
+    #[default]
+    Camera,
+    /// Its horizontal part, the yaw error ([`crate::task::RaceEnv::yaw_error`]): the heading
+    /// the drone can hold at no cost in thrust. Not in the paper.
+    ///
+    /// Why: a body-fixed camera tilts with the thrust axis, and on Split-S at racing speed the
+    /// tilt alone keeps `delta_cam` above about 26-32 deg on average whatever the yaw
+    /// (RESULTS.md section 6), where `exp(lambda3 delta^4)` is small and the yaw earns little.
+    Yaw,
+}
+
 impl Default for RewardConfig {
     fn default() -> Self {
         Self {
@@ -131,6 +151,7 @@ impl Default for RewardConfig {
             perception: 0.025,
             perception_exponent: -10.0,
             perception_progress: 0.0,
+            perception_angle: PerceptionAngle::Camera,
             twr_scale: 1.0,
             twr_exponent: 1.0,
             crash: 5.0,

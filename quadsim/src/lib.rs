@@ -129,8 +129,8 @@ pub mod vec_env;
 
 pub use conditioning::{Conditioning, ConditioningConfig, ConditioningKind, ConditioningSampling};
 pub use config::{
-    EnvConfig, GateEncoding, ObsFrame, ObservationConfig, ResetConfig, RewardConfig,
-    ThrustLimitMode, Toggle, TrackSource,
+    EnvConfig, GateEncoding, ObsFrame, ObservationConfig, PerceptionAngle, ResetConfig,
+    RewardConfig, ThrustLimitMode, Toggle, TrackSource,
 };
 pub use control::RateController;
 pub use dynamics::{QuadState, Quadrotor};

@@ -18,7 +18,9 @@
 use crate::conditioning::{
     uniform, Conditioning, ConditioningConfig, ConditioningKind, ConditioningSampling,
 };
-use crate::config::{EnvConfig, GateEncoding, ObsFrame, RewardConfig, ThrustLimitMode, Toggle};
+use crate::config::{
+    EnvConfig, GateEncoding, ObsFrame, PerceptionAngle, RewardConfig, ThrustLimitMode, Toggle,
+};
 use crate::control::RateController;
 use crate::dynamics::{QuadState, Quadrotor};
 use crate::error::{invalid, QuadsimError, Result};
@@ -593,7 +595,11 @@ impl RaceEnv {
         }
         self.d_prev = d_now;
         self.heading_error = self.compute_heading_error();
-        let aim = (rw.perception_exponent * self.heading_error.powi(4)).exp();
+        let delta = match rw.perception_angle {
+            PerceptionAngle::Camera => self.heading_error,
+            PerceptionAngle::Yaw => self.yaw_error(),
+        };
+        let aim = (rw.perception_exponent * delta.powi(4)).exp();
         reward += rw.perception * aim;
         if rw.perception_progress != 0.0 && progress_m.is_finite() {
             reward += rw.perception_progress * aim * progress_m.max(0.0);
@@ -643,6 +649,32 @@ impl RaceEnv {
         );
         let cam = rotate(&s.q_world_body, &self.sh.camera_axis_body);
         cam.dot(&want).clamp(-1.0, 1.0).acos()
+    }
+
+    /// The viewing yaw the drone flies (rad, in `(-pi, pi]`): the angle about world `+z`
+    /// (positive left) from the horizontal direction to the next gate's center to the
+    /// horizontal projection of the camera axis. NaN when either is vertical (within 1e-9).
+    /// A drone following the knob flies `view_yaw` close to the commanded offset.
+    pub fn view_yaw(&self) -> f64 {
+        let s = &self.state;
+        let g = self.sh.gates[self.next_gate].center - s.pos_world;
+        let c = rotate(&s.q_world_body, &self.sh.camera_axis_body);
+        if g.x.hypot(g.y) < 1e-9 || c.x.hypot(c.y) < 1e-9 {
+            return f64::NAN;
+        }
+        (g.x * c.y - g.y * c.x).atan2(g.x * c.x + g.y * c.y)
+    }
+
+    /// The horizontal part of the heading error (rad, in `[0, pi]`): `|view_yaw - psi|`
+    /// wrapped to `[0, pi]`, `psi` the commanded offset; 0 where [`Self::view_yaw`] is NaN (the
+    /// gate straight above or below, or the camera vertical: no yaw to follow).
+    pub fn yaw_error(&self) -> f64 {
+        let y = self.view_yaw();
+        if y.is_nan() {
+            return 0.0;
+        }
+        let e = (y - self.cond.view_offset_deg.to_radians()).rem_euclid(std::f64::consts::TAU);
+        e.min(std::f64::consts::TAU - e)
     }
 
     /// Writes the observation (layout in [`crate::ObservationConfig`]) into `out`.

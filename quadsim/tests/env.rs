@@ -564,3 +564,96 @@ fn perception_rewards_follow_their_equations() {
     assert!(r0 < -0.15);
     assert_relative_eq!(r, r0, epsilon = 1e-6);
 }
+
+/// The viewing angles by hand: a drone 5 m before gate 0 of the pair track (gate straight ahead
+/// along +x), yawed, pitched and given offsets, against `heading_error` (the full camera angle),
+/// `view_yaw` (signed horizontal camera yaw from the gate direction) and `yaw_error` (its
+/// distance to the commanded offset, wrapped to [0, pi]).
+#[test]
+fn view_yaw_and_yaw_error_by_hand() {
+    let mut cfg = EnvConfig {
+        track: TrackSource::Inline(line_track()),
+        ..EnvConfig::default()
+    };
+    cfg.conditioning.kind = ConditioningKind::View;
+    let mut env = RaceEnv::new(cfg).unwrap();
+    let deg = f64::to_radians;
+    // (yaw of the drone, nose-down pitch, commanded offset) -> (view_yaw, yaw_error, heading error), deg
+    let cases = [
+        ((0.0, 0.0, 0.0), (0.0, 0.0, 0.0)),
+        ((30.0, 0.0, 0.0), (30.0, 30.0, 30.0)),
+        ((30.0, 0.0, 30.0), (30.0, 0.0, 0.0)),
+        ((-20.0, 0.0, 25.0), (-20.0, 45.0, 45.0)),
+        ((0.0, 40.0, 0.0), (0.0, 0.0, 40.0)),
+        ((170.0, 0.0, -170.0), (170.0, 20.0, 20.0)),
+    ];
+    for ((yaw, pitch, offset), (want_yaw, want_err, want_head)) in cases {
+        let q_yaw = nalgebra::UnitQuaternion::from_quaternion(quat_from_yaw(deg(yaw)));
+        let body_y = q_yaw * Vector3::y_axis();
+        let q = nalgebra::UnitQuaternion::from_axis_angle(&body_y, deg(pitch)) * q_yaw;
+        let mut s = QuadState::at_rest(Vector3::new(-5.0, 0.0, 2.0), 0.0);
+        s.q_world_body = q.into_inner();
+        env.reset_to_state(s, 0);
+        env.set_conditioning(&[offset as f32]).unwrap();
+        let case = format!("yaw {yaw}, pitch {pitch}, offset {offset}");
+        assert_relative_eq!(env.view_yaw().to_degrees(), want_yaw, epsilon = 1e-9);
+        assert!(
+            (env.yaw_error().to_degrees() - want_err).abs() < 1e-9,
+            "{case}: yaw error {}",
+            env.yaw_error().to_degrees()
+        );
+        assert!(
+            (env.heading_error().to_degrees() - want_head).abs() < 1e-5,
+            "{case}: heading error {}",
+            env.heading_error().to_degrees()
+        );
+    }
+    // straight above the gate center: no horizontal direction, no yaw to follow
+    let mut s = QuadState::at_rest(Vector3::new(0.0, 0.0, 2.0 + 1.0), 0.0);
+    s.q_world_body = quat_from_yaw(0.3);
+    env.reset_to_state(s, 0);
+    assert!(env.view_yaw().is_nan());
+    assert_eq!(env.yaw_error(), 0.0);
+}
+
+/// `perception_angle = yaw` scores the yaw error: a drone pitched 40 deg nose-down but facing
+/// the gate earns the full `lambda2`, where the camera angle (40 deg) earns `exp(-10 (0.70)^4)`.
+#[test]
+fn perception_angle_yaw_ignores_the_tilt() {
+    let run = |angle: PerceptionAngle| {
+        let mut cfg = EnvConfig {
+            track: TrackSource::Inline(line_track()),
+            params: QuadParams {
+                residual: ResidualCoeffs::zero(),
+                ..QuadParams::default()
+            },
+            ..EnvConfig::default()
+        };
+        cfg.reward = RewardConfig {
+            progress: 0.0,
+            perception: 1.0,
+            perception_angle: angle,
+            ..RewardConfig::default()
+        };
+        let mut env = RaceEnv::new(cfg).unwrap();
+        let q_yaw = nalgebra::UnitQuaternion::identity();
+        let q = nalgebra::UnitQuaternion::from_axis_angle(&Vector3::y_axis(), 40f64.to_radians())
+            * q_yaw;
+        let mut s = QuadState::at_rest(
+            Vector3::new(-5.0, 0.0, 2.0),
+            env.config().params.hover_motor_speed(),
+        );
+        s.q_world_body = q.into_inner();
+        env.reset_to_state(s, 0);
+        env.set_conditioning(&[4.5]).unwrap();
+        let r = env.step(&[-0.5, 0.0, 0.0, 0.0]);
+        (r.reward as f64, env.heading_error(), env.yaw_error())
+    };
+    let (r_yaw, _, yaw_err) = run(PerceptionAngle::Yaw);
+    assert!(yaw_err < 1e-6);
+    assert_relative_eq!(r_yaw, 1.0, epsilon = 1e-6);
+    let (r_cam, head, _) = run(PerceptionAngle::Camera);
+    assert!((head - 40f64.to_radians()).abs() < 0.02, "{head}");
+    assert_relative_eq!(r_cam, (-10.0 * head.powi(4)).exp(), epsilon = 1e-6);
+    assert!(r_cam < 0.2);
+}

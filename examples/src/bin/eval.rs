@@ -246,9 +246,10 @@ fn print_view_summary(all: &[Evaluated]) {
                     100.0 * (s.mean_lap_time / r.mean_lap_time - 1.0)
                 });
             println!(
-                "{t:>8.3} {v:>10.2} {:>9.3} {rel:>+10.2} {:>9.2}{}",
+                "{t:>8.3} {v:>10.2} {:>9.3} {rel:>+10.2} {:>9.2} {:>9.2}{}",
                 s.mean_lap_time,
                 s.mean_heading_error_deg,
+                s.mean_yaw_error_deg,
                 if s.crashed { "  crash" } else { "" }
             );
         }
