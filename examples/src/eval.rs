@@ -12,6 +12,8 @@
 //!   user's viewing direction to the next gate (the `delta_cam` of the perception reward), deg;
 //! - `mean_yaw_error_deg`: mean over policy steps of its horizontal part, the yaw error
 //!   [`RaceEnv::yaw_error`] (what the drone can hold at no cost in thrust), deg;
+//! - `mean_heading_floor_deg`: mean over policy steps of [`RaceEnv::heading_error_floor`], the
+//!   smallest heading error any yaw would give with the thrust axis flown, deg;
 //! - `crashed` (terminated: floor, box, gate frame) and `timed_out` (flight time ran out before
 //!   `laps` laps were flown).
 
@@ -161,6 +163,8 @@ pub struct FlightSummary {
     pub mean_heading_error_deg: f64,
     /// Mean yaw error (the heading error's horizontal part), deg.
     pub mean_yaw_error_deg: f64,
+    /// Mean of the heading-error floor of the thrust axis flown, deg.
+    pub mean_heading_floor_deg: f64,
     /// Flight time, s.
     pub flight_time: f64,
 }
@@ -250,7 +254,7 @@ pub fn fly_until(
     let mut cond = vec![0f32; env.cond_dim()];
     let mut action = [0f32; 4];
     let (mut max_speed, mut max_accel, mut heading_sum, mut steps) = (0f64, 0f64, 0f64, 0usize);
-    let mut yaw_sum = 0f64;
+    let (mut yaw_sum, mut floor_sum) = (0f64, 0f64);
     let mut crash = None;
     let mut crashed = false;
     let dt = 1.0 / env.config().policy_rate_hz;
@@ -279,6 +283,7 @@ pub fn fly_until(
         let he = env.heading_error().to_degrees();
         heading_sum += he;
         yaw_sum += env.yaw_error().to_degrees();
+        floor_sum += env.heading_error_floor().to_degrees();
         steps += 1;
         let sample = TrajectorySample {
             t: env.time(),
@@ -324,6 +329,7 @@ pub fn fly_until(
         max_accel,
         mean_heading_error_deg: heading_sum / steps.max(1) as f64,
         mean_yaw_error_deg: yaw_sum / steps.max(1) as f64,
+        mean_heading_floor_deg: floor_sum / steps.max(1) as f64,
         flight_time: env.time(),
     })
 }
@@ -419,13 +425,13 @@ pub fn grid_from(cfg: &EnvConfig, twr: &[f64], view: &[f64]) -> Vec<Vec<f32>> {
 }
 
 /// Header of the evaluation CSV written by [`csv_row`].
-pub const CSV_HEADER: &str = "policy,cond0,cond1,laps,mean_lap_time_s,lap_times_s,crashed,crash,timed_out,max_speed_mps,max_accel_mps2,mean_heading_error_deg,flight_time_s,mean_yaw_error_deg";
+pub const CSV_HEADER: &str = "policy,cond0,cond1,laps,mean_lap_time_s,lap_times_s,crashed,crash,timed_out,max_speed_mps,max_accel_mps2,mean_heading_error_deg,flight_time_s,mean_yaw_error_deg,mean_heading_floor_deg";
 
 /// One CSV row of an evaluation flight.
 pub fn csv_row(policy: &str, s: &FlightSummary) -> String {
     let laps: Vec<String> = s.lap_times.iter().map(|t| format!("{t:.3}")).collect();
     format!(
-        "{policy},{},{},{},{:.4},{},{},{},{},{:.3},{:.3},{:.3},{:.3},{:.3}",
+        "{policy},{},{},{},{:.4},{},{},{},{},{:.3},{:.3},{:.3},{:.3},{:.3},{:.3}",
         s.cond.first().map(|x| x.to_string()).unwrap_or_default(),
         s.cond.get(1).map(|x| x.to_string()).unwrap_or_default(),
         s.lap_times.len(),
@@ -438,7 +444,8 @@ pub fn csv_row(policy: &str, s: &FlightSummary) -> String {
         s.max_accel,
         s.mean_heading_error_deg,
         s.flight_time,
-        s.mean_yaw_error_deg
+        s.mean_yaw_error_deg,
+        s.mean_heading_floor_deg
     )
 }
 

@@ -636,19 +636,41 @@ impl RaceEnv {
         }
     }
 
-    fn compute_heading_error(&self) -> f64 {
-        let s = &self.state;
-        let to_gate = self.sh.gates[self.next_gate].center - s.pos_world;
+    /// The commanded viewing direction `w` (unit, world), or `None` at the gate center.
+    fn viewing_direction(&self) -> Option<Vector3<f64>> {
+        let to_gate = self.sh.gates[self.next_gate].center - self.state.pos_world;
         let n = to_gate.norm();
         if n.is_nan() || n <= 1e-9 {
-            return 0.0;
+            return None;
         }
-        let want = rotate(
+        Some(rotate(
             &quat_from_yaw(self.cond.view_offset_deg.to_radians()),
             &(to_gate / n),
-        );
-        let cam = rotate(&s.q_world_body, &self.sh.camera_axis_body);
-        cam.dot(&want).clamp(-1.0, 1.0).acos()
+        ))
+    }
+
+    fn compute_heading_error(&self) -> f64 {
+        let Some(want) = self.viewing_direction() else {
+            return 0.0;
+        };
+        let cam = rotate(&self.state.q_world_body, &self.sh.camera_axis_body);
+        // atan2 keeps full precision near 0 and pi, where acos of the dot product does not
+        cam.cross(&want).norm().atan2(cam.dot(&want))
+    }
+
+    /// The smallest heading error (rad) any yaw about the current thrust axis gives: with
+    /// `z` the body `+z` axis (world frame), `|angle(a, z) - angle(w, z)|` for camera axis `a`
+    /// and viewing direction `w` (for the default camera, perpendicular to `z`, it is
+    /// `asin(|w . z|)`). The rest of [`Self::heading_error`] is the policy's choice of yaw;
+    /// this part is the price of the thrust direction the flight needs. 0 at the gate center.
+    pub fn heading_error_floor(&self) -> f64 {
+        let Some(want) = self.viewing_direction() else {
+            return 0.0;
+        };
+        let z = rotate(&self.state.q_world_body, &Vector3::z());
+        let cam = rotate(&self.state.q_world_body, &self.sh.camera_axis_body);
+        let angle = |u: &Vector3<f64>| u.cross(&z).norm().atan2(u.dot(&z));
+        (angle(&cam) - angle(&want)).abs()
     }
 
     /// The viewing yaw the drone flies (rad, in `(-pi, pi]`): the angle about world `+z`

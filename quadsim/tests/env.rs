@@ -578,16 +578,20 @@ fn view_yaw_and_yaw_error_by_hand() {
     cfg.conditioning.kind = ConditioningKind::View;
     let mut env = RaceEnv::new(cfg).unwrap();
     let deg = f64::to_radians;
-    // (yaw of the drone, nose-down pitch, commanded offset) -> (view_yaw, yaw_error, heading error), deg
+    // (yaw of the drone, nose-down pitch, commanded offset)
+    //   -> (view_yaw, yaw_error, heading error, heading-error floor), deg
     let cases = [
-        ((0.0, 0.0, 0.0), (0.0, 0.0, 0.0)),
-        ((30.0, 0.0, 0.0), (30.0, 30.0, 30.0)),
-        ((30.0, 0.0, 30.0), (30.0, 0.0, 0.0)),
-        ((-20.0, 0.0, 25.0), (-20.0, 45.0, 45.0)),
-        ((0.0, 40.0, 0.0), (0.0, 0.0, 40.0)),
-        ((170.0, 0.0, -170.0), (170.0, 20.0, 20.0)),
+        ((0.0, 0.0, 0.0), (0.0, 0.0, 0.0, 0.0)),
+        ((30.0, 0.0, 0.0), (30.0, 30.0, 30.0, 0.0)),
+        ((30.0, 0.0, 30.0), (30.0, 0.0, 0.0, 0.0)),
+        ((-20.0, 0.0, 25.0), (-20.0, 45.0, 45.0, 0.0)),
+        ((0.0, 40.0, 0.0), (0.0, 0.0, 40.0, 40.0)),
+        // yawed 90 and pitched 40: the thrust axis tilts sideways to the gate direction, so any
+        // yaw about it could still look straight at the gate (floor 0)
+        ((90.0, 40.0, 0.0), (90.0, 90.0, 90.0, 0.0)),
+        ((170.0, 0.0, -170.0), (170.0, 20.0, 20.0, 0.0)),
     ];
-    for ((yaw, pitch, offset), (want_yaw, want_err, want_head)) in cases {
+    for ((yaw, pitch, offset), (want_yaw, want_err, want_head, want_floor)) in cases {
         let q_yaw = nalgebra::UnitQuaternion::from_quaternion(quat_from_yaw(deg(yaw)));
         let body_y = q_yaw * Vector3::y_axis();
         let q = nalgebra::UnitQuaternion::from_axis_angle(&body_y, deg(pitch)) * q_yaw;
@@ -603,9 +607,18 @@ fn view_yaw_and_yaw_error_by_hand() {
             env.yaw_error().to_degrees()
         );
         assert!(
-            (env.heading_error().to_degrees() - want_head).abs() < 1e-5,
+            (env.heading_error().to_degrees() - want_head).abs() < 1e-9,
             "{case}: heading error {}",
             env.heading_error().to_degrees()
+        );
+        assert!(
+            (env.heading_error_floor().to_degrees() - want_floor).abs() < 1e-9,
+            "{case}: floor {}",
+            env.heading_error_floor().to_degrees()
+        );
+        assert!(
+            env.heading_error_floor() <= env.heading_error() + 1e-12,
+            "{case}"
         );
     }
     // straight above the gate center: no horizontal direction, no yaw to follow

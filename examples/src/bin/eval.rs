@@ -229,10 +229,12 @@ fn print_view_summary(all: &[Evaluated]) {
         if !matches!(kind, ConditioningKind::View | ConditioningKind::TwrView) {
             continue;
         }
-        println!("{label}: lap time against offset 0 at the same TWR, and heading error");
         println!(
-            "{:>8} {:>10} {:>9} {:>10} {:>9}",
-            "twr", "offset", "lap [s]", "vs 0 [%]", "head deg"
+            "{label}: lap time against offset 0 at the same TWR; heading error, its yaw part, its floor"
+        );
+        println!(
+            "{:>8} {:>10} {:>9} {:>10} {:>9} {:>9} {:>10}",
+            "twr", "offset", "lap [s]", "vs 0 [%]", "head deg", "yaw deg", "floor deg"
         );
         for s in rows {
             let (t, v) = knobs(*kind, s);
@@ -246,10 +248,11 @@ fn print_view_summary(all: &[Evaluated]) {
                     100.0 * (s.mean_lap_time / r.mean_lap_time - 1.0)
                 });
             println!(
-                "{t:>8.3} {v:>10.2} {:>9.3} {rel:>+10.2} {:>9.2} {:>9.2}{}",
+                "{t:>8.3} {v:>10.2} {:>9.3} {rel:>+10.2} {:>9.2} {:>9.2} {:>10.2}{}",
                 s.mean_lap_time,
                 s.mean_heading_error_deg,
                 s.mean_yaw_error_deg,
+                s.mean_heading_floor_deg,
                 if s.crashed { "  crash" } else { "" }
             );
         }
