@@ -11,24 +11,11 @@
 //!
 //! Source: flightmare `lowlevel_controller_simple`, agile_flight.
 
+/// The allocation matrix belongs to the airframe ([`QuadParams`]); re-exported here beside
+/// the controller that inverts it.
+pub use crate::params::allocation_matrix;
 use crate::params::QuadParams;
 use nalgebra::{Matrix3, Matrix4, Vector3, Vector4};
-
-/// Allocation matrix `A` (4x4) mapping per-motor thrusts `f` (N) to
-/// `[collective thrust (N), tau_x, tau_y, tau_z (N m)]`:
-/// rows `1`, `y_i`, `-x_i`, `kappa s_i` (rotor-arm torque `r_i x (0, 0, f_i)` plus yaw
-/// reaction torque).
-pub fn allocation_matrix(p: &QuadParams) -> Matrix4<f64> {
-    let mut a = Matrix4::zeros();
-    for i in 0..4 {
-        let r = p.rotor_positions[i];
-        a[(0, i)] = 1.0;
-        a[(1, i)] = r[1];
-        a[(2, i)] = -r[0];
-        a[(3, i)] = p.kappa * p.rotor_yaw_signs[i];
-    }
-    a
-}
 
 /// The body-rate controller with its allocation, precomputed from [`QuadParams`].
 #[derive(Clone, Debug)]

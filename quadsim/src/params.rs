@@ -22,6 +22,7 @@ use crate::error::{
     Result,
 };
 use crate::residual::ResidualCoeffs;
+use nalgebra::Matrix4;
 use serde::{Deserialize, Serialize};
 use std::path::Path;
 
@@ -302,7 +303,7 @@ impl QuadParams {
             ));
         }
         // allocation must be invertible: checked by building it
-        crate::control::allocation_matrix(self)
+        allocation_matrix(self)
             .try_inverse()
             .ok_or_else(|| {
                 invalid(
@@ -337,6 +338,22 @@ impl QuadParams {
         }
         Ok(())
     }
+}
+
+/// Allocation matrix `A` (4x4) mapping per-motor thrusts `f` (N) to
+/// `[collective thrust (N), tau_x, tau_y, tau_z (N m)]`:
+/// rows `1`, `y_i`, `-x_i`, `kappa s_i` (rotor-arm torque `r_i x (0, 0, f_i)` plus yaw
+/// reaction torque).
+pub fn allocation_matrix(p: &QuadParams) -> Matrix4<f64> {
+    let mut a = Matrix4::zeros();
+    for i in 0..4 {
+        let r = p.rotor_positions[i];
+        a[(0, i)] = 1.0;
+        a[(1, i)] = r[1];
+        a[(2, i)] = -r[0];
+        a[(3, i)] = p.kappa * p.rotor_yaw_signs[i];
+    }
+    a
 }
 
 #[cfg(test)]

@@ -1,0 +1,118 @@
+//! Gates, laps and the world box during a step (docs/DESIGN.md section 4): each physics
+//! tick's segment `p0 -> p1` is tested against every gate that can be reached within the
+//! policy step; a forward pass of the next gate advances it, pays the progress up to the
+//! crossing point, records the state in the next gate's reset buffer and times flying laps
+//! at gate 1 (index 0); a frame hit or a backwards crossing, a miss beside the next gate
+//! within `EnvConfig::miss_radius`, the floor and the world box end the episode.
+
+use super::{CrashKind, RaceEnv, StepTally};
+use crate::track::Crossing;
+use nalgebra::Vector3;
+
+/// Which gates a policy step can reach ([`RaceEnv::reachable_gates`]).
+#[derive(Clone, Copy, Debug)]
+pub(super) struct GateMask {
+    /// Whether culling is on (tracks of at most 64 gates).
+    cull: bool,
+    /// Bit `i` set: gate `i` is tested.
+    active: u64,
+}
+
+impl RaceEnv {
+    /// Gates that cannot be reached within this policy step are skipped: the displacement
+    /// over T = substeps * dt is at most |v| T + a_max T^2 / 2 with
+    /// a_max = max(500, 2 (c_max + g)) m/s^2 (far above thrust + gravity + drag at racing
+    /// speeds; a residual model with forces beyond that would break the bound), plus 0.1 m.
+    /// NaN distances keep the gate active. Tracks with more than 64 gates check all gates.
+    pub(super) fn reachable_gates(&self) -> GateMask {
+        let sh = &self.sh;
+        let horizon = sh.substeps as f64 * sh.dt;
+        let reach =
+            self.state.vel_world.norm() * horizon + 0.5 * sh.a_max * horizon * horizon + 0.1;
+        let cull = sh.gates.len() <= 64;
+        let mut active: u64 = 0;
+        if cull {
+            for (i, g) in sh.gates.iter().enumerate() {
+                let d = (g.center - self.state.pos_world).norm();
+                if d.is_nan() || d <= reach + g.half_outer * std::f64::consts::SQRT_2 {
+                    active |= 1 << i;
+                }
+            }
+        }
+        GateMask { cull, active }
+    }
+
+    /// Tests the tick's segment `p0 -> p1` (tick start time `t0`) against the reachable
+    /// gates and the miss rule, adding passes, laps, progress and a crash to `tally`.
+    pub(super) fn cross_gates(
+        &mut self,
+        p0: &Vector3<f64>,
+        p1: &Vector3<f64>,
+        t0: f64,
+        mask: GateMask,
+        tally: &mut StepTally,
+    ) {
+        let sh = self.sh.clone();
+        let rw = &sh.cfg.reward;
+        for i in 0..sh.gates.len() {
+            if mask.cull && mask.active & (1u64 << i) == 0 {
+                continue;
+            }
+            let g = &sh.gates[i];
+            match g.crossing(p0, p1) {
+                Crossing::None => {}
+                Crossing::Forward { t } => {
+                    if i == self.next_gate {
+                        let pp = p0 + (p1 - p0) * t;
+                        tally.reward += rw.progress * (self.d_prev - (g.center - pp).norm());
+                        let tp = t0 + t * sh.dt;
+                        if i == 0 {
+                            if let Some(t_last) = self.last_gate0_time {
+                                self.lap_times.push(tp - t_last);
+                                tally.lap = Some(tp - t_last);
+                            }
+                            self.last_gate0_time = Some(tp);
+                        }
+                        tally.passed += 1;
+                        self.gates_passed += 1;
+                        self.next_gate = (i + 1) % sh.gates.len();
+                        self.d_prev = (sh.gates[self.next_gate].center - pp).norm();
+                        let n = sh.gates.len();
+                        self.buffers[self.next_gate % n].push(self.state);
+                    }
+                }
+                Crossing::Collision { .. } => {
+                    tally.crash = Some(CrashKind::Gate { gate: i });
+                    break;
+                }
+            }
+        }
+        if tally.crash.is_none() && sh.cfg.miss_radius > 0.0 {
+            let g = &sh.gates[self.next_gate];
+            if g.missed(p0, p1, sh.cfg.miss_radius) {
+                tally.crash = Some(CrashKind::MissedGate {
+                    gate: self.next_gate,
+                });
+            }
+        }
+    }
+
+    /// The floor and world-box test of the tick's end position `p1`.
+    ///
+    /// A non-finite state reaches the position within a step and fails the box test (NaN
+    /// compares false); the full check runs once per policy step.
+    pub(super) fn bounds_crash(&self, p1: &Vector3<f64>) -> Option<CrashKind> {
+        let wbox = &self.sh.track.world_box;
+        if p1.z < wbox.min[2] {
+            return Some(CrashKind::Floor);
+        }
+        if !wbox.contains(p1) {
+            return Some(if self.state.is_finite() {
+                CrashKind::OutOfBounds
+            } else {
+                CrashKind::NonFinite
+            });
+        }
+        None
+    }
+}

@@ -1,0 +1,432 @@
+//! The racing task on one vehicle ([`RaceEnv`]): observation, action mapping, reward,
+//! resets, lap timing and conditioning (paper Sec. III-B, DESIGN.md section 5).
+//!
+//! **Action** `a` in `[-1, 1]^4` (clipped; NaN read as 0): collective mass-normalized thrust
+//! `c_req = (a0 + 1) / 2 * c_max` (m/s^2, `c_max` = 44.6 for the defaults) and body-rate
+//! set-point `omega_ref = (a1, a2, a3) * body_rate_max` (rad/s). With a clamping
+//! [`ThrustLimitMode`], the applied thrust is `min(c_req, c_twr)`, `c_twr = min(twr g, c_max)`.
+//! The low-level controller runs at every physics step.
+//!
+//! **Step**: `substeps` physics steps (RK4, default 20 x 1 ms), each followed by gate
+//! crossing tests on the segment between the two positions and the world box / floor test.
+//! Reward as in [`crate::RewardConfig`]. A crash (floor, box, gate frame, backwards through a gate,
+//! past the next gate beside its frame within `miss_radius`, non-finite state) sets `terminated`; reaching the time limit sets `truncated`.
+//!
+//! **Laps**: a lap is the time between two consecutive passes of gate 1 (index 0), pass
+//! times interpolated inside the physics step (flying laps).
+//!
+//! **Files** (one concern each, all `impl RaceEnv` blocks on the same type): `action.rs`
+//! (action to command, thrust clamp, latency pipeline), `gates.rs` (gate crossing, laps,
+//! world box), `reward.rs` (paper eq. 3), `observation.rs` (observation and its noise),
+//! `reset.rs` (reset buffers, episode starts, randomized plant), `snapshot.rs` (exact resume);
+//! this file holds the types, the step that joins them and the accessors.
+
+mod action;
+mod gates;
+mod observation;
+mod reset;
+mod reward;
+mod snapshot;
+
+pub use snapshot::RaceEnvSnapshot;
+
+use crate::conditioning::{
+    Conditioning, ConditioningConfig, ConditioningKind, ConditioningSampling,
+};
+use crate::config::{EnvConfig, ThrustLimitMode};
+use crate::dynamics::{QuadState, Quadrotor};
+use crate::error::{QuadsimError, Result};
+use crate::perturb::{ObservationNoise, PlantFactors};
+use crate::track::{GateGeom, Track};
+use action::Command;
+use nalgebra::{Vector3, Vector4};
+use observation::NoiseDraw;
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use reset::{StateRing, AUX_SEED_SALT};
+use std::collections::VecDeque;
+use std::sync::Arc;
+
+/// Why an episode terminated.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum CrashKind {
+    /// Below the world box floor.
+    Floor,
+    /// Outside the world box.
+    OutOfBounds,
+    /// Hit the frame of gate `gate` (index), or crossed it backwards.
+    Gate {
+        /// Gate index (0-based).
+        gate: usize,
+    },
+    /// The state became non-finite.
+    NonFinite,
+    /// Crossed the plane of the next gate `gate` (index) beside its frame, within
+    /// `EnvConfig::miss_radius`.
+    MissedGate {
+        /// Gate index (0-based).
+        gate: usize,
+    },
+}
+
+/// Result of one [`RaceEnv::step`].
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct StepResult {
+    /// Reward of this step.
+    pub reward: f32,
+    /// The episode ended by a crash (no bootstrap).
+    pub terminated: bool,
+    /// The episode hit the time limit (bootstrap).
+    pub truncated: bool,
+    /// Gates passed during this step.
+    pub gates_passed: u32,
+    /// Lap time (s) completed during this step, if any.
+    pub lap_completed: Option<f64>,
+    /// Cause of termination.
+    pub crash: Option<CrashKind>,
+}
+
+/// Immutable data shared by all environments of a batch.
+#[derive(Debug)]
+pub struct EnvShared {
+    cfg: EnvConfig,
+    /// The plant with the fixed model error and the model's controller: every episode's
+    /// vehicle when randomization is off.
+    quad: Quadrotor,
+    plant0: PlantFactors,
+    randomize: bool,
+    /// Observation noise in effect (the env's and, when randomizing, the randomization's).
+    noise_sd: ObservationNoise,
+    noisy: bool,
+    track: Track,
+    gates: Vec<GateGeom>,
+    substeps: usize,
+    dt: f64,
+    c_max: f64,
+    max_twr: f64,
+    camera_axis_body: Vector3<f64>,
+    obs_dim: usize,
+    cond_dim: usize,
+    a_max: f64,
+}
+
+impl EnvShared {
+    /// Validates `cfg`, loads the track and builds the model.
+    pub fn new(cfg: EnvConfig) -> Result<Self> {
+        cfg.validate()?;
+        let track = cfg.track.load()?;
+        let plant0 = PlantFactors::from_model_error(&cfg.model_error);
+        let noise_sd = cfg
+            .observation_noise
+            .combined(&cfg.randomization.observation_noise);
+        let (plant, ctrl) = plant0.apply(&cfg.params);
+        let quad = Quadrotor::with_controller_model(plant, &ctrl)?;
+        let gates = track.gates.iter().map(GateGeom::new).collect();
+        let axis = Vector3::from(cfg.camera_axis_body).normalize();
+        Ok(Self {
+            substeps: cfg.substeps(),
+            dt: cfg.physics_dt,
+            c_max: cfg.params.c_max(),
+            max_twr: cfg.params.max_twr(),
+            camera_axis_body: axis,
+            obs_dim: cfg.observation.dim(),
+            cond_dim: cfg.conditioning.kind.dim(),
+            a_max: (2.0 * (cfg.params.c_max() + cfg.params.gravity)).max(500.0),
+            randomize: cfg.randomization.is_active(),
+            noise_sd,
+            noisy: noise_sd.is_active(),
+            plant0,
+            quad,
+            track,
+            gates,
+            cfg,
+        })
+    }
+}
+
+/// What the physics ticks of one policy step add up to, before the end-of-step reward.
+#[derive(Clone, Copy, Debug, Default)]
+struct StepTally {
+    /// Progress paid at gate passes (the end-of-step terms come later).
+    reward: f64,
+    /// Cause of termination, if any.
+    crash: Option<CrashKind>,
+    /// Gates passed.
+    passed: u32,
+    /// Lap completed, if any (s).
+    lap: Option<f64>,
+}
+
+/// One racing environment. See the module docs.
+#[derive(Clone, Debug)]
+pub struct RaceEnv {
+    sh: Arc<EnvShared>,
+    /// This episode's vehicle (the shared one unless randomized).
+    quad: Quadrotor,
+    plant: PlantFactors,
+    latency: usize,
+    /// Commands of the last policy steps, newest last (only with latency).
+    commands: VecDeque<Command>,
+    noise: NoiseDraw,
+    aux_rng: ChaCha8Rng,
+    state: QuadState,
+    time: f64,
+    steps: u32,
+    next_gate: usize,
+    d_prev: f64,
+    prev_action: [f32; 4],
+    c_applied: f64,
+    c_requested: f64,
+    heading_error: f64,
+    cond: Conditioning,
+    sampling: ConditioningSampling,
+    rng: ChaCha8Rng,
+    buffers: Vec<StateRing>,
+    lap_times: Vec<f64>,
+    last_gate0_time: Option<f64>,
+    gates_passed: u32,
+    episode_return: f64,
+    done: bool,
+}
+
+impl RaceEnv {
+    /// Builds an environment (validating `cfg`) and resets it with seed 0.
+    pub fn new(cfg: EnvConfig) -> Result<Self> {
+        Ok(Self::from_shared(Arc::new(EnvShared::new(cfg)?), 0, 0))
+    }
+
+    /// Builds an environment on shared data and resets it with `(seed, stream)`.
+    pub fn from_shared(sh: Arc<EnvShared>, seed: u64, stream: u64) -> Self {
+        let hover = sh.cfg.params.hover_motor_speed();
+        let mut env = Self {
+            quad: sh.quad.clone(),
+            plant: sh.plant0.clone(),
+            latency: sh.cfg.action_latency_steps,
+            commands: VecDeque::new(),
+            noise: NoiseDraw::default(),
+            aux_rng: ChaCha8Rng::seed_from_u64(seed ^ AUX_SEED_SALT),
+            state: QuadState::at_rest(Vector3::zeros(), hover),
+            time: 0.0,
+            steps: 0,
+            next_gate: 0,
+            d_prev: 0.0,
+            prev_action: [0.0; 4],
+            c_applied: sh.cfg.params.gravity,
+            c_requested: sh.cfg.params.gravity,
+            heading_error: 0.0,
+            cond: Conditioning {
+                twr: sh.max_twr,
+                view_offset_deg: 0.0,
+            },
+            sampling: sh.cfg.conditioning.sampling,
+            rng: ChaCha8Rng::seed_from_u64(seed),
+            buffers: Vec::new(),
+            lap_times: Vec::new(),
+            last_gate0_time: None,
+            gates_passed: 0,
+            episode_return: 0.0,
+            done: false,
+            sh,
+        };
+        env.reset_with_stream(seed, stream);
+        env
+    }
+
+    /// Applies one action (policy step). See the module docs. After an episode ended the
+    /// caller must reset; stepping a finished env continues the dynamics regardless.
+    ///
+    /// # Shapes
+    /// `action`: 4, `[thrust, roll rate, pitch rate, yaw rate]`, each nominally in `[-1, 1]`.
+    pub fn step(&mut self, action: &[f32; 4]) -> StepResult {
+        let sh = self.sh.clone();
+        let cfg = &sh.cfg;
+        let m = self.map_action(action);
+        let mut tally = StepTally::default();
+        let mask = self.reachable_gates();
+        self.queue_command(&m);
+        for j in 0..sh.substeps {
+            let p0 = self.state.pos_world;
+            self.integrate_tick(j, &m);
+            let t0 = self.time;
+            self.time += sh.dt;
+            let p1 = self.state.pos_world;
+            self.cross_gates(&p0, &p1, t0, mask, &mut tally);
+            if tally.crash.is_some() {
+                break;
+            }
+            tally.crash = self.bounds_crash(&p1);
+            if tally.crash.is_some() {
+                break;
+            }
+        }
+        if tally.crash.is_none() && !self.state.is_finite() {
+            tally.crash = Some(CrashKind::NonFinite);
+        }
+        let terminated = tally.crash.is_some();
+        let reward = self.finish_reward(tally.reward, m.c_req, m.c_twr, terminated);
+        self.steps += 1;
+        let truncated = !terminated && self.time >= cfg.episode_time_limit - 0.5 * sh.dt;
+        self.prev_action = m.a;
+        self.c_applied = m.c_app;
+        self.c_requested = m.c_req;
+        self.episode_return += reward;
+        self.done = terminated || truncated;
+        self.draw_noise();
+        StepResult {
+            reward: reward as f32,
+            terminated,
+            truncated,
+            gates_passed: tally.passed,
+            lap_completed: tally.lap,
+            crash: tally.crash,
+        }
+    }
+
+    /// Writes the conditioning vector (layout in [`crate::conditioning`]) into `out`.
+    ///
+    /// # Shapes
+    /// `out`: `cond_dim`.
+    pub fn write_conditioning(&self, out: &mut [f32]) {
+        self.cond.write(self.sh.cfg.conditioning.kind, out);
+    }
+
+    /// Sets the conditioning now (the user turns the knob mid-flight); it holds until the
+    /// next [`Self::reset_episode`], which draws a new one unless sampling is fixed.
+    ///
+    /// # Shapes
+    /// `cond`: `cond_dim`.
+    pub fn set_conditioning(&mut self, cond: &[f32]) -> Result<()> {
+        self.cond = Conditioning::read(self.sh.cfg.conditioning.kind, cond, self.cond)?;
+        self.heading_error = self.compute_heading_error();
+        Ok(())
+    }
+
+    /// Sets the conditioning from physical values.
+    pub fn set_conditioning_values(&mut self, cond: Conditioning) {
+        self.cond = cond;
+        self.heading_error = self.compute_heading_error();
+    }
+
+    /// Chooses how later episodes draw their conditioning (e.g. `Fixed` for evaluation).
+    pub fn set_sampling(&mut self, sampling: ConditioningSampling) {
+        self.sampling = sampling;
+    }
+
+    /// Length of the observation.
+    pub fn obs_dim(&self) -> usize {
+        self.sh.obs_dim
+    }
+    /// Length of the conditioning vector.
+    pub fn cond_dim(&self) -> usize {
+        self.sh.cond_dim
+    }
+    /// Action length (4).
+    pub fn action_dim(&self) -> usize {
+        4
+    }
+    /// The full vehicle state.
+    pub fn state(&self) -> &QuadState {
+        &self.state
+    }
+    /// Episode time (s).
+    pub fn time(&self) -> f64 {
+        self.time
+    }
+    /// Policy steps in this episode.
+    pub fn episode_length(&self) -> u32 {
+        self.steps
+    }
+    /// Undiscounted return so far.
+    pub fn episode_return(&self) -> f64 {
+        self.episode_return
+    }
+    /// Index (0-based) of the gate to pass next.
+    pub fn next_gate(&self) -> usize {
+        self.next_gate
+    }
+    /// Gates passed in this episode.
+    pub fn gates_passed(&self) -> u32 {
+        self.gates_passed
+    }
+    /// Lap times (s) completed in this episode.
+    pub fn lap_times(&self) -> &[f64] {
+        &self.lap_times
+    }
+    /// Thrust applied in the last step, after the clamp (m/s^2).
+    pub fn last_thrust_cmd(&self) -> f64 {
+        self.c_applied
+    }
+    /// Thrust requested by the last action, before the clamp (m/s^2).
+    pub fn last_thrust_requested(&self) -> f64 {
+        self.c_requested
+    }
+    /// Last action, clipped.
+    pub fn last_action(&self) -> [f32; 4] {
+        self.prev_action
+    }
+    /// Angle `delta_cam` (rad) between the camera axis and the desired viewing direction, as
+    /// used by `r_perc`.
+    pub fn heading_error(&self) -> f64 {
+        self.heading_error
+    }
+    /// The conditioning in effect.
+    pub fn conditioning(&self) -> Conditioning {
+        self.cond
+    }
+    /// Whether the last step ended the episode.
+    pub fn is_done(&self) -> bool {
+        self.done
+    }
+    /// The track.
+    pub fn track(&self) -> &Track {
+        &self.sh.track
+    }
+    /// The configuration.
+    pub fn config(&self) -> &EnvConfig {
+        &self.sh.cfg
+    }
+    /// The vehicle flown in this episode: the plant (the model times this episode's
+    /// [`PlantFactors`]) with its rate controller. The plain model when no model error or
+    /// randomization is configured.
+    pub fn quadrotor(&self) -> &Quadrotor {
+        &self.quad
+    }
+    /// Maximum mass-normalized thrust `c_max` (m/s^2).
+    pub fn c_max(&self) -> f64 {
+        self.sh.c_max
+    }
+    /// The conditioning configuration.
+    pub fn conditioning_config(&self) -> &ConditioningConfig {
+        &self.sh.cfg.conditioning
+    }
+    /// The conditioning kind.
+    pub fn conditioning_kind(&self) -> ConditioningKind {
+        self.sh.cfg.conditioning.kind
+    }
+    /// The thrust-limit mode.
+    pub fn thrust_limit(&self) -> ThrustLimitMode {
+        self.sh.cfg.thrust_limit
+    }
+    /// Motor speeds (rad/s).
+    pub fn motor_speeds(&self) -> Vector4<f64> {
+        self.state.motor_speeds
+    }
+    /// This episode's plant factors ([`crate::perturb`]).
+    pub fn plant_factors(&self) -> &PlantFactors {
+        &self.plant
+    }
+    /// This episode's command latency (physics steps).
+    pub fn action_latency_steps(&self) -> usize {
+        self.latency
+    }
+
+    /// Steps with an action slice, checking its length.
+    pub fn try_step(&mut self, action: &[f32]) -> Result<StepResult> {
+        let a: [f32; 4] = action.try_into().map_err(|_| QuadsimError::Shape {
+            what: "action",
+            expected: 4,
+            got: action.len(),
+        })?;
+        Ok(self.step(&a))
+    }
+}

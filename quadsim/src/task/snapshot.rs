@@ -1,0 +1,151 @@
+//! Exact resume of a [`RaceEnv`]: everything that changes while it runs, serde-serializable
+//! ([`RaceEnvSnapshot`]).
+
+use super::action::Command;
+use super::observation::NoiseDraw;
+use super::reset::StateRing;
+use super::RaceEnv;
+use crate::conditioning::{Conditioning, ConditioningSampling};
+use crate::dynamics::QuadState;
+use crate::error::{invalid, Result};
+use crate::perturb::PlantFactors;
+use rand_chacha::ChaCha8Rng;
+use serde::{Deserialize, Serialize};
+
+impl RaceEnv {
+    /// Everything that changes while the env runs (vehicle state, episode bookkeeping, both
+    /// random streams, reset buffers, this episode's plant, latency pipeline and noise
+    /// draw), for an exact resume: [`Self::restore`] on an env built from the same config
+    /// continues bit for bit.
+    pub fn snapshot(&self) -> RaceEnvSnapshot {
+        RaceEnvSnapshot {
+            state: self.state,
+            time: self.time,
+            steps: self.steps,
+            next_gate: self.next_gate,
+            d_prev: self.d_prev,
+            prev_action: self.prev_action,
+            c_applied: self.c_applied,
+            c_requested: self.c_requested,
+            heading_error: self.heading_error,
+            twr: self.cond.twr,
+            view_offset_deg: self.cond.view_offset_deg,
+            sampling: self.sampling,
+            rng: self.rng.clone(),
+            aux_rng: self.aux_rng.clone(),
+            buffers: self.buffers.clone(),
+            lap_times: self.lap_times.clone(),
+            last_gate0_time: self.last_gate0_time,
+            gates_passed: self.gates_passed,
+            episode_return: self.episode_return,
+            done: self.done,
+            plant: self.plant.clone(),
+            latency: self.latency,
+            commands: self.commands.iter().copied().collect(),
+            noise: self.noise,
+        }
+    }
+
+    /// Restores a [`Self::snapshot`]; errors (and leaves `self` unchanged) if it does not
+    /// fit this env's config (gate count, buffer capacity, latency pipeline).
+    pub fn restore(&mut self, snap: &RaceEnvSnapshot) -> Result<()> {
+        let bad = |why: String| invalid("env state", why);
+        let gates = self.sh.gates.len();
+        if snap.buffers.len() != gates || snap.next_gate >= gates {
+            return Err(bad(format!(
+                "saved for a track with {} gates (next gate {}), this track has {gates}",
+                snap.buffers.len(),
+                snap.next_gate
+            )));
+        }
+        let cap = self.sh.cfg.reset.buffer_size;
+        if let Some(b) = snap
+            .buffers
+            .iter()
+            .find(|b| b.cap != cap || b.items.is_empty() || b.items.len() > cap || b.next >= cap)
+        {
+            return Err(bad(format!(
+                "a reset buffer of capacity {} with {} states, this config's capacity is {cap}",
+                b.cap,
+                b.items.len()
+            )));
+        }
+        let want = if snap.latency > 0 {
+            snap.latency / self.sh.substeps + 2
+        } else {
+            0
+        };
+        if snap.commands.len() != want {
+            return Err(bad(format!(
+                "{} queued commands for a latency of {} steps (expected {want})",
+                snap.commands.len(),
+                snap.latency
+            )));
+        }
+        let old_plant = std::mem::replace(&mut self.plant, snap.plant.clone());
+        if self.plant != old_plant {
+            let (plant, ctrl) = self.plant.apply(&self.sh.cfg.params);
+            if let Err(e) = plant.validate().and_then(|_| ctrl.validate()) {
+                self.plant = old_plant;
+                return Err(bad(format!("its plant is not valid: {e}")));
+            }
+            self.rebuild_quad();
+        }
+        self.state = snap.state;
+        self.time = snap.time;
+        self.steps = snap.steps;
+        self.next_gate = snap.next_gate;
+        self.d_prev = snap.d_prev;
+        self.prev_action = snap.prev_action;
+        self.c_applied = snap.c_applied;
+        self.c_requested = snap.c_requested;
+        self.heading_error = snap.heading_error;
+        self.cond = Conditioning {
+            twr: snap.twr,
+            view_offset_deg: snap.view_offset_deg,
+        };
+        self.sampling = snap.sampling;
+        self.rng = snap.rng.clone();
+        self.aux_rng = snap.aux_rng.clone();
+        self.buffers = snap.buffers.clone();
+        self.lap_times = snap.lap_times.clone();
+        self.last_gate0_time = snap.last_gate0_time;
+        self.gates_passed = snap.gates_passed;
+        self.episode_return = snap.episode_return;
+        self.done = snap.done;
+        self.latency = snap.latency;
+        self.commands = snap.commands.iter().copied().collect();
+        self.noise = snap.noise;
+        Ok(())
+    }
+}
+
+/// The mutable state of a [`RaceEnv`] ([`RaceEnv::snapshot`]); serde-serializable, fields
+/// private.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct RaceEnvSnapshot {
+    state: QuadState,
+    time: f64,
+    steps: u32,
+    next_gate: usize,
+    d_prev: f64,
+    prev_action: [f32; 4],
+    c_applied: f64,
+    c_requested: f64,
+    heading_error: f64,
+    twr: f64,
+    view_offset_deg: f64,
+    sampling: ConditioningSampling,
+    rng: ChaCha8Rng,
+    aux_rng: ChaCha8Rng,
+    buffers: Vec<StateRing>,
+    lap_times: Vec<f64>,
+    last_gate0_time: Option<f64>,
+    gates_passed: u32,
+    episode_return: f64,
+    done: bool,
+    plant: PlantFactors,
+    latency: usize,
+    commands: Vec<Command>,
+    noise: NoiseDraw,
+}
