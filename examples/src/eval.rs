@@ -1,5 +1,5 @@
 //! Evaluation flights: one policy, one conditioning value, flown from the track's start pose
-//! with the thrust limit enforced by the simulator's clamp (DESIGN.md section 5), so no lap
+//! with the thrust limit enforced by the simulator's clamp (docs/DESIGN.md section 5), so no lap
 //! time is gained by exceeding the user's limit.
 //!
 //! Metrics of one flight ([`FlightSummary`]):

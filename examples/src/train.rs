@@ -42,7 +42,7 @@ pub struct TrainConfig {
     pub value_hidden: usize,
     /// One-hot bins per conditioning dimension for the `-d` architectures. Default 14.
     pub bins: usize,
-    /// Initial log-std of the Gaussian policy. Default -0.5 (DESIGN.md section 6).
+    /// Initial log-std of the Gaussian policy. Default -0.5 (docs/DESIGN.md section 6).
     pub log_std_init: f32,
     /// Parallel environments. Default 100 (paper Sec. III-B.4).
     pub num_envs: usize,
@@ -279,7 +279,7 @@ impl TrainConfig {
         if self.total_steps == 0 {
             return Err(TrainError::Config("total_steps must be >= 1".into()));
         }
-        if self.architecture != Architecture::Fixed
+        if self.architecture.uses_conditioning()
             && self.env.conditioning.kind == ConditioningKind::None
         {
             return Err(TrainError::Config(format!(
@@ -321,7 +321,7 @@ impl TrainConfig {
 
     /// Whether the policy sees the conditioning (every architecture but `fixed`).
     pub fn policy_sees_conditioning(&self) -> bool {
-        self.architecture != Architecture::Fixed
+        self.architecture.uses_conditioning()
     }
 
     /// Declared conditioning ranges of the env's conditioning kind, in vector order.

@@ -7,7 +7,7 @@ use serde::{Deserialize, Serialize};
 ///
 /// Serialized as e.g. `{"kind": "leaky_relu", "negative_slope": 0.2}`, `{"kind": "relu"}`.
 /// Prefer the ReLU family on CPU: candle's `tanh` is scalar libm without the `mkl` feature
-/// (DESIGN.md section 7: 17-35 ms on a 4096x512 tensor vs 0.3 ms for relu).
+/// (docs/DESIGN.md section 7: 17-35 ms on a 4096x512 tensor vs 0.3 ms for relu).
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(tag = "kind", rename_all = "snake_case", deny_unknown_fields)]
 pub enum Activation {
@@ -15,7 +15,7 @@ pub enum Activation {
     Relu,
     /// `f(x) = x` for `x >= 0`, `negative_slope * x` otherwise; `negative_slope` in `[0, 1]`.
     LeakyRelu {
-        /// Slope for negative inputs (the paper's setup, DESIGN.md section 6: 0.2).
+        /// Slope for negative inputs (the paper's setup, docs/DESIGN.md section 6: 0.2).
         negative_slope: f32,
     },
     /// `f(x) = tanh(x)`.
@@ -25,7 +25,7 @@ pub enum Activation {
 }
 
 impl Default for Activation {
-    /// `LeakyRelu { negative_slope: 0.2 }` (Swift-style setup, DESIGN.md section 6).
+    /// `LeakyRelu { negative_slope: 0.2 }` (Swift-style setup, docs/DESIGN.md section 6).
     fn default() -> Self {
         Activation::LeakyRelu {
             negative_slope: 0.2,

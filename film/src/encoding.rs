@@ -1,7 +1,7 @@
 //! Conditioning encoders: raw user input in physical units -> network input features.
 //!
 //! Both encoders work on vector conditioning: one declared range `[lo, hi]` per dimension
-//! (e.g. max TWR in `[1.6, 4.5]` and viewing offset in `[-45, 45]` deg, DESIGN.md section 5).
+//! (e.g. max TWR in `[1.6, 4.5]` and viewing offset in `[-45, 45]` deg, docs/DESIGN.md section 5).
 //! Each has a candle path (`encode`, batched tensors) and a plain slice path (`encode_row`,
 //! no allocation) that give identical values.
 

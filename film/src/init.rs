@@ -1,6 +1,6 @@
 //! Reproducible variable initialization.
 //!
-//! candle's CPU RNG cannot be seeded (`Device::set_seed` errors, DESIGN.md section 7), so
+//! candle's CPU RNG cannot be seeded (`Device::set_seed` errors, docs/DESIGN.md section 7), so
 //! `candle_nn::VarMap` gives different weights every run. [`SeededVarMap`] is a drop-in
 //! `VarBuilder` backend that draws every initial value from its own ChaCha8 stream seeded by
 //! the user and remembers the variables **in creation order** (a `VarMap` lists them in

@@ -100,7 +100,7 @@ impl FilmConfig {
 /// `y = gamma * h + beta` element-wise.
 ///
 /// The generator's output layer is **zero-initialized** (weight and bias), so a fresh layer is
-/// the identity `y = h` (DESIGN.md section 2). Hidden layers of an MLP generator use candle's
+/// the identity `y = h` (docs/DESIGN.md section 2). Hidden layers of an MLP generator use candle's
 /// default Kaiming-normal weights and `U(-1/sqrt(in), 1/sqrt(in))` biases.
 ///
 /// Tensor names (relative to the `VarBuilder` prefix):

@@ -3,7 +3,7 @@
 //! (policy + value forward, backward and AdamW) at batch 4096. Prints figures; asserts nothing.
 //!
 //! Run: `cargo bench -p policies --bench policy_bench` (env `RAYON_NUM_THREADS`, default: every core,
-//! is set before the first candle matmul, DESIGN.md section 7).
+//! is set before the first candle matmul, docs/DESIGN.md section 7).
 
 use std::alloc::{GlobalAlloc, Layout};
 use std::sync::atomic::{AtomicUsize, Ordering};

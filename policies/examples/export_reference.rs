@@ -1,5 +1,5 @@
 //! Writes one randomized policy file per architecture plus the expected mean actions, to check
-//! an independent reimplementation of the documented forward (`tools/reference_forward.py`).
+//! an independent reimplementation of the documented forward (`policies/tools/reference_forward.py`).
 //!
 //! Run: `cargo run --release -p policies --example export_reference -- <out_dir>`
 

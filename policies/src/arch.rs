@@ -127,7 +127,7 @@ impl PolicyCore {
     fn inputs(&self, obs: &Tensor, cond: &Tensor) -> Result<(Tensor, Tensor)> {
         let b = check_2d(obs, self.cfg.obs_dim, "policy obs")?;
         let x = self.norm.forward(obs)?;
-        if self.cfg.architecture == Architecture::Fixed {
+        if !self.cfg.architecture.uses_conditioning() {
             // `fixed` ignores the conditioning; any `(b, k)` (including `(b, 0)`) is accepted.
             return Ok((x, cond.clone()));
         }
@@ -241,7 +241,7 @@ impl Fixed {
     fn trunk(&self) -> Option<Trunk<'_>> {
         Some(Trunk {
             fc1: &self.fc1,
-            concat_cond: false,
+            concat_cond: Architecture::Fixed.concatenates_conditioning(),
             film: None,
             fc2: &self.fc2,
             out: &self.out,
@@ -290,7 +290,7 @@ impl NaiveC {
     fn trunk(&self) -> Option<Trunk<'_>> {
         Some(Trunk {
             fc1: &self.fc1,
-            concat_cond: true,
+            concat_cond: Architecture::NaiveC.concatenates_conditioning(),
             film: None,
             fc2: &self.fc2,
             out: &self.out,
@@ -340,7 +340,7 @@ impl NaiveD {
     fn trunk(&self) -> Option<Trunk<'_>> {
         Some(Trunk {
             fc1: &self.fc1,
-            concat_cond: true,
+            concat_cond: Architecture::NaiveD.concatenates_conditioning(),
             film: None,
             fc2: &self.fc2,
             out: &self.out,
@@ -461,7 +461,7 @@ impl FilmC {
     fn trunk(&self) -> Option<Trunk<'_>> {
         Some(Trunk {
             fc1: &self.fc1,
-            concat_cond: false,
+            concat_cond: Architecture::FilmC.concatenates_conditioning(),
             film: Some(&self.film),
             fc2: &self.fc2,
             out: &self.out,
@@ -516,7 +516,7 @@ macro_rules! film_star_arch {
             fn trunk(&self) -> Option<Trunk<'_>> {
                 Some(Trunk {
                     fc1: self.block1.pre(),
-                    concat_cond: true,
+                    concat_cond: Architecture::$name.concatenates_conditioning(),
                     film: Some(self.block1.film()),
                     fc2: &self.fc2,
                     out: &self.out,

@@ -8,7 +8,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::PolicyError;
 
-/// The seven conditioning architectures of the paper (Sec. III-B.2, Fig. 2; DESIGN.md section 2).
+/// The seven conditioning architectures of the paper (Sec. III-B.2, Fig. 2; docs/DESIGN.md section 2).
 ///
 /// Parsed from and printed as the paper's names; serde uses the same strings.
 ///
@@ -80,6 +80,27 @@ impl Architecture {
     pub fn uses_conditioning(&self) -> bool {
         !matches!(self, Architecture::Fixed)
     }
+
+    /// Whether the encoded conditioning is concatenated to the network input, `u = [x, e]`
+    /// (`naive-c`, `naive-d`, `film*-c`, `film*-d`; paper Fig. 2b, 2e).
+    pub fn concatenates_conditioning(&self) -> bool {
+        matches!(
+            self,
+            Architecture::NaiveC
+                | Architecture::NaiveD
+                | Architecture::FilmStarC
+                | Architecture::FilmStarD
+        )
+    }
+
+    /// Whether a FiLM layer modulates the first hidden layer from the encoded conditioning
+    /// (`film-c`, `film*-c`, `film*-d`; paper Fig. 2d, 2e).
+    pub fn has_film(&self) -> bool {
+        matches!(
+            self,
+            Architecture::FilmC | Architecture::FilmStarC | Architecture::FilmStarD
+        )
+    }
 }
 
 impl fmt::Display for Architecture {
@@ -106,7 +127,7 @@ impl FromStr for Architecture {
 /// The user conditioning: one declared range per raw dimension, and the bin count per
 /// dimension for the one-hot (`-d`) architectures.
 ///
-/// Default: max thrust-to-weight ratio in `[1.6, 4.5]` (DESIGN.md section 5) with 14 bins
+/// Default: max thrust-to-weight ratio in `[1.6, 4.5]` (docs/DESIGN.md section 5) with 14 bins
 /// (this project's choice: the paper's TWR sweep has 14 evaluation points; bin width 0.207).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -204,7 +225,7 @@ fn mlp_params(n: usize, w: usize, out: usize) -> u128 {
     n * w + w + w * w + w + w * out + out
 }
 
-/// Configuration of a policy network (two hidden layers, DESIGN.md section 2).
+/// Configuration of a policy network (two hidden layers, docs/DESIGN.md section 2).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct PolicyConfig {
@@ -221,7 +242,7 @@ pub struct PolicyConfig {
     pub hidden: usize,
     /// Hidden-layer nonlinearity. Default LeakyReLU(0.2).
     pub activation: Activation,
-    /// Initial value of every entry of the learned log-std. Default -0.5 (DESIGN.md section 6).
+    /// Initial value of every entry of the learned log-std. Default -0.5 (docs/DESIGN.md section 6).
     pub log_std_init: f32,
     /// FiLM generator (FiLM architectures only). Default linear.
     pub film_generator: GeneratorConfig,
@@ -420,6 +441,26 @@ impl ValueConfig {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// The wiring of paper Fig. 2, one row per architecture: (concatenates, FiLM, uses).
+    #[test]
+    fn architecture_facts_follow_the_paper_figure() {
+        use Architecture::*;
+        let table = [
+            (Fixed, false, false, false),
+            (NaiveC, true, false, true),
+            (NaiveD, true, false, true),
+            (MultiheadD, false, false, true),
+            (FilmC, false, true, true),
+            (FilmStarC, true, true, true),
+            (FilmStarD, true, true, true),
+        ];
+        for (a, concat, film, uses) in table {
+            assert_eq!(a.concatenates_conditioning(), concat, "{a}");
+            assert_eq!(a.has_film(), film, "{a}");
+            assert_eq!(a.uses_conditioning(), uses, "{a}");
+        }
+    }
 
     #[test]
     fn names_round_trip() {

@@ -7,6 +7,12 @@
 //! equations of the candle forward (see [`crate::arch`]), in `f32`; results agree with candle
 //! within `1e-5` (the `deploy_equivalence` property test), differences coming only from the
 //! summation order inside dot products.
+//!
+//! What is free of dependencies is the forward ([`DeployPolicy::act`]); getting the weights in is
+//! not: [`DeployPolicy::load`] reads the file with [`Policy::load`] (candle and safetensors), and
+//! [`DeployPolicy::from_policy`] copies them out of candle tensors. A robot that cannot link
+//! candle can read the documented tensors with its own loader (`policies/tools/reference_forward.py`
+//! is one in pure Python).
 
 use std::path::Path;
 
@@ -99,17 +105,8 @@ impl DeployPolicy {
         let arch = cfg.architecture;
         let (n, w, a) = (cfg.obs_dim, cfg.hidden, cfg.action_dim);
         let c = cfg.encoded_cond_dim();
-        let concat_cond = matches!(
-            arch,
-            Architecture::NaiveC
-                | Architecture::NaiveD
-                | Architecture::FilmStarC
-                | Architecture::FilmStarD
-        );
-        let film = if matches!(
-            arch,
-            Architecture::FilmC | Architecture::FilmStarC | Architecture::FilmStarD
-        ) {
+        let concat_cond = arch.concatenates_conditioning();
+        let film = if arch.has_film() {
             let mut hidden = Vec::new();
             let mut activation = Activation::Identity;
             if let film::GeneratorConfig::Mlp {

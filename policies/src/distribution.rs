@@ -1,4 +1,6 @@
-//! The diagonal Gaussian action distribution with a state-independent log-std.
+//! The diagonal Gaussian action distribution with a state-independent log-std, and the
+//! workspace's one log-density and entropy of it (used by [`DiagGaussian`] and by the PPO
+//! learner in `rl`, on tensors and on plain slices).
 
 use candle_core::{Result, Tensor};
 use rand::Rng;
@@ -6,6 +8,51 @@ use rand_distr::StandardNormal;
 
 /// `ln(2 pi)`.
 pub const LN_2PI: f64 = 1.837_877_066_409_345_5;
+
+/// `0.5 ln(2 pi)`.
+pub const HALF_LN_2PI: f64 = 0.918_938_533_204_672_7;
+
+/// Log-density of a diagonal Gaussian, summed over action dimensions:
+/// `ln p(a) = -0.5 sum_j ((a_j - mu_j) / sigma_j)^2 - sum_j ln sigma_j - 0.5 D ln(2 pi)`
+/// (differentiable in `mean` and `log_std`).
+///
+/// # Shapes
+/// `actions: (b, d)`, `mean: (b, d)`, `log_std: (d,)` -> `(b,)`
+pub fn gaussian_log_prob(actions: &Tensor, mean: &Tensor, log_std: &Tensor) -> Result<Tensor> {
+    let d = log_std.dim(0)?;
+    let z = (actions - mean)?.broadcast_div(&log_std.exp()?)?;
+    let quad = (z.sqr()?.sum(1)? * -0.5)?;
+    quad.broadcast_sub(&(log_std.sum_all()? + d as f64 * HALF_LN_2PI)?)
+}
+
+/// Entropy of a diagonal Gaussian, `sum_j ln sigma_j + 0.5 D (1 + ln(2 pi))` (a scalar: the
+/// std is state independent).
+///
+/// # Shapes
+/// `log_std: (d,)` -> `()`
+pub fn gaussian_entropy(log_std: &Tensor) -> Result<Tensor> {
+    let d = log_std.dim(0)?;
+    log_std.sum_all()? + d as f64 * (0.5 + HALF_LN_2PI)
+}
+
+/// [`gaussian_log_prob`] of one sample on plain slices, given its standard-normal noise `z`
+/// (rollouts draw actions as `a = mu + sigma z`): `-0.5 |z|^2 - sum ln sigma - 0.5 D ln(2 pi)`.
+///
+/// # Shapes
+/// `z: (d,)`, `log_std: (d,)`
+pub fn gaussian_log_prob_from_noise(z: &[f32], log_std: &[f32]) -> f32 {
+    let quad: f32 = z.iter().map(|x| x * x).sum();
+    let ls: f32 = log_std.iter().sum();
+    -0.5 * quad - ls - z.len() as f32 * HALF_LN_2PI as f32
+}
+
+/// [`gaussian_entropy`] on a plain slice, accumulated in `f64`.
+///
+/// # Shapes
+/// `log_std: (d,)`
+pub fn gaussian_entropy_of_log_std(log_std: &[f32]) -> f64 {
+    log_std.iter().map(|&l| l as f64).sum::<f64>() + log_std.len() as f64 * (0.5 + HALF_LN_2PI)
+}
 
 /// `N(mean, diag(exp(log_std))^2)` for a batch.
 ///
@@ -26,26 +73,18 @@ impl DiagGaussian {
     }
 
     /// `log p(x) = -1/2 sum_i [((x_i - mu_i) / sigma_i)^2 + 2 log sigma_i + ln(2 pi)]`
-    /// (differentiable in `mean` and `log_std`).
+    /// (differentiable in `mean` and `log_std`; [`gaussian_log_prob`]).
     ///
     /// # Shapes
     /// `actions: (b, a)` -> `(b,)`
     pub fn log_prob(&self, actions: &Tensor) -> Result<Tensor> {
-        let a = self.log_std.dim(0)? as f64;
-        let inv_std = self.log_std.neg()?.exp()?;
-        let zsq = actions
-            .sub(&self.mean)?
-            .broadcast_mul(&inv_std)?
-            .sqr()?
-            .sum(1)?;
-        let log_det = self.log_std.sum_all()?;
-        (zsq * -0.5)?.broadcast_sub(&log_det)? - 0.5 * a * LN_2PI
+        gaussian_log_prob(actions, &self.mean, &self.log_std)
     }
 
-    /// Entropy `H = sum_i (log sigma_i + 1/2 ln(2 pi e))`, the same for every row (scalar).
+    /// Entropy `H = sum_i (log sigma_i + 1/2 ln(2 pi e))`, the same for every row (scalar;
+    /// [`gaussian_entropy`]).
     pub fn entropy(&self) -> Result<Tensor> {
-        let a = self.log_std.dim(0)? as f64;
-        self.log_std.sum_all()? + 0.5 * a * (1.0 + LN_2PI)
+        gaussian_entropy(&self.log_std)
     }
 
     /// A sample `mean + exp(log_std) * eps`, `eps ~ N(0, I)` drawn from `rng` (candle's own RNG

@@ -90,9 +90,9 @@
 //!
 //! A loader that reads the tensors by these names, applies the normalizer and encoder as in
 //! steps 1-2 and the table in step 3 reproduces the actions of [`DeployPolicy::act`] and of the
-//! candle forward up to float rounding. `tools/reference_forward.py` is such a loader in pure
+//! candle forward up to float rounding. `policies/tools/reference_forward.py` is such a loader in pure
 //! Python; run against files from the `export_reference` example it matched
-//! [`DeployPolicy::act`] to 1.11e-6 over 35 cases (all architectures; see BENCHMARKS.md).
+//! [`DeployPolicy::act`] to 1.11e-6 over 35 cases (all architectures; see `policies/BENCHMARKS.md`).
 
 pub mod arch;
 pub mod config;

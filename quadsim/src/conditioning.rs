@@ -1,5 +1,5 @@
 //! User conditioning `zeta`: maximum thrust-to-weight ratio and/or viewing yaw offset
-//! (paper Sec. III-B.2, DESIGN.md section 5).
+//! (paper Sec. III-B.2, docs/DESIGN.md section 5).
 //!
 //! Vector layout (raw physical units, `cond_dim` floats per environment):
 //!

@@ -98,7 +98,7 @@ impl TrackSource {
 pub struct RewardConfig {
     /// `lambda1`, per metre of progress. Default 1.0.
     pub progress: f64,
-    /// `lambda2`, perception reward scale. Default 0.025 (DESIGN.md s5: 0.02-0.05).
+    /// `lambda2`, perception reward scale. Default 0.025 (docs/DESIGN.md section 5: 0.02-0.05).
     pub perception: f64,
     /// `lambda3` (1/rad^4). Default -10.
     pub perception_exponent: f64,
@@ -172,7 +172,7 @@ pub enum Toggle {
 /// | gate after next (`next_next = on`) | 3 / 12 | `Center`: `c' - c`; `Corners`: `corner'_k - corner_k`, in `frame` |
 /// | previous action (`previous_action = on`) | 4 | last action, clipped to `[-1, 1]` |
 ///
-/// `obs_dim`: paper (`Center`, all off) 18; default (`Corners`, all on) 46; `Center` with all on 25;
+/// `obs_dim`: paper (`Center`, all off) 18; default (`Corners`, all on) 46; `Center` with all on 28;
 /// `Corners` with all off 27. The conditioning is *not* in the observation.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -233,7 +233,7 @@ impl ObservationConfig {
     }
 }
 
-/// How the user's TWR limit acts on the commanded thrust (paper III-B.3, DESIGN.md s5).
+/// How the user's TWR limit acts on the commanded thrust (paper III-B.3, docs/DESIGN.md section 5).
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, Default)]
 #[serde(rename_all = "snake_case")]
 pub enum ThrustLimitMode {
@@ -507,6 +507,19 @@ mod tests {
         assert_eq!(EnvConfig::default().substeps(), 20);
         assert_eq!(ObservationConfig::default().dim(), 46);
         assert_eq!(ObservationConfig::paper().dim(), 18);
+        // the other two sizes the docs give (they once said 25 for `Center` with all on)
+        let center = ObservationConfig {
+            gate: GateEncoding::Center,
+            ..ObservationConfig::default()
+        };
+        assert_eq!(center.dim(), 28);
+        let corners_all_off = ObservationConfig {
+            next_next: Toggle::Off,
+            body_rates: Toggle::Off,
+            previous_action: Toggle::Off,
+            ..ObservationConfig::default()
+        };
+        assert_eq!(corners_all_off.dim(), 27);
     }
 
     #[test]

@@ -1,4 +1,4 @@
-//! Low-level body-rate controller and control allocation (DESIGN.md section 3).
+//! Low-level body-rate controller and control allocation (docs/DESIGN.md section 3).
 //!
 //! Input: mass-normalized collective thrust `c` (m/s^2) and body-rate set-point
 //! `omega_ref` (rad/s). Run at the physics rate:

@@ -52,29 +52,6 @@ impl QuadState {
         }
     }
 
-    /// The initial state described by `params.initial` (hover motor speed if unset).
-    pub fn from_initial(params: &QuadParams) -> Self {
-        let i = &params.initial;
-        let mut q = Quaternion::new(
-            i.quaternion[0],
-            i.quaternion[1],
-            i.quaternion[2],
-            i.quaternion[3],
-        );
-        normalize(&mut q);
-        let motors = i
-            .motor_speeds
-            .map(Vector4::from)
-            .unwrap_or_else(|| Vector4::repeat(params.hover_motor_speed()));
-        Self {
-            pos_world: Vector3::from(i.position),
-            q_world_body: q,
-            vel_world: Vector3::from(i.velocity),
-            omega_body: Vector3::from(i.omega),
-            motor_speeds: motors,
-        }
-    }
-
     /// Body-frame velocity `q* ⊙ v` (m/s).
     pub fn vel_body(&self) -> Vector3<f64> {
         rotate_inv(&self.q_world_body, &self.vel_world)

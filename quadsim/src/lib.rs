@@ -22,7 +22,7 @@
 //!   `tau_prop = sum r_i x f_i + s_i kappa f_i e_z`. Classic RK4 at `physics_dt` (1 ms),
 //!   quaternion renormalized and motor speeds clamped to `[150, 2800]` rad/s after each step.
 //! * [`residual`]: body-frame polynomial residual force/torque in `v_B`, `vhor`, `mean(Omega^2)`
-//!   with configurable coefficients (default linear drag + induced lift, DESIGN.md s3).
+//!   with configurable coefficients (default linear drag + induced lift, docs/DESIGN.md section 3).
 //! * [`control`]: `tau = J K (omega_ref - omega) + omega x J omega`, `K = diag(20, 20, 41)`;
 //!   allocation `f = A^-1 [m c, tau]`, `f_i` clamped to `[0, 9]` N, `Omega_cmd = sqrt(f / c_l)`;
 //!   run at every physics step. Thrust clamped to `[0, c_max]`, rates to `(10, 10, 4)` rad/s.
@@ -64,7 +64,7 @@
 //!
 //! Other options ([`ObservationConfig`]): `gate = center` (3 + 3 instead of 12 + 12),
 //! `frame = body` (gate vectors rotated into the body frame), each optional block off.
-//! Sizes: paper ([`ObservationConfig::paper`]) 18; `center` with all blocks on 25; `corners`
+//! Sizes: paper ([`ObservationConfig::paper`]) 18; `center` with all blocks on 28; `corners`
 //! with all blocks off 27; default 46.
 //!
 //! ## Action (`action_dim` = 4)
@@ -135,8 +135,9 @@ pub use config::{
 pub use control::RateController;
 pub use dynamics::{QuadState, Quadrotor};
 pub use error::{QuadsimError, Result};
-pub use params::{InitialState, QuadParams};
+pub use params::QuadParams;
 pub use perturb::{ModelError, ObservationNoise, PlantFactors, Randomization, ResidualScale};
+pub use replay::{InitialState, ReplaySetup};
 pub use residual::ResidualCoeffs;
 pub use task::{CrashKind, EnvShared, RaceEnv, RaceEnvSnapshot, StepResult};
 pub use track::{BuiltinTrack, Crossing, Gate, GateGeom, StartPose, Track, WorldBox};

@@ -2,7 +2,7 @@
 //!
 //! Defaults are the paper's racing quadrotor (Table I: mass 0.807 kg, 36 N max thrust,
 //! TWR 4.5, inertia diag(2.5, 2.1, 4.3) g m^2) completed with the public UZH-RPG model of
-//! the same class (agile_flight `kingfisher.yaml`, flightmare), see DESIGN.md section 3.
+//! the same class (agile_flight `kingfisher.yaml`, flightmare), see docs/DESIGN.md section 3.
 //!
 //! Rotor order and spin directions (default, flightmare convention), body x forward,
 //! y left, z up:
@@ -35,38 +35,17 @@ pub const RK4_REAL_STABILITY: f64 = 2.785;
 /// decides the run time: 1e-5 s is 2,000 RK4 steps per 50 Hz policy step.
 pub const MIN_PHYSICS_DT: f64 = 1e-5;
 
-/// Initial state used by the replay tool (and by [`crate::dynamics::QuadState::from_initial`]).
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields, default)]
-pub struct InitialState {
-    /// World position `p` (m). Default origin.
-    pub position: [f64; 3],
-    /// World-from-body unit quaternion `(w, x, y, z)`; normalized on use. Default identity.
-    pub quaternion: [f64; 4],
-    /// World velocity (m/s). Default zero.
-    pub velocity: [f64; 3],
-    /// Body rates (rad/s). Default zero.
-    pub omega: [f64; 3],
-    /// Motor speeds (rad/s); `None` = hover speed `sqrt(m g / (4 c_l))`. Default `None`.
-    pub motor_speeds: Option<[f64; 4]>,
-}
-
-impl Default for InitialState {
-    fn default() -> Self {
-        Self {
-            position: [0.0; 3],
-            quaternion: [1.0, 0.0, 0.0, 0.0],
-            velocity: [0.0; 3],
-            omega: [0.0; 3],
-            motor_speeds: None,
-        }
-    }
-}
+/// The key of the replay tool's initial state, which older parameter files carry as an
+/// `[initial]` table (now [`crate::replay::InitialState`]).
+const MOVED_INITIAL: &str = "initial";
 
 /// Physical parameters of the quadrotor and its low-level controller.
 ///
 /// Every field has a default (the paper's platform); a TOML file may override any subset.
-/// Unknown fields are rejected.
+/// Unknown fields are rejected, except `initial`: the replay tool's initial state lived here
+/// before it moved to [`crate::replay::InitialState`]; a parameter, env or run-folder file
+/// that still has an `[initial]` table loads, the table is ignored (the environment never
+/// read it), and `quadsim-replay` reads it through [`crate::replay::ReplaySetup`].
 ///
 /// ```
 /// let p = quadsim::QuadParams::from_toml_str("mass = 1.0").unwrap();
@@ -75,7 +54,7 @@ impl Default for InitialState {
 /// assert!(quadsim::QuadParams::from_toml_str("mas = 1.0").is_err());
 /// ```
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields, default)]
+#[serde(deny_unknown_fields, default, remote = "Self")]
 pub struct QuadParams {
     /// Mass `m` (kg). Default 0.807 (paper Table I).
     pub mass: f64,
@@ -84,12 +63,12 @@ pub struct QuadParams {
     /// Gravity magnitude `g` (m/s^2), acting along world -z. Default 9.81.
     pub gravity: f64,
     /// Rotor positions `r_P,i` in the body frame (m), order in the module docs.
-    /// Default (+-0.0775, +-0.10, 0) "cross" (DESIGN.md s3).
+    /// Default (+-0.0775, +-0.10, 0) "cross" (docs/DESIGN.md section 3).
     pub rotor_positions: [[f64; 3]; 4],
     /// Yaw reaction torque sign of each rotor (+1 or -1). Default (+1, +1, -1, -1).
     pub rotor_yaw_signs: [f64; 4],
     /// Thrust coefficient `c_l` (N/(rad/s)^2): `f_i = c_l Omega_i^2`.
-    /// Default 1.148e-6 = 36 N / (4 * 2800^2) (DESIGN.md s3).
+    /// Default 1.148e-6 = 36 N / (4 * 2800^2) (docs/DESIGN.md section 3).
     pub thrust_coeff: f64,
     /// Yaw torque per newton of thrust `kappa` (m): `c_d = kappa c_l`. Default 0.022.
     pub kappa: f64,
@@ -101,7 +80,7 @@ pub struct QuadParams {
     /// Maximum motor speed (rad/s). Default 2800.
     pub motor_omega_max: f64,
     /// Per-motor thrust clamp of the allocation (N), `[0, motor_thrust_max]`. Default 9.0
-    /// (= c_l 2800^2; DESIGN.md s3).
+    /// (= c_l 2800^2; docs/DESIGN.md section 3).
     pub motor_thrust_max: f64,
     /// Body-rate limits of the action range (rad/s), roll, pitch, yaw. Default (10, 10, 4).
     pub body_rate_max: [f64; 3],
@@ -109,8 +88,22 @@ pub struct QuadParams {
     pub rate_gains: [f64; 3],
     /// Gray-box residual aerodynamics coefficients. Default: linear body drag + induced lift.
     pub residual: ResidualCoeffs,
-    /// Initial state for the replay tool. Default: at rest at the origin, hover motor speed.
-    pub initial: InitialState,
+}
+
+impl<'de> Deserialize<'de> for QuadParams {
+    /// The derived reader (unknown fields refused) after dropping a legacy `initial` table
+    /// (see the type docs).
+    fn deserialize<D: serde::Deserializer<'de>>(d: D) -> std::result::Result<Self, D::Error> {
+        let mut table = toml::Table::deserialize(d)?;
+        table.remove(MOVED_INITIAL);
+        QuadParams::deserialize(toml::Value::Table(table)).map_err(serde::de::Error::custom)
+    }
+}
+
+impl Serialize for QuadParams {
+    fn serialize<S: serde::Serializer>(&self, s: S) -> std::result::Result<S::Ok, S::Error> {
+        QuadParams::serialize(self, s)
+    }
 }
 
 impl Default for QuadParams {
@@ -136,7 +129,6 @@ impl Default for QuadParams {
             body_rate_max: [10.0, 10.0, 4.0],
             rate_gains: [20.0, 20.0, 41.0],
             residual: ResidualCoeffs::default(),
-            initial: InitialState::default(),
         }
     }
 }
@@ -303,39 +295,13 @@ impl QuadParams {
             ));
         }
         // allocation must be invertible: checked by building it
-        allocation_matrix(self)
-            .try_inverse()
-            .ok_or_else(|| {
-                invalid(
-                    "rotor_positions",
-                    "rotor layout gives a singular allocation matrix",
-                )
-            })?;
+        allocation_matrix(self).try_inverse().ok_or_else(|| {
+            invalid(
+                "rotor_positions",
+                "rotor layout gives a singular allocation matrix",
+            )
+        })?;
         self.residual.validate()?;
-        let init = &self.initial;
-        check_finite_slice("initial.position", &init.position)?;
-        check_finite_slice("initial.quaternion", &init.quaternion)?;
-        let qn: f64 = init.quaternion.iter().map(|x| x * x).sum::<f64>().sqrt();
-        if qn < 1e-9 {
-            return Err(invalid("initial.quaternion", "must not be zero"));
-        }
-        check_finite_slice("initial.velocity", &init.velocity)?;
-        check_finite_slice("initial.omega", &init.omega)?;
-        if let Some(m) = init.motor_speeds {
-            for (i, w) in m.iter().enumerate() {
-                let f = format!("initial.motor_speeds[{i}]");
-                check_finite(&f, *w)?;
-                if *w < self.motor_omega_min || *w > self.motor_omega_max {
-                    return Err(invalid(
-                        f,
-                        format!(
-                            "must be in [{}, {}], got {w}",
-                            self.motor_omega_min, self.motor_omega_max
-                        ),
-                    ));
-                }
-            }
-        }
         Ok(())
     }
 }
@@ -386,16 +352,25 @@ mod tests {
                 "rotor_yaw_signs[3]",
             ),
             ("motor_thrust_max = 1.0", "motor_thrust_max"),
-            (
-                "[initial]\nquaternion = [0.0, 0.0, 0.0, 0.0]",
-                "initial.quaternion",
-            ),
         ];
         for (src, field) in cases {
             let e = QuadParams::from_toml_str(src).unwrap_err();
             assert!(e.to_string().contains(field), "{src}: {e}");
         }
         let e = QuadParams::from_toml_str("masss = 1.0").unwrap_err();
+        assert!(e.to_string().contains("masss"), "{e}");
+    }
+
+    /// The replay tool's `[initial]` table moved to `quadsim::replay`; parameter files that
+    /// still carry it load (the table is ignored), other unknown fields are still refused.
+    #[test]
+    fn legacy_initial_table_is_ignored() {
+        let p = QuadParams::from_toml_str("mass = 1.0\n[initial]\nvelocity = [1.0, 0.0, 0.0]\n")
+            .unwrap();
+        assert_eq!(p.mass, 1.0);
+        assert!(!toml::to_string(&p).unwrap().contains("initial"));
+        let e = QuadParams::from_toml_str("masss = 1.0\n[initial]\nvelocity = [1.0, 0.0, 0.0]\n")
+            .unwrap_err();
         assert!(e.to_string().contains("masss"), "{e}");
     }
 

@@ -14,12 +14,158 @@
 //! is the initial state, the state at `t_k+1` results from holding row `k`'s command, so the
 //! last row's command is never applied. Each interval is integrated in `ceil(dt_k / dt)`
 //! equal RK4 steps no longer than `dt`.
+//!
+//! The replay's setup ([`ReplaySetup`]) is a [`QuadParams`] TOML file with an optional
+//! `[initial]` table ([`InitialState`]); the command line lives in the `quadsim-replay`
+//! binary of the `examples` crate, so this library needs no CLI dependency.
 
 use crate::dynamics::{QuadState, Quadrotor};
-use crate::error::{QuadsimError, Result};
-use nalgebra::{Vector3, Vector4};
+use crate::error::{check_finite, check_finite_slice, invalid, QuadsimError, Result};
+use crate::math::normalize;
+use crate::params::QuadParams;
+use nalgebra::{Quaternion, Vector3, Vector4};
 use serde::{Deserialize, Serialize};
 use std::io::{Read, Write};
+use std::path::Path;
+
+/// Initial state of a replay: the `[initial]` table of a replay setup file.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct InitialState {
+    /// World position `p` (m). Default origin.
+    pub position: [f64; 3],
+    /// World-from-body unit quaternion `(w, x, y, z)`; normalized on use. Default identity.
+    pub quaternion: [f64; 4],
+    /// World velocity (m/s). Default zero.
+    pub velocity: [f64; 3],
+    /// Body rates (rad/s). Default zero.
+    pub omega: [f64; 3],
+    /// Motor speeds (rad/s); `None` = hover speed `sqrt(m g / (4 c_l))`. Default `None`.
+    pub motor_speeds: Option<[f64; 4]>,
+}
+
+impl Default for InitialState {
+    fn default() -> Self {
+        Self {
+            position: [0.0; 3],
+            quaternion: [1.0, 0.0, 0.0, 0.0],
+            velocity: [0.0; 3],
+            omega: [0.0; 3],
+            motor_speeds: None,
+        }
+    }
+}
+
+impl InitialState {
+    /// Rejects a non-finite value, a zero quaternion or motor speeds outside the motor range
+    /// of `params`, naming the field (`initial.quaternion`, `initial.motor_speeds[2]`, ...).
+    pub fn validate(&self, params: &QuadParams) -> Result<()> {
+        check_finite_slice("initial.position", &self.position)?;
+        check_finite_slice("initial.quaternion", &self.quaternion)?;
+        let qn: f64 = self.quaternion.iter().map(|x| x * x).sum::<f64>().sqrt();
+        if qn < 1e-9 {
+            return Err(invalid("initial.quaternion", "must not be zero"));
+        }
+        check_finite_slice("initial.velocity", &self.velocity)?;
+        check_finite_slice("initial.omega", &self.omega)?;
+        if let Some(m) = self.motor_speeds {
+            for (i, w) in m.iter().enumerate() {
+                let f = format!("initial.motor_speeds[{i}]");
+                check_finite(&f, *w)?;
+                if *w < params.motor_omega_min || *w > params.motor_omega_max {
+                    return Err(invalid(
+                        f,
+                        format!(
+                            "must be in [{}, {}], got {w}",
+                            params.motor_omega_min, params.motor_omega_max
+                        ),
+                    ));
+                }
+            }
+        }
+        Ok(())
+    }
+
+    /// The state this describes for the vehicle `params` (quaternion normalized, hover motor
+    /// speed if `motor_speeds` is unset).
+    pub fn to_state(&self, params: &QuadParams) -> QuadState {
+        let mut q = Quaternion::new(
+            self.quaternion[0],
+            self.quaternion[1],
+            self.quaternion[2],
+            self.quaternion[3],
+        );
+        normalize(&mut q);
+        let motors = self
+            .motor_speeds
+            .map(Vector4::from)
+            .unwrap_or_else(|| Vector4::repeat(params.hover_motor_speed()));
+        QuadState {
+            pos_world: Vector3::from(self.position),
+            q_world_body: q,
+            vel_world: Vector3::from(self.velocity),
+            omega_body: Vector3::from(self.omega),
+            motor_speeds: motors,
+        }
+    }
+}
+
+/// The `[initial]` table of a setup file; every other key belongs to [`QuadParams`].
+#[derive(Deserialize)]
+struct InitialTable {
+    #[serde(default)]
+    initial: InitialState,
+}
+
+/// What a replay starts from: the vehicle and its initial state, read from one TOML file
+/// (the [`QuadParams`] fields, plus an optional `[initial]` table).
+///
+/// ```
+/// use quadsim::replay::ReplaySetup;
+/// let s = ReplaySetup::from_toml_str("mass = 1.0\n[initial]\nposition = [0.0, 0.0, 2.0]\n")
+///     .unwrap();
+/// assert_eq!(s.params.mass, 1.0);
+/// assert_eq!(s.initial_state().pos_world.z, 2.0);
+/// let e = ReplaySetup::from_toml_str("[initial]\nquaternion = [0.0, 0.0, 0.0, 0.0]\n");
+/// assert!(e.unwrap_err().to_string().contains("initial.quaternion"));
+/// ```
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct ReplaySetup {
+    /// The vehicle. Default: the paper's platform.
+    pub params: QuadParams,
+    /// The initial state. Default: at rest at the origin, hover motor speed.
+    pub initial: InitialState,
+}
+
+impl ReplaySetup {
+    /// Parses and validates a setup.
+    pub fn from_toml_str(s: &str) -> Result<Self> {
+        Self::parse(s, None)
+    }
+
+    /// Reads and validates a setup file.
+    pub fn from_toml_file(path: impl AsRef<Path>) -> Result<Self> {
+        let path = path.as_ref();
+        let s = crate::error::read_file(path)?;
+        Self::parse(&s, Some(path))
+    }
+
+    fn parse(s: &str, path: Option<&Path>) -> Result<Self> {
+        let params: QuadParams = crate::error::from_toml(s, path.map(Path::to_path_buf))?;
+        params.validate()?;
+        let t: InitialTable = crate::error::from_toml(s, path.map(Path::to_path_buf))?;
+        t.initial.validate(&params)?;
+        Ok(Self {
+            params,
+            initial: t.initial,
+        })
+    }
+
+    /// The initial state ([`InitialState::to_state`]).
+    pub fn initial_state(&self) -> QuadState {
+        self.initial.to_state(&self.params)
+    }
+}
 
 /// What the command columns mean.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, Default)]

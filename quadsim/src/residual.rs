@@ -1,4 +1,4 @@
-//! Gray-box polynomial residual aerodynamics (DESIGN.md section 3).
+//! Gray-box polynomial residual aerodynamics (docs/DESIGN.md section 3).
 //!
 //! The residual force and torque act in the body frame and are polynomials in the body
 //! velocity `v_B = (vx, vy, vz)` (m/s), `vhor = sqrt(vx^2 + vy^2)` and
@@ -16,7 +16,7 @@
 //!
 //! All zero = no residual. The defaults are linear drag `-(0.26 vx, 0.28 vy, 0.42 vz)` N
 //! and induced lift `+0.01 vhor^2` N on body z; zero torque. No published coefficients exist
-//! for this 0.8 kg platform (DESIGN.md s3).
+//! for this 0.8 kg platform (docs/DESIGN.md section 3).
 
 use crate::error::{check_finite_slice, Result};
 use nalgebra::Vector3;

@@ -3,7 +3,7 @@
 //! A gate has a center (m, world), a heading yaw (deg, about world +z) and a square opening
 //! (m). Its local x axis `n = (cos yaw, sin yaw, 0)` is the pass direction; local y is
 //! `(-sin yaw, cos yaw, 0)`, local z is world z. The frame rim around the opening is
-//! `rim` wide (default 0.275 m). DESIGN.md section 4:
+//! `rim` wide (default 0.275 m). docs/DESIGN.md section 4:
 //!
 //! * **pass**: the segment between two consecutive physics positions crosses the gate plane in
 //!   `+x` with the in-plane `l_inf` distance to the center below `opening / 2`;
@@ -139,7 +139,7 @@ impl WorldBox {
     }
 }
 
-/// The three tracks of the paper, built in (DESIGN.md section 4).
+/// The three tracks of the paper, built in (docs/DESIGN.md section 4).
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum BuiltinTrack {
@@ -175,7 +175,7 @@ impl Track {
         }
     }
 
-    /// Split-S (DESIGN.md s4): start (-5.0, 4.7, 0.61) yaw -45 deg, box
+    /// Split-S (docs/DESIGN.md section 4): start (-5.0, 4.7, 0.61) yaw -45 deg, box
     /// x [-10, 14], y [-8, 9], z [0.05, 6] m.
     pub fn split_s() -> Self {
         let g = [
@@ -201,7 +201,7 @@ impl Track {
         }
     }
 
-    /// Square (DESIGN.md s4, this project's own layout): corners of a 10 m square at
+    /// Square (docs/DESIGN.md section 4, this project's own layout): corners of a 10 m square at
     /// z = 2 m, counter-clockwise. Start (0, -6.5, 0.5) yaw 0; box x, y [-10, 10], z [0.05, 6].
     pub fn square() -> Self {
         let g = [
@@ -224,7 +224,7 @@ impl Track {
         }
     }
 
-    /// Figure-8 (DESIGN.md s4, this project's own layout): 6 gates at z = 2 m, right loop
+    /// Figure-8 (docs/DESIGN.md section 4, this project's own layout): 6 gates at z = 2 m, right loop
     /// counter-clockwise, left loop clockwise. Start (0, -4.5, 0.5) yaw 0; box
     /// x [-12, 12], y [-8, 8], z [0.05, 6].
     pub fn figure8() -> Self {

@@ -6,7 +6,6 @@ use nalgebra::Vector3;
 use proptest::prelude::*;
 use quadsim::replay::{parse_commands, replay, ReplayMode, MAX_REPLAY_STEPS};
 use quadsim::*;
-use std::process::Command;
 
 fn hover_csv(w: f64, t_end: f64) -> String {
     format!("t,omega1,omega2,omega3,omega4\n0,{w},{w},{w},{w}\n{t_end},{w},{w},{w},{w}\n")
@@ -37,7 +36,7 @@ fn replay_refuses_an_unstable_step_and_is_accurate_below_the_bound() {
     .expect("csv");
     let e = replay(
         &quad,
-        QuadState::from_initial(&p),
+        InitialState::default().to_state(&p),
         &rows,
         ReplayMode::Motors,
         0.1,
@@ -47,7 +46,7 @@ fn replay_refuses_an_unstable_step_and_is_accurate_below_the_bound() {
     assert!(e.contains("dt") && e.contains("too large"), "{e}");
     let ok = replay(
         &quad,
-        QuadState::from_initial(&p),
+        InitialState::default().to_state(&p),
         &rows,
         ReplayMode::Motors,
         0.99 * p.max_stable_dt(),
@@ -101,7 +100,7 @@ fn replay_time_gap_beyond_the_step_budget_is_refused_naming_the_line() {
     let rows = parse_commands(src.as_bytes(), ReplayMode::Motors).expect("csv");
     let e = replay(
         &quad,
-        QuadState::from_initial(&p),
+        InitialState::default().to_state(&p),
         &rows,
         ReplayMode::Motors,
         1e-3,
@@ -118,8 +117,10 @@ fn replay_time_gap_beyond_the_step_budget_is_refused_naming_the_line() {
 /// velocity of 1e200 m/s overflows the quadratic drag terms.
 #[test]
 fn non_finite_state_is_an_error_naming_the_row() {
-    let p =
-        QuadParams::from_toml_str("[initial]\nvelocity = [1e200, 1e200, 0.0]\n").expect("params");
+    let setup =
+        quadsim::replay::ReplaySetup::from_toml_str("[initial]\nvelocity = [1e200, 1e200, 0.0]\n")
+            .expect("setup");
+    let p = setup.params.clone();
     let quad = Quadrotor::new(p.clone()).expect("model");
     let rows = parse_commands(
         hover_csv(p.hover_motor_speed(), 0.01).as_bytes(),
@@ -128,7 +129,7 @@ fn non_finite_state_is_an_error_naming_the_row() {
     .expect("csv");
     let e = replay(
         &quad,
-        QuadState::from_initial(&p),
+        setup.initial_state(),
         &rows,
         ReplayMode::Motors,
         1e-3,
@@ -138,48 +139,11 @@ fn non_finite_state_is_an_error_naming_the_row() {
     assert!(e.contains("non-finite") && e.contains("line 3"), "{e}");
 }
 
-/// `--output` equal to `--input` overwrote the input. It is refused and the input is intact;
-/// `--dt 0.1` exits non-zero with the bound.
-#[test]
-fn replay_binary_refuses_output_equal_to_input_and_unstable_dt() {
-    let dir = tempfile::tempdir().expect("temp dir");
-    let input = dir.path().join("cmds.csv");
-    let text = hover_csv(QuadParams::default().hover_motor_speed(), 0.1);
-    std::fs::write(&input, &text).expect("write");
-    let exe = env!("CARGO_BIN_EXE_quadsim-replay");
-    let same = dir.path().join(".").join("cmds.csv");
-    let st = Command::new(exe)
-        .args([
-            "--input",
-            input.to_str().unwrap(),
-            "--output",
-            same.to_str().unwrap(),
-        ])
-        .output()
-        .expect("run");
-    assert!(!st.status.success());
-    assert!(String::from_utf8_lossy(&st.stderr).contains("is the input file"));
-    assert_eq!(std::fs::read_to_string(&input).expect("read"), text);
-    let out = dir.path().join("states.csv");
-    let st = Command::new(exe)
-        .args([
-            "--input",
-            input.to_str().unwrap(),
-            "--output",
-            out.to_str().unwrap(),
-            "--dt",
-            "0.1",
-        ])
-        .output()
-        .expect("run");
-    assert!(!st.status.success());
-    assert!(String::from_utf8_lossy(&st.stderr).contains("too large"));
-    assert!(!out.exists(), "nothing is written on failure");
-}
-
-/// Every numeric field of the parameters, one at a time, as an arbitrary float.
-fn params_with(field: usize, x: f64) -> QuadParams {
-    let mut p = QuadParams::default();
+/// Every numeric field of the replay setup (parameters and initial state), one at a time, as
+/// an arbitrary float.
+fn setup_with(field: usize, x: f64) -> quadsim::replay::ReplaySetup {
+    let mut s = quadsim::replay::ReplaySetup::default();
+    let p = &mut s.params;
     match field {
         0 => p.mass = x,
         1 => p.inertia[0] = x,
@@ -196,10 +160,10 @@ fn params_with(field: usize, x: f64) -> QuadParams {
         12 => p.residual.fx[1] = x,
         13 => p.residual.fz[7] = x,
         14 => p.residual.tz[0] = x,
-        15 => p.initial.velocity[0] = x,
-        _ => p.initial.omega[2] = x,
+        15 => s.initial.velocity[0] = x,
+        _ => s.initial.omega[2] = x,
     }
-    p
+    s
 }
 
 fn any_f64() -> impl Strategy<Value = f64> {
@@ -221,14 +185,19 @@ proptest! {
     /// non-finite state.
     #[test]
     fn wrong_params_are_refused_or_integrate_finitely(field in 0usize..17, x in any_f64()) {
-        let p = params_with(field, x);
-        let text = toml::to_string(&p).expect("toml");
-        let parsed = QuadParams::from_toml_str(&text);
-        prop_assert_eq!(parsed.is_ok(), p.validate().is_ok());
-        if let Ok(quad) = Quadrotor::new(p.clone()) {
+        let setup = setup_with(field, x);
+        let p = &setup.params;
+        let text = format!(
+            "{}\n[initial]\n{}",
+            toml::to_string(p).expect("toml"),
+            toml::to_string(&setup.initial).expect("toml")
+        );
+        let parsed = quadsim::replay::ReplaySetup::from_toml_str(&text);
+        prop_assert_eq!(parsed.is_ok(), p.validate().is_ok() && setup.initial.validate(p).is_ok());
+        if let (Ok(quad), Ok(_)) = (Quadrotor::new(p.clone()), setup.initial.validate(p)) {
             let rows = parse_commands("t,thrust,wx,wy,wz\n0,9.81,1,0,0\n0.2,9.81,0,0,0\n".as_bytes(), ReplayMode::Ctbr)
                 .expect("csv");
-            if let Ok(states) = replay(&quad, QuadState::from_initial(&p), &rows, ReplayMode::Ctbr, p.max_stable_dt()) {
+            if let Ok(states) = replay(&quad, setup.initial_state(), &rows, ReplayMode::Ctbr, p.max_stable_dt()) {
                 prop_assert!(states.iter().all(|(_, s)| s.is_finite()));
             }
         }
@@ -251,7 +220,7 @@ proptest! {
         let p = QuadParams::default();
         let quad = Quadrotor::new(p.clone()).expect("model");
         if let Ok(cmds) = parse_commands(src.as_bytes(), mode) {
-            if let Ok(states) = replay(&quad, QuadState::from_initial(&p), &cmds, mode, 1e-3) {
+            if let Ok(states) = replay(&quad, InitialState::default().to_state(&p), &cmds, mode, 1e-3) {
                 prop_assert!(states.iter().all(|(_, s)| s.is_finite()));
                 prop_assert_eq!(states.len(), cmds.len());
             }

@@ -5,7 +5,6 @@ use nalgebra::{Vector3, Vector4};
 use proptest::prelude::*;
 use quadsim::replay::{parse_commands, replay, ReplayMode};
 use quadsim::*;
-use std::process::Command;
 
 fn csv_line_of(src: &str, mode: ReplayMode) -> u64 {
     match parse_commands(src.as_bytes(), mode) {
@@ -72,7 +71,7 @@ fn hover_replay_stays_put_and_ctbr_matches_the_closed_loop() {
     let rows = parse_commands(src.as_bytes(), ReplayMode::Motors).unwrap();
     let out = replay(
         &quad,
-        QuadState::from_initial(&p),
+        InitialState::default().to_state(&p),
         &rows,
         ReplayMode::Motors,
         1e-3,
@@ -87,13 +86,13 @@ fn hover_replay_stays_put_and_ctbr_matches_the_closed_loop() {
     let rows = parse_commands(src.as_bytes(), ReplayMode::Ctbr).unwrap();
     let out = replay(
         &quad,
-        QuadState::from_initial(&p),
+        InitialState::default().to_state(&p),
         &rows,
         ReplayMode::Ctbr,
         1e-3,
     )
     .unwrap();
-    let mut s = QuadState::from_initial(&p);
+    let mut s = InitialState::default().to_state(&p);
     for _ in 0..300 {
         quad.step_ctbr(&mut s, 12.0, &Vector3::new(2.0, 0.0, 0.0), 1e-3);
     }
@@ -105,90 +104,17 @@ fn hover_replay_stays_put_and_ctbr_matches_the_closed_loop() {
     let rows = parse_commands(src.as_bytes(), ReplayMode::Motors).unwrap();
     let out = replay(
         &quad,
-        QuadState::from_initial(&p),
+        InitialState::default().to_state(&p),
         &rows,
         ReplayMode::Motors,
         1e-3,
     )
     .unwrap();
-    let mut s = QuadState::from_initial(&p);
+    let mut s = InitialState::default().to_state(&p);
     for _ in 0..11 {
         quad.step(&mut s, &Vector4::repeat(w), 0.0105 / 11.0);
     }
     assert_eq!(out[1].1, s);
-}
-
-#[test]
-fn replay_binary_end_to_end() {
-    let dir = tempfile::tempdir().unwrap();
-    let input = dir.path().join("cmds.csv");
-    let output = dir.path().join("states.csv");
-    let params = dir.path().join("p.toml");
-    std::fs::write(
-        &params,
-        "[initial]\nposition = [0.0, 0.0, 10.0]\nmotor_speeds = [150.0, 150.0, 150.0, 150.0]\n",
-    )
-    .unwrap();
-    std::fs::write(&input, "t,omega1,omega2,omega3,omega4\n0,150,150,150,150\n0.1,150,150,150,150\n0.2,150,150,150,150\n").unwrap();
-    let exe = env!("CARGO_BIN_EXE_quadsim-replay");
-    let st = Command::new(exe)
-        .args([
-            "--params",
-            params.to_str().unwrap(),
-            "--input",
-            input.to_str().unwrap(),
-            "--output",
-            output.to_str().unwrap(),
-        ])
-        .output()
-        .unwrap();
-    assert!(
-        st.status.success(),
-        "{}",
-        String::from_utf8_lossy(&st.stderr)
-    );
-    let text = std::fs::read_to_string(&output).unwrap();
-    let lines: Vec<&str> = text.lines().collect();
-    assert_eq!(
-        lines[0],
-        "t,px,py,pz,qw,qx,qy,qz,vx,vy,vz,wx,wy,wz,o1,o2,o3,o4"
-    );
-    assert_eq!(lines.len(), 4);
-    let z: f64 = lines[3].split(',').nth(3).unwrap().parse().unwrap();
-    assert!(z < 10.0 && z > 9.7, "fell to {z}");
-    // malformed input: non-zero exit, message names the line
-    std::fs::write(
-        &input,
-        "t,omega1,omega2,omega3,omega4\n0,150,150,150,150\n0.1,150,oops,150,150\n",
-    )
-    .unwrap();
-    let st = Command::new(exe)
-        .args([
-            "--input",
-            input.to_str().unwrap(),
-            "--output",
-            output.to_str().unwrap(),
-        ])
-        .output()
-        .unwrap();
-    assert!(!st.status.success());
-    let err = String::from_utf8_lossy(&st.stderr);
-    assert!(err.contains("line 3"), "{err}");
-    // bad params file
-    std::fs::write(&params, "mass = -2.0\n").unwrap();
-    let st = Command::new(exe)
-        .args([
-            "--params",
-            params.to_str().unwrap(),
-            "--input",
-            input.to_str().unwrap(),
-            "--output",
-            output.to_str().unwrap(),
-        ])
-        .output()
-        .unwrap();
-    assert!(!st.status.success());
-    assert!(String::from_utf8_lossy(&st.stderr).contains("mass"));
 }
 
 #[test]

@@ -52,7 +52,7 @@ impl LrSchedule {
 
 /// PPO configuration (Schulman et al. 2017, clipped surrogate objective).
 ///
-/// Defaults are the starting points of DESIGN.md section 6 (UZH racing code: n_steps 250 per env,
+/// Defaults are the starting points of docs/DESIGN.md section 6 (UZH racing code: n_steps 250 per env,
 /// 10 epochs, lr 3e-4 annealed, gamma 0.99, GAE 0.95, clip 0.2, max_grad_norm 0.5, observation
 /// normalization). The rollout batch is `n_steps * num_envs` samples, split into
 /// `num_minibatches` equal minibatches per epoch.

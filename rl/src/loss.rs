@@ -2,38 +2,11 @@
 
 use candle_core::{Result, Tensor};
 
-/// `0.5 ln(2 pi)`.
-pub const HALF_LN_2PI: f64 = 0.918_938_533_204_672_7;
-
-/// Log-density of a diagonal Gaussian, summed over action dimensions:
-/// `ln p(a) = -0.5 sum_j ((a_j - mu_j) / sigma_j)^2 - sum_j ln sigma_j - 0.5 D ln(2 pi)`.
-///
-/// # Shapes
-/// `actions: (b, d)`, `mean: (b, d)`, `log_std: (d,)` -> `(b,)`
-pub fn gaussian_log_prob(actions: &Tensor, mean: &Tensor, log_std: &Tensor) -> Result<Tensor> {
-    let d = log_std.dim(0)?;
-    let z = (actions - mean)?.broadcast_div(&log_std.exp()?)?;
-    let quad = (z.sqr()?.sum(1)? * -0.5)?;
-    quad.broadcast_sub(&(log_std.sum_all()? + d as f64 * HALF_LN_2PI)?)
-}
-
-/// Entropy of a diagonal Gaussian, `sum_j ln sigma_j + 0.5 D (1 + ln(2 pi))` (a scalar: the
-/// std is state independent).
-///
-/// # Shapes
-/// `log_std: (d,)` -> `()`
-pub fn gaussian_entropy(log_std: &Tensor) -> Result<Tensor> {
-    let d = log_std.dim(0)?;
-    log_std.sum_all()? + d as f64 * (0.5 + HALF_LN_2PI)
-}
-
-/// Log-density of one sample on plain slices (used during rollouts, where actions are drawn as
-/// `a = mu + sigma z`): `-0.5 |z|^2 - sum ln sigma - 0.5 D ln(2 pi)`.
-pub fn gaussian_log_prob_from_noise(z: &[f32], log_std: &[f32]) -> f32 {
-    let quad: f32 = z.iter().map(|x| x * x).sum();
-    let ls: f32 = log_std.iter().sum();
-    -0.5 * quad - ls - z.len() as f32 * HALF_LN_2PI as f32
-}
+/// The Gaussian log-density and entropy live in one place, [`policies::distribution`];
+/// re-exported here beside the other loss terms.
+pub use policies::distribution::{
+    gaussian_entropy, gaussian_log_prob, gaussian_log_prob_from_noise, HALF_LN_2PI,
+};
 
 /// PPO's clipped surrogate loss (to be minimized):
 /// `L = -mean_i min(r_i A_i, clip(r_i, 1 - eps, 1 + eps) A_i)` with `r_i = exp(logp_i - old_logp_i)`.

@@ -11,7 +11,7 @@ use rand_chacha::ChaCha8Rng;
 /// Hidden-layer nonlinearity.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum Activation {
-    /// `tanh(x)` (scalar libm in candle without MKL: slow for large layers, DESIGN.md s7).
+    /// `tanh(x)` (scalar libm in candle without MKL: slow for large layers, docs/DESIGN.md section 7).
     Tanh,
     /// `max(x, 0)`.
     Relu,

@@ -781,8 +781,7 @@ impl<P: ConditionedPolicy, V: ValueFunction> Trainer<P, V> {
         }
         fb.store_moments(nets, &mut self.opt.m, &mut self.opt.v);
         let ls = &nets.policy.params()[log_std_range];
-        m.entropy = ls.iter().map(|&l| l as f64).sum::<f64>()
-            + ls.len() as f64 * (0.5 + crate::loss::HALF_LN_2PI);
+        m.entropy = policies::distribution::gaussian_entropy_of_log_std(ls);
         m.action_std = ls.iter().map(|l| l.exp() as f64).sum::<f64>() / ls.len().max(1) as f64;
         self.buf = buf;
         self.flat = fb;

@@ -48,8 +48,8 @@ fn env_toml_with_another_conditioning_size_is_refused() {
     );
 }
 
-/// An inference error was turned into a zero action (a hover-ish command) and the flight went
-/// on as if the policy had flown it. It is the flight's error now.
+/// An inference error was turned into a zero action (half thrust, 22.3 m/s^2 = 2.3 g, and zero
+/// body rates: a climb, not a hover) and the flight went on as if the policy had flown it. It is the flight's error now.
 #[test]
 fn inference_error_is_an_error_not_a_zero_action() {
     let dir = tempfile::tempdir().expect("temp dir");

@@ -1,5 +1,5 @@
 //! The racing task on one vehicle ([`RaceEnv`]): observation, action mapping, reward,
-//! resets, lap timing and conditioning (paper Sec. III-B, DESIGN.md section 5).
+//! resets, lap timing and conditioning (paper Sec. III-B, docs/DESIGN.md section 5).
 //!
 //! **Action** `a` in `[-1, 1]^4` (clipped; NaN read as 0): collective mass-normalized thrust
 //! `c_req = (a0 + 1) / 2 * c_max` (m/s^2, `c_max` = 44.6 for the defaults) and body-rate

@@ -1,12 +1,13 @@
 //! `quadsim-replay --params P.toml --input cmds.csv --output states.csv [--mode ctbr] [--dt 0.001]`
 //!
 //! Replays recorded commands open loop through the quadrotor model and writes the state at
-//! every input time. Formats: see `quadsim::replay`.
+//! every input time. Formats: see `quadsim::replay`. The command line lives here, in
+//! `examples`, so the simulator library needs neither `clap` nor `anyhow`.
 
 use anyhow::Context;
 use clap::{Parser, ValueEnum};
-use quadsim::replay::{parse_commands, replay, write_states, ReplayMode};
-use quadsim::{QuadParams, QuadState, Quadrotor};
+use quadsim::replay::{parse_commands, replay, write_states, ReplayMode, ReplaySetup};
+use quadsim::Quadrotor;
 use std::path::{Path, PathBuf};
 
 #[derive(Clone, Copy, Debug, ValueEnum)]
@@ -21,8 +22,9 @@ enum Mode {
 #[derive(Parser, Debug)]
 #[command(version, about)]
 struct Args {
-    /// Quadrotor parameters (TOML); defaults to the paper's platform. Its `[initial]`
-    /// table sets the initial state (default: at rest at the origin, hover motor speed).
+    /// Quadrotor parameters (TOML, `quadsim::QuadParams`); defaults to the paper's platform.
+    /// Its `[initial]` table (`quadsim::replay::InitialState`) sets the initial state
+    /// (default: at rest at the origin, hover motor speed).
     #[arg(long)]
     params: Option<PathBuf>,
     /// Command CSV.
@@ -56,12 +58,12 @@ fn main() -> anyhow::Result<()> {
             args.output.display()
         );
     }
-    let params = match &args.params {
-        Some(p) => QuadParams::from_toml_file(p)?,
-        None => QuadParams::default(),
+    let setup = match &args.params {
+        Some(p) => ReplaySetup::from_toml_file(p)?,
+        None => ReplaySetup::default(),
     };
-    let init = QuadState::from_initial(&params);
-    let quad = Quadrotor::new(params)?;
+    let init = setup.initial_state();
+    let quad = Quadrotor::new(setup.params)?;
     let mode = match args.mode {
         Mode::Motors => ReplayMode::Motors,
         Mode::Ctbr => ReplayMode::Ctbr,
@@ -72,29 +74,11 @@ fn main() -> anyhow::Result<()> {
         .with_context(|| format!("reading {}", args.input.display()))?;
     let states = replay(&quad, init, &rows, mode, args.dt)
         .with_context(|| format!("replaying {}", args.input.display()))?;
-    // Write next to the output and rename: a failed run never leaves a half-written file.
-    let tmp = args.output.with_file_name(format!(
-        ".{}.tmp.{}",
-        args.output
-            .file_name()
-            .map(|f| f.to_string_lossy().into_owned())
-            .unwrap_or_default(),
-        std::process::id()
-    ));
-    let written = std::fs::File::create(&tmp)
-        .with_context(|| format!("creating {}", tmp.display()))
-        .and_then(|out| {
-            write_states(std::io::BufWriter::new(out), &states)
-                .with_context(|| format!("writing {}", args.output.display()))
-        })
-        .and_then(|()| {
-            std::fs::rename(&tmp, &args.output)
-                .with_context(|| format!("renaming into {}", args.output.display()))
-        });
-    if written.is_err() {
-        let _ = std::fs::remove_file(&tmp);
-    }
-    written?;
+    let mut csv = Vec::new();
+    write_states(&mut csv, &states)
+        .with_context(|| format!("writing {}", args.output.display()))?;
+    // a failed run never leaves a half-written file
+    policies::write_atomic(&args.output, &csv)?;
     eprintln!("wrote {} states to {}", states.len(), args.output.display());
     Ok(())
 }
