@@ -1,20 +1,29 @@
 //! Every document the code and docs cite exists in the repository (issue 12: the sources cited
-//! `DESIGN.md` 36 times, a file that was not in the repository, and `tools/reference_forward.py`
-//! by a wrong path).
+//! a design document 36 times that was not in the repository, and the Python reference loader
+//! of `policies` by a wrong path).
 //!
 //! The test reads every `.rs`, `.md` and `.toml` file of the workspace (not `target/`, `.git/`
 //! or the run data under `results/`) and picks out each cited path: a word ending in `.md` or
-//! `.py` (`docs/DESIGN.md`, `RESULTS.md`, `policies/tools/reference_forward.py`). A citation
-//! resolves when the file exists relative to the workspace root, to the citing file's folder or
-//! to the citing file's crate. Files of other projects (named beside their URL or listed in
-//! [`EXTERNAL`]) are not ours to check.
+//! `.py` (`docs/DESIGN.md`, `RESULTS.md`, `policies/tools/reference_forward.py`) whose file
+//! stem has at least three characters (so `s.py`, a field, is not one). A citation resolves when
+//! the file exists relative to the workspace root, to the citing file's folder or to the citing
+//! file's crate. Files of other projects (named beside their URL or listed in [`EXTERNAL`]) and
+//! files our binaries write into their output folders ([`WRITTEN`]) are not checked.
 
 use std::path::{Path, PathBuf};
 
 /// Files of other repositories that our docs name as sources.
-const EXTERNAL: [&str; 1] = [
+const EXTERNAL: [&str; 2] = [
     // DLR-RM/rl-baselines3-zoo's results table (docs/DESIGN.md section 6)
     "benchmark.md",
+    // Gymnasium's Pendulum-v1, which rl/examples/pendulum.rs reimplements
+    "pendulum.py",
+];
+
+/// Files the binaries write into their `--out` folder (not documents of the repository).
+const WRITTEN: [&str; 1] = [
+    // examples/src/bin/robustness.rs
+    "robustness.md",
 ];
 
 fn root() -> PathBuf {
@@ -56,8 +65,10 @@ fn citations(text: &str) -> Vec<(usize, String)> {
                 continue;
             }
             let w = word.trim_end_matches('.');
-            let stem_ok = w.len() > 3 && !w.starts_with('.');
-            if stem_ok && (w.ends_with(".md") || w.ends_with(".py")) && !EXTERNAL.contains(&w) {
+            let file = w.rsplit('/').next().unwrap_or(w);
+            let stem_ok = file.len() >= 6 && !file.starts_with('.');
+            let known = EXTERNAL.contains(&file) || WRITTEN.contains(&file);
+            if stem_ok && (w.ends_with(".md") || w.ends_with(".py")) && !known {
                 out.push((i + 1, w.to_string()));
             }
             word.clear();
@@ -107,7 +118,7 @@ fn citations_are_picked_out_of_prose() {
     let text = "see docs/DESIGN.md section 3 and `RESULTS.md`.\n\
                 python3 policies/tools/reference_forward.py /tmp/x\n\
                 https://github.com/a/b benchmark.md\n\
-                a file.rs, .md and benchmark.md";
+                a file.rs, .md, s.py and benchmark.md";
     let got: Vec<String> = citations(text).into_iter().map(|(_, c)| c).collect();
     assert_eq!(
         got,

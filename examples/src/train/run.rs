@@ -1,0 +1,189 @@
+//! The training call: [`run_training`] takes the run folder, builds the environment and the
+//! networks (fresh, fine-tuned from [`TrainConfig::init_policy`], or resumed from the
+//! checkpoint) and runs the learner.
+
+use std::path::{Path, PathBuf};
+
+use policies::{Policy, ValueNet};
+use quadsim::RaceVecEnv;
+use rl::{TrainOptions, TrainSummary, Trainer, VecEnv, CHECKPOINT_FILE};
+
+use super::config::{TrainConfig, INIT_POLICY_OBS_COUNT};
+use super::run_folder::{check_folder, check_resumed, remove_stale_files, write_run_files};
+use super::{io_err, TrainError};
+use crate::adapter::RlRaceEnv;
+use crate::lock::RunLock;
+
+/// Builds the batched training environment for `cfg` (conditioning hidden from `fixed`).
+pub fn make_env(cfg: &TrainConfig) -> Result<RlRaceEnv, TrainError> {
+    let venv = RaceVecEnv::new(cfg.env.clone(), cfg.num_envs)?;
+    Ok(if cfg.policy_sees_conditioning() {
+        RlRaceEnv::new(venv)
+    } else {
+        RlRaceEnv::without_conditioning(venv)
+    })
+}
+
+/// Options of [`run_training`] that are not part of the run's identity.
+#[derive(Clone, Debug, Default)]
+pub struct RunOptions {
+    /// Continue from `out/checkpoint.safetensors` (its config must equal this one).
+    pub resume: bool,
+    /// Show a progress bar.
+    pub progress_bar: bool,
+    /// Stop after this many updates of this call (the checkpoint is still written).
+    pub max_updates: Option<u64>,
+    /// Replace an existing run in `out` instead of refusing.
+    pub overwrite: bool,
+}
+
+/// What a finished (or paused) training call produced.
+#[derive(Debug)]
+pub struct RunResult {
+    /// The learner's summary of this call.
+    pub summary: TrainSummary,
+    /// Where the policy was written (only when the run reached `total_steps`).
+    pub policy_path: Option<PathBuf>,
+    /// Environment steps done so far in the run.
+    pub global_step: u64,
+}
+
+/// Trains `cfg` into the folder `out` (see the module docs for the files).
+///
+/// Takes the folder's lock first ([`RunLock`]: a second trainer on the same folder gets
+/// [`TrainError::Locked`]) and removes temporaries a killed trainer left. On resume, `cfg` may
+/// differ from the run's `train.toml` and from the config recorded in its checkpoint only in
+/// [`RESUMABLE_FIELDS`]; a changed `total_steps` is applied (and written to `train.toml`).
+pub fn run_training(
+    cfg: &TrainConfig,
+    out: &Path,
+    opts: &RunOptions,
+) -> Result<RunResult, TrainError> {
+    let cfg = &cfg.clone().with_absolute_paths()?;
+    cfg.validate()?;
+    std::fs::create_dir_all(out).map_err(|e| io_err(out, e))?;
+    let _lock = RunLock::acquire(out)?;
+    remove_stale_files(out)?;
+    let ckpt = out.join(CHECKPOINT_FILE);
+    let text = cfg.to_toml()?;
+    check_folder(cfg, out, opts)?;
+
+    let mut env = make_env(cfg)?;
+    let spec = env.spec();
+    let needed = cfg.memory_estimate_bytes(spec.obs_dim);
+    if let Some(avail) = available_memory_bytes() {
+        if needed > avail as u128 {
+            return Err(TrainError::Config(format!(
+                "num_envs = {} with ppo.n_steps = {} needs about {:.1} GiB for its rollout, more \
+                 than the {:.1} GiB of memory available; use fewer envs or steps",
+                cfg.num_envs,
+                cfg.ppo.n_steps,
+                needed as f64 / 1073741824.0,
+                avail as f64 / 1073741824.0
+            )));
+        }
+    }
+    let mut policy = match (&cfg.init_policy, opts.resume) {
+        (Some(p), false) => initial_policy(p, &cfg.policy_config(spec.obs_dim)?)?,
+        _ => Policy::new(&cfg.policy_config(spec.obs_dim)?, cfg.seed)?,
+    };
+    policy.set_forward_backend(cfg.policy_backend);
+    let value_seed = cfg.seed.wrapping_add(1);
+    let value = value_net(cfg, spec.obs_dim, value_seed)?;
+    let mut trainer = if opts.resume {
+        let tr = Trainer::resume(&ckpt, policy, value, spec)?;
+        check_resumed(cfg, &tr, &ckpt)?;
+        tr
+    } else {
+        // a fine-tuned policy brings its normalizer: the running statistics start from it
+        let init_norm = cfg.init_policy.as_ref().map(|_| {
+            let n = policy.core().normalizer();
+            let mean: Vec<f64> = n.mean().iter().map(|&m| m as f64).collect();
+            let eps = cfg.ppo.obs_norm_eps;
+            let var: Vec<f64> = n
+                .std()
+                .iter()
+                .map(|&s| ((s as f64).powi(2) - eps).max(0.0))
+                .collect();
+            (mean, var)
+        });
+        let mut t = Trainer::new(cfg.ppo.clone(), policy, value, spec, cfg.seed)?;
+        if let Some((mean, var)) = &init_norm {
+            t.seed_obs_statistics(mean, var, INIT_POLICY_OBS_COUNT)?;
+        }
+        t
+    };
+
+    let metrics_path = write_run_files(cfg, out, &text, opts.resume, trainer.updates())?;
+    let topts = TrainOptions {
+        checkpoint_dir: Some(out.to_path_buf()),
+        checkpoint_every: cfg.checkpoint_every,
+        metrics_path: Some(metrics_path),
+        progress_bar: opts.progress_bar,
+        overwrite_checkpoint: opts.overwrite || opts.resume,
+        max_updates: opts.max_updates,
+    };
+    trainer.set_run_config(text);
+    let summary = trainer.train(&mut env, cfg.total_steps, &topts)?;
+    let global_step = trainer.global_step();
+    let (policy, _) = trainer.into_parts();
+    let policy_path = if global_step >= cfg.total_steps {
+        let p = out.join("policy.safetensors");
+        policy.save(&p)?;
+        Some(p)
+    } else {
+        None
+    };
+    Ok(RunResult {
+        summary,
+        policy_path,
+        global_step,
+    })
+}
+
+/// Loads the policy a fine-tuning run starts from and checks it fits the run's config.
+fn initial_policy(path: &Path, want: &policies::PolicyConfig) -> Result<Policy, TrainError> {
+    let file = if path.is_dir() {
+        path.join("policy.safetensors")
+    } else {
+        path.to_path_buf()
+    };
+    let p = Policy::load(&file)?;
+    let got = p.config();
+    let same = policies::PolicyConfig {
+        log_std_init: got.log_std_init,
+        ..want.clone()
+    };
+    if *got != same {
+        return Err(TrainError::Config(format!(
+            "init_policy {}: its network ({} {}x, {:?}) differs from this run's ({} {}x, {:?})",
+            file.display(),
+            got.architecture,
+            got.hidden,
+            got.conditioning,
+            want.architecture,
+            want.hidden,
+            want.conditioning
+        )));
+    }
+    Ok(p)
+}
+
+/// `MemAvailable` of `/proc/meminfo` (bytes); `None` where it cannot be read.
+fn available_memory_bytes() -> Option<u64> {
+    let text = std::fs::read_to_string("/proc/meminfo").ok()?;
+    let line = text.lines().find(|l| l.starts_with("MemAvailable:"))?;
+    let kib: u64 = line.split_whitespace().nth(1)?.parse().ok()?;
+    Some(kib * 1024)
+}
+
+/// The run's value network on its configured backend.
+pub(super) fn value_net(
+    cfg: &TrainConfig,
+    obs_dim: usize,
+    seed: u64,
+) -> Result<ValueNet, TrainError> {
+    let mut value = ValueNet::new(&cfg.value_config(obs_dim)?, seed)?;
+    value.set_forward_backend(cfg.value_backend);
+    Ok(value)
+}
