@@ -1,3 +1,4 @@
+#![doc = include_str!("../README.md")]
 //! Glue between `quadsim` and `rl`, shared by the example binaries: the vector-environment
 //! adapter, evaluation flights over conditioning grids, conditioning schedules, plots, and
 //! the live-flight server of `fly --serve`.

@@ -4,6 +4,14 @@
 use quadsim::QuadParams;
 use std::process::Command;
 
+/// Runs the binary with `args`.
+fn run_replay(args: &[&str]) -> std::process::Output {
+    Command::new(env!("CARGO_BIN_EXE_quadsim-replay"))
+        .args(args)
+        .output()
+        .expect("run quadsim-replay")
+}
+
 fn hover_csv(w: f64, t_end: f64) -> String {
     format!("t,omega1,omega2,omega3,omega4\n0,{w},{w},{w},{w}\n{t_end},{w},{w},{w},{w}\n")
 }
@@ -20,18 +28,14 @@ fn replay_binary_end_to_end() {
     )
     .unwrap();
     std::fs::write(&input, "t,omega1,omega2,omega3,omega4\n0,150,150,150,150\n0.1,150,150,150,150\n0.2,150,150,150,150\n").unwrap();
-    let exe = env!("CARGO_BIN_EXE_quadsim-replay");
-    let st = Command::new(exe)
-        .args([
-            "--params",
-            params.to_str().unwrap(),
-            "--input",
-            input.to_str().unwrap(),
-            "--output",
-            output.to_str().unwrap(),
-        ])
-        .output()
-        .unwrap();
+    let st = run_replay(&[
+        "--params",
+        params.to_str().unwrap(),
+        "--input",
+        input.to_str().unwrap(),
+        "--output",
+        output.to_str().unwrap(),
+    ]);
     assert!(
         st.status.success(),
         "{}",
@@ -52,31 +56,25 @@ fn replay_binary_end_to_end() {
         "t,omega1,omega2,omega3,omega4\n0,150,150,150,150\n0.1,150,oops,150,150\n",
     )
     .unwrap();
-    let st = Command::new(exe)
-        .args([
-            "--input",
-            input.to_str().unwrap(),
-            "--output",
-            output.to_str().unwrap(),
-        ])
-        .output()
-        .unwrap();
+    let st = run_replay(&[
+        "--input",
+        input.to_str().unwrap(),
+        "--output",
+        output.to_str().unwrap(),
+    ]);
     assert!(!st.status.success());
     let err = String::from_utf8_lossy(&st.stderr);
     assert!(err.contains("line 3"), "{err}");
     // bad params file
     std::fs::write(&params, "mass = -2.0\n").unwrap();
-    let st = Command::new(exe)
-        .args([
-            "--params",
-            params.to_str().unwrap(),
-            "--input",
-            input.to_str().unwrap(),
-            "--output",
-            output.to_str().unwrap(),
-        ])
-        .output()
-        .unwrap();
+    let st = run_replay(&[
+        "--params",
+        params.to_str().unwrap(),
+        "--input",
+        input.to_str().unwrap(),
+        "--output",
+        output.to_str().unwrap(),
+    ]);
     assert!(!st.status.success());
     assert!(String::from_utf8_lossy(&st.stderr).contains("mass"));
 }
@@ -89,32 +87,25 @@ fn replay_binary_refuses_output_equal_to_input_and_unstable_dt() {
     let input = dir.path().join("cmds.csv");
     let text = hover_csv(QuadParams::default().hover_motor_speed(), 0.1);
     std::fs::write(&input, &text).expect("write");
-    let exe = env!("CARGO_BIN_EXE_quadsim-replay");
     let same = dir.path().join(".").join("cmds.csv");
-    let st = Command::new(exe)
-        .args([
-            "--input",
-            input.to_str().unwrap(),
-            "--output",
-            same.to_str().unwrap(),
-        ])
-        .output()
-        .expect("run");
+    let st = run_replay(&[
+        "--input",
+        input.to_str().unwrap(),
+        "--output",
+        same.to_str().unwrap(),
+    ]);
     assert!(!st.status.success());
     assert!(String::from_utf8_lossy(&st.stderr).contains("is the input file"));
     assert_eq!(std::fs::read_to_string(&input).expect("read"), text);
     let out = dir.path().join("states.csv");
-    let st = Command::new(exe)
-        .args([
-            "--input",
-            input.to_str().unwrap(),
-            "--output",
-            out.to_str().unwrap(),
-            "--dt",
-            "0.1",
-        ])
-        .output()
-        .expect("run");
+    let st = run_replay(&[
+        "--input",
+        input.to_str().unwrap(),
+        "--output",
+        out.to_str().unwrap(),
+        "--dt",
+        "0.1",
+    ]);
     assert!(!st.status.success());
     assert!(String::from_utf8_lossy(&st.stderr).contains("too large"));
     assert!(!out.exists(), "nothing is written on failure");

@@ -1,3 +1,4 @@
+#![doc = include_str!("../README.md")]
 //! Conditioning layers for candle-nn networks: FiLM, augmented FiLM (FiLM*), a multihead
 //! bank with per-row routing, conditioning encoders, and seeded initialization.
 //!

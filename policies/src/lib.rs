@@ -1,3 +1,4 @@
+#![doc = include_str!("../README.md")]
 //! Conditioned policies for user-steerable control (Bauersfeld, Kaufmann, Scaramuzza,
 //! "User-Conditioned Neural Control Policies for Mobile Robotics", ICRA 2023).
 //!
@@ -8,7 +9,8 @@
 //! - [`ValueNet`]: the 4x wider value network without FiLM, `ValueNet::new(&ValueConfig, seed)`.
 //! - Save/load: [`Policy::save`] / [`Policy::load`] / [`Policy::load_expecting`], same for
 //!   [`ValueNet`]; raw named tensors (e.g. optimizer moments): [`save_tensors`] / [`load_tensors`].
-//! - [`DeployPolicy`]: the plain-Rust forward for the robot (no candle, no allocation per call).
+//! - [`DeployPolicy`]: the plain-Rust forward for the robot (`act`: no candle call, no
+//!   allocation per call; `load` reads the file through candle).
 //! - Training speed: [`Policy::set_forward_backend`]`(`[`ForwardBackend::Fused`]`)` (and the
 //!   same on [`ValueNet`]) computes the same function through [`fused`], one differentiable op
 //!   for the whole `fc1 -> FiLM -> fc2 -> out` trunk on hand-blocked `gemm` calls (every

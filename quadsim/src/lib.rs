@@ -1,3 +1,4 @@
+#![doc = include_str!("../README.md")]
 //! # quadsim: a fast quadrotor racing simulator
 //!
 //! A 17-state quadrotor (paper eq. 1 of Bauersfeld et al., "User-Conditioned Neural Control
@@ -41,7 +42,8 @@
 //! * [`vec_env`] ([`RaceVecEnv`]): N envs stepped with rayon, flat `f32` buffers, same-step
 //!   autoreset keeping the final observation; env `i` owns a ChaCha8 RNG seeded from
 //!   `(seed, stream i)`, so results are identical for any thread count.
-//! * [`replay`] and the `quadsim-replay` binary: open-loop replay of motor or CTBR commands.
+//! * [`replay`]: open-loop replay of motor or CTBR commands from a [`ReplaySetup`] (parameters
+//!   and [`InitialState`]); its command line is the `quadsim-replay` binary of `examples`.
 //! * [`perturb`]: the simulator wrong on purpose, all off by default: a fixed model error
 //!   (the integrated plant's mass, inertia, thrust and torque coefficients, motor time
 //!   constant and residual rows times factors, while the controller and action mapping keep

@@ -1,3 +1,4 @@
+#![doc = include_str!("../README.md")]
 //! PPO (Schulman et al. 2017) for user-conditioned policies, over a tensor-free batched
 //! vector-environment trait.
 //!
