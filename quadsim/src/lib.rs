@@ -1,3 +1,4 @@
+#![doc = include_str!("../README.md")]
 //! # quadsim: a fast quadrotor racing simulator
 //!
 //! A 17-state quadrotor (paper eq. 1 of Bauersfeld et al., "User-Conditioned Neural Control
@@ -22,7 +23,7 @@
 //!   `tau_prop = sum r_i x f_i + s_i kappa f_i e_z`. Classic RK4 at `physics_dt` (1 ms),
 //!   quaternion renormalized and motor speeds clamped to `[150, 2800]` rad/s after each step.
 //! * [`residual`]: body-frame polynomial residual force/torque in `v_B`, `vhor`, `mean(Omega^2)`
-//!   with configurable coefficients (default linear drag + induced lift, DESIGN.md s3).
+//!   with configurable coefficients (default linear drag + induced lift, docs/DESIGN.md section 3).
 //! * [`control`]: `tau = J K (omega_ref - omega) + omega x J omega`, `K = diag(20, 20, 41)`;
 //!   allocation `f = A^-1 [m c, tau]`, `f_i` clamped to `[0, 9]` N, `Omega_cmd = sqrt(f / c_l)`;
 //!   run at every physics step. Thrust clamped to `[0, c_max]`, rates to `(10, 10, 4)` rad/s.
@@ -41,7 +42,8 @@
 //! * [`vec_env`] ([`RaceVecEnv`]): N envs stepped with rayon, flat `f32` buffers, same-step
 //!   autoreset keeping the final observation; env `i` owns a ChaCha8 RNG seeded from
 //!   `(seed, stream i)`, so results are identical for any thread count.
-//! * [`replay`] and the `quadsim-replay` binary: open-loop replay of motor or CTBR commands.
+//! * [`replay`]: open-loop replay of motor or CTBR commands from a [`ReplaySetup`] (parameters
+//!   and [`InitialState`]); its command line is the `quadsim-replay` binary of `examples`.
 //! * [`perturb`]: the simulator wrong on purpose, all off by default: a fixed model error
 //!   (the integrated plant's mass, inertia, thrust and torque coefficients, motor time
 //!   constant and residual rows times factors, while the controller and action mapping keep
@@ -64,7 +66,7 @@
 //!
 //! Other options ([`ObservationConfig`]): `gate = center` (3 + 3 instead of 12 + 12),
 //! `frame = body` (gate vectors rotated into the body frame), each optional block off.
-//! Sizes: paper ([`ObservationConfig::paper`]) 18; `center` with all blocks on 25; `corners`
+//! Sizes: paper ([`ObservationConfig::paper`]) 18; `center` with all blocks on 28; `corners`
 //! with all blocks off 27; default 46.
 //!
 //! ## Action (`action_dim` = 4)
@@ -135,8 +137,9 @@ pub use config::{
 pub use control::RateController;
 pub use dynamics::{QuadState, Quadrotor};
 pub use error::{QuadsimError, Result};
-pub use params::{InitialState, QuadParams};
+pub use params::QuadParams;
 pub use perturb::{ModelError, ObservationNoise, PlantFactors, Randomization, ResidualScale};
+pub use replay::{InitialState, ReplaySetup};
 pub use residual::ResidualCoeffs;
 pub use task::{CrashKind, EnvShared, RaceEnv, RaceEnvSnapshot, StepResult};
 pub use track::{BuiltinTrack, Crossing, Gate, GateGeom, StartPose, Track, WorldBox};
