@@ -1,7 +1,7 @@
 //! `fly --serve ADDR`: fly a policy in real time and let people turn its knobs from a web page.
 //!
 //! ```sh
-//! cargo run --release -p examples --bin fly -- --serve 127.0.0.1:8080
+//! cargo run --release -p ucnc-examples --bin fly -- --serve 127.0.0.1:8080
 //! # then open http://127.0.0.1:8080/ (several browsers at once are fine); Ctrl-C stops
 //! ```
 //!

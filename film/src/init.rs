@@ -31,9 +31,9 @@ struct Inner {
 ///
 /// ```
 /// use candle_core::{DType, Device};
-/// let a = film::SeededVarMap::new(7);
+/// let a = ucnc_film::SeededVarMap::new(7);
 /// let la = candle_nn::linear(3, 2, a.var_builder(DType::F32, &Device::Cpu)).unwrap();
-/// let b = film::SeededVarMap::new(7);
+/// let b = ucnc_film::SeededVarMap::new(7);
 /// let lb = candle_nn::linear(3, 2, b.var_builder(DType::F32, &Device::Cpu)).unwrap();
 /// assert_eq!(
 ///     la.weight().to_vec2::<f32>().unwrap(),

@@ -6,7 +6,7 @@
 //!
 //! ```
 //! use candle_core::{DType, Device, Module, Tensor};
-//! use film::{film, ConditionedModule, ContinuousEncoder, CondRange, FilmConfig, SeededVarMap};
+//! use ucnc_film::{film, ConditionedModule, ContinuousEncoder, CondRange, FilmConfig, SeededVarMap};
 //!
 //! let vars = SeededVarMap::new(42); // reproducible init (candle's CPU RNG cannot be seeded)
 //! let vb = vars.var_builder(DType::F32, &Device::Cpu);

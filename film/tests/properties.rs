@@ -1,7 +1,7 @@
 //! Property tests of the encoders and layers.
 
 use candle_core::{DType, Device, Tensor};
-use film::{
+use ucnc_film::{
     film, multihead, CondRange, ConditionedModule, ContinuousEncoder, FilmConfig, MultiHeadConfig,
     OneHotEncoder, SeededVarMap,
 };

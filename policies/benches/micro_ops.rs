@@ -1,5 +1,5 @@
 //! Micro-benchmark of the candle ops inside a 512-wide layer at batch 4096 (prints figures).
-//! Run: `cargo bench -p policies --bench micro_ops`.
+//! Run: `cargo bench -p ucnc-policies --bench micro_ops`.
 use std::time::Instant;
 
 use candle_core::{DType, Device, Module, Tensor};

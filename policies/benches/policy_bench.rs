@@ -2,7 +2,7 @@
 //! deployment path and of the candle path, batch-100 candle forward, and one training step
 //! (policy + value forward, backward and AdamW) at batch 4096. Prints figures; asserts nothing.
 //!
-//! Run: `cargo bench -p policies --bench policy_bench` (env `RAYON_NUM_THREADS`, default: every core,
+//! Run: `cargo bench -p ucnc-policies --bench policy_bench` (env `RAYON_NUM_THREADS`, default: every core,
 //! is set before the first candle matmul, DESIGN.md section 7).
 
 use std::alloc::{GlobalAlloc, Layout};
@@ -11,7 +11,7 @@ use std::time::Instant;
 
 use candle_core::{Device, Tensor};
 use candle_nn::{AdamW, Optimizer, ParamsAdamW};
-use policies::{
+use ucnc_policies::{
     Architecture, ConditionedPolicy, DeployPolicy, Kernel, Policy, PolicyConfig, ValueConfig,
     ValueFunction, ValueNet,
 };
@@ -123,11 +123,12 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         .ok()
         .and_then(|s| s.parse().ok())
         .unwrap_or(18);
-    let cfg = PolicyConfig {
-        architecture: Architecture::FilmStarC,
+    let cfg = PolicyConfig::new(
+        Architecture::FilmStarC,
         obs_dim,
-        ..PolicyConfig::default()
-    };
+        4,
+        ucnc_policies::ConditioningSpec::continuous(vec![ucnc_policies::CondRange::new(1.6, 4.5)]),
+    );
     let policy = Policy::new(&cfg, 0)?;
     let value = ValueNet::new(&ValueConfig::for_policy(&cfg), 1)?;
     println!(

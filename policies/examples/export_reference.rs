@@ -1,10 +1,10 @@
 //! Writes one randomized policy file per architecture plus the expected mean actions, to check
 //! an independent reimplementation of the documented forward (`tools/reference_forward.py`).
 //!
-//! Run: `cargo run --release -p policies --example export_reference -- <out_dir>`
+//! Run: `cargo run --release -p ucnc-policies --example export_reference -- <out_dir>`
 
 use candle_core::{Device, Tensor};
-use policies::{
+use ucnc_policies::{
     Architecture, CondRange, ConditionedPolicy, ConditioningSpec, DeployPolicy, GeneratorConfig,
     Policy, PolicyConfig,
 };
@@ -18,26 +18,21 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(2023);
     let mut cases = Vec::new();
     for (i, arch) in Architecture::ALL.into_iter().enumerate() {
-        let cfg = PolicyConfig {
-            architecture: arch,
-            obs_dim: 9,
-            action_dim: 4,
-            conditioning: ConditioningSpec {
-                ranges: vec![CondRange::new(1.6, 4.5), CondRange::new(-45.0, 45.0)],
-                bins: vec![4, 3],
-            },
-            hidden: 24,
-            film_generator: if i % 2 == 0 {
+        let cond = ConditioningSpec::discrete(
+            vec![CondRange::new(1.6, 4.5), CondRange::new(-45.0, 45.0)],
+            vec![4, 3],
+        );
+        let cfg = PolicyConfig::new(arch, 9, 4, cond)
+            .with_hidden(24)
+            .with_film_generator(if i % 2 == 0 {
                 GeneratorConfig::Linear
             } else {
                 GeneratorConfig::Mlp {
                     hidden: 6,
                     hidden_layers: 1,
-                    activation: policies::Activation::Tanh,
+                    activation: ucnc_policies::Activation::Tanh,
                 }
-            },
-            ..PolicyConfig::default()
-        };
+            });
         let mut p = Policy::new(&cfg, i as u64)?;
         for (_, v) in p.named_vars() {
             let noise: Vec<f32> = (0..v.elem_count())

@@ -13,7 +13,7 @@ use crate::PolicyError;
 /// Parsed from and printed as the paper's names; serde uses the same strings.
 ///
 /// ```
-/// use policies::Architecture;
+/// use ucnc_policies::Architecture;
 /// let a: Architecture = "film*-c".parse().unwrap();
 /// assert_eq!(a, Architecture::FilmStarC);
 /// assert_eq!(a.to_string(), "film*-c");
@@ -103,44 +103,58 @@ impl FromStr for Architecture {
     }
 }
 
-/// The user conditioning: one declared range per raw dimension, and the bin count per
-/// dimension for the one-hot (`-d`) architectures.
+/// The user conditioning: one declared range per raw dimension and, for the one-hot (`-d`)
+/// architectures, the bin count per dimension.
 ///
-/// Default: max thrust-to-weight ratio in `[1.6, 4.5]` (DESIGN.md section 5) with 14 bins
-/// (this project's choice: the paper's TWR sweep has 14 evaluation points; bin width 0.207).
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+/// A continuous spec ([`ConditioningSpec::continuous`]) has no bins and serves `fixed` and the
+/// `-c` architectures; a discrete spec ([`ConditioningSpec::discrete`]) gives one bin count per
+/// range and serves every architecture (`-c` ones ignore the bins). [`PolicyConfig::validate`]
+/// refuses a `-d` architecture whose spec has no bins. Default: no conditioning.
+///
+/// ```
+/// use ucnc_policies::{CondRange, ConditioningSpec};
+/// // two continuous knobs: a target speed in m/s and a stiffness in [0, 1]
+/// let knobs = ConditioningSpec::continuous(vec![CondRange::new(0.5, 2.0), CondRange::new(0.0, 1.0)]);
+/// assert_eq!(knobs.dim(), 2);
+/// assert!(knobs.validate().is_ok());
+/// // the same knobs one-hot encoded with 8 and 4 bins, for the `-d` architectures
+/// let binned = knobs.with_bins(vec![8, 4]);
+/// assert_eq!(binned.bins, [8, 4]);
+/// ```
+#[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct ConditioningSpec {
     /// Declared range per raw conditioning dimension (physical units). Empty = no conditioning.
     pub ranges: Vec<CondRange>,
-    /// One-hot bins per dimension (same length as `ranges`); ignored by `-c` architectures.
+    /// One-hot bins per dimension for the `-d` architectures: empty (a continuous spec) or one
+    /// count `>= 1` per range. Ignored by `fixed` and the `-c` architectures.
     pub bins: Vec<usize>,
-}
-
-impl Default for ConditioningSpec {
-    fn default() -> Self {
-        Self {
-            ranges: vec![CondRange::new(1.6, 4.5)],
-            bins: vec![14],
-        }
-    }
 }
 
 impl ConditioningSpec {
     /// No conditioning (`cond_dim = 0`, for `fixed`).
     pub fn none() -> Self {
+        Self::default()
+    }
+
+    /// Continuous conditioning over `ranges`, no bins (for `fixed` and the `-c` architectures).
+    pub fn continuous(ranges: Vec<CondRange>) -> Self {
         Self {
-            ranges: vec![],
+            ranges,
             bins: vec![],
         }
     }
 
-    /// One dimension `[lo, hi]` with `bins` one-hot bins.
-    pub fn scalar(lo: f32, hi: f32, bins: usize) -> Self {
-        Self {
-            ranges: vec![CondRange::new(lo, hi)],
-            bins: vec![bins],
-        }
+    /// Conditioning over `ranges` with `bins[i]` one-hot bins on dimension `i` (for every
+    /// architecture; required by the `-d` ones).
+    pub fn discrete(ranges: Vec<CondRange>, bins: Vec<usize>) -> Self {
+        Self { ranges, bins }
+    }
+
+    /// This spec with the bin counts replaced by `bins`.
+    pub fn with_bins(mut self, bins: Vec<usize>) -> Self {
+        self.bins = bins;
+        self
     }
 
     /// Number of raw conditioning dimensions.
@@ -148,11 +162,16 @@ impl ConditioningSpec {
         self.ranges.len()
     }
 
-    /// Checks ranges and bin counts.
+    /// Whether the spec gives bin counts (one per range), as the `-d` architectures need.
+    pub fn has_bins(&self) -> bool {
+        !self.ranges.is_empty() && self.bins.len() == self.ranges.len()
+    }
+
+    /// Checks ranges and bin counts (none, or one `>= 1` per range).
     pub fn validate(&self) -> crate::Result<()> {
-        if self.ranges.len() != self.bins.len() {
+        if !self.bins.is_empty() && self.ranges.len() != self.bins.len() {
             return Err(PolicyError::InvalidConfig(format!(
-                "conditioning has {} ranges but {} bin counts",
+                "conditioning has {} ranges but {} bin counts (give one per range, or none for a continuous spec)",
                 self.ranges.len(),
                 self.bins.len()
             )));
@@ -205,52 +224,102 @@ fn mlp_params(n: usize, w: usize, out: usize) -> u128 {
 }
 
 /// Configuration of a policy network (two hidden layers, DESIGN.md section 2).
+///
+/// The architecture, the sizes and the conditioning are required ([`PolicyConfig::new`]); the
+/// rest has the paper's defaults and `with_*` setters. In a file, `architecture`, `obs_dim`,
+/// `action_dim` and `conditioning` must be present.
+///
+/// ```
+/// use ucnc_policies::{Architecture, CondRange, ConditioningSpec, PolicyConfig};
+/// let knob = ConditioningSpec::continuous(vec![CondRange::new(0.5, 2.0)]);
+/// let cfg = PolicyConfig::new(Architecture::FilmStarC, 6, 2, knob.clone()).with_hidden(64);
+/// assert!(cfg.validate().is_ok());
+/// // a one-hot architecture needs bins
+/// let d = PolicyConfig::new(Architecture::NaiveD, 6, 2, knob.clone());
+/// assert!(d.validate().unwrap_err().to_string().contains("bins"));
+/// assert!(PolicyConfig::new(Architecture::NaiveD, 6, 2, knob.with_bins(vec![8])).validate().is_ok());
+/// ```
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields, default)]
+#[serde(deny_unknown_fields)]
 pub struct PolicyConfig {
     /// Which of the seven architectures.
     pub architecture: Architecture,
-    /// Observation length `n` (raw, before the frozen normalizer). Default 18
-    /// (position 3, body velocity 3, rotation matrix 9, next-gate offset 3).
+    /// Observation length `n` (raw, before the frozen normalizer).
     pub obs_dim: usize,
-    /// Action length `a`. Default 4 (collective thrust, body rates).
+    /// Action length `a`.
     pub action_dim: usize,
     /// The conditioning spec; `cond_dim = conditioning.dim()`.
     pub conditioning: ConditioningSpec,
     /// Hidden width `w` of both hidden layers. Default 128 (paper Sec. IV-D).
+    #[serde(default = "default_policy_hidden")]
     pub hidden: usize,
     /// Hidden-layer nonlinearity. Default LeakyReLU(0.2).
+    #[serde(default)]
     pub activation: Activation,
     /// Initial value of every entry of the learned log-std. Default -0.5 (DESIGN.md section 6).
+    #[serde(default = "default_log_std_init")]
     pub log_std_init: f32,
     /// FiLM generator (FiLM architectures only). Default linear.
+    #[serde(default)]
     pub film_generator: GeneratorConfig,
 }
 
-impl Default for PolicyConfig {
-    fn default() -> Self {
-        Self {
-            architecture: Architecture::FilmStarC,
-            obs_dim: 18,
-            action_dim: 4,
-            conditioning: ConditioningSpec::default(),
-            hidden: 128,
-            activation: Activation::default(),
-            log_std_init: -0.5,
-            film_generator: GeneratorConfig::Linear,
-        }
-    }
+fn default_policy_hidden() -> usize {
+    128
+}
+
+fn default_log_std_init() -> f32 {
+    -0.5
+}
+
+fn default_value_hidden() -> usize {
+    512
 }
 
 impl PolicyConfig {
-    /// A default config for `architecture` with the given observation and action sizes.
-    pub fn new(architecture: Architecture, obs_dim: usize, action_dim: usize) -> Self {
+    /// A config for `architecture` with the given observation and action sizes and
+    /// conditioning, the other fields at their defaults (width 128, LeakyReLU(0.2), log-std
+    /// -0.5, linear FiLM generator).
+    pub fn new(
+        architecture: Architecture,
+        obs_dim: usize,
+        action_dim: usize,
+        conditioning: ConditioningSpec,
+    ) -> Self {
         Self {
             architecture,
             obs_dim,
             action_dim,
-            ..Self::default()
+            conditioning,
+            hidden: default_policy_hidden(),
+            activation: Activation::default(),
+            log_std_init: default_log_std_init(),
+            film_generator: GeneratorConfig::Linear,
         }
+    }
+
+    /// This config with hidden width `hidden`.
+    pub fn with_hidden(mut self, hidden: usize) -> Self {
+        self.hidden = hidden;
+        self
+    }
+
+    /// This config with hidden-layer nonlinearity `activation`.
+    pub fn with_activation(mut self, activation: Activation) -> Self {
+        self.activation = activation;
+        self
+    }
+
+    /// This config with initial log-std `log_std_init`.
+    pub fn with_log_std_init(mut self, log_std_init: f32) -> Self {
+        self.log_std_init = log_std_init;
+        self
+    }
+
+    /// This config with FiLM generator `film_generator`.
+    pub fn with_film_generator(mut self, film_generator: GeneratorConfig) -> Self {
+        self.film_generator = film_generator;
+        self
     }
 
     /// Raw conditioning length.
@@ -271,6 +340,16 @@ impl PolicyConfig {
     /// Checks every field; `fixed` accepts `cond_dim = 0`, the others need `cond_dim >= 1`.
     pub fn validate(&self) -> crate::Result<()> {
         self.conditioning.validate()?;
+        if self.architecture.is_discrete() && !self.conditioning.has_bins() {
+            return Err(PolicyError::InvalidConfig(format!(
+                "{} one-hot encodes the conditioning and needs one bin count per dimension \
+                 ({} ranges, {} bin counts): use ConditioningSpec::discrete(ranges, bins) \
+                 (`conditioning.bins` in a file)",
+                self.architecture,
+                self.conditioning.ranges.len(),
+                self.conditioning.bins.len()
+            )));
+        }
         self.activation.validate()?;
         if self.obs_dim == 0 || self.action_dim == 0 || self.hidden == 0 {
             return Err(PolicyError::InvalidConfig(format!(
@@ -353,30 +432,45 @@ impl PolicyConfig {
 /// (through its frozen normalizer) concatenated with the continuous encoding of the
 /// conditioning (paper Sec. III-B.1: same inputs as the policy).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields, default)]
+#[serde(deny_unknown_fields)]
 pub struct ValueConfig {
     /// Observation length `n`.
     pub obs_dim: usize,
     /// Declared conditioning ranges (continuous encoding); empty = obs only.
+    #[serde(default)]
     pub cond_ranges: Vec<CondRange>,
     /// Hidden width. Default 512 (4x the policy, paper Sec. IV-D).
+    #[serde(default = "default_value_hidden")]
     pub hidden: usize,
     /// Hidden-layer nonlinearity. Default LeakyReLU(0.2).
+    #[serde(default)]
     pub activation: Activation,
 }
 
-impl Default for ValueConfig {
-    fn default() -> Self {
+impl ValueConfig {
+    /// A value config for `obs_dim` observations and conditioning declared over `cond_ranges`
+    /// (empty: observation only), width 512, LeakyReLU(0.2).
+    pub fn new(obs_dim: usize, cond_ranges: Vec<CondRange>) -> Self {
         Self {
-            obs_dim: 18,
-            cond_ranges: ConditioningSpec::default().ranges,
-            hidden: 512,
+            obs_dim,
+            cond_ranges,
+            hidden: default_value_hidden(),
             activation: Activation::default(),
         }
     }
-}
 
-impl ValueConfig {
+    /// This config with hidden width `hidden`.
+    pub fn with_hidden(mut self, hidden: usize) -> Self {
+        self.hidden = hidden;
+        self
+    }
+
+    /// This config with hidden-layer nonlinearity `activation`.
+    pub fn with_activation(mut self, activation: Activation) -> Self {
+        self.activation = activation;
+        self
+    }
+
     /// The value config matching a policy: same observation and conditioning, width 4x.
     pub fn for_policy(p: &PolicyConfig) -> Self {
         Self {
@@ -433,20 +527,48 @@ mod tests {
 
     #[test]
     fn config_serde_and_validate() {
-        let c = PolicyConfig::default();
+        let c = PolicyConfig::new(
+            Architecture::FilmStarC,
+            18,
+            4,
+            ConditioningSpec::discrete(vec![CondRange::new(1.6, 4.5)], vec![14]),
+        );
         assert!(c.validate().is_ok());
-        let j = serde_json::to_string(&c).unwrap_or_default();
-        let back: PolicyConfig = serde_json::from_str(&j).unwrap_or_default();
+        let j = serde_json::to_string(&c).expect("serialize");
+        let back: PolicyConfig = serde_json::from_str(&j).expect("deserialize");
         assert_eq!(back, c);
         assert!(serde_json::from_str::<PolicyConfig>(r#"{"hiden": 3}"#).is_err());
-        let mut bad = PolicyConfig::new(Architecture::FilmC, 3, 2);
+        let mut bad = PolicyConfig::new(Architecture::FilmC, 3, 2, ConditioningSpec::none());
         bad.conditioning = ConditioningSpec::none();
         assert!(bad.validate().is_err());
         bad.architecture = Architecture::Fixed;
         assert!(bad.validate().is_ok());
-        assert_eq!(
-            ValueConfig::for_policy(&PolicyConfig::default()).hidden,
-            512
-        );
+        assert_eq!(ValueConfig::for_policy(&c).hidden, 512);
+    }
+
+    /// What broke: `PolicyConfig::new` kept a hidden TWR range and 14 bins, so two continuous
+    /// knobs failed with "2 ranges but 1 bin counts" unless bins were invented.
+    #[test]
+    fn continuous_spec_needs_no_bins_and_discrete_arch_says_it_needs_them() {
+        let two = ConditioningSpec::continuous(vec![CondRange::new(0.0, 1.0), CondRange::new(-2.0, 2.0)]);
+        for a in [Architecture::NaiveC, Architecture::FilmC, Architecture::FilmStarC] {
+            assert!(PolicyConfig::new(a, 5, 2, two.clone()).validate().is_ok(), "{a}");
+        }
+        for a in [Architecture::NaiveD, Architecture::MultiheadD, Architecture::FilmStarD] {
+            let e = PolicyConfig::new(a, 5, 2, two.clone()).validate().unwrap_err().to_string();
+            assert!(e.contains("needs one bin count per dimension"), "{a}: {e}");
+            let ok = PolicyConfig::new(a, 5, 2, two.clone().with_bins(vec![3, 4]));
+            assert!(ok.validate().is_ok(), "{a}");
+        }
+        assert!(two.with_bins(vec![3]).validate().is_err());
+    }
+
+    /// Files written before the explicit spec (every field present, bins on a `-c` policy) load.
+    #[test]
+    fn config_of_files_written_before_loads() {
+        let j = r#"{"architecture":"film*-c","obs_dim":18,"action_dim":4,"conditioning":{"ranges":[{"lo":1.6,"hi":4.5}],"bins":[14]},"hidden":128,"activation":{"kind":"leaky_relu","negative_slope":0.2},"log_std_init":-0.5,"film_generator":{"kind":"linear"}}"#;
+        let c: PolicyConfig = serde_json::from_str(j).expect("old config");
+        assert_eq!(c.conditioning.bins, [14]);
+        assert!(c.validate().is_ok());
     }
 }

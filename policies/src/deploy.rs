@@ -28,8 +28,9 @@ struct FilmF32 {
 /// A policy ready for the robot: `&[f32]` in, mean action out, no allocation per call.
 ///
 /// ```
-/// use policies::{DeployPolicy, Policy, PolicyConfig};
-/// let p = Policy::new(&PolicyConfig::default(), 0).unwrap(); // film*-c, 18 obs, TWR cond
+/// use ucnc_policies::{Architecture, CondRange, ConditioningSpec, DeployPolicy, Policy, PolicyConfig};
+/// let twr = ConditioningSpec::continuous(vec![CondRange::new(1.6, 4.5)]);
+/// let p = Policy::new(&PolicyConfig::new(Architecture::FilmStarC, 18, 4, twr), 0).unwrap();
 /// let mut d = DeployPolicy::from_policy(&p).unwrap();
 /// let mut action = [0f32; 4];
 /// d.act(&[0.0; 18], &[3.0], &mut action).unwrap();

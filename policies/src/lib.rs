@@ -20,9 +20,14 @@
 //!
 //! ```
 //! use candle_core::{Device, Tensor};
-//! use policies::{ConditionedPolicy, Policy, PolicyConfig, ValueConfig, ValueFunction, ValueNet};
+//! use ucnc_policies::{
+//!     Architecture, CondRange, ConditionedPolicy, ConditioningSpec, Policy, PolicyConfig,
+//!     ValueConfig, ValueFunction, ValueNet,
+//! };
 //!
-//! let cfg = PolicyConfig::default(); // film*-c, obs 18, action 4, TWR in [1.6, 4.5], width 128
+//! // film*-c, obs 18, action 4, one continuous knob (max TWR in [1.6, 4.5]), width 128
+//! let twr = ConditioningSpec::continuous(vec![CondRange::new(1.6, 4.5)]);
+//! let cfg = PolicyConfig::new(Architecture::FilmStarC, 18, 4, twr);
 //! let pi = Policy::new(&cfg, 0).unwrap();
 //! let v = ValueNet::new(&ValueConfig::for_policy(&cfg), 1).unwrap();
 //! let obs = Tensor::zeros((5, 18), candle_core::DType::F32, &Device::Cpu).unwrap();

@@ -6,7 +6,7 @@
 use std::alloc::{GlobalAlloc, Layout, System};
 use std::cell::Cell;
 
-use policies::{Architecture, DeployPolicy, Policy, PolicyConfig};
+use ucnc_policies::{Architecture, DeployPolicy, Policy, PolicyConfig};
 
 struct Counting;
 
@@ -43,8 +43,11 @@ static GLOBAL: Counting = Counting;
 #[test]
 fn act_allocates_nothing() -> candle_core::Result<()> {
     for arch in Architecture::ALL {
-        let mut cfg = PolicyConfig::new(arch, 18, 4);
-        cfg.conditioning = policies::ConditioningSpec::scalar(1.6, 4.5, 14);
+        let cond = ucnc_policies::ConditioningSpec::discrete(
+            vec![ucnc_policies::CondRange::new(1.6, 4.5)],
+            vec![14],
+        );
+        let cfg = PolicyConfig::new(arch, 18, 4, cond);
         let p = Policy::new(&cfg, 1)?;
         let mut d = DeployPolicy::from_policy(&p)?;
         let obs = [0.3f32; 18];

@@ -5,7 +5,7 @@ mod common;
 
 use candle_core::{Device, Tensor};
 use common::small_cfg;
-use policies::{
+use ucnc_policies::{
     Activation, Architecture, ConditionedPolicy, DeployPolicy, GeneratorConfig, Kernel, Policy,
 };
 use proptest::prelude::*;

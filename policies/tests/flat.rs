@@ -1,4 +1,4 @@
-//! The raw-buffer view (`policies::flat::FlatNet`) computes the same output as the candle
+//! The raw-buffer view (`ucnc_policies::flat::FlatNet`) computes the same output as the candle
 //! forward, and its backward the same gradient of a loss w.r.t. every variable as candle's
 //! autograd, for every architecture it covers and for the value net, over random weights,
 //! normalizers, inputs and conditioning (inside and outside the declared ranges). Where it
@@ -9,8 +9,8 @@ mod common;
 
 use candle_core::Tensor;
 use common::small_cfg;
-use policies::flat::{FlatInputs, FlatWorkspace};
-use policies::{
+use ucnc_policies::flat::{FlatInputs, FlatWorkspace};
+use ucnc_policies::{
     Activation, Architecture, CondRange, ConditionedPolicy, ForwardBackend, GeneratorConfig,
     Policy, ValueConfig, ValueFunction, ValueNet,
 };
@@ -41,7 +41,7 @@ fn rows(t: &Tensor) -> Vec<f32> {
 /// Forward and backward of `net` on raw `obs`, `cond` with `dy = r`; returns the output and
 /// the gradient of each segment in its variable's layout.
 fn flat_forward_backward(
-    net: &policies::flat::FlatNet,
+    net: &ucnc_policies::flat::FlatNet,
     obs: &Tensor,
     cond: &Tensor,
     r: &Tensor,
@@ -159,7 +159,7 @@ fn check_policy_case(
 /// Found by a random proptest draw (session 4) and not explained yet: naive-d, width 37,
 /// leaky ReLU, 17 observations, batch 1100; the flat view's `fc1.weight` gradient differs from
 /// candle's by 0.07 % at one element (9.529068 vs 9.535461), 22x the tolerance. Run with
-/// `cargo test --release -p policies --test flat -- --ignored`.
+/// `cargo test --release -p ucnc-policies --test flat -- --ignored`.
 #[test]
 #[ignore = "known discrepancy under investigation"]
 fn known_discrepancy_naive_d_hidden_37_batch_1100() {
@@ -198,16 +198,15 @@ proptest! {
         batch_i in 0usize..3,
         seed in any::<u64>(),
     ) {
-        let cfg = ValueConfig {
+        let cfg = ValueConfig::new(
             obs_dim,
-            cond_ranges: if with_cond {
+            if with_cond {
                 vec![CondRange::new(1.6, 4.5), CondRange::new(-45.0, 45.0)]
             } else {
                 vec![]
             },
-            hidden,
-            ..Default::default()
-        };
+        )
+        .with_hidden(hidden);
         let batch = [1, 9, 1100][batch_i];
         let mut v = ValueNet::new(&cfg, seed).unwrap();
         for (i, (_, var)) in v.named_vars().into_iter().enumerate() {
@@ -243,7 +242,7 @@ proptest! {
 /// No view where the kernels do not apply: multihead-d, tanh, an MLP FiLM generator.
 #[test]
 fn no_flat_view_where_the_kernels_do_not_apply() {
-    let view = |cfg: policies::PolicyConfig| {
+    let view = |cfg: ucnc_policies::PolicyConfig| {
         let mut p = Policy::new(&cfg, 1).unwrap();
         p.set_forward_backend(ForwardBackend::Fused);
         p.flat_net().unwrap().is_some()

@@ -6,7 +6,7 @@ mod common;
 
 use candle_core::Tensor;
 use common::small_cfg;
-use policies::{
+use ucnc_policies::{
     Activation, Architecture, ConditionedPolicy, ForwardBackend, GeneratorConfig, Policy,
 };
 use proptest::prelude::*;

@@ -5,7 +5,7 @@
 mod common;
 
 use common::small_cfg;
-use policies::{Architecture, DeployPolicy, Policy, PolicyConfig, PolicyError, ValueNet};
+use ucnc_policies::{Architecture, DeployPolicy, Policy, PolicyConfig, PolicyError, ValueNet};
 use proptest::prelude::*;
 
 fn saved_policy(dir: &std::path::Path, arch: Architecture) -> std::path::PathBuf {
@@ -21,7 +21,7 @@ fn saved_policy(dir: &std::path::Path, arch: Architecture) -> std::path::PathBuf
 fn policy_with_a_nan_weight_is_refused_naming_the_tensor() {
     let dir = tempfile::tempdir().expect("temp dir");
     let path = saved_policy(dir.path(), Architecture::FilmStarC);
-    let f = policies::load_tensors(&path).expect("load");
+    let f = ucnc_policies::load_tensors(&path).expect("load");
     let mut tensors: Vec<(String, candle_core::Tensor)> = f.tensors.into_iter().collect();
     for (name, t) in tensors.iter_mut() {
         if name == "fc2.weight" {
@@ -30,7 +30,7 @@ fn policy_with_a_nan_weight_is_refused_naming_the_tensor() {
             *t = candle_core::Tensor::from_vec(v, t.shape(), &candle_core::Device::Cpu).unwrap();
         }
     }
-    policies::save_tensors(&path, &tensors, f.metadata).expect("save");
+    ucnc_policies::save_tensors(&path, &tensors, f.metadata).expect("save");
     for e in [Policy::load(&path).err(), DeployPolicy::load(&path).err()] {
         match e {
             Some(PolicyError::NonFinite { name, index, .. }) => {
@@ -47,7 +47,7 @@ fn policy_with_a_nan_weight_is_refused_naming_the_tensor() {
 fn absurd_sizes_in_the_metadata_are_refused_before_allocating() {
     let dir = tempfile::tempdir().expect("temp dir");
     let path = saved_policy(dir.path(), Architecture::FilmStarC);
-    let f = policies::load_tensors(&path).expect("load");
+    let f = ucnc_policies::load_tensors(&path).expect("load");
     let tensors: Vec<(String, candle_core::Tensor)> = f.tensors.into_iter().collect();
     let good: PolicyConfig = serde_json::from_str(&f.metadata["config"]).expect("config");
     let cases: Vec<(&str, PolicyConfig)> = vec![
@@ -84,7 +84,7 @@ fn absurd_sizes_in_the_metadata_are_refused_before_allocating() {
             "bins",
             PolicyConfig {
                 architecture: Architecture::MultiheadD,
-                conditioning: policies::ConditioningSpec {
+                conditioning: ucnc_policies::ConditioningSpec {
                     bins: vec![usize::MAX, usize::MAX],
                     ..good.conditioning.clone()
                 },
@@ -101,7 +101,7 @@ fn absurd_sizes_in_the_metadata_are_refused_before_allocating() {
             serde_json::to_string(&cfg).expect("json"),
         );
         let bad = dir.path().join(format!("{field}.safetensors"));
-        policies::save_tensors(&bad, &tensors, meta).expect("save");
+        ucnc_policies::save_tensors(&bad, &tensors, meta).expect("save");
         let e = Policy::load(&bad).expect_err("refused");
         assert!(
             matches!(e, PolicyError::Metadata { key: "config", .. })
@@ -167,7 +167,7 @@ proptest! {
     ) {
         let dir = tempfile::tempdir().expect("temp dir");
         let path = saved_policy(dir.path(), Architecture::FilmStarC);
-        let f = policies::load_tensors(&path).expect("load");
+        let f = ucnc_policies::load_tensors(&path).expect("load");
         let tensors: Vec<(String, candle_core::Tensor)> = f.tensors.into_iter().collect();
         let mut cfg: PolicyConfig = serde_json::from_str(&f.metadata["config"]).expect("config");
         cfg.hidden = hidden;
@@ -175,7 +175,7 @@ proptest! {
         cfg.action_dim = action_dim;
         let mut meta = f.metadata.clone();
         meta.insert("config".to_string(), serde_json::to_string(&cfg).expect("json"));
-        policies::save_tensors(&path, &tensors, meta).expect("save");
+        ucnc_policies::save_tensors(&path, &tensors, meta).expect("save");
         let _ = Policy::load(&path);
     }
 }

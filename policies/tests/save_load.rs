@@ -4,7 +4,7 @@ mod common;
 
 use candle_core::Result;
 use common::{cond_rows, pseudo, small_cfg};
-use policies::{
+use ucnc_policies::{
     Architecture, ConditionedPolicy, Policy, PolicyError, ValueConfig, ValueFunction, ValueNet,
 };
 
@@ -124,11 +124,11 @@ fn bad_files_give_errors() -> Result<()> {
     ));
 
     // A file with a tensor missing / misshapen / no metadata, written with the raw helpers.
-    let f = policies::load_tensors(&good).map_err(candle_core::Error::from)?;
+    let f = ucnc_policies::load_tensors(&good).map_err(candle_core::Error::from)?;
     let mut tensors: Vec<(String, candle_core::Tensor)> = f.tensors.clone().into_iter().collect();
     tensors.retain(|(n, _)| n != "fc2.bias");
     let missing = dir.path().join("missing.safetensors");
-    policies::save_tensors(&missing, &tensors, f.metadata.clone())
+    ucnc_policies::save_tensors(&missing, &tensors, f.metadata.clone())
         .map_err(candle_core::Error::from)?;
     let e = Policy::load(&missing);
     assert!(
@@ -148,7 +148,7 @@ fn bad_files_give_errors() -> Result<()> {
     );
     let relabeled = dir.path().join("relabeled.safetensors");
     let all: Vec<(String, candle_core::Tensor)> = f.tensors.clone().into_iter().collect();
-    policies::save_tensors(&relabeled, &all, meta).map_err(candle_core::Error::from)?;
+    ucnc_policies::save_tensors(&relabeled, &all, meta).map_err(candle_core::Error::from)?;
     let e = Policy::load(&relabeled);
     assert!(
         matches!(e, Err(PolicyError::UnexpectedTensor { .. })),
@@ -162,12 +162,12 @@ fn bad_files_give_errors() -> Result<()> {
         serde_json::to_string(&wider).unwrap_or_default(),
     );
     let misshapen = dir.path().join("misshapen.safetensors");
-    policies::save_tensors(&misshapen, &all, meta).map_err(candle_core::Error::from)?;
+    ucnc_policies::save_tensors(&misshapen, &all, meta).map_err(candle_core::Error::from)?;
     let e = Policy::load(&misshapen);
     assert!(matches!(e, Err(PolicyError::TensorShape { .. })), "{e:?}");
 
     let nometa = dir.path().join("nometa.safetensors");
-    policies::save_tensors(&nometa, &all, Default::default()).map_err(candle_core::Error::from)?;
+    ucnc_policies::save_tensors(&nometa, &all, Default::default()).map_err(candle_core::Error::from)?;
     assert!(matches!(
         Policy::load(&nometa),
         Err(PolicyError::Metadata { .. })

@@ -4,7 +4,7 @@ mod common;
 
 use candle_core::{DType, Device, Tensor};
 use common::{cond_rows, pseudo, small_cfg};
-use policies::{Architecture, ConditionedPolicy, Policy, ValueConfig, ValueFunction, ValueNet};
+use ucnc_policies::{Architecture, ConditionedPolicy, Policy, ValueConfig, ValueFunction, ValueNet};
 use proptest::prelude::*;
 
 proptest! {
@@ -32,7 +32,7 @@ proptest! {
 #[test]
 fn fixed_accepts_empty_conditioning() -> candle_core::Result<()> {
     let mut cfg = small_cfg(Architecture::Fixed, 8);
-    cfg.conditioning = policies::ConditioningSpec::none();
+    cfg.conditioning = ucnc_policies::ConditioningSpec::none();
     let p = Policy::new(&cfg, 1)?;
     assert_eq!(p.cond_dim(), 0);
     let obs = pseudo(4, 7, -1.0, 1.0, 0);

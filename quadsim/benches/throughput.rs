@@ -1,6 +1,6 @@
 //! Throughput benchmark (a bench binary that prints figures; no assertions).
 //!
-//! `cargo bench -p quadsim --bench throughput` prints:
+//! `cargo bench -p ucnc-quadsim --bench throughput` prints:
 //! 1. physics steps per second on one core: RK4 (1 ms) with the body-rate controller and the
 //!    default residual in the loop (`Quadrotor::step_ctbr`);
 //! 2. the same through a single `RaceEnv` (50 Hz policy, 20 physics steps per env step,
@@ -9,7 +9,7 @@
 //!    controller on) on 1 and 2 rayon threads: env steps/s and physics steps/s.
 
 use nalgebra::Vector3;
-use quadsim::{EnvConfig, QuadParams, QuadState, Quadrotor, RaceEnv, RaceVecEnv};
+use ucnc_quadsim::{EnvConfig, QuadParams, QuadState, Quadrotor, RaceEnv, RaceVecEnv};
 use std::hint::black_box;
 use std::time::Instant;
 

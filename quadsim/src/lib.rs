@@ -74,7 +74,7 @@
 //!
 //! ## Quick start
 //! ```
-//! use quadsim::{EnvConfig, RaceVecEnv};
+//! use ucnc_quadsim::{EnvConfig, RaceVecEnv};
 //! let mut env = RaceVecEnv::new(EnvConfig::default(), 4).unwrap();
 //! env.reset(42);
 //! assert_eq!(env.obs_dim(), 46);
@@ -89,7 +89,7 @@
 //!
 //! ## Adapter to `rl::VecEnv` (in a crate that depends on both)
 //! ```text
-//! struct RaceAdapter(quadsim::RaceVecEnv, Vec<rl::EpisodeInfo>);
+//! struct RaceAdapter(ucnc_quadsim::RaceVecEnv, Vec<rl::EpisodeInfo>);
 //! impl rl::VecEnv for RaceAdapter {
 //!     fn spec(&self) -> rl::EnvSpec { rl::EnvSpec { num_envs: self.0.num_envs(),
 //!         obs_dim: self.0.obs_dim(), action_dim: 4, cond_dim: self.0.cond_dim() } }

@@ -7,7 +7,7 @@
 //! -z), body x forward, y left, z up (thrust direction).
 //!
 //! ```
-//! use quadsim::math::{rotate, rotation_matrix, quat_from_yaw};
+//! use ucnc_quadsim::math::{rotate, rotation_matrix, quat_from_yaw};
 //! use nalgebra::Vector3;
 //! use approx::assert_relative_eq;
 //! // yaw +90 deg turns body x into world y

@@ -68,10 +68,10 @@ impl Default for InitialState {
 /// Unknown fields are rejected.
 ///
 /// ```
-/// let p = quadsim::QuadParams::from_toml_str("mass = 1.0").unwrap();
+/// let p = ucnc_quadsim::QuadParams::from_toml_str("mass = 1.0").unwrap();
 /// assert_eq!(p.mass, 1.0);
-/// assert!(quadsim::QuadParams::from_toml_str("mass = -1.0").is_err());
-/// assert!(quadsim::QuadParams::from_toml_str("mas = 1.0").is_err());
+/// assert!(ucnc_quadsim::QuadParams::from_toml_str("mass = -1.0").is_err());
+/// assert!(ucnc_quadsim::QuadParams::from_toml_str("mas = 1.0").is_err());
 /// ```
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]

@@ -3,8 +3,8 @@
 
 use approx::assert_relative_eq;
 use nalgebra::Vector3;
-use quadsim::math::rotation_matrix;
-use quadsim::*;
+use ucnc_quadsim::math::rotation_matrix;
+use ucnc_quadsim::*;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 

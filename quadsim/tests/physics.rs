@@ -3,8 +3,8 @@
 use approx::assert_relative_eq;
 use nalgebra::{Quaternion, Vector3, Vector4};
 use proptest::prelude::*;
-use quadsim::math::{normalize, rotation_matrix};
-use quadsim::{QuadParams, QuadState, Quadrotor, ResidualCoeffs};
+use ucnc_quadsim::math::{normalize, rotation_matrix};
+use ucnc_quadsim::{QuadParams, QuadState, Quadrotor, ResidualCoeffs};
 
 fn quad() -> Quadrotor {
     Quadrotor::new(QuadParams::default()).unwrap()
@@ -209,7 +209,7 @@ proptest! {
 #[test]
 fn allocation_pitch_row_has_the_sign_of_r_cross_f() {
     let p = QuadParams::default();
-    let a = quadsim::control::allocation_matrix(&p);
+    let a = ucnc_quadsim::control::allocation_matrix(&p);
     let w = a * Vector4::new(2.0, 1.0, 1.0, 2.0);
     assert_relative_eq!(w[0], 6.0, epsilon = 1e-12);
     assert_relative_eq!(w[1], 0.0, epsilon = 1e-12);
@@ -252,11 +252,11 @@ fn rate_controller_tracks_pitch_and_yaw_set_points() {
 #[test]
 fn rate_controller_feeds_forward_the_gyroscopic_torque() {
     let p = QuadParams::default();
-    let c = quadsim::control::RateController::new(&p);
+    let c = ucnc_quadsim::control::RateController::new(&p);
     let omega = Vector3::new(1.0, 2.0, 0.5);
     let cmd = c.motor_commands(p.gravity, &omega, &omega);
     let f = cmd.map(|w| p.thrust_coeff * w * w);
-    let w = quadsim::control::allocation_matrix(&p) * f;
+    let w = ucnc_quadsim::control::allocation_matrix(&p) * f;
     assert_relative_eq!(w[0], p.mass * p.gravity, epsilon = 1e-9);
     assert_relative_eq!(w[1], 2.2e-3, epsilon = 1e-9);
     assert_relative_eq!(w[2], -0.9e-3, epsilon = 1e-9);
@@ -269,7 +269,7 @@ fn rate_controller_feeds_forward_the_gyroscopic_torque() {
 #[test]
 fn rate_controller_c_max_is_the_platforms() {
     let p = QuadParams::default();
-    let c = quadsim::control::RateController::new(&p);
+    let c = ucnc_quadsim::control::RateController::new(&p);
     assert_relative_eq!(c.c_max(), 36.0 / 0.807, epsilon = 1e-9);
     assert_relative_eq!(c.c_max(), p.c_max(), epsilon = 1e-12);
     assert_relative_eq!(c.rate_max(), Vector3::new(10.0, 10.0, 4.0));

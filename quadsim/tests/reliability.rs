@@ -4,8 +4,8 @@
 
 use nalgebra::Vector3;
 use proptest::prelude::*;
-use quadsim::replay::{parse_commands, replay, ReplayMode, MAX_REPLAY_STEPS};
-use quadsim::*;
+use ucnc_quadsim::replay::{parse_commands, replay, ReplayMode, MAX_REPLAY_STEPS};
+use ucnc_quadsim::*;
 use std::process::Command;
 
 fn hover_csv(w: f64, t_end: f64) -> String {

@@ -3,8 +3,8 @@
 use approx::assert_relative_eq;
 use nalgebra::{Vector3, Vector4};
 use proptest::prelude::*;
-use quadsim::replay::{parse_commands, replay, ReplayMode};
-use quadsim::*;
+use ucnc_quadsim::replay::{parse_commands, replay, ReplayMode};
+use ucnc_quadsim::*;
 use std::process::Command;
 
 fn csv_line_of(src: &str, mode: ReplayMode) -> u64 {

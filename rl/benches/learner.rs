@@ -4,7 +4,7 @@
 //! raw-buffer path and on candle's autograd, next to the f32 matmul GFLOP/s measured in the
 //! same process. A sample-epoch is one sample through one epoch.
 //!
-//! `cargo bench -p rl --bench learner -- [threads] [value width]` (no width: 256 on both
+//! `cargo bench -p ucnc-rl --bench learner -- [threads] [value width]` (no width: 256 on both
 //! paths and 512 on the raw-buffer path)
 //! (`RAYON_NUM_THREADS` is set from `threads`, default: every core, before the first matmul.)
 
@@ -14,7 +14,7 @@ use candle_core::{Device, Tensor};
 use policies::{ConditionedPolicy, ForwardBackend, ValueFunction};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
-use rl::{EnvSpec, PpoConfig, TrainOptions, Trainer, VecEnv};
+use ucnc_rl::{EnvSpec, PpoConfig, TrainOptions, Trainer, VecEnv};
 
 #[global_allocator]
 static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;

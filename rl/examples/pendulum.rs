@@ -12,7 +12,7 @@
 //! - never terminates; 200-step time limit = truncation (`TimeLimit` wrapper);
 //! - reset: `theta ~ U(-pi, pi)`, `theta_dot ~ U(-1, 1)`.
 //!
-//! Usage: `cargo run --release -p rl --example pendulum -- --steps 200000 --seed 0`.
+//! Usage: `cargo run --release -p ucnc-rl --example pendulum -- --steps 200000 --seed 0`.
 //! The last line printed is the mean deterministic evaluation return over 10 episodes.
 
 use std::f64::consts::PI;
@@ -22,8 +22,8 @@ use anyhow::Context;
 use clap::Parser;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
-use rl::mlp::{Activation, MlpPolicy, MlpValue};
-use rl::{evaluate, EnvSpec, EnvStateError, LrSchedule, PpoConfig, TrainOptions, Trainer, VecEnv};
+use ucnc_rl::mlp::{Activation, MlpPolicy, MlpValue};
+use ucnc_rl::{evaluate, EnvSpec, EnvStateError, LrSchedule, PpoConfig, TrainOptions, Trainer, VecEnv};
 use serde::{Deserialize, Serialize};
 
 #[global_allocator]
@@ -205,7 +205,7 @@ struct Args {
     progress: bool,
     /// Network implementation: `flat` (policies::Policy `fixed` + policies::ValueNet,
     /// LeakyReLU(0.2), both on the fused backend: the learner's raw-buffer path), `policies`
-    /// (the same networks with tanh, through candle's autograd) or `mlp` (rl::mlp, tanh).
+    /// (the same networks with tanh, through candle's autograd) or `mlp` (ucnc_rl::mlp, tanh).
     #[arg(long, default_value = "flat")]
     net: String,
 }
@@ -301,7 +301,7 @@ fn run<P: policies::ConditionedPolicy, V: policies::ValueFunction>(
             .checkpoint_dir
             .as_ref()
             .context("--resume needs --checkpoint-dir")?;
-        Trainer::resume(&dir.join(rl::CHECKPOINT_FILE), policy, value, spec)?
+        Trainer::resume(&dir.join(ucnc_rl::CHECKPOINT_FILE), policy, value, spec)?
     } else {
         Trainer::new(cfg, policy, value, spec, args.seed)?
     };

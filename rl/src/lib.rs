@@ -17,18 +17,18 @@
 //!   checkpoint format.
 //! - [`evaluate`]: deterministic or stochastic evaluation over whole episodes.
 //! - [`mlp`]: a small MLP policy / value implementing the `policies` traits, for tests and the
-//!   Pendulum reference task (`cargo run --release -p rl --example pendulum`).
+//!   Pendulum reference task (`cargo run --release -p ucnc-rl --example pendulum`).
 //!
 //! `rl` knows nothing of quadrotors.
 //!
 //! ```no_run
-//! use rl::{evaluate, PpoConfig, TrainOptions, Trainer, VecEnv};
-//! # fn demo<E: VecEnv>(mut env: E) -> Result<(), rl::RlError> {
+//! use ucnc_rl::{evaluate, PpoConfig, TrainOptions, Trainer, VecEnv};
+//! # fn demo<E: VecEnv>(mut env: E) -> Result<(), ucnc_rl::RlError> {
 //! let spec = env.spec();
-//! let policy = rl::mlp::MlpPolicy::new(spec.obs_dim, spec.cond_dim, spec.action_dim,
-//!     &[64, 64], rl::mlp::Activation::Tanh, 0.0, 1)?;
-//! let value = rl::mlp::MlpValue::new(spec.obs_dim, spec.cond_dim, &[64, 64],
-//!     rl::mlp::Activation::Tanh, 2)?;
+//! let policy = ucnc_rl::mlp::MlpPolicy::new(spec.obs_dim, spec.cond_dim, spec.action_dim,
+//!     &[64, 64], ucnc_rl::mlp::Activation::Tanh, 0.0, 1)?;
+//! let value = ucnc_rl::mlp::MlpValue::new(spec.obs_dim, spec.cond_dim, &[64, 64],
+//!     ucnc_rl::mlp::Activation::Tanh, 2)?;
 //! let mut trainer = Trainer::new(PpoConfig::default(), policy, value, spec, 0)?;
 //! trainer.train(&mut env, 100_000, &TrainOptions::default())?;
 //! let stats = evaluate(trainer.policy(), &mut env, 10, true, 123)?;

@@ -8,7 +8,7 @@ use policies::{
     Architecture, CondRange, ConditionedPolicy, ConditioningSpec, ForwardBackend, Policy,
     PolicyConfig, ValueConfig, ValueFunction, ValueNet,
 };
-use rl::{PpoConfig, TrainOptions, Trainer, VecEnv, CHECKPOINT_FILE};
+use ucnc_rl::{PpoConfig, TrainOptions, Trainer, VecEnv, CHECKPOINT_FILE};
 
 fn nets(seed: u64) -> (Policy, ValueNet) {
     let pcfg = PolicyConfig {
@@ -192,8 +192,8 @@ fn flat_path_matches_candle_autograd_for_every_architecture() {
 #[test]
 fn flat_path_resume_equals_uninterrupted() {
     for schedule in [
-        rl::LrSchedule::Linear,
-        rl::LrSchedule::AdaptiveKl { target_kl: 0.002 },
+        ucnc_rl::LrSchedule::Linear,
+        ucnc_rl::LrSchedule::AdaptiveKl { target_kl: 0.002 },
     ] {
         let c = PpoConfig {
             lr_schedule: schedule,
@@ -206,7 +206,7 @@ fn flat_path_resume_equals_uninterrupted() {
         let s = full
             .train(&mut env, total, &TrainOptions::default())
             .unwrap();
-        if schedule != rl::LrSchedule::Linear {
+        if schedule != ucnc_rl::LrSchedule::Linear {
             let lr = s.last.unwrap().learning_rate;
             assert_ne!(lr, c.learning_rate, "the adaptive rate moved");
         }

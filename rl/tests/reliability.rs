@@ -8,9 +8,9 @@ use std::collections::HashMap;
 
 use common::PointEnv;
 use proptest::prelude::*;
-use rl::mlp::{Activation, MlpPolicy, MlpValue};
-use rl::CHECKPOINT_FILE;
-use rl::{EnvSpec, EnvStateError, PpoConfig, RlError, TrainOptions, Trainer, VecEnv};
+use ucnc_rl::mlp::{Activation, MlpPolicy, MlpValue};
+use ucnc_rl::CHECKPOINT_FILE;
+use ucnc_rl::{EnvSpec, EnvStateError, PpoConfig, RlError, TrainOptions, Trainer, VecEnv};
 
 fn nets(seed: u64) -> (MlpPolicy, MlpValue) {
     (

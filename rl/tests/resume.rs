@@ -4,8 +4,8 @@
 mod common;
 
 use common::PointEnv;
-use rl::mlp::{Activation, MlpPolicy, MlpValue};
-use rl::{PpoConfig, RlError, TrainOptions, Trainer, VecEnv, CHECKPOINT_FILE};
+use ucnc_rl::mlp::{Activation, MlpPolicy, MlpValue};
+use ucnc_rl::{PpoConfig, RlError, TrainOptions, Trainer, VecEnv, CHECKPOINT_FILE};
 
 fn nets(seed: u64) -> (MlpPolicy, MlpValue) {
     (
@@ -182,7 +182,7 @@ fn metrics_file_has_one_line_per_update() {
     };
     t.train(&mut env, 3 * 64, &opts).unwrap();
     let text = std::fs::read_to_string(&mpath).unwrap();
-    let lines: Vec<rl::UpdateMetrics> = text
+    let lines: Vec<ucnc_rl::UpdateMetrics> = text
         .lines()
         .map(|l| serde_json::from_str(l).unwrap())
         .collect();
@@ -197,7 +197,7 @@ fn metrics_file_has_one_line_per_update() {
 #[test]
 fn mismatched_env_is_rejected() {
     let (p, v) = nets(1);
-    let spec = rl::EnvSpec {
+    let spec = ucnc_rl::EnvSpec {
         num_envs: 4,
         obs_dim: 3,
         action_dim: 1,

@@ -3,8 +3,8 @@
 mod common;
 
 use common::PointEnv;
-use rl::mlp::{Activation, MlpPolicy, MlpValue};
-use rl::{evaluate, PpoConfig, TrainOptions, Trainer, VecEnv};
+use ucnc_rl::mlp::{Activation, MlpPolicy, MlpValue};
+use ucnc_rl::{evaluate, PpoConfig, TrainOptions, Trainer, VecEnv};
 
 fn nets() -> (MlpPolicy, MlpValue) {
     (

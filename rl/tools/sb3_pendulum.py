@@ -1,6 +1,6 @@
 """Stable-Baselines3 PPO on Pendulum-v1 with the rl-baselines3-zoo settings, timed.
 
-The reference for `cargo run --release -p rl --example pendulum` (RESULTS.md section 1):
+The reference for `cargo run --release -p ucnc-rl --example pendulum` (RESULTS.md section 1):
     pip install stable-baselines3 gymnasium
     python3 rl/tools/sb3_pendulum.py --steps 100000 --seed 0 --threads 2
 prints the training wall-clock and the mean deterministic return over 10 episodes.

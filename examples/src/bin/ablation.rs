@@ -5,9 +5,9 @@
 //!
 //! ```sh
 //! # evaluate runs that already exist in runs/ablation (train them with `train` or --train)
-//! cargo run --release -p examples --bin ablation -- --dir runs/ablation
+//! cargo run --release -p ucnc-examples --bin ablation -- --dir runs/ablation
 //! # train whatever is missing first (long: one full training per architecture and reference)
-//! cargo run --release -p examples --bin ablation -- --dir runs/ablation --train --steps 10000000
+//! cargo run --release -p ucnc-examples --bin ablation -- --dir runs/ablation --train --steps 10000000
 //! ```
 //! Run folders: `<dir>/<arch>` (e.g. `film-star-c`) and `<dir>/fixed-twr-<x>`.
 

@@ -1,7 +1,7 @@
 //! Evaluate one or more trained policies over a grid of conditioning values.
 //!
 //! ```sh
-//! cargo run --release -p examples --bin eval -- --policy runs/filmstar --policy runs/naive \
+//! cargo run --release -p ucnc-examples --bin eval -- --policy runs/filmstar --policy runs/naive \
 //!     --out runs/eval
 //! ```
 //! For each grid point: mean lap time, laps flown, crash / timeout, max speed, max

@@ -3,9 +3,9 @@
 //! ```sh
 //! # the shipped default: a film*-c Split-S policy conditioned on max TWR, flown for two laps
 //! # at each of TWR 4.5, 3.6, 2.7, 1.8 (the knob is turned as the drone passes gate 1)
-//! cargo run --release -p examples --bin fly
+//! cargo run --release -p ucnc-examples --bin fly
 //! # a time schedule, seconds:value (the knob turned mid-lap)
-//! cargo run --release -p examples --bin fly -- --schedule 0:4.5,6:1.8,12:3.0
+//! cargo run --release -p ucnc-examples --bin fly -- --schedule 0:4.5,6:1.8,12:3.0
 //! ```
 //! Writes `trajectory.csv`, `top_view.png` (track, gates and the path coloured by speed) and
 //! `speed_vs_progress.png` (speed over lap progress for each knob value, paper Fig. 6) into
@@ -13,7 +13,7 @@
 //!
 //! ```sh
 //! # fly in real time and turn the knob from a web page (examples::serve)
-//! cargo run --release -p examples --bin fly -- --serve 127.0.0.1:8080
+//! cargo run --release -p ucnc-examples --bin fly -- --serve 127.0.0.1:8080
 //! ```
 
 use std::path::{Path, PathBuf};

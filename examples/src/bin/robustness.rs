@@ -3,7 +3,7 @@
 //! model.
 //!
 //! ```sh
-//! cargo run --release -p examples --bin robustness -- --policy examples/assets/default \
+//! cargo run --release -p ucnc-examples --bin robustness -- --policy examples/assets/default \
 //!     --perturbations examples/configs/perturbations.toml --out runs/robustness
 //! ```
 //! Prints a table per policy and a side-by-side markdown table; writes `robustness.csv`

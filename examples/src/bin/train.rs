@@ -1,7 +1,7 @@
 //! Train a user-conditioned drone-racing policy with PPO.
 //!
 //! ```sh
-//! cargo run --release -p examples --bin train -- --arch film*-c --track split-s \
+//! cargo run --release -p ucnc-examples --bin train -- --arch film*-c --track split-s \
 //!     --cond twr --twr-range 1.6,4.5 --steps 10000000 --seed 0 --out runs/filmstar-splits
 //! ```
 //! Every flag can also come from a TOML file (`--config run.toml`, a `TrainConfig`); flags

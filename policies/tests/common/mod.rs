@@ -2,24 +2,18 @@
 #![allow(dead_code)]
 
 use candle_core::{Device, Tensor};
-use policies::{Architecture, ConditionedPolicy, ConditioningSpec, Policy, PolicyConfig};
+use ucnc_policies::{Architecture, ConditionedPolicy, ConditioningSpec, Policy, PolicyConfig};
 
 /// A small config (fast tests) of `arch` with TWR-and-yaw vector conditioning.
 pub fn small_cfg(arch: Architecture, hidden: usize) -> PolicyConfig {
-    PolicyConfig {
-        architecture: arch,
-        obs_dim: 7,
-        action_dim: 3,
-        conditioning: ConditioningSpec {
-            ranges: vec![
-                policies::CondRange::new(1.6, 4.5),
-                policies::CondRange::new(-45.0, 45.0),
-            ],
-            bins: vec![5, 3],
-        },
-        hidden,
-        ..PolicyConfig::default()
-    }
+    let cond = ConditioningSpec::discrete(
+        vec![
+            ucnc_policies::CondRange::new(1.6, 4.5),
+            ucnc_policies::CondRange::new(-45.0, 45.0),
+        ],
+        vec![5, 3],
+    );
+    PolicyConfig::new(arch, 7, 3, cond).with_hidden(hidden)
 }
 
 /// Deterministic pseudo-random tensor `(rows, cols)` with entries in `[lo, hi)`.

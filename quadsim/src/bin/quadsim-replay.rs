@@ -1,12 +1,12 @@
 //! `quadsim-replay --params P.toml --input cmds.csv --output states.csv [--mode ctbr] [--dt 0.001]`
 //!
 //! Replays recorded commands open loop through the quadrotor model and writes the state at
-//! every input time. Formats: see `quadsim::replay`.
+//! every input time. Formats: see `ucnc_quadsim::replay`.
 
 use anyhow::Context;
 use clap::{Parser, ValueEnum};
-use quadsim::replay::{parse_commands, replay, write_states, ReplayMode};
-use quadsim::{QuadParams, QuadState, Quadrotor};
+use ucnc_quadsim::replay::{parse_commands, replay, write_states, ReplayMode};
+use ucnc_quadsim::{QuadParams, QuadState, Quadrotor};
 use std::path::{Path, PathBuf};
 
 #[derive(Clone, Copy, Debug, ValueEnum)]

@@ -3,7 +3,7 @@
 
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
-use rl::{EnvSpec, EnvStateError, VecEnv};
+use ucnc_rl::{EnvSpec, EnvStateError, VecEnv};
 use serde::{Deserialize, Serialize};
 
 /// 1-D point mass: obs `(x, t / 20)`, cond `(target)`, action moves `x` by `0.2 clip(a)`,
