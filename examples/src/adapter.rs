@@ -2,11 +2,13 @@
 //!
 //! `quadsim` cannot depend on `rl` (the simulator carries no ML dependency) and `rl` knows no
 //! quadrotor, so the join lives here. The two crates use the same flat-buffer layout and
-//! same-step autoreset semantics; this adapter only forwards, and converts episode records.
+//! same-step autoreset semantics; this adapter only forwards, builds `rl`'s episode records
+//! from the simulator's final returns and lengths, and turns the simulator's errors into
+//! [`EnvError`]s.
 
 use bincode::Options;
-use quadsim::{RaceVecEnv, RaceVecEnvSnapshot};
-use rl::{EnvSpec, EnvStateError, EpisodeInfo, VecEnv};
+use quadsim::{QuadsimError, RaceVecEnv, RaceVecEnvSnapshot};
+use rl::{EnvError, EnvSpec, EpisodeInfo, VecEnv};
 
 /// Largest env state accepted by [`RlRaceEnv::load_state`] (bytes): far above what any
 /// sensible vector env saves (about 50 kB per env at the default 32 states per reset buffer
@@ -61,13 +63,13 @@ impl RlRaceEnv {
 
     fn copy_infos(&mut self) {
         self.infos.clear();
-        self.infos
-            .extend(self.inner.episode_infos().iter().map(|e| EpisodeInfo {
-                env: e.env,
-                episode_return: e.episode_return,
-                length: e.length,
-                terminated: e.terminated,
-            }));
+        rl::collect_episode_infos(
+            self.inner.terminated(),
+            self.inner.truncated(),
+            self.inner.final_returns(),
+            self.inner.final_lengths(),
+            &mut self.infos,
+        );
     }
 }
 
@@ -88,9 +90,21 @@ impl VecEnv for RlRaceEnv {
         self.inner.reset(seed);
         self.infos.clear();
     }
-    fn step(&mut self, actions: &[f32]) {
-        self.inner.step(actions);
+    fn step(&mut self, actions: &[f32]) -> Result<(), EnvError> {
+        self.inner.step(actions).map_err(|e| match e {
+            QuadsimError::Shape {
+                what,
+                expected,
+                got,
+            } => EnvError::Shape {
+                what,
+                expected,
+                got,
+            },
+            other => EnvError::Invalid(other.to_string()),
+        })?;
         self.copy_infos();
+        Ok(())
     }
     fn observations(&self) -> &[f32] {
         self.inner.observations()
@@ -129,13 +143,13 @@ impl VecEnv for RlRaceEnv {
     fn save_state(&self) -> Option<Vec<u8>> {
         state_codec().serialize(&self.inner.snapshot()).ok()
     }
-    fn load_state(&mut self, state: &[u8]) -> Result<(), EnvStateError> {
+    fn load_state(&mut self, state: &[u8]) -> Result<(), EnvError> {
         let snap: RaceVecEnvSnapshot = state_codec()
             .deserialize(state)
-            .map_err(|e| EnvStateError(format!("unreadable racing env state: {e}")))?;
+            .map_err(|e| EnvError::State(format!("unreadable racing env state: {e}")))?;
         self.inner
             .restore(&snap)
-            .map_err(|e| EnvStateError(e.to_string()))?;
+            .map_err(|e| EnvError::State(e.to_string()))?;
         self.infos.clear();
         Ok(())
     }

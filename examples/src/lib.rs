@@ -6,6 +6,7 @@ pub mod cli;
 pub mod eval;
 pub mod lock;
 pub mod plot;
+pub mod recipe;
 pub mod robustness;
 pub mod run;
 pub mod schedule;

@@ -71,7 +71,8 @@ pub struct TrainConfig {
     pub init_policy: Option<PathBuf>,
     /// The racing task.
     pub env: EnvConfig,
-    /// The learner.
+    /// The learner. Default [`crate::recipe::racing_ppo`]; fields a `[ppo]` table leaves out
+    /// keep the racing recipe's values.
     pub ppo: PpoConfig,
 }
 
@@ -95,7 +96,7 @@ impl Default for TrainConfig {
             value_backend: ForwardBackend::Fused,
             init_policy: None,
             env: default_training_env(),
-            ppo: PpoConfig::default(),
+            ppo: crate::recipe::racing_ppo(),
         }
     }
 }
@@ -236,8 +237,9 @@ impl TrainConfig {
     }
 
     /// Parses TOML. The fields an `[env]` table leaves out take the values of
-    /// [`default_training_env`] (not of the simulator's `EnvConfig::default`), exactly as when
-    /// the whole table is left out.
+    /// [`default_training_env`] (not of the simulator's `EnvConfig::default`), and those a
+    /// `[ppo]` table leaves out the values of [`crate::recipe::racing_ppo`] (not of
+    /// `PpoConfig::default`), exactly as when the whole table is left out.
     ///
     /// Regression: a config with any `[env.*]` table (e.g. `[env.reset]`) used to fall back to
     /// the simulator's defaults for the rest of the env, silently switching the thrust limit
@@ -246,13 +248,21 @@ impl TrainConfig {
         // first for its error messages (with line numbers), then over the training defaults
         let plain: Self = toml::from_str(s)?;
         let mut table: toml::Table = toml::from_str(s)?;
-        let Some(user_env) = table.remove("env") else {
+        let (user_env, user_ppo) = (table.remove("env"), table.remove("ppo"));
+        if user_env.is_none() && user_ppo.is_none() {
             return Ok(plain);
-        };
-        let mut env = toml::Value::try_from(default_training_env())
-            .map_err(|e| <toml::de::Error as serde::de::Error>::custom(e.to_string()))?;
-        merge_toml(&mut env, user_env);
-        table.insert("env".into(), env);
+        }
+        let custom = |e: toml::ser::Error| <toml::de::Error as serde::de::Error>::custom(e);
+        if let Some(user_env) = user_env {
+            let mut env = toml::Value::try_from(default_training_env()).map_err(custom)?;
+            merge_toml(&mut env, user_env);
+            table.insert("env".into(), env);
+        }
+        if let Some(user_ppo) = user_ppo {
+            let mut ppo = toml::Value::try_from(crate::recipe::racing_ppo()).map_err(custom)?;
+            merge_toml(&mut ppo, user_ppo);
+            table.insert("ppo".into(), ppo);
+        }
         Self::deserialize(toml::Value::Table(table))
     }
 
@@ -339,19 +349,20 @@ impl TrainConfig {
 
     /// The policy network config for an observation of length `obs_dim`.
     pub fn policy_config(&self, obs_dim: usize) -> Result<PolicyConfig, TrainError> {
-        let mut p = PolicyConfig::new(self.architecture, obs_dim, 4);
-        p.hidden = self.hidden;
-        p.log_std_init = self.log_std_init;
-        p.conditioning = if self.policy_sees_conditioning() {
+        // bins on every architecture (the `-c` ones ignore them), as in the policy files
+        // already written: their configs compare equal
+        let conditioning = if self.policy_sees_conditioning() {
             let ranges = self.cond_ranges();
-            ConditioningSpec {
-                bins: vec![self.bins; ranges.len()],
-                ranges,
-            }
+            let bins = vec![self.bins; ranges.len()];
+            ConditioningSpec::discrete(ranges, bins)
         } else {
             ConditioningSpec::none()
         };
-        Ok(p)
+        Ok(
+            PolicyConfig::new(self.architecture, obs_dim, 4, conditioning)
+                .with_hidden(self.hidden)
+                .with_log_std_init(self.log_std_init),
+        )
     }
 
     /// The value network config (same inputs as the policy, no FiLM).

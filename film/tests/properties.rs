@@ -1,12 +1,12 @@
 //! Property tests of the encoders and layers.
 
 use candle_core::{DType, Device, Tensor};
+use proptest::prelude::*;
+use rand::{Rng, SeedableRng};
 use ucnc_film::{
     film, multihead, CondRange, ConditionedModule, ContinuousEncoder, FilmConfig, MultiHeadConfig,
     OneHotEncoder, SeededVarMap,
 };
-use proptest::prelude::*;
-use rand::{Rng, SeedableRng};
 
 /// Seeded uniform `(rows, cols)` tensor in `[-scale, scale)` (candle's RNG cannot be seeded).
 fn seeded(seed: u64, rows: usize, cols: usize, scale: f32) -> candle_core::Result<Tensor> {

@@ -4,11 +4,11 @@
 //! Run: `cargo run --release -p ucnc-policies --example export_reference -- <out_dir>`
 
 use candle_core::{Device, Tensor};
+use rand::{Rng, SeedableRng};
 use ucnc_policies::{
     Architecture, CondRange, ConditionedPolicy, ConditioningSpec, DeployPolicy, GeneratorConfig,
     Policy, PolicyConfig,
 };
-use rand::{Rng, SeedableRng};
 
 fn main() -> Result<(), Box<dyn std::error::Error>> {
     let out = std::env::args()

@@ -550,12 +550,27 @@ mod tests {
     /// knobs failed with "2 ranges but 1 bin counts" unless bins were invented.
     #[test]
     fn continuous_spec_needs_no_bins_and_discrete_arch_says_it_needs_them() {
-        let two = ConditioningSpec::continuous(vec![CondRange::new(0.0, 1.0), CondRange::new(-2.0, 2.0)]);
-        for a in [Architecture::NaiveC, Architecture::FilmC, Architecture::FilmStarC] {
-            assert!(PolicyConfig::new(a, 5, 2, two.clone()).validate().is_ok(), "{a}");
+        let two =
+            ConditioningSpec::continuous(vec![CondRange::new(0.0, 1.0), CondRange::new(-2.0, 2.0)]);
+        for a in [
+            Architecture::NaiveC,
+            Architecture::FilmC,
+            Architecture::FilmStarC,
+        ] {
+            assert!(
+                PolicyConfig::new(a, 5, 2, two.clone()).validate().is_ok(),
+                "{a}"
+            );
         }
-        for a in [Architecture::NaiveD, Architecture::MultiheadD, Architecture::FilmStarD] {
-            let e = PolicyConfig::new(a, 5, 2, two.clone()).validate().unwrap_err().to_string();
+        for a in [
+            Architecture::NaiveD,
+            Architecture::MultiheadD,
+            Architecture::FilmStarD,
+        ] {
+            let e = PolicyConfig::new(a, 5, 2, two.clone())
+                .validate()
+                .unwrap_err()
+                .to_string();
             assert!(e.contains("needs one bin count per dimension"), "{a}: {e}");
             let ok = PolicyConfig::new(a, 5, 2, two.clone().with_bins(vec![3, 4]));
             assert!(ok.validate().is_ok(), "{a}");

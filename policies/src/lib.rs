@@ -8,6 +8,7 @@
 //! - [`ValueNet`]: the 4x wider value network without FiLM, `ValueNet::new(&ValueConfig, seed)`.
 //! - Save/load: [`Policy::save`] / [`Policy::load`] / [`Policy::load_expecting`], same for
 //!   [`ValueNet`]; raw named tensors (e.g. optimizer moments): [`save_tensors`] / [`load_tensors`].
+//! - [`mlp`]: an MLP policy / value of any depth on the same traits (tests, reference tasks).
 //! - [`DeployPolicy`]: the plain-Rust forward for the robot (no candle, no allocation per call).
 //! - Training speed: [`Policy::set_forward_backend`]`(`[`ForwardBackend::Fused`]`)` (and the
 //!   same on [`ValueNet`]) computes the same function through [`fused`], one differentiable op
@@ -109,6 +110,7 @@ pub mod fused;
 pub mod io;
 mod kernels;
 pub mod layers;
+pub mod mlp;
 pub mod policy;
 mod trunk;
 pub mod value;

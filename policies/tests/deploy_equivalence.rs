@@ -5,10 +5,10 @@ mod common;
 
 use candle_core::{Device, Tensor};
 use common::small_cfg;
+use proptest::prelude::*;
 use ucnc_policies::{
     Activation, Architecture, ConditionedPolicy, DeployPolicy, GeneratorConfig, Kernel, Policy,
 };
-use proptest::prelude::*;
 
 proptest! {
     #![proptest_config(ProptestConfig::with_cases(64))]

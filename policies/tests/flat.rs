@@ -9,12 +9,12 @@ mod common;
 
 use candle_core::Tensor;
 use common::small_cfg;
+use proptest::prelude::*;
 use ucnc_policies::flat::{FlatInputs, FlatWorkspace};
 use ucnc_policies::{
     Activation, Architecture, CondRange, ConditionedPolicy, ForwardBackend, GeneratorConfig,
     Policy, ValueConfig, ValueFunction, ValueNet,
 };
-use proptest::prelude::*;
 
 /// `d sum(y * r) / d var` for every variable of `vars`, by candle's autograd.
 fn autograd(

@@ -6,10 +6,10 @@ mod common;
 
 use candle_core::Tensor;
 use common::small_cfg;
+use proptest::prelude::*;
 use ucnc_policies::{
     Activation, Architecture, ConditionedPolicy, ForwardBackend, GeneratorConfig, Policy,
 };
-use proptest::prelude::*;
 
 /// Mean and `d sum(mean * r) / d var` for every variable, in `named_vars` order.
 fn mean_and_grads(

@@ -5,8 +5,8 @@
 mod common;
 
 use common::small_cfg;
-use ucnc_policies::{Architecture, DeployPolicy, Policy, PolicyConfig, PolicyError, ValueNet};
 use proptest::prelude::*;
+use ucnc_policies::{Architecture, DeployPolicy, Policy, PolicyConfig, PolicyError, ValueNet};
 
 fn saved_policy(dir: &std::path::Path, arch: Architecture) -> std::path::PathBuf {
     let p = Policy::new(&small_cfg(arch, 8), 3).expect("policy");

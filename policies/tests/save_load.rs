@@ -167,7 +167,8 @@ fn bad_files_give_errors() -> Result<()> {
     assert!(matches!(e, Err(PolicyError::TensorShape { .. })), "{e:?}");
 
     let nometa = dir.path().join("nometa.safetensors");
-    ucnc_policies::save_tensors(&nometa, &all, Default::default()).map_err(candle_core::Error::from)?;
+    ucnc_policies::save_tensors(&nometa, &all, Default::default())
+        .map_err(candle_core::Error::from)?;
     assert!(matches!(
         Policy::load(&nometa),
         Err(PolicyError::Metadata { .. })

@@ -4,8 +4,10 @@ mod common;
 
 use candle_core::{DType, Device, Tensor};
 use common::{cond_rows, pseudo, small_cfg};
-use ucnc_policies::{Architecture, ConditionedPolicy, Policy, ValueConfig, ValueFunction, ValueNet};
 use proptest::prelude::*;
+use ucnc_policies::{
+    Architecture, ConditionedPolicy, Policy, ValueConfig, ValueFunction, ValueNet,
+};
 
 proptest! {
     #![proptest_config(ProptestConfig::with_cases(48))]

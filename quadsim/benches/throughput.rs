@@ -9,9 +9,9 @@
 //!    controller on) on 1 and 2 rayon threads: env steps/s and physics steps/s.
 
 use nalgebra::Vector3;
-use ucnc_quadsim::{EnvConfig, QuadParams, QuadState, Quadrotor, RaceEnv, RaceVecEnv};
 use std::hint::black_box;
 use std::time::Instant;
+use ucnc_quadsim::{EnvConfig, QuadParams, QuadState, Quadrotor, RaceEnv, RaceVecEnv};
 
 /// CPU time (user + system, s) of this process from `/proc/self/stat` (Linux, 100 ticks/s);
 /// `None` elsewhere. On a shared, overloaded machine wall-clock rates understate the
@@ -118,14 +118,14 @@ fn vec_env(threads: usize) {
         v.reset(0);
         let acts: Vec<Vec<f32>> = (0..64).map(|k| actions(k, n)).collect();
         for k in 0..200 {
-            v.step(&acts[k % 64]);
+            v.step(&acts[k % 64]).expect("100 actions");
         }
         let steps = 4000;
         let mut episodes = 0;
         let (dt, cpu) = timed(|| {
             for k in 0..steps {
-                v.step(&acts[k % 64]);
-                episodes += v.episode_infos().len();
+                v.step(&acts[k % 64]).expect("100 actions");
+                episodes += v.terminated().iter().zip(v.truncated()).filter(|(a, b)| **a || **b).count();
             }
         });
         let env_steps = (steps * n) as f64;

@@ -80,11 +80,14 @@
 //! assert_eq!(env.obs_dim(), 46);
 //! assert_eq!(env.cond_dim(), 1); // [twr]
 //! let actions = vec![-0.56f32, 0.0, 0.0, 0.0].repeat(4);
-//! env.step(&actions);
+//! env.step(&actions).unwrap();
 //! assert_eq!(env.rewards().len(), 4);
-//! for info in env.episode_infos() {
-//!     println!("env {} ended: return {}", info.env, info.episode_return);
+//! for i in 0..4 {
+//!     if env.terminated()[i] || env.truncated()[i] {
+//!         println!("env {i} ended: return {}", env.final_returns()[i]);
+//!     }
 //! }
+//! assert!(env.step(&actions[..3]).is_err()); // a wrong action length is an error
 //! ```
 //!
 //! ## Adapter to `rl::VecEnv` (in a crate that depends on both)
@@ -94,10 +97,12 @@
 //!     fn spec(&self) -> rl::EnvSpec { rl::EnvSpec { num_envs: self.0.num_envs(),
 //!         obs_dim: self.0.obs_dim(), action_dim: 4, cond_dim: self.0.cond_dim() } }
 //!     fn reset(&mut self, seed: u64) { self.0.reset(seed); self.1.clear() }
-//!     fn step(&mut self, a: &[f32]) {
-//!         self.0.step(a);
-//!         self.1 = self.0.episode_infos().iter().map(|e| rl::EpisodeInfo { env: e.env,
-//!             episode_return: e.episode_return, length: e.length, terminated: e.terminated }).collect();
+//!     fn step(&mut self, a: &[f32]) -> Result<(), rl::EnvError> {
+//!         self.0.step(a).map_err(|e| rl::EnvError::Invalid(e.to_string()))?;
+//!         self.1.clear();
+//!         rl::collect_episode_infos(self.0.terminated(), self.0.truncated(),
+//!             self.0.final_returns(), self.0.final_lengths(), &mut self.1);
+//!         Ok(())
 //!     }
 //!     fn observations(&self) -> &[f32] { self.0.observations() }
 //!     // conditioning, rewards, terminated, truncated, final_observations,
@@ -140,4 +145,4 @@ pub use perturb::{ModelError, ObservationNoise, PlantFactors, Randomization, Res
 pub use residual::ResidualCoeffs;
 pub use task::{CrashKind, EnvShared, RaceEnv, RaceEnvSnapshot, StepResult};
 pub use track::{BuiltinTrack, Crossing, Gate, GateGeom, StartPose, Track, WorldBox};
-pub use vec_env::{EpisodeInfo, RaceVecEnv, RaceVecEnvSnapshot};
+pub use vec_env::{RaceVecEnv, RaceVecEnvSnapshot};

@@ -9,6 +9,7 @@
 //! | [`RaceVecEnv::rewards`], [`RaceVecEnv::terminated`], [`RaceVecEnv::truncated`] | `num_envs` |
 //! | [`RaceVecEnv::final_observations`] | `num_envs * obs_dim`, rows valid where the episode ended |
 //! | [`RaceVecEnv::final_conditioning`] | `num_envs * cond_dim`, same validity |
+//! | [`RaceVecEnv::final_returns`], [`RaceVecEnv::final_lengths`] | `num_envs`, same validity |
 //!
 //! Autoreset is Gymnasium's same-step mode: an env whose episode ends in `step` is reset in
 //! that call with its own random stream; `observations()` holds the new episode's first
@@ -24,19 +25,6 @@ use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 use std::sync::Arc;
 
-/// Statistics of one finished episode (same fields as `rl::EpisodeInfo`).
-#[derive(Clone, Copy, Debug, PartialEq)]
-pub struct EpisodeInfo {
-    /// Index of the env whose episode ended.
-    pub env: usize,
-    /// Undiscounted return.
-    pub episode_return: f32,
-    /// Number of policy steps.
-    pub length: u32,
-    /// Ended by termination (crash) rather than truncation.
-    pub terminated: bool,
-}
-
 /// `num_envs` [`RaceEnv`]s with flat output buffers. See the module docs.
 #[derive(Debug)]
 pub struct RaceVecEnv {
@@ -49,7 +37,8 @@ pub struct RaceVecEnv {
     rewards: Vec<f32>,
     terminated: Vec<bool>,
     truncated: Vec<bool>,
-    infos: Vec<EpisodeInfo>,
+    final_returns: Vec<f32>,
+    final_lengths: Vec<u32>,
     obs_dim: usize,
     cond_dim: usize,
     min_chunk: usize,
@@ -91,7 +80,8 @@ impl RaceVecEnv {
             rewards: vec![0.0; num_envs],
             terminated: vec![false; num_envs],
             truncated: vec![false; num_envs],
-            infos: Vec::with_capacity(num_envs),
+            final_returns: vec![0.0; num_envs],
+            final_lengths: vec![0; num_envs],
             obs_dim,
             cond_dim,
             min_chunk: (num_envs / 16).max(1),
@@ -118,7 +108,7 @@ impl RaceVecEnv {
         self.cond_dim
     }
 
-    /// Reseeds env `i` with `(seed, i)` and resets all; clears rewards, flags and infos.
+    /// Reseeds env `i` with `(seed, i)` and resets all; clears rewards and flags.
     pub fn reset(&mut self, seed: u64) {
         let od = self.obs_dim;
         self.envs
@@ -134,7 +124,6 @@ impl RaceVecEnv {
         self.rewards.fill(0.0);
         self.terminated.fill(false);
         self.truncated.fill(false);
-        self.infos.clear();
     }
 
     fn write_all_conditioning(&mut self) {
@@ -152,16 +141,9 @@ impl RaceVecEnv {
     /// # Shapes
     /// `actions`: `num_envs * 4`.
     ///
-    /// # Panics
-    /// If `actions.len() != num_envs * 4` (a programming error; see [`Self::try_step`]).
-    pub fn step(&mut self, actions: &[f32]) {
-        if let Err(e) = self.try_step(actions) {
-            panic!("RaceVecEnv::step: {e}");
-        }
-    }
-
-    /// Like [`Self::step`] but returns an error on a wrong action length.
-    pub fn try_step(&mut self, actions: &[f32]) -> Result<()> {
+    /// # Errors
+    /// [`QuadsimError::Shape`] if `actions.len() != num_envs * 4`; nothing is stepped.
+    pub fn step(&mut self, actions: &[f32]) -> Result<()> {
         let n = self.envs.len();
         if actions.len() != n * 4 {
             return Err(QuadsimError::Shape {
@@ -200,20 +182,13 @@ impl RaceVecEnv {
                 e.write_observation(o);
                 *r = slot;
             });
-        self.infos.clear();
         for (i, s) in self.results.iter().enumerate() {
             let r = &s.result;
             self.rewards[i] = r.reward;
             self.terminated[i] = r.terminated;
             self.truncated[i] = r.truncated;
-            if r.terminated || r.truncated {
-                self.infos.push(EpisodeInfo {
-                    env: i,
-                    episode_return: s.episode_return,
-                    length: s.length,
-                    terminated: r.terminated,
-                });
-            }
+            self.final_returns[i] = s.episode_return;
+            self.final_lengths[i] = s.length;
         }
         self.write_all_conditioning();
         Ok(())
@@ -247,9 +222,15 @@ impl RaceVecEnv {
     pub fn final_conditioning(&self) -> &[f32] {
         &self.final_cond
     }
-    /// Episodes that ended in the last step, in env order.
-    pub fn episode_infos(&self) -> &[EpisodeInfo] {
-        &self.infos
+    /// Undiscounted returns of the episodes that ended in the last step, `num_envs`; rows
+    /// valid where `terminated || truncated` (0 elsewhere).
+    pub fn final_returns(&self) -> &[f32] {
+        &self.final_returns
+    }
+    /// Lengths (policy steps) of the episodes that ended in the last step, `num_envs`; same
+    /// validity.
+    pub fn final_lengths(&self) -> &[u32] {
+        &self.final_lengths
     }
     /// Per-env step results of the last step (gate passes, laps, crash causes).
     pub fn step_results(&self) -> impl ExactSizeIterator<Item = &StepResult> {
@@ -361,7 +342,6 @@ impl RaceVecEnv {
         self.rewards.fill(0.0);
         self.terminated.fill(false);
         self.truncated.fill(false);
-        self.infos.clear();
         Ok(())
     }
 }

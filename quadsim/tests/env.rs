@@ -3,10 +3,10 @@
 
 use approx::assert_relative_eq;
 use nalgebra::Vector3;
-use ucnc_quadsim::math::quat_from_yaw;
-use ucnc_quadsim::*;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
+use ucnc_quadsim::math::quat_from_yaw;
+use ucnc_quadsim::*;
 
 fn actions(rng: &mut ChaCha8Rng, n: usize) -> Vec<f32> {
     // hover-biased random actions so that episodes last a while
@@ -73,7 +73,7 @@ fn vec_env_equals_n_single_envs() {
     let od = v.obs_dim();
     let mut rows = Vec::new();
     for a in &acts {
-        v.step(a);
+        v.step(a).unwrap();
         rows.push((
             v.observations().to_vec(),
             v.rewards().to_vec(),
@@ -119,10 +119,10 @@ fn vec_env_is_independent_of_thread_count() {
             let mut rng = ChaCha8Rng::seed_from_u64(1);
             let mut acc = Vec::new();
             for _ in 0..80 {
-                v.step(&actions(&mut rng, 64));
+                v.step(&actions(&mut rng, 64)).unwrap();
                 acc.extend_from_slice(v.observations());
                 acc.extend_from_slice(v.rewards());
-                acc.extend(v.episode_infos().iter().map(|e| e.episode_return));
+                acc.extend_from_slice(v.final_returns());
             }
             acc
         })
@@ -132,7 +132,7 @@ fn vec_env_is_independent_of_thread_count() {
 }
 
 #[test]
-fn episode_infos_report_return_and_length() {
+fn final_returns_and_lengths_report_ended_episodes() {
     let cfg = EnvConfig {
         episode_time_limit: 0.2,
         ..EnvConfig::default()
@@ -143,21 +143,20 @@ fn episode_infos_report_return_and_length() {
     let acts: Vec<f32> = hover.iter().cycle().take(12).copied().collect();
     let mut sums = [0.0f32; 3];
     for k in 0..10 {
-        v.step(&acts);
+        v.step(&acts).unwrap();
         for (s, r) in sums.iter_mut().zip(v.rewards()) {
             *s += r;
         }
         if k < 9 {
-            assert!(v.episode_infos().is_empty() || v.episode_infos().iter().all(|e| e.terminated));
+            assert!(v.truncated().iter().all(|&t| !t));
         }
     }
     // 0.2 s = 10 steps: every env that did not crash is truncated now
-    assert!(!v.episode_infos().is_empty());
-    for info in v.episode_infos() {
-        assert!(!info.terminated);
-        assert_eq!(info.length, 10);
-        assert_relative_eq!(info.episode_return, sums[info.env], epsilon = 1e-4);
-        assert!(v.truncated()[info.env]);
+    assert!(v.truncated().iter().any(|&t| t));
+    for env in (0..3).filter(|&i| v.truncated()[i]) {
+        assert!(!v.terminated()[env]);
+        assert_eq!(v.final_lengths()[env], 10);
+        assert_relative_eq!(v.final_returns()[env], sums[env], epsilon = 1e-4);
     }
 }
 
@@ -494,7 +493,7 @@ mod prop {
             }).collect();
             let mut c = vec![0.0f32; cd];
             for a in &acts {
-                v.step(a);
+                v.step(a).unwrap();
                 for (i, e) in singles.iter_mut().enumerate() {
                     let r = e.step(&[a[4 * i], a[4 * i + 1], a[4 * i + 2], a[4 * i + 3]]);
                     prop_assert_eq!(v.rewards()[i], r.reward);

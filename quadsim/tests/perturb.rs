@@ -3,10 +3,10 @@
 
 use approx::assert_relative_eq;
 use nalgebra::Vector3;
-use ucnc_quadsim::math::rotation_matrix;
-use ucnc_quadsim::*;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
+use ucnc_quadsim::math::rotation_matrix;
+use ucnc_quadsim::*;
 
 /// A model without residual aerodynamics (so constant-thrust motion is a parabola).
 fn no_residual() -> QuadParams {
@@ -389,7 +389,7 @@ fn record(env: &mut RaceVecEnv, rng: &mut ChaCha8Rng, steps: usize) -> Vec<(Vec<
                     }
                 })
                 .collect();
-            env.step(&a);
+            env.step(&a).unwrap();
             let mut flags: Vec<f32> = env.rewards().to_vec();
             flags.extend(env.terminated().iter().map(|t| *t as u8 as f32));
             flags.extend(env.truncated().iter().map(|t| *t as u8 as f32));
@@ -501,7 +501,7 @@ fn snapshot_of_corrupted_bytes_is_an_error_not_a_panic() {
             if e.restore(&snap).is_ok() {
                 // whatever was restored can be stepped
                 for _ in 0..60 {
-                    e.step(&[-0.5, 0.0, 0.0, 0.0].repeat(2));
+                    e.step(&[-0.5, 0.0, 0.0, 0.0].repeat(2)).unwrap();
                 }
             }
         }

@@ -4,9 +4,9 @@
 
 use nalgebra::Vector3;
 use proptest::prelude::*;
+use std::process::Command;
 use ucnc_quadsim::replay::{parse_commands, replay, ReplayMode, MAX_REPLAY_STEPS};
 use ucnc_quadsim::*;
-use std::process::Command;
 
 fn hover_csv(w: f64, t_end: f64) -> String {
     format!("t,omega1,omega2,omega3,omega4\n0,{w},{w},{w},{w}\n{t_end},{w},{w},{w},{w}\n")

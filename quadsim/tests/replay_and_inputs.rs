@@ -3,9 +3,9 @@
 use approx::assert_relative_eq;
 use nalgebra::{Vector3, Vector4};
 use proptest::prelude::*;
+use std::process::Command;
 use ucnc_quadsim::replay::{parse_commands, replay, ReplayMode};
 use ucnc_quadsim::*;
-use std::process::Command;
 
 fn csv_line_of(src: &str, mode: ReplayMode) -> u64 {
     match parse_commands(src.as_bytes(), mode) {

@@ -67,7 +67,7 @@ impl VecEnv for NoiseEnv {
     fn reset(&mut self, seed: u64) {
         self.rng = ChaCha8Rng::seed_from_u64(seed);
     }
-    fn step(&mut self, actions: &[f32]) {
+    fn step(&mut self, actions: &[f32]) -> Result<(), ucnc_rl::EnvError> {
         for x in self.obs.iter_mut() {
             *x = self.rng.gen_range(-1.0..1.0);
         }
@@ -77,6 +77,7 @@ impl VecEnv for NoiseEnv {
         self.t += 1;
         let end = self.t.is_multiple_of(250);
         self.trunc.iter_mut().for_each(|x| *x = end);
+        Ok(())
     }
     fn observations(&self) -> &[f32] {
         &self.obs
@@ -167,14 +168,9 @@ fn nets(
     value_width: usize,
     backend: ForwardBackend,
 ) -> anyhow::Result<(policies::Policy, policies::ValueNet)> {
-    let pcfg = policies::PolicyConfig {
-        architecture: policies::Architecture::FilmStarC,
-        obs_dim: OBS,
-        action_dim: ACT,
-        conditioning: policies::ConditioningSpec::scalar(1.6, 4.5, 14),
-        hidden: 128,
-        ..Default::default()
-    };
+    let twr =
+        policies::ConditioningSpec::discrete(vec![policies::CondRange::new(1.6, 4.5)], vec![14]);
+    let pcfg = policies::PolicyConfig::new(policies::Architecture::FilmStarC, OBS, ACT, twr);
     let mut vcfg = policies::ValueConfig::for_policy(&pcfg);
     vcfg.hidden = value_width;
     let mut p = policies::Policy::new(&pcfg, 1)?;

@@ -20,11 +20,12 @@ use std::path::PathBuf;
 
 use anyhow::Context;
 use clap::Parser;
+use policies::mlp::{MlpPolicy, MlpValue};
+use policies::Activation;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
-use ucnc_rl::mlp::{Activation, MlpPolicy, MlpValue};
-use ucnc_rl::{evaluate, EnvSpec, EnvStateError, LrSchedule, PpoConfig, TrainOptions, Trainer, VecEnv};
 use serde::{Deserialize, Serialize};
+use ucnc_rl::{evaluate, EnvError, EnvSpec, LrSchedule, PpoConfig, TrainOptions, Trainer, VecEnv};
 
 #[global_allocator]
 static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
@@ -117,7 +118,14 @@ impl VecEnv for PendulumVec {
         }
     }
     #[allow(clippy::needless_range_loop)]
-    fn step(&mut self, actions: &[f32]) {
+    fn step(&mut self, actions: &[f32]) -> Result<(), EnvError> {
+        if actions.len() != self.n {
+            return Err(EnvError::Shape {
+                what: "actions",
+                expected: self.n,
+                got: actions.len(),
+            });
+        }
         for i in 0..self.n {
             let u = (actions[i] as f64).clamp(-1.0, 1.0) * MAX_TORQUE;
             let (th, thdot) = (self.theta[i], self.theta_dot[i]);
@@ -136,6 +144,7 @@ impl VecEnv for PendulumVec {
             }
             self.write_obs(i, false);
         }
+        Ok(())
     }
     fn observations(&self) -> &[f32] {
         &self.obs
@@ -161,8 +170,8 @@ impl VecEnv for PendulumVec {
     fn save_state(&self) -> Option<Vec<u8>> {
         serde_json::to_vec(self).ok()
     }
-    fn load_state(&mut self, state: &[u8]) -> Result<(), EnvStateError> {
-        *self = serde_json::from_slice(state).map_err(|e| EnvStateError(e.to_string()))?;
+    fn load_state(&mut self, state: &[u8]) -> Result<(), EnvError> {
+        *self = serde_json::from_slice(state).map_err(|e| EnvError::State(e.to_string()))?;
         Ok(())
     }
 }
@@ -259,22 +268,14 @@ fn main() -> anyhow::Result<()> {
             } else {
                 policies::Activation::Tanh
             };
-            let pcfg = policies::PolicyConfig {
-                architecture: policies::Architecture::Fixed,
-                obs_dim: 3,
-                action_dim: 1,
-                conditioning: policies::ConditioningSpec::none(),
-                hidden: args.width,
-                activation,
-                log_std_init: args.log_std_init,
-                ..Default::default()
-            };
-            let vcfg = policies::ValueConfig {
-                obs_dim: 3,
-                cond_ranges: vec![],
-                hidden: args.width,
-                activation,
-            };
+            let none = policies::ConditioningSpec::none();
+            let pcfg = policies::PolicyConfig::new(policies::Architecture::Fixed, 3, 1, none)
+                .with_hidden(args.width)
+                .with_activation(activation)
+                .with_log_std_init(args.log_std_init);
+            let vcfg = policies::ValueConfig::new(3, vec![])
+                .with_hidden(args.width)
+                .with_activation(activation);
             let p_seed = args.seed.wrapping_mul(2).wrapping_add(1);
             let mut policy = policies::Policy::new(&pcfg, p_seed)?;
             let mut value = policies::ValueNet::new(&vcfg, p_seed.wrapping_add(1))?;

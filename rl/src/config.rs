@@ -52,18 +52,24 @@ impl LrSchedule {
 
 /// PPO configuration (Schulman et al. 2017, clipped surrogate objective).
 ///
-/// Defaults are the starting points of DESIGN.md section 6 (UZH racing code: n_steps 250 per env,
-/// 10 epochs, lr 3e-4 annealed, gamma 0.99, GAE 0.95, clip 0.2, max_grad_norm 0.5, observation
-/// normalization). The rollout batch is `n_steps * num_envs` samples, split into
-/// `num_minibatches` equal minibatches per epoch.
+/// Defaults are the common PPO defaults for continuous control, task-independent: CleanRL's
+/// `ppo_continuous_action.py` (Huang et al. 2022, "The 37 Implementation Details of PPO":
+/// 2048 steps, 32 minibatches, 10 epochs, lr 3e-4 annealed linearly, Adam eps 1e-5, gamma
+/// 0.99, GAE 0.95, clip 0.2, value coefficient 0.5, no entropy bonus, max_grad_norm 0.5,
+/// advantage and observation normalization), which are also Stable-Baselines3's `PPO`
+/// defaults where both define the setting (SB3 leaves the value loss unclipped, as here, and
+/// the rewards unscaled). A task's own recipe overrides fields, e.g. the racing recipe of the
+/// `examples` crate (250 steps per env, 8 minibatches). The rollout batch is
+/// `n_steps * num_envs` samples, split into `num_minibatches` equal minibatches per epoch.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct PpoConfig {
-    /// Steps collected per env per rollout. Default 250 (5 s at 50 Hz).
+    /// Steps collected per env per rollout. Default 2048 (CleanRL `num_steps`, SB3 `n_steps`).
     pub n_steps: usize,
     /// Passes over each rollout batch. Default 10.
     pub n_epochs: usize,
-    /// Minibatches per epoch; must divide `n_steps * num_envs`. Default 8.
+    /// Minibatches per epoch; must divide `n_steps * num_envs`. Default 32 (CleanRL
+    /// `num_minibatches`; SB3's 64-sample minibatches of one env's 2048 steps).
     pub num_minibatches: usize,
     /// Discount factor `gamma` per step, in `[0, 1]`. Default 0.99.
     pub gamma: f32,
@@ -108,9 +114,9 @@ pub struct PpoConfig {
 impl Default for PpoConfig {
     fn default() -> Self {
         Self {
-            n_steps: 250,
+            n_steps: 2048,
             n_epochs: 10,
-            num_minibatches: 8,
+            num_minibatches: 32,
             gamma: 0.99,
             gae_lambda: 0.95,
             clip_range: 0.2,

@@ -32,6 +32,11 @@ pub struct EnvSpec {
 }
 
 /// Statistics of one finished episode, reported by the step that ended it.
+///
+/// The one episode record of the workspace: simulators report their buffers (`rewards`,
+/// `terminated`, `truncated`, and where they keep them the return and length of each ended
+/// episode) and an adapter turns them into these ([`collect_episode_infos`];
+/// [`VecEnvAdapter`] does it for any [`Env`]).
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct EpisodeInfo {
     /// Index of the env whose episode ended.
@@ -44,14 +49,70 @@ pub struct EpisodeInfo {
     pub terminated: bool,
 }
 
+/// Appends an [`EpisodeInfo`] to `out` for every env whose episode ended in the last step
+/// (`terminated[i] || truncated[i]`), with its return and length taken from `returns[i]` and
+/// `lengths[i]` (rows of other envs are not read).
+///
+/// # Shapes
+/// all four slices `num_envs`; a shorter one limits the envs looked at.
+pub fn collect_episode_infos(
+    terminated: &[bool],
+    truncated: &[bool],
+    returns: &[f32],
+    lengths: &[u32],
+    out: &mut Vec<EpisodeInfo>,
+) {
+    let rows = terminated.iter().zip(truncated).zip(returns).zip(lengths);
+    for (env, (((&te, &tr), &episode_return), &length)) in rows.enumerate() {
+        if te || tr {
+            out.push(EpisodeInfo {
+                env,
+                episode_return,
+                length,
+                terminated: te,
+            });
+        }
+    }
+}
+
+/// What a [`VecEnv`] or [`Env`] refuses: wrong buffer sizes, input it cannot act on, a state
+/// it cannot restore. Bad input is reported here, never by a panic.
+#[derive(Clone, Debug, PartialEq, Eq, thiserror::Error)]
+pub enum EnvError {
+    /// A buffer has the wrong length (e.g. `actions` is not `num_envs * action_dim`).
+    #[error("{what}: expected length {expected}, got {got}")]
+    Shape {
+        /// Which buffer.
+        what: &'static str,
+        /// The length it must have.
+        expected: usize,
+        /// The length it has.
+        got: usize,
+    },
+    /// The environment refuses the input for another reason (its own message).
+    #[error("{0}")]
+    Invalid(String),
+    /// The environment cannot save or restore its state.
+    #[error("environment state: {0}")]
+    State(String),
+}
+
 /// A batch of environments stepped together. See the module docs for the buffer layout.
+///
+/// For a simulator of one environment implement [`Env`] instead and wrap it in a
+/// [`VecEnvAdapter`], which does the batching, autoreset, final observations and episode
+/// statistics.
 pub trait VecEnv {
     /// Sizes of this batch.
     fn spec(&self) -> EnvSpec;
     /// Reseed and reset every env. Equal seeds must give equal episodes.
     fn reset(&mut self, seed: u64);
     /// Step every env with `actions` (`num_envs * action_dim`), with same-step autoreset.
-    fn step(&mut self, actions: &[f32]);
+    ///
+    /// # Errors
+    /// [`EnvError::Shape`] when `actions` has the wrong length (nothing is stepped), or the
+    /// environment's own refusal.
+    fn step(&mut self, actions: &[f32]) -> Result<(), EnvError>;
     /// Current observations, `num_envs * obs_dim`.
     fn observations(&self) -> &[f32];
     /// Current conditioning, `num_envs * cond_dim`.
@@ -77,16 +138,12 @@ pub trait VecEnv {
     fn save_state(&self) -> Option<Vec<u8>> {
         None
     }
-    /// Restore a state produced by [`VecEnv::save_state`]. Default: unsupported.
-    fn load_state(&mut self, state: &[u8]) -> Result<(), EnvStateError> {
+    /// Restore a state produced by [`VecEnv::save_state`]. Default: unsupported
+    /// ([`EnvError::State`]).
+    fn load_state(&mut self, state: &[u8]) -> Result<(), EnvError> {
         let _ = state;
-        Err(EnvStateError(
+        Err(EnvError::State(
             "this environment does not support state restore".into(),
         ))
     }
 }
-
-/// Failure to restore an environment state.
-#[derive(Clone, Debug, PartialEq, Eq, thiserror::Error)]
-#[error("{0}")]
-pub struct EnvStateError(pub String);

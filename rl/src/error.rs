@@ -48,9 +48,9 @@ pub enum RlError {
     /// An error from the `policies` crate (saving or writing a file).
     #[error(transparent)]
     Policy(Box<policies::PolicyError>),
-    /// The environment cannot save or restore its state.
-    #[error("environment state: {0}")]
-    EnvState(String),
+    /// The environment refused a step or a state restore.
+    #[error("environment: {0}")]
+    Env(#[from] crate::env::EnvError),
     /// A file-system operation failed.
     #[error("i/o error on {path}: {source}")]
     Io {

@@ -71,7 +71,7 @@ pub fn evaluate<P: ConditionedPolicy, E: VecEnv>(
                 *a += std[k % spec.action_dim] * z;
             }
         }
-        env.step(&act);
+        env.step(&act)?;
         let (r, te, tr) = (env.rewards(), env.terminated(), env.truncated());
         for i in 0..n {
             ret[i] += r[i] as f64;

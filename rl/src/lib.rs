@@ -1,9 +1,13 @@
 //! PPO (Schulman et al. 2017) for user-conditioned policies, over a tensor-free batched
 //! vector-environment trait.
 //!
-//! - [`env`](mod@env): the [`VecEnv`] trait any simulator implements (flat `f32` buffers, separate
-//!   `terminated` / `truncated`, same-step autoreset with final observations, per-env
-//!   conditioning).
+//! - [`env`](mod@env): the [`VecEnv`] trait any batched simulator implements (flat `f32`
+//!   buffers, separate `terminated` / `truncated`, same-step autoreset with final observations,
+//!   per-env conditioning, `step` returning [`EnvError`] on bad input) and the one
+//!   [`EpisodeInfo`] record.
+//! - [`single`]: the [`Env`] trait for one environment and [`VecEnvAdapter`], which batches
+//!   any number of them into a [`VecEnv`] (autoreset, final observation and conditioning,
+//!   episode statistics): a new task is its dynamics, reward and observation.
 //! - [`Trainer`]: rollouts, [`gae::compute_gae`], the clipped surrogate ([`loss`]), AdamW with
 //!   exportable moments and global gradient-norm clipping ([`optim`]), learning-rate schedule,
 //!   optional KL early stop, running observation normalization ([`normalize`]), optional reward
@@ -16,19 +20,23 @@
 //!   paths compute the same update (tested to 1e-4 for every architecture) and share the
 //!   checkpoint format.
 //! - [`evaluate`]: deterministic or stochastic evaluation over whole episodes.
-//! - [`mlp`]: a small MLP policy / value implementing the `policies` traits, for tests and the
-//!   Pendulum reference task (`cargo run --release -p ucnc-rl --example pendulum`).
+//!
+//! The networks come from `ucnc-policies` (here under its workspace alias `policies`): the
+//! paper's architectures (`policies::Policy`) or a plain MLP (`policies::mlp`). Examples:
+//! `cargo run --release -p ucnc-rl --example speed_knob` (PPO on a 1-D cart whose knob is
+//! the target speed) and `--example pendulum` (the Pendulum reference task).
 //!
 //! `rl` knows nothing of quadrotors.
 //!
 //! ```no_run
+//! use policies::mlp::{MlpPolicy, MlpValue};
+//! use policies::Activation;
 //! use ucnc_rl::{evaluate, PpoConfig, TrainOptions, Trainer, VecEnv};
 //! # fn demo<E: VecEnv>(mut env: E) -> Result<(), ucnc_rl::RlError> {
 //! let spec = env.spec();
-//! let policy = ucnc_rl::mlp::MlpPolicy::new(spec.obs_dim, spec.cond_dim, spec.action_dim,
-//!     &[64, 64], ucnc_rl::mlp::Activation::Tanh, 0.0, 1)?;
-//! let value = ucnc_rl::mlp::MlpValue::new(spec.obs_dim, spec.cond_dim, &[64, 64],
-//!     ucnc_rl::mlp::Activation::Tanh, 2)?;
+//! let (o, c, a) = (spec.obs_dim, spec.cond_dim, spec.action_dim);
+//! let policy = MlpPolicy::new(o, c, a, &[64, 64], Activation::Tanh, 0.0, 1)?;
+//! let value = MlpValue::new(o, c, &[64, 64], Activation::Tanh, 2)?;
 //! let mut trainer = Trainer::new(PpoConfig::default(), policy, value, spec, 0)?;
 //! trainer.train(&mut env, 100_000, &TrainOptions::default())?;
 //! let stats = evaluate(trainer.policy(), &mut env, 10, true, 123)?;
@@ -46,16 +54,17 @@ pub(crate) mod flat;
 pub mod gae;
 pub mod loss;
 pub mod metrics;
-pub mod mlp;
 pub mod normalize;
 pub mod optim;
 pub mod ppo;
+pub mod single;
 
 pub use config::{LrSchedule, PpoConfig};
-pub use env::{EnvSpec, EnvStateError, EpisodeInfo, VecEnv};
+pub use env::{collect_episode_infos, EnvError, EnvSpec, EpisodeInfo, VecEnv};
 pub use error::{Result, RlError};
 pub use eval::{evaluate, EvalStats};
 pub use metrics::UpdateMetrics;
 pub use normalize::RunningMeanStd;
 pub use optim::{AdamW, AdamWConfig};
 pub use ppo::{TrainOptions, TrainSummary, Trainer, CHECKPOINT_FILE};
+pub use single::{Env, Step, VecEnvAdapter};

@@ -304,9 +304,7 @@ impl<P: ConditionedPolicy, V: ValueFunction> Trainer<P, V> {
             return Ok(());
         }
         match self.pending_env_state.take() {
-            Some(state) => env
-                .load_state(&state)
-                .map_err(|e| RlError::EnvState(e.to_string()))?,
+            Some(state) => env.load_state(&state)?,
             // Fresh run, or a resumed run whose env could not save its state: reset with a seed
             // derived from the run seed and the update count.
             None => env.reset(
@@ -502,7 +500,7 @@ impl<P: ConditionedPolicy, V: ValueFunction> Trainer<P, V> {
                 // (the flat path values the whole rollout after the loop)
                 buf.values.extend_from_slice(&values);
             }
-            env.step(&actions);
+            env.step(&actions)?;
             let rewards = env.rewards();
             let term = env.terminated();
             let trunc = env.truncated();

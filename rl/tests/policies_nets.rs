@@ -11,20 +11,9 @@ use policies::{
 use ucnc_rl::{PpoConfig, TrainOptions, Trainer, VecEnv, CHECKPOINT_FILE};
 
 fn nets(seed: u64) -> (Policy, ValueNet) {
-    let pcfg = PolicyConfig {
-        architecture: Architecture::FilmStarC,
-        obs_dim: 2,
-        action_dim: 1,
-        conditioning: ConditioningSpec::scalar(-0.5, 0.5, 4),
-        hidden: 8,
-        ..Default::default()
-    };
-    let vcfg = ValueConfig {
-        obs_dim: 2,
-        cond_ranges: vec![CondRange::new(-0.5, 0.5)],
-        hidden: 16,
-        ..Default::default()
-    };
+    let cond = ConditioningSpec::discrete(vec![CondRange::new(-0.5, 0.5)], vec![4]);
+    let pcfg = PolicyConfig::new(Architecture::FilmStarC, 2, 1, cond).with_hidden(8);
+    let vcfg = ValueConfig::new(2, vec![CondRange::new(-0.5, 0.5)]).with_hidden(16);
     (
         Policy::new(&pcfg, seed).unwrap(),
         ValueNet::new(&vcfg, seed + 1).unwrap(),
@@ -118,21 +107,10 @@ fn film_star_c_resume_equals_uninterrupted() {
 
 /// Policy and value of `arch` on `backend` (the flat path runs when both are `Fused`).
 fn arch_nets(arch: Architecture, backend: ForwardBackend, seed: u64) -> (Policy, ValueNet) {
-    let pcfg = PolicyConfig {
-        architecture: arch,
-        obs_dim: 2,
-        action_dim: 1,
-        // `fixed` ignores the conditioning it is declared with.
-        conditioning: ConditioningSpec::scalar(-0.5, 0.5, 4),
-        hidden: 8,
-        ..Default::default()
-    };
-    let vcfg = ValueConfig {
-        obs_dim: 2,
-        cond_ranges: vec![CondRange::new(-0.5, 0.5)],
-        hidden: 16,
-        ..Default::default()
-    };
+    // `fixed` ignores the conditioning it is declared with.
+    let cond = ConditioningSpec::discrete(vec![CondRange::new(-0.5, 0.5)], vec![4]);
+    let pcfg = PolicyConfig::new(arch, 2, 1, cond).with_hidden(8);
+    let vcfg = ValueConfig::new(2, vec![CondRange::new(-0.5, 0.5)]).with_hidden(16);
     let mut p = Policy::new(&pcfg, seed).unwrap();
     p.set_forward_backend(backend);
     let mut v = ValueNet::new(&vcfg, seed + 1).unwrap();

@@ -7,10 +7,11 @@ mod common;
 use std::collections::HashMap;
 
 use common::PointEnv;
+use policies::mlp::{MlpPolicy, MlpValue};
+use policies::Activation;
 use proptest::prelude::*;
-use ucnc_rl::mlp::{Activation, MlpPolicy, MlpValue};
 use ucnc_rl::CHECKPOINT_FILE;
-use ucnc_rl::{EnvSpec, EnvStateError, PpoConfig, RlError, TrainOptions, Trainer, VecEnv};
+use ucnc_rl::{EnvError, EnvSpec, PpoConfig, RlError, TrainOptions, Trainer, VecEnv};
 
 fn nets(seed: u64) -> (MlpPolicy, MlpValue) {
     (
@@ -45,13 +46,14 @@ impl VecEnv for PoisonedEnv {
     fn reset(&mut self, seed: u64) {
         self.inner.reset(seed)
     }
-    fn step(&mut self, actions: &[f32]) {
-        self.inner.step(actions);
+    fn step(&mut self, actions: &[f32]) -> Result<(), EnvError> {
+        self.inner.step(actions)?;
         self.steps += 1;
         self.rew = self.inner.rewards().to_vec();
         if self.steps > self.good_steps {
             self.rew.iter_mut().for_each(|r| *r = f32::NAN);
         }
+        Ok(())
     }
     fn observations(&self) -> &[f32] {
         self.inner.observations()
@@ -77,7 +79,7 @@ impl VecEnv for PoisonedEnv {
     fn save_state(&self) -> Option<Vec<u8>> {
         self.inner.save_state()
     }
-    fn load_state(&mut self, state: &[u8]) -> Result<(), EnvStateError> {
+    fn load_state(&mut self, state: &[u8]) -> Result<(), EnvError> {
         self.inner.load_state(state)
     }
 }

@@ -4,7 +4,8 @@
 mod common;
 
 use common::PointEnv;
-use ucnc_rl::mlp::{Activation, MlpPolicy, MlpValue};
+use policies::mlp::{MlpPolicy, MlpValue};
+use policies::Activation;
 use ucnc_rl::{PpoConfig, RlError, TrainOptions, Trainer, VecEnv, CHECKPOINT_FILE};
 
 fn nets(seed: u64) -> (MlpPolicy, MlpValue) {

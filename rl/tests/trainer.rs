@@ -3,7 +3,8 @@
 mod common;
 
 use common::PointEnv;
-use ucnc_rl::mlp::{Activation, MlpPolicy, MlpValue};
+use policies::mlp::{MlpPolicy, MlpValue};
+use policies::Activation;
 use ucnc_rl::{evaluate, PpoConfig, TrainOptions, Trainer, VecEnv};
 
 fn nets() -> (MlpPolicy, MlpValue) {

@@ -1,5 +1,6 @@
 //! The `rl::VecEnv` adapter forwards the simulator's buffers unchanged (and hides the
-//! conditioning for `fixed` policies).
+//! conditioning for `fixed` policies), reports episodes as `rl::EpisodeInfo`, and returns
+//! errors where the simulator used to panic.
 
 use examples::RlRaceEnv;
 use quadsim::{EnvConfig, RaceVecEnv};
@@ -21,8 +22,8 @@ fn adapter_buffers_equal_the_simulators() {
         let actions: Vec<f32> = (0..6 * 4)
             .map(|i| (((i + k) % 7) as f32 / 3.0) - 1.0)
             .collect();
-        direct.step(&actions);
-        adapted.step(&actions);
+        direct.step(&actions).unwrap();
+        adapted.step(&actions).unwrap();
         assert_eq!(direct.observations(), adapted.observations());
         assert_eq!(direct.conditioning(), adapted.conditioning());
         assert_eq!(direct.rewards(), adapted.rewards());
@@ -37,13 +38,16 @@ fn adapter_buffers_equal_the_simulators() {
                 );
             }
         }
-        assert_eq!(direct.episode_infos().len(), adapted.episode_infos().len());
-        for (d, a) in direct.episode_infos().iter().zip(adapted.episode_infos()) {
+        let ended_now: Vec<usize> = (0..6)
+            .filter(|&e| direct.terminated()[e] || direct.truncated()[e])
+            .collect();
+        assert_eq!(ended_now.len(), adapted.episode_infos().len());
+        for (&e, a) in ended_now.iter().zip(adapted.episode_infos()) {
             assert_eq!(
-                (d.env, d.length, d.terminated),
+                (e, direct.final_lengths()[e], direct.terminated()[e]),
                 (a.env, a.length, a.terminated)
             );
-            assert_eq!(d.episode_return, a.episode_return);
+            assert_eq!(direct.final_returns()[e], a.episode_return);
         }
         ended += adapted.episode_infos().len();
     }
@@ -60,7 +64,30 @@ fn hidden_conditioning_has_zero_width() {
     env.reset(0);
     assert_eq!(env.spec().cond_dim, 0);
     assert!(env.conditioning().is_empty());
-    env.step(&[0.0; 12]);
+    env.step(&[0.0; 12]).unwrap();
     assert!(env.final_conditioning().is_empty());
     assert_eq!(env.observations().len(), 3 * env.spec().obs_dim);
+}
+
+/// What broke: `RaceVecEnv::step` panicked on a wrong action length, and `rl::VecEnv::step`
+/// could not report it. Now both return an error and step nothing.
+#[test]
+fn wrong_action_length_is_an_error_not_a_panic() {
+    let mut direct = RaceVecEnv::new(EnvConfig::default(), 3).unwrap();
+    direct.reset(1);
+    let before = direct.observations().to_vec();
+    let err = direct.step(&[0.0; 11]).unwrap_err();
+    assert!(err.to_string().contains("expected 12, got 11"), "{err}");
+    assert_eq!(direct.observations(), before.as_slice());
+    let mut adapted = RlRaceEnv::new(RaceVecEnv::new(EnvConfig::default(), 3).unwrap());
+    adapted.reset(1);
+    let err = adapted.step(&[0.0; 13]).unwrap_err();
+    assert_eq!(
+        err,
+        rl::EnvError::Shape {
+            what: "actions",
+            expected: 12,
+            got: 13
+        }
+    );
 }

@@ -5,9 +5,9 @@
 
 use anyhow::Context;
 use clap::{Parser, ValueEnum};
+use std::path::{Path, PathBuf};
 use ucnc_quadsim::replay::{parse_commands, replay, write_states, ReplayMode};
 use ucnc_quadsim::{QuadParams, QuadState, Quadrotor};
-use std::path::{Path, PathBuf};
 
 #[derive(Clone, Copy, Debug, ValueEnum)]
 enum Mode {

@@ -3,8 +3,8 @@
 
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
-use ucnc_rl::{EnvSpec, EnvStateError, VecEnv};
 use serde::{Deserialize, Serialize};
+use ucnc_rl::{EnvError, EnvSpec, VecEnv};
 
 /// 1-D point mass: obs `(x, t / 20)`, cond `(target)`, action moves `x` by `0.2 clip(a)`,
 /// reward `-(x - target)^2`, terminated when `|x| > 2`, truncated after 20 steps.
@@ -71,7 +71,14 @@ impl VecEnv for PointEnv {
             self.write_obs(i);
         }
     }
-    fn step(&mut self, actions: &[f32]) {
+    fn step(&mut self, actions: &[f32]) -> Result<(), EnvError> {
+        if actions.len() != self.n {
+            return Err(EnvError::Shape {
+                what: "actions",
+                expected: self.n,
+                got: actions.len(),
+            });
+        }
         for i in 0..self.n {
             self.x[i] += 0.2 * actions[i].clamp(-1.0, 1.0);
             self.t[i] += 1;
@@ -88,6 +95,7 @@ impl VecEnv for PointEnv {
             }
             self.write_obs(i);
         }
+        Ok(())
     }
     fn observations(&self) -> &[f32] {
         &self.obs
@@ -113,8 +121,8 @@ impl VecEnv for PointEnv {
     fn save_state(&self) -> Option<Vec<u8>> {
         serde_json::to_vec(self).ok()
     }
-    fn load_state(&mut self, state: &[u8]) -> Result<(), EnvStateError> {
-        *self = serde_json::from_slice(state).map_err(|e| EnvStateError(e.to_string()))?;
+    fn load_state(&mut self, state: &[u8]) -> Result<(), EnvError> {
+        *self = serde_json::from_slice(state).map_err(|e| EnvError::State(e.to_string()))?;
         Ok(())
     }
 }

@@ -1,21 +1,16 @@
-//! A small, self-contained MLP policy and value function implementing the `policies` traits.
+//! A small MLP policy and value function of any depth implementing [`ConditionedPolicy`] and
+//! [`ValueFunction`], with the raw conditioning concatenated to the normalized observation.
 //!
-//! These exist so that `rl` can be tested and demonstrated (Pendulum) on its own, with
-//! hand-checkable constant weights where needed. The paper's architectures live in `policies`.
+//! For tests, reference tasks (the Pendulum of `rl`) and quick experiments: constant weights
+//! ([`Mlp::fill`]) give hand-checkable outputs. The paper's architectures are [`crate::Policy`];
+//! its `fixed` is the two-hidden-layer special case without conditioning.
 
 use candle_core::{DType, Device, Tensor, Var};
-use policies::{ConditionedPolicy, ValueFunction};
+use film::Activation;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
-/// Hidden-layer nonlinearity.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
-pub enum Activation {
-    /// `tanh(x)` (scalar libm in candle without MKL: slow for large layers, DESIGN.md s7).
-    Tanh,
-    /// `max(x, 0)`.
-    Relu,
-}
+use crate::{ConditionedPolicy, ValueFunction};
 
 /// A dense MLP `x -> act(x W1 + b1) -> ... -> x Wn + bn` with weights stored `(in, out)`,
 /// applied to `concat((obs - mean) / std, cond)`.
@@ -95,10 +90,7 @@ impl Mlp {
         for (k, (w, b)) in self.layers.iter().enumerate() {
             x = x.matmul(w.as_tensor())?.broadcast_add(b.as_tensor())?;
             if k + 1 < n {
-                x = match self.act {
-                    Activation::Tanh => x.tanh()?,
-                    Activation::Relu => x.relu()?,
-                };
+                x = self.act.forward(&x)?;
             }
         }
         Ok(x)
