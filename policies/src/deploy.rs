@@ -3,7 +3,8 @@
 //! [`DeployPolicy`] copies the weights out of a [`Policy`] once, into padded row-major `f32`
 //! buffers, and preallocates every intermediate buffer. [`DeployPolicy::act`] then computes the
 //! **mean action** for one observation with no candle call and no heap allocation (checked by
-//! the `deploy_alloc` test with a counting global allocator). It evaluates exactly the
+//! the `deploy_alloc` test with a counting global allocator); [`DeployPolicy::act_batch`] does
+//! the same for a batch of rows (e.g. several robots, or a sweep of the knob). It evaluates exactly the
 //! equations of the candle forward (see [`crate::arch`]), in `f32`; results agree with candle
 //! within `1e-5` (the `deploy_equivalence` property test), differences coming only from the
 //! summation order inside dot products.
@@ -307,6 +308,43 @@ impl DeployPolicy {
         };
         self.out[head].forward(&self.h2, &mut self.yout, kernel);
         action_out.copy_from_slice(&self.yout[..a]);
+        Ok(())
+    }
+
+    /// Mean actions for a batch of `b` rows: row `r` of `actions_out` is
+    /// [`DeployPolicy::act`] of row `r` of `obs` and `cond` (the same kernels, row by row, so
+    /// the results are bitwise those of `b` calls to `act`); no allocation.
+    ///
+    /// # Shapes
+    /// `obs: (b, obs_dim)`, `cond: (b, cond_dim)` (ignored by `fixed`: any length),
+    /// `actions_out: (b, action_dim)`, all flat row-major; `b = obs.len() / obs_dim`, `b = 0`
+    /// allowed.
+    ///
+    /// # Errors
+    /// [`PolicyError::Shape`] (before any row is computed) if `obs.len()` is not a multiple of
+    /// `obs_dim`, or `cond` / `actions_out` do not have `b` rows.
+    pub fn act_batch(&mut self, obs: &[f32], cond: &[f32], actions_out: &mut [f32]) -> Result<()> {
+        let (n, c, a) = (self.obs_dim, self.cond_dim, self.action_dim);
+        let b = obs.len() / n;
+        let shape = |what, expected, got| PolicyError::Shape {
+            what,
+            expected,
+            got,
+        };
+        if b * n != obs.len() {
+            return Err(shape("deploy batch obs (a multiple of obs_dim)", (b + 1) * n, obs.len()));
+        }
+        if actions_out.len() != b * a {
+            return Err(shape("deploy batch actions (b * action_dim)", b * a, actions_out.len()));
+        }
+        let uses_cond = self.arch.uses_conditioning();
+        if uses_cond && cond.len() != b * c {
+            return Err(shape("deploy batch cond (b * cond_dim)", b * c, cond.len()));
+        }
+        for (r, (o, out)) in obs.chunks_exact(n).zip(actions_out.chunks_exact_mut(a)).enumerate() {
+            let z = if uses_cond { &cond[r * c..(r + 1) * c] } else { &[][..] };
+            self.act(o, z, out)?;
+        }
         Ok(())
     }
 }

@@ -9,7 +9,13 @@
 //! - Save/load: [`Policy::save`] / [`Policy::load`] / [`Policy::load_expecting`], same for
 //!   [`ValueNet`]; raw named tensors (e.g. optimizer moments): [`save_tensors`] / [`load_tensors`].
 //! - [`mlp`]: an MLP policy / value of any depth on the same traits (tests, reference tasks).
-//! - [`DeployPolicy`]: the plain-Rust forward for the robot (no candle, no allocation per call).
+//! - Your own network ([`custom`]): build it from `ucnc-film` layers directly, save and load
+//!   it with [`save_net`] / [`load_net`], deploy any [`ConditionedPolicy`] with
+//!   [`CandleDeploy`]. `film` layers take the *encoded* conditioning (e.g.
+//!   `film::ContinuousEncoder`, ranges mapped to `[-1, 1]`); [`Policy`], [`ConditionedPolicy`]
+//!   and both deploy paths take *raw* values in physical units.
+//! - [`DeployPolicy`]: the plain-Rust forward for the robot (no candle, no allocation per call),
+//!   one row ([`DeployPolicy::act`]) or a batch ([`DeployPolicy::act_batch`]).
 //! - Training speed: [`Policy::set_forward_backend`]`(`[`ForwardBackend::Fused`]`)` (and the
 //!   same on [`ValueNet`]) computes the same function through [`fused`], one differentiable op
 //!   for the whole `fc1 -> FiLM -> fc2 -> out` trunk on hand-blocked `gemm` calls (every
@@ -102,6 +108,7 @@
 
 pub mod arch;
 pub mod config;
+pub mod custom;
 pub mod deploy;
 pub mod distribution;
 pub mod error;
@@ -120,6 +127,7 @@ pub use arch::{
     PolicyCore,
 };
 pub use config::{Architecture, ConditioningSpec, PolicyConfig, ValueConfig};
+pub use custom::{load_net, save_net, CandleDeploy};
 pub use deploy::DeployPolicy;
 pub use distribution::DiagGaussian;
 pub use error::{PolicyError, Result};

@@ -1,4 +1,4 @@
-//! `DeployPolicy::act` makes zero heap allocations per call (counting global allocator).
+//! `DeployPolicy::act` and `act_batch` make zero heap allocations per call (counting global allocator).
 //!
 //! The count is per thread: allocations of other threads (the test harness's, a loaded
 //! machine's timers) made the process-wide count fail now and then under load.
@@ -59,6 +59,12 @@ fn act_allocates_nothing() -> candle_core::Result<()> {
         }
         let after = allocs();
         assert_eq!(after - before, 0, "{arch} allocated");
+        let (obs8, cond8, mut a8) = ([0.3f32; 8 * 18], [2.5f32; 8], [0f32; 8 * 4]);
+        let before = allocs();
+        for _ in 0..100 {
+            d.act_batch(&obs8, &cond8, &mut a8)?;
+        }
+        assert_eq!(allocs() - before, 0, "{arch} act_batch allocated");
     }
     Ok(())
 }
