@@ -35,4 +35,26 @@ mod tests {
         assert_eq!((r.clip_range_vf, r.target_kl), (None, None));
         r.validate_for(100).expect("valid for 100 envs");
     }
+
+    /// What would have broken: with `PpoConfig::default()` task-independent, a `[ppo]` table
+    /// that sets one field would silently take the other fields from it (2048 steps, 32
+    /// minibatches) instead of the racing recipe.
+    #[test]
+    fn a_partial_ppo_table_keeps_the_racing_recipe() {
+        use crate::train::TrainConfig;
+        let c = TrainConfig::parse_toml("[ppo]\nn_epochs = 5\n").expect("parse");
+        let want = PpoConfig {
+            n_epochs: 5,
+            ..racing_ppo()
+        };
+        assert_eq!(c.ppo, want);
+        let c = TrainConfig::parse_toml("[ppo.adam]\neps = 1e-8\n").expect("parse");
+        assert_eq!(
+            (c.ppo.n_steps, c.ppo.num_minibatches, c.ppo.adam.eps),
+            (250, 8, 1e-8)
+        );
+        let c = TrainConfig::parse_toml("seed = 3\n").expect("parse");
+        assert_eq!(c.ppo, racing_ppo());
+        assert!(TrainConfig::parse_toml("[ppo]\nn_stepz = 5\n").is_err());
+    }
 }

@@ -56,7 +56,7 @@ impl StiffnessNet {
         let pre = candle_nn::seq().add(fc1).add_fn(|x| x.relu());
         Ok(Self {
             enc: ContinuousEncoder::new(&[cfg.knob]).map_err(wrap)?,
-            trunk: film_star(pre, FilmConfig::new(cfg.width, 1), vb.pp("film")).map_err(wrap)?,
+            trunk: film_star(pre, FilmConfig::new(cfg.width, 1), vb.pp("film"))?,
             fc2: candle_nn::linear(cfg.width, cfg.width, vb.pp("fc2"))?,
             out: candle_nn::linear(cfg.width, 1, vb.pp("out"))?,
         })
@@ -66,10 +66,7 @@ impl StiffnessNet {
     /// `x: (b, input)`, raw knob `k: (b, 1)` -> `(b, 1)`
     fn forward(&self, x: &Tensor, k: &Tensor) -> candle_core::Result<Tensor> {
         let c = self.enc.encode(k)?;
-        let h1 = self
-            .trunk
-            .forward_cond(x, &c)
-            .map_err(candle_core::Error::wrap)?;
+        let h1 = self.trunk.forward_cond(x, &c)?;
         let h2 = self.fc2.forward(&h1)?.relu()?;
         self.out.forward(&h2)
     }
@@ -149,7 +146,10 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     // Load: the config, then the same constructor over the file's tensors.
     let cfg2: NetConfig = serde_json::from_str(&std::fs::read_to_string(dir.join("net.json"))?)?;
     let loaded = candle_core::safetensors::load(&weights, &Device::Cpu)?;
-    let back = StiffnessNet::new(&cfg2, VarBuilder::from_tensors(loaded, DType::F32, &Device::Cpu))?;
+    let back = StiffnessNet::new(
+        &cfg2,
+        VarBuilder::from_tensors(loaded, DType::F32, &Device::Cpu),
+    )?;
     let diff = (net.forward(&xt, &kt)? - back.forward(&xt, &kt)?)?
         .abs()?
         .max_all()?

@@ -35,7 +35,7 @@ impl Default for Activation {
 
 impl Activation {
     /// Checks that the parameters are in their domain (`negative_slope` finite in `[0, 1]`).
-    pub fn validate(&self) -> crate::Result<()> {
+    pub fn validate(&self) -> crate::error::Result<()> {
         if let Activation::LeakyRelu { negative_slope } = self {
             if !(0.0..=1.0).contains(negative_slope) {
                 return Err(crate::FilmError::InvalidConfig(format!(

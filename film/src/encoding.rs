@@ -53,7 +53,7 @@ impl CondRange {
     }
 
     /// Checks `lo < hi`, both finite.
-    pub fn validate(&self) -> crate::Result<()> {
+    pub fn validate(&self) -> crate::error::Result<()> {
         if !(self.lo.is_finite() && self.hi.is_finite() && self.lo < self.hi) {
             return Err(FilmError::InvalidConfig(format!(
                 "conditioning range needs finite lo < hi, got [{}, {}]",
@@ -89,7 +89,7 @@ pub struct ContinuousEncoder {
 
 impl ContinuousEncoder {
     /// An encoder over `ranges` (one per conditioning dimension; may be empty).
-    pub fn new(ranges: &[CondRange]) -> crate::Result<Self> {
+    pub fn new(ranges: &[CondRange]) -> crate::error::Result<Self> {
         for r in ranges {
             r.validate()?;
         }
@@ -163,7 +163,7 @@ pub struct OneHotEncoder {
 
 impl OneHotEncoder {
     /// An encoder with `bins[i]` bins over `ranges[i]`.
-    pub fn new(ranges: &[CondRange], bins: &[usize]) -> crate::Result<Self> {
+    pub fn new(ranges: &[CondRange], bins: &[usize]) -> crate::error::Result<Self> {
         if ranges.len() != bins.len() {
             return Err(FilmError::InvalidConfig(format!(
                 "{} ranges but {} bin counts",

@@ -21,6 +21,13 @@
 //! assert_eq!(h.dims(), &[8, 64]);
 //! ```
 //!
+//! **Encoded, not raw.** The layers take the *encoded* conditioning: encode the raw knob with
+//! [`ContinuousEncoder`] (each declared range mapped to `[-1, 1]`) or [`OneHotEncoder`] first,
+//! as above. (`ucnc-policies`' `Policy` takes raw values and encodes inside.) A custom network
+//! is built from these layers directly; `ucnc-policies` saves, loads and deploys it
+//! (`save_net`, `load_net`, `CandleDeploy`), and `cargo run --release -p ucnc-film --example
+//! custom_net` trains, saves, loads and checks one.
+//!
 //! Layers follow candle-nn: a config struct plus a constructor taking a `VarBuilder`
 //! ([`film()`], [`film_star`], [`multihead()`]); single-input parts implement
 //! `candle_core::Module`, two-input layers implement [`ConditionedModule`].
@@ -29,6 +36,9 @@
 //! the leaky ReLU of [`Activation`] is fused too), used by the layers here; candle's
 //! broadcast-bias backward and `maximum`-based leaky ReLU were the measured bottlenecks of a
 //! training step (see `policies/BENCHMARKS.md`).
+//!
+//! Errors are [`FilmError`]; the alias `film::error::Result` is not re-exported at the root,
+//! so glob imports of several toolkit crates do not bring colliding `Result`s.
 
 pub mod activation;
 pub mod encoding;
@@ -40,7 +50,7 @@ pub mod ops;
 
 pub use activation::Activation;
 pub use encoding::{CondRange, ContinuousEncoder, OneHotEncoder};
-pub use error::{FilmError, Result};
+pub use error::FilmError;
 pub use init::SeededVarMap;
 pub use modulation::{
     film, film_star, ConditionedModule, Film, FilmConfig, FilmStar, GeneratorConfig,

@@ -70,7 +70,7 @@ impl FilmConfig {
     }
 
     /// Checks `width >= 1`, `cond_dim >= 1` and the generator's sizes.
-    pub fn validate(&self) -> crate::Result<()> {
+    pub fn validate(&self) -> crate::error::Result<()> {
         if self.width == 0 || self.cond_dim == 0 {
             return Err(FilmError::InvalidConfig(format!(
                 "FiLM needs width >= 1 and cond_dim >= 1, got width {} cond_dim {}",

@@ -29,7 +29,7 @@ impl MultiHeadConfig {
     }
 
     /// Checks all sizes are `>= 1`.
-    pub fn validate(&self) -> crate::Result<()> {
+    pub fn validate(&self) -> crate::error::Result<()> {
         if self.in_dim == 0 || self.out_dim == 0 || self.num_heads == 0 {
             return Err(FilmError::InvalidConfig(format!(
                 "multihead sizes must be >= 1, got {self:?}"

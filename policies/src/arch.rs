@@ -54,7 +54,7 @@ pub struct PolicyCore {
 }
 
 impl PolicyCore {
-    fn new(cfg: &PolicyConfig, vars: SeededVarMap) -> crate::Result<Self> {
+    fn new(cfg: &PolicyConfig, vars: SeededVarMap) -> crate::error::Result<Self> {
         cfg.validate()?;
         Ok(Self {
             cfg: cfg.clone(),
@@ -68,7 +68,7 @@ impl PolicyCore {
         })
     }
 
-    fn finish(mut self) -> crate::Result<Self> {
+    fn finish(mut self) -> crate::error::Result<Self> {
         let vb = self.vars.var_builder(DType::F32, &Device::Cpu);
         let t = vb.get_with_hints(
             self.cfg.action_dim,
@@ -223,7 +223,7 @@ pub struct Fixed {
 
 impl Fixed {
     /// Builds a fresh network; weights from `ChaCha8(seed)`.
-    pub fn new(cfg: &PolicyConfig, seed: u64) -> crate::Result<Self> {
+    pub fn new(cfg: &PolicyConfig, seed: u64) -> crate::error::Result<Self> {
         let core = PolicyCore::new(cfg, SeededVarMap::new(seed))?;
         let vb = core.vars.var_builder(DType::F32, &Device::Cpu);
         let (n, w, a) = (cfg.obs_dim, cfg.hidden, cfg.action_dim);
@@ -267,7 +267,7 @@ pub struct NaiveC {
 
 impl NaiveC {
     /// Builds a fresh network; weights from `ChaCha8(seed)`.
-    pub fn new(cfg: &PolicyConfig, seed: u64) -> crate::Result<Self> {
+    pub fn new(cfg: &PolicyConfig, seed: u64) -> crate::error::Result<Self> {
         let core = PolicyCore::new(cfg, SeededVarMap::new(seed))?;
         let vb = core.vars.var_builder(DType::F32, &Device::Cpu);
         let (n, c, w, a) = (
@@ -317,7 +317,7 @@ pub struct NaiveD {
 
 impl NaiveD {
     /// Builds a fresh network; weights from `ChaCha8(seed)`.
-    pub fn new(cfg: &PolicyConfig, seed: u64) -> crate::Result<Self> {
+    pub fn new(cfg: &PolicyConfig, seed: u64) -> crate::error::Result<Self> {
         let core = PolicyCore::new(cfg, SeededVarMap::new(seed))?;
         let vb = core.vars.var_builder(DType::F32, &Device::Cpu);
         let (n, c, w, a) = (
@@ -369,7 +369,7 @@ pub struct MultiheadD {
 
 impl MultiheadD {
     /// Builds a fresh network; weights from `ChaCha8(seed)`.
-    pub fn new(cfg: &PolicyConfig, seed: u64) -> crate::Result<Self> {
+    pub fn new(cfg: &PolicyConfig, seed: u64) -> crate::error::Result<Self> {
         let core = PolicyCore::new(cfg, SeededVarMap::new(seed))?;
         let vb = core.vars.var_builder(DType::F32, &Device::Cpu);
         let (n, w, a) = (cfg.obs_dim, cfg.hidden, cfg.action_dim);
@@ -428,7 +428,7 @@ pub struct FilmC {
 
 impl FilmC {
     /// Builds a fresh network; weights from `ChaCha8(seed)`.
-    pub fn new(cfg: &PolicyConfig, seed: u64) -> crate::Result<Self> {
+    pub fn new(cfg: &PolicyConfig, seed: u64) -> crate::error::Result<Self> {
         let core = PolicyCore::new(cfg, SeededVarMap::new(seed))?;
         let vb = core.vars.var_builder(DType::F32, &Device::Cpu);
         let (n, c, w, a) = (
@@ -488,7 +488,7 @@ macro_rules! film_star_arch {
 
         impl $name {
             /// Builds a fresh network; weights from `ChaCha8(seed)`.
-            pub fn new(cfg: &PolicyConfig, seed: u64) -> crate::Result<Self> {
+            pub fn new(cfg: &PolicyConfig, seed: u64) -> crate::error::Result<Self> {
                 let core = PolicyCore::new(cfg, SeededVarMap::new(seed))?;
                 let vb = core.vars.var_builder(DType::F32, &Device::Cpu);
                 let (n, c, w, a) = (cfg.obs_dim, cfg.encoded_cond_dim(), cfg.hidden, cfg.action_dim);
@@ -587,7 +587,7 @@ macro_rules! dispatch {
 impl Policy {
     /// Builds a fresh policy of `cfg.architecture`; all weights are drawn from
     /// `ChaCha8Rng::seed_from_u64(seed)` (equal seeds give bit-equal weights).
-    pub fn new(cfg: &PolicyConfig, seed: u64) -> crate::Result<Self> {
+    pub fn new(cfg: &PolicyConfig, seed: u64) -> crate::error::Result<Self> {
         Ok(match cfg.architecture {
             Architecture::Fixed => Policy::Fixed(Fixed::new(cfg, seed)?),
             Architecture::NaiveC => Policy::NaiveC(NaiveC::new(cfg, seed)?),

@@ -168,7 +168,7 @@ impl ConditioningSpec {
     }
 
     /// Checks ranges and bin counts (none, or one `>= 1` per range).
-    pub fn validate(&self) -> crate::Result<()> {
+    pub fn validate(&self) -> crate::error::Result<()> {
         if !self.bins.is_empty() && self.ranges.len() != self.bins.len() {
             return Err(PolicyError::InvalidConfig(format!(
                 "conditioning has {} ranges but {} bin counts (give one per range, or none for a continuous spec)",
@@ -207,7 +207,7 @@ pub const MAX_BINS: usize = 4_096;
 pub const MAX_PARAMS: usize = 64_000_000;
 
 /// Checks `value <= max` for a size field.
-fn check_size(field: &str, value: usize, max: usize) -> crate::Result<()> {
+fn check_size(field: &str, value: usize, max: usize) -> crate::error::Result<()> {
     if value > max {
         return Err(PolicyError::InvalidConfig(format!(
             "{field} = {value} is larger than the limit {max}"
@@ -338,7 +338,7 @@ impl PolicyConfig {
     }
 
     /// Checks every field; `fixed` accepts `cond_dim = 0`, the others need `cond_dim >= 1`.
-    pub fn validate(&self) -> crate::Result<()> {
+    pub fn validate(&self) -> crate::error::Result<()> {
         self.conditioning.validate()?;
         if self.architecture.is_discrete() && !self.conditioning.has_bins() {
             return Err(PolicyError::InvalidConfig(format!(
@@ -487,7 +487,7 @@ impl ValueConfig {
     }
 
     /// Checks every field.
-    pub fn validate(&self) -> crate::Result<()> {
+    pub fn validate(&self) -> crate::error::Result<()> {
         for r in &self.cond_ranges {
             r.validate()?;
         }

@@ -37,7 +37,7 @@
 //!     fn new(cfg: &NetConfig, vb: VarBuilder) -> candle_core::Result<Self> {
 //!         Ok(Self {
 //!             fc: candle_nn::linear(cfg.input, cfg.width, vb.pp("fc"))?,
-//!             film: film(FilmConfig::new(cfg.width, 1), vb.pp("film")).map_err(candle_core::Error::wrap)?,
+//!             film: film(FilmConfig::new(cfg.width, 1), vb.pp("film"))?,
 //!             out: candle_nn::linear(cfg.width, 1, vb.pp("out"))?,
 //!             enc: ContinuousEncoder::new(&[cfg.knob]).map_err(candle_core::Error::wrap)?,
 //!         })
@@ -74,9 +74,9 @@ use candle_nn::VarBuilder;
 use serde::de::DeserializeOwned;
 use serde::Serialize;
 
+use crate::error::{PolicyError, Result};
 use crate::io::{load_tensors, save_tensors, FORMAT};
 use crate::policy::ConditionedPolicy;
-use crate::{PolicyError, Result};
 
 /// Value of the `kind` metadata key of a file written by [`save_net`].
 pub const CUSTOM_KIND: &str = "custom";
@@ -91,7 +91,8 @@ pub fn save_net<C: Serialize>(
     config: &C,
     vars: &[(String, Var)],
 ) -> Result<()> {
-    let cfg = serde_json::to_string(config).map_err(|e| PolicyError::InvalidConfig(e.to_string()))?;
+    let cfg =
+        serde_json::to_string(config).map_err(|e| PolicyError::InvalidConfig(e.to_string()))?;
     let tensors: Vec<(String, Tensor)> = vars
         .iter()
         .map(|(n, v)| (n.clone(), v.as_tensor().clone()))
@@ -142,7 +143,10 @@ pub fn load_net<C: DeserializeOwned>(path: impl AsRef<Path>) -> Result<(C, VarBu
         key: "config",
         reason: e.to_string(),
     })?;
-    Ok((cfg, VarBuilder::from_tensors(f.tensors, DType::F32, &Device::Cpu)))
+    Ok((
+        cfg,
+        VarBuilder::from_tensors(f.tensors, DType::F32, &Device::Cpu),
+    ))
 }
 
 /// Deployment of any [`ConditionedPolicy`] through candle on the CPU: flat `&[f32]` rows of
@@ -235,7 +239,8 @@ mod tests {
         d.act_batch(&obs, &z, &mut plain).expect("deploy batch");
         for r in 0..5 {
             let mut one = [0f32; 2];
-            c.act(&obs[3 * r..3 * r + 3], &z[r..r + 1], &mut one).expect("one");
+            c.act(&obs[3 * r..3 * r + 3], &z[r..r + 1], &mut one)
+                .expect("one");
             for k in 0..2 {
                 assert!((one[k] - batch[2 * r + k]).abs() < 1e-6);
                 assert!((plain[2 * r + k] - batch[2 * r + k]).abs() < 1e-5);

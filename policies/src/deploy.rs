@@ -16,8 +16,8 @@ use film::{Activation, ContinuousEncoder, OneHotEncoder};
 
 use crate::arch::Policy;
 use crate::config::Architecture;
+use crate::error::{PolicyError, Result};
 use crate::kernels::{DenseF32, Kernel};
-use crate::{PolicyError, Result};
 
 #[derive(Debug, Clone)]
 struct FilmF32 {
@@ -332,17 +332,33 @@ impl DeployPolicy {
             got,
         };
         if b * n != obs.len() {
-            return Err(shape("deploy batch obs (a multiple of obs_dim)", (b + 1) * n, obs.len()));
+            return Err(shape(
+                "deploy batch obs (a multiple of obs_dim)",
+                (b + 1) * n,
+                obs.len(),
+            ));
         }
         if actions_out.len() != b * a {
-            return Err(shape("deploy batch actions (b * action_dim)", b * a, actions_out.len()));
+            return Err(shape(
+                "deploy batch actions (b * action_dim)",
+                b * a,
+                actions_out.len(),
+            ));
         }
         let uses_cond = self.arch.uses_conditioning();
         if uses_cond && cond.len() != b * c {
             return Err(shape("deploy batch cond (b * cond_dim)", b * c, cond.len()));
         }
-        for (r, (o, out)) in obs.chunks_exact(n).zip(actions_out.chunks_exact_mut(a)).enumerate() {
-            let z = if uses_cond { &cond[r * c..(r + 1) * c] } else { &[][..] };
+        for (r, (o, out)) in obs
+            .chunks_exact(n)
+            .zip(actions_out.chunks_exact_mut(a))
+            .enumerate()
+        {
+            let z = if uses_cond {
+                &cond[r * c..(r + 1) * c]
+            } else {
+                &[][..]
+            };
             self.act(o, z, out)?;
         }
         Ok(())

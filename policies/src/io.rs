@@ -25,10 +25,10 @@ use safetensors::{Dtype, SafeTensors};
 
 use crate::arch::Policy;
 use crate::config::{PolicyConfig, ValueConfig};
+use crate::error::{PolicyError, Result};
 use crate::layers::ObsNormalizer;
 use crate::policy::{ConditionedPolicy, ValueFunction};
 use crate::value::ValueNet;
-use crate::{PolicyError, Result};
 
 /// Value of the `format` metadata key.
 pub const FORMAT: &str = "policies/v1";

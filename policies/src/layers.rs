@@ -92,7 +92,7 @@ impl ObsNormalizer {
 
     /// A normalizer with the given statistics. Errors unless both have length `n`, every
     /// mean is finite and every std is finite and `> 0`.
-    pub fn new(n: usize, mean: &[f32], std: &[f32]) -> crate::Result<Self> {
+    pub fn new(n: usize, mean: &[f32], std: &[f32]) -> crate::error::Result<Self> {
         if mean.len() != n {
             return Err(PolicyError::Shape {
                 what: "normalizer mean",
@@ -143,7 +143,7 @@ impl ObsNormalizer {
 }
 
 /// Checks that `t` is `(b, cols)` and returns `b`.
-pub(crate) fn check_2d(t: &Tensor, cols: usize, what: &'static str) -> crate::Result<usize> {
+pub(crate) fn check_2d(t: &Tensor, cols: usize, what: &'static str) -> crate::error::Result<usize> {
     match t.dims() {
         [b, c] if *c == cols => Ok(*b),
         [_, c] => Err(PolicyError::Shape {

@@ -105,6 +105,10 @@
 //! candle forward up to float rounding. `tools/reference_forward.py` is such a loader in pure
 //! Python; run against files from the `export_reference` example it matched
 //! [`DeployPolicy::act`] to 1.11e-6 over 35 cases (all architectures; see BENCHMARKS.md).
+//!
+//! Errors are [`PolicyError`]; the alias `policies::error::Result` is not re-exported at the
+//! root, so glob imports of several toolkit crates do not bring colliding `Result`s; the one
+//! [`Activation`] is `film`'s, re-exported.
 
 pub mod arch;
 pub mod config;
@@ -130,7 +134,7 @@ pub use config::{Architecture, ConditioningSpec, PolicyConfig, ValueConfig};
 pub use custom::{load_net, save_net, CandleDeploy};
 pub use deploy::DeployPolicy;
 pub use distribution::DiagGaussian;
-pub use error::{PolicyError, Result};
+pub use error::PolicyError;
 pub use film::{Activation, CondRange, GeneratorConfig};
 pub use io::{
     load_tensors, remove_stale_temporaries, save_tensors, serialize_tensors, temp_path_for,

@@ -39,7 +39,7 @@ pub struct ValueNet {
 
 impl ValueNet {
     /// Builds a fresh value network; weights from `ChaCha8Rng::seed_from_u64(seed)`.
-    pub fn new(cfg: &ValueConfig, seed: u64) -> crate::Result<Self> {
+    pub fn new(cfg: &ValueConfig, seed: u64) -> crate::error::Result<Self> {
         cfg.validate()?;
         let vars = SeededVarMap::new(seed);
         let vb = vars.var_builder(DType::F32, &Device::Cpu);

@@ -26,9 +26,16 @@ fn act_batch_equals_per_row_act_for_every_architecture() {
         d.act_batch(&obs, &cond, &mut batch).expect("act_batch");
         for r in 0..rows {
             let mut one = [0f32; 3];
-            d.act(&obs[r * 7..(r + 1) * 7], &cond[r * 2..(r + 1) * 2], &mut one)
-                .expect("act");
-            let got: Vec<u32> = batch[r * 3..(r + 1) * 3].iter().map(|x| x.to_bits()).collect();
+            d.act(
+                &obs[r * 7..(r + 1) * 7],
+                &cond[r * 2..(r + 1) * 2],
+                &mut one,
+            )
+            .expect("act");
+            let got: Vec<u32> = batch[r * 3..(r + 1) * 3]
+                .iter()
+                .map(|x| x.to_bits())
+                .collect();
             let want: Vec<u32> = one.iter().map(|x| x.to_bits()).collect();
             assert_eq!(got, want, "{arch} row {r}");
         }
@@ -48,5 +55,8 @@ fn act_batch_refuses_wrong_shapes() {
     assert!(shape(d.act_batch(&obs[..13], &cond, &mut out)));
     assert!(shape(d.act_batch(&obs, &cond[..3], &mut out)));
     assert!(shape(d.act_batch(&obs, &cond, &mut out[..5])));
-    assert!(out.iter().all(|&x| x == 0.0), "nothing computed on a refused batch");
+    assert!(
+        out.iter().all(|&x| x == 0.0),
+        "nothing computed on a refused batch"
+    );
 }

@@ -139,7 +139,7 @@ pub use config::{
 };
 pub use control::RateController;
 pub use dynamics::{QuadState, Quadrotor};
-pub use error::{QuadsimError, Result};
+pub use error::QuadsimError;
 pub use params::{InitialState, QuadParams};
 pub use perturb::{ModelError, ObservationNoise, PlantFactors, Randomization, ResidualScale};
 pub use residual::ResidualCoeffs;

@@ -119,13 +119,7 @@ impl VecEnv for PendulumVec {
     }
     #[allow(clippy::needless_range_loop)]
     fn step(&mut self, actions: &[f32]) -> Result<(), EnvError> {
-        if actions.len() != self.n {
-            return Err(EnvError::Shape {
-                what: "actions",
-                expected: self.n,
-                got: actions.len(),
-            });
-        }
+        EnvError::check_len("actions", self.n, actions.len())?;
         for i in 0..self.n {
             let u = (actions[i] as f64).clamp(-1.0, 1.0) * MAX_TORQUE;
             let (th, thdot) = (self.theta[i], self.theta_dot[i]);
@@ -214,7 +208,7 @@ struct Args {
     progress: bool,
     /// Network implementation: `flat` (policies::Policy `fixed` + policies::ValueNet,
     /// LeakyReLU(0.2), both on the fused backend: the learner's raw-buffer path), `policies`
-    /// (the same networks with tanh, through candle's autograd) or `mlp` (ucnc_rl::mlp, tanh).
+    /// (the same networks with tanh, through candle's autograd) or `mlp` (`policies::mlp`, tanh).
     #[arg(long, default_value = "flat")]
     net: String,
 }

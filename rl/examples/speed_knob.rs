@@ -114,9 +114,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     if let Some(m) = &summary.last {
         println!(
             "trained {} updates ({} steps) in {:.1} s",
-            summary.updates,
-            m.global_step,
-            summary.wall_s
+            summary.updates, m.global_step, summary.wall_s
         );
     }
 

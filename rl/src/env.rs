@@ -97,6 +97,22 @@ pub enum EnvError {
     State(String),
 }
 
+impl EnvError {
+    /// `Ok` if `got == expected`, else [`EnvError::Shape`] naming `what`: the length check at
+    /// the top of a [`VecEnv::step`].
+    pub fn check_len(what: &'static str, expected: usize, got: usize) -> Result<(), EnvError> {
+        if got == expected {
+            Ok(())
+        } else {
+            Err(EnvError::Shape {
+                what,
+                expected,
+                got,
+            })
+        }
+    }
+}
+
 /// A batch of environments stepped together. See the module docs for the buffer layout.
 ///
 /// For a simulator of one environment implement [`Env`] instead and wrap it in a

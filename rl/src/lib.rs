@@ -43,6 +43,10 @@
 //! println!("{}", stats.mean_return);
 //! # Ok(()) }
 //! ```
+//!
+//! Errors are [`RlError`] ([`EnvError`] from environments); the alias `rl::error::Result` is
+//! not re-exported at the root, so glob imports of several toolkit crates do not collide.
+
 #![warn(missing_docs)]
 
 pub mod checkpoint;
@@ -61,7 +65,7 @@ pub mod single;
 
 pub use config::{LrSchedule, PpoConfig};
 pub use env::{collect_episode_infos, EnvError, EnvSpec, EpisodeInfo, VecEnv};
-pub use error::{Result, RlError};
+pub use error::RlError;
 pub use eval::{evaluate, EvalStats};
 pub use metrics::UpdateMetrics;
 pub use normalize::RunningMeanStd;

@@ -207,13 +207,7 @@ impl<E: Env> VecEnv for VecEnvAdapter<E> {
             action_dim: ad,
             cond_dim: cd,
         } = self.spec;
-        if actions.len() != n * ad {
-            return Err(EnvError::Shape {
-                what: "actions (num_envs * action_dim)",
-                expected: n * ad,
-                got: actions.len(),
-            });
-        }
+        EnvError::check_len("actions (num_envs * action_dim)", n * ad, actions.len())?;
         self.infos.clear();
         for (i, e) in self.envs.iter_mut().enumerate() {
             let obs = &mut self.obs[i * od..(i + 1) * od];

@@ -15,7 +15,13 @@ fn downstream_crate_builds_a_two_knob_policy_deploys_and_trains_it() {
         .expect("the tests crate sits in the workspace root");
     let cargo = std::env::var("CARGO").unwrap_or_else(|_| "cargo".into());
     let out = Command::new(cargo)
-        .args(["run", "--release", "--offline", "--quiet", "--manifest-path"])
+        .args([
+            "run",
+            "--release",
+            "--offline",
+            "--quiet",
+            "--manifest-path",
+        ])
         .arg(root.join("tests/downstream/Cargo.toml"))
         .env("CARGO_TARGET_DIR", root.join("target/downstream"))
         .env_remove("RUSTFLAGS")
@@ -23,7 +29,16 @@ fn downstream_crate_builds_a_two_knob_policy_deploys_and_trains_it() {
         .expect("run cargo");
     let stdout = String::from_utf8_lossy(&out.stdout);
     let stderr = String::from_utf8_lossy(&out.stderr);
-    assert!(out.status.success(), "downstream run failed:\n{stdout}\n{stderr}");
-    assert!(stdout.contains("act_batch equals act for 3 rows"), "{stdout}");
-    assert!(stdout.contains("downstream ok: two-knob policy"), "{stdout}");
+    assert!(
+        out.status.success(),
+        "downstream run failed:\n{stdout}\n{stderr}"
+    );
+    assert!(
+        stdout.contains("act_batch equals act for 3 rows"),
+        "{stdout}"
+    );
+    assert!(
+        stdout.contains("downstream ok: two-knob policy"),
+        "{stdout}"
+    );
 }

@@ -72,13 +72,7 @@ impl VecEnv for PointEnv {
         }
     }
     fn step(&mut self, actions: &[f32]) -> Result<(), EnvError> {
-        if actions.len() != self.n {
-            return Err(EnvError::Shape {
-                what: "actions",
-                expected: self.n,
-                got: actions.len(),
-            });
-        }
+        EnvError::check_len("actions", self.n, actions.len())?;
         for i in 0..self.n {
             self.x[i] += 0.2 * actions[i].clamp(-1.0, 1.0);
             self.t[i] += 1;
