@@ -56,6 +56,14 @@ pub struct PolicyCore {
 impl PolicyCore {
     fn new(cfg: &PolicyConfig, vars: SeededVarMap) -> crate::error::Result<Self> {
         cfg.validate()?;
+        // A continuous spec has no bins; its architectures (`fixed`, `-c`) never one-hot
+        // encode, so that encoder gets one bin per dimension and stays unused.
+        let spec = &cfg.conditioning;
+        let bins = if spec.has_bins() {
+            spec.bins.clone()
+        } else {
+            vec![1; spec.dim()]
+        };
         Ok(Self {
             cfg: cfg.clone(),
             norm: ObsNormalizer::identity(cfg.obs_dim)?,
@@ -63,7 +71,7 @@ impl PolicyCore {
             log_std: Var::zeros(cfg.action_dim, DType::F32, &Device::Cpu)?,
             vars,
             cont: ContinuousEncoder::new(&cfg.conditioning.ranges)?,
-            onehot: OneHotEncoder::new(&cfg.conditioning.ranges, &cfg.conditioning.bins)?,
+            onehot: OneHotEncoder::new(&spec.ranges, &bins)?,
             backend: ForwardBackend::Candle,
         })
     }
