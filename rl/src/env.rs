@@ -17,6 +17,10 @@
 //! Autoreset (Gymnasium "same-step" mode): an env whose episode ends in `step` is reset inside
 //! that same call; `observations()` then holds the first observation of the new episode and
 //! `final_observations()` the last observation of the old one.
+//!
+//! `step` returns an [`EnvError`] on bad input (a wrong action length, an action the
+//! simulator refuses) instead of panicking. A simulator of one environment implements
+//! [`crate::Env`] and gets all of the above from [`crate::VecEnvAdapter`].
 
 /// Sizes of a batched environment.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
