@@ -274,6 +274,8 @@ mod tests {
             max_speed: 0.0,
             max_accel: 0.0,
             mean_heading_error_deg: 0.0,
+            mean_yaw_error_deg: 0.0,
+            mean_heading_floor_deg: 0.0,
             flight_time: 1.0,
         }
     }

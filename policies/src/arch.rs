@@ -54,8 +54,16 @@ pub struct PolicyCore {
 }
 
 impl PolicyCore {
-    fn new(cfg: &PolicyConfig, vars: SeededVarMap) -> crate::Result<Self> {
+    fn new(cfg: &PolicyConfig, vars: SeededVarMap) -> crate::error::Result<Self> {
         cfg.validate()?;
+        // A continuous spec has no bins; its architectures (`fixed`, `-c`) never one-hot
+        // encode, so that encoder gets one bin per dimension and stays unused.
+        let spec = &cfg.conditioning;
+        let bins = if spec.has_bins() {
+            spec.bins.clone()
+        } else {
+            vec![1; spec.dim()]
+        };
         Ok(Self {
             cfg: cfg.clone(),
             norm: ObsNormalizer::identity(cfg.obs_dim)?,
@@ -63,12 +71,12 @@ impl PolicyCore {
             log_std: Var::zeros(cfg.action_dim, DType::F32, &Device::Cpu)?,
             vars,
             cont: ContinuousEncoder::new(&cfg.conditioning.ranges)?,
-            onehot: OneHotEncoder::new(&cfg.conditioning.ranges, &cfg.conditioning.bins)?,
+            onehot: OneHotEncoder::new(&spec.ranges, &bins)?,
             backend: ForwardBackend::Candle,
         })
     }
 
-    fn finish(mut self) -> crate::Result<Self> {
+    fn finish(mut self) -> crate::error::Result<Self> {
         let vb = self.vars.var_builder(DType::F32, &Device::Cpu);
         let t = vb.get_with_hints(
             self.cfg.action_dim,
@@ -223,7 +231,7 @@ pub struct Fixed {
 
 impl Fixed {
     /// Builds a fresh network; weights from `ChaCha8(seed)`.
-    pub fn new(cfg: &PolicyConfig, seed: u64) -> crate::Result<Self> {
+    pub fn new(cfg: &PolicyConfig, seed: u64) -> crate::error::Result<Self> {
         let core = PolicyCore::new(cfg, SeededVarMap::new(seed))?;
         let vb = core.vars.var_builder(DType::F32, &Device::Cpu);
         let (n, w, a) = (cfg.obs_dim, cfg.hidden, cfg.action_dim);
@@ -267,7 +275,7 @@ pub struct NaiveC {
 
 impl NaiveC {
     /// Builds a fresh network; weights from `ChaCha8(seed)`.
-    pub fn new(cfg: &PolicyConfig, seed: u64) -> crate::Result<Self> {
+    pub fn new(cfg: &PolicyConfig, seed: u64) -> crate::error::Result<Self> {
         let core = PolicyCore::new(cfg, SeededVarMap::new(seed))?;
         let vb = core.vars.var_builder(DType::F32, &Device::Cpu);
         let (n, c, w, a) = (
@@ -317,7 +325,7 @@ pub struct NaiveD {
 
 impl NaiveD {
     /// Builds a fresh network; weights from `ChaCha8(seed)`.
-    pub fn new(cfg: &PolicyConfig, seed: u64) -> crate::Result<Self> {
+    pub fn new(cfg: &PolicyConfig, seed: u64) -> crate::error::Result<Self> {
         let core = PolicyCore::new(cfg, SeededVarMap::new(seed))?;
         let vb = core.vars.var_builder(DType::F32, &Device::Cpu);
         let (n, c, w, a) = (
@@ -369,7 +377,7 @@ pub struct MultiheadD {
 
 impl MultiheadD {
     /// Builds a fresh network; weights from `ChaCha8(seed)`.
-    pub fn new(cfg: &PolicyConfig, seed: u64) -> crate::Result<Self> {
+    pub fn new(cfg: &PolicyConfig, seed: u64) -> crate::error::Result<Self> {
         let core = PolicyCore::new(cfg, SeededVarMap::new(seed))?;
         let vb = core.vars.var_builder(DType::F32, &Device::Cpu);
         let (n, w, a) = (cfg.obs_dim, cfg.hidden, cfg.action_dim);
@@ -428,7 +436,7 @@ pub struct FilmC {
 
 impl FilmC {
     /// Builds a fresh network; weights from `ChaCha8(seed)`.
-    pub fn new(cfg: &PolicyConfig, seed: u64) -> crate::Result<Self> {
+    pub fn new(cfg: &PolicyConfig, seed: u64) -> crate::error::Result<Self> {
         let core = PolicyCore::new(cfg, SeededVarMap::new(seed))?;
         let vb = core.vars.var_builder(DType::F32, &Device::Cpu);
         let (n, c, w, a) = (
@@ -488,7 +496,7 @@ macro_rules! film_star_arch {
 
         impl $name {
             /// Builds a fresh network; weights from `ChaCha8(seed)`.
-            pub fn new(cfg: &PolicyConfig, seed: u64) -> crate::Result<Self> {
+            pub fn new(cfg: &PolicyConfig, seed: u64) -> crate::error::Result<Self> {
                 let core = PolicyCore::new(cfg, SeededVarMap::new(seed))?;
                 let vb = core.vars.var_builder(DType::F32, &Device::Cpu);
                 let (n, c, w, a) = (cfg.obs_dim, cfg.encoded_cond_dim(), cfg.hidden, cfg.action_dim);
@@ -587,7 +595,7 @@ macro_rules! dispatch {
 impl Policy {
     /// Builds a fresh policy of `cfg.architecture`; all weights are drawn from
     /// `ChaCha8Rng::seed_from_u64(seed)` (equal seeds give bit-equal weights).
-    pub fn new(cfg: &PolicyConfig, seed: u64) -> crate::Result<Self> {
+    pub fn new(cfg: &PolicyConfig, seed: u64) -> crate::error::Result<Self> {
         Ok(match cfg.architecture {
             Architecture::Fixed => Policy::Fixed(Fixed::new(cfg, seed)?),
             Architecture::NaiveC => Policy::NaiveC(NaiveC::new(cfg, seed)?),

@@ -9,8 +9,15 @@
 //! - [`ValueNet`]: the 4x wider value network without FiLM, `ValueNet::new(&ValueConfig, seed)`.
 //! - Save/load: [`Policy::save`] / [`Policy::load`] / [`Policy::load_expecting`], same for
 //!   [`ValueNet`]; raw named tensors (e.g. optimizer moments): [`save_tensors`] / [`load_tensors`].
-//! - [`DeployPolicy`]: the plain-Rust forward for the robot (`act`: no candle call, no
-//!   allocation per call; `load` reads the file through candle).
+//! - [`mlp`]: an MLP policy / value of any depth on the same traits (tests, reference tasks).
+//! - Your own network ([`custom`]): build it from `ucnc-film` layers directly, save and load
+//!   it with [`save_net`] / [`load_net`], deploy any [`ConditionedPolicy`] with
+//!   [`CandleDeploy`]. `film` layers take the *encoded* conditioning (e.g.
+//!   `film::ContinuousEncoder`, ranges mapped to `[-1, 1]`); [`Policy`], [`ConditionedPolicy`]
+//!   and both deploy paths take *raw* values in physical units.
+//! - [`DeployPolicy`]: the plain-Rust forward for the robot (no candle call and no allocation
+//!   per call; `load` reads the file through candle), one row ([`DeployPolicy::act`]) or a
+//!   batch ([`DeployPolicy::act_batch`]).
 //! - Training speed: [`Policy::set_forward_backend`]`(`[`ForwardBackend::Fused`]`)` (and the
 //!   same on [`ValueNet`]) computes the same function through [`fused`], one differentiable op
 //!   for the whole `fc1 -> FiLM -> fc2 -> out` trunk on hand-blocked `gemm` calls (every
@@ -22,9 +29,14 @@
 //!
 //! ```
 //! use candle_core::{Device, Tensor};
-//! use policies::{ConditionedPolicy, Policy, PolicyConfig, ValueConfig, ValueFunction, ValueNet};
+//! use ucnc_policies::{
+//!     Architecture, CondRange, ConditionedPolicy, ConditioningSpec, Policy, PolicyConfig,
+//!     ValueConfig, ValueFunction, ValueNet,
+//! };
 //!
-//! let cfg = PolicyConfig::default(); // film*-c, obs 18, action 4, TWR in [1.6, 4.5], width 128
+//! // film*-c, obs 18, action 4, one continuous knob (max TWR in [1.6, 4.5]), width 128
+//! let twr = ConditioningSpec::continuous(vec![CondRange::new(1.6, 4.5)]);
+//! let cfg = PolicyConfig::new(Architecture::FilmStarC, 18, 4, twr);
 //! let pi = Policy::new(&cfg, 0).unwrap();
 //! let v = ValueNet::new(&ValueConfig::for_policy(&cfg), 1).unwrap();
 //! let obs = Tensor::zeros((5, 18), candle_core::DType::F32, &Device::Cpu).unwrap();
@@ -95,9 +107,14 @@
 //! candle forward up to float rounding. `policies/tools/reference_forward.py` is such a loader in pure
 //! Python; run against files from the `export_reference` example it matched
 //! [`DeployPolicy::act`] to 1.11e-6 over 35 cases (all architectures; see `policies/BENCHMARKS.md`).
+//!
+//! Errors are [`PolicyError`]; the alias `policies::error::Result` is not re-exported at the
+//! root, so glob imports of several toolkit crates do not bring colliding `Result`s; the one
+//! [`Activation`] is `film`'s, re-exported.
 
 pub mod arch;
 pub mod config;
+pub mod custom;
 pub mod deploy;
 pub mod distribution;
 pub mod error;
@@ -106,6 +123,7 @@ pub mod fused;
 pub mod io;
 mod kernels;
 pub mod layers;
+pub mod mlp;
 pub mod policy;
 mod trunk;
 pub mod value;
@@ -115,9 +133,10 @@ pub use arch::{
     PolicyCore,
 };
 pub use config::{Architecture, ConditioningSpec, PolicyConfig, ValueConfig};
+pub use custom::{load_net, save_net, CandleDeploy};
 pub use deploy::DeployPolicy;
 pub use distribution::DiagGaussian;
-pub use error::{PolicyError, Result};
+pub use error::PolicyError;
 pub use film::{Activation, CondRange, GeneratorConfig};
 pub use io::{
     load_tensors, remove_stale_temporaries, save_tensors, serialize_tensors, temp_path_for,

@@ -142,6 +142,10 @@ pub enum PerceptionAngle {
     /// tilt alone keeps `delta_cam` above about 26-32 deg on average whatever the yaw
     /// (RESULTS.md section 6), where `exp(lambda3 delta^4)` is small and the yaw earns little.
     Yaw,
+    /// Both: the score is the mean of `exp(lambda3 delta^4)` over the two angles, so the yaw
+    /// pays where the tilt makes the camera angle hopeless and the camera angle keeps the
+    /// camera from pointing at the floor. Not in the paper.
+    Both,
 }
 
 impl Default for RewardConfig {

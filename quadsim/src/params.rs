@@ -48,10 +48,10 @@ const MOVED_INITIAL: &str = "initial";
 /// read it), and `quadsim-replay` reads it through [`crate::replay::ReplaySetup`].
 ///
 /// ```
-/// let p = quadsim::QuadParams::from_toml_str("mass = 1.0").unwrap();
+/// let p = ucnc_quadsim::QuadParams::from_toml_str("mass = 1.0").unwrap();
 /// assert_eq!(p.mass, 1.0);
-/// assert!(quadsim::QuadParams::from_toml_str("mass = -1.0").is_err());
-/// assert!(quadsim::QuadParams::from_toml_str("mas = 1.0").is_err());
+/// assert!(ucnc_quadsim::QuadParams::from_toml_str("mass = -1.0").is_err());
+/// assert!(ucnc_quadsim::QuadParams::from_toml_str("mas = 1.0").is_err());
 /// ```
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default, remote = "Self")]

@@ -121,7 +121,7 @@ struct InitialTable {
 /// (the [`QuadParams`] fields, plus an optional `[initial]` table).
 ///
 /// ```
-/// use quadsim::replay::ReplaySetup;
+/// use ucnc_quadsim::replay::ReplaySetup;
 /// let s = ReplaySetup::from_toml_str("mass = 1.0\n[initial]\nposition = [0.0, 0.0, 2.0]\n")
 ///     .unwrap();
 /// assert_eq!(s.params.mass, 1.0);

@@ -4,8 +4,8 @@
 
 use nalgebra::Vector3;
 use proptest::prelude::*;
-use quadsim::replay::{parse_commands, replay, ReplayMode, MAX_REPLAY_STEPS};
-use quadsim::*;
+use ucnc_quadsim::replay::{parse_commands, replay, ReplayMode, MAX_REPLAY_STEPS};
+use ucnc_quadsim::*;
 
 fn hover_csv(w: f64, t_end: f64) -> String {
     format!("t,omega1,omega2,omega3,omega4\n0,{w},{w},{w},{w}\n{t_end},{w},{w},{w},{w}\n")
@@ -117,9 +117,10 @@ fn replay_time_gap_beyond_the_step_budget_is_refused_naming_the_line() {
 /// velocity of 1e200 m/s overflows the quadratic drag terms.
 #[test]
 fn non_finite_state_is_an_error_naming_the_row() {
-    let setup =
-        quadsim::replay::ReplaySetup::from_toml_str("[initial]\nvelocity = [1e200, 1e200, 0.0]\n")
-            .expect("setup");
+    let setup = ucnc_quadsim::replay::ReplaySetup::from_toml_str(
+        "[initial]\nvelocity = [1e200, 1e200, 0.0]\n",
+    )
+    .expect("setup");
     let p = setup.params.clone();
     let quad = Quadrotor::new(p.clone()).expect("model");
     let rows = parse_commands(
@@ -141,8 +142,8 @@ fn non_finite_state_is_an_error_naming_the_row() {
 
 /// Every numeric field of the replay setup (parameters and initial state), one at a time, as
 /// an arbitrary float.
-fn setup_with(field: usize, x: f64) -> quadsim::replay::ReplaySetup {
-    let mut s = quadsim::replay::ReplaySetup::default();
+fn setup_with(field: usize, x: f64) -> ucnc_quadsim::replay::ReplaySetup {
+    let mut s = ucnc_quadsim::replay::ReplaySetup::default();
     let p = &mut s.params;
     match field {
         0 => p.mass = x,
@@ -192,7 +193,7 @@ proptest! {
             toml::to_string(p).expect("toml"),
             toml::to_string(&setup.initial).expect("toml")
         );
-        let parsed = quadsim::replay::ReplaySetup::from_toml_str(&text);
+        let parsed = ucnc_quadsim::replay::ReplaySetup::from_toml_str(&text);
         prop_assert_eq!(parsed.is_ok(), p.validate().is_ok() && setup.initial.validate(p).is_ok());
         if let (Ok(quad), Ok(_)) = (Quadrotor::new(p.clone()), setup.initial.validate(p)) {
             let rows = parse_commands("t,thrust,wx,wy,wz\n0,9.81,1,0,0\n0.2,9.81,0,0,0\n".as_bytes(), ReplayMode::Ctbr)

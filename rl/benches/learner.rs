@@ -4,7 +4,7 @@
 //! raw-buffer path and on candle's autograd, next to the f32 matmul GFLOP/s measured in the
 //! same process. A sample-epoch is one sample through one epoch.
 //!
-//! `cargo bench -p rl --bench learner -- [threads] [value width]` (no width: 256 on both
+//! `cargo bench -p ucnc-rl --bench learner -- [threads] [value width]` (no width: 256 on both
 //! paths and 512 on the raw-buffer path)
 //! (`RAYON_NUM_THREADS` is set from `threads`, default: every core, before the first matmul.)
 
@@ -14,7 +14,7 @@ use candle_core::{Device, Tensor};
 use policies::{ConditionedPolicy, ForwardBackend, ValueFunction};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
-use rl::{EnvSpec, PpoConfig, TrainOptions, Trainer, VecEnv};
+use ucnc_rl::{EnvSpec, PpoConfig, TrainOptions, Trainer, VecEnv};
 
 #[global_allocator]
 static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
@@ -67,7 +67,7 @@ impl VecEnv for NoiseEnv {
     fn reset(&mut self, seed: u64) {
         self.rng = ChaCha8Rng::seed_from_u64(seed);
     }
-    fn step(&mut self, actions: &[f32]) {
+    fn step(&mut self, actions: &[f32]) -> Result<(), ucnc_rl::EnvError> {
         for x in self.obs.iter_mut() {
             *x = self.rng.gen_range(-1.0..1.0);
         }
@@ -77,6 +77,7 @@ impl VecEnv for NoiseEnv {
         self.t += 1;
         let end = self.t.is_multiple_of(250);
         self.trunc.iter_mut().for_each(|x| *x = end);
+        Ok(())
     }
     fn observations(&self) -> &[f32] {
         &self.obs
@@ -167,14 +168,9 @@ fn nets(
     value_width: usize,
     backend: ForwardBackend,
 ) -> anyhow::Result<(policies::Policy, policies::ValueNet)> {
-    let pcfg = policies::PolicyConfig {
-        architecture: policies::Architecture::FilmStarC,
-        obs_dim: OBS,
-        action_dim: ACT,
-        conditioning: policies::ConditioningSpec::scalar(1.6, 4.5, 14),
-        hidden: 128,
-        ..Default::default()
-    };
+    let twr =
+        policies::ConditioningSpec::discrete(vec![policies::CondRange::new(1.6, 4.5)], vec![14]);
+    let pcfg = policies::PolicyConfig::new(policies::Architecture::FilmStarC, OBS, ACT, twr);
     let mut vcfg = policies::ValueConfig::for_policy(&pcfg);
     vcfg.hidden = value_width;
     let mut p = policies::Policy::new(&pcfg, 1)?;

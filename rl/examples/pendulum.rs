@@ -12,7 +12,7 @@
 //! - never terminates; 200-step time limit = truncation (`TimeLimit` wrapper);
 //! - reset: `theta ~ U(-pi, pi)`, `theta_dot ~ U(-1, 1)`.
 //!
-//! Usage: `cargo run --release -p rl --example pendulum -- --steps 200000 --seed 0`.
+//! Usage: `cargo run --release -p ucnc-rl --example pendulum -- --steps 200000 --seed 0`.
 //! The last line printed is the mean deterministic evaluation return over 10 episodes.
 
 use std::f64::consts::PI;
@@ -20,11 +20,12 @@ use std::path::PathBuf;
 
 use anyhow::Context;
 use clap::Parser;
+use policies::mlp::{MlpPolicy, MlpValue};
+use policies::Activation;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
-use rl::mlp::{Activation, MlpPolicy, MlpValue};
-use rl::{evaluate, EnvSpec, EnvStateError, LrSchedule, PpoConfig, TrainOptions, Trainer, VecEnv};
 use serde::{Deserialize, Serialize};
+use ucnc_rl::{evaluate, EnvError, EnvSpec, LrSchedule, PpoConfig, TrainOptions, Trainer, VecEnv};
 
 #[global_allocator]
 static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
@@ -117,7 +118,8 @@ impl VecEnv for PendulumVec {
         }
     }
     #[allow(clippy::needless_range_loop)]
-    fn step(&mut self, actions: &[f32]) {
+    fn step(&mut self, actions: &[f32]) -> Result<(), EnvError> {
+        EnvError::check_len("actions", self.n, actions.len())?;
         for i in 0..self.n {
             let u = (actions[i] as f64).clamp(-1.0, 1.0) * MAX_TORQUE;
             let (th, thdot) = (self.theta[i], self.theta_dot[i]);
@@ -136,6 +138,7 @@ impl VecEnv for PendulumVec {
             }
             self.write_obs(i, false);
         }
+        Ok(())
     }
     fn observations(&self) -> &[f32] {
         &self.obs
@@ -161,8 +164,8 @@ impl VecEnv for PendulumVec {
     fn save_state(&self) -> Option<Vec<u8>> {
         serde_json::to_vec(self).ok()
     }
-    fn load_state(&mut self, state: &[u8]) -> Result<(), EnvStateError> {
-        *self = serde_json::from_slice(state).map_err(|e| EnvStateError(e.to_string()))?;
+    fn load_state(&mut self, state: &[u8]) -> Result<(), EnvError> {
+        *self = serde_json::from_slice(state).map_err(|e| EnvError::State(e.to_string()))?;
         Ok(())
     }
 }
@@ -205,7 +208,7 @@ struct Args {
     progress: bool,
     /// Network implementation: `flat` (policies::Policy `fixed` + policies::ValueNet,
     /// LeakyReLU(0.2), both on the fused backend: the learner's raw-buffer path), `policies`
-    /// (the same networks with tanh, through candle's autograd) or `mlp` (rl::mlp, tanh).
+    /// (the same networks with tanh, through candle's autograd) or `mlp` (`policies::mlp`, tanh).
     #[arg(long, default_value = "flat")]
     net: String,
 }
@@ -259,22 +262,14 @@ fn main() -> anyhow::Result<()> {
             } else {
                 policies::Activation::Tanh
             };
-            let pcfg = policies::PolicyConfig {
-                architecture: policies::Architecture::Fixed,
-                obs_dim: 3,
-                action_dim: 1,
-                conditioning: policies::ConditioningSpec::none(),
-                hidden: args.width,
-                activation,
-                log_std_init: args.log_std_init,
-                ..Default::default()
-            };
-            let vcfg = policies::ValueConfig {
-                obs_dim: 3,
-                cond_ranges: vec![],
-                hidden: args.width,
-                activation,
-            };
+            let none = policies::ConditioningSpec::none();
+            let pcfg = policies::PolicyConfig::new(policies::Architecture::Fixed, 3, 1, none)
+                .with_hidden(args.width)
+                .with_activation(activation)
+                .with_log_std_init(args.log_std_init);
+            let vcfg = policies::ValueConfig::new(3, vec![])
+                .with_hidden(args.width)
+                .with_activation(activation);
             let p_seed = args.seed.wrapping_mul(2).wrapping_add(1);
             let mut policy = policies::Policy::new(&pcfg, p_seed)?;
             let mut value = policies::ValueNet::new(&vcfg, p_seed.wrapping_add(1))?;
@@ -301,7 +296,7 @@ fn run<P: policies::ConditionedPolicy, V: policies::ValueFunction>(
             .checkpoint_dir
             .as_ref()
             .context("--resume needs --checkpoint-dir")?;
-        Trainer::resume(&dir.join(rl::CHECKPOINT_FILE), policy, value, spec)?
+        Trainer::resume(&dir.join(ucnc_rl::CHECKPOINT_FILE), policy, value, spec)?
     } else {
         Trainer::new(cfg, policy, value, spec, args.seed)?
     };

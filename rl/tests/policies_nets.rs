@@ -8,23 +8,12 @@ use policies::{
     Architecture, CondRange, ConditionedPolicy, ConditioningSpec, ForwardBackend, Policy,
     PolicyConfig, ValueConfig, ValueFunction, ValueNet,
 };
-use rl::{PpoConfig, TrainOptions, Trainer, VecEnv, CHECKPOINT_FILE};
+use ucnc_rl::{PpoConfig, TrainOptions, Trainer, VecEnv, CHECKPOINT_FILE};
 
 fn nets(seed: u64) -> (Policy, ValueNet) {
-    let pcfg = PolicyConfig {
-        architecture: Architecture::FilmStarC,
-        obs_dim: 2,
-        action_dim: 1,
-        conditioning: ConditioningSpec::scalar(-0.5, 0.5, 4),
-        hidden: 8,
-        ..Default::default()
-    };
-    let vcfg = ValueConfig {
-        obs_dim: 2,
-        cond_ranges: vec![CondRange::new(-0.5, 0.5)],
-        hidden: 16,
-        ..Default::default()
-    };
+    let cond = ConditioningSpec::discrete(vec![CondRange::new(-0.5, 0.5)], vec![4]);
+    let pcfg = PolicyConfig::new(Architecture::FilmStarC, 2, 1, cond).with_hidden(8);
+    let vcfg = ValueConfig::new(2, vec![CondRange::new(-0.5, 0.5)]).with_hidden(16);
     (
         Policy::new(&pcfg, seed).unwrap(),
         ValueNet::new(&vcfg, seed + 1).unwrap(),
@@ -118,21 +107,10 @@ fn film_star_c_resume_equals_uninterrupted() {
 
 /// Policy and value of `arch` on `backend` (the flat path runs when both are `Fused`).
 fn arch_nets(arch: Architecture, backend: ForwardBackend, seed: u64) -> (Policy, ValueNet) {
-    let pcfg = PolicyConfig {
-        architecture: arch,
-        obs_dim: 2,
-        action_dim: 1,
-        // `fixed` ignores the conditioning it is declared with.
-        conditioning: ConditioningSpec::scalar(-0.5, 0.5, 4),
-        hidden: 8,
-        ..Default::default()
-    };
-    let vcfg = ValueConfig {
-        obs_dim: 2,
-        cond_ranges: vec![CondRange::new(-0.5, 0.5)],
-        hidden: 16,
-        ..Default::default()
-    };
+    // `fixed` ignores the conditioning it is declared with.
+    let cond = ConditioningSpec::discrete(vec![CondRange::new(-0.5, 0.5)], vec![4]);
+    let pcfg = PolicyConfig::new(arch, 2, 1, cond).with_hidden(8);
+    let vcfg = ValueConfig::new(2, vec![CondRange::new(-0.5, 0.5)]).with_hidden(16);
     let mut p = Policy::new(&pcfg, seed).unwrap();
     p.set_forward_backend(backend);
     let mut v = ValueNet::new(&vcfg, seed + 1).unwrap();
@@ -192,8 +170,8 @@ fn flat_path_matches_candle_autograd_for_every_architecture() {
 #[test]
 fn flat_path_resume_equals_uninterrupted() {
     for schedule in [
-        rl::LrSchedule::Linear,
-        rl::LrSchedule::AdaptiveKl { target_kl: 0.002 },
+        ucnc_rl::LrSchedule::Linear,
+        ucnc_rl::LrSchedule::AdaptiveKl { target_kl: 0.002 },
     ] {
         let c = PpoConfig {
             lr_schedule: schedule,
@@ -206,7 +184,7 @@ fn flat_path_resume_equals_uninterrupted() {
         let s = full
             .train(&mut env, total, &TrainOptions::default())
             .unwrap();
-        if schedule != rl::LrSchedule::Linear {
+        if schedule != ucnc_rl::LrSchedule::Linear {
             let lr = s.last.unwrap().learning_rate;
             assert_ne!(lr, c.learning_rate, "the adaptive rate moved");
         }

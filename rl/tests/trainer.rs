@@ -3,8 +3,9 @@
 mod common;
 
 use common::PointEnv;
-use rl::mlp::{Activation, MlpPolicy, MlpValue};
-use rl::{evaluate, PpoConfig, TrainOptions, Trainer, VecEnv};
+use policies::mlp::{MlpPolicy, MlpValue};
+use policies::Activation;
+use ucnc_rl::{evaluate, PpoConfig, TrainOptions, Trainer, VecEnv};
 
 fn nets() -> (MlpPolicy, MlpValue) {
     (

@@ -118,7 +118,14 @@ fn shipped_training_configs_parse_and_validate() {
     assert!(files.len() >= 3);
     for f in files {
         let c = TrainConfig::from_toml_file(&f).unwrap_or_else(|e| panic!("{}: {e}", f.display()));
-        assert_eq!(c.architecture.to_string(), "film*-c", "{}", f.display());
+        // Every shipped recipe is film*-c but the viewing knob's "single" baseline, a fixed
+        // (unconditioned) policy trained at offset 0 (RESULTS.md section 6).
+        let expected = if f.ends_with("view-single.toml") {
+            "fixed"
+        } else {
+            "film*-c"
+        };
+        assert_eq!(c.architecture.to_string(), expected, "{}", f.display());
     }
 }
 

@@ -7,7 +7,8 @@
 //! * `r_perc = lambda2 exp(lambda3 delta^4) + perception_progress exp(lambda3 delta^4)
 //!   max(0, progress_m)`, `delta` the heading error `delta_cam` (the angle between the camera
 //!   axis and the direction to the next gate rotated by the user's viewing offset, defined in
-//!   [`crate::conditioning`]) or its yaw part ([`RaceEnv::yaw_error`]) as
+//!   [`crate::conditioning`]) or its yaw part ([`RaceEnv::yaw_error`]) (or the mean of the two
+//!   scores) as
 //!   [`crate::RewardConfig::perception_angle`] says, `progress_m` the metres flown toward the
 //!   next gate this step.
 //! * `r_twr = max(lambda4 exp(lambda5 (c_req - c_twr) / c_max) - 1, 0)` when the thrust-limit
@@ -41,11 +42,12 @@ impl RaceEnv {
         }
         self.d_prev = d_now;
         self.heading_error = self.compute_heading_error();
-        let delta = match rw.perception_angle {
-            PerceptionAngle::Camera => self.heading_error,
-            PerceptionAngle::Yaw => self.yaw_error(),
+        let score = |delta: f64| (rw.perception_exponent * delta.powi(4)).exp();
+        let aim = match rw.perception_angle {
+            PerceptionAngle::Camera => score(self.heading_error),
+            PerceptionAngle::Yaw => score(self.yaw_error()),
+            PerceptionAngle::Both => 0.5 * (score(self.heading_error) + score(self.yaw_error())),
         };
-        let aim = (rw.perception_exponent * delta.powi(4)).exp();
         reward += rw.perception * aim;
         if rw.perception_progress != 0.0 && progress_m.is_finite() {
             reward += rw.perception_progress * aim * progress_m.max(0.0);
