@@ -51,7 +51,7 @@ impl Activation {
     /// Leaky ReLU on CPU `f32`/`f64` is one fused custom op (one pass forward, one pass
     /// backward: `dy/dx = 1` for `x >= 0`, `s` elsewhere). candle-nn's `leaky_relu` and a
     /// `maximum(x, s x)` form cost 2-4 passes forward and ~10 full-size ops backward
-    /// (measured in `benches/micro_ops.rs` of the `policies` crate).
+    /// (measured in `policies/benches/micro_ops.rs`).
     ///
     /// # Shapes
     /// any -> same

@@ -5,9 +5,11 @@
 //! The test reads every `.rs`, `.md` and `.toml` file of the workspace (not `target/`, `.git/`
 //! or the run data under `results/`) and picks out each cited path: a word ending in `.md` or
 //! `.py` (`docs/DESIGN.md`, `RESULTS.md`, `policies/tools/reference_forward.py`) whose file
-//! stem has at least three characters (so `s.py`, a field, is not one). A citation resolves when
-//! the file exists relative to the workspace root, to the citing file's folder or to the citing
-//! file's crate. Files of other projects (named beside their URL or listed in [`EXTERNAL`]) and
+//! stem has at least three characters (so `s.py`, a field, is not one), and a path ending in
+//! `.rs` or `.toml` whose first folder is one of the repository's (`quadsim/tests/env.rs`,
+//! `examples/configs/splits-filmstar-twr.toml`; not `runs/a/train.toml`, a run's output). A
+//! citation resolves when the file exists relative to the workspace root, to the citing file's
+//! folder or to the citing file's crate. Files of other projects (named beside their URL or listed in [`EXTERNAL`]) and
 //! files our binaries write into their output folders ([`WRITTEN`]) are not checked.
 
 use std::path::{Path, PathBuf};
@@ -68,7 +70,9 @@ fn citations(text: &str) -> Vec<(usize, String)> {
             let file = w.rsplit('/').next().unwrap_or(w);
             let stem_ok = file.len() >= 6 && !file.starts_with('.');
             let known = EXTERNAL.contains(&file) || WRITTEN.contains(&file);
-            if stem_ok && (w.ends_with(".md") || w.ends_with(".py")) && !known {
+            let doc = w.ends_with(".md") || w.ends_with(".py");
+            let source = w.contains('/') && (w.ends_with(".rs") || w.ends_with(".toml"));
+            if stem_ok && (doc || source) && !known {
                 out.push((i + 1, w.to_string()));
             }
             word.clear();
@@ -94,11 +98,17 @@ fn every_cited_document_exists_in_the_repository() {
             .map(|c| root.join(c.as_os_str()))
             .unwrap_or_else(|| root.clone());
         let here = file.parent().expect("parent").to_path_buf();
+        let bases = [&root, &here, &crate_dir];
         for (line, cited) in citations(&text) {
+            if !(cited.ends_with(".md") || cited.ends_with(".py")) {
+                // a source path counts when its first folder is one of the repository's
+                let first = cited.split('/').next().unwrap_or("");
+                if first.is_empty() || !bases.iter().any(|b| b.join(first).is_dir()) {
+                    continue;
+                }
+            }
             checked += 1;
-            let found = [&root, &here, &crate_dir]
-                .iter()
-                .any(|base| base.join(&cited).is_file());
+            let found = bases.iter().any(|base| base.join(&cited).is_file());
             if !found {
                 missing.push(format!("{}:{line}: {cited}", rel.display()));
             }
@@ -118,14 +128,17 @@ fn citations_are_picked_out_of_prose() {
     let text = "see docs/DESIGN.md section 3 and `RESULTS.md`.\n\
                 python3 policies/tools/reference_forward.py /tmp/x\n\
                 https://github.com/a/b benchmark.md\n\
-                a file.rs, .md, s.py and benchmark.md";
+                a file.rs, .md, s.py and benchmark.md\n\
+                quadsim/tests/env.rs and runs/a/train.toml";
     let got: Vec<String> = citations(text).into_iter().map(|(_, c)| c).collect();
     assert_eq!(
         got,
         [
             "docs/DESIGN.md",
             "RESULTS.md",
-            "policies/tools/reference_forward.py"
+            "policies/tools/reference_forward.py",
+            "quadsim/tests/env.rs",
+            "runs/a/train.toml"
         ]
     );
 }
