@@ -2,8 +2,8 @@
 //! a design document 36 times that was not in the repository, and the Python reference loader
 //! of `policies` by a wrong path).
 //!
-//! The test reads every `.rs`, `.md` and `.toml` file of the workspace (not `target/`, `.git/`
-//! or the run data under `results/`) and picks out each cited path: a word ending in `.md` or
+//! The test reads every `.rs`, `.md` and `.toml` file of the workspace (not `target/`, `.git/`,
+//! the run data under `results/` or the untracked `runs/`) and picks out each cited path: a word ending in `.md` or
 //! `.py` (`docs/DESIGN.md`, `RESULTS.md`, `policies/tools/reference_forward.py`) whose file
 //! stem has at least three characters (so `s.py`, a field, is not one), and a path ending in
 //! `.rs` or `.toml` whose first folder is one of the repository's (`quadsim/tests/env.rs`,
@@ -28,6 +28,10 @@ const WRITTEN: [&str; 1] = [
     "robustness.md",
 ];
 
+/// Folders that hold build output or run data, not documents (`runs/` is where the README's
+/// commands write and is not tracked).
+const NOT_DOCUMENTS: [&str; 4] = ["target", "results", "runs", "node_modules"];
+
 fn root() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR"))
         .parent()
@@ -40,7 +44,7 @@ fn sources(dir: &Path, out: &mut Vec<PathBuf>) {
         let path = entry.expect("dir entry").path();
         let name = path.file_name().and_then(|n| n.to_str()).unwrap_or("");
         if path.is_dir() {
-            if !matches!(name, "target" | "results" | "node_modules") && !name.starts_with('.') {
+            if !NOT_DOCUMENTS.contains(&name) && !name.starts_with('.') {
                 sources(&path, out);
             }
         } else if matches!(
@@ -103,7 +107,10 @@ fn every_cited_document_exists_in_the_repository() {
             if !(cited.ends_with(".md") || cited.ends_with(".py")) {
                 // a source path counts when its first folder is one of the repository's
                 let first = cited.split('/').next().unwrap_or("");
-                if first.is_empty() || !bases.iter().any(|b| b.join(first).is_dir()) {
+                if first.is_empty()
+                    || NOT_DOCUMENTS.contains(&first)
+                    || !bases.iter().any(|b| b.join(first).is_dir())
+                {
                     continue;
                 }
             }
