@@ -247,8 +247,14 @@ fn print_view_summary(all: &[Evaluated]) {
                 .map_or(f64::NAN, |r| {
                     100.0 * (s.mean_lap_time / r.mean_lap_time - 1.0)
                 });
+            // a view-only policy flies at the platform's own limit: no TWR to show
+            let twr = if t.is_nan() {
+                "-".to_string()
+            } else {
+                format!("{t:.3}")
+            };
             println!(
-                "{t:>8.3} {v:>10.2} {:>9.3} {rel:>+10.2} {:>9.2} {:>9.2} {:>10.2}{}",
+                "{twr:>8} {v:>10.2} {:>9.3} {rel:>+10.2} {:>9.2} {:>9.2} {:>10.2}{}",
                 s.mean_lap_time,
                 s.mean_heading_error_deg,
                 s.mean_yaw_error_deg,
