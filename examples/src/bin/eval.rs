@@ -266,10 +266,11 @@ fn print_view_summary(all: &[Evaluated]) {
 }
 
 /// Lap time against TWR (paper Fig. 4; a line per viewing offset for two-knob policies), heading
-/// error and lap time against the viewing offset (paper Fig. 7; a line per TWR).
+/// error, its yaw part and lap time against the viewing offset (paper Fig. 7; a line per TWR).
 fn write_plots(out: &std::path::Path, all: &[Evaluated]) -> Result<()> {
     let mut lap_vs_twr = Vec::new();
     let mut head_vs_view = Vec::new();
+    let mut yaw_vs_view = Vec::new();
     let mut lap_vs_view = Vec::new();
     for (label, kind, rows) in all {
         let k: Vec<(f64, f64)> = rows.iter().map(|s| knobs(*kind, s)).collect();
@@ -288,6 +289,12 @@ fn write_plots(out: &std::path::Path, all: &[Evaluated]) -> Result<()> {
                 .map(|(s, &(t, v))| (t, v, s.mean_heading_error_deg))
                 .collect();
             head_vs_view.extend(grouped_series(label, &r, "twr"));
+            let r: Vec<_> = rows
+                .iter()
+                .zip(&k)
+                .map(|(s, &(t, v))| (t, v, s.mean_yaw_error_deg))
+                .collect();
+            yaw_vs_view.extend(grouped_series(label, &r, "twr"));
             let r: Vec<_> = rows
                 .iter()
                 .zip(&k)
@@ -310,6 +317,13 @@ fn write_plots(out: &std::path::Path, all: &[Evaluated]) -> Result<()> {
             "viewing offset [deg]",
             "mean heading error [deg]",
             &head_vs_view,
+        ),
+        (
+            "yaw_error_vs_offset.png",
+            "Yaw error (horizontal part of the heading error) vs desired viewing offset",
+            "viewing offset [deg]",
+            "mean yaw error [deg]",
+            &yaw_vs_view,
         ),
         (
             "laptime_vs_offset.png",

@@ -1,0 +1,55 @@
+//! The shipped viewing-knob policies reproduce their RESULTS.md section 6 rows: flying laps
+//! from the standing start (eval protocol: 3 laps), lap time and the mean yaw error at
+//! a few grid points, as `shipped_default.rs` does for the TWR policy.
+//!
+//! - `examples/assets/view`: film*-c on Split-S conditioned on the viewing offset in
+//!   [-45, 45] deg (cond `[offset_deg]`);
+//! - `examples/assets/twr-view`: film*-c conditioned on both knobs (cond `[twr, offset_deg]`).
+
+use examples::eval::{eval_point, FlightSettings};
+use examples::run::LoadedPolicy;
+
+fn load(asset: &str) -> LoadedPolicy {
+    let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("../examples/assets")
+        .join(asset);
+    LoadedPolicy::load(&dir).unwrap_or_else(|e| panic!("examples/assets/{asset} loads: {e}"))
+}
+
+/// Flies `cond` and checks the lap time (s, within 0.01 s) and the mean yaw error (deg, within
+/// 0.05 deg) against the figures RESULTS.md gives.
+fn check(lp: &LoadedPolicy, cond: &[f32], lap: f64, yaw_deg: f64) {
+    let s = eval_point(&lp.env, cond, &mut lp.actor(), &FlightSettings::default()).unwrap();
+    assert!(!s.crashed, "{cond:?}: crashed ({:?})", s.crash);
+    assert_eq!(s.lap_times.len(), 3, "{cond:?}");
+    assert!(
+        (s.mean_lap_time - lap).abs() < 0.01,
+        "{cond:?}: mean lap {} s, RESULTS.md says {lap} s",
+        s.mean_lap_time
+    );
+    assert!(
+        (s.mean_yaw_error_deg - yaw_deg).abs() < 0.05,
+        "{cond:?}: mean yaw error {} deg, RESULTS.md says {yaw_deg} deg",
+        s.mean_yaw_error_deg
+    );
+}
+
+#[test]
+fn shipped_view_policy_is_a_film_star_c_view_policy() {
+    let lp = load("view");
+    assert_eq!(lp.policy.architecture().to_string(), "film*-c");
+    assert_eq!(lp.policy.config().conditioning.ranges.len(), 1);
+    assert_eq!(
+        lp.env.conditioning.kind,
+        quadsim::conditioning::ConditioningKind::View
+    );
+}
+
+#[test]
+fn shipped_view_policy_reproduces_its_rows() {
+    let lp = load("view");
+    // (offset deg, mean lap time s, mean yaw error deg): RESULTS.md section 6
+    for (offset, lap, yaw) in VIEW_ROWS {
+        check(&lp, &[offset], lap, yaw);
+    }
+}
