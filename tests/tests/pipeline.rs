@@ -118,9 +118,10 @@ fn shipped_training_configs_parse_and_validate() {
     assert!(files.len() >= 3);
     for f in files {
         let c = TrainConfig::from_toml_file(&f).unwrap_or_else(|e| panic!("{}: {e}", f.display()));
-        // Every shipped recipe is film*-c but the viewing knob's "single" baseline, a fixed
-        // (unconditioned) policy trained at offset 0 (RESULTS.md section 6).
-        let expected = if f.ends_with("view-single.toml") {
+        // Every shipped recipe is film*-c but the viewing knob's "single" baselines, fixed
+        // (unconditioned) policies trained at offset 0 (RESULTS.md section 6).
+        let name = f.file_name().and_then(|n| n.to_str()).unwrap_or("");
+        let expected = if name.starts_with("view-single") {
             "fixed"
         } else {
             "film*-c"
