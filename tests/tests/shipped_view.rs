@@ -61,3 +61,48 @@ const VIEW_ROWS: [(f32, f64, f64); 3] = [
     (0.0, 5.576, 18.000),
     (44.69, 5.691, 23.532),
 ];
+
+#[test]
+fn shipped_twr_view_policy_is_a_two_knob_film_star_c_policy() {
+    let lp = load("twr-view");
+    assert_eq!(lp.policy.architecture().to_string(), "film*-c");
+    assert_eq!(lp.policy.config().conditioning.ranges.len(), 2);
+    assert_eq!(
+        lp.env.conditioning.kind,
+        quadsim::conditioning::ConditioningKind::TwrView
+    );
+}
+
+#[test]
+fn shipped_twr_view_policy_reproduces_its_rows() {
+    let lp = load("twr-view");
+    for (twr, offset, lap, yaw) in TWR_VIEW_ROWS {
+        check(&lp, &[twr, offset], lap, yaw);
+    }
+}
+
+/// A known failure, pinned so that a re-shipped policy that fixes it updates RESULTS.md: the
+/// two-knob policy crashes at the corner TWR 4.5, offset +45 deg (RESULTS.md section 6.2).
+#[test]
+fn shipped_twr_view_policy_still_crashes_where_results_md_says() {
+    let lp = load("twr-view");
+    let s = eval_point(
+        &lp.env,
+        &[4.5, 45.0],
+        &mut lp.actor(),
+        &FlightSettings::default(),
+    )
+    .unwrap();
+    assert!(
+        s.crashed,
+        "TWR 4.5 / +45 deg no longer crashes: update RESULTS.md section 6.2"
+    );
+}
+
+/// `examples/assets/twr-view` (run twrview2): TWR, offset (deg), mean lap time (s), mean yaw
+/// error (deg), from `eval --policy examples/assets/twr-view --twr-points 4 --view-points 5`.
+const TWR_VIEW_ROWS: [(f32, f32, f64, f64); 3] = [
+    (1.6, -45.0, 10.384, 10.534),
+    (4.5, 0.0, 5.596, 15.545),
+    (4.5, -45.0, 5.664, 24.343),
+];
