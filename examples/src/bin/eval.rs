@@ -283,24 +283,19 @@ fn write_plots(out: &std::path::Path, all: &[Evaluated]) -> Result<()> {
             lap_vs_twr.extend(grouped_series(label, &r, "view"));
         }
         if matches!(kind, ConditioningKind::View | ConditioningKind::TwrView) {
-            let r: Vec<_> = rows
-                .iter()
-                .zip(&k)
-                .map(|(s, &(t, v))| (t, v, s.mean_heading_error_deg))
-                .collect();
-            head_vs_view.extend(grouped_series(label, &r, "twr"));
-            let r: Vec<_> = rows
-                .iter()
-                .zip(&k)
-                .map(|(s, &(t, v))| (t, v, s.mean_yaw_error_deg))
-                .collect();
-            yaw_vs_view.extend(grouped_series(label, &r, "twr"));
-            let r: Vec<_> = rows
-                .iter()
-                .zip(&k)
-                .map(|(s, &(t, v))| (t, v, s.mean_lap_time))
-                .collect();
-            lap_vs_view.extend(grouped_series(label, &r, "twr"));
+            // (group: twr, x: offset, y: the metric) for each point
+            let by_offset = |metric: fn(&FlightSummary) -> f64| -> Vec<(f64, f64, f64)> {
+                rows.iter()
+                    .zip(&k)
+                    .map(|(s, &(t, v))| (t, v, metric(s)))
+                    .collect()
+            };
+            let head = by_offset(|s| s.mean_heading_error_deg);
+            head_vs_view.extend(grouped_series(label, &head, "twr"));
+            let yaw = by_offset(|s| s.mean_yaw_error_deg);
+            yaw_vs_view.extend(grouped_series(label, &yaw, "twr"));
+            let lap = by_offset(|s| s.mean_lap_time);
+            lap_vs_view.extend(grouped_series(label, &lap, "twr"));
         }
     }
     let charts = [
