@@ -280,20 +280,36 @@ mod tests {
 
     /// The closed-form output gradients equal candle's autograd through [`clipped_surrogate`],
     /// [`value_loss`] (with and without the value clip) and the entropy, and the loss terms
-    /// equal the candle ones.
+    /// equal the candle ones; for an action of 3 dimensions and of 17 (past the 16 whose inverse
+    /// standard deviations live on the stack).
     #[test]
     fn output_grads_match_candle_autograd() {
         use rand::SeedableRng;
-        for clip_vf in [None, Some(0.3f32)] {
+        for (d, clip_vf) in [(3, None), (3, Some(0.3f32)), (17, None)] {
             let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(1);
-            let (bsz, d) = (64, 3);
+            let bsz = 64;
             let mean = rand_vec(&mut rng, bsz * d, 1.0);
             let ls = rand_vec(&mut rng, d, 0.5);
             let act = rand_vec(&mut rng, bsz * d, 1.5);
-            let old: Vec<f32> = rand_vec(&mut rng, bsz, 1.0)
-                .iter()
-                .map(|v| v - 3.0)
-                .collect();
+            let old: Vec<f32> = if d == 3 {
+                rand_vec(&mut rng, bsz, 1.0)
+                    .iter()
+                    .map(|v| v - 3.0)
+                    .collect()
+            } else {
+                // near the current log-density, so that some ratios are clipped and some not
+                let dev = Device::Cpu;
+                let lp = gaussian_log_prob(
+                    &Tensor::from_slice(&act, (bsz, d), &dev).unwrap(),
+                    &Tensor::from_slice(&mean, (bsz, d), &dev).unwrap(),
+                    &Tensor::from_slice(&ls, d, &dev).unwrap(),
+                )
+                .unwrap()
+                .to_vec1::<f32>()
+                .unwrap();
+                let noise = rand_vec(&mut rng, bsz, 0.5);
+                lp.iter().zip(&noise).map(|(l, n)| l + n).collect()
+            };
             let adv = rand_vec(&mut rng, bsz, 2.0);
             let val = rand_vec(&mut rng, bsz, 1.0);
             let old_val = rand_vec(&mut rng, bsz, 1.0);
