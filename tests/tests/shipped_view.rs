@@ -54,12 +54,12 @@ fn shipped_view_policy_reproduces_its_rows() {
     }
 }
 
-/// `examples/assets/view` (run m20): offset (deg), mean lap time (s), mean yaw error (deg), from
-/// `eval --policy examples/assets/view --values=-44.69,-18.91,0,18.91,44.69`.
+/// `examples/assets/view` (run m20s2): offset (deg), mean lap time (s), mean yaw error (deg),
+/// from `eval --policy examples/assets/view --values=-44.69,-18.91,0,18.91,44.69`.
 const VIEW_ROWS: [(f32, f64, f64); 3] = [
-    (-44.69, 5.579, 18.724),
-    (0.0, 5.576, 18.000),
-    (44.69, 5.691, 23.532),
+    (-44.69, 5.697, 15.209),
+    (0.0, 5.503, 15.551),
+    (44.69, 5.653, 20.584),
 ];
 
 #[test]
