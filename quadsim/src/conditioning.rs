@@ -89,6 +89,17 @@ pub struct ConditioningConfig {
     pub view_range_deg: [f64; 2],
     /// Per-episode sampling or a fixed value. Default `Uniform`.
     pub sampling: ConditioningSampling,
+    /// Probability (per component, per episode, `Uniform` sampling only) of drawing the value
+    /// from the range's two edge bands instead of the whole range. Default 0 (plain uniform).
+    ///
+    /// With `p = edge_probability` and `w = edge_width`, the density over the normalised range
+    /// `u in [0, 1]` is `(1 - p) + p / (2 w)` inside `[0, w]` and `[1 - w, 1]` and `1 - p`
+    /// between: the ends, where a conditioned policy has the fewest neighbours to interpolate
+    /// from, get more episodes. At 0 no extra random number is drawn, so runs are the same
+    /// as before the option existed.
+    pub edge_probability: f64,
+    /// Width of each edge band as a fraction of the range, in `(0, 0.5]`. Default 0.1.
+    pub edge_width: f64,
 }
 
 impl Default for ConditioningConfig {
@@ -98,6 +109,8 @@ impl Default for ConditioningConfig {
             twr_range: [1.6, 4.5],
             view_range_deg: [-45.0, 45.0],
             sampling: ConditioningSampling::Uniform,
+            edge_probability: 0.0,
+            edge_width: 0.1,
         }
     }
 }
@@ -121,6 +134,20 @@ impl ConditioningConfig {
             return Err(invalid(
                 "conditioning.view_range_deg",
                 format!("need -180 <= lo <= hi <= 180, got [{lo}, {hi}]"),
+            ));
+        }
+        check_finite("conditioning.edge_probability", self.edge_probability)?;
+        if !(0.0..=1.0).contains(&self.edge_probability) {
+            return Err(invalid(
+                "conditioning.edge_probability",
+                format!("must be in [0, 1], got {}", self.edge_probability),
+            ));
+        }
+        check_finite("conditioning.edge_width", self.edge_width)?;
+        if !(self.edge_width > 0.0 && self.edge_width <= 0.5) {
+            return Err(invalid(
+                "conditioning.edge_width",
+                format!("must be in (0, 0.5], got {}", self.edge_width),
             ));
         }
         if let ConditioningSampling::Fixed {
@@ -209,8 +236,8 @@ impl Conditioning {
         let (twr, view) = match sampling {
             ConditioningSampling::Uniform => {
                 // always draw both so the random stream does not depend on the kind
-                let t = uniform(rng, cfg.twr_range);
-                let v = uniform(rng, cfg.view_range_deg);
+                let t = draw(rng, cfg, cfg.twr_range);
+                let v = draw(rng, cfg, cfg.view_range_deg);
                 (t, v)
             }
             ConditioningSampling::Fixed {
@@ -225,8 +252,117 @@ impl Conditioning {
     }
 }
 
+/// One component of a `Uniform` draw: plain uniform, or from the edge bands with probability
+/// `cfg.edge_probability` (see [`ConditioningConfig::edge_probability`]).
+fn draw<R: Rng>(rng: &mut R, cfg: &ConditioningConfig, r: [f64; 2]) -> f64 {
+    let u = edge_mixture(rng, cfg.edge_probability, cfg.edge_width);
+    r[0] + (r[1] - r[0]) * u
+}
+
+/// A draw in `[0, 1]` of the edge mixture: with probability `p` uniform on `[0, w] U [1 - w, 1]`,
+/// otherwise uniform on `[0, 1]`. Draws one number when `p == 0`, three otherwise.
+fn edge_mixture<R: Rng>(rng: &mut R, p: f64, w: f64) -> f64 {
+    let u: f64 = rng.gen();
+    if p <= 0.0 {
+        return u;
+    }
+    if rng.gen::<f64>() >= p {
+        return u;
+    }
+    let low = rng.gen::<f64>() < 0.5;
+    if low {
+        w * u
+    } else {
+        1.0 - w * u
+    }
+}
+
 /// Uniform draw in `[r[0], r[1]]` (exactly `r[0]` when the range is empty).
 pub(crate) fn uniform<R: Rng>(rng: &mut R, r: [f64; 2]) -> f64 {
     let u: f64 = rng.gen();
     r[0] + (r[1] - r[0]) * u
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use rand::SeedableRng;
+    use rand_chacha::ChaCha8Rng;
+
+    fn draws(cfg: &ConditioningConfig, n: usize, seed: u64) -> Vec<Conditioning> {
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        (0..n)
+            .map(|_| Conditioning::sample(cfg, cfg.sampling, 5.0, &mut rng))
+            .collect()
+    }
+
+    #[test]
+    fn zero_edge_probability_keeps_the_plain_uniform_stream() {
+        let cfg = ConditioningConfig {
+            kind: ConditioningKind::TwrView,
+            ..Default::default()
+        };
+        let mut rng = ChaCha8Rng::seed_from_u64(7);
+        for c in draws(&cfg, 200, 7) {
+            let t = uniform(&mut rng, cfg.twr_range);
+            let v = uniform(&mut rng, cfg.view_range_deg);
+            assert_eq!((c.twr, c.view_offset_deg), (t, v));
+        }
+    }
+
+    #[test]
+    fn edge_bands_get_their_share_and_values_stay_in_range() {
+        // p = 0.5, w = 0.1: P(edge band) = 0.5 + 0.5 * 0.2 = 0.6 per component
+        let cfg = ConditioningConfig {
+            kind: ConditioningKind::TwrView,
+            edge_probability: 0.5,
+            edge_width: 0.1,
+            ..Default::default()
+        };
+        let n = 20_000;
+        let (mut twr_edge, mut view_edge, mut low, mut high) = (0, 0, 0, 0);
+        for c in draws(&cfg, n, 11) {
+            assert!((1.6..=4.5).contains(&c.twr), "{}", c.twr);
+            assert!((-45.0..=45.0).contains(&c.view_offset_deg));
+            let u = (c.twr - 1.6) / 2.9;
+            if !(0.1..=0.9).contains(&u) {
+                twr_edge += 1;
+                if u < 0.1 {
+                    low += 1
+                } else {
+                    high += 1
+                }
+            }
+            let u = (c.view_offset_deg + 45.0) / 90.0;
+            if !(0.1..=0.9).contains(&u) {
+                view_edge += 1;
+            }
+        }
+        // binomial sd at n = 20000, p = 0.6: 0.0035; 5 sd
+        for k in [twr_edge, view_edge] {
+            let f = k as f64 / n as f64;
+            assert!((f - 0.6).abs() < 0.018, "edge share {f}");
+        }
+        let f = low as f64 / (low + high) as f64;
+        assert!((f - 0.5).abs() < 0.03, "low/high split {f}");
+    }
+
+    #[test]
+    fn edge_options_are_validated() {
+        for (p, w, field) in [
+            (-0.1, 0.1, "edge_probability"),
+            (1.5, 0.1, "edge_probability"),
+            (f64::NAN, 0.1, "edge_probability"),
+            (0.2, 0.0, "edge_width"),
+            (0.2, 0.6, "edge_width"),
+        ] {
+            let cfg = ConditioningConfig {
+                edge_probability: p,
+                edge_width: w,
+                ..Default::default()
+            };
+            let e = cfg.validate().unwrap_err().to_string();
+            assert!(e.contains(field), "{e}");
+        }
+    }
 }
