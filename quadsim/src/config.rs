@@ -379,6 +379,9 @@ pub struct EnvConfig {
     /// Per-episode domain randomization of the plant and the latency ([`crate::perturb`]).
     /// Default off.
     pub randomization: Randomization,
+    /// Online thrust-scale adaptation in the low-level controller
+    /// ([`crate::adaptation`]). Default off.
+    pub thrust_adaptation: crate::adaptation::ThrustAdaptation,
 }
 
 impl Default for EnvConfig {
@@ -400,6 +403,7 @@ impl Default for EnvConfig {
             observation_noise: ObservationNoise::default(),
             model_error: ModelError::default(),
             randomization: Randomization::default(),
+            thrust_adaptation: Default::default(),
         }
     }
 }
@@ -521,6 +525,7 @@ impl EnvConfig {
             .validate()
             .map_err(|e| prefix(e, "observation_noise."))?;
         crate::perturb::validate_plants(&self.params, &self.model_error, &self.randomization)?;
+        self.thrust_adaptation.validate()?;
         Ok(())
     }
 }

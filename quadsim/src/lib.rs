@@ -120,6 +120,7 @@
 
 #![warn(missing_docs)]
 
+pub mod adaptation;
 pub mod conditioning;
 pub mod config;
 pub mod control;
@@ -134,6 +135,7 @@ pub mod task;
 pub mod track;
 pub mod vec_env;
 
+pub use adaptation::ThrustAdaptation;
 pub use conditioning::{Conditioning, ConditioningConfig, ConditioningKind, ConditioningSampling};
 pub use config::{
     EnvConfig, GateEncoding, ObsFrame, ObservationConfig, PerceptionAngle, ResetConfig,

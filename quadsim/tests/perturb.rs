@@ -343,6 +343,10 @@ fn eval_config_drops_randomization_but_keeps_model_error() {
             ..ModelError::default()
         },
         action_latency_steps: 3,
+        thrust_adaptation: ThrustAdaptation {
+            enabled: true,
+            ..Default::default()
+        },
         randomization: Randomization {
             mass: [0.9, 1.1],
             ..Randomization::default()
@@ -506,4 +510,104 @@ fn snapshot_of_corrupted_bytes_is_an_error_not_a_panic() {
             }
         }
     }
+}
+
+/// Hovers `steps` policy steps at the command `c = g` on a plant with `model_error`; returns
+/// the env (its state and estimate).
+fn hover_with_adaptation(model_error: ModelError, adapt: bool, steps: usize) -> RaceEnv {
+    let mut env = env_in_open_air(cfg_with(|c| {
+        c.params = QuadParams::default();
+        c.model_error = model_error;
+        c.thrust_adaptation.enabled = adapt;
+        c.episode_time_limit = 10.0;
+    }));
+    let a0 = (2.0 * env.config().params.gravity / env.c_max() - 1.0) as f32;
+    for _ in 0..steps {
+        let r = env.step(&[a0, 0.0, 0.0, 0.0]);
+        assert!(!r.terminated, "{:?}", r.crash);
+    }
+    env
+}
+
+#[test]
+fn thrust_adaptation_learns_the_plants_thrust_scale_and_stops_the_sink() {
+    // 10 % heavier and 10 % weaker: k = 0.9 / 1.1
+    let err = ModelError {
+        mass: 1.1,
+        thrust_coeff: 0.9,
+        ..ModelError::default()
+    };
+    let k = 0.9 / 1.1;
+    let off = hover_with_adaptation(err.clone(), false, 100);
+    assert_eq!(off.thrust_scale(), 1.0);
+    // without it the plant falls at g (1 - k) = 1.78 m/s^2 less the residual's vertical drag:
+    // over 2 m in 2 s
+    assert!(
+        off.state().pos_world.z < 5.0 - 2.0,
+        "{}",
+        off.state().pos_world.z
+    );
+    let mut on = hover_with_adaptation(err.clone(), true, 100);
+    assert_relative_eq!(on.thrust_scale(), k, max_relative = 1e-3);
+    // it sinks only while the estimate converges (tau = 0.1 s, about 0.2 m/s lost, which
+    // the vertical drag then takes away): under 0.5 m, and no longer sinking at the end
+    let z = on.state().pos_world.z;
+    assert!(z > 4.5 && z < 5.0, "{z}");
+    // the vertical acceleration over 0.2 s more: only the vertical drag slowing the
+    // remaining sink (0.42 N s/m * 0.1 m/s / 0.89 kg = 0.05 m/s^2 upward), against the
+    // unadapted -1.78 m/s^2
+    let vz = on.state().vel_world.z;
+    let a0 = (2.0 * on.config().params.gravity / on.c_max() - 1.0) as f32;
+    for _ in 0..10 {
+        on.step(&[a0, 0.0, 0.0, 0.0]);
+    }
+    let accel = (on.state().vel_world.z - vz) / 0.2;
+    assert!((0.0..0.1).contains(&accel), "{accel}");
+}
+
+#[test]
+fn thrust_adaptation_stays_at_one_on_the_nominal_plant_in_a_manoeuvre() {
+    let mut env = env_in_open_air(cfg_with(|c| {
+        c.params = QuadParams::default();
+        c.thrust_adaptation.enabled = true;
+        c.episode_time_limit = 10.0;
+    }));
+    let mut rng = ChaCha8Rng::seed_from_u64(3);
+    let mut worst = 0.0f64;
+    let climb = (2.0 * 1.3 * env.config().params.gravity / env.c_max() - 1.0) as f32;
+    for i in 0..40 {
+        // a climb at 1.3 g with random rate commands, residual aerodynamics on
+        let a: [f32; 4] = [
+            climb,
+            rng.gen_range(-0.1..0.1),
+            rng.gen_range(-0.1..0.1),
+            rng.gen_range(-0.2..0.2),
+        ];
+        let r = env.step(&a);
+        assert!(!r.terminated, "step {i}: {:?}", r.crash);
+        worst = worst.max((env.thrust_scale() - 1.0).abs());
+    }
+    // only the tick-sampled (rectangle-rule) prediction against the exact velocity change
+    // differs: O(dt) of the motor and attitude transients
+    assert!(worst < 0.01, "{worst}");
+}
+
+#[test]
+fn thrust_adaptation_off_leaves_every_flight_bit_for_bit() {
+    let err = ModelError {
+        mass: 1.1,
+        ..ModelError::default()
+    };
+    let a = hover_with_adaptation(err.clone(), false, 30);
+    let mut cfg_b = a.config().clone();
+    cfg_b.thrust_adaptation = ThrustAdaptation {
+        time_constant: 0.5,
+        ..Default::default()
+    };
+    let mut b = env_in_open_air(cfg_b);
+    let a0 = (2.0 * b.config().params.gravity / b.c_max() - 1.0) as f32;
+    for _ in 0..30 {
+        b.step(&[a0, 0.0, 0.0, 0.0]);
+    }
+    assert_eq!(a.state(), b.state());
 }

@@ -82,9 +82,11 @@ impl RaceEnv {
     /// step's command without latency, otherwise the one issued `age` policy steps ago.
     pub(super) fn integrate_tick(&mut self, j: usize, m: &MappedAction) {
         let sh = &self.sh;
+        // thrust adaptation: the controller gets c / k_hat (k_hat = 1 when off)
+        let k = self.thrust_scale;
         if self.latency == 0 {
             self.quad
-                .step_ctbr(&mut self.state, m.c_app, &m.w_ref, sh.dt);
+                .step_ctbr(&mut self.state, m.c_app / k, &m.w_ref, sh.dt);
         } else {
             // the command issued `age` policy steps ago is the one due at tick j
             let age = if j >= self.latency {
@@ -94,7 +96,21 @@ impl RaceEnv {
             };
             let cmd = self.commands[self.commands.len() - 1 - age];
             self.quad
-                .step_ctbr(&mut self.state, cmd.c, &cmd.omega_ref, sh.dt);
+                .step_ctbr(&mut self.state, cmd.c / k, &cmd.omega_ref, sh.dt);
         }
+    }
+
+    /// The model's thrust acceleration `R z_b c_l sum(Omega_i^2) / m` and its other
+    /// accelerations (gravity and residual) at the current state, world frame (m/s^2): what
+    /// the thrust adaptation predicts ([`crate::adaptation`]).
+    pub(super) fn model_accelerations(&self) -> (Vector3<f64>, Vector3<f64>) {
+        let model = &self.sh.model;
+        let s = &self.state;
+        let d = model.derivative(s, &s.motor_speeds);
+        let t = crate::math::rotate(
+            &s.q_world_body,
+            &Vector3::new(0.0, 0.0, model.thrust(s) / model.params().mass),
+        );
+        (t, d.vel_world - t)
     }
 }

@@ -93,6 +93,8 @@ pub struct EnvShared {
     /// The plant with the fixed model error and the model's controller: every episode's
     /// vehicle when randomization is off.
     quad: Quadrotor,
+    /// The model itself (no model error): the thrust adaptation's prediction.
+    model: Quadrotor,
     plant0: PlantFactors,
     randomize: bool,
     /// Observation noise in effect (the env's and, when randomizing, the randomization's).
@@ -121,6 +123,7 @@ impl EnvShared {
             .combined(&cfg.randomization.observation_noise);
         let (plant, ctrl) = plant0.apply(&cfg.params);
         let quad = Quadrotor::with_controller_model(plant, &ctrl)?;
+        let model = Quadrotor::new(cfg.params.clone())?;
         let gates = track.gates.iter().map(GateGeom::new).collect();
         let axis = Vector3::from(cfg.camera_axis_body).normalize();
         Ok(Self {
@@ -137,6 +140,7 @@ impl EnvShared {
             noisy: noise_sd.is_active(),
             plant0,
             quad,
+            model,
             track,
             gates,
             cfg,
@@ -179,6 +183,8 @@ pub struct RaceEnv {
     prev_action: [f32; 4],
     c_applied: f64,
     c_requested: f64,
+    /// The thrust adaptation's estimate `k_hat` (1 when off; [`crate::adaptation`]).
+    thrust_scale: f64,
     heading_error: f64,
     cond: Conditioning,
     sampling: ConditioningSampling,
@@ -215,6 +221,7 @@ impl RaceEnv {
             prev_action: [0.0; 4],
             c_applied: sh.cfg.params.gravity,
             c_requested: sh.cfg.params.gravity,
+            thrust_scale: 1.0,
             heading_error: 0.0,
             cond: Conditioning {
                 twr: sh.max_twr,
@@ -246,9 +253,18 @@ impl RaceEnv {
         let mut tally = StepTally::default();
         let mask = self.reachable_gates();
         self.queue_command(&m);
+        let adapt = cfg.thrust_adaptation.enabled;
+        let v0 = self.state.vel_world;
+        let (mut t_sum, mut o_sum, mut ticks) = (Vector3::zeros(), Vector3::zeros(), 0usize);
         for j in 0..sh.substeps {
             let p0 = self.state.pos_world;
             self.integrate_tick(j, &m);
+            if adapt {
+                let (t, o) = self.model_accelerations();
+                t_sum += t;
+                o_sum += o;
+                ticks += 1;
+            }
             let t0 = self.time;
             self.time += sh.dt;
             let p1 = self.state.pos_world;
@@ -263,6 +279,17 @@ impl RaceEnv {
         }
         if tally.crash.is_none() && !self.state.is_finite() {
             tally.crash = Some(CrashKind::NonFinite);
+        }
+        if adapt && ticks > 0 {
+            let span = ticks as f64 * sh.dt;
+            let n = ticks as f64;
+            self.thrust_scale = cfg.thrust_adaptation.update(
+                self.thrust_scale,
+                span,
+                &((self.state.vel_world - v0) / span),
+                &(t_sum / n),
+                &(o_sum / n),
+            );
         }
         let terminated = tally.crash.is_some();
         let reward = self.finish_reward(&tally, m.c_req, m.c_twr, terminated);
@@ -353,6 +380,11 @@ impl RaceEnv {
     /// Lap times (s) completed in this episode.
     pub fn lap_times(&self) -> &[f64] {
         &self.lap_times
+    }
+    /// The thrust adaptation's current estimate `k_hat` of plant over model thrust
+    /// acceleration (1 when adaptation is off; [`crate::adaptation`]).
+    pub fn thrust_scale(&self) -> f64 {
+        self.thrust_scale
     }
     /// Thrust applied in the last step, after the clamp (m/s^2).
     pub fn last_thrust_cmd(&self) -> f64 {

@@ -183,6 +183,7 @@ impl RaceEnv {
         self.prev_action = [0.0; 4];
         self.c_applied = self.sh.cfg.params.gravity;
         self.c_requested = self.c_applied;
+        self.thrust_scale = 1.0;
         self.lap_times.clear();
         self.last_gate0_time = None;
         self.gates_passed = 0;

@@ -27,6 +27,7 @@ impl RaceEnv {
             prev_action: self.prev_action,
             c_applied: self.c_applied,
             c_requested: self.c_requested,
+            thrust_scale: self.thrust_scale,
             heading_error: self.heading_error,
             twr: self.cond.twr,
             view_offset_deg: self.cond.view_offset_deg,
@@ -99,6 +100,7 @@ impl RaceEnv {
         self.prev_action = snap.prev_action;
         self.c_applied = snap.c_applied;
         self.c_requested = snap.c_requested;
+        self.thrust_scale = snap.thrust_scale;
         self.heading_error = snap.heading_error;
         self.cond = Conditioning {
             twr: snap.twr,
@@ -132,6 +134,9 @@ pub struct RaceEnvSnapshot {
     prev_action: [f32; 4],
     c_applied: f64,
     c_requested: f64,
+    /// Absent in snapshots written before the thrust adaptation existed: 1.
+    #[serde(default = "one")]
+    thrust_scale: f64,
     heading_error: f64,
     twr: f64,
     view_offset_deg: f64,
@@ -148,4 +153,8 @@ pub struct RaceEnvSnapshot {
     latency: usize,
     commands: Vec<Command>,
     noise: NoiseDraw,
+}
+
+fn one() -> f64 {
+    1.0
 }
