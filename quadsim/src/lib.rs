@@ -51,6 +51,9 @@
 //!   latency, a command latency in physics steps, and Gaussian observation noise. Its module
 //!   docs list what is *not* modelled (blade flapping beyond the residual fit, ground effect,
 //!   battery sag, rotor inertia, wind, sensor models beyond white noise).
+//! * [`adaptation`]: what a flight stack does about part of that error, off by default: an
+//!   online estimate of the plant's thrust acceleration per unit of the model's (mass and
+//!   thrust-coefficient error, battery sag's slow part) that rescales every thrust command.
 //!
 //! ## Observation (default `obs_dim` = 46; conditioning is NOT included)
 //!

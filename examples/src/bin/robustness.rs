@@ -35,6 +35,10 @@ struct Args {
     /// Labels for the policies, in order (default: folder or file names).
     #[arg(long)]
     label: Vec<String>,
+    /// The low-level thrust adaptation (`quadsim::adaptation`) per policy, in order: `on` or
+    /// `off`; policies without an entry fly as their env.toml says (as trained).
+    #[arg(long, value_parser = ["on", "off"])]
+    thrust_adaptation: Vec<String>,
     /// The perturbation set (TOML `[[case]]` tables).
     #[arg(long, default_value = "examples/configs/perturbations.toml")]
     perturbations: PathBuf,
@@ -76,6 +80,9 @@ fn main() -> Result<()> {
         let mut lp = LoadedPolicy::load(p).with_context(|| format!("loading {}", p.display()))?;
         if let Some(l) = a.label.get(i) {
             lp.label = l.clone();
+        }
+        if let Some(t) = a.thrust_adaptation.get(i) {
+            lp.env.thrust_adaptation.enabled = t == "on";
         }
         let set = PerturbationSet::from_toml_file(&a.perturbations, &lp.env)
             .map_err(anyhow::Error::msg)?;
