@@ -151,6 +151,28 @@ pub struct Manifest {
     pub reference_of: BTreeMap<String, String>,
 }
 
+/// `base/p` with `x/..` pairs removed lexically (`examples/campaigns` + `../../runs` ->
+/// `runs`), so messages show short paths; symbolic links are not resolved.
+fn lexical_join(base: &Path, p: &Path) -> PathBuf {
+    use std::path::Component;
+    let joined = base.join(p);
+    let mut out: Vec<Component> = Vec::new();
+    for c in joined.components() {
+        match c {
+            Component::CurDir => {}
+            Component::ParentDir if matches!(out.last(), Some(Component::Normal(_))) => {
+                out.pop();
+            }
+            c => out.push(c),
+        }
+    }
+    if out.is_empty() {
+        PathBuf::from(".")
+    } else {
+        out.iter().collect()
+    }
+}
+
 /// Steps as a name part: `20000000` -> `20m`, `2500000` -> `2.5m`, `256` -> `256`.
 pub fn steps_slug(steps: u64) -> String {
     if steps >= 1_000_000 && steps.is_multiple_of(100_000) {
@@ -204,7 +226,7 @@ impl Manifest {
             if p.is_absolute() {
                 p.to_path_buf()
             } else {
-                base.join(p)
+                lexical_join(base, p)
             }
         };
         let eval_points = f.eval_points.unwrap_or(14);
@@ -871,4 +893,31 @@ pub fn splice_report(doc: &str, body: &str) -> Result<String> {
         bail!("`{E}` comes before `{B}`");
     }
     Ok(format!("{}{B}\n{body}{}", &doc[..b], &doc[e..]))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn lexical_join_drops_parent_pairs_only_after_a_name() {
+        let j = |a: &str, b: &str| lexical_join(Path::new(a), Path::new(b));
+        assert_eq!(j("examples/campaigns", "../../runs"), PathBuf::from("runs"));
+        assert_eq!(
+            j("examples/campaigns", "./x.toml"),
+            PathBuf::from("examples/campaigns/x.toml")
+        );
+        assert_eq!(j("a", "../.."), PathBuf::from(".."));
+        assert_eq!(j("/r/a", "../b"), PathBuf::from("/r/b"));
+        assert_eq!(j("a", ".."), PathBuf::from("."));
+        assert_eq!(j("", "x"), PathBuf::from("x"));
+    }
+
+    #[test]
+    fn steps_slug_writes_millions_when_round() {
+        assert_eq!(steps_slug(20_000_000), "20m");
+        assert_eq!(steps_slug(2_500_000), "2.5m");
+        assert_eq!(steps_slug(1_234_567), "1234567");
+        assert_eq!(steps_slug(256), "256");
+    }
 }
