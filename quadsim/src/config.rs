@@ -224,6 +224,13 @@ pub struct ObservationConfig {
     pub body_rates: Toggle,
     /// Include the previous action. Default `On`.
     pub previous_action: Toggle,
+    /// Steps of history appended last, newest first: for each of the `history` policy steps
+    /// before this one, the body velocity (3, m/s) and body rates (3, rad/s) observed then
+    /// (noise included) and the action chosen then (4), 10 floats per step. Lets a policy see
+    /// how the robot answered its last commands (latency, drag, thrust). At an episode's start
+    /// every entry holds the first observation's values and a zero action. Default 0, at most
+    /// 50.
+    pub history: usize,
 }
 
 impl Default for ObservationConfig {
@@ -234,6 +241,7 @@ impl Default for ObservationConfig {
             next_next: Toggle::On,
             body_rates: Toggle::On,
             previous_action: Toggle::On,
+            history: 0,
         }
     }
 }
@@ -247,6 +255,7 @@ impl ObservationConfig {
             next_next: Toggle::Off,
             body_rates: Toggle::Off,
             previous_action: Toggle::Off,
+            history: 0,
         }
     }
 
@@ -266,9 +275,14 @@ impl ObservationConfig {
         if self.previous_action == Toggle::On {
             d += 4;
         }
-        d
+        d + HISTORY_ENTRY * self.history
     }
 }
+
+/// Floats per step of [`ObservationConfig::history`]: body velocity, body rates, action.
+pub const HISTORY_ENTRY: usize = 10;
+/// Largest [`ObservationConfig::history`].
+pub const MAX_HISTORY: usize = 50;
 
 /// How the user's TWR limit acts on the commanded thrust (paper III-B.3, docs/DESIGN.md section 5).
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, Default)]
@@ -487,6 +501,15 @@ impl EnvConfig {
             ));
         }
         check_positive("episode_time_limit", self.episode_time_limit)?;
+        if self.observation.history > MAX_HISTORY {
+            return Err(invalid(
+                "observation.history",
+                format!(
+                    "must be at most {MAX_HISTORY} steps, got {}",
+                    self.observation.history
+                ),
+            ));
+        }
         check_non_negative("miss_radius", self.miss_radius)?;
         check_finite_slice("camera_axis_body", &self.camera_axis_body)?;
         if self.camera_axis_body.iter().map(|x| x * x).sum::<f64>() < 1e-12 {

@@ -66,6 +66,7 @@
 //! | 18..30 | 12 | next gate's 4 inner corners minus position, world frame (`gate = corners`) |
 //! | 30..42 | 12 | gate after next: its corners minus the next gate's corners (`next_next = on`) |
 //! | 42..46 | 4 | previous action in `[-1, 1]` (`previous_action = on`) |
+//! | 46.. | 10 k | `history = k` (default 0): per earlier step, newest first, the body velocity and body rates observed then and the action chosen then |
 //!
 //! Other options ([`ObservationConfig`]): `gate = center` (3 + 3 instead of 12 + 12),
 //! `frame = body` (gate vectors rotated into the body frame), each optional block off.

@@ -611,3 +611,63 @@ fn thrust_adaptation_off_leaves_every_flight_bit_for_bit() {
     }
     assert_eq!(a.state(), b.state());
 }
+
+#[test]
+fn observation_history_holds_the_last_steps_observed_motion_and_actions_newest_first() {
+    let k = 3;
+    let mut cfg = cfg_with(|c| {
+        c.params = QuadParams::default();
+        c.observation.history = k;
+        c.episode_time_limit = 10.0;
+        c.observation_noise = ObservationNoise {
+            velocity: 0.05,
+            body_rates: 0.05,
+            ..ObservationNoise::default()
+        };
+    });
+    let base = cfg.observation.dim() - 10 * k;
+    assert_eq!(cfg.observation.dim(), 46 + 30);
+    let mut env = env_in_open_air(cfg.clone());
+    // at the start every entry is the first observation's motion with a zero action
+    let o0 = env.observation();
+    let motion0: Vec<f32> = [&o0[3..6], &o0[15..18]].concat();
+    for j in 0..k {
+        let e = &o0[base + 10 * j..base + 10 * (j + 1)];
+        assert_eq!(&e[..6], &motion0[..]);
+        assert_eq!(&e[6..], &[0.0; 4]);
+    }
+    let mut seen = vec![motion0];
+    let mut acts = Vec::new();
+    let mut rng = ChaCha8Rng::seed_from_u64(5);
+    for _ in 0..5 {
+        let a: [f32; 4] = [
+            rng.gen_range(-0.6..-0.4),
+            rng.gen_range(-0.1..0.1),
+            rng.gen_range(-0.1..0.1),
+            rng.gen_range(-0.1..0.1),
+        ];
+        env.step(&a);
+        acts.push(a);
+        let o = env.observation();
+        // entry j: the observation j + 1 steps ago (velocity and rates as observed, noise
+        // included) and the action chosen on it
+        for j in 0..k.min(acts.len()) {
+            let e = &o[base + 10 * j..base + 10 * (j + 1)];
+            assert_eq!(&e[..6], &seen[seen.len() - 1 - j][..], "entry {j}");
+            assert_eq!(&e[6..], &acts[acts.len() - 1 - j][..], "entry {j}");
+        }
+        seen.push([&o[3..6], &o[15..18]].concat());
+    }
+    // the snapshot carries it; another history length refuses it
+    let snap = env.snapshot();
+    let mut other = env_in_open_air(cfg.clone());
+    other.restore(&snap).unwrap();
+    assert_eq!(other.observation(), env.observation());
+    cfg.observation.history = 2;
+    let mut shorter = env_in_open_air(cfg.clone());
+    let e = shorter.restore(&snap).unwrap_err().to_string();
+    assert!(e.contains("history"), "{e}");
+    cfg.observation.history = 51;
+    let e = cfg.validate().unwrap_err().to_string();
+    assert!(e.contains("observation.history"), "{e}");
+}

@@ -181,6 +181,9 @@ pub struct RaceEnv {
     next_gate: usize,
     d_prev: f64,
     prev_action: [f32; 4],
+    /// Observation history (`observation.history` entries of
+    /// [`crate::config::HISTORY_ENTRY`] floats, newest first; empty without).
+    history: Vec<f32>,
     c_applied: f64,
     c_requested: f64,
     /// The thrust adaptation's estimate `k_hat` (1 when off; [`crate::adaptation`]).
@@ -219,6 +222,7 @@ impl RaceEnv {
             next_gate: 0,
             d_prev: 0.0,
             prev_action: [0.0; 4],
+            history: Vec::new(),
             c_applied: sh.cfg.params.gravity,
             c_requested: sh.cfg.params.gravity,
             thrust_scale: 1.0,
@@ -250,6 +254,7 @@ impl RaceEnv {
         let sh = self.sh.clone();
         let cfg = &sh.cfg;
         let m = self.map_action(action);
+        self.push_history(&m.a);
         let mut tally = StepTally::default();
         let mask = self.reachable_gates();
         self.queue_command(&m);

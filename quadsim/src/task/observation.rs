@@ -3,7 +3,7 @@
 //! Gaussian draw per policy step on position, body velocity, attitude and body rates.
 
 use super::RaceEnv;
-use crate::config::{GateEncoding, ObsFrame, Toggle};
+use crate::config::{GateEncoding, ObsFrame, Toggle, HISTORY_ENTRY};
 use crate::dynamics::QuadState;
 use crate::math::{quat_from_axis_angle, rotate_inv, rotation_matrix};
 use nalgebra::Vector3;
@@ -116,7 +116,49 @@ impl RaceEnv {
                 put(out, a as f64);
             }
         }
-        debug_assert_eq!(k, self.sh.obs_dim);
+        out[k..k + self.history.len()].copy_from_slice(&self.history);
+        debug_assert_eq!(k + self.history.len(), self.sh.obs_dim);
+    }
+
+    /// Body velocity (m/s) and body rates (rad/s) as this step's observation shows them
+    /// (noise included).
+    fn observed_motion(&self) -> [f32; 6] {
+        let s = self.observed_state();
+        let vb = rotate_inv(&s.q_world_body, &s.vel_world) + self.noise.velocity;
+        let w = s.omega_body;
+        [vb.x, vb.y, vb.z, w.x, w.y, w.z].map(|x| x as f32)
+    }
+
+    /// One history entry: what this step's observation showed and the action chosen on it.
+    fn history_entry(&self, action: &[f32; 4]) -> [f32; HISTORY_ENTRY] {
+        let m = self.observed_motion();
+        let mut e = [0.0; HISTORY_ENTRY];
+        e[..6].copy_from_slice(&m);
+        e[6..].copy_from_slice(action);
+        e
+    }
+
+    /// Shifts the history by one entry and writes this step's at the front (no-op without
+    /// history). Called before the step's physics, while the state is the one observed.
+    pub(super) fn push_history(&mut self, action: &[f32; 4]) {
+        if self.history.is_empty() {
+            return;
+        }
+        let e = self.history_entry(action);
+        let n = self.history.len();
+        self.history
+            .copy_within(0..n - HISTORY_ENTRY, HISTORY_ENTRY);
+        self.history[..HISTORY_ENTRY].copy_from_slice(&e);
+    }
+
+    /// Fills every history entry with this (first) observation and a zero action.
+    pub(super) fn fill_history(&mut self) {
+        let k = self.sh.cfg.observation.history;
+        let e = self.history_entry(&[0.0; 4]);
+        self.history.clear();
+        for _ in 0..k {
+            self.history.extend_from_slice(&e);
+        }
     }
 
     /// The state estimate the observation is computed from: the true state with this step's

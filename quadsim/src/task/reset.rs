@@ -191,6 +191,7 @@ impl RaceEnv {
         self.done = false;
         self.heading_error = self.compute_heading_error();
         self.draw_noise();
+        self.fill_history();
     }
 
     /// Draws this episode's plant and latency from the randomization ranges.

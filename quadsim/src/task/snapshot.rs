@@ -25,6 +25,7 @@ impl RaceEnv {
             next_gate: self.next_gate,
             d_prev: self.d_prev,
             prev_action: self.prev_action,
+            history: self.history.clone(),
             c_applied: self.c_applied,
             c_requested: self.c_requested,
             thrust_scale: self.thrust_scale,
@@ -83,6 +84,13 @@ impl RaceEnv {
                 snap.latency
             )));
         }
+        let want_history = crate::config::HISTORY_ENTRY * self.sh.cfg.observation.history;
+        if snap.history.len() != want_history {
+            return Err(bad(format!(
+                "{} history floats, this config's observation has {want_history}",
+                snap.history.len()
+            )));
+        }
         let old_plant = std::mem::replace(&mut self.plant, snap.plant.clone());
         if self.plant != old_plant {
             let (plant, ctrl) = self.plant.apply(&self.sh.cfg.params);
@@ -98,6 +106,7 @@ impl RaceEnv {
         self.next_gate = snap.next_gate;
         self.d_prev = snap.d_prev;
         self.prev_action = snap.prev_action;
+        self.history = snap.history.clone();
         self.c_applied = snap.c_applied;
         self.c_requested = snap.c_requested;
         self.thrust_scale = snap.thrust_scale;
@@ -132,6 +141,9 @@ pub struct RaceEnvSnapshot {
     next_gate: usize,
     d_prev: f64,
     prev_action: [f32; 4],
+    /// Absent in snapshots written before the observation history existed: none.
+    #[serde(default)]
+    history: Vec<f32>,
     c_applied: f64,
     c_requested: f64,
     /// Absent in snapshots written before the thrust adaptation existed: 1.
