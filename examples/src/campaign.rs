@@ -451,8 +451,13 @@ pub struct RunSummary {
     pub role: Role,
     /// Environment steps trained.
     pub steps: u64,
-    /// Wall-clock seconds of training, summed over the calls that trained it.
+    /// Wall-clock seconds of the training calls that finished (a call killed part-way is not
+    /// counted; see `train_time_s`).
     pub wall_s: f64,
+    /// Rollout plus learning seconds of every update (`rollout_s + update_s` summed over
+    /// `metrics.jsonl`, which holds each update once however often the run was resumed).
+    #[serde(default)]
+    pub train_time_s: f64,
     /// `git rev-parse HEAD` of the tree that finalized it ("unknown" outside git).
     pub commit: String,
     /// The command that finalized it.
@@ -468,6 +473,25 @@ fn git_commit() -> String {
         .and_then(|o| String::from_utf8(o.stdout).ok())
         .map(|s| s.trim().to_string())
         .unwrap_or_else(|| "unknown".into())
+}
+
+/// Sum of `rollout_s + update_s` over the run's `metrics.jsonl`.
+fn train_time(dir: &Path) -> Result<f64> {
+    let p = dir.join("metrics.jsonl");
+    let text = std::fs::read_to_string(&p).with_context(|| format!("reading {}", p.display()))?;
+    let mut t = 0.0;
+    for (i, line) in text
+        .lines()
+        .enumerate()
+        .filter(|(_, l)| !l.trim().is_empty())
+    {
+        let v: serde_json::Value = serde_json::from_str(line)
+            .with_context(|| format!("{} line {}", p.display(), i + 1))?;
+        for k in ["rollout_s", "update_s"] {
+            t += v.get(k).and_then(|x| x.as_f64()).unwrap_or(0.0);
+        }
+    }
+    Ok(t)
 }
 
 fn read_wall(dir: &Path) -> f64 {
@@ -548,6 +572,7 @@ pub fn finalize(
         role: r.role,
         steps: c.total_steps,
         wall_s: read_wall(&dir),
+        train_time_s: train_time(&dir)?,
         commit: git_commit(),
         command: command.to_string(),
     };

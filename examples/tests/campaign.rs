@@ -219,6 +219,7 @@ fixed_twr = [2.0, 4.0]
         assert_eq!((s.study.as_str(), s.name.as_str()), ("s", r.name.as_str()));
         assert_eq!(s.steps, 256);
         assert!(s.wall_s > 0.0, "{}", s.wall_s);
+        assert!(s.train_time_s > 0.0 && s.train_time_s <= s.wall_s, "{s:?}");
         assert!(s.command.contains("run --manifest"), "{}", s.command);
         let rows = std::fs::read_to_string(dir.join("eval.csv")).unwrap();
         let n = rows.lines().count() - 1;
