@@ -7,7 +7,7 @@
 //! [`EnvError`]s.
 
 use bincode::Options;
-use quadsim::{QuadsimError, RaceVecEnv, RaceVecEnvSnapshot};
+use quadsim::{QuadsimError, RaceVecEnv, RaceVecEnvSnapshot, RaceVecEnvSnapshotV1};
 use rl::{EnvError, EnvSpec, EpisodeInfo, VecEnv};
 
 /// Largest env state accepted by [`RlRaceEnv::load_state`] (bytes): far above what any
@@ -144,9 +144,18 @@ impl VecEnv for RlRaceEnv {
         state_codec().serialize(&self.inner.snapshot()).ok()
     }
     fn load_state(&mut self, state: &[u8]) -> Result<(), EnvError> {
-        let snap: RaceVecEnvSnapshot = state_codec()
+        let bad = |e: bincode::Error| EnvError::State(format!("unreadable racing env state: {e}"));
+        // the version is the first field of every format: read it, then the whole
+        let version: u32 = state_codec()
+            .allow_trailing_bytes()
             .deserialize(state)
-            .map_err(|e| EnvError::State(format!("unreadable racing env state: {e}")))?;
+            .map_err(bad)?;
+        let snap: RaceVecEnvSnapshot = if version == 1 {
+            let v1: RaceVecEnvSnapshotV1 = state_codec().deserialize(state).map_err(bad)?;
+            RaceVecEnvSnapshot::from_v1(v1).map_err(|e| EnvError::State(e.to_string()))?
+        } else {
+            state_codec().deserialize(state).map_err(bad)?
+        };
         self.inner
             .restore(&snap)
             .map_err(|e| EnvError::State(e.to_string()))?;

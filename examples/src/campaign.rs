@@ -929,8 +929,8 @@ mod tests {
         let j = |a: &str, b: &str| lexical_join(Path::new(a), Path::new(b));
         assert_eq!(j("examples/campaigns", "../../runs"), PathBuf::from("runs"));
         assert_eq!(
-            j("examples/campaigns", "./x.toml"),
-            PathBuf::from("examples/campaigns/x.toml")
+            j("examples/campaigns", "./x.txt"),
+            PathBuf::from("examples/campaigns/x.txt")
         );
         assert_eq!(j("a", "../.."), PathBuf::from(".."));
         assert_eq!(j("/r/a", "../b"), PathBuf::from("/r/b"));

@@ -240,7 +240,7 @@ fixed_twr = [2.0, 4.0]
 
     // the report from the results alone (the training folders removed)
     std::fs::remove_dir_all(&m.runs_dir).unwrap();
-    let doc = d.path().join("doc.md");
+    let doc = d.path().join("doc.txt");
     std::fs::write(
         &doc,
         "intro\n<!-- campaign-report:begin -->\nold\n<!-- campaign-report:end -->\nend\n",

@@ -344,3 +344,48 @@ fn relative_track_path_is_stored_absolute() {
     );
     examples::run::LoadedPolicy::load(&run_dir).expect("loads from another folder");
 }
+
+/// The learning figures of a metrics file (every field but the timings), per update.
+fn learning_figures(path: &Path) -> Vec<serde_json::Map<String, serde_json::Value>> {
+    std::fs::read_to_string(path)
+        .unwrap()
+        .lines()
+        .map(|l| {
+            let mut v: serde_json::Map<String, serde_json::Value> =
+                serde_json::from_str(l).unwrap();
+            for k in [
+                "env_steps_per_s",
+                "learner_samples_per_s",
+                "rollout_s",
+                "update_s",
+            ] {
+                v.remove(k);
+            }
+            v
+        })
+        .collect()
+}
+
+#[test]
+fn a_run_checkpointed_by_an_earlier_build_resumes_exactly() {
+    // env state format version 1 (fixtures/v1-run/README.md)
+    let fixture = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/v1-run");
+    let d = tempfile::tempdir().unwrap();
+    let run_dir = d.path().join("run");
+    std::fs::create_dir(&run_dir).unwrap();
+    for f in [
+        "checkpoint.safetensors",
+        "env.toml",
+        "train.toml",
+        "metrics.jsonl",
+    ] {
+        std::fs::copy(fixture.join(f), run_dir.join(f)).unwrap();
+    }
+    let o = run(&["--resume", "--out", run_dir.to_str().unwrap()]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let got = learning_figures(&run_dir.join("metrics.jsonl"));
+    let want = learning_figures(&fixture.join("expected-metrics.jsonl"));
+    assert_eq!(got.len(), 2);
+    assert_eq!(got, want);
+    assert!(run_dir.join("policy.safetensors").exists());
+}

@@ -152,6 +152,6 @@ pub use params::QuadParams;
 pub use perturb::{ModelError, ObservationNoise, PlantFactors, Randomization, ResidualScale};
 pub use replay::{InitialState, ReplaySetup};
 pub use residual::ResidualCoeffs;
-pub use task::{CrashKind, EnvShared, RaceEnv, RaceEnvSnapshot, StepResult};
+pub use task::{CrashKind, EnvShared, RaceEnv, RaceEnvSnapshot, RaceEnvSnapshotV1, StepResult};
 pub use track::{BuiltinTrack, Crossing, Gate, GateGeom, StartPose, Track, WorldBox};
-pub use vec_env::{RaceVecEnv, RaceVecEnvSnapshot};
+pub use vec_env::{RaceVecEnv, RaceVecEnvSnapshot, RaceVecEnvSnapshotV1};

@@ -326,7 +326,10 @@ impl RaceVecEnv {
                 ),
             ));
         }
-        if snap.config_toml != config_fingerprint(self.envs[0].config()) {
+        // compared as configs, not as text: a snapshot written before a config field existed
+        // records the config without it, which parses to the field's default
+        let saved: Option<EnvConfig> = toml::from_str(&snap.config_toml).ok();
+        if saved.as_ref() != Some(self.envs[0].config()) {
             return Err(invalid(
                 "env state",
                 "saved with a different env config (was env.toml edited?)",
@@ -346,8 +349,9 @@ impl RaceVecEnv {
     }
 }
 
-/// Format version of [`RaceVecEnvSnapshot`].
-const SNAPSHOT_VERSION: u32 = 1;
+/// Format version of [`RaceVecEnvSnapshot`]: 2 since the thrust adaptation and the
+/// observation history (version 1 is read through [`RaceVecEnvSnapshot::from_v1`]).
+pub const SNAPSHOT_VERSION: u32 = 2;
 
 fn config_fingerprint(cfg: &EnvConfig) -> String {
     toml::to_string(cfg).unwrap_or_else(|e| format!("unserializable config: {e}"))
@@ -360,6 +364,37 @@ pub struct RaceVecEnvSnapshot {
     version: u32,
     config_toml: String,
     envs: Vec<RaceEnvSnapshot>,
+}
+
+/// A [`RaceVecEnvSnapshot`] of format version 1 (the first field of both is the version, so a
+/// reader can decode it first and choose). Fields private.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct RaceVecEnvSnapshotV1 {
+    version: u32,
+    config_toml: String,
+    envs: Vec<crate::task::RaceEnvSnapshotV1>,
+}
+
+impl RaceVecEnvSnapshot {
+    /// Upgrades a version-1 snapshot (errors if its version field is not 1).
+    pub fn from_v1(v: RaceVecEnvSnapshotV1) -> Result<Self> {
+        if v.version != 1 {
+            return Err(invalid(
+                "env state",
+                format!("expected a version 1 snapshot, got version {}", v.version),
+            ));
+        }
+        Ok(Self {
+            version: SNAPSHOT_VERSION,
+            config_toml: v.config_toml,
+            envs: v.envs.into_iter().map(Into::into).collect(),
+        })
+    }
+
+    /// The format version this snapshot was written with.
+    pub fn version(&self) -> u32 {
+        self.version
+    }
 }
 
 #[derive(Clone, Copy, Debug)]

@@ -23,9 +23,11 @@ const EXTERNAL: [&str; 2] = [
 ];
 
 /// Files the binaries write into their `--out` folder (not documents of the repository).
-const WRITTEN: [&str; 1] = [
+const WRITTEN: [&str; 2] = [
     // examples/src/bin/robustness.rs
     "robustness.md",
+    // examples/src/bin/campaign.rs (into the campaign's results folder)
+    "REPORT.md",
 ];
 
 /// Folders that hold build output or run data, not documents (`runs/` is where the README's

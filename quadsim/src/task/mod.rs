@@ -28,7 +28,7 @@ mod reset;
 mod reward;
 mod snapshot;
 
-pub use snapshot::RaceEnvSnapshot;
+pub use snapshot::{RaceEnvSnapshot, RaceEnvSnapshotV1};
 
 use crate::conditioning::{
     Conditioning, ConditioningConfig, ConditioningKind, ConditioningSampling,

@@ -170,3 +170,68 @@ pub struct RaceEnvSnapshot {
 fn one() -> f64 {
     1.0
 }
+
+/// [`RaceEnvSnapshot`] as format version 1 wrote it (before the thrust adaptation and the
+/// observation history): read by [`crate::RaceVecEnvSnapshot::from_v1`] so that runs
+/// checkpointed by earlier builds still resume. Fields private.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct RaceEnvSnapshotV1 {
+    state: QuadState,
+    time: f64,
+    steps: u32,
+    next_gate: usize,
+    d_prev: f64,
+    prev_action: [f32; 4],
+    c_applied: f64,
+    c_requested: f64,
+    heading_error: f64,
+    twr: f64,
+    view_offset_deg: f64,
+    sampling: ConditioningSampling,
+    rng: ChaCha8Rng,
+    aux_rng: ChaCha8Rng,
+    buffers: Vec<StateRing>,
+    lap_times: Vec<f64>,
+    last_gate0_time: Option<f64>,
+    gates_passed: u32,
+    episode_return: f64,
+    done: bool,
+    plant: PlantFactors,
+    latency: usize,
+    commands: Vec<Command>,
+    noise: NoiseDraw,
+}
+
+impl From<RaceEnvSnapshotV1> for RaceEnvSnapshot {
+    /// Version 1 had no thrust adaptation (estimate 1) and no observation history.
+    fn from(v: RaceEnvSnapshotV1) -> Self {
+        Self {
+            state: v.state,
+            time: v.time,
+            steps: v.steps,
+            next_gate: v.next_gate,
+            d_prev: v.d_prev,
+            prev_action: v.prev_action,
+            history: Vec::new(),
+            c_applied: v.c_applied,
+            c_requested: v.c_requested,
+            thrust_scale: 1.0,
+            heading_error: v.heading_error,
+            twr: v.twr,
+            view_offset_deg: v.view_offset_deg,
+            sampling: v.sampling,
+            rng: v.rng,
+            aux_rng: v.aux_rng,
+            buffers: v.buffers,
+            lap_times: v.lap_times,
+            last_gate0_time: v.last_gate0_time,
+            gates_passed: v.gates_passed,
+            episode_return: v.episode_return,
+            done: v.done,
+            plant: v.plant,
+            latency: v.latency,
+            commands: v.commands,
+            noise: v.noise,
+        }
+    }
+}
