@@ -284,3 +284,23 @@ fn splice_needs_both_markers_in_order() {
         "a<!-- campaign-report:begin -->\nNEW\n<!-- campaign-report:end -->c"
     );
 }
+
+#[test]
+fn a_run_another_worker_holds_is_skipped_and_the_rest_go_on() {
+    let d = tempfile::tempdir().unwrap();
+    let body =
+        "[[group]]\nstudy = \"s\"\nname = \"r{seed}\"\nconfig = \"tiny.toml\"\nseed = [1, 2]\n";
+    let mp = manifest(d.path(), body);
+    let m = Manifest::from_file(&mp).unwrap();
+    let held = m.run_dir(&m.runs[0]);
+    std::fs::create_dir_all(&held).unwrap();
+    let lock = examples::lock::RunLock::acquire(&held).unwrap();
+    let out = campaign(&["run", "--manifest", mp.to_str().unwrap()]);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("skipped") && err.contains("in use"), "{err}");
+    assert_eq!(m.status(&m.runs[0]), RunStatus::Missing);
+    assert_eq!(m.status(&m.runs[1]), RunStatus::Done);
+    drop(lock);
+    campaign(&["run", "--manifest", mp.to_str().unwrap()]);
+    assert_eq!(m.status(&m.runs[0]), RunStatus::Done);
+}

@@ -10,7 +10,8 @@
 //! cargo run --release -p ucnc-examples --bin campaign -- report --manifest examples/campaigns/paper.toml --splice RESULTS.md
 //! ```
 //!
-//! On several machines: give each a shard (`run --shard 2/8`, e.g. from a SLURM array's
+//! A run whose folder another trainer holds (a second `campaign run` on the same manifest) is
+//! skipped, so several workers can share one machine's manifest. On several machines: give each a shard (`run --shard 2/8`, e.g. from a SLURM array's
 //! `$SLURM_ARRAY_TASK_ID`), or one run each (`status --pending` prints the ids, one per line,
 //! for `parallel -j1 campaign run --manifest M --only {}`); copy the `results/<study>/<run>/`
 //! folders back (they are disjoint) and run `report`.
@@ -22,7 +23,7 @@ use anyhow::{bail, Context, Result};
 use clap::{Parser, Subcommand};
 use examples::campaign::{report, splice_report, train_and_finalize, Manifest, RunStatus};
 use examples::eval::FlightSettings;
-use examples::train::RunOptions;
+use examples::train::{RunOptions, TrainError};
 use mimalloc::MiMalloc;
 
 #[global_allocator]
@@ -76,6 +77,16 @@ enum Cmd {
         #[arg(long)]
         splice: Option<PathBuf>,
     },
+}
+
+/// Whether `e` is a run folder held by another trainer.
+fn is_locked(e: &anyhow::Error) -> bool {
+    e.chain().any(|c| {
+        matches!(
+            c.downcast_ref::<TrainError>(),
+            Some(TrainError::Locked { .. })
+        )
+    })
 }
 
 fn parse_shard(s: &str) -> Result<(usize, usize)> {
@@ -159,7 +170,15 @@ fn main() -> Result<()> {
                 }
                 eprintln!("{} ({before}) ...", r.id());
                 let t0 = std::time::Instant::now();
-                if train_and_finalize(&m, r, &settings, &opts, &command)? {
+                let outcome = match train_and_finalize(&m, r, &settings, &opts, &command) {
+                    Err(e) if is_locked(&e) => {
+                        // another worker has it (two `campaign run` on one manifest)
+                        eprintln!("  skipped: {}", e.root_cause());
+                        continue;
+                    }
+                    other => other?,
+                };
+                if outcome {
                     finished += 1;
                     eprintln!(
                         "  done in {:.0} s -> {}",
