@@ -669,3 +669,42 @@ fn perception_angle_yaw_ignores_the_tilt() {
     assert_relative_eq!(r_cam, (-10.0 * head.powi(4)).exp(), epsilon = 1e-6);
     assert!(r_cam < 0.2);
 }
+
+#[test]
+fn tracks_of_more_than_64_gates_test_every_gate() {
+    // gate culling keeps a 64-bit mask; a longer track must check all gates (gate 64 and up
+    // would otherwise alias gates 0 and up)
+    let gates: Vec<Gate> = (0..70)
+        .map(|i| Gate::new([4.0 * i as f64, 0.0, 2.0], 0.0))
+        .collect();
+    let track = Track {
+        name: "long line".into(),
+        gates,
+        start: StartPose {
+            position: [-3.0, 0.0, 2.0],
+            yaw_deg: 0.0,
+        },
+        world_box: WorldBox {
+            min: [-10.0, -20.0, 0.05],
+            max: [300.0, 20.0, 8.0],
+        },
+    };
+    let cfg = EnvConfig {
+        track: TrackSource::Inline(track),
+        ..EnvConfig::default()
+    };
+    let mut env = RaceEnv::new(cfg).unwrap();
+    let w = env.config().params.hover_motor_speed();
+    let a0 = (2.0 * 9.81 / env.c_max() - 1.0) as f32;
+    // 1 m before gate 63 at 20 m/s: gates 63, 64 and 65 within 0.5 s
+    env.reset_to_state(
+        flying([4.0 * 63.0 - 1.0, 0.0, 2.0], [20.0, 0.0, 0.0], 0.0, w),
+        63,
+    );
+    for _ in 0..25 {
+        let r = env.step(&[a0, 0.0, 0.0, 0.0]);
+        assert!(!r.terminated, "{:?}", r.crash);
+    }
+    assert_eq!(env.gates_passed(), 3);
+    assert_eq!(env.next_gate(), 66);
+}
