@@ -708,3 +708,40 @@ fn tracks_of_more_than_64_gates_test_every_gate() {
     assert_eq!(env.gates_passed(), 3);
     assert_eq!(env.next_gate(), 66);
 }
+
+#[test]
+fn a_gate_pass_pays_the_progress_to_the_crossing_point_and_from_it_to_the_next_gate() {
+    // no residual and the hover command: a straight line at 20 m/s through gate 0's center
+    let mut cfg = EnvConfig {
+        track: TrackSource::Inline(line_track()),
+        params: QuadParams {
+            residual: ResidualCoeffs::zero(),
+            ..QuadParams::default()
+        },
+        thrust_limit: ThrustLimitMode::Clamp,
+        ..EnvConfig::default()
+    };
+    // progress weight 1; the perception term reduced to `perception_progress * progress_m`
+    // (score exp(0 * delta^4) = 1), so the reward is twice the metres of progress
+    cfg.reward.progress = 1.0;
+    cfg.reward.perception = 0.0;
+    cfg.reward.perception_exponent = 0.0;
+    cfg.reward.perception_progress = 1.0;
+    cfg.reward.body_rate = 0.0;
+    let mut env = RaceEnv::new(cfg).unwrap();
+    let w = env.config().params.hover_motor_speed();
+    let a0 = (2.0 * 9.81 / env.c_max() - 1.0) as f32;
+    // (the plane is crossed a quarter into a 1 ms physics tick, not at a tick's end)
+    env.reset_to_state(flying([-0.205, 0.0, 2.0], [20.0, 0.0, 0.0], 0.0, w), 0);
+    let r = env.step(&[a0, 0.0, 0.0, 0.0]);
+    assert_eq!((r.gates_passed, env.next_gate()), (1, 1));
+    // 0.205 m to gate 0's center, then from it (0, 0, 2) toward gate 1 at (0, 0, 4.5):
+    // 2.5 m away at the pass, sqrt(0.195^2 + 2.5^2) m at the step's end (0.195, 0, 2)
+    let progress = 0.205 + 2.5 - (0.195f64 * 0.195 + 2.5 * 2.5).sqrt();
+    assert!(
+        (r.reward as f64 - 2.0 * progress).abs() < 1e-5,
+        "reward {} against {}",
+        r.reward,
+        2.0 * progress
+    );
+}
