@@ -745,3 +745,33 @@ fn a_gate_pass_pays_the_progress_to_the_crossing_point_and_from_it_to_the_next_g
         2.0 * progress
     );
 }
+
+#[test]
+fn lap_times_interpolate_the_crossing_inside_a_physics_tick() {
+    let cfg = EnvConfig {
+        track: TrackSource::Inline(line_track()),
+        params: QuadParams {
+            residual: ResidualCoeffs::zero(),
+            ..QuadParams::default()
+        },
+        ..EnvConfig::default()
+    };
+    let mut env = RaceEnv::new(cfg).unwrap();
+    let w = env.config().params.hover_motor_speed();
+    let a0 = (2.0 * 9.81 / env.c_max() - 1.0) as f32;
+    let hover = [a0, 0.0, 0.0, 0.0];
+    // gate 0 crossed 10 ms into the first step (at a tick's end) ...
+    env.reset_to_state(flying([-0.2, 0.0, 2.0], [20.0, 0.0, 0.0], 0.0, w), 0);
+    env.step(&hover);
+    env.set_state(flying(
+        [0.2, 0.0, 4.5],
+        [-20.0, 0.0, 0.0],
+        std::f64::consts::PI,
+        w,
+    ));
+    env.step(&hover);
+    // ... and again 10.375 ms into the third step (three eighths into a 1 ms tick)
+    env.set_state(flying([-0.2075, 0.0, 2.0], [20.0, 0.0, 0.0], 0.0, w));
+    let lap = env.step(&hover).lap_completed.expect("a lap");
+    assert_relative_eq!(lap, 0.040375, epsilon = 1e-6);
+}
