@@ -775,3 +775,43 @@ fn lap_times_interpolate_the_crossing_inside_a_physics_tick() {
     let lap = env.step(&hover).lap_completed.expect("a lap");
     assert_relative_eq!(lap, 0.040375, epsilon = 1e-6);
 }
+
+#[test]
+fn a_gate_pass_records_its_state_in_the_next_gates_reset_buffer() {
+    let mut cfg = EnvConfig {
+        track: TrackSource::Inline(line_track()),
+        params: QuadParams {
+            residual: ResidualCoeffs::zero(),
+            ..QuadParams::default()
+        },
+        ..EnvConfig::default()
+    };
+    cfg.reset = ResetConfig {
+        buffer_size: 2,
+        start_probability: 0.0,
+        position_noise: 0.0,
+        velocity_noise: 0.0,
+        attitude_noise: 0.0,
+        rate_noise: 0.0,
+        ..ResetConfig::default()
+    };
+    let mut env = RaceEnv::new(cfg).unwrap();
+    let w = env.config().params.hover_motor_speed();
+    let a0 = (2.0 * 9.81 / env.c_max() - 1.0) as f32;
+    env.reset_to_state(flying([-0.205, 0.0, 2.0], [20.0, 0.0, 0.0], 0.0, w), 0);
+    assert_eq!(env.step(&[a0, 0.0, 0.0, 0.0]).gates_passed, 1);
+    // resets draw a gate, then a state of its buffer (seeded with hover states): the pass
+    // at 20 m/s must come back as a start toward gate 1, never toward gate 0
+    let (mut fast_to_1, mut fast_to_0) = (0, 0);
+    for _ in 0..200 {
+        env.reset_episode();
+        if env.state().vel_world.norm() > 19.0 {
+            match env.next_gate() {
+                1 => fast_to_1 += 1,
+                _ => fast_to_0 += 1,
+            }
+        }
+    }
+    assert!(fast_to_1 > 20, "{fast_to_1}");
+    assert_eq!(fast_to_0, 0);
+}
