@@ -208,6 +208,24 @@ fn line_track() -> Track {
     }
 }
 
+/// An env on [`line_track`] without residual aerodynamics (the hover command flies a straight
+/// line), after `f` edits its config; with its hover motor speed and the hover action.
+fn line_env(f: impl FnOnce(&mut EnvConfig)) -> (RaceEnv, f64, [f32; 4]) {
+    let mut cfg = EnvConfig {
+        track: TrackSource::Inline(line_track()),
+        params: QuadParams {
+            residual: ResidualCoeffs::zero(),
+            ..QuadParams::default()
+        },
+        ..EnvConfig::default()
+    };
+    f(&mut cfg);
+    let env = RaceEnv::new(cfg).unwrap();
+    let w = env.config().params.hover_motor_speed();
+    let a0 = (2.0 * 9.81 / env.c_max() - 1.0) as f32;
+    (env, w, [a0, 0.0, 0.0, 0.0])
+}
+
 fn flying(pos: [f64; 3], vel: [f64; 3], yaw: f64, motor: f64) -> QuadState {
     let mut s = QuadState::at_rest(Vector3::from(pos), motor);
     s.vel_world = Vector3::from(vel);
@@ -217,18 +235,7 @@ fn flying(pos: [f64; 3], vel: [f64; 3], yaw: f64, motor: f64) -> QuadState {
 
 #[test]
 fn gate_passes_and_flying_lap_time() {
-    let cfg = EnvConfig {
-        track: TrackSource::Inline(line_track()),
-        params: QuadParams {
-            residual: ResidualCoeffs::zero(),
-            ..QuadParams::default()
-        },
-        ..EnvConfig::default()
-    };
-    let mut env = RaceEnv::new(cfg).unwrap();
-    let hover_w = env.config().params.hover_motor_speed();
-    let a0 = (2.0 * 9.81 / env.c_max() - 1.0) as f32;
-    let hover = [a0, 0.0, 0.0, 0.0];
+    let (mut env, hover_w, hover) = line_env(|_| {});
     // 20 m/s, 0.2 m before gate 0: the crossing happens between two physics steps, 10 ms in
     env.reset_to_state(flying([-0.2, 0.0, 2.0], [20.0, 0.0, 0.0], 0.0, hover_w), 0);
     let r = env.step(&hover);
@@ -711,29 +718,20 @@ fn tracks_of_more_than_64_gates_test_every_gate() {
 
 #[test]
 fn a_gate_pass_pays_the_progress_to_the_crossing_point_and_from_it_to_the_next_gate() {
-    // no residual and the hover command: a straight line at 20 m/s through gate 0's center
-    let mut cfg = EnvConfig {
-        track: TrackSource::Inline(line_track()),
-        params: QuadParams {
-            residual: ResidualCoeffs::zero(),
-            ..QuadParams::default()
-        },
-        thrust_limit: ThrustLimitMode::Clamp,
-        ..EnvConfig::default()
-    };
-    // progress weight 1; the perception term reduced to `perception_progress * progress_m`
-    // (score exp(0 * delta^4) = 1), so the reward is twice the metres of progress
-    cfg.reward.progress = 1.0;
-    cfg.reward.perception = 0.0;
-    cfg.reward.perception_exponent = 0.0;
-    cfg.reward.perception_progress = 1.0;
-    cfg.reward.body_rate = 0.0;
-    let mut env = RaceEnv::new(cfg).unwrap();
-    let w = env.config().params.hover_motor_speed();
-    let a0 = (2.0 * 9.81 / env.c_max() - 1.0) as f32;
+    // the perception term reduced to `perception_progress * progress_m` (score
+    // exp(0 * delta^4) = 1) and progress weight 1, so the reward is twice the metres of
+    // progress
+    let (mut env, w, hover) = line_env(|cfg| {
+        cfg.thrust_limit = ThrustLimitMode::Clamp;
+        cfg.reward.progress = 1.0;
+        cfg.reward.perception = 0.0;
+        cfg.reward.perception_exponent = 0.0;
+        cfg.reward.perception_progress = 1.0;
+        cfg.reward.body_rate = 0.0;
+    });
     // (the plane is crossed a quarter into a 1 ms physics tick, not at a tick's end)
     env.reset_to_state(flying([-0.205, 0.0, 2.0], [20.0, 0.0, 0.0], 0.0, w), 0);
-    let r = env.step(&[a0, 0.0, 0.0, 0.0]);
+    let r = env.step(&hover);
     assert_eq!((r.gates_passed, env.next_gate()), (1, 1));
     // 0.205 m to gate 0's center, then from it (0, 0, 2) toward gate 1 at (0, 0, 4.5):
     // 2.5 m away at the pass, sqrt(0.195^2 + 2.5^2) m at the step's end (0.195, 0, 2)
@@ -748,18 +746,7 @@ fn a_gate_pass_pays_the_progress_to_the_crossing_point_and_from_it_to_the_next_g
 
 #[test]
 fn lap_times_interpolate_the_crossing_inside_a_physics_tick() {
-    let cfg = EnvConfig {
-        track: TrackSource::Inline(line_track()),
-        params: QuadParams {
-            residual: ResidualCoeffs::zero(),
-            ..QuadParams::default()
-        },
-        ..EnvConfig::default()
-    };
-    let mut env = RaceEnv::new(cfg).unwrap();
-    let w = env.config().params.hover_motor_speed();
-    let a0 = (2.0 * 9.81 / env.c_max() - 1.0) as f32;
-    let hover = [a0, 0.0, 0.0, 0.0];
+    let (mut env, w, hover) = line_env(|_| {});
     // gate 0 crossed 10 ms into the first step (at a tick's end) ...
     env.reset_to_state(flying([-0.2, 0.0, 2.0], [20.0, 0.0, 0.0], 0.0, w), 0);
     env.step(&hover);
@@ -778,28 +765,19 @@ fn lap_times_interpolate_the_crossing_inside_a_physics_tick() {
 
 #[test]
 fn a_gate_pass_records_its_state_in_the_next_gates_reset_buffer() {
-    let mut cfg = EnvConfig {
-        track: TrackSource::Inline(line_track()),
-        params: QuadParams {
-            residual: ResidualCoeffs::zero(),
-            ..QuadParams::default()
-        },
-        ..EnvConfig::default()
-    };
-    cfg.reset = ResetConfig {
-        buffer_size: 2,
-        start_probability: 0.0,
-        position_noise: 0.0,
-        velocity_noise: 0.0,
-        attitude_noise: 0.0,
-        rate_noise: 0.0,
-        ..ResetConfig::default()
-    };
-    let mut env = RaceEnv::new(cfg).unwrap();
-    let w = env.config().params.hover_motor_speed();
-    let a0 = (2.0 * 9.81 / env.c_max() - 1.0) as f32;
+    let (mut env, w, hover) = line_env(|cfg| {
+        cfg.reset = ResetConfig {
+            buffer_size: 2,
+            start_probability: 0.0,
+            position_noise: 0.0,
+            velocity_noise: 0.0,
+            attitude_noise: 0.0,
+            rate_noise: 0.0,
+            ..ResetConfig::default()
+        };
+    });
     env.reset_to_state(flying([-0.205, 0.0, 2.0], [20.0, 0.0, 0.0], 0.0, w), 0);
-    assert_eq!(env.step(&[a0, 0.0, 0.0, 0.0]).gates_passed, 1);
+    assert_eq!(env.step(&hover).gates_passed, 1);
     // resets draw a gate, then a state of its buffer (seeded with hover states): the pass
     // at 20 m/s must come back as a start toward gate 1, never toward gate 0
     let (mut fast_to_1, mut fast_to_0) = (0, 0);
