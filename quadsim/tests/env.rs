@@ -640,21 +640,14 @@ fn view_yaw_and_yaw_error_by_hand() {
 #[test]
 fn perception_angle_yaw_ignores_the_tilt() {
     let run = |angle: PerceptionAngle| {
-        let mut cfg = EnvConfig {
-            track: TrackSource::Inline(line_track()),
-            params: QuadParams {
-                residual: ResidualCoeffs::zero(),
-                ..QuadParams::default()
-            },
-            ..EnvConfig::default()
-        };
-        cfg.reward = RewardConfig {
-            progress: 0.0,
-            perception: 1.0,
-            perception_angle: angle,
-            ..RewardConfig::default()
-        };
-        let mut env = RaceEnv::new(cfg).unwrap();
+        let (mut env, _, _) = line_env(|cfg| {
+            cfg.reward = RewardConfig {
+                progress: 0.0,
+                perception: 1.0,
+                perception_angle: angle,
+                ..RewardConfig::default()
+            };
+        });
         let q_yaw = nalgebra::UnitQuaternion::identity();
         let q = nalgebra::UnitQuaternion::from_axis_angle(&Vector3::y_axis(), 40f64.to_radians())
             * q_yaw;
