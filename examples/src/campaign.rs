@@ -40,6 +40,13 @@
 //! A run is *done* when its results folder holds `summary.json`; the folder is written under a
 //! temporary name and renamed, so a kill leaves either no folder or a whole one. A kill during
 //! training loses at most the updates since the last checkpoint (`checkpoint_every`).
+//!
+//! A run is *stale* when the `train.toml` of its results folder (or of its trained run folder)
+//! is not the config the manifest now gives it, outside `checkpoint_every` and the kernel
+//! backends: the manifest or its base config was edited after the run trained. A stale run is
+//! neither evaluated nor scored; `campaign status` shows the differing fields, `campaign run`
+//! skips it and fails at the end, and `campaign report` lists it apart. Removing its folder
+//! trains it again with the manifest's config.
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
@@ -53,7 +60,7 @@ use crate::cli::parse_track;
 use crate::eval::{csv_row, eval_point, linspace, FlightSettings, CSV_HEADER};
 use crate::plot::{line_chart, Series};
 use crate::run::LoadedPolicy;
-use crate::train::{run_training, RunOptions, TrainConfig};
+use crate::train::{config_diff, run_training, RunOptions, TrainConfig};
 
 /// A value or a list of them in the manifest (`seed = 1` or `seed = [1, 2]`).
 #[derive(Clone, Debug, Deserialize)]
@@ -365,19 +372,42 @@ impl Manifest {
         self.results_dir.join(&r.study).join(&r.name)
     }
 
-    /// Where `r` stands.
+    /// Where `r` stands. A results folder or a trained run folder whose `train.toml` is not
+    /// the manifest's config for `r` is [`RunStatus::Stale`] ([`Manifest::drift`] says how).
     pub fn status(&self, r: &PlannedRun) -> RunStatus {
         if self.result_dir(r).join(SUMMARY_FILE).exists() {
-            return RunStatus::Done;
+            return if drift_in(r, &self.result_dir(r)).is_none() {
+                RunStatus::Done
+            } else {
+                RunStatus::Stale
+            };
         }
         let d = self.run_dir(r);
         if d.join("policy.safetensors").exists() {
-            RunStatus::Trained
+            if drift_in(r, &d).is_none() {
+                RunStatus::Trained
+            } else {
+                RunStatus::Stale
+            }
         } else if d.join(rl::CHECKPOINT_FILE).exists() {
             RunStatus::Partial
         } else {
             RunStatus::Missing
         }
+    }
+
+    /// Why `r` is [`RunStatus::Stale`]: which folder's `train.toml` differs from the
+    /// manifest's config for `r`, and in which fields. `None` when it is not stale.
+    pub fn drift(&self, r: &PlannedRun) -> Option<String> {
+        let results = self.result_dir(r);
+        let dir = if results.join(SUMMARY_FILE).exists() {
+            results
+        } else if self.run_dir(r).join("policy.safetensors").exists() {
+            self.run_dir(r)
+        } else {
+            return None;
+        };
+        drift_in(r, &dir).map(|why| format!("{}: {why}", dir.join("train.toml").display()))
     }
 
     /// The runs selected by `ids` (`study/name`, or a `study` for all of its runs; empty = all)
@@ -403,6 +433,26 @@ impl Manifest {
     }
 }
 
+/// Fields a finished run may differ in from its manifest entry: how often it checkpointed and
+/// which kernels computed it change nothing it learned.
+const DRIFT_IGNORED: [&str; 3] = ["checkpoint_every", "policy_backend", "value_backend"];
+
+/// How the `train.toml` in `dir` differs from `r`'s config, or `None` when it matches (outside
+/// [`DRIFT_IGNORED`]; paths compared as absolute).
+fn drift_in(r: &PlannedRun, dir: &Path) -> Option<String> {
+    let p = dir.join("train.toml");
+    let stored = match TrainConfig::from_toml_file(&p) {
+        Ok(c) => c,
+        Err(e) => return Some(format!("unreadable ({e})")),
+    };
+    let want = match r.config.clone().with_absolute_paths() {
+        Ok(c) => c,
+        Err(e) => return Some(format!("the manifest's config: {e}")),
+    };
+    let diff = config_diff(&stored, &want, &DRIFT_IGNORED);
+    (!diff.is_empty()).then(|| format!("differs from the manifest in {}", diff.join(", ")))
+}
+
 /// Name of a finished run's summary.
 pub const SUMMARY_FILE: &str = "summary.json";
 /// Wall-clock seconds of the training calls so far, kept in the run folder.
@@ -419,6 +469,9 @@ pub enum RunStatus {
     Partial,
     /// Nothing yet.
     Missing,
+    /// Trained or finished with a config that is no longer the manifest's (an edited
+    /// manifest or recipe): neither finalized nor reported until its folder is removed.
+    Stale,
 }
 
 impl std::fmt::Display for RunStatus {
@@ -428,6 +481,7 @@ impl std::fmt::Display for RunStatus {
             Self::Trained => "trained",
             Self::Partial => "partial",
             Self::Missing => "missing",
+            Self::Stale => "stale",
         })
     }
 }
@@ -501,6 +555,27 @@ fn read_wall(dir: &Path) -> f64 {
         .unwrap_or(0.0)
 }
 
+/// The error of [`train_and_finalize`] for a [`RunStatus::Stale`] run.
+#[derive(Debug)]
+pub struct StaleRun {
+    /// `study/name`.
+    pub id: String,
+    /// [`Manifest::drift`].
+    pub why: String,
+}
+
+impl std::fmt::Display for StaleRun {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(
+            f,
+            "{} is stale: {}; remove that folder to train it again with the manifest's config",
+            self.id, self.why
+        )
+    }
+}
+
+impl std::error::Error for StaleRun {}
+
 /// Trains `r` (resuming a checkpoint) if it is not trained yet, then evaluates it into its
 /// results folder. `command` is recorded in `summary.json`. Returns false when training
 /// stopped early (`max_updates`) and the run is not finished.
@@ -514,6 +589,10 @@ pub fn train_and_finalize(
     let dir = m.run_dir(r);
     match m.status(r) {
         RunStatus::Done => return Ok(true),
+        RunStatus::Stale => bail!(StaleRun {
+            id: r.id(),
+            why: m.drift(r).unwrap_or_default(),
+        }),
         RunStatus::Missing | RunStatus::Partial => {
             std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
             let o = RunOptions {
@@ -543,6 +622,12 @@ pub fn finalize(
     command: &str,
 ) -> Result<()> {
     let dir = m.run_dir(r);
+    if let Some(why) = drift_in(r, &dir) {
+        bail!(StaleRun {
+            id: r.id(),
+            why: format!("{}: {why}", dir.join("train.toml").display()),
+        });
+    }
     let lp = LoadedPolicy::load(&dir).with_context(|| format!("loading {}", dir.display()))?;
     lp.expect_architecture(r.config.architecture)?;
     let points: Vec<f64> = match r.role {
@@ -698,6 +783,21 @@ fn twr_list(xs: &[f64]) -> String {
     }
 }
 
+/// `: `a`, `b`, ...` for up to 8 run names, the first 8 and a count beyond that.
+fn name_list(names: &[String]) -> String {
+    const SHOWN: usize = 8;
+    let shown: Vec<String> = names.iter().take(SHOWN).map(|n| format!("`{n}`")).collect();
+    if names.len() > SHOWN {
+        format!(
+            ": {} and {} more (`campaign status --pending` lists them)",
+            shown.join(", "),
+            names.len() - SHOWN
+        )
+    } else {
+        format!(": {}", shown.join(", "))
+    }
+}
+
 /// The best (fastest completed) finished reference lap per TWR of `study`, ordered by TWR.
 fn reference_laps(m: &Manifest, study: &str) -> Result<Vec<(f64, f64)>> {
     let mut best: BTreeMap<String, (f64, f64)> = BTreeMap::new();
@@ -727,10 +827,18 @@ pub fn report(m: &Manifest) -> Result<String> {
         let mut refs_by_twr: BTreeMap<String, Vec<(String, f64, Option<f64>)>> = BTreeMap::new();
         let mut variants: Vec<(String, Vec<Finished>)> = Vec::new();
         let mut missing = Vec::new();
+        let mut stale = Vec::new();
         for r in m.runs.iter().filter(|r| &r.study == study) {
-            if m.status(r) != RunStatus::Done {
-                missing.push(r.name.clone());
-                continue;
+            match m.status(r) {
+                RunStatus::Done => {}
+                RunStatus::Stale => {
+                    stale.push(r.name.clone());
+                    continue;
+                }
+                _ => {
+                    missing.push(r.name.clone());
+                    continue;
+                }
             }
             let f = load_finished(&m.result_dir(r))?;
             match f.summary.role {
@@ -880,13 +988,18 @@ pub fn report(m: &Manifest) -> Result<String> {
         }
         if !missing.is_empty() {
             md.push_str(&format!(
-                "Not finished yet ({} of the manifest's runs): {}\n\n",
+                "Not finished yet: {} of the manifest's {} runs of this study{}.\n\n",
                 missing.len(),
-                missing
-                    .iter()
-                    .map(|n| format!("`{n}`"))
-                    .collect::<Vec<_>>()
-                    .join(", ")
+                m.runs.iter().filter(|r| &r.study == study).count(),
+                name_list(&missing)
+            ));
+        }
+        if !stale.is_empty() {
+            md.push_str(&format!(
+                "Stale, not counted (trained with a config that is no longer the manifest's; \
+                 `campaign run` says how it differs): {}{}.\n\n",
+                stale.len(),
+                name_list(&stale)
             ));
         }
         if series.iter().any(|s| !s.points.is_empty()) {

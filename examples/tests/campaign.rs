@@ -304,3 +304,67 @@ fn a_run_another_worker_holds_is_skipped_and_the_rest_go_on() {
     campaign(&["run", "--manifest", mp.to_str().unwrap()]);
     assert_eq!(m.status(&m.runs[0]), RunStatus::Done);
 }
+
+#[test]
+fn a_run_trained_with_another_config_is_stale_not_reported_and_not_retrained() {
+    let d = tempfile::tempdir().unwrap();
+    let body = "[[group]]\nstudy = \"s\"\nname = \"r{seed}\"\nconfig = \"tiny.toml\"\nseed = 1\n";
+    let mp = manifest(d.path(), body);
+    let ms = mp.to_str().unwrap();
+    campaign(&["run", "--manifest", ms]);
+    let m = Manifest::from_file(&mp).unwrap();
+    let r = &m.runs[0];
+    assert_eq!(m.status(r), RunStatus::Done);
+    assert!(m.drift(r).is_none());
+
+    // the recipe is edited after the run finished: its results no longer describe the manifest
+    let cfg = d.path().join("tiny.toml");
+    let text = std::fs::read_to_string(&cfg).unwrap();
+    std::fs::write(&cfg, text.replace("n_epochs = 2", "n_epochs = 3")).unwrap();
+    let m = Manifest::from_file(&mp).unwrap();
+    let r = &m.runs[0];
+    assert_eq!(m.status(r), RunStatus::Stale);
+    let why = m.drift(r).unwrap();
+    assert!(
+        why.contains("ppo.n_epochs") && why.contains("results"),
+        "{why}"
+    );
+    let status = campaign(&["status", "--manifest", ms]);
+    let listing = String::from_utf8_lossy(&status.stdout);
+    assert!(
+        listing.contains("stale") && listing.contains("ppo.n_epochs"),
+        "{listing}"
+    );
+    campaign(&["report", "--manifest", ms]);
+    let rep = std::fs::read_to_string(m.results_dir.join("REPORT.md")).unwrap();
+    assert!(rep.contains("Stale, not counted") && rep.contains("`r1`"), "{rep}");
+    assert!(!rep.contains("film*-c 16/32"), "a stale run was scored: {rep}");
+
+    // a trained run folder with the old config is not evaluated under the new name either
+    let summary_before = std::fs::read(m.result_dir(r).join("summary.json")).unwrap();
+    let run = |args: &[&str]| Command::new(CAMPAIGN).args(args).output().unwrap();
+    let out = run(&["run", "--manifest", ms]);
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        err.contains("is stale") && err.contains("ppo.n_epochs"),
+        "{err}"
+    );
+    assert_eq!(
+        std::fs::read(m.result_dir(r).join("summary.json")).unwrap(),
+        summary_before,
+        "the stale results were rewritten"
+    );
+    std::fs::remove_dir_all(m.result_dir(r)).unwrap();
+    assert_eq!(m.status(r), RunStatus::Stale);
+    assert!(m.drift(r).unwrap().contains("runs"), "{:?}", m.drift(r));
+    let out = run(&["run", "--manifest", ms]);
+    assert!(!out.status.success());
+    assert!(!m.result_dir(r).exists());
+
+    // removing the folder, as the message says, trains it again
+    std::fs::remove_dir_all(m.run_dir(r)).unwrap();
+    assert_eq!(m.status(r), RunStatus::Missing);
+    campaign(&["run", "--manifest", ms]);
+    assert_eq!(m.status(r), RunStatus::Done);
+}

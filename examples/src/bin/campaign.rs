@@ -21,7 +21,9 @@ use std::path::PathBuf;
 
 use anyhow::{bail, Context, Result};
 use clap::{Parser, Subcommand};
-use examples::campaign::{report, splice_report, train_and_finalize, Manifest, RunStatus};
+use examples::campaign::{
+    report, splice_report, train_and_finalize, Manifest, RunStatus, StaleRun,
+};
 use examples::eval::FlightSettings;
 use examples::train::{RunOptions, TrainError};
 use mimalloc::MiMalloc;
@@ -136,6 +138,12 @@ fn main() -> Result<()> {
                 if writeln!(out, "{line}").is_err() {
                     return Ok(());
                 }
+                if s == RunStatus::Stale && !pending {
+                    let why = m.drift(r).unwrap_or_default();
+                    if writeln!(out, "         {why}").is_err() {
+                        return Ok(());
+                    }
+                }
             }
             if !pending {
                 let _ = writeln!(out, "{} runs: {counts:?}", m.runs.len());
@@ -160,6 +168,7 @@ fn main() -> Result<()> {
                 ..RunOptions::default()
             };
             let mut finished = 0;
+            let mut stale = 0;
             for r in selected {
                 if max_runs.is_some_and(|k| finished >= k) {
                     break;
@@ -174,6 +183,12 @@ fn main() -> Result<()> {
                     Err(e) if is_locked(&e) => {
                         // another worker has it (two `campaign run` on one manifest)
                         eprintln!("  skipped: {}", e.root_cause());
+                        continue;
+                    }
+                    Err(e) if e.downcast_ref::<StaleRun>().is_some() => {
+                        // the others go on; the call fails at the end
+                        eprintln!("  skipped: {e}");
+                        stale += 1;
                         continue;
                     }
                     other => other?,
@@ -193,6 +208,9 @@ fn main() -> Result<()> {
                 }
             }
             eprintln!("{finished} runs finished by this call");
+            if stale > 0 {
+                bail!("{stale} selected runs are stale (see above)");
+            }
         }
         Cmd::Report { manifest, splice } => {
             let m = Manifest::from_file(&manifest)?;
