@@ -337,8 +337,14 @@ fn a_run_trained_with_another_config_is_stale_not_reported_and_not_retrained() {
     );
     campaign(&["report", "--manifest", ms]);
     let rep = std::fs::read_to_string(m.results_dir.join("REPORT.md")).unwrap();
-    assert!(rep.contains("Stale, not counted") && rep.contains("`r1`"), "{rep}");
-    assert!(!rep.contains("film*-c 16/32"), "a stale run was scored: {rep}");
+    assert!(
+        rep.contains("Stale, not counted") && rep.contains("`r1`"),
+        "{rep}"
+    );
+    assert!(
+        !rep.contains("film*-c 16/32"),
+        "a stale run was scored: {rep}"
+    );
 
     // a trained run folder with the old config is not evaluated under the new name either
     let summary_before = std::fs::read(m.result_dir(r).join("summary.json")).unwrap();

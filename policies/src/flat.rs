@@ -32,7 +32,7 @@ use std::ops::Range;
 use candle_core::{Result, Tensor, Var};
 use film::{ContinuousEncoder, OneHotEncoder};
 
-use crate::fused::{packed_len, transpose_into, FusedMlp, MlpGrads, Workspace};
+use crate::fused::{packed_len, transpose_into, FusedMlp, Matmul, MlpGrads, Workspace};
 
 /// The conditioning encoding of a [`FlatNet`].
 #[derive(Debug, Clone)]
@@ -312,6 +312,16 @@ impl FlatNet {
         let n = packed_len(self.sizes);
         self.trunk
             .load_packed(self.sizes, self.slope, &self.params[..n]);
+    }
+
+    /// Sets the arithmetic of the trunk's matrix products (default [`Matmul::F32`]).
+    pub fn set_matmul(&mut self, matmul: Matmul) {
+        self.trunk.matmul = matmul;
+    }
+
+    /// The arithmetic of the trunk's matrix products.
+    pub fn matmul(&self) -> Matmul {
+        self.trunk.matmul
     }
 
     /// Where each named variable lives in [`FlatNet::params`], in packing order.

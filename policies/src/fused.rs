@@ -32,6 +32,21 @@ pub const CHUNK_ROWS: usize = 512;
 /// Widest output layer computed with plain loops rather than `gemm`.
 const NARROW_OUT: usize = 16;
 
+/// The arithmetic of a [`FusedMlp`]'s matrix products.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Matmul {
+    /// `f32` throughout (`gemm`): the reference.
+    #[default]
+    F32,
+    /// The forward products and the backward's input gradients (`dy W^T`) with both operands
+    /// rounded to `bf16` and `f32` accumulation on Intel AMX tiles ([`crate::amx`]: a relative
+    /// error of about `2^-7` of `sum |a_i b_i|` per output); the weight gradients (`x^T dy`),
+    /// biases, activations and everything else stay `f32`. Where AMX-BF16 is not available
+    /// ([`crate::amx::available`]) it computes as [`Matmul::F32`].
+    Bf16,
+}
+
 /// The trunk's weights: `h1 = f(x W1 + b1)`, `m = (1 + d) * h1 + beta` (optional),
 /// `h2 = f(m W2 + b2)`, `y = h2 W3 + b3`, `f(u) = u` for `u >= 0`, else `slope * u`. Weights are
 /// row-major `(in, out)` (the transpose of a candle / PyTorch `Linear.weight`).
@@ -48,6 +63,8 @@ pub struct FusedMlp {
     pub b: [Vec<f32>; 3],
     /// Negative slope of the leaky ReLU (0 = ReLU).
     pub slope: f32,
+    /// The arithmetic of its matrix products.
+    pub matmul: Matmul,
 }
 
 /// Gradients of a [`FusedMlp`], same layout as its weights.
@@ -98,6 +115,9 @@ pub struct Workspace {
     /// One partial gradient per row block (for a narrow output layer its `w[2]` is held
     /// transposed, `(out, h2)`).
     partial: Vec<MlpGrads>,
+    /// [`Matmul::Bf16`]: `W1, W2, W3` rounded for the forward, `W2^T, W3^T` for the backward.
+    packed: [crate::amx::PackedRhs; 3],
+    packed_t: [crate::amx::PackedRhs; 2],
     /// `W3^T`, `(out, h2)`, for a narrow output layer.
     w3t: Vec<f32>,
     /// The summed `dW3^T` of a narrow output layer.
@@ -165,10 +185,24 @@ fn mm(
     }
 }
 
-/// `h = f(x W + b)` for the `rows` rows of `x` (`(rows, k)`), `W: (k, n)`.
-fn dense_act(x: &[f32], rows: usize, k: usize, w: &[f32], b: &[f32], slope: f32, h: &mut [f32]) {
+/// `h = f(x W + b)` for the `rows` rows of `x` (`(rows, k)`), `W: (k, n)` (in `bf16` when
+/// `packed` holds it rounded).
+#[allow(clippy::too_many_arguments)]
+fn dense_act(
+    x: &[f32],
+    rows: usize,
+    k: usize,
+    w: &[f32],
+    b: &[f32],
+    slope: f32,
+    h: &mut [f32],
+    packed: Option<&crate::amx::PackedRhs>,
+) {
     let n = b.len();
-    mm(rows, n, k, h, false, x, k, 1, w, n, 1);
+    match packed {
+        Some(p) => crate::amx::matmul_packed(rows, h, false, x, k, 1, p),
+        None => mm(rows, n, k, h, false, x, k, 1, w, n, 1),
+    }
     // Bias and activation in one pass (`x W + b`: one addition, the same as adding `x W`
     // to a bias-initialized destination). Branch-free so that it vectorizes.
     for row in h.chunks_exact_mut(n) {
@@ -269,7 +303,13 @@ impl FusedMlp {
             w: Default::default(),
             b: Default::default(),
             slope: 0.0,
+            matmul: Matmul::F32,
         }
+    }
+
+    /// Whether the products run on the AMX `bf16` kernel.
+    fn on_amx(&self) -> bool {
+        self.matmul == Matmul::Bf16 && crate::amx::available()
     }
 
     /// [`FusedMlp::from_packed`] into this network's buffers (no allocation once sized).
@@ -332,6 +372,15 @@ impl FusedMlp {
         if o <= NARROW_OUT {
             transpose(&w[2], b, o, &mut ws.w3t);
         }
+        let amx = self.on_amx();
+        if amx {
+            ws.packed[0].pack(i, a, &w[0], a, 1);
+            ws.packed[1].pack(a, b, &w[1], b, 1);
+            if o > NARROW_OUT {
+                ws.packed[2].pack(b, o, &w[2], o, 1);
+            }
+        }
+        let packed = amx.then_some(&ws.packed);
         let w3t = &ws.w3t;
         let blocks = batch.div_ceil(CHUNK_ROWS);
         let mut m_blocks: Vec<&mut [f32]> = if ws.m.is_empty() {
@@ -349,7 +398,16 @@ impl FusedMlp {
             .zip(gb_blocks.par_iter())
             .for_each(|(((((h1, m), h2), y), x), gb)| {
                 let rows = x.len() / i;
-                dense_act(x, rows, i, &w[0], &bias[0], slope, h1);
+                dense_act(
+                    x,
+                    rows,
+                    i,
+                    &w[0],
+                    &bias[0],
+                    slope,
+                    h1,
+                    packed.map(|p| &p[0]),
+                );
                 let layer2_in: &[f32] = if m.is_empty() {
                     h1
                 } else {
@@ -365,7 +423,16 @@ impl FusedMlp {
                     }
                     m
                 };
-                dense_act(layer2_in, rows, a, &w[1], &bias[1], slope, h2);
+                dense_act(
+                    layer2_in,
+                    rows,
+                    a,
+                    &w[1],
+                    &bias[1],
+                    slope,
+                    h2,
+                    packed.map(|p| &p[1]),
+                );
                 if o <= NARROW_OUT {
                     // y[r, k] = b3[k] + h2[r, :] . W3[:, k]
                     for (yr, hr) in y.chunks_exact_mut(o).zip(h2.chunks_exact(b)) {
@@ -378,7 +445,10 @@ impl FusedMlp {
                     for yr in y.chunks_exact_mut(o) {
                         yr.copy_from_slice(&bias[2]);
                     }
-                    mm(rows, o, b, y, true, h2, b, 1, &w[2], o, 1);
+                    match packed {
+                        Some(p) => crate::amx::matmul_packed(rows, y, true, h2, b, 1, &p[2]),
+                        None => mm(rows, o, b, y, true, h2, b, 1, &w[2], o, 1),
+                    }
                 }
             });
     }
@@ -460,6 +530,15 @@ impl FusedMlp {
         if narrow {
             transpose(&w[2], b, o, &mut ws.w3t);
         }
+        let amx = self.on_amx();
+        if amx {
+            // d1 = d2 W2^T, d2 = dy W3^T: B = W^T, read from the row-major W
+            ws.packed_t[0].pack(b, a, &w[1], 1, b);
+            if !narrow {
+                ws.packed_t[1].pack(o, b, &w[2], 1, o);
+            }
+        }
+        let packed_t = amx.then_some(&ws.packed_t);
         let w3t = &ws.w3t;
         let m_blocks = blocks_or_empty(&ws.m, a, blocks);
         let gb_blocks = blocks_or_empty(modulation.unwrap_or(&[]), 2 * a, blocks);
@@ -501,7 +580,10 @@ impl FusedMlp {
                     }
                 } else {
                     mm(b, o, rows, &mut p.w[2], false, h2, 1, b, dy, o, 1);
-                    mm(rows, b, o, d2, false, dy, o, 1, &w[2], 1, o);
+                    match packed_t {
+                        Some(p) => crate::amx::matmul_packed(rows, d2, false, dy, o, 1, &p[1]),
+                        None => mm(rows, b, o, d2, false, dy, o, 1, &w[2], 1, o),
+                    }
                 }
                 colsum(dy, &mut p.b[2]);
                 times_act_grad_colsum(d2, h2, slope, &mut p.b[1]);
@@ -509,7 +591,10 @@ impl FusedMlp {
                 let layer2_in: &[f32] = if m.is_empty() { h1 } else { m };
                 mm(a, b, rows, &mut p.w[1], false, layer2_in, 1, a, d2, b, 1);
                 // d1 = dL/d(layer-2 input)
-                mm(rows, a, b, d1, false, d2, b, 1, &w[1], 1, b);
+                match packed_t {
+                    Some(p) => crate::amx::matmul_packed(rows, d1, false, d2, b, 1, &p[0]),
+                    None => mm(rows, a, b, d1, false, d2, b, 1, &w[1], 1, b),
+                }
                 if !m.is_empty() {
                     // m = (1 + d) h1 + beta: dd = d1 h1, dbeta = d1, dh1 = d1 (1 + d).
                     for (((d1r, hr), gbr), dgbr) in d1
@@ -806,6 +891,7 @@ mod tests {
             w: w.clone(),
             b: b.clone(),
             slope,
+            matmul: Matmul::F32,
         };
         let mut ws = Workspace::default();
         net.forward_modulated(&x, batch, gb_opt, &mut ws);
@@ -888,6 +974,7 @@ mod tests {
             w: std::array::from_fn(|k| rand_vec(&mut rng, sizes[k] * sizes[k + 1], 0.5)),
             b: std::array::from_fn(|k| rand_vec(&mut rng, sizes[k + 1], 0.2)),
             slope: 0.2,
+            matmul: Matmul::F32,
         };
         let x = rand_vec(&mut rng, batch * sizes[0], 1.0);
         let dy = rand_vec(&mut rng, batch * sizes[3], 1.0);
@@ -908,6 +995,90 @@ mod tests {
         let one = run(1);
         assert_eq!(one, run(3));
         assert_eq!(one, run(2));
+    }
+
+    /// `|a - b| / |b|` over all elements.
+    fn rel_l2(a: &[f32], b: &[f32]) -> f64 {
+        assert_eq!(a.len(), b.len());
+        let d: f64 = a.iter().zip(b).map(|(x, y)| ((x - y) as f64).powi(2)).sum();
+        let n: f64 = b.iter().map(|y| (*y as f64).powi(2)).sum();
+        (d / n).sqrt()
+    }
+
+    /// `bf16` products against `f32` on the racing trunk's shapes, across row blocks, narrow
+    /// and wide outputs, with and without modulation: outputs within the rounding's size
+    /// (relative L2 error about `2^-8`: measured 0.25 %), gradients within what the rounding
+    /// does to the activations' kinks, and still bit-identical for any thread count.
+    #[test]
+    fn bf16_products_agree_with_f32_within_the_rounding() {
+        if !crate::amx::available() {
+            eprintln!("AMX-BF16 not available here: the bf16 path is not tested");
+            return;
+        }
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(11);
+        for (sizes, modulated) in [
+            ([46, 128, 128, 4], true),
+            ([46, 256, 256, 1], false),
+            ([30, 64, 96, 40], true),
+        ] {
+            let batch = 2 * CHUNK_ROWS + 77;
+            let mut net = FusedMlp {
+                sizes,
+                w: std::array::from_fn(|k| {
+                    rand_vec(
+                        &mut rng,
+                        sizes[k] * sizes[k + 1],
+                        1.0 / (sizes[k] as f32).sqrt(),
+                    )
+                }),
+                b: std::array::from_fn(|k| rand_vec(&mut rng, sizes[k + 1], 0.1)),
+                slope: 0.2,
+                matmul: Matmul::F32,
+            };
+            let x = rand_vec(&mut rng, batch * sizes[0], 1.0);
+            let dy = rand_vec(&mut rng, batch * sizes[3], 1.0);
+            let gb = rand_vec(&mut rng, batch * 2 * sizes[1], 0.3);
+            let gb = modulated.then_some(gb.as_slice());
+            let run = |net: &FusedMlp, threads: usize| {
+                let pool = rayon::ThreadPoolBuilder::new()
+                    .num_threads(threads)
+                    .build()
+                    .unwrap();
+                pool.install(|| {
+                    let mut ws = Workspace::default();
+                    let mut g = MlpGrads::default();
+                    net.forward_modulated(&x, batch, gb, &mut ws);
+                    net.backward_modulated(&x, batch, gb, &dy, &mut ws, &mut g);
+                    (ws.y.clone(), g, ws.d_modulation.clone())
+                })
+            };
+            let (y32, g32, dm32) = run(&net, 1);
+            net.matmul = Matmul::Bf16;
+            let (y16, g16, dm16) = run(&net, 1);
+            let ctx = format!("{sizes:?} modulated {modulated}");
+            assert_ne!(y16, y32, "{ctx}: the bf16 path did not run");
+            assert!(rel_l2(&y16, &y32) < 1e-2, "{ctx}: y {}", rel_l2(&y16, &y32));
+            for k in 0..3 {
+                let (ew, eb) = (rel_l2(&g16.w[k], &g32.w[k]), rel_l2(&g16.b[k], &g32.b[k]));
+                // Below the output layer the gradient passes f'(h), which flips between 1 and
+                // the slope for the units whose pre-activation is within the rounding of 0
+                // (about 0.3 % of them): measured 4-6 % there, 0.3 % at the output layer.
+                let bound = if k == 2 { 1e-2 } else { 0.1 };
+                assert!(
+                    ew < bound && eb < bound,
+                    "{ctx}: layer {k}: dW {ew}, db {eb}"
+                );
+            }
+            if modulated {
+                assert!(rel_l2(&dm16, &dm32) < 0.1, "{ctx}: d_modulation");
+            }
+            let again = run(&net, 3);
+            assert_eq!(
+                (again.0, again.1.packed(), again.2),
+                (y16, g16.packed(), dm16),
+                "{ctx}"
+            );
+        }
     }
 
     /// The candle op gives the kernel's output and its gradients reach `params` and

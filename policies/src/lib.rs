@@ -112,6 +112,7 @@
 //! root, so glob imports of several toolkit crates do not bring colliding `Result`s; the one
 //! [`Activation`] is `film`'s, re-exported.
 
+pub mod amx;
 pub mod arch;
 pub mod config;
 pub mod custom;

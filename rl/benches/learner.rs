@@ -5,12 +5,14 @@
 //! same process. A sample-epoch is one sample through one epoch.
 //!
 //! `cargo bench -p ucnc-rl --bench learner -- [threads] [value width]` (no width: 256 on both
-//! paths and 512 on the raw-buffer path)
+//! paths and 512 on the raw-buffer path; the raw-buffer path in `f32` and, where the CPU has
+//! AMX-BF16, with `bf16` products: `PpoConfig::matmul`)
 //! (`RAYON_NUM_THREADS` is set from `threads`, default: every core, before the first matmul.)
 
 use std::time::Instant;
 
 use candle_core::{Device, Tensor};
+use policies::fused::Matmul;
 use policies::{ConditionedPolicy, ForwardBackend, ValueFunction};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -140,24 +142,33 @@ fn main() -> anyhow::Result<()> {
             (512, &[ForwardBackend::Fused][..]),
         ],
     };
+    let mut arithmetics = vec![Matmul::F32];
+    if policies::amx::available() {
+        arithmetics.push(Matmul::Bf16);
+    }
     for (value_width, backends) in widths {
         for &backend in backends {
-            let (policy, value) = nets(value_width, backend)?;
-            let macs = (OBS + COND) * 128
-                + 128 * 128
-                + 128 * ACT
-                + COND * 256
-                + (OBS + COND) * value_width
-                + value_width * value_width
-                + value_width;
-            // forward 2 FLOP per MAC; backward about twice the forward.
-            let flop = 6.0 * macs as f64;
-            let (r, e) = trainer_rates(policy, value)?;
-            println!(
-                "Trainer, film*-c 128 / value {value_width}, {backend:?}: {r:.0} sample-epochs/s ({:.1} GFLOP/s, {:.0} % of the matmul), rollout incl. inference {e:.0} env-steps/s",
+            for &matmul in &arithmetics {
+                if backend == ForwardBackend::Candle && matmul == Matmul::Bf16 {
+                    continue;
+                }
+                let (policy, value) = nets(value_width, backend)?;
+                let macs = (OBS + COND) * 128
+                    + 128 * 128
+                    + 128 * ACT
+                    + COND * 256
+                    + (OBS + COND) * value_width
+                    + value_width * value_width
+                    + value_width;
+                // forward 2 FLOP per MAC; backward about twice the forward.
+                let flop = 6.0 * macs as f64;
+                let (r, e) = trainer_rates(policy, value, matmul)?;
+                println!(
+                "Trainer, film*-c 128 / value {value_width}, {backend:?}, matmul {matmul:?}: {r:.0} sample-epochs/s ({:.1} GFLOP/s, {:.0} % of the f32 matmul), rollout incl. inference {e:.0} env-steps/s",
                 r * flop / 1e9,
                 100.0 * r * flop / 1e9 / g_sq
             );
+            }
         }
     }
     Ok(())
@@ -185,7 +196,7 @@ const UPDATES: u64 = 7;
 
 /// Median learner sample-epochs/s and env steps/s over [`UPDATES`] trainer updates on the
 /// noise env (the recipe's rollout and minibatches, 5 epochs).
-fn trainer_rates<P, V>(policy: P, value: V) -> anyhow::Result<(f64, f64)>
+fn trainer_rates<P, V>(policy: P, value: V, matmul: Matmul) -> anyhow::Result<(f64, f64)>
 where
     P: ConditionedPolicy,
     V: ValueFunction,
@@ -194,6 +205,7 @@ where
         n_steps: N_STEPS,
         n_epochs: 5,
         num_minibatches: MINIBATCHES,
+        matmul,
         ..Default::default()
     };
     let mut env = NoiseEnv::new(ENVS);

@@ -109,6 +109,11 @@ pub struct PpoConfig {
     /// learning rate is 0): for fine-tuning a trained policy with a fresh value network, whose
     /// first, poor value estimates would otherwise give the policy noisy advantages. Default 0.
     pub policy_warmup_updates: u64,
+    /// Arithmetic of the raw-buffer learner's matrix products
+    /// ([`policies::fused::Matmul`]): `"f32"` (default) or `"bf16"` (AMX tiles, `f32`
+    /// accumulation; needs a CPU with AMX-BF16, [`policies::amx::available`]). The rollout's
+    /// inference stays `f32`.
+    pub matmul: policies::fused::Matmul,
 }
 
 impl Default for PpoConfig {
@@ -133,6 +138,7 @@ impl Default for PpoConfig {
             obs_norm_eps: 1e-8,
             scale_rewards: false,
             policy_warmup_updates: 0,
+            matmul: policies::fused::Matmul::F32,
         }
     }
 }
@@ -174,6 +180,13 @@ impl PpoConfig {
     /// Check every field on its own (sizes that depend on the env are checked by
     /// [`PpoConfig::validate_for`]).
     pub fn validate(&self) -> Result<()> {
+        if self.matmul == policies::fused::Matmul::Bf16 && !policies::amx::available() {
+            return Err(RlError::config(
+                "matmul",
+                "\"bf16\" needs a CPU with AMX-BF16 (Intel Xeon 4th generation or later) and \
+                 Linux granting the tile state; this machine has neither or refused: use \"f32\"",
+            ));
+        }
         if self.n_steps == 0 {
             return Err(RlError::config("n_steps", "must be >= 1"));
         }

@@ -392,6 +392,9 @@ impl<P: ConditionedPolicy, V: ValueFunction> Trainer<P, V> {
         let (Some(p), Some(v)) = (self.policy.flat_net()?, self.value.flat_net()?) else {
             return Ok(None);
         };
+        let (mut p, mut v) = (p, v);
+        p.set_matmul(self.cfg.matmul);
+        v.set_matmul(self.cfg.matmul);
         let lens: Vec<usize> = self.opt.vars().iter().map(|v| v.elem_count()).collect();
         Ok(Some(FlatNets::new(p, v, &self.var_names, &lens)?))
     }

@@ -239,3 +239,54 @@ fn flat_path_is_bit_identical_for_any_thread_count() {
     assert_eq!(one, run(2));
     assert_eq!(one, run(3));
 }
+
+/// `PpoConfig::matmul = Bf16` runs the flat path's products on AMX tiles: one update from the
+/// same seed moves every weight by nearly the same step as the `f32` update (the difference,
+/// relative to the step, within the bf16 rounding's effect: below 10 %), for every
+/// architecture the flat path covers. Where the CPU has no AMX-BF16 the config is refused.
+#[test]
+fn bf16_products_take_nearly_the_f32_step() {
+    let bf16 = PpoConfig {
+        matmul: policies::fused::Matmul::Bf16,
+        ..cfg()
+    };
+    if !policies::amx::available() {
+        let (p, v) = arch_nets(Architecture::FilmStarC, ForwardBackend::Fused, 3);
+        let env = PointEnv::new(4);
+        let e = Trainer::new(bf16, p, v, env.spec(), 5)
+            .err()
+            .expect("refused");
+        assert!(e.to_string().contains("AMX"), "{e}");
+        return;
+    }
+    for arch in FLAT_ARCHS {
+        let run = |cfg: PpoConfig| {
+            let (p, v) = arch_nets(arch, ForwardBackend::Fused, 3);
+            let mut env = PointEnv::new(4);
+            let mut t = Trainer::new(cfg, p, v, env.spec(), 5).unwrap();
+            t.train(&mut env, 64, &TrainOptions::default()).unwrap();
+            let (p, v) = t.into_parts();
+            weights(&p, &v)
+        };
+        let (w32, w16) = (run(cfg()), run(bf16.clone()));
+        let (p0, v0) = arch_nets(arch, ForwardBackend::Fused, 3);
+        let init = weights(&p0, &v0);
+        let (mut step, mut diff) = (0.0f64, 0.0f64);
+        for ((a, b), z) in w32
+            .iter()
+            .flatten()
+            .zip(w16.iter().flatten())
+            .zip(init.iter().flatten())
+        {
+            step += ((a - z) as f64).powi(2);
+            diff += ((a - b) as f64).powi(2);
+        }
+        let rel = (diff / step).sqrt();
+        assert!(step > 0.0, "{arch}: the update changed nothing");
+        assert!(w32 != w16, "{arch}: the bf16 products did not run");
+        assert!(
+            rel < 0.1,
+            "{arch}: bf16 step differs from the f32 step by {rel}"
+        );
+    }
+}
