@@ -54,12 +54,12 @@ fn shipped_view_policy_reproduces_its_rows() {
     }
 }
 
-/// `examples/assets/view` (run m20s2): offset (deg), mean lap time (s), mean yaw error (deg),
+/// `examples/assets/view` (run m20s3): offset (deg), mean lap time (s), mean yaw error (deg),
 /// from `eval --policy examples/assets/view --values=-44.69,-18.91,0,18.91,44.69`.
 const VIEW_ROWS: [(f32, f64, f64); 3] = [
-    (-44.69, 5.697, 15.209),
-    (0.0, 5.503, 15.551),
-    (44.69, 5.653, 20.584),
+    (-44.69, 5.515, 18.652),
+    (0.0, 5.485, 13.953),
+    (44.69, 5.637, 19.286),
 ];
 
 #[test]
