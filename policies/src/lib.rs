@@ -25,7 +25,9 @@
 //!   learners the raw-buffer view [`flat::FlatNet`] ([`ConditionedPolicy::flat_net`],
 //!   [`ValueFunction::flat_net`]): packed parameters, forward and backward without candle's
 //!   autograd, as `rl`'s fast PPO update uses them; [`fused::fused_mlp`] is the op itself,
-//!   reusable for other MLPs.
+//!   reusable for other MLPs. [`flat::FlatNet::set_matmul`]`(`[`fused::Matmul::Bf16`]`)` runs
+//!   its products in `bf16` on Intel AMX tiles ([`amx`], `f32` accumulation; opt-in, where the
+//!   CPU has AMX-BF16).
 //!
 //! ```
 //! use candle_core::{Device, Tensor};
