@@ -188,7 +188,11 @@ mod imp {
             return false;
         }
         let edx = std::arch::x86_64::__cpuid_count(7, 0).edx;
-        edx & (1 << 22) != 0 && edx & (1 << 24) != 0
+        // the operand conversions use AVX512-BF16 (every AMX CPU has it; a VM could hide it)
+        edx & (1 << 22) != 0
+            && edx & (1 << 24) != 0
+            && std::arch::is_x86_feature_detected!("avx512f")
+            && std::arch::is_x86_feature_detected!("avx512bf16")
     }
 
     /// `arch_prctl(ARCH_REQ_XCOMP_PERM, XFEATURE_XTILEDATA)`: Linux 5.16+ hands the tile state
@@ -295,8 +299,8 @@ mod imp {
             for i in 0..m {
                 let row = &mut a[i * kp..(i + 1) * kp];
                 if lhs_cs == 1 {
-                    // SAFETY: `available()` (checked by the caller) implies AVX-512 with
-                    // BF16 on every CPU that has AMX-BF16.
+                    // SAFETY: `available()` (checked by the caller) includes AVX-512F and
+                    // AVX512-BF16.
                     unsafe { convert_row(&lhs[i * lhs_rs..i * lhs_rs + k], row) };
                 } else {
                     for (p, d) in row.iter_mut().enumerate() {
