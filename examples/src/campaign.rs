@@ -1058,4 +1058,15 @@ mod tests {
         assert_eq!(steps_slug(1_234_567), "1234567");
         assert_eq!(steps_slug(256), "256");
     }
+
+    #[test]
+    fn name_list_shows_eight_names_then_a_count() {
+        let names = |n: usize| (1..=n).map(|i| format!("r{i}")).collect::<Vec<_>>();
+        assert_eq!(name_list(&names(2)), ": `r1`, `r2`");
+        assert_eq!(name_list(&names(8)).matches('`').count(), 16);
+        let long = name_list(&names(11));
+        assert!(long.starts_with(": `r1`, "), "{long}");
+        assert!(long.contains("`r8` and 3 more"), "{long}");
+        assert!(!long.contains("`r9`"), "{long}");
+    }
 }
