@@ -97,21 +97,45 @@ pub fn matmul_packed(
 ) {
     assert!(available(), "matmul_bf16: AMX-BF16 is not available");
     let (k, n) = (b.k, b.n);
-    assert!(dst.len() >= m * n, "matmul_bf16: dst too small");
+    if begin_product(
+        "matmul_bf16",
+        (m, n, k),
+        dst,
+        accumulate,
+        lhs,
+        (lhs_rs, lhs_cs),
+    ) {
+        imp::matmul(m, dst, accumulate, lhs, lhs_rs, lhs_cs, b);
+    }
+}
+
+/// The checks and empty cases every `dst (m, n) [+]= lhs (m, k) @ rhs` of the fused kernels
+/// shares: panics (naming `who`) unless `dst` holds `m * n` and `lhs` its shape at its strides;
+/// an empty product is done here (`k = 0` clears `dst` unless accumulating). Returns whether
+/// there is anything left to multiply.
+pub(crate) fn begin_product(
+    who: &str,
+    (m, n, k): (usize, usize, usize),
+    dst: &mut [f32],
+    accumulate: bool,
+    lhs: &[f32],
+    (lhs_rs, lhs_cs): (usize, usize),
+) -> bool {
+    assert!(dst.len() >= m * n, "{who}: dst too small");
     if m == 0 || n == 0 {
-        return;
+        return false;
     }
     if k == 0 {
         if !accumulate {
             dst[..m * n].iter_mut().for_each(|v| *v = 0.0);
         }
-        return;
+        return false;
     }
     assert!(
         lhs.len() > (m - 1) * lhs_rs + (k - 1) * lhs_cs,
-        "matmul_bf16: lhs too small"
+        "{who}: lhs too small"
     );
-    imp::matmul(m, dst, accumulate, lhs, lhs_rs, lhs_cs, b);
+    true
 }
 
 /// `dst (m, n) = [dst +] lhs (m, k) @ rhs (k, n)` with `lhs[i * lhs_rs + p * lhs_cs]`,

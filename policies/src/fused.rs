@@ -140,20 +140,9 @@ fn mm(
     rhs_rs: usize,
     rhs_cs: usize,
 ) {
-    assert!(dst.len() >= m * n, "mm dst too small");
-    if m == 0 || n == 0 {
+    if !crate::amx::begin_product("mm", (m, n, k), dst, accumulate, lhs, (lhs_rs, lhs_cs)) {
         return;
     }
-    if k == 0 {
-        if !accumulate {
-            dst[..m * n].iter_mut().for_each(|v| *v = 0.0);
-        }
-        return;
-    }
-    assert!(
-        lhs.len() > (m - 1) * lhs_rs + (k - 1) * lhs_cs,
-        "mm lhs too small"
-    );
     assert!(
         rhs.len() > (k - 1) * rhs_rs + (n - 1) * rhs_cs,
         "mm rhs too small"
