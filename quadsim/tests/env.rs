@@ -172,10 +172,12 @@ fn crash_into_floor_terminates_time_limit_truncates() {
     let a0 = (2.0 * 9.81 / env.c_max() - 1.0) as f32;
     let mut last = None;
     for _ in 0..25 {
+        assert!(!env.is_done());
         last = Some(env.step(&[a0, 0.0, 0.0, 0.0]));
         assert!(!last.unwrap().terminated);
     }
     assert!(last.unwrap().truncated);
+    assert!(env.is_done(), "a truncated episode is done");
     // zero thrust from the start pose (z = 0.61 m): hits the floor
     env.reset_at_start();
     let mut r = env.step(&[-1.0, 0.0, 0.0, 0.0]);
@@ -185,6 +187,9 @@ fn crash_into_floor_terminates_time_limit_truncates() {
         k += 1;
     }
     assert!(r.terminated && !r.truncated);
+    assert!(env.is_done(), "a terminated episode is done");
+    env.reset_at_start();
+    assert!(!env.is_done());
     assert_eq!(r.crash, Some(CrashKind::Floor));
     assert!(r.reward < -4.0);
 }
@@ -324,6 +329,16 @@ fn thrust_clamp_and_penalty_follow_the_conditioning() {
     assert_relative_eq!(env.last_thrust_cmd(), 3.0 * 9.81, epsilon = 1e-9);
     assert!(env.set_conditioning(&[1.0, 2.0]).is_err());
     assert!(env.set_conditioning(&[f32::NAN]).is_err());
+    // the same knob from physical values
+    env.set_conditioning_values(Conditioning {
+        twr: 2.0,
+        view_offset_deg: 0.0,
+    });
+    let mut c = [0.0f32];
+    env.write_conditioning(&mut c);
+    assert_eq!(c, [2.0]);
+    env.step(&[1.0, 0.0, 0.0, 0.0]);
+    assert_relative_eq!(env.last_thrust_cmd(), 2.0 * 9.81, epsilon = 1e-9);
 
     // penalty only, steep exponent: r_twr = exp(10 (c_max - 2 g) / c_max) - 1 = exp(5.6) - 1 ~ 270
     cfg.thrust_limit = ThrustLimitMode::Penalty;
@@ -785,4 +800,40 @@ fn a_gate_pass_records_its_state_in_the_next_gates_reset_buffer() {
     }
     assert!(fast_to_1 > 20, "{fast_to_1}");
     assert_eq!(fast_to_0, 0);
+}
+
+#[test]
+fn accessors_report_the_episode_as_it_is_flown() {
+    let (mut env, _, hover) = line_env(|_| {});
+    env.reset_at_start();
+    assert_eq!(env.action_dim(), 4);
+    assert_eq!((env.time(), env.episode_length()), (0.0, 0));
+    let mut ret = 0.0;
+    for k in 1..=3u32 {
+        // out of range and NaN components are clipped and read as 0
+        let r = env.step(&[hover[0], -3.0, f32::NAN, 2.0]);
+        ret += r.reward as f64;
+        assert_eq!(env.last_action(), [hover[0], -1.0, 0.0, 1.0]);
+        assert_relative_eq!(env.time(), k as f64 * 0.02, epsilon = 1e-12);
+        assert_eq!(env.episode_length(), k);
+        assert_relative_eq!(env.episode_return(), ret, epsilon = 1e-4);
+        assert_eq!(env.motor_speeds(), env.state().motor_speeds);
+    }
+    let r = env.step(&[0.25, 0.0, 0.0, 0.0]);
+    assert!(!r.terminated);
+    assert_eq!(env.last_action(), [0.25, 0.0, 0.0, 0.0]);
+}
+
+#[test]
+fn configuration_accessors_return_the_envs_own_settings() {
+    let (env, _, _) = line_env(|c| {
+        c.thrust_limit = ThrustLimitMode::Clamp;
+        c.conditioning.kind = ConditioningKind::TwrView;
+        c.conditioning.twr_range = [2.0, 3.0];
+    });
+    assert_eq!(env.thrust_limit(), ThrustLimitMode::Clamp);
+    assert_eq!(env.conditioning_kind(), ConditioningKind::TwrView);
+    assert_eq!(env.conditioning_config().twr_range, [2.0, 3.0]);
+    assert_eq!(env.conditioning_config(), &env.config().conditioning);
+    assert_eq!(env.cond_dim(), 2);
 }

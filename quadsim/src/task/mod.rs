@@ -43,7 +43,7 @@ use nalgebra::{Vector3, Vector4};
 use observation::NoiseDraw;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
-use reset::{StateRing, AUX_SEED_SALT};
+use reset::StateRing;
 use std::collections::VecDeque;
 use std::sync::Arc;
 
@@ -215,7 +215,8 @@ impl RaceEnv {
             latency: sh.cfg.action_latency_steps,
             commands: VecDeque::new(),
             noise: NoiseDraw::default(),
-            aux_rng: ChaCha8Rng::seed_from_u64(seed ^ AUX_SEED_SALT),
+            // both random streams are seeded by `reset_with_stream` below
+            aux_rng: ChaCha8Rng::seed_from_u64(0),
             state: QuadState::at_rest(Vector3::zeros(), hover),
             time: 0.0,
             steps: 0,
@@ -232,7 +233,7 @@ impl RaceEnv {
                 view_offset_deg: 0.0,
             },
             sampling: sh.cfg.conditioning.sampling,
-            rng: ChaCha8Rng::seed_from_u64(seed),
+            rng: ChaCha8Rng::seed_from_u64(0),
             buffers: Vec::new(),
             lap_times: Vec::new(),
             last_gate0_time: None,
@@ -285,7 +286,8 @@ impl RaceEnv {
         if tally.crash.is_none() && !self.state.is_finite() {
             tally.crash = Some(CrashKind::NonFinite);
         }
-        if adapt && ticks > 0 {
+        // `ticks` counts the ticks integrated, at least one (`substeps >= 1`) when `adapt`
+        if adapt {
             let span = ticks as f64 * sh.dt;
             let n = ticks as f64;
             self.thrust_scale = cfg.thrust_adaptation.update(

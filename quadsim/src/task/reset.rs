@@ -19,7 +19,7 @@ use serde::{Deserialize, Serialize};
 
 /// Salt of the seed of each env's second random stream (observation noise and domain
 /// randomization), so that switching those on leaves the other random draws as they were.
-pub(super) const AUX_SEED_SALT: u64 = 0x6E6F_6973_655F_646F;
+const AUX_SEED_SALT: u64 = 0x6E6F_6973_655F_646F;
 
 /// A fixed-capacity ring buffer of states.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
