@@ -515,10 +515,21 @@ fn snapshot_of_corrupted_bytes_is_an_error_not_a_panic() {
 /// Hovers `steps` policy steps at the command `c = g` on a plant with `model_error`; returns
 /// the env (its state and estimate).
 fn hover_with_adaptation(model_error: ModelError, adapt: bool, steps: usize) -> RaceEnv {
+    hover_with_adaptation_and_latency(model_error, adapt, steps, 0)
+}
+
+/// [`hover_with_adaptation`] with the command delayed by `latency` physics steps.
+fn hover_with_adaptation_and_latency(
+    model_error: ModelError,
+    adapt: bool,
+    steps: usize,
+    latency: usize,
+) -> RaceEnv {
     let mut env = env_in_open_air(cfg_with(|c| {
         c.params = QuadParams::default();
         c.model_error = model_error;
         c.thrust_adaptation.enabled = adapt;
+        c.action_latency_steps = latency;
         c.episode_time_limit = 10.0;
     }));
     let a0 = (2.0 * env.config().params.gravity / env.c_max() - 1.0) as f32;
@@ -563,6 +574,23 @@ fn thrust_adaptation_learns_the_plants_thrust_scale_and_stops_the_sink() {
     }
     let accel = (on.state().vel_world.z - vz) / 0.2;
     assert!((0.0..0.1).contains(&accel), "{accel}");
+}
+
+#[test]
+fn thrust_adaptation_compensates_the_delayed_command_too() {
+    let err = ModelError {
+        mass: 1.1,
+        thrust_coeff: 0.9,
+        ..ModelError::default()
+    };
+    for latency in [7, 30] {
+        let on = hover_with_adaptation_and_latency(err.clone(), true, 100, latency);
+        assert_relative_eq!(on.thrust_scale(), 0.9 / 1.1, max_relative = 1e-3);
+        // the delayed command reaches the controller divided by k_hat as the undelayed one
+        // does: the same sink of under 0.5 m (test above), against over 2 m without it
+        let z = on.state().pos_world.z;
+        assert!(z > 4.5 && z < 5.0, "latency {latency}: z = {z}");
+    }
 }
 
 #[test]

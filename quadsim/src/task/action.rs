@@ -72,9 +72,9 @@ impl RaceEnv {
                 c: m.c_app,
                 omega_ref: m.w_ref,
             });
-            if self.commands.len() > self.command_capacity() {
-                self.commands.pop_front();
-            }
+            // the queue holds `command_capacity` commands from the episode's start on
+            // (`begin_episode`; `restore` checks it), so one in means one out
+            self.commands.pop_front();
         }
     }
 
