@@ -248,10 +248,11 @@ impl<P: ConditionedPolicy, V: ValueFunction> Trainer<P, V> {
     /// Starts the running observation statistics at `mean`, `var` with weight `count` instead
     /// of nothing: for fine-tuning a policy whose normalizer came from an earlier run (the
     /// next rollout freezes these statistics into both networks, so the policy sees its
-    /// inputs scaled as it was trained). Only before the first update.
+    /// inputs scaled as it was trained). Only before the first rollout.
     pub fn seed_obs_statistics(&mut self, mean: &[f64], var: &[f64], count: f64) -> Result<()> {
         let n = self.spec.obs_dim;
-        if self.updates > 0 || self.global_step > 0 {
+        // every update starts with a rollout, which counts its steps
+        if self.global_step > 0 {
             return Err(RlError::config(
                 "obs statistics",
                 "can only be seeded before the first update",
