@@ -837,3 +837,37 @@ fn configuration_accessors_return_the_envs_own_settings() {
     assert_eq!(env.conditioning_config(), &env.config().conditioning);
     assert_eq!(env.cond_dim(), 2);
 }
+
+#[test]
+fn the_gate_after_next_is_the_next_gates_successor_in_both_encodings() {
+    // Split-S (7 gates), flying towards gate 2: the gate after next is gate 3 (not gate 1)
+    let mk = |obs: ObservationConfig| {
+        let mut e = RaceEnv::new(EnvConfig {
+            observation: obs,
+            ..EnvConfig::default()
+        })
+        .unwrap();
+        e.reset_to_state(flying([0.0, 0.0, 2.0], [0.0, 0.0, 0.0], 0.0, 1500.0), 2);
+        e
+    };
+    let e = mk(ObservationConfig::default());
+    let gates = &e.track().gates;
+    let (c2, c3) = (gates[2].corners(), gates[3].corners());
+    let o = e.observation();
+    for k in 0..4 {
+        let want = c3[k] - c2[k];
+        for i in 0..3 {
+            assert_relative_eq!(o[30 + 3 * k + i], want[i] as f32, epsilon = 1e-5);
+        }
+    }
+    let e = mk(ObservationConfig {
+        next_next: Toggle::On,
+        ..ObservationConfig::paper()
+    });
+    let o = e.observation();
+    assert_eq!(o.len(), 21);
+    let want = gates[3].center_vec() - gates[2].center_vec();
+    for i in 0..3 {
+        assert_relative_eq!(o[18 + i], want[i] as f32, epsilon = 1e-5);
+    }
+}
