@@ -234,3 +234,58 @@ fn clamp_into_box(track: &Track, p: Vector3<f64>) -> Vector3<f64> {
         p.z.min(b.max[2] - m).max(b.min[2] + m),
     )
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn state(i: usize) -> QuadState {
+        QuadState::at_rest(Vector3::new(i as f64, 0.0, 0.0), 0.0)
+    }
+
+    fn xs(r: &StateRing) -> Vec<f64> {
+        r.items.iter().map(|s| s.pos_world.x).collect()
+    }
+
+    #[test]
+    fn state_ring_fills_then_overwrites_its_oldest_entry() {
+        let mut r = StateRing {
+            items: Vec::new(),
+            next: 0,
+            cap: 3,
+        };
+        for i in 0..3 {
+            r.push(state(i));
+        }
+        assert_eq!(xs(&r), [0.0, 1.0, 2.0]);
+        assert_eq!(r.next, 0);
+        // full: each push replaces the oldest, in order, and the length stays at `cap`
+        r.push(state(3));
+        assert_eq!(xs(&r), [3.0, 1.0, 2.0]);
+        r.push(state(4));
+        r.push(state(5));
+        r.push(state(6));
+        assert_eq!(xs(&r), [6.0, 4.0, 5.0]);
+        assert_eq!(r.next, 1);
+    }
+
+    #[test]
+    fn clamp_into_box_keeps_a_tenth_of_a_metre_inside_each_face() {
+        let track = Track::builtin(crate::BuiltinTrack::SplitS);
+        let b = track.world_box.clone();
+        let lo = Vector3::new(b.min[0] - 5.0, b.min[1] - 5.0, b.min[2] - 5.0);
+        let hi = Vector3::new(b.max[0] + 5.0, b.max[1] + 5.0, b.max[2] + 5.0);
+        let inside = Vector3::new(
+            0.5 * (b.min[0] + b.max[0]),
+            0.5 * (b.min[1] + b.max[1]),
+            0.5 * (b.min[2] + b.max[2]),
+        );
+        let c = clamp_into_box(&track, lo);
+        let d = clamp_into_box(&track, hi);
+        for i in 0..3 {
+            assert!((c[i] - (b.min[i] + 0.1)).abs() < 1e-12);
+            assert!((d[i] - (b.max[i] - 0.1)).abs() < 1e-12);
+        }
+        assert_eq!(clamp_into_box(&track, inside), inside);
+    }
+}
