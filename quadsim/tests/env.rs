@@ -871,3 +871,93 @@ fn the_gate_after_next_is_the_next_gates_successor_in_both_encodings() {
         assert_relative_eq!(o[18 + i], want[i] as f32, epsilon = 1e-5);
     }
 }
+
+/// The default config with the reset perturbations off and `start_probability = p`.
+fn quiet_resets(p: f64) -> EnvConfig {
+    let mut c = EnvConfig::default();
+    c.reset.start_probability = p;
+    c.reset.position_noise = 0.0;
+    c.reset.velocity_noise = 0.0;
+    c.reset.attitude_noise = 0.0;
+    c.reset.rate_noise = 0.0;
+    c
+}
+
+#[test]
+fn unperturbed_resets_are_the_seed_state_before_a_gate_or_the_start_pose() {
+    let mut env = RaceEnv::new(quiet_resets(0.0)).unwrap();
+    let d = env.config().reset.seed_distance;
+    let mut gates_seen = std::collections::BTreeSet::new();
+    for seed in 0..40 {
+        // fresh buffers: each holds only its seed state, at rest `d` before the gate
+        env.reset(seed);
+        let track = env.track().clone();
+        let g = &track.gates[env.next_gate()];
+        let want = g.center_vec() - g.normal() * d;
+        let b = &track.world_box;
+        if (0..3).all(|i| want[i] > b.min[i] + 0.1 && want[i] < b.max[i] - 0.1) {
+            assert_relative_eq!(env.state().pos_world, want, epsilon = 1e-9);
+        }
+        assert_eq!(env.state().vel_world, Vector3::zeros());
+        gates_seen.insert(env.next_gate());
+    }
+    assert!(gates_seen.len() > 3, "{gates_seen:?}");
+    let mut env = RaceEnv::new(quiet_resets(1.0)).unwrap();
+    for seed in 0..10 {
+        env.reset(seed);
+        assert_eq!(env.next_gate(), 0);
+        let start = Vector3::from(env.track().start.position);
+        assert_relative_eq!(env.state().pos_world, start, epsilon = 1e-9);
+    }
+}
+
+#[test]
+fn reset_reseeds_as_stream_zero_and_seeds_differ() {
+    let mut a = RaceEnv::new(EnvConfig::default()).unwrap();
+    let mut b = RaceEnv::new(EnvConfig::default()).unwrap();
+    for _ in 0..5 {
+        a.step(&[0.0, 0.3, 0.0, 0.0]);
+    }
+    a.reset(5);
+    b.reset_with_stream(5, 0);
+    let first = a.observation();
+    assert_eq!(first, b.observation());
+    assert_eq!(a.conditioning(), b.conditioning());
+    a.reset(6);
+    assert_ne!(a.observation(), first);
+    a.reset(5);
+    assert_eq!(a.observation(), first);
+}
+
+/// Each env has a second random stream (domain randomization, observation noise) seeded from
+/// the same `(seed, stream)`; it must not repeat the first stream's draws for any seed, 0
+/// included. With randomization at probability 1/2, whether an episode's plant is randomized
+/// (the second stream's first draw) and whether its TWR is in the lower half of the range
+/// (the first stream's first draw) agree about half the time for independent streams and
+/// always for equal ones.
+#[test]
+fn the_second_random_stream_is_independent_of_the_first() {
+    let mut cfg = EnvConfig::default();
+    cfg.randomization = Randomization {
+        probability: 0.5,
+        mass: [0.9, 1.1],
+        ..Randomization::default()
+    };
+    let mid = 0.5 * (cfg.conditioning.twr_range[0] + cfg.conditioning.twr_range[1]);
+    let mut env = RaceEnv::new(cfg).unwrap();
+    for seed in [0u64, 1, 0xFFFF_FFFF_FFFF_FFFF] {
+        let mut agree = 0;
+        let mut randomized = 0;
+        for stream in 0..400 {
+            env.reset_with_stream(seed, stream);
+            let r = env.plant_factors().mass != 1.0;
+            randomized += r as usize;
+            agree += (r == (env.conditioning().twr < mid)) as usize;
+        }
+        assert!(
+            (140..260).contains(&randomized),
+            "seed {seed}: {randomized}"
+        );
+        assert!((140..260).contains(&agree), "seed {seed}: {agree} of 400");
+    }
+}
