@@ -961,3 +961,43 @@ fn the_second_random_stream_is_independent_of_the_first() {
         assert!((140..260).contains(&agree), "seed {seed}: {agree} of 400");
     }
 }
+
+#[test]
+fn reset_perturbations_are_bounded_take_both_signs_and_spare_the_start_velocity() {
+    // gate starts: the seed state (at rest) plus velocity and rate noise in [-b, b] per axis
+    let mut cfg = quiet_resets(0.0);
+    cfg.reset.velocity_noise = 0.5;
+    cfg.reset.rate_noise = 0.2;
+    cfg.reset.position_noise = 0.3;
+    let mut env = RaceEnv::new(cfg.clone()).unwrap();
+    env.reset(1);
+    let (mut neg, mut pos) = ([0; 3], [0; 3]);
+    for _ in 0..200 {
+        env.reset_episode();
+        let (v, w) = (env.state().vel_world, env.state().omega_body);
+        for i in 0..3 {
+            assert!(v[i].abs() <= 0.5 && w[i].abs() <= 0.2, "{v:?} {w:?}");
+            neg[i] += (v[i] < -0.1) as usize;
+            pos[i] += (v[i] > 0.1) as usize;
+        }
+    }
+    for i in 0..3 {
+        assert!(
+            neg[i] > 40 && pos[i] > 40,
+            "axis {i}: {} below, {} above",
+            neg[i],
+            pos[i]
+        );
+    }
+    // start-pose starts are at rest: only position and attitude are perturbed
+    cfg.reset.start_probability = 1.0;
+    let mut env = RaceEnv::new(cfg).unwrap();
+    let start = Vector3::from(env.track().start.position);
+    for seed in 0..20 {
+        env.reset(seed);
+        assert_eq!(env.state().vel_world, Vector3::zeros());
+        assert_eq!(env.state().omega_body, Vector3::zeros());
+        let dp = env.state().pos_world - start;
+        assert!(dp.amax() <= 0.3 + 1e-12 && dp.norm() > 0.0, "{dp:?}");
+    }
+}
