@@ -1001,3 +1001,60 @@ fn reset_perturbations_are_bounded_take_both_signs_and_spare_the_start_velocity(
         assert!(dp.amax() <= 0.3 + 1e-12 && dp.norm() > 0.0, "{dp:?}");
     }
 }
+
+#[test]
+fn reset_attitude_noise_turns_the_seed_attitude_by_at_most_the_bound() {
+    let mut cfg = quiet_resets(0.0);
+    cfg.reset.attitude_noise = 0.1;
+    let mut env = RaceEnv::new(cfg).unwrap();
+    env.reset(2);
+    let bound = 0.1 * 3f64.sqrt() + 1e-9;
+    let mut turned = 0.0f64;
+    for _ in 0..100 {
+        env.reset_episode();
+        // the seed state faces its gate: yaw = the gate's heading, level
+        let g = &env.track().gates[env.next_gate()];
+        let seed_q = quat_from_yaw(g.heading_deg.to_radians());
+        let q = env.state().q_world_body;
+        let angle = 2.0 * (q.coords.dot(&seed_q.coords)).abs().min(1.0).acos();
+        assert!(angle <= bound, "gate {}: {angle} rad", env.next_gate());
+        turned = turned.max(angle);
+    }
+    assert!(turned > 0.05, "{turned}");
+}
+
+#[test]
+fn reset_at_start_returns_to_the_start_pose_at_rest() {
+    let mut env = RaceEnv::new(EnvConfig::default()).unwrap();
+    env.reset(4);
+    for _ in 0..10 {
+        env.step(&[0.2, 0.1, -0.1, 0.3]);
+    }
+    env.reset_at_start();
+    let start = env.track().start.clone();
+    assert_eq!(env.state().pos_world, Vector3::from(start.position));
+    assert_eq!(env.state().vel_world, Vector3::zeros());
+    assert_eq!(
+        env.state().q_world_body,
+        quat_from_yaw(start.yaw_deg.to_radians())
+    );
+    assert_eq!(
+        (env.time(), env.next_gate(), env.episode_length()),
+        (0.0, 0, 0)
+    );
+}
+
+/// `set_state` mid-episode measures the next step's progress from the new position, as a
+/// reset to that state does.
+#[test]
+fn set_state_restarts_the_progress_reference_at_the_new_position() {
+    let (mut a, w, hover) = line_env(|_| {});
+    let (mut b, _, _) = line_env(|_| {});
+    let s = flying([-3.0, 0.2, 2.0], [2.0, 0.0, 0.0], 0.0, w);
+    a.reset_to_state(s, 0);
+    b.reset_to_state(flying([-6.0, 1.0, 3.0], [0.0, 0.0, 0.0], 0.0, w), 0);
+    b.set_state(s);
+    let (ra, rb) = (a.step(&hover), b.step(&hover));
+    assert_eq!(ra.reward, rb.reward);
+    assert_eq!(a.state(), b.state());
+}
