@@ -1058,3 +1058,42 @@ fn set_state_restarts_the_progress_reference_at_the_new_position() {
     assert_eq!(ra.reward, rb.reward);
     assert_eq!(a.state(), b.state());
 }
+
+/// `perception_angle = "both"` scores the mean of the camera-angle and yaw-angle scores: by
+/// hand with the gate 1.5 m above a level drone yawed 0.3 rad, where the full camera angle
+/// is larger than its horizontal part.
+#[test]
+fn perception_angle_both_pays_the_mean_of_the_two_scores() {
+    let cfg = |angle: PerceptionAngle, perception: f64| EnvConfig {
+        track: TrackSource::Inline(line_track()),
+        params: QuadParams {
+            residual: ResidualCoeffs::zero(),
+            ..QuadParams::default()
+        },
+        reward: ucnc_quadsim::RewardConfig {
+            perception,
+            perception_angle: angle,
+            ..Default::default()
+        },
+        ..EnvConfig::default()
+    };
+    let reward_of = |c: EnvConfig| {
+        let mut env = RaceEnv::new(c).unwrap();
+        let w = env.config().params.hover_motor_speed();
+        env.reset_to_state(flying([-5.0, 0.0, 0.5], [10.0, 0.0, 0.0], 0.3, w), 0);
+        env.set_conditioning(&[4.5]).unwrap();
+        let a0 = (9.81 / env.c_max() * 2.0 - 1.0) as f32;
+        let r = env.step(&[a0, 0.0, 0.0, 0.0]);
+        assert!(!r.terminated);
+        (r.reward as f64, env.heading_error(), env.yaw_error())
+    };
+    let score = |delta: f64| (-10.0 * delta.powi(4)).exp();
+    let (r0, _, _) = reward_of(cfg(PerceptionAngle::Both, 0.0));
+    let (r, head, yaw) = reward_of(cfg(PerceptionAngle::Both, 1.0));
+    assert!(head > yaw + 0.1 && yaw > 0.2, "{head} {yaw}");
+    assert_relative_eq!(r - r0, 0.5 * (score(head) + score(yaw)), epsilon = 1e-5);
+    let (r, _, _) = reward_of(cfg(PerceptionAngle::Yaw, 1.0));
+    assert_relative_eq!(r - r0, score(yaw), epsilon = 1e-5);
+    let (r, _, _) = reward_of(cfg(PerceptionAngle::Camera, 1.0));
+    assert_relative_eq!(r - r0, score(head), epsilon = 1e-5);
+}
