@@ -1097,3 +1097,68 @@ fn perception_angle_both_pays_the_mean_of_the_two_scores() {
     let (r, _, _) = reward_of(cfg(PerceptionAngle::Camera, 1.0));
     assert_relative_eq!(r - r0, score(head), epsilon = 1e-5);
 }
+
+#[test]
+fn body_rate_penalty_and_a_non_finite_reward_by_hand() {
+    let base = EnvConfig {
+        track: TrackSource::Inline(line_track()),
+        params: QuadParams {
+            residual: ResidualCoeffs::zero(),
+            ..QuadParams::default()
+        },
+        ..EnvConfig::default()
+    };
+    let step = |cfg: EnvConfig, action: [f32; 4]| {
+        let mut env = RaceEnv::new(cfg).unwrap();
+        let w = env.config().params.hover_motor_speed();
+        env.reset_to_state(flying([-5.0, 0.0, 2.0], [0.0, 0.0, 0.0], 0.0, w), 0);
+        env.set_conditioning(&[4.5]).unwrap();
+        let r = env.step(&action);
+        (r, env.state().omega_body)
+    };
+    // r_rate = body_rate |omega|^2 with omega at the end of the step
+    let roll = [0.0, 0.5, 0.0, 0.0];
+    let (r0, w0) = step(base.clone(), roll);
+    let mut rated = base.clone();
+    rated.reward.body_rate = 0.1;
+    let (r, w) = step(rated, roll);
+    assert_eq!(w, w0);
+    assert!(w.norm() > 0.3, "{w:?}");
+    assert_relative_eq!(
+        r.reward as f64,
+        r0.reward as f64 - 0.1 * w.norm_squared(),
+        epsilon = 1e-4
+    );
+    // a penalty that overflows: the reward is not infinite but the crash penalty's negative
+    let mut steep = base;
+    steep.thrust_limit = ThrustLimitMode::Penalty;
+    steep.reward.twr_exponent = 1e6;
+    steep.reward.crash = 7.0;
+    let (r, _) = step(steep, [1.0, 0.0, 0.0, 0.0]);
+    assert!(!r.terminated);
+    assert_eq!(r.reward, -7.0);
+}
+
+#[test]
+fn viewing_angles_at_the_gate_center_and_with_the_camera_vertical() {
+    let (mut env, w, _) = line_env(|_| {});
+    let center = env.track().gates[0].center;
+    env.reset_to_state(flying(center, [0.0, 0.0, 0.0], 0.3, w), 0);
+    assert_eq!(env.heading_error(), 0.0);
+    assert_eq!(env.heading_error_floor(), 0.0);
+    // pitched up 90 deg: the camera (body +x) points to world +z, no yaw to follow
+    let mut s = flying([-5.0, 0.0, 2.0], [0.0, 0.0, 0.0], 0.0, w);
+    s.q_world_body = ucnc_quadsim::math::quat_from_axis_angle(&Vector3::new(
+        0.0,
+        -std::f64::consts::FRAC_PI_2,
+        0.0,
+    ));
+    env.reset_to_state(s, 0);
+    assert!(env.view_yaw().is_nan(), "{}", env.view_yaw());
+    assert_eq!(env.yaw_error(), 0.0);
+    assert_relative_eq!(
+        env.heading_error(),
+        std::f64::consts::FRAC_PI_2,
+        epsilon = 1e-9
+    );
+}
