@@ -1162,3 +1162,21 @@ fn viewing_angles_at_the_gate_center_and_with_the_camera_vertical() {
         epsilon = 1e-9
     );
 }
+
+/// `view_yaw` with the gate off every axis: the drone 3 m before and 3 m beside gate 0 (the
+/// gate 45 deg to the left of world +x), its camera yawed 45 + 10 deg: 10 deg left of the gate.
+#[test]
+fn view_yaw_is_measured_from_an_oblique_gate_direction() {
+    let (mut env, w, _) = line_env(|_| {});
+    let c = env.track().gates[0].center;
+    for (yaw_deg, want_deg) in [(55.0f64, 10.0f64), (20.0, -25.0), (-120.0, -165.0)] {
+        let s = flying(
+            [c[0] - 3.0, c[1] - 3.0, c[2]],
+            [0.0; 3],
+            yaw_deg.to_radians(),
+            w,
+        );
+        env.reset_to_state(s, 0);
+        assert_relative_eq!(env.view_yaw(), want_deg.to_radians(), epsilon = 1e-9);
+    }
+}
