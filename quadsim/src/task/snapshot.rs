@@ -235,3 +235,28 @@ impl From<RaceEnvSnapshotV1> for RaceEnvSnapshot {
         }
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use crate::{EnvConfig, RaceEnv};
+
+    /// A snapshot whose gate index or buffer count does not fit the track is refused, each on
+    /// its own, and the env is left as it was.
+    #[test]
+    fn restore_refuses_a_next_gate_or_a_buffer_count_off_the_track() {
+        let mut env = RaceEnv::new(EnvConfig::default()).unwrap();
+        env.reset(1);
+        let good = env.snapshot();
+        let gates = env.track().gates.len();
+        let mut far_gate = good.clone();
+        far_gate.next_gate = gates;
+        let mut short = good.clone();
+        short.buffers.pop();
+        for bad in [far_gate, short] {
+            let e = env.restore(&bad).unwrap_err().to_string();
+            assert!(e.contains("gates"), "{e}");
+        }
+        assert_eq!(env.snapshot(), good);
+        env.restore(&good).unwrap();
+    }
+}
