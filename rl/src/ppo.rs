@@ -364,7 +364,8 @@ impl<P: ConditionedPolicy, V: ValueFunction> Trainer<P, V> {
                 bar.set_message(format!("return {r:.1}"));
             }
             if let Some(p) = &ckpt_path {
-                if opts.checkpoint_every > 0 && self.updates.is_multiple_of(opts.checkpoint_every) {
+                // `is_multiple_of(0)` is `updates == 0`, never true here: 0 means at the end only
+                if self.updates.is_multiple_of(opts.checkpoint_every) {
                     self.save_checkpoint(p, env)?;
                 }
             }

@@ -121,3 +121,74 @@ fn push_normalizer_is_a_no_op_without_observation_normalization() {
     t.push_normalizer().unwrap();
     assert_eq!(mean_action(t.policy(), [1.0, 0.5]), untouched);
 }
+
+/// [`PointEnv`] counting how often its state is saved (once per checkpoint written).
+struct CountingSaves {
+    inner: PointEnv,
+    saves: std::sync::atomic::AtomicUsize,
+}
+
+impl VecEnv for CountingSaves {
+    fn spec(&self) -> ucnc_rl::EnvSpec {
+        self.inner.spec()
+    }
+    fn reset(&mut self, seed: u64) {
+        self.inner.reset(seed)
+    }
+    fn step(&mut self, actions: &[f32]) -> Result<(), ucnc_rl::EnvError> {
+        self.inner.step(actions)
+    }
+    fn observations(&self) -> &[f32] {
+        self.inner.observations()
+    }
+    fn conditioning(&self) -> &[f32] {
+        self.inner.conditioning()
+    }
+    fn rewards(&self) -> &[f32] {
+        self.inner.rewards()
+    }
+    fn terminated(&self) -> &[bool] {
+        self.inner.terminated()
+    }
+    fn truncated(&self) -> &[bool] {
+        self.inner.truncated()
+    }
+    fn final_observations(&self) -> &[f32] {
+        self.inner.final_observations()
+    }
+    fn final_conditioning(&self) -> &[f32] {
+        self.inner.final_conditioning()
+    }
+    fn save_state(&self) -> Option<Vec<u8>> {
+        self.saves
+            .fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+        self.inner.save_state()
+    }
+    fn load_state(&mut self, state: &[u8]) -> Result<(), ucnc_rl::EnvError> {
+        self.inner.load_state(state)
+    }
+}
+
+/// Checkpoints are written every `checkpoint_every` updates and once at the end; with 0 only
+/// at the end.
+#[test]
+fn checkpoints_are_written_every_k_updates_and_at_the_end() {
+    for (every, want) in [(3u64, 3usize), (1, 8), (0, 1)] {
+        let dir = tempfile::tempdir().unwrap();
+        let mut env = CountingSaves {
+            inner: PointEnv::new(2),
+            saves: Default::default(),
+        };
+        let (p, v) = nets();
+        let mut t = Trainer::new(cfg(), p, v, env.spec(), 0).unwrap();
+        let opts = TrainOptions {
+            checkpoint_dir: Some(dir.path().to_path_buf()),
+            checkpoint_every: every,
+            ..TrainOptions::default()
+        };
+        // 7 updates of 2 envs x 8 steps
+        t.train(&mut env, 7 * 16, &opts).unwrap();
+        assert_eq!(t.updates(), 7);
+        assert_eq!(env.saves.into_inner(), want, "checkpoint_every = {every}");
+    }
+}
