@@ -259,4 +259,37 @@ mod tests {
         assert_eq!(env.snapshot(), good);
         env.restore(&good).unwrap();
     }
+
+    /// Each reset buffer must have this config's capacity, at least one state, at most
+    /// `capacity` states and its write position inside it; a full buffer is fine.
+    #[test]
+    fn restore_checks_every_reset_buffer() {
+        let mut env = RaceEnv::new(EnvConfig::default()).unwrap();
+        env.reset(1);
+        let good = env.snapshot();
+        let cap = env.config().reset.buffer_size;
+        let s0 = good.buffers[2].items[0];
+        let edit = |f: &dyn Fn(&mut super::StateRing)| {
+            let mut s = good.clone();
+            f(&mut s.buffers[2]);
+            s
+        };
+        let refused = [
+            edit(&|b| b.cap = cap + 1),
+            edit(&|b| b.items.clear()),
+            edit(&|b| b.items = vec![s0; cap + 1]),
+            edit(&|b| b.next = cap),
+        ];
+        for bad in &refused {
+            let e = env.restore(bad).unwrap_err().to_string();
+            assert!(e.contains("reset buffer"), "{e}");
+        }
+        assert_eq!(env.snapshot(), good);
+        let full = edit(&|b| {
+            b.items = vec![s0; cap];
+            b.next = cap - 1;
+        });
+        env.restore(&full).unwrap();
+        assert_eq!(env.snapshot(), full);
+    }
 }
