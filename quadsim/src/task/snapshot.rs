@@ -260,6 +260,22 @@ mod tests {
         env.restore(&good).unwrap();
     }
 
+    /// Read with a self-describing format, a snapshot written before the observation
+    /// history and the thrust adaptation existed gets their defaults: no history, scale 1.
+    #[test]
+    fn a_snapshot_without_the_later_fields_reads_their_defaults() {
+        let mut env = RaceEnv::new(EnvConfig::default()).unwrap();
+        env.reset(1);
+        let snap = env.snapshot();
+        assert_eq!((snap.thrust_scale, snap.history.len()), (1.0, 0));
+        let mut v = serde_json::to_value(&snap).unwrap();
+        let o = v.as_object_mut().unwrap();
+        o.remove("thrust_scale").unwrap();
+        o.remove("history").unwrap();
+        let back: super::RaceEnvSnapshot = serde_json::from_value(v).unwrap();
+        assert_eq!(back, snap);
+    }
+
     /// Each reset buffer must have this config's capacity, at least one state, at most
     /// `capacity` states and its write position inside it; a full buffer is fine.
     #[test]
