@@ -192,3 +192,53 @@ fn checkpoints_are_written_every_k_updates_and_at_the_end() {
         assert_eq!(env.saves.into_inner(), want, "checkpoint_every = {every}");
     }
 }
+
+/// The logged figures of each update against their definitions: counters, the learning rate of
+/// the schedule, the epochs run and the two throughputs (samples over the seconds logged).
+#[test]
+fn update_metrics_follow_their_definitions() {
+    let cfg = PpoConfig {
+        n_epochs: 3,
+        ..cfg()
+    };
+    let mut env = PointEnv::new(2);
+    let (p, v) = nets();
+    let mut t = Trainer::new(cfg.clone(), p, v, env.spec(), 0).unwrap();
+    let dir = tempfile::tempdir().unwrap();
+    let log = dir.path().join("metrics.jsonl");
+    let opts = TrainOptions {
+        metrics_path: Some(log.clone()),
+        ..TrainOptions::default()
+    };
+    let total = 5 * 16;
+    t.train(&mut env, total, &opts).unwrap();
+    let text = std::fs::read_to_string(&log).unwrap();
+    let rows: Vec<ucnc_rl::UpdateMetrics> = text
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect();
+    assert_eq!(rows.len(), 5);
+    let mut episodes = 0;
+    for (k, m) in rows.iter().enumerate() {
+        assert_eq!(m.update, k as u64 + 1);
+        assert_eq!(m.global_step, 16 * (k as u64 + 1));
+        assert_eq!(m.epochs, 3);
+        let lr = cfg.lr_at(16 * k as u64, total);
+        assert!(
+            (m.learning_rate / lr - 1.0).abs() < 1e-12,
+            "{} {lr}",
+            m.learning_rate
+        );
+        let batch = 16.0;
+        assert!((m.env_steps_per_s * m.rollout_s / batch - 1.0).abs() < 1e-9);
+        assert!((m.learner_samples_per_s * m.update_s / (3.0 * batch) - 1.0).abs() < 1e-9);
+        episodes += m.episodes;
+        // PointEnv episodes last at most 20 steps
+        if let Some(len) = m.ep_length_mean {
+            assert!((1.0..=20.0).contains(&len), "{len}");
+        }
+    }
+    // 40 steps per env: at least the 2 x 2 episodes truncated at 20 steps ended
+    assert!(episodes >= 4, "{episodes}");
+    assert!(rows[4].ep_return_mean.is_some());
+}
