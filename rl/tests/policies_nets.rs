@@ -290,3 +290,29 @@ fn bf16_products_take_nearly_the_f32_step() {
         );
     }
 }
+
+/// On the raw-buffer path: every epoch is counted, and the KL early stop cuts the epochs once
+/// the approximate KL passes 1.5 times the target.
+#[test]
+fn flat_path_counts_epochs_and_stops_early_on_kl() {
+    for (target_kl, lr, stops) in [(None, 1e-3, false), (Some(1e-6), 5e-2, true)] {
+        let cfg = PpoConfig {
+            n_epochs: 6,
+            learning_rate: lr,
+            target_kl,
+            ..cfg()
+        };
+        let mut env = PointEnv::new(4);
+        let (p, v) = arch_nets(Architecture::FilmStarC, ForwardBackend::Fused, 3);
+        let mut t = Trainer::new(cfg, p, v, env.spec(), 0).unwrap();
+        assert!(t.uses_flat_path().unwrap());
+        let s = t.train(&mut env, 2 * 64, &TrainOptions::default()).unwrap();
+        let m = s.last.unwrap();
+        if stops {
+            assert!(m.epochs < 6, "epochs {}", m.epochs);
+            assert!(m.approx_kl > 0.0);
+        } else {
+            assert_eq!(m.epochs, 6);
+        }
+    }
+}
