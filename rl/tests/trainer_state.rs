@@ -242,3 +242,105 @@ fn update_metrics_follow_their_definitions() {
     assert!(episodes >= 4, "{episodes}");
     assert!(rows[4].ep_return_mean.is_some());
 }
+
+/// Every step pays 1 and every episode is truncated after `len` steps, whatever the actions.
+struct ConstEnv {
+    n: usize,
+    len: u32,
+    t: Vec<u32>,
+    obs: Vec<f32>,
+    cond: Vec<f32>,
+    rew: Vec<f32>,
+    term: Vec<bool>,
+    trunc: Vec<bool>,
+}
+
+impl ConstEnv {
+    fn new(n: usize, len: u32) -> Self {
+        Self {
+            n,
+            len,
+            t: vec![0; n],
+            obs: vec![0.5; 2 * n],
+            cond: vec![0.0; n],
+            rew: vec![1.0; n],
+            term: vec![false; n],
+            trunc: vec![false; n],
+        }
+    }
+}
+
+impl VecEnv for ConstEnv {
+    fn spec(&self) -> ucnc_rl::EnvSpec {
+        ucnc_rl::EnvSpec {
+            num_envs: self.n,
+            obs_dim: 2,
+            action_dim: 1,
+            cond_dim: 1,
+        }
+    }
+    fn reset(&mut self, _seed: u64) {
+        self.t.iter_mut().for_each(|t| *t = 0);
+    }
+    fn step(&mut self, actions: &[f32]) -> Result<(), ucnc_rl::EnvError> {
+        ucnc_rl::EnvError::check_len("actions", self.n, actions.len())?;
+        for i in 0..self.n {
+            self.t[i] += 1;
+            self.trunc[i] = self.t[i] == self.len;
+            if self.trunc[i] {
+                self.t[i] = 0;
+            }
+        }
+        Ok(())
+    }
+    fn observations(&self) -> &[f32] {
+        &self.obs
+    }
+    fn conditioning(&self) -> &[f32] {
+        &self.cond
+    }
+    fn rewards(&self) -> &[f32] {
+        &self.rew
+    }
+    fn terminated(&self) -> &[bool] {
+        &self.term
+    }
+    fn truncated(&self) -> &[bool] {
+        &self.trunc
+    }
+    fn final_observations(&self) -> &[f32] {
+        &self.obs
+    }
+    fn final_conditioning(&self) -> &[f32] {
+        &self.cond
+    }
+}
+
+/// The episode figures of each update: the count of episodes ended in its rollout and the
+/// mean return and length over the recent episodes, by hand on [`ConstEnv`].
+#[test]
+fn episode_figures_by_hand() {
+    let mut env = ConstEnv::new(3, 5);
+    let (p, v) = nets();
+    let mut t = Trainer::new(cfg(), p, v, env.spec(), 0).unwrap();
+    let dir = tempfile::tempdir().unwrap();
+    let log = dir.path().join("metrics.jsonl");
+    let opts = TrainOptions {
+        metrics_path: Some(log.clone()),
+        ..TrainOptions::default()
+    };
+    // 8 steps per env per update: episodes end at steps 5, 10, 15, ...
+    t.train(&mut env, 2 * 24, &opts).unwrap();
+    let rows: Vec<ucnc_rl::UpdateMetrics> = std::fs::read_to_string(&log)
+        .unwrap()
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect();
+    assert_eq!(rows.len(), 2);
+    // update 1 (steps 1-8): one episode per env; update 2 (steps 9-16): two per env
+    assert_eq!((rows[0].episodes, rows[1].episodes), (3, 6));
+    for m in &rows {
+        assert_eq!(m.ep_return_mean, Some(5.0));
+        assert_eq!(m.ep_length_mean, Some(5.0));
+    }
+}
