@@ -247,6 +247,8 @@ fn update_metrics_follow_their_definitions() {
 struct ConstEnv {
     n: usize,
     len: u32,
+    cond_dim: usize,
+    action_dim: usize,
     t: Vec<u32>,
     obs: Vec<f32>,
     cond: Vec<f32>,
@@ -257,12 +259,18 @@ struct ConstEnv {
 
 impl ConstEnv {
     fn new(n: usize, len: u32) -> Self {
+        Self::with_dims(n, len, 1, 1)
+    }
+
+    fn with_dims(n: usize, len: u32, cond_dim: usize, action_dim: usize) -> Self {
         Self {
             n,
             len,
+            cond_dim,
+            action_dim,
             t: vec![0; n],
             obs: vec![0.5; 2 * n],
-            cond: vec![0.0; n],
+            cond: vec![0.1; n * cond_dim],
             rew: vec![1.0; n],
             term: vec![false; n],
             trunc: vec![false; n],
@@ -275,15 +283,15 @@ impl VecEnv for ConstEnv {
         ucnc_rl::EnvSpec {
             num_envs: self.n,
             obs_dim: 2,
-            action_dim: 1,
-            cond_dim: 1,
+            action_dim: self.action_dim,
+            cond_dim: self.cond_dim,
         }
     }
     fn reset(&mut self, _seed: u64) {
         self.t.iter_mut().for_each(|t| *t = 0);
     }
     fn step(&mut self, actions: &[f32]) -> Result<(), ucnc_rl::EnvError> {
-        ucnc_rl::EnvError::check_len("actions", self.n, actions.len())?;
+        ucnc_rl::EnvError::check_len("actions", self.n * self.action_dim, actions.len())?;
         for i in 0..self.n {
             self.t[i] += 1;
             self.trunc[i] = self.t[i] == self.len;
@@ -343,4 +351,58 @@ fn episode_figures_by_hand() {
         assert_eq!(m.ep_return_mean, Some(5.0));
         assert_eq!(m.ep_length_mean, Some(5.0));
     }
+}
+
+/// Conditioning and actions of two dimensions each, on both learner paths: the rollout's
+/// length checks use the products `envs x dims`, and the logged action std is the mean of
+/// the policy's standard deviations.
+#[test]
+fn two_dimensional_conditioning_and_actions_train_on_both_paths() {
+    use policies::{
+        Architecture, CondRange, ConditioningSpec, ForwardBackend, Policy, PolicyConfig,
+        ValueConfig, ValueNet,
+    };
+    let ranges = vec![CondRange::new(0.0, 1.0), CondRange::new(0.0, 1.0)];
+    let mut env = ConstEnv::with_dims(3, 5, 2, 2);
+    // the candle path (plain MLPs)
+    let p = MlpPolicy::new(2, 2, 2, &[8], Activation::Tanh, 0.3, 1).unwrap();
+    let v = MlpValue::new(2, 2, &[8], Activation::Tanh, 2).unwrap();
+    let mut t = Trainer::new(cfg(), p, v, env.spec(), 0).unwrap();
+    assert!(!t.uses_flat_path().unwrap());
+    let m = t
+        .train(&mut env, 2 * 24, &TrainOptions::default())
+        .unwrap()
+        .last
+        .unwrap();
+    let ls = t.policy().log_std().to_vec1::<f32>().unwrap();
+    let want = ls.iter().map(|l| l.exp() as f64).sum::<f64>() / 2.0;
+    assert!(
+        (m.action_std / want - 1.0).abs() < 1e-6,
+        "{} {want}",
+        m.action_std
+    );
+    // the raw-buffer path (film*-c and the value network)
+    let cond = ConditioningSpec::continuous(ranges.clone());
+    let mut p = Policy::new(
+        &PolicyConfig::new(Architecture::FilmStarC, 2, 2, cond).with_hidden(8),
+        1,
+    )
+    .unwrap();
+    p.set_forward_backend(ForwardBackend::Fused);
+    let mut v = ValueNet::new(&ValueConfig::new(2, ranges).with_hidden(8), 2).unwrap();
+    v.set_forward_backend(ForwardBackend::Fused);
+    let mut t = Trainer::new(cfg(), p, v, env.spec(), 0).unwrap();
+    assert!(t.uses_flat_path().unwrap());
+    let m = t
+        .train(&mut env, 2 * 24, &TrainOptions::default())
+        .unwrap()
+        .last
+        .unwrap();
+    let ls = t.policy().log_std().to_vec1::<f32>().unwrap();
+    let want = ls.iter().map(|l| l.exp() as f64).sum::<f64>() / 2.0;
+    assert!(
+        (m.action_std / want - 1.0).abs() < 1e-6,
+        "{} {want}",
+        m.action_std
+    );
 }
