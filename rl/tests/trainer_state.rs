@@ -249,6 +249,8 @@ struct ConstEnv {
     len: u32,
     cond_dim: usize,
     action_dim: usize,
+    /// Every action stepped with, in order.
+    seen: Vec<f32>,
     t: Vec<u32>,
     obs: Vec<f32>,
     cond: Vec<f32>,
@@ -268,6 +270,7 @@ impl ConstEnv {
             len,
             cond_dim,
             action_dim,
+            seen: Vec::new(),
             t: vec![0; n],
             obs: vec![0.5; 2 * n],
             cond: vec![0.1; n * cond_dim],
@@ -292,6 +295,7 @@ impl VecEnv for ConstEnv {
     }
     fn step(&mut self, actions: &[f32]) -> Result<(), ucnc_rl::EnvError> {
         ucnc_rl::EnvError::check_len("actions", self.n * self.action_dim, actions.len())?;
+        self.seen.extend_from_slice(actions);
         for i in 0..self.n {
             self.t[i] += 1;
             self.trunc[i] = self.t[i] == self.len;
@@ -404,5 +408,29 @@ fn two_dimensional_conditioning_and_actions_train_on_both_paths() {
         (m.action_std / want - 1.0).abs() < 1e-6,
         "{} {want}",
         m.action_std
+    );
+}
+
+/// The rollout samples `mean + std z`: with a near-zero initial mean (output gain 0.01) and
+/// `log_std = 0`, the actions of the first rollout have mean about 0 and standard deviation
+/// about 1 (256 samples: within 0.2 of each).
+#[test]
+fn rollout_actions_are_the_mean_plus_std_times_a_standard_normal() {
+    let mut env = ConstEnv::new(4, 5);
+    let p = MlpPolicy::new(2, 1, 1, &[16], Activation::Tanh, 0.0, 1).unwrap();
+    let v = MlpValue::new(2, 1, &[16], Activation::Tanh, 2).unwrap();
+    let cfg = PpoConfig {
+        n_steps: 64,
+        ..cfg()
+    };
+    let mut t = Trainer::new(cfg, p, v, env.spec(), 0).unwrap();
+    t.train(&mut env, 256, &TrainOptions::default()).unwrap();
+    let a = &env.seen;
+    assert_eq!(a.len(), 256);
+    let mean = a.iter().map(|&x| x as f64).sum::<f64>() / 256.0;
+    let sd = (a.iter().map(|&x| (x as f64 - mean).powi(2)).sum::<f64>() / 255.0).sqrt();
+    assert!(
+        mean.abs() < 0.2 && (sd - 1.0).abs() < 0.2,
+        "mean {mean}, sd {sd}"
     );
 }
