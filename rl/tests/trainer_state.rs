@@ -413,24 +413,35 @@ fn two_dimensional_conditioning_and_actions_train_on_both_paths() {
 
 /// The rollout samples `mean + std z`: with a near-zero initial mean (output gain 0.01) and
 /// `log_std = 0`, the actions of the first rollout have mean about 0 and standard deviation
-/// about 1 (256 samples: within 0.2 of each).
+/// about 1 in every component (256 samples each: within 0.2 of each), for 1 and 2 action
+/// dimensions.
 #[test]
 fn rollout_actions_are_the_mean_plus_std_times_a_standard_normal() {
-    let mut env = ConstEnv::new(4, 5);
-    let p = MlpPolicy::new(2, 1, 1, &[16], Activation::Tanh, 0.0, 1).unwrap();
-    let v = MlpValue::new(2, 1, &[16], Activation::Tanh, 2).unwrap();
-    let cfg = PpoConfig {
-        n_steps: 64,
-        ..cfg()
-    };
-    let mut t = Trainer::new(cfg, p, v, env.spec(), 0).unwrap();
-    t.train(&mut env, 256, &TrainOptions::default()).unwrap();
-    let a = &env.seen;
-    assert_eq!(a.len(), 256);
-    let mean = a.iter().map(|&x| x as f64).sum::<f64>() / 256.0;
-    let sd = (a.iter().map(|&x| (x as f64 - mean).powi(2)).sum::<f64>() / 255.0).sqrt();
-    assert!(
-        mean.abs() < 0.2 && (sd - 1.0).abs() < 0.2,
-        "mean {mean}, sd {sd}"
-    );
+    for ad in [1, 2] {
+        let mut env = ConstEnv::with_dims(4, 5, 1, ad);
+        let p = MlpPolicy::new(2, 1, ad, &[16], Activation::Tanh, 0.0, 1).unwrap();
+        let v = MlpValue::new(2, 1, &[16], Activation::Tanh, 2).unwrap();
+        let cfg = PpoConfig {
+            n_steps: 64,
+            ..cfg()
+        };
+        let mut t = Trainer::new(cfg, p, v, env.spec(), 0).unwrap();
+        t.train(&mut env, 256, &TrainOptions::default()).unwrap();
+        assert_eq!(env.seen.len(), 256 * ad);
+        for j in 0..ad {
+            let a: Vec<f64> = env
+                .seen
+                .iter()
+                .skip(j)
+                .step_by(ad)
+                .map(|&x| x as f64)
+                .collect();
+            let mean = a.iter().sum::<f64>() / 256.0;
+            let sd = (a.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / 255.0).sqrt();
+            assert!(
+                mean.abs() < 0.2 && (sd - 1.0).abs() < 0.2,
+                "dims {ad}, component {j}: mean {mean}, sd {sd}"
+            );
+        }
+    }
 }
