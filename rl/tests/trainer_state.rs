@@ -272,7 +272,8 @@ impl ConstEnv {
             action_dim,
             seen: Vec::new(),
             t: vec![0; n],
-            obs: vec![0.5; 2 * n],
+            // a different observation per env
+            obs: (0..2 * n).map(|k| 0.7 * k as f32 - 1.0).collect(),
             cond: vec![0.1; n * cond_dim],
             rew: vec![1.0; n],
             term: vec![false; n],
@@ -444,4 +445,46 @@ fn rollout_actions_are_the_mean_plus_std_times_a_standard_normal() {
             );
         }
     }
+}
+
+/// Each env's action comes from its own observation: with `log_std = -10` the first step's
+/// actions are the initial policy's means at each env's observation (to 2e-4), and those
+/// differ between the envs.
+#[test]
+fn each_env_acts_on_its_own_observation() {
+    let mut env = ConstEnv::new(4, 5);
+    let mk = || MlpPolicy::new(2, 1, 1, &[16], Activation::Tanh, -10.0, 1).unwrap();
+    let v = MlpValue::new(2, 1, &[16], Activation::Tanh, 2).unwrap();
+    let mut t = Trainer::new(cfg(), mk(), v, env.spec(), 0).unwrap();
+    let start = env.obs.clone();
+    // the update after this first rollout diverges (a std of 5e-5 overflows the ratios) and
+    // `train` refuses it; the rollout's actions are what is checked
+    assert!(t.train(&mut env, 32, &TrainOptions::default()).is_err());
+    let p0 = mk();
+    let means_at = |c: f32| -> Vec<f32> {
+        (0..4)
+            .map(|i| {
+                let o = Tensor::from_slice(&start[2 * i..2 * i + 2], (1, 2), &Device::Cpu).unwrap();
+                let cc = Tensor::from_slice(&[c], (1, 1), &Device::Cpu).unwrap();
+                p0.mean(&o, &cc)
+                    .unwrap()
+                    .flatten_all()
+                    .unwrap()
+                    .to_vec1::<f32>()
+                    .unwrap()[0]
+            })
+            .collect()
+    };
+    let want = means_at(0.1);
+    for i in 0..4 {
+        assert!(
+            (env.seen[i] - want[i]).abs() < 2e-4,
+            "env {i}: {} vs {}",
+            env.seen[i],
+            want[i]
+        );
+    }
+    let spread = want.iter().cloned().fold(f32::MIN, f32::max)
+        - want.iter().cloned().fold(f32::MAX, f32::min);
+    assert!(spread > 2e-3, "{want:?}");
 }
