@@ -937,11 +937,13 @@ fn reset_reseeds_as_stream_zero_and_seeds_differ() {
 /// always for equal ones.
 #[test]
 fn the_second_random_stream_is_independent_of_the_first() {
-    let mut cfg = EnvConfig::default();
-    cfg.randomization = Randomization {
-        probability: 0.5,
-        mass: [0.9, 1.1],
-        ..Randomization::default()
+    let cfg = EnvConfig {
+        randomization: Randomization {
+            probability: 0.5,
+            mass: [0.9, 1.1],
+            ..Randomization::default()
+        },
+        ..EnvConfig::default()
     };
     let mid = 0.5 * (cfg.conditioning.twr_range[0] + cfg.conditioning.twr_range[1]);
     let mut env = RaceEnv::new(cfg).unwrap();

@@ -476,13 +476,8 @@ fn each_env_acts_on_its_own_observation() {
             .collect()
     };
     let want = means_at(0.1);
-    for i in 0..4 {
-        assert!(
-            (env.seen[i] - want[i]).abs() < 2e-4,
-            "env {i}: {} vs {}",
-            env.seen[i],
-            want[i]
-        );
+    for (i, (a, w)) in env.seen.iter().zip(&want).enumerate() {
+        assert!((a - w).abs() < 2e-4, "env {i}: {a} vs {w}");
     }
     let spread = want.iter().cloned().fold(f32::MIN, f32::max)
         - want.iter().cloned().fold(f32::MAX, f32::min);
