@@ -452,34 +452,35 @@ fn rollout_actions_are_the_mean_plus_std_times_a_standard_normal() {
 /// differ between the envs.
 #[test]
 fn each_env_acts_on_its_own_observation() {
-    let mut env = ConstEnv::new(4, 5);
-    let mk = || MlpPolicy::new(2, 1, 1, &[16], Activation::Tanh, -10.0, 1).unwrap();
-    let v = MlpValue::new(2, 1, &[16], Activation::Tanh, 2).unwrap();
-    let mut t = Trainer::new(cfg(), mk(), v, env.spec(), 0).unwrap();
-    let start = env.obs.clone();
-    // the update after this first rollout diverges (a std of 5e-5 overflows the ratios) and
-    // `train` refuses it; the rollout's actions are what is checked
-    assert!(t.train(&mut env, 32, &TrainOptions::default()).is_err());
-    let p0 = mk();
-    let means_at = |c: f32| -> Vec<f32> {
-        (0..4)
-            .map(|i| {
+    for ad in [1, 2] {
+        let mut env = ConstEnv::with_dims(4, 5, 1, ad);
+        let mk = || MlpPolicy::new(2, 1, ad, &[16], Activation::Tanh, -10.0, 1).unwrap();
+        let v = MlpValue::new(2, 1, &[16], Activation::Tanh, 2).unwrap();
+        let mut t = Trainer::new(cfg(), mk(), v, env.spec(), 0).unwrap();
+        let start = env.obs.clone();
+        // the update after this first rollout diverges (a std of 5e-5 overflows the ratios)
+        // and `train` refuses it; the rollout's actions are what is checked
+        assert!(t.train(&mut env, 32, &TrainOptions::default()).is_err());
+        let p0 = mk();
+        // the initial policy's means at each env's observation (conditioning 0.1), env-major
+        let want: Vec<f32> = (0..4)
+            .flat_map(|i| {
                 let o = Tensor::from_slice(&start[2 * i..2 * i + 2], (1, 2), &Device::Cpu).unwrap();
-                let cc = Tensor::from_slice(&[c], (1, 1), &Device::Cpu).unwrap();
-                p0.mean(&o, &cc)
+                let c = Tensor::from_slice(&[0.1f32], (1, 1), &Device::Cpu).unwrap();
+                p0.mean(&o, &c)
                     .unwrap()
                     .flatten_all()
                     .unwrap()
                     .to_vec1::<f32>()
-                    .unwrap()[0]
+                    .unwrap()
             })
-            .collect()
-    };
-    let want = means_at(0.1);
-    for (i, (a, w)) in env.seen.iter().zip(&want).enumerate() {
-        assert!((a - w).abs() < 2e-4, "env {i}: {a} vs {w}");
+            .collect();
+        assert_eq!(want.len(), 4 * ad);
+        for (k, (a, w)) in env.seen.iter().zip(&want).enumerate() {
+            assert!((a - w).abs() < 2e-4, "dims {ad}, entry {k}: {a} vs {w}");
+        }
+        let spread = want.iter().cloned().fold(f32::MIN, f32::max)
+            - want.iter().cloned().fold(f32::MAX, f32::min);
+        assert!(spread > 2e-3, "{want:?}");
     }
-    let spread = want.iter().cloned().fold(f32::MIN, f32::max)
-        - want.iter().cloned().fold(f32::MAX, f32::min);
-    assert!(spread > 2e-3, "{want:?}");
 }
