@@ -223,6 +223,8 @@ fn update_metrics_follow_their_definitions() {
         assert_eq!(m.update, k as u64 + 1);
         assert_eq!(m.global_step, 16 * (k as u64 + 1));
         assert_eq!(m.epochs, 3);
+        let ev = m.explained_variance.expect("returns vary on PointEnv");
+        assert!(ev <= 1.0 && ev.is_finite(), "{ev}");
         let lr = cfg.lr_at(16 * k as u64, total);
         assert!(
             (m.learning_rate / lr - 1.0).abs() < 1e-12,
