@@ -253,6 +253,9 @@ struct ConstEnv {
     action_dim: usize,
     /// Every action stepped with, in order.
     seen: Vec<f32>,
+    /// Steps after which every step pays 2 instead of 1 (`u32::MAX`: never).
+    switch_after: u32,
+    steps: u32,
     t: Vec<u32>,
     obs: Vec<f32>,
     cond: Vec<f32>,
@@ -273,6 +276,8 @@ impl ConstEnv {
             cond_dim,
             action_dim,
             seen: Vec::new(),
+            switch_after: u32::MAX,
+            steps: 0,
             t: vec![0; n],
             // a different observation per env
             obs: (0..2 * n).map(|k| 0.7 * k as f32 - 1.0).collect(),
@@ -299,6 +304,13 @@ impl VecEnv for ConstEnv {
     fn step(&mut self, actions: &[f32]) -> Result<(), ucnc_rl::EnvError> {
         ucnc_rl::EnvError::check_len("actions", self.n * self.action_dim, actions.len())?;
         self.seen.extend_from_slice(actions);
+        self.steps += 1;
+        let r = if self.steps > self.switch_after {
+            2.0
+        } else {
+            1.0
+        };
+        self.rew.iter_mut().for_each(|x| *x = r);
         for i in 0..self.n {
             self.t[i] += 1;
             self.trunc[i] = self.t[i] == self.len;
@@ -485,4 +497,22 @@ fn each_env_acts_on_its_own_observation() {
             - want.iter().cloned().fold(f32::MAX, f32::min);
         assert!(spread > 2e-3, "{want:?}");
     }
+}
+
+/// The logged mean return is over the recent episodes, not the last one: with the reward
+/// switched from 1 to 2 per step after 8 steps, the episodes of 5 steps that end by step 16
+/// return 5, 7 (3 x 1 + 2 x 2) and 10, three envs each: mean 22/3.
+#[test]
+fn the_mean_return_is_over_the_recent_episodes() {
+    let mut env = ConstEnv::new(3, 5);
+    env.switch_after = 8;
+    let (p, v) = nets();
+    let mut t = Trainer::new(cfg(), p, v, env.spec(), 0).unwrap();
+    let s = t.train(&mut env, 2 * 24, &TrainOptions::default()).unwrap();
+    let m = s.last.unwrap();
+    assert!(
+        (m.ep_return_mean.unwrap() - 22.0 / 3.0).abs() < 1e-9,
+        "{:?}",
+        m.ep_return_mean
+    );
 }
