@@ -128,9 +128,11 @@ const FLAT_ARCHS: [Architecture; 6] = [
     Architecture::FilmStarD,
 ];
 
-/// The raw-buffer update trains the same function as candle's autograd: one update (4
-/// minibatch steps) from the same seed leaves every weight of both networks equal within
-/// float-rounding noise, for every architecture the flat path covers.
+/// The raw-buffer update trains the same function as candle's autograd: two updates (8
+/// minibatch steps; the second rollout passes the 20-step truncation of every env, so the
+/// batched bootstrap of truncated episodes is compared with candle's per-step one) from the
+/// same seed leave every weight of both networks equal within float-rounding noise, for
+/// every architecture the flat path covers.
 #[test]
 fn flat_path_matches_candle_autograd_for_every_architecture() {
     for arch in FLAT_ARCHS {
@@ -143,7 +145,7 @@ fn flat_path_matches_candle_autograd_for_every_architecture() {
                 backend == ForwardBackend::Fused,
                 "{arch}"
             );
-            t.train(&mut env, 64, &TrainOptions::default()).unwrap();
+            t.train(&mut env, 128, &TrainOptions::default()).unwrap();
             let (p, v) = t.into_parts();
             weights(&p, &v)
         };
