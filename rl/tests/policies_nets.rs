@@ -145,11 +145,35 @@ fn flat_path_matches_candle_autograd_for_every_architecture() {
                 backend == ForwardBackend::Fused,
                 "{arch}"
             );
-            t.train(&mut env, 128, &TrainOptions::default()).unwrap();
+            let m = t
+                .train(&mut env, 128, &TrainOptions::default())
+                .unwrap()
+                .last
+                .unwrap();
             let (p, v) = t.into_parts();
-            weights(&p, &v)
+            (weights(&p, &v), m)
         };
-        let (flat, candle) = (run(ForwardBackend::Fused), run(ForwardBackend::Candle));
+        let ((flat, mf), (candle, mc)) = (run(ForwardBackend::Fused), run(ForwardBackend::Candle));
+        // the logged figures of the last update agree too
+        let figures = |m: &ucnc_rl::UpdateMetrics| {
+            [
+                m.policy_loss,
+                m.value_loss,
+                m.entropy,
+                m.approx_kl,
+                m.clip_fraction,
+                m.grad_norm,
+                m.action_std,
+                m.explained_variance.unwrap(),
+            ]
+        };
+        for (k, (a, b)) in figures(&mf).iter().zip(figures(&mc)).enumerate() {
+            assert!(
+                (a - b).abs() <= 1e-3 * (1e-3 + b.abs()),
+                "{arch}: figure {k}: flat {a} vs candle {b}"
+            );
+        }
+        assert_eq!(mf.epochs, mc.epochs);
         let (p0, v0) = arch_nets(arch, ForwardBackend::Candle, 3);
         let init = weights(&p0, &v0);
         let mut moved = 0;
