@@ -321,7 +321,11 @@ fn bf16_products_take_nearly_the_f32_step() {
 /// the approximate KL passes 1.5 times the target.
 #[test]
 fn flat_path_counts_epochs_and_stops_early_on_kl() {
-    for (target_kl, lr, stops) in [(None, 1e-3, false), (Some(1e-6), 5e-2, true)] {
+    for (target_kl, lr, stops) in [
+        (None, 1e-3, false),
+        (Some(10.0), 1e-3, false),
+        (Some(1e-6), 5e-2, true),
+    ] {
         let cfg = PpoConfig {
             n_epochs: 6,
             learning_rate: lr,

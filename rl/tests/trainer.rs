@@ -26,12 +26,25 @@ fn kl_early_stop_cuts_epochs() {
     };
     let mut env = PointEnv::new(4);
     let (p, v) = nets();
-    let mut t = Trainer::new(cfg, p, v, env.spec(), 0).unwrap();
+    let mut t = Trainer::new(cfg.clone(), p, v, env.spec(), 0).unwrap();
     let s = t
         .train(&mut env, 3 * 128, &TrainOptions::default())
         .unwrap();
     let m = s.last.unwrap();
     assert!(m.epochs < 20, "epochs {}", m.epochs);
+    // a target far above any KL reached: every epoch runs
+    let cfg = PpoConfig {
+        target_kl: Some(10.0),
+        ..cfg
+    };
+    let (p, v) = nets();
+    let mut t = Trainer::new(cfg, p, v, env.spec(), 0).unwrap();
+    let m = t
+        .train(&mut env, 3 * 128, &TrainOptions::default())
+        .unwrap()
+        .last
+        .unwrap();
+    assert_eq!(m.epochs, 20);
 }
 
 #[test]
