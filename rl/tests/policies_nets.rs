@@ -139,7 +139,12 @@ fn flat_path_matches_candle_autograd_for_every_architecture() {
         let run = |backend| {
             let (p, v) = arch_nets(arch, backend, 3);
             let mut env = PointEnv::new(4);
-            let mut t = Trainer::new(cfg(), p, v, env.spec(), 5).unwrap();
+            // with an entropy bonus, so that its gradient is compared too
+            let c = PpoConfig {
+                ent_coef: 0.01,
+                ..cfg()
+            };
+            let mut t = Trainer::new(c, p, v, env.spec(), 5).unwrap();
             assert_eq!(
                 t.uses_flat_path().unwrap(),
                 backend == ForwardBackend::Fused,
