@@ -516,3 +516,134 @@ fn the_mean_return_is_over_the_recent_episodes() {
         m.ep_return_mean
     );
 }
+
+fn policy_weights<P: ConditionedPolicy>(p: &P) -> Vec<f32> {
+    p.named_vars()
+        .into_iter()
+        .flat_map(|(_, v)| {
+            v.as_tensor()
+                .flatten_all()
+                .unwrap()
+                .to_vec1::<f32>()
+                .unwrap()
+        })
+        .collect()
+}
+
+/// `policy_warmup_updates = 2`: the first two updates train the value network only; the third
+/// moves the policy. On both learner paths.
+#[test]
+fn policy_warmup_freezes_the_policy_for_its_updates_only() {
+    use policies::{
+        Architecture, CondRange, ConditioningSpec, ForwardBackend, Policy, PolicyConfig,
+        ValueConfig, ValueFunction, ValueNet,
+    };
+    let cfg = PpoConfig {
+        policy_warmup_updates: 2,
+        ..cfg()
+    };
+    fn check<P: ConditionedPolicy, V: ValueFunction>(cfg: &PpoConfig, p: P, v: V, flat: bool) {
+        let mut env = PointEnv::new(2);
+        let mut t = Trainer::new(cfg.clone(), p, v, env.spec(), 0).unwrap();
+        assert_eq!(t.uses_flat_path().unwrap(), flat);
+        let w0 = policy_weights(t.policy());
+        let v0: Vec<f32> = t
+            .value()
+            .named_vars()
+            .into_iter()
+            .flat_map(|(_, v)| {
+                v.as_tensor()
+                    .flatten_all()
+                    .unwrap()
+                    .to_vec1::<f32>()
+                    .unwrap()
+            })
+            .collect();
+        t.train(&mut env, 2 * 16, &TrainOptions::default()).unwrap();
+        assert_eq!(
+            policy_weights(t.policy()),
+            w0,
+            "flat {flat}: frozen for 2 updates"
+        );
+        let v2: Vec<f32> = t
+            .value()
+            .named_vars()
+            .into_iter()
+            .flat_map(|(_, v)| {
+                v.as_tensor()
+                    .flatten_all()
+                    .unwrap()
+                    .to_vec1::<f32>()
+                    .unwrap()
+            })
+            .collect();
+        assert_ne!(v2, v0, "flat {flat}: the value network trains meanwhile");
+        t.train(&mut env, 3 * 16, &TrainOptions::default()).unwrap();
+        assert_ne!(
+            policy_weights(t.policy()),
+            w0,
+            "flat {flat}: the third update moves it"
+        );
+    }
+    let (p, v) = nets();
+    check(&cfg, p, v, false);
+    let ranges = vec![CondRange::new(0.0, 1.0)];
+    let mut p = Policy::new(
+        &PolicyConfig::new(
+            Architecture::FilmStarC,
+            2,
+            1,
+            ConditioningSpec::continuous(ranges.clone()),
+        )
+        .with_hidden(8),
+        1,
+    )
+    .unwrap();
+    p.set_forward_backend(ForwardBackend::Fused);
+    let mut v = ValueNet::new(&ValueConfig::new(2, ranges).with_hidden(8), 2).unwrap();
+    v.set_forward_backend(ForwardBackend::Fused);
+    check(&cfg, p, v, true);
+}
+
+/// The run description set before training comes back after a resume, and the trainer
+/// knows the checkpoint it wrote and the one it was resumed from.
+#[test]
+fn run_config_and_checkpoint_path_survive_a_resume() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut env = PointEnv::new(2);
+    let (p, v) = nets();
+    let mut t = Trainer::new(cfg(), p, v, env.spec(), 0).unwrap();
+    assert_eq!(t.checkpoint_path(), None);
+    t.set_run_config("lr = 3\n");
+    let opts = TrainOptions {
+        checkpoint_dir: Some(dir.path().to_path_buf()),
+        ..TrainOptions::default()
+    };
+    t.train(&mut env, 16, &opts).unwrap();
+    let ckpt = dir.path().join(ucnc_rl::CHECKPOINT_FILE);
+    assert_eq!(t.checkpoint_path(), Some(ckpt.as_path()));
+    let (p, v) = nets();
+    let r = Trainer::resume(&ckpt, p, v, env.spec()).unwrap();
+    assert_eq!(r.resumed_run_config(), Some("lr = 3\n"));
+    assert_eq!(r.checkpoint_path(), Some(ckpt.as_path()));
+}
+
+/// A non-finite parameter is reported by `check_finite_state`, naming the parameter.
+#[test]
+fn check_finite_state_names_a_non_finite_parameter() {
+    let env = PointEnv::new(2);
+    let (p, v) = nets();
+    let t = Trainer::new(cfg(), p, v, env.spec(), 0).unwrap();
+    t.check_finite_state().unwrap();
+    let (p, v) = nets();
+    p.log_std
+        .set(&Tensor::from_slice(&[f32::NAN], 1, &Device::Cpu).unwrap())
+        .unwrap();
+    match Trainer::new(cfg(), p, v, env.spec(), 0) {
+        Ok(t) => {
+            let e = t.check_finite_state().unwrap_err().to_string();
+            assert!(e.contains("NaN"), "{e}");
+        }
+        Err(e) => assert!(e.to_string().contains("NaN"), "{e}"),
+    }
+}
