@@ -223,6 +223,14 @@ fn update_metrics_follow_their_definitions() {
         assert_eq!(m.update, k as u64 + 1);
         assert_eq!(m.global_step, 16 * (k as u64 + 1));
         assert_eq!(m.epochs, 3);
+        // the per-minibatch sums averaged: losses and norms of a learning update are not 0,
+        // the k3 KL estimate is not negative, the clip fraction a fraction
+        assert!(m.value_loss > 0.0 && m.grad_norm > 0.0, "{m:?}");
+        assert!(m.policy_loss != 0.0 && m.policy_loss.is_finite(), "{m:?}");
+        assert!(
+            m.approx_kl >= 0.0 && (0.0..=1.0).contains(&m.clip_fraction),
+            "{m:?}"
+        );
         let ev = m.explained_variance.expect("returns vary on PointEnv");
         assert!(ev <= 1.0 && ev.is_finite(), "{ev}");
         let lr = cfg.lr_at(16 * k as u64, total);
