@@ -655,3 +655,40 @@ fn check_finite_state_names_a_non_finite_parameter() {
         Err(e) => assert!(e.to_string().contains("NaN"), "{e}"),
     }
 }
+
+/// The logged value loss is the mean over minibatches and epochs: with a learning rate of
+/// 1e-12 the networks do not move, so every minibatch of equal size scores the same
+/// function, and the mean over 4 minibatches x 3 epochs equals the one-minibatch,
+/// one-epoch figure (the full batch's loss); the KL and the clip fraction are 0.
+#[test]
+fn logged_losses_are_means_over_minibatches_and_epochs() {
+    let run = |num_minibatches: usize, n_epochs: usize| {
+        let cfg = PpoConfig {
+            n_steps: 16,
+            num_minibatches,
+            n_epochs,
+            learning_rate: 1e-12,
+            ..cfg()
+        };
+        let mut env = PointEnv::new(2);
+        let (p, v) = nets();
+        let mut t = Trainer::new(cfg, p, v, env.spec(), 0).unwrap();
+        t.train(&mut env, 32, &TrainOptions::default())
+            .unwrap()
+            .last
+            .unwrap()
+    };
+    let (one, many) = (run(1, 1), run(4, 3));
+    assert_eq!((one.epochs, many.epochs), (1, 3));
+    assert!(one.value_loss > 0.0);
+    assert!(
+        (many.value_loss / one.value_loss - 1.0).abs() < 1e-5,
+        "{} vs {}",
+        many.value_loss,
+        one.value_loss
+    );
+    for m in [&one, &many] {
+        assert!(m.approx_kl.abs() < 1e-9 && m.clip_fraction == 0.0, "{m:?}");
+        assert!(m.policy_loss.abs() < 1e-5, "{m:?}");
+    }
+}
