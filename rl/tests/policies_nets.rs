@@ -179,6 +179,8 @@ fn flat_path_matches_candle_autograd_for_every_architecture() {
             );
         }
         assert_eq!(mf.epochs, mc.epochs);
+        assert_eq!(mf.learning_rate, mc.learning_rate);
+        assert!(mf.learning_rate > 0.0);
         let (p0, v0) = arch_nets(arch, ForwardBackend::Candle, 3);
         let init = weights(&p0, &v0);
         let mut moved = 0;
