@@ -1120,6 +1120,9 @@ mod tests {
         assert_eq!(explained_variance(&y, &y), Some(1.0));
         // Predicting the mean explains nothing.
         assert_eq!(explained_variance(&[2.0, 2.0, 2.0], &y), Some(0.0));
+        // Var(y) = 8, Var(y - pred) = 2 (neither sum of squares a multiple of n = 3)
+        let ev = explained_variance(&[0.0, 0.0, 3.0], &[0.0, 0.0, 6.0]).unwrap();
+        assert!((ev - 0.75).abs() < 1e-12, "{ev}");
         assert_eq!(explained_variance(&[0.0, 0.0], &[5.0, 5.0]), None);
         assert_eq!(explained_variance(&[], &[]), None);
     }

@@ -692,3 +692,18 @@ fn logged_losses_are_means_over_minibatches_and_epochs() {
         assert!(m.policy_loss.abs() < 1e-5, "{m:?}");
     }
 }
+
+/// An env whose observation buffer has the wrong length is refused with a shape error
+/// rather than read out of bounds or silently.
+#[test]
+fn an_env_returning_the_wrong_number_of_observations_is_refused() {
+    let mut env = ConstEnv::new(2, 5);
+    env.obs.pop();
+    let (p, v) = nets();
+    let mut t = Trainer::new(cfg(), p, v, env.spec(), 0).unwrap();
+    let e = t
+        .train(&mut env, 16, &TrainOptions::default())
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("observations"), "{e}");
+}
