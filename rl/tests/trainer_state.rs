@@ -525,9 +525,9 @@ fn the_mean_return_is_over_the_recent_episodes() {
     );
 }
 
-fn policy_weights<P: ConditionedPolicy>(p: &P) -> Vec<f32> {
-    p.named_vars()
-        .into_iter()
+/// Every parameter of `vars`, flattened in order.
+fn flat_weights(vars: Vec<(String, candle_core::Var)>) -> Vec<f32> {
+    vars.into_iter()
         .flat_map(|(_, v)| {
             v.as_tensor()
                 .flatten_all()
@@ -536,6 +536,10 @@ fn policy_weights<P: ConditionedPolicy>(p: &P) -> Vec<f32> {
                 .unwrap()
         })
         .collect()
+}
+
+fn policy_weights<P: ConditionedPolicy>(p: &P) -> Vec<f32> {
+    flat_weights(p.named_vars())
 }
 
 /// `policy_warmup_updates = 2`: the first two updates train the value network only; the third
@@ -555,36 +559,14 @@ fn policy_warmup_freezes_the_policy_for_its_updates_only() {
         let mut t = Trainer::new(cfg.clone(), p, v, env.spec(), 0).unwrap();
         assert_eq!(t.uses_flat_path().unwrap(), flat);
         let w0 = policy_weights(t.policy());
-        let v0: Vec<f32> = t
-            .value()
-            .named_vars()
-            .into_iter()
-            .flat_map(|(_, v)| {
-                v.as_tensor()
-                    .flatten_all()
-                    .unwrap()
-                    .to_vec1::<f32>()
-                    .unwrap()
-            })
-            .collect();
+        let v0 = flat_weights(t.value().named_vars());
         t.train(&mut env, 2 * 16, &TrainOptions::default()).unwrap();
         assert_eq!(
             policy_weights(t.policy()),
             w0,
             "flat {flat}: frozen for 2 updates"
         );
-        let v2: Vec<f32> = t
-            .value()
-            .named_vars()
-            .into_iter()
-            .flat_map(|(_, v)| {
-                v.as_tensor()
-                    .flatten_all()
-                    .unwrap()
-                    .to_vec1::<f32>()
-                    .unwrap()
-            })
-            .collect();
+        let v2 = flat_weights(t.value().named_vars());
         assert_ne!(v2, v0, "flat {flat}: the value network trains meanwhile");
         t.train(&mut env, 3 * 16, &TrainOptions::default()).unwrap();
         assert_ne!(
