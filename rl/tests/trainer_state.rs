@@ -380,6 +380,30 @@ fn episode_figures_by_hand() {
     }
 }
 
+/// Trains two updates on `env` (on the flat path or not, as `flat` says) and checks that the
+/// logged action std is the mean of the policy's two standard deviations.
+fn train_and_check_action_std<P: ConditionedPolicy, V: policies::ValueFunction>(
+    env: &mut ConstEnv,
+    p: P,
+    v: V,
+    flat: bool,
+) {
+    let mut t = Trainer::new(cfg(), p, v, env.spec(), 0).unwrap();
+    assert_eq!(t.uses_flat_path().unwrap(), flat);
+    let m = t
+        .train(env, 2 * 24, &TrainOptions::default())
+        .unwrap()
+        .last
+        .unwrap();
+    let ls = t.policy().log_std().to_vec1::<f32>().unwrap();
+    let want = ls.iter().map(|l| l.exp() as f64).sum::<f64>() / 2.0;
+    assert!(
+        (m.action_std / want - 1.0).abs() < 1e-6,
+        "flat {flat}: {} {want}",
+        m.action_std
+    );
+}
+
 /// Conditioning and actions of two dimensions each, on both learner paths: the rollout's
 /// length checks use the products `envs x dims`, and the logged action std is the mean of
 /// the policy's standard deviations.
@@ -394,20 +418,7 @@ fn two_dimensional_conditioning_and_actions_train_on_both_paths() {
     // the candle path (plain MLPs)
     let p = MlpPolicy::new(2, 2, 2, &[8], Activation::Tanh, 0.3, 1).unwrap();
     let v = MlpValue::new(2, 2, &[8], Activation::Tanh, 2).unwrap();
-    let mut t = Trainer::new(cfg(), p, v, env.spec(), 0).unwrap();
-    assert!(!t.uses_flat_path().unwrap());
-    let m = t
-        .train(&mut env, 2 * 24, &TrainOptions::default())
-        .unwrap()
-        .last
-        .unwrap();
-    let ls = t.policy().log_std().to_vec1::<f32>().unwrap();
-    let want = ls.iter().map(|l| l.exp() as f64).sum::<f64>() / 2.0;
-    assert!(
-        (m.action_std / want - 1.0).abs() < 1e-6,
-        "{} {want}",
-        m.action_std
-    );
+    train_and_check_action_std(&mut env, p, v, false);
     // the raw-buffer path (film*-c and the value network)
     let cond = ConditioningSpec::continuous(ranges.clone());
     let mut p = Policy::new(
@@ -418,20 +429,7 @@ fn two_dimensional_conditioning_and_actions_train_on_both_paths() {
     p.set_forward_backend(ForwardBackend::Fused);
     let mut v = ValueNet::new(&ValueConfig::new(2, ranges).with_hidden(8), 2).unwrap();
     v.set_forward_backend(ForwardBackend::Fused);
-    let mut t = Trainer::new(cfg(), p, v, env.spec(), 0).unwrap();
-    assert!(t.uses_flat_path().unwrap());
-    let m = t
-        .train(&mut env, 2 * 24, &TrainOptions::default())
-        .unwrap()
-        .last
-        .unwrap();
-    let ls = t.policy().log_std().to_vec1::<f32>().unwrap();
-    let want = ls.iter().map(|l| l.exp() as f64).sum::<f64>() / 2.0;
-    assert!(
-        (m.action_std / want - 1.0).abs() < 1e-6,
-        "{} {want}",
-        m.action_std
-    );
+    train_and_check_action_std(&mut env, p, v, true);
 }
 
 /// The rollout samples `mean + std z`: with a near-zero initial mean (output gain 0.01) and
