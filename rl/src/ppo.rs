@@ -538,7 +538,7 @@ impl<P: ConditionedPolicy, V: ValueFunction> Trainer<P, V> {
             buf.truncated.extend_from_slice(trunc);
             // Bootstrap values of truncated episodes from their final observations.
             let mut fv = vec![0.0f32; n];
-            let rows: Vec<usize> = (0..n).filter(|&i| trunc[i] && !term[i]).collect();
+            let rows = bootstrapped_rows(trunc, term);
             if !rows.is_empty() {
                 let fo = env.final_observations();
                 let fc = env.final_conditioning();
@@ -1036,6 +1036,14 @@ fn flat_forward(
     out.extend_from_slice(y);
 }
 
+/// The envs whose episode was cut short by a time limit rather than ended by a terminal state:
+/// their return is bootstrapped from the value of their final observation.
+fn bootstrapped_rows(truncated: &[bool], terminated: &[bool]) -> Vec<usize> {
+    (0..truncated.len())
+        .filter(|&i| truncated[i] && !terminated[i])
+        .collect()
+}
+
 /// Errors with [`RlError::Diverged`] if a loss or the gradient norm of `m` is not finite.
 fn check_finite_metrics(m: &UpdateMetrics) -> Result<()> {
     for (what, x) in [
@@ -1125,6 +1133,73 @@ mod tests {
         assert!((ev - 0.75).abs() < 1e-12, "{ev}");
         assert_eq!(explained_variance(&[0.0, 0.0], &[5.0, 5.0]), None);
         assert_eq!(explained_variance(&[], &[]), None);
+    }
+
+    #[test]
+    fn only_truncated_unterminated_rows_are_bootstrapped() {
+        let trunc = [true, true, false, false, true];
+        let term = [false, true, true, false, false];
+        assert_eq!(bootstrapped_rows(&trunc, &term), vec![0, 4]);
+        assert!(bootstrapped_rows(&[], &[]).is_empty());
+    }
+
+    fn rollout_with_advantages(adv: &[f32]) -> Rollout {
+        let n = adv.len();
+        Rollout {
+            actions: (0..2 * n).map(|k| k as f32).collect(),
+            logp: (0..n).map(|k| -(k as f32)).collect(),
+            advantages: adv.to_vec(),
+            returns: (0..n).map(|k| 10.0 + k as f32).collect(),
+            values: (0..n).map(|k| 20.0 + k as f32).collect(),
+            ..Rollout::default()
+        }
+    }
+
+    #[test]
+    fn minibatch_gather_copies_rows_and_normalizes_only_when_asked() {
+        let buf = rollout_with_advantages(&[1.0, 2.0, 3.0, 6.0]);
+        let mut t = MinibatchTargets::default();
+        // Rows 3 and 1, two action dimensions, no normalization.
+        t.gather(&buf, &[3, 1], 2, false);
+        assert_eq!(t.actions, vec![6.0, 7.0, 2.0, 3.0]);
+        assert_eq!(t.old_logp, vec![-3.0, -1.0]);
+        assert_eq!(t.advantages, vec![6.0, 2.0]);
+        assert_eq!(t.returns, vec![13.0, 11.0]);
+        assert_eq!(t.old_values, vec![23.0, 21.0]);
+        // Normalized: (6 - 4) / 2 = 1 and (2 - 4) / 2 = -1 (std 2, plus 1e-8).
+        t.gather(&buf, &[3, 1], 2, true);
+        assert!((t.advantages[0] - 1.0).abs() < 1e-6 && (t.advantages[1] + 1.0).abs() < 1e-6);
+        // A single row is left as it is (normalizing it would give 0).
+        t.gather(&buf, &[2], 2, true);
+        assert_eq!(t.advantages, vec![3.0]);
+        assert_eq!(t.actions, vec![4.0, 5.0]);
+    }
+
+    #[test]
+    fn logged_figures_are_the_means_over_minibatches() {
+        let mut sums = MinibatchSums::default();
+        let mut m = UpdateMetrics {
+            policy_loss: 7.0,
+            ..UpdateMetrics::default()
+        };
+        // None ran: nothing written.
+        sums.write_means(&mut m);
+        assert_eq!(m.policy_loss, 7.0);
+        let terms = |a: f64| PpoTerms {
+            policy_loss: a,
+            value_loss: 10.0 * a,
+            approx_kl: 0.01 * a,
+            clip_fraction: 0.1 * a,
+        };
+        sums.add(&terms(1.0), 3.0);
+        sums.add(&terms(2.0), 5.0);
+        sums.add(&terms(6.0), 10.0);
+        sums.write_means(&mut m);
+        assert!((m.policy_loss - 3.0).abs() < 1e-12, "{}", m.policy_loss);
+        assert!((m.value_loss - 30.0).abs() < 1e-12, "{}", m.value_loss);
+        assert!((m.approx_kl - 0.03).abs() < 1e-12, "{}", m.approx_kl);
+        assert!((m.clip_fraction - 0.3).abs() < 1e-12, "{}", m.clip_fraction);
+        assert!((m.grad_norm - 6.0).abs() < 1e-12, "{}", m.grad_norm);
     }
 
     #[test]
