@@ -883,9 +883,15 @@ mod tests {
             matmul: Matmul::F32,
         };
         let mut ws = Workspace::default();
-        net.forward_modulated(&x, batch, gb_opt, &mut ws);
         let mut g = MlpGrads::default();
-        net.backward_modulated(&x, batch, gb_opt, &r, &mut ws, &mut g);
+        if modulated {
+            net.forward_modulated(&x, batch, gb_opt, &mut ws);
+            net.backward_modulated(&x, batch, gb_opt, &r, &mut ws, &mut g);
+        } else {
+            // The unmodulated entry points.
+            net.forward(&x, batch, &mut ws);
+            net.backward(&x, batch, &r, &mut ws, &mut g);
+        }
 
         let dev = Device::Cpu;
         let wv: Vec<Var> = (0..3)
