@@ -955,6 +955,9 @@ mod tests {
         for modulated in [false, true] {
             check_against_candle([5, 7, 6, 1], 2 * CHUNK_ROWS + 77, 0.2, modulated);
             check_against_candle([4, 9, 8, 20], CHUNK_ROWS + 3, 0.1, modulated);
+            // A hidden layer of more than 4096 weights: its gradient is summed over the row
+            // blocks in 4096-element chunks.
+            check_against_candle([3, 70, 65, 2], CHUNK_ROWS + 9, 0.1, modulated);
         }
     }
 

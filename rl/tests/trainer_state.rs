@@ -263,6 +263,11 @@ struct ConstEnv {
     seen: Vec<f32>,
     /// Steps after which every step pays 2 instead of 1 (`u32::MAX`: never).
     switch_after: u32,
+    /// Episodes end by termination rather than truncation.
+    terminate: bool,
+    /// Added to the observation reported as an ended episode's final one.
+    final_shift: f32,
+    final_obs: Vec<f32>,
     steps: u32,
     t: Vec<u32>,
     obs: Vec<f32>,
@@ -285,6 +290,9 @@ impl ConstEnv {
             action_dim,
             seen: Vec::new(),
             switch_after: u32::MAX,
+            terminate: false,
+            final_shift: 0.0,
+            final_obs: Vec::new(),
             steps: 0,
             t: vec![0; n],
             // a different observation per env
@@ -321,11 +329,14 @@ impl VecEnv for ConstEnv {
         self.rew.iter_mut().for_each(|x| *x = r);
         for i in 0..self.n {
             self.t[i] += 1;
-            self.trunc[i] = self.t[i] == self.len;
-            if self.trunc[i] {
+            let ended = self.t[i] == self.len;
+            self.trunc[i] = ended && !self.terminate;
+            self.term[i] = ended && self.terminate;
+            if ended {
                 self.t[i] = 0;
             }
         }
+        self.final_obs = self.obs.iter().map(|o| o + self.final_shift).collect();
         Ok(())
     }
     fn observations(&self) -> &[f32] {
@@ -344,7 +355,7 @@ impl VecEnv for ConstEnv {
         &self.trunc
     }
     fn final_observations(&self) -> &[f32] {
-        &self.obs
+        &self.final_obs
     }
     fn final_conditioning(&self) -> &[f32] {
         &self.cond
@@ -544,10 +555,7 @@ fn policy_weights<P: ConditionedPolicy>(p: &P) -> Vec<f32> {
 /// moves the policy. On both learner paths.
 #[test]
 fn policy_warmup_freezes_the_policy_for_its_updates_only() {
-    use policies::{
-        Architecture, CondRange, ConditioningSpec, ForwardBackend, Policy, PolicyConfig,
-        ValueConfig, ValueFunction, ValueNet,
-    };
+    use policies::ValueFunction;
     let cfg = PpoConfig {
         policy_warmup_updates: 2,
         ..cfg()
@@ -575,6 +583,17 @@ fn policy_warmup_freezes_the_policy_for_its_updates_only() {
     }
     let (p, v) = nets();
     check(&cfg, p, v, false);
+    let (p, v) = fused_nets();
+    check(&cfg, p, v, true);
+}
+
+/// A film*-c policy and a value network on the fused kernels (the raw-buffer learner path),
+/// for [`ConstEnv`] and [`PointEnv`]'s sizes.
+fn fused_nets() -> (policies::Policy, policies::ValueNet) {
+    use policies::{
+        Architecture, CondRange, ConditioningSpec, ForwardBackend, Policy, PolicyConfig,
+        ValueConfig, ValueNet,
+    };
     let ranges = vec![CondRange::new(0.0, 1.0)];
     let mut p = Policy::new(
         &PolicyConfig::new(
@@ -590,7 +609,45 @@ fn policy_warmup_freezes_the_policy_for_its_updates_only() {
     p.set_forward_backend(ForwardBackend::Fused);
     let mut v = ValueNet::new(&ValueConfig::new(2, ranges).with_hidden(8), 2).unwrap();
     v.set_forward_backend(ForwardBackend::Fused);
-    check(&cfg, p, v, true);
+    (p, v)
+}
+
+/// A truncated episode's return is bootstrapped from the value of its final observation; a
+/// terminated one's is not. Envs that differ only in the final observation they report train
+/// the value network differently if and only if their episodes are truncated. Both paths.
+#[test]
+fn only_truncated_episodes_bootstrap_from_their_final_observation() {
+    fn value_after_one_update<P: ConditionedPolicy, V: policies::ValueFunction>(
+        (p, v): (P, V),
+        terminate: bool,
+        final_shift: f32,
+    ) -> Vec<f32> {
+        let mut env = ConstEnv::new(2, 3);
+        env.terminate = terminate;
+        env.final_shift = final_shift;
+        let mut t = Trainer::new(cfg(), p, v, env.spec(), 0).unwrap();
+        t.train(&mut env, 16, &TrainOptions::default()).unwrap();
+        flat_weights(t.value().named_vars())
+    }
+    for flat in [false, true] {
+        let run = |terminate, shift| {
+            if flat {
+                value_after_one_update(fused_nets(), terminate, shift)
+            } else {
+                value_after_one_update(nets(), terminate, shift)
+            }
+        };
+        assert_ne!(
+            run(false, 0.0),
+            run(false, 5.0),
+            "flat {flat}: a truncated episode's final observation is valued"
+        );
+        assert_eq!(
+            run(true, 0.0),
+            run(true, 5.0),
+            "flat {flat}: a terminated episode's final observation is ignored"
+        );
+    }
 }
 
 /// The run description set before training comes back after a resume, and the trainer
