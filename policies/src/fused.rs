@@ -646,11 +646,43 @@ pub fn packed_len(sizes: [usize; 4]) -> usize {
 }
 
 /// Networks and workspaces of finished ops, reused by later ones (so that a training loop
-/// neither allocates nor faults in fresh pages for every minibatch).
-static POOL: Mutex<Vec<(FusedMlp, Workspace)>> = Mutex::new(Vec::new());
-/// At most this many pooled entries (one entry of a 512-wide trunk at batch 4096 holds about
-/// 45 MiB; a PPO minibatch has two ops, policy and value, alive at a time).
-const MAX_POOLED: usize = 4;
+/// neither allocates nor faults in fresh pages for every minibatch). At most 4 entries: one
+/// entry of a 512-wide trunk at batch 4096 holds about 45 MiB, and a PPO minibatch has two
+/// ops, policy and value, alive at a time.
+static POOL: BufferPool = BufferPool::new(4);
+
+/// A bounded stack of reusable (network, workspace) pairs.
+struct BufferPool {
+    entries: Mutex<Vec<(FusedMlp, Workspace)>>,
+    cap: usize,
+}
+
+impl BufferPool {
+    const fn new(cap: usize) -> Self {
+        Self {
+            entries: Mutex::new(Vec::new()),
+            cap,
+        }
+    }
+
+    /// The most recently returned pair, or a fresh empty one.
+    fn take(&self) -> (FusedMlp, Workspace) {
+        self.entries
+            .lock()
+            .ok()
+            .and_then(|mut p| p.pop())
+            .unwrap_or_else(|| (FusedMlp::empty(), Workspace::default()))
+    }
+
+    /// Keeps `entry` for a later op, unless the pool is full (then it is dropped).
+    fn put(&self, entry: (FusedMlp, Workspace)) {
+        if let Ok(mut pool) = self.entries.lock() {
+            if pool.len() < self.cap {
+                pool.push(entry);
+            }
+        }
+    }
+}
 
 /// The fused trunk as a candle op; keeps its network, activations and input copies for its
 /// backward and returns them to [`POOL`] when candle drops the graph.
@@ -662,11 +694,8 @@ struct TrunkOp {
 
 impl Drop for TrunkOp {
     fn drop(&mut self) {
-        let cached = self.cache.get_mut().ok().and_then(|c| c.take());
-        if let (Some(entry), Ok(mut pool)) = (cached, POOL.lock()) {
-            if pool.len() < MAX_POOLED {
-                pool.push(entry);
-            }
+        if let Some(entry) = self.cache.get_mut().ok().and_then(|c| c.take()) {
+            POOL.put(entry);
         }
     }
 }
@@ -717,11 +746,7 @@ impl TrunkOp {
             }
             None => None,
         };
-        let (mut net, mut ws) = POOL
-            .lock()
-            .ok()
-            .and_then(|mut p| p.pop())
-            .unwrap_or_else(|| (FusedMlp::empty(), Workspace::default()));
+        let (mut net, mut ws) = POOL.take();
         net.load_packed(self.sizes, self.slope, ps);
         net.forward_modulated(xs, batch, ms, &mut ws);
         copy_into(&mut ws.x, xs);
@@ -959,6 +984,29 @@ mod tests {
             // blocks in 4096-element chunks.
             check_against_candle([3, 70, 65, 2], CHUNK_ROWS + 9, 0.1, modulated);
         }
+    }
+
+    #[test]
+    fn the_buffer_pool_is_a_bounded_stack() {
+        let pool = BufferPool::new(2);
+        assert_eq!(pool.take().0.sizes, [0; 4], "empty: a fresh pair");
+        let entry = |k: usize| {
+            (
+                FusedMlp::from_packed([1, 1, 1, k], 0.0, &vec![0.0; 4 + 2 * k]),
+                Workspace::default(),
+            )
+        };
+        for k in 1..=3 {
+            pool.put(entry(k));
+        }
+        assert_eq!(
+            pool.entries.lock().unwrap().len(),
+            2,
+            "the third is dropped"
+        );
+        assert_eq!(pool.take().0.sizes, [1, 1, 1, 2], "last in, first out");
+        assert_eq!(pool.take().0.sizes, [1, 1, 1, 1]);
+        assert_eq!(pool.take().0.sizes, [0; 4]);
     }
 
     /// The row blocking does not depend on the thread count: bit-identical results.
