@@ -139,9 +139,11 @@ fn flat_path_matches_candle_autograd_for_every_architecture() {
         let run = |backend| {
             let (p, v) = arch_nets(arch, backend, 3);
             let mut env = PointEnv::new(4);
-            // with an entropy bonus, so that its gradient is compared too
+            // with an entropy bonus, so that its gradient is compared too, and a clip range
+            // narrow enough that some ratios leave it
             let c = PpoConfig {
                 ent_coef: 0.01,
+                clip_range: 0.01,
                 ..cfg()
             };
             let mut t = Trainer::new(c, p, v, env.spec(), 5).unwrap();
@@ -178,6 +180,12 @@ fn flat_path_matches_candle_autograd_for_every_architecture() {
                 "{arch}: figure {k}: flat {a} vs candle {b}"
             );
         }
+        assert!(
+            mc.clip_fraction > 0.0 && mc.clip_fraction < 1.0 && mc.approx_kl > 0.0,
+            "{arch}: clip fraction {} and KL {} are compared where they are not 0",
+            mc.clip_fraction,
+            mc.approx_kl
+        );
         assert_eq!(mf.epochs, mc.epochs);
         assert_eq!(mf.learning_rate, mc.learning_rate);
         assert!(mf.learning_rate > 0.0);
