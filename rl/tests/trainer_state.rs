@@ -565,15 +565,24 @@ fn policy_warmup_freezes_the_policy_for_its_updates_only() {
         let mut t = Trainer::new(cfg.clone(), p, v, env.spec(), 0).unwrap();
         assert_eq!(t.uses_flat_path().unwrap(), flat);
         let w0 = policy_weights(t.policy());
-        let v0 = flat_weights(t.value().named_vars());
+        let per_tensor = |v: &V| {
+            v.named_vars()
+                .into_iter()
+                .map(|(name, var)| (name.clone(), flat_weights(vec![(name, var)])))
+                .collect::<Vec<_>>()
+        };
+        let v0 = per_tensor(t.value());
         t.train(&mut env, 2 * 16, &TrainOptions::default()).unwrap();
         assert_eq!(
             policy_weights(t.policy()),
             w0,
             "flat {flat}: frozen for 2 updates"
         );
-        let v2 = flat_weights(t.value().named_vars());
-        assert_ne!(v2, v0, "flat {flat}: the value network trains meanwhile");
+        // every tensor of the value network trains meanwhile (the first one too: the
+        // optimizer's split between the policy's and the value's parameters is exact)
+        for ((name, a), (_, b)) in per_tensor(t.value()).iter().zip(&v0) {
+            assert_ne!(a, b, "flat {flat}: value tensor {name} trains meanwhile");
+        }
         t.train(&mut env, 3 * 16, &TrainOptions::default()).unwrap();
         assert_ne!(
             policy_weights(t.policy()),
