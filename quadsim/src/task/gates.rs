@@ -118,3 +118,54 @@ impl RaceEnv {
         None
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::{GateMask, StepTally};
+    use crate::{EnvConfig, RaceEnv};
+    use nalgebra::Vector3;
+
+    /// The culling bound by hand (default step: 20 ticks of 1 ms): gate 0 is tested iff its
+    /// centre lies within `|v| T + a_max T^2 / 2 + 0.1 + half_outer sqrt 2` of the drone.
+    #[test]
+    fn a_gate_is_tested_iff_it_lies_within_the_documented_bound() {
+        let mut env = RaceEnv::new(EnvConfig::default()).unwrap();
+        env.reset_at_start();
+        let (t, a_max) = (0.02, env.sh.a_max);
+        assert_eq!(env.sh.substeps as f64 * env.sh.dt, t);
+        let g = env.sh.gates[0].clone();
+        let bound = 30.0 * t + 0.5 * a_max * t * t + 0.1 + g.half_outer * 2f64.sqrt();
+        let dir = Vector3::new(0.6, -0.8, 0.0);
+        for (offset, tested) in [(-1e-6, true), (1e-6, false)] {
+            let mut s = *env.state();
+            s.pos_world = g.center + dir * (bound + offset);
+            s.vel_world = Vector3::new(0.0, 30.0, 0.0);
+            env.set_state(s);
+            let mask = env.reachable_gates();
+            assert!(mask.cull, "a short track is culled");
+            assert_eq!(
+                mask.active & 1 == 1,
+                tested,
+                "offset {offset}, bound {bound}"
+            );
+        }
+    }
+
+    /// A gate outside the mask is not tested: a segment through gate 0's centre passes it
+    /// only when its bit is set.
+    #[test]
+    fn a_gate_outside_the_mask_is_skipped() {
+        let mut env = RaceEnv::new(EnvConfig::default()).unwrap();
+        env.reset_at_start();
+        assert_eq!(env.next_gate, 0);
+        let g = env.sh.gates[0].clone();
+        let (p0, p1) = (g.center - g.normal * 0.05, g.center + g.normal * 0.05);
+        for (active, passes) in [(1u64, 1), (!1u64, 0)] {
+            let mut e = env.clone();
+            let mut tally = StepTally::default();
+            let mask = GateMask { cull: true, active };
+            e.cross_gates(&p0, &p1, 0.0, mask, &mut tally);
+            assert_eq!(tally.passed, passes, "mask {active:#x}");
+        }
+    }
+}
