@@ -738,18 +738,24 @@ fn a_gate_pass_pays_the_progress_to_the_crossing_point_and_from_it_to_the_next_g
         cfg.reward.body_rate = 0.0;
     });
     // (the plane is crossed a quarter into a 1 ms physics tick, not at a tick's end)
-    env.reset_to_state(flying([-0.205, 0.0, 2.0], [20.0, 0.0, 0.0], 0.0, w), 0);
-    let r = env.step(&hover);
-    assert_eq!((r.gates_passed, env.next_gate()), (1, 1));
-    // 0.205 m to gate 0's center, then from it (0, 0, 2) toward gate 1 at (0, 0, 4.5):
-    // 2.5 m away at the pass, sqrt(0.195^2 + 2.5^2) m at the step's end (0.195, 0, 2)
-    let progress = 0.205 + 2.5 - (0.195f64 * 0.195 + 2.5 * 2.5).sqrt();
-    assert!(
-        (r.reward as f64 - 2.0 * progress).abs() < 1e-5,
-        "reward {} against {}",
-        r.reward,
-        2.0 * progress
-    );
+    // Through gate 0's centre (y = 0) and 0.3 m beside it (y = 0.3, inside the opening).
+    for y in [0.0f64, 0.3] {
+        env.reset_to_state(flying([-0.205, y, 2.0], [20.0, 0.0, 0.0], 0.0, w), 0);
+        let r = env.step(&hover);
+        assert_eq!((r.gates_passed, env.next_gate()), (1, 1));
+        // from (-0.205, y, 2) to the crossing point (0, y, 2), |y| m from gate 0's centre;
+        // then toward gate 1 at (0, 0, 4.5): sqrt(y^2 + 2.5^2) m away at the pass,
+        // sqrt(0.195^2 + y^2 + 2.5^2) m at the step's end (0.195, y, 2)
+        let to_gate0 = (0.205f64 * 0.205 + y * y).sqrt() - y.abs();
+        let to_gate1 = (y * y + 2.5 * 2.5).sqrt() - (0.195f64 * 0.195 + y * y + 2.5 * 2.5).sqrt();
+        let progress = to_gate0 + to_gate1;
+        assert!(
+            (r.reward as f64 - 2.0 * progress).abs() < 1e-5,
+            "y {y}: reward {} against {}",
+            r.reward,
+            2.0 * progress
+        );
+    }
 }
 
 #[test]
