@@ -133,7 +133,7 @@ mod tests {
         env.reset_at_start();
         let (t, a_max) = (0.02, env.sh.a_max);
         assert_eq!(env.sh.substeps as f64 * env.sh.dt, t);
-        let g = env.sh.gates[0].clone();
+        let g = env.sh.gates[0];
         let bound = 30.0 * t + 0.5 * a_max * t * t + 0.1 + g.half_outer * 2f64.sqrt();
         let dir = Vector3::new(0.6, -0.8, 0.0);
         for (offset, tested) in [(-1e-6, true), (1e-6, false)] {
@@ -158,7 +158,7 @@ mod tests {
         let mut env = RaceEnv::new(EnvConfig::default()).unwrap();
         env.reset_at_start();
         assert_eq!(env.next_gate, 0);
-        let g = env.sh.gates[0].clone();
+        let g = env.sh.gates[0];
         let (p0, p1) = (g.center - g.normal * 0.05, g.center + g.normal * 0.05);
         for (active, passes) in [(1u64, 1), (!1u64, 0)] {
             let mut e = env.clone();
