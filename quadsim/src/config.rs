@@ -377,6 +377,15 @@ pub struct EnvConfig {
     /// Every path from a gate's approach side to its exit side crosses its plane, so with the
     /// rule the exit side can only be reached through the opening (or beyond the radius).
     pub miss_radius: f64,
+    /// The drone's body radius (m): the distance from its centre of mass that must clear the
+    /// gate frames and the floor ([`crate::track::GateGeom::for_body`]). A gate pass then
+    /// needs the centre's in-plane l_inf distance to the gate's centre below
+    /// `opening / 2 - body_radius`, and the floor is hit when the centre is lower than
+    /// `body_radius` above it. Default 0 (a point drone, as the paper's simulation). The
+    /// paper's platform reaches about 0.19 m (0.127 m arms plus 0.064 m props); training with
+    /// a margin teaches lines that keep clear of the frame. Must be below half of every
+    /// gate's opening.
+    pub body_radius: f64,
     /// Camera optical axis in the body frame (normalized on use). Default `(1, 0, 0)`.
     pub camera_axis_body: [f64; 3],
     /// Resets.
@@ -411,6 +420,7 @@ impl Default for EnvConfig {
             physics_dt: 0.001,
             episode_time_limit: 20.0,
             miss_radius: 5.0,
+            body_radius: 0.0,
             camera_axis_body: [1.0, 0.0, 0.0],
             reset: ResetConfig::default(),
             action_latency_steps: 0,
@@ -511,6 +521,7 @@ impl EnvConfig {
             ));
         }
         check_non_negative("miss_radius", self.miss_radius)?;
+        check_non_negative("body_radius", self.body_radius)?;
         check_finite_slice("camera_axis_body", &self.camera_axis_body)?;
         if self.camera_axis_body.iter().map(|x| x * x).sum::<f64>() < 1e-12 {
             return Err(invalid("camera_axis_body", "must not be zero"));

@@ -31,7 +31,9 @@
 //!   built in, TOML tracks; pass and collision by segment-plane crossing between consecutive
 //!   physics positions (no tunnelling at any speed); world box and floor; a missed gate
 //!   (the next gate's plane crossed beside its frame within `EnvConfig::miss_radius`, default
-//!   5 m) ends the episode like a crash.
+//!   5 m) ends the episode like a crash. The drone is a point unless `EnvConfig::body_radius`
+//!   gives it a size (a sphere that must clear the frame and the floor, tested when its centre
+//!   crosses a gate plane: [`track::GateGeom::for_body`]); default 0, as in the paper.
 //! * [`task`] ([`RaceEnv`]): action mapping, paper eq. (3) reward ([`RewardConfig`]), flying
 //!   lap timing, crash (`terminated`) vs time limit (`truncated`), resets from per-gate buffers
 //!   of recorded passing states with bounded perturbation ([`ResetConfig`]).

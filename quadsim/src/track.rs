@@ -330,6 +330,12 @@ pub struct GateGeom {
     pub half_opening: f64,
     /// Half the opening plus the rim (m).
     pub half_outer: f64,
+    /// Half-width of the pass region for the drone's body (m): `half_opening - body_radius`
+    /// ([`GateGeom::for_body`]); equals `half_opening` for a point drone.
+    pub pass_half: f64,
+    /// Half-width of the collision region for the drone's body (m):
+    /// `half_outer + body_radius`; equals `half_outer` for a point drone.
+    pub hit_half: f64,
     /// Inner corners (m, world), order of [`Gate::corners`].
     pub corners: [Vector3<f64>; 4],
     /// `normal . center` (m), so the signed distance to the plane is `normal . p - offset`.
@@ -337,14 +343,30 @@ pub struct GateGeom {
 }
 
 impl GateGeom {
-    /// Precomputes `gate`.
+    /// Precomputes `gate` for a point drone.
     pub fn new(gate: &Gate) -> Self {
+        Self::for_body(gate, 0.0)
+    }
+
+    /// Precomputes `gate` for a drone whose body reaches `body_radius` (m, at least 0) from
+    /// its centre of mass. At the plane crossing of the centre, a pass needs the in-plane l_inf
+    /// distance to the gate's centre below `half_opening - body_radius` (the body clears the
+    /// opening's edge), and anything up to `half_outer + body_radius` touches the frame.
+    /// This tests the body at the moment its centre crosses the plane, which is exact for a
+    /// crossing square to the gate and for a frame of zero depth; a body that grazes the rim
+    /// at a shallow angle before or after that moment is not seen. A radius of at least half
+    /// the opening makes every crossing a collision (`EnvConfig::validate` refuses it).
+    pub fn for_body(gate: &Gate, body_radius: f64) -> Self {
+        let half_opening = 0.5 * gate.opening;
+        let half_outer = half_opening + gate.rim;
         Self {
             center: gate.center_vec(),
             normal: gate.normal(),
             lateral: gate.lateral(),
-            half_opening: 0.5 * gate.opening,
-            half_outer: 0.5 * gate.opening + gate.rim,
+            half_opening,
+            half_outer,
+            pass_half: half_opening - body_radius,
+            hit_half: half_outer + body_radius,
             corners: gate.corners(),
             offset: gate.normal().dot(&gate.center_vec()),
         }
@@ -370,13 +392,13 @@ impl GateGeom {
         let y = d.dot(&self.lateral).abs();
         let z = d.z.abs();
         let linf = y.max(z);
-        if linf < self.half_opening {
+        if linf < self.pass_half {
             if forward {
                 Crossing::Forward { t }
             } else {
                 Crossing::Collision { t }
             }
-        } else if linf <= self.half_outer {
+        } else if linf <= self.hit_half {
             Crossing::Collision { t }
         } else {
             Crossing::None
@@ -386,8 +408,8 @@ impl GateGeom {
 
 impl GateGeom {
     /// Whether the segment `p0 -> p1` crosses this gate's plane in the pass direction outside
-    /// the frame (`half_outer < l_inf <= radius`, in-plane l_inf distance to the center): a
-    /// missed gate. Same end-point convention as [`GateGeom::crossing`].
+    /// the frame and clear of it (`hit_half < l_inf <= radius`, in-plane l_inf distance to the
+    /// center): a missed gate. Same end-point convention as [`GateGeom::crossing`].
     #[inline]
     pub fn missed(&self, p0: &Vector3<f64>, p1: &Vector3<f64>, radius: f64) -> bool {
         let x0 = self.normal.x * p0.x + self.normal.y * p0.y - self.offset;
@@ -398,7 +420,7 @@ impl GateGeom {
         let t = x0 / (x0 - x1);
         let d = (p0 - self.center) + (p1 - p0) * t;
         let linf = d.dot(&self.lateral).abs().max(d.z.abs());
-        linf > self.half_outer && linf <= radius
+        linf > self.hit_half && linf <= radius
     }
 }
 
@@ -631,6 +653,51 @@ mod tests {
 
     fn gate() -> GateGeom {
         GateGeom::new(&Gate::new([0.0, 0.0, 2.0], 0.0))
+    }
+
+    /// A body of radius 0.2 m, gate at (0, 0, 2) heading 0 (opening 1.5 m, rim 0.275 m): a
+    /// crossing at lateral offset y passes for y < 0.75 - 0.2 = 0.55, hits the frame for
+    /// 0.55 <= y <= 1.025 + 0.2 = 1.225 (in y or in z), and beyond that is a miss; a point
+    /// drone passes at 0.6 and misses at 1.1, where the body hits.
+    #[test]
+    fn a_body_must_clear_the_frame_by_its_radius() {
+        let raw = Gate::new([0.0, 0.0, 2.0], 0.0);
+        let (point, body) = (GateGeom::new(&raw), GateGeom::for_body(&raw, 0.2));
+        let cross = |y: f64, z: f64| {
+            (
+                Vector3::new(-0.1, y, 2.0 + z),
+                Vector3::new(0.1, y, 2.0 + z),
+            )
+        };
+        let (a, b) = cross(0.54, 0.0);
+        assert!(matches!(body.crossing(&a, &b), Crossing::Forward { .. }));
+        for (y, z) in [
+            (0.56, 0.0),
+            (0.0, -0.56),
+            (0.6, 0.6),
+            (1.2, 0.0),
+            (0.0, 1.22),
+        ] {
+            let (a, b) = cross(y, z);
+            assert!(
+                matches!(body.crossing(&a, &b), Crossing::Collision { .. }),
+                "({y}, {z})"
+            );
+            assert!(
+                !body.missed(&a, &b, 5.0),
+                "({y}, {z}) hits, it does not miss"
+            );
+        }
+        let (a, b) = cross(0.6, 0.0);
+        assert!(matches!(point.crossing(&a, &b), Crossing::Forward { .. }));
+        let (a, b) = cross(1.1, 0.0);
+        assert_eq!(point.crossing(&a, &b), Crossing::None);
+        assert!(point.missed(&a, &b, 5.0));
+        let (a, b) = cross(1.23, 0.0);
+        assert_eq!(body.crossing(&a, &b), Crossing::None);
+        assert!(body.missed(&a, &b, 5.0));
+        assert_relative_eq!(body.pass_half, 0.55, epsilon = 1e-12);
+        assert_relative_eq!(body.hit_half, 1.225, epsilon = 1e-12);
     }
 
     #[test]

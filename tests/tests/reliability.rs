@@ -123,6 +123,28 @@ fn flight_settings_are_bounded() {
     assert!(eval_point(&lp.env, &[3.0], &mut lp.actor(), &settings).is_err());
 }
 
+/// `eval --body-radius` (or an `env.toml`) with a body as wide as a gate's opening, or
+/// negative, is an error naming the field before anything is flown; a body that fits flies.
+#[test]
+fn a_body_radius_that_cannot_pass_a_gate_is_refused() {
+    let dir = tempfile::tempdir().expect("temp dir");
+    policy_folder(dir.path());
+    let mut lp = LoadedPolicy::load(dir.path()).expect("load");
+    let settings = FlightSettings {
+        laps: 1,
+        max_time_s: 0.5,
+    };
+    for bad in [0.75, 3.0, -0.01, f64::NAN] {
+        lp.env.body_radius = bad;
+        let e = eval_point(&lp.env, &[3.0], &mut lp.actor(), &settings)
+            .expect_err("refused")
+            .to_string();
+        assert!(e.contains("body_radius"), "{bad}: {e}");
+    }
+    lp.env.body_radius = 0.19;
+    eval_point(&lp.env, &[3.0], &mut lp.actor(), &settings).expect("a body that fits flies");
+}
+
 /// A film*-c file placed in another architecture's slot of `ablation` was reported as that
 /// architecture. The architecture stored in the file is checked against the slot.
 #[test]

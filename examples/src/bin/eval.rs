@@ -38,6 +38,11 @@ struct Args {
     /// Fly on this track instead of the training track (split-s, square, figure-8 or a file).
     #[arg(long)]
     track: Option<String>,
+    /// Score with this body radius (m) instead of the policy's `env.toml` value: 0 is the point
+    /// drone the paper's simulation (and the fixed-TWR references) use, larger values ask the
+    /// whole body to clear the gate frames and the floor (`EnvConfig::body_radius`).
+    #[arg(long)]
+    body_radius: Option<f64>,
     /// Explicit values of the first conditioning component: TWR for `twr` and `twr-view`
     /// policies (e.g. `1.8,2.7,3.6,4.5`), the viewing offset (deg) for `view` policies.
     #[arg(long)]
@@ -107,6 +112,9 @@ fn main() -> Result<()> {
         }
         if let Some(t) = &a.track {
             lp.env.track = parse_track(t);
+        }
+        if let Some(r) = a.body_radius {
+            lp.env.body_radius = r;
         }
         lp.env
             .validate()

@@ -34,7 +34,7 @@ impl RaceEnv {
         if cull {
             for (i, g) in sh.gates.iter().enumerate() {
                 let d = (g.center - self.state.pos_world).norm();
-                if d.is_nan() || d <= reach + g.half_outer * std::f64::consts::SQRT_2 {
+                if d.is_nan() || d <= reach + g.hit_half * std::f64::consts::SQRT_2 {
                     active |= 1 << i;
                 }
             }
@@ -99,13 +99,14 @@ impl RaceEnv {
         }
     }
 
-    /// The floor and world-box test of the tick's end position `p1`.
+    /// The floor and world-box test of the tick's end position `p1`: the floor is hit when the
+    /// centre is less than `EnvConfig::body_radius` above it.
     ///
     /// A non-finite state reaches the position within a step and fails the box test (NaN
     /// compares false); the full check runs once per policy step.
     pub(super) fn bounds_crash(&self, p1: &Vector3<f64>) -> Option<CrashKind> {
         let wbox = &self.sh.track.world_box;
-        if p1.z < wbox.min[2] {
+        if p1.z < wbox.min[2] + self.sh.cfg.body_radius {
             return Some(CrashKind::Floor);
         }
         if !wbox.contains(p1) {
@@ -126,7 +127,7 @@ mod tests {
     use nalgebra::Vector3;
 
     /// The culling bound by hand (default step: 20 ticks of 1 ms): gate 0 is tested iff its
-    /// centre lies within `|v| T + a_max T^2 / 2 + 0.1 + half_outer sqrt 2` of the drone.
+    /// centre lies within `|v| T + a_max T^2 / 2 + 0.1 + hit_half sqrt 2` of the drone.
     #[test]
     fn a_gate_is_tested_iff_it_lies_within_the_documented_bound() {
         let mut env = RaceEnv::new(EnvConfig::default()).unwrap();
@@ -134,7 +135,7 @@ mod tests {
         let (t, a_max) = (0.02, env.sh.a_max);
         assert_eq!(env.sh.substeps as f64 * env.sh.dt, t);
         let g = env.sh.gates[0];
-        let bound = 30.0 * t + 0.5 * a_max * t * t + 0.1 + g.half_outer * 2f64.sqrt();
+        let bound = 30.0 * t + 0.5 * a_max * t * t + 0.1 + g.hit_half * 2f64.sqrt();
         let dir = Vector3::new(0.6, -0.8, 0.0);
         for (offset, tested) in [(-1e-6, true), (1e-6, false)] {
             let mut s = *env.state();
@@ -149,6 +150,43 @@ mod tests {
                 "offset {offset}, bound {bound}"
             );
         }
+    }
+
+    /// The floor is hit when the centre is less than `body_radius` above it: at 0.1 m
+    /// (floor at 0) a point drone flies on, a 0.15 m body is down; at 0.16 m neither is.
+    #[test]
+    fn the_floor_is_hit_by_the_body_not_the_centre() {
+        let mut cfg = EnvConfig::default();
+        let point = RaceEnv::new(cfg.clone()).unwrap();
+        cfg.body_radius = 0.15;
+        let body = RaceEnv::new(cfg).unwrap();
+        let floor = point.sh.track.world_box.min[2];
+        let at = |h: f64| Vector3::new(0.0, 0.0, floor + h);
+        assert_eq!(point.bounds_crash(&at(0.1)), None);
+        assert_eq!(body.bounds_crash(&at(0.1)), Some(crate::CrashKind::Floor));
+        assert_eq!(body.bounds_crash(&at(0.16)), None);
+        assert_eq!(
+            point.bounds_crash(&at(-0.01)),
+            Some(crate::CrashKind::Floor)
+        );
+    }
+
+    /// A body at least half a gate's opening wide cannot pass any gate: refused by name.
+    #[test]
+    fn a_body_as_wide_as_the_opening_is_refused() {
+        for r in [0.75, 2.0, -0.1, f64::NAN] {
+            let cfg = EnvConfig {
+                body_radius: r,
+                ..EnvConfig::default()
+            };
+            let err = RaceEnv::new(cfg).expect_err("refused").to_string();
+            assert!(err.contains("body_radius"), "{r}: {err}");
+        }
+        let cfg = EnvConfig {
+            body_radius: 0.74,
+            ..EnvConfig::default()
+        };
+        assert!(RaceEnv::new(cfg).is_ok());
     }
 
     /// A gate outside the mask is not tested: a segment through gate 0's centre passes it

@@ -124,7 +124,25 @@ impl EnvShared {
         let (plant, ctrl) = plant0.apply(&cfg.params);
         let quad = Quadrotor::with_controller_model(plant, &ctrl)?;
         let model = Quadrotor::new(cfg.params.clone())?;
-        let gates = track.gates.iter().map(GateGeom::new).collect();
+        if let Some(g) = track
+            .gates
+            .iter()
+            .find(|g| cfg.body_radius >= 0.5 * g.opening)
+        {
+            return Err(crate::error::invalid(
+                "body_radius",
+                format!(
+                    "must be below half of every gate's opening ({} m), got {} m",
+                    0.5 * g.opening,
+                    cfg.body_radius
+                ),
+            ));
+        }
+        let gates = track
+            .gates
+            .iter()
+            .map(|g| GateGeom::for_body(g, cfg.body_radius))
+            .collect();
         let axis = Vector3::from(cfg.camera_axis_body).normalize();
         Ok(Self {
             substeps: cfg.substeps(),
