@@ -125,6 +125,18 @@ pub struct RewardConfig {
     /// Body-rate penalty per (rad/s)^2 per step. Default 0 (not in paper eq. 3; UZH code uses
     /// around 2e-4).
     pub body_rate: f64,
+    /// Exponent `alpha` of a per-TWR reward scale, not in the paper: the whole step reward
+    /// (every term above, the crash included) is multiplied by `(twr_mid / twr)^alpha`, with
+    /// `twr` the episode's conditioned TWR and `twr_mid` the midpoint of
+    /// `conditioning.twr_range`. Default 0 (off).
+    ///
+    /// Why: each TWR is its own task, and multiplying one task's reward by a positive
+    /// constant leaves its optimal policy unchanged, so this changes no optimum. It changes
+    /// how much of each PPO batch's gradient a TWR gets: the progress reward per step grows
+    /// with speed, lap speeds on Split-S grow about like `sqrt(twr)` (9.46 s at TWR 1.6
+    /// against 5.29 s at 4.5), and one advantage normalization over the batch then weights the
+    /// slow end of the range least. `alpha = 0.5` evens that out.
+    pub twr_normalization: f64,
 }
 
 /// The angle the perception reward scores ([`RewardConfig::perception_angle`]).
@@ -160,6 +172,7 @@ impl Default for RewardConfig {
             twr_exponent: 1.0,
             crash: 5.0,
             body_rate: 0.0,
+            twr_normalization: 0.0,
         }
     }
 }
@@ -488,6 +501,7 @@ impl EnvConfig {
             ("reward.twr_exponent", r.twr_exponent),
             ("reward.crash", r.crash),
             ("reward.body_rate", r.body_rate),
+            ("reward.twr_normalization", r.twr_normalization),
         ] {
             check_finite(n, v)?;
         }

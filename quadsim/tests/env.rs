@@ -586,6 +586,54 @@ fn perception_rewards_follow_their_equations() {
     assert_relative_eq!(r, r0, epsilon = 1e-6);
 }
 
+/// `reward.twr_normalization = alpha` multiplies the whole step reward by
+/// `(twr_mid / twr)^alpha`, `twr_mid` = 3.05 for the default range [1.6, 4.5]: the same
+/// flight step at TWR 1.6 pays `sqrt(3.05 / 1.6) = 1.38067` times as much with alpha = 0.5,
+/// at 3.05 the same, at 4.5 `0.8233` times; a crash's penalty is scaled too.
+#[test]
+fn twr_normalization_scales_the_whole_reward() {
+    let base = EnvConfig {
+        track: TrackSource::Inline(line_track()),
+        params: QuadParams {
+            residual: ResidualCoeffs::zero(),
+            ..QuadParams::default()
+        },
+        ..EnvConfig::default()
+    };
+    let mut norm = base.clone();
+    norm.reward.twr_normalization = 0.5;
+    let step = |cfg: &EnvConfig, twr: f32| {
+        let mut env = RaceEnv::new(cfg.clone()).unwrap();
+        let hover_w = env.config().params.hover_motor_speed();
+        env.reset_to_state(flying([-5.0, 0.0, 2.0], [10.0, 0.0, 0.0], 0.0, hover_w), 0);
+        env.set_conditioning(&[twr]).unwrap();
+        let a0 = (9.81 / env.c_max() * 2.0 - 1.0) as f32;
+        env.step(&[a0, 0.0, 0.0, 0.0]).reward as f64
+    };
+    for (twr, k) in [(1.6f32, 1.380_670), (3.05, 1.0), (4.5, 0.823_273)] {
+        let (r0, r) = (step(&base, twr), step(&norm, twr));
+        assert!(r0 > 0.1, "progress at 10 m/s: {r0}");
+        assert_relative_eq!(r, k * r0, max_relative = 1e-5);
+    }
+    // a crash: 1 cm above the floor, 2 m/s down, no thrust
+    let crash = |cfg: &EnvConfig| {
+        let mut env = RaceEnv::new(cfg.clone()).unwrap();
+        let hover_w = env.config().params.hover_motor_speed();
+        let floor = env.track().world_box.min[2];
+        env.reset_to_state(
+            flying([-5.0, 0.0, floor + 0.01], [0.0, 0.0, -2.0], 0.0, hover_w),
+            0,
+        );
+        env.set_conditioning(&[1.6]).unwrap();
+        let r = env.step(&[-1.0, 0.0, 0.0, 0.0]);
+        assert_eq!(r.crash, Some(CrashKind::Floor));
+        r.reward as f64
+    };
+    let (r0, r) = (crash(&base), crash(&norm));
+    assert!(r0 < -4.5, "{r0}");
+    assert_relative_eq!(r, 1.380_670 * r0, max_relative = 1e-5);
+}
+
 /// The viewing angles by hand: a drone 5 m before gate 0 of the pair track (gate straight ahead
 /// along +x), yawed, pitched and given offsets, against `heading_error` (the full camera angle),
 /// `view_yaw` (signed horizontal camera yaw from the gate direction) and `yaw_error` (its

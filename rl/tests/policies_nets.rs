@@ -31,17 +31,9 @@ fn cfg() -> PpoConfig {
 }
 
 fn weights(p: &Policy, v: &ValueNet) -> Vec<Vec<f32>> {
-    p.named_vars()
-        .into_iter()
-        .chain(v.named_vars())
-        .map(|(_, x)| {
-            x.as_tensor()
-                .flatten_all()
-                .unwrap()
-                .to_vec1::<f32>()
-                .unwrap()
-        })
-        .collect()
+    let mut vars = p.named_vars();
+    vars.extend(v.named_vars());
+    common::var_values(vars)
 }
 
 #[test]

@@ -29,18 +29,9 @@ fn cfg() -> PpoConfig {
 
 fn weights(t: &Trainer<MlpPolicy, MlpValue>) -> Vec<Vec<f32>> {
     use policies::{ConditionedPolicy, ValueFunction};
-    t.policy()
-        .named_vars()
-        .into_iter()
-        .chain(t.value().named_vars())
-        .map(|(_, v)| {
-            v.as_tensor()
-                .flatten_all()
-                .unwrap()
-                .to_vec1::<f32>()
-                .unwrap()
-        })
-        .collect()
+    let mut vars = t.policy().named_vars();
+    vars.extend(t.value().named_vars());
+    common::var_values(vars)
 }
 
 const TOTAL: u64 = 6 * 16 * 4; // 6 updates of 4 envs x 16 steps

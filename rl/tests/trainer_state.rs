@@ -536,15 +536,7 @@ fn the_mean_return_is_over_the_recent_episodes() {
 
 /// Every parameter of `vars`, flattened in order.
 fn flat_weights(vars: Vec<(String, candle_core::Var)>) -> Vec<f32> {
-    vars.into_iter()
-        .flat_map(|(_, v)| {
-            v.as_tensor()
-                .flatten_all()
-                .unwrap()
-                .to_vec1::<f32>()
-                .unwrap()
-        })
-        .collect()
+    common::var_values(vars).concat()
 }
 
 fn policy_weights<P: ConditionedPolicy>(p: &P) -> Vec<f32> {

@@ -14,6 +14,8 @@
 //! * `r_twr = max(lambda4 exp(lambda5 (c_req - c_twr) / c_max) - 1, 0)` when the thrust-limit
 //!   mode penalizes.
 //! * `r_crash` on termination; a non-finite reward is replaced by `-r_crash`.
+//! * the sum times `(twr_mid / twr)^alpha` when
+//!   [`crate::RewardConfig::twr_normalization`] `= alpha` is not 0.
 
 use super::{RaceEnv, StepTally};
 use crate::config::PerceptionAngle;
@@ -64,6 +66,10 @@ impl RaceEnv {
         }
         if !reward.is_finite() {
             reward = -rw.crash;
+        }
+        if rw.twr_normalization != 0.0 {
+            let r = cfg.conditioning.twr_range;
+            reward *= (0.5 * (r[0] + r[1]) / self.cond.twr).powf(rw.twr_normalization);
         }
         reward
     }

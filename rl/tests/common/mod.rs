@@ -120,3 +120,16 @@ impl VecEnv for PointEnv {
         Ok(())
     }
 }
+
+/// The values of named variables (`named_vars()` of a policy or value network), one flat
+/// vector per tensor, in the given order.
+pub fn var_values(vars: Vec<(String, candle_core::Var)>) -> Vec<Vec<f32>> {
+    vars.into_iter()
+        .map(|(_, v)| {
+            v.as_tensor()
+                .flatten_all()
+                .and_then(|t| t.to_vec1::<f32>())
+                .expect("an f32 variable")
+        })
+        .collect()
+}
