@@ -114,6 +114,9 @@ pub struct PpoConfig {
     /// accumulation; needs a CPU with AMX-BF16, [`policies::amx::available`]). The rollout's
     /// inference stays `f32`.
     pub matmul: policies::fused::Matmul,
+    /// The value network's arithmetic when it should differ from the policy's `matmul`
+    /// (e.g. `"f32"` beside a `"bf16"` policy, or the reverse). Default none: `matmul`.
+    pub value_matmul: Option<policies::fused::Matmul>,
 }
 
 impl Default for PpoConfig {
@@ -139,6 +142,7 @@ impl Default for PpoConfig {
             scale_rewards: false,
             policy_warmup_updates: 0,
             matmul: policies::fused::Matmul::F32,
+            value_matmul: None,
         }
     }
 }
@@ -180,9 +184,14 @@ impl PpoConfig {
     /// Check every field on its own (sizes that depend on the env are checked by
     /// [`PpoConfig::validate_for`]).
     pub fn validate(&self) -> Result<()> {
-        if self.matmul == policies::fused::Matmul::Bf16 && !policies::amx::available() {
+        let bf16 = policies::fused::Matmul::Bf16;
+        if (self.matmul == bf16 || self.value_matmul == Some(bf16)) && !policies::amx::available() {
             return Err(RlError::config(
-                "matmul",
+                if self.matmul == bf16 {
+                    "matmul"
+                } else {
+                    "value_matmul"
+                },
                 "\"bf16\" needs a CPU with AMX-BF16 (Intel Xeon 4th generation or later) and \
                  Linux granting the tile state; this machine has neither or refused: use \"f32\"",
             ));

@@ -396,7 +396,7 @@ impl<P: ConditionedPolicy, V: ValueFunction> Trainer<P, V> {
         };
         let (mut p, mut v) = (p, v);
         p.set_matmul(self.cfg.matmul);
-        v.set_matmul(self.cfg.matmul);
+        v.set_matmul(self.cfg.value_matmul.unwrap_or(self.cfg.matmul));
         let lens: Vec<usize> = self.opt.vars().iter().map(|v| v.elem_count()).collect();
         Ok(Some(FlatNets::new(p, v, &self.var_names, &lens)?))
     }

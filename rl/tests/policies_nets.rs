@@ -324,6 +324,68 @@ fn bf16_products_take_nearly_the_f32_step() {
     }
 }
 
+/// `PpoConfig::value_matmul` sets the value network's arithmetic apart from the policy's.
+/// With clipping off (the global gradient norm couples the networks), one update's value
+/// weights depend on the policy's arithmetic only through float rounding, since the value
+/// loss sees the rollout, whose inference is `f32` either way (measured: 0.4 % of the
+/// f32-to-bf16 difference beside an `f32` value network, 4 % beside a bf16 one, where an
+/// ulp can flip a bf16 rounding). The policy sees the value estimates through the
+/// advantages, so each policy is only checked to lie nearer the run of its own arithmetic.
+#[test]
+fn value_matmul_sets_the_value_networks_arithmetic_alone() {
+    if !policies::amx::available() {
+        return; // bf16_products_take_nearly_the_f32_step checks the refusal
+    }
+    use policies::fused::Matmul::{Bf16, F32};
+    let run = |policy: policies::fused::Matmul, value: Option<policies::fused::Matmul>| {
+        let c = PpoConfig {
+            matmul: policy,
+            value_matmul: value,
+            max_grad_norm: 1e9,
+            ..cfg()
+        };
+        let (p, v) = arch_nets(Architecture::FilmStarC, ForwardBackend::Fused, 3);
+        let mut env = PointEnv::new(4);
+        let mut t = Trainer::new(c, p, v, env.spec(), 5).unwrap();
+        t.train(&mut env, 64, &TrainOptions::default()).unwrap();
+        let (p, v) = t.into_parts();
+        (
+            common::var_values(p.named_vars()).concat(),
+            common::var_values(v.named_vars()).concat(),
+        )
+    };
+    let dist = |a: &[f32], b: &[f32]| -> f64 {
+        a.iter()
+            .zip(b)
+            .map(|(x, y)| ((x - y) as f64).powi(2))
+            .sum::<f64>()
+            .sqrt()
+    };
+    let (p32, v32) = run(F32, None);
+    let (p16, v16) = run(Bf16, None);
+    let dv = dist(&v32, &v16);
+    assert!(dv > 0.0 && p32 != p16, "the bf16 products did not run");
+    let (p, v) = run(Bf16, Some(F32));
+    assert!(
+        dist(&v, &v32) < 0.1 * dv,
+        "an f32 value network beside a bf16 policy"
+    );
+    assert!(
+        dist(&p, &p16) < dist(&p, &p32),
+        "the policy's products are bf16"
+    );
+    let (p, v) = run(F32, Some(Bf16));
+    assert!(
+        dist(&v, &v16) < 0.1 * dv,
+        "a bf16 value network beside an f32 policy"
+    );
+    assert!(
+        dist(&p, &p32) < dist(&p, &p16),
+        "the policy's products are f32"
+    );
+    assert_eq!(run(F32, Some(F32)), (p32, v32), "Some(matmul) is matmul");
+}
+
 /// On the raw-buffer path: every epoch is counted, and the KL early stop cuts the epochs once
 /// the approximate KL passes 1.5 times the target.
 #[test]
