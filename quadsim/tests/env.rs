@@ -1236,3 +1236,43 @@ fn view_yaw_is_measured_from_an_oblique_gate_direction() {
         assert_relative_eq!(env.view_yaw(), want_deg.to_radians(), epsilon = 1e-9);
     }
 }
+
+mod body_radius_props {
+    use nalgebra::Vector3;
+    use proptest::prelude::*;
+    use ucnc_quadsim::track::{Crossing, Gate, GateGeom};
+
+    proptest! {
+        /// A body is never luckier than a point: for any gate, radius in [0, opening / 2) and
+        /// straight crossing, a body's pass is a point's pass, a point's collision is a body's
+        /// collision, and a body's miss is a point's miss. The radius 0 geometry is the point's.
+        #[test]
+        fn a_body_is_never_luckier_than_a_point(
+            heading in -180.0f64..180.0,
+            opening in 0.5f64..3.0,
+            frac in 0.0f64..1.0,
+            y in -3.0f64..3.0,
+            z in -3.0f64..3.0,
+            back in any::<bool>(),
+        ) {
+            let mut gate = Gate::new([1.0, -2.0, 3.0], heading);
+            gate.opening = opening;
+            let r = frac * 0.5 * opening * 0.999;
+            let (point, body) = (GateGeom::new(&gate), GateGeom::for_body(&gate, r));
+            prop_assert_eq!(GateGeom::for_body(&gate, 0.0), point);
+            let (n, l, c) = (gate.normal(), gate.lateral(), gate.center_vec());
+            let at = |a: f64| c + n * a + l * y + Vector3::new(0.0, 0.0, z);
+            let (p0, p1) = if back { (at(0.3), at(-0.2)) } else { (at(-0.2), at(0.3)) };
+            let (cp, cb) = (point.crossing(&p0, &p1), body.crossing(&p0, &p1));
+            if matches!(cb, Crossing::Forward { .. }) {
+                prop_assert!(matches!(cp, Crossing::Forward { .. }), "{:?} {:?}", cp, cb);
+            }
+            if matches!(cp, Crossing::Collision { .. }) {
+                prop_assert!(matches!(cb, Crossing::Collision { .. }), "{:?} {:?}", cp, cb);
+            }
+            if body.missed(&p0, &p1, 5.0) {
+                prop_assert!(point.missed(&p0, &p1, 5.0));
+            }
+        }
+    }
+}
