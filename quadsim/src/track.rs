@@ -352,10 +352,13 @@ impl GateGeom {
     /// its centre of mass. At the plane crossing of the centre, a pass needs the in-plane l_inf
     /// distance to the gate's centre below `half_opening - body_radius` (the body clears the
     /// opening's edge), and anything up to `half_outer + body_radius` touches the frame.
-    /// This tests the body at the moment its centre crosses the plane, which is exact for a
-    /// crossing square to the gate and for a frame of zero depth; a body that grazes the rim
-    /// at a shallow angle before or after that moment is not seen. A radius of at least half
-    /// the opening makes every crossing a collision (`EnvConfig::validate` refuses it).
+    /// This tests the body at the moment its centre crosses the plane. For a crossing square
+    /// to the gate and a frame of zero depth it is exact along the frame's edges and
+    /// conservative just outside its outer corners (the l_inf square counts a body within
+    /// `(sqrt 2 - 1) body_radius` diagonally beyond a corner as touching it); a body that
+    /// grazes the rim at a shallow angle before or after that moment is not seen. A radius of
+    /// at least half the opening makes every crossing a collision (`RaceEnv::new` refuses
+    /// it).
     pub fn for_body(gate: &Gate, body_radius: f64) -> Self {
         let half_opening = 0.5 * gate.opening;
         let half_outer = half_opening + gate.rim;
