@@ -354,8 +354,8 @@ impl GateGeom {
     /// opening's edge), and anything up to `half_outer + body_radius` touches the frame.
     /// This tests the body at the moment its centre crosses the plane. For a crossing square
     /// to the gate and a frame of zero depth it is exact along the frame's edges and
-    /// conservative just outside its outer corners (the l_inf square counts a body within
-    /// `(sqrt 2 - 1) body_radius` diagonally beyond a corner as touching it); a body that
+    /// conservative just outside its outer corners (the l_inf square counts a centre up to
+    /// `sqrt 2 body_radius` diagonally beyond a corner as touching it); a body that
     /// grazes the rim at a shallow angle before or after that moment is not seen. A radius of
     /// at least half the opening makes every crossing a collision (`RaceEnv::new` refuses
     /// it).
