@@ -7,6 +7,8 @@
 //! # a time schedule, seconds:value (the knob turned mid-lap)
 //! cargo run --release -p ucnc-examples --bin fly -- --schedule 0:4.5,6:1.8,12:3.0
 //! ```
+//! A policy trained at fixed values (a fixed-TWR reference: `conditioning.sampling.fixed` in its
+//! `env.toml`) flies at those values unless `--values` or `--schedule` says otherwise.
 //! Writes `trajectory.csv`, `top_view.png` (track, gates and the path coloured by speed) and
 //! `speed_vs_progress.png` (speed over lap progress for each knob value, paper Fig. 6) into
 //! `--out`, and prints the lap time, mean heading error and mean yaw offset flown at each knob
@@ -69,6 +71,28 @@ struct Args {
     /// With `--serve`: allow a non-loopback address (anyone who reaches it can turn the knob).
     #[arg(long, requires = "serve")]
     allow_remote: bool,
+}
+
+/// The conditioning vector of a policy trained at fixed values
+/// (`conditioning.sampling.fixed` in its `env.toml`), or `None` for one trained over a range
+/// or without conditioning.
+fn fixed_values(env: &quadsim::EnvConfig) -> Option<Vec<f32>> {
+    let c = &env.conditioning;
+    match c.sampling {
+        quadsim::conditioning::ConditioningSampling::Fixed {
+            twr,
+            view_offset_deg,
+        } if c.kind != ConditioningKind::None => {
+            let mut v = vec![0.0; c.kind.dim()];
+            quadsim::conditioning::Conditioning {
+                twr,
+                view_offset_deg,
+            }
+            .write(c.kind, &mut v);
+            Some(v)
+        }
+        _ => None,
+    }
 }
 
 fn parse_values(s: &str, dim: usize) -> Result<Vec<Vec<f32>>> {
@@ -140,11 +164,14 @@ fn main() -> Result<()> {
             None
         }
         (None, Some(v)) => Some(parse_values(v, dim)?),
-        (None, None) => Some(match kind {
-            ConditioningKind::Twr => parse_values("4.5,3.6,2.7,1.8", 1)?,
-            ConditioningKind::View => parse_values("-30,0,30", 1)?,
-            ConditioningKind::TwrView => parse_values("4.5/0,3.0/0,3.0/30", 2)?,
-            ConditioningKind::None => vec![vec![]],
+        // a policy trained at fixed values (a fixed-TWR reference) flies those by default:
+        // turning a knob it never saw would only show it crash
+        (None, None) => Some(match (fixed_values(&lp.env), kind) {
+            (Some(v), _) => vec![v],
+            (None, ConditioningKind::Twr) => parse_values("4.5,3.6,2.7,1.8", 1)?,
+            (None, ConditioningKind::View) => parse_values("-30,0,30", 1)?,
+            (None, ConditioningKind::TwrView) => parse_values("4.5/0,3.0/0,3.0/30", 2)?,
+            (None, ConditioningKind::None) => vec![vec![]],
         }),
     };
     let total_laps = values
