@@ -48,7 +48,13 @@ fn flown_knob(policy: &Path, out: &Path) -> Vec<f64> {
     let header: Vec<&str> = lines.next().expect("header").split(',').collect();
     let col = header.iter().position(|h| *h == "cond0").expect("cond0");
     lines
-        .map(|l| l.split(',').nth(col).expect("cell").parse().expect("number"))
+        .map(|l| {
+            l.split(',')
+                .nth(col)
+                .expect("cell")
+                .parse()
+                .expect("number")
+        })
         .collect()
 }
 
@@ -56,11 +62,18 @@ fn flown_knob(policy: &Path, out: &Path) -> Vec<f64> {
 fn a_fixed_twr_policy_flies_its_own_twr_by_default() {
     let dir = tempfile::tempdir().expect("temp dir");
     let (fixed, ranged) = (dir.path().join("fixed"), dir.path().join("ranged"));
-    tiny_run(dir.path(), &fixed, &["--arch", "fixed", "--fixed-twr", "2.2"]);
+    tiny_run(
+        dir.path(),
+        &fixed,
+        &["--arch", "fixed", "--fixed-twr", "2.2"],
+    );
     tiny_run(dir.path(), &ranged, &[]);
     let knob = flown_knob(&fixed, &dir.path().join("fly-fixed"));
     assert!(!knob.is_empty());
     assert!(knob.iter().all(|&t| (t - 2.2).abs() < 1e-6), "{knob:?}");
     let knob = flown_knob(&ranged, &dir.path().join("fly-ranged"));
-    assert!((knob[0] - 4.5).abs() < 1e-6, "the demo schedule starts at 4.5: {knob:?}");
+    assert!(
+        (knob[0] - 4.5).abs() < 1e-6,
+        "the demo schedule starts at 4.5: {knob:?}"
+    );
 }
