@@ -213,17 +213,23 @@ fn line_track() -> Track {
     }
 }
 
-/// An env on [`line_track`] without residual aerodynamics (the hover command flies a straight
-/// line), after `f` edits its config; with its hover motor speed and the hover action.
-fn line_env(f: impl FnOnce(&mut EnvConfig)) -> (RaceEnv, f64, [f32; 4]) {
-    let mut cfg = EnvConfig {
+/// The default env on [`line_track`] without residual aerodynamics (the hover command flies a
+/// straight line).
+fn line_config() -> EnvConfig {
+    EnvConfig {
         track: TrackSource::Inline(line_track()),
         params: QuadParams {
             residual: ResidualCoeffs::zero(),
             ..QuadParams::default()
         },
         ..EnvConfig::default()
-    };
+    }
+}
+
+/// An env on [`line_track`] without residual aerodynamics (the hover command flies a straight
+/// line), after `f` edits its config; with its hover motor speed and the hover action.
+fn line_env(f: impl FnOnce(&mut EnvConfig)) -> (RaceEnv, f64, [f32; 4]) {
+    let mut cfg = line_config();
     f(&mut cfg);
     let env = RaceEnv::new(cfg).unwrap();
     let w = env.config().params.hover_motor_speed();
@@ -538,16 +544,11 @@ mod prop {
 #[test]
 fn perception_rewards_follow_their_equations() {
     let base = EnvConfig {
-        track: TrackSource::Inline(line_track()),
-        params: QuadParams {
-            residual: ResidualCoeffs::zero(),
-            ..QuadParams::default()
-        },
         reward: ucnc_quadsim::RewardConfig {
             perception: 0.0,
             ..Default::default()
         },
-        ..EnvConfig::default()
+        ..line_config()
     };
     let reward_of = |cfg: &EnvConfig, vel: [f64; 3], yaw: f64| {
         let mut env = RaceEnv::new(cfg.clone()).unwrap();
@@ -592,14 +593,7 @@ fn perception_rewards_follow_their_equations() {
 /// at 3.05 the same, at 4.5 `0.8233` times; a crash's penalty is scaled too.
 #[test]
 fn twr_normalization_scales_the_whole_reward() {
-    let base = EnvConfig {
-        track: TrackSource::Inline(line_track()),
-        params: QuadParams {
-            residual: ResidualCoeffs::zero(),
-            ..QuadParams::default()
-        },
-        ..EnvConfig::default()
-    };
+    let base = line_config();
     let mut norm = base.clone();
     norm.reward.twr_normalization = 0.5;
     let step = |cfg: &EnvConfig, twr: f32| {
@@ -1121,17 +1115,12 @@ fn set_state_restarts_the_progress_reference_at_the_new_position() {
 #[test]
 fn perception_angle_both_pays_the_mean_of_the_two_scores() {
     let cfg = |angle: PerceptionAngle, perception: f64| EnvConfig {
-        track: TrackSource::Inline(line_track()),
-        params: QuadParams {
-            residual: ResidualCoeffs::zero(),
-            ..QuadParams::default()
-        },
         reward: ucnc_quadsim::RewardConfig {
             perception,
             perception_angle: angle,
             ..Default::default()
         },
-        ..EnvConfig::default()
+        ..line_config()
     };
     let reward_of = |c: EnvConfig| {
         let mut env = RaceEnv::new(c).unwrap();
@@ -1156,14 +1145,7 @@ fn perception_angle_both_pays_the_mean_of_the_two_scores() {
 
 #[test]
 fn body_rate_penalty_and_a_non_finite_reward_by_hand() {
-    let base = EnvConfig {
-        track: TrackSource::Inline(line_track()),
-        params: QuadParams {
-            residual: ResidualCoeffs::zero(),
-            ..QuadParams::default()
-        },
-        ..EnvConfig::default()
-    };
+    let base = line_config();
     let step = |cfg: EnvConfig, action: [f32; 4]| {
         let mut env = RaceEnv::new(cfg).unwrap();
         let w = env.config().params.hover_motor_speed();
