@@ -7,8 +7,24 @@
 //! [`EnvError`]s.
 
 use bincode::Options;
-use quadsim::{QuadsimError, RaceVecEnv, RaceVecEnvSnapshot, RaceVecEnvSnapshotV1};
-use rl::{EnvError, EnvSpec, EpisodeInfo, VecEnv};
+use quadsim::{QuadsimError, RaceVecEnv, RaceVecEnvPart, RaceVecEnvSnapshot, RaceVecEnvSnapshotV1};
+use rl::{EnvError, EnvSpec, EpisodeInfo, VecEnv, VecEnvPart};
+
+/// The simulator's refusal as the learner's error.
+fn env_error(e: QuadsimError) -> EnvError {
+    match e {
+        QuadsimError::Shape {
+            what,
+            expected,
+            got,
+        } => EnvError::Shape {
+            what,
+            expected,
+            got,
+        },
+        other => EnvError::Invalid(other.to_string()),
+    }
+}
 
 /// Largest env state accepted by [`RlRaceEnv::load_state`] (bytes): far above what any
 /// sensible vector env saves (about 50 kB per env at the default 32 states per reset buffer
@@ -91,18 +107,7 @@ impl VecEnv for RlRaceEnv {
         self.infos.clear();
     }
     fn step(&mut self, actions: &[f32]) -> Result<(), EnvError> {
-        self.inner.step(actions).map_err(|e| match e {
-            QuadsimError::Shape {
-                what,
-                expected,
-                got,
-            } => EnvError::Shape {
-                what,
-                expected,
-                got,
-            },
-            other => EnvError::Invalid(other.to_string()),
-        })?;
+        self.inner.step(actions).map_err(env_error)?;
         self.copy_infos();
         Ok(())
     }
@@ -138,6 +143,24 @@ impl VecEnv for RlRaceEnv {
     fn episode_infos(&self) -> &[EpisodeInfo] {
         &self.infos
     }
+    /// [`RaceVecEnv::split`]: every env owns its state and random stream. The episode records
+    /// of steps taken through the parts are not kept (`episode_infos` is emptied).
+    fn split_mut(&mut self, sizes: &[usize]) -> Option<Vec<Box<dyn VecEnvPart + '_>>> {
+        self.infos.clear();
+        let hide_conditioning = self.hide_conditioning;
+        let parts = self.inner.split(sizes).ok()?;
+        Some(
+            parts
+                .into_iter()
+                .map(|inner| {
+                    Box::new(RlRacePart {
+                        inner,
+                        hide_conditioning,
+                    }) as Box<dyn VecEnvPart + '_>
+                })
+                .collect(),
+        )
+    }
     /// The simulator's [`RaceVecEnv::snapshot`] (every env's state and random streams), so a
     /// resumed training run continues exactly.
     fn save_state(&self) -> Option<Vec<u8>> {
@@ -161,5 +184,46 @@ impl VecEnv for RlRaceEnv {
             .map_err(|e| EnvError::State(e.to_string()))?;
         self.infos.clear();
         Ok(())
+    }
+}
+
+/// A part of an [`RlRaceEnv`] ([`VecEnv::split_mut`]).
+struct RlRacePart<'a> {
+    inner: RaceVecEnvPart<'a>,
+    hide_conditioning: bool,
+}
+
+impl VecEnvPart for RlRacePart<'_> {
+    fn step(&mut self, actions: &[f32]) -> Result<(), EnvError> {
+        self.inner.step(actions).map_err(env_error)
+    }
+    fn observations(&self) -> &[f32] {
+        self.inner.observations()
+    }
+    fn conditioning(&self) -> &[f32] {
+        if self.hide_conditioning {
+            &[]
+        } else {
+            self.inner.conditioning()
+        }
+    }
+    fn rewards(&self) -> &[f32] {
+        self.inner.rewards()
+    }
+    fn terminated(&self) -> &[bool] {
+        self.inner.terminated()
+    }
+    fn truncated(&self) -> &[bool] {
+        self.inner.truncated()
+    }
+    fn final_observations(&self) -> &[f32] {
+        self.inner.final_observations()
+    }
+    fn final_conditioning(&self) -> &[f32] {
+        if self.hide_conditioning {
+            &[]
+        } else {
+            self.inner.final_conditioning()
+        }
     }
 }

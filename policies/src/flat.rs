@@ -424,16 +424,7 @@ impl FlatNet {
         let w2 = g_b.len();
         let k = self.enc_dim;
         out.resize(inp.rows * w2, 0.0);
-        for (row, e) in out.chunks_exact_mut(w2).zip(inp.e.chunks_exact(k.max(1))) {
-            row.copy_from_slice(g_b);
-            for (j, &ej) in e.iter().enumerate().take(k) {
-                if ej != 0.0 {
-                    for (r, &gw) in row.iter_mut().zip(&g_w[j * w2..(j + 1) * w2]) {
-                        *r += ej * gw;
-                    }
-                }
-            }
-        }
+        film_generate(out, &inp.e, g_w, g_b, k);
     }
 
     /// The generator's packed `(G (enc, 2 h1), g (2 h1))`.
@@ -471,25 +462,7 @@ impl FlatNet {
             let k = self.enc_dim;
             let (d_w, rest) = grad[off..].split_at_mut(k * w2);
             let d_b = &mut rest[..w2];
-            d_w.iter_mut().for_each(|v| *v = 0.0);
-            d_b.iter_mut().for_each(|v| *v = 0.0);
-            for (dm, e) in ws
-                .trunk
-                .d_modulation
-                .chunks_exact(w2)
-                .zip(inp.e.chunks_exact(k.max(1)))
-            {
-                for (s, &v) in d_b.iter_mut().zip(dm) {
-                    *s += v;
-                }
-                for (j, &ej) in e.iter().enumerate().take(k) {
-                    if ej != 0.0 {
-                        for (s, &v) in d_w[j * w2..(j + 1) * w2].iter_mut().zip(dm) {
-                            *s += ej * v;
-                        }
-                    }
-                }
-            }
+            film_generator_backward(d_w, d_b, &ws.trunk.d_modulation, &inp.e, k);
         }
     }
 
@@ -517,6 +490,48 @@ impl FlatNet {
             )?)?;
         }
         Ok(())
+    }
+}
+
+crate::simd::wide_fn! {
+    /// The linear FiLM generator for every row: `out[r] = g + sum_j e[r, j] G[j]`, `e` (`(rows,
+    /// k)`), `G` (`(k, 2 h1)`), `g` and every row of `out` `2 h1` wide. Codes `e[r, j] = 0`
+    /// (one-hot) are skipped.
+    fn film_generate(out: &mut [f32], e: &[f32], g_w: &[f32], g_b: &[f32], k: usize) {
+        let w2 = g_b.len();
+        for (row, e) in out.chunks_exact_mut(w2).zip(e.chunks_exact(k.max(1))) {
+            row.copy_from_slice(g_b);
+            for (j, &ej) in e.iter().enumerate().take(k) {
+                if ej != 0.0 {
+                    for (r, &gw) in row.iter_mut().zip(&g_w[j * w2..(j + 1) * w2]) {
+                        *r += ej * gw;
+                    }
+                }
+            }
+        }
+    }
+}
+
+crate::simd::wide_fn! {
+    /// The backward of [`film_generate`] given `dm = dL/d[dg | beta]`: `dL/dg = sum_r dm[r]`
+    /// into `d_b`, `dL/dG[j] = sum_r e[r, j] dm[r]` into `d_w` (both overwritten), summed in
+    /// row order.
+    fn film_generator_backward(d_w: &mut [f32], d_b: &mut [f32], dm: &[f32], e: &[f32], k: usize) {
+        let w2 = d_b.len();
+        d_w.iter_mut().for_each(|v| *v = 0.0);
+        d_b.iter_mut().for_each(|v| *v = 0.0);
+        for (dm, e) in dm.chunks_exact(w2).zip(e.chunks_exact(k.max(1))) {
+            for (s, &v) in d_b.iter_mut().zip(dm) {
+                *s += v;
+            }
+            for (j, &ej) in e.iter().enumerate().take(k) {
+                if ej != 0.0 {
+                    for (s, &v) in d_w[j * w2..(j + 1) * w2].iter_mut().zip(dm) {
+                        *s += ej * v;
+                    }
+                }
+            }
+        }
     }
 }
 

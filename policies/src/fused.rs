@@ -192,27 +192,117 @@ fn dense_act(
         Some(p) => crate::amx::matmul_packed(rows, h, false, x, k, 1, p),
         None => mm(rows, n, k, h, false, x, k, 1, w, n, 1),
     }
-    // Bias and activation in one pass (`x W + b`: one addition, the same as adding `x W`
-    // to a bias-initialized destination). Branch-free so that it vectorizes.
-    for row in h.chunks_exact_mut(n) {
-        for (v, &bj) in row.iter_mut().zip(b) {
-            let u = *v + bj;
-            *v = if u < 0.0 { u * slope } else { u };
+    bias_act(h, b, slope);
+}
+
+crate::simd::wide_fn! {
+    /// `h = f(h + b)` row by row, `f` leaky ReLU of `slope`: bias and activation in one pass
+    /// (`x W + b`: one addition, the same as adding `x W` to a bias-initialized destination).
+    /// Branch-free so that it vectorizes.
+    fn bias_act(h: &mut [f32], b: &[f32], slope: f32) {
+        for row in h.chunks_exact_mut(b.len()) {
+            for (v, &bj) in row.iter_mut().zip(b) {
+                let u = *v + bj;
+                *v = if u < 0.0 { u * slope } else { u };
+            }
         }
     }
 }
 
-/// `out[j] = sum_r d[r, j]` over the rows of `d` (`(rows, out.len())`).
-fn colsum(d: &[f32], out: &mut [f32]) {
-    out.iter_mut().for_each(|v| *v = 0.0);
-    for row in d.chunks_exact(out.len()) {
-        for (s, &v) in out.iter_mut().zip(row) {
-            *s += v;
+crate::simd::wide_fn! {
+    /// FiLM: `m = (1 + d) h + beta` row by row, `gb` one row `[d | beta]` (2 `a` wide) per row
+    /// of `h` (`a` wide).
+    fn film_modulate(m: &mut [f32], h: &[f32], gb: &[f32], a: usize) {
+        for ((mr, hr), gbr) in m
+            .chunks_exact_mut(a)
+            .zip(h.chunks_exact(a))
+            .zip(gb.chunks_exact(2 * a))
+        {
+            let (g, be) = gbr.split_at(a);
+            for (((mv, &h), &g), &be) in mr.iter_mut().zip(hr).zip(g).zip(be) {
+                *mv = (1.0 + g) * h + be;
+            }
+        }
+    }
+}
+
+crate::simd::wide_fn! {
+    /// The backward of [`film_modulate`] given `d = dL/dm` (overwritten with `dL/dh`):
+    /// `dL/dd = d h`, `dL/dbeta = d`, `dL/dh = d (1 + d_gen)`, into `dgb` (`[dd | dbeta]` rows).
+    fn film_backward(d: &mut [f32], h: &[f32], gb: &[f32], dgb: &mut [f32], a: usize) {
+        for (((dr, hr), gbr), dgbr) in d
+            .chunks_exact_mut(a)
+            .zip(h.chunks_exact(a))
+            .zip(gb.chunks_exact(2 * a))
+            .zip(dgb.chunks_exact_mut(2 * a))
+        {
+            let (dg, dbe) = dgbr.split_at_mut(a);
+            for ((((dv, &h), &g), dg), dbe) in dr
+                .iter_mut()
+                .zip(hr)
+                .zip(&gbr[..a])
+                .zip(dg.iter_mut())
+                .zip(dbe.iter_mut())
+            {
+                *dg = *dv * h;
+                *dbe = *dv;
+                *dv *= 1.0 + g;
+            }
+        }
+    }
+}
+
+crate::simd::wide_fn! {
+    /// A narrow output layer: `y[r, k] = b3[k] + h[r, :] . W3[:, k]`, `w3t = W3^T` (`(o, b)`).
+    fn narrow_forward(y: &mut [f32], h: &[f32], b3: &[f32], w3t: &[f32], b: usize) {
+        let o = b3.len();
+        for (yr, hr) in y.chunks_exact_mut(o).zip(h.chunks_exact(b)) {
+            for ((yk, &bk), wk) in yr.iter_mut().zip(b3).zip(w3t.chunks_exact(b)) {
+                *yk = bk + dot(hr, wk);
+            }
+        }
+    }
+}
+
+crate::simd::wide_fn! {
+    /// The backward of [`narrow_forward`] given `dy` (`(rows, o)`): `dW3^T[k, :] = sum_r
+    /// dy[r, k] h[r, :]` into `gw3t` and `d[r, :] = sum_k dy[r, k] W3^T[k, :]`.
+    fn narrow_backward(gw3t: &mut [f32], d: &mut [f32], h: &[f32], dy: &[f32], w3t: &[f32], b: usize) {
+        let o = w3t.len() / b;
+        gw3t.iter_mut().for_each(|v| *v = 0.0);
+        for ((hr, dyr), dr) in h.chunks_exact(b).zip(dy.chunks_exact(o)).zip(d.chunks_exact_mut(b)) {
+            dr.iter_mut().for_each(|v| *v = 0.0);
+            for ((&g, gk), wk) in dyr.iter().zip(gw3t.chunks_exact_mut(b)).zip(w3t.chunks_exact(b)) {
+                axpy(gk, g, hr);
+                axpy(dr, g, wk);
+            }
+        }
+    }
+}
+
+crate::simd::wide_fn! {
+    /// `dst += src` elementwise.
+    fn add_assign(dst: &mut [f32], src: &[f32]) {
+        for (d, &s) in dst.iter_mut().zip(src) {
+            *d += s;
+        }
+    }
+}
+
+crate::simd::wide_fn! {
+    /// `out[j] = sum_r d[r, j]` over the rows of `d` (`(rows, out.len())`).
+    fn colsum(d: &[f32], out: &mut [f32]) {
+        out.iter_mut().for_each(|v| *v = 0.0);
+        for row in d.chunks_exact(out.len()) {
+            for (s, &v) in out.iter_mut().zip(row) {
+                *s += v;
+            }
         }
     }
 }
 
 /// `sum_j a[j] b[j]` with 16 independent partial sums (so that it vectorizes).
+#[inline(always)]
 fn dot(a: &[f32], b: &[f32]) -> f32 {
     let mut acc = [0f32; 16];
     let (ca, cb) = (a.chunks_exact(16), b.chunks_exact(16));
@@ -231,6 +321,7 @@ fn dot(a: &[f32], b: &[f32]) -> f32 {
 }
 
 /// `y += alpha x`.
+#[inline(always)]
 fn axpy(y: &mut [f32], alpha: f32, x: &[f32]) {
     for (y, &x) in y.iter_mut().zip(x) {
         *y += alpha * x;
@@ -252,14 +343,16 @@ pub(crate) fn transpose_into(src: &[f32], rows: usize, cols: usize, dst: &mut [f
     }
 }
 
-/// `d *= f'(h)` elementwise, and `out[j] = sum_r d[r, j]` of the result, in one pass.
-fn times_act_grad_colsum(d: &mut [f32], h: &[f32], slope: f32, out: &mut [f32]) {
-    out.iter_mut().for_each(|v| *v = 0.0);
-    let n = out.len();
-    for (dr, hr) in d.chunks_exact_mut(n).zip(h.chunks_exact(n)) {
-        for ((dv, &hv), s) in dr.iter_mut().zip(hr).zip(out.iter_mut()) {
-            *dv *= if hv > 0.0 { 1.0 } else { slope };
-            *s += *dv;
+crate::simd::wide_fn! {
+    /// `d *= f'(h)` elementwise, and `out[j] = sum_r d[r, j]` of the result, in one pass.
+    fn times_act_grad_colsum(d: &mut [f32], h: &[f32], slope: f32, out: &mut [f32]) {
+        out.iter_mut().for_each(|v| *v = 0.0);
+        let n = out.len();
+        for (dr, hr) in d.chunks_exact_mut(n).zip(h.chunks_exact(n)) {
+            for ((dv, &hv), s) in dr.iter_mut().zip(hr).zip(out.iter_mut()) {
+                *dv *= if hv > 0.0 { 1.0 } else { slope };
+                *s += *dv;
+            }
         }
     }
 }
@@ -400,16 +493,7 @@ impl FusedMlp {
                 let layer2_in: &[f32] = if m.is_empty() {
                     h1
                 } else {
-                    for ((mr, hr), gbr) in m
-                        .chunks_exact_mut(a)
-                        .zip(h1.chunks_exact(a))
-                        .zip(gb.chunks_exact(2 * a))
-                    {
-                        let (g, be) = gbr.split_at(a);
-                        for (((mv, &h), &g), &be) in mr.iter_mut().zip(hr).zip(g).zip(be) {
-                            *mv = (1.0 + g) * h + be;
-                        }
-                    }
+                    film_modulate(m, h1, gb, a);
                     m
                 };
                 dense_act(
@@ -423,13 +507,7 @@ impl FusedMlp {
                     packed.map(|p| &p[1]),
                 );
                 if o <= NARROW_OUT {
-                    // y[r, k] = b3[k] + h2[r, :] . W3[:, k]
-                    for (yr, hr) in y.chunks_exact_mut(o).zip(h2.chunks_exact(b)) {
-                        for ((yk, &bk), wk) in yr.iter_mut().zip(&bias[2]).zip(w3t.chunks_exact(b))
-                        {
-                            *yk = bk + dot(hr, wk);
-                        }
-                    }
+                    narrow_forward(y, h2, &bias[2], w3t, b);
                 } else {
                     for yr in y.chunks_exact_mut(o) {
                         yr.copy_from_slice(&bias[2]);
@@ -550,23 +628,8 @@ impl FusedMlp {
                 let rows = x.len() / i;
                 // Layer 3: dW3 = h2^T dy, db3 = colsum dy, d2 = (dy W3^T) * f'(h2).
                 if narrow {
-                    // dW3^T[k, :] += dy[r, k] h2[r, :], d2[r, :] = sum_k dy[r, k] W3^T[k, :].
-                    p.w[2].iter_mut().for_each(|v| *v = 0.0);
-                    for ((hr, dyr), d2r) in h2
-                        .chunks_exact(b)
-                        .zip(dy.chunks_exact(o))
-                        .zip(d2.chunks_exact_mut(b))
-                    {
-                        d2r.iter_mut().for_each(|v| *v = 0.0);
-                        for ((&g, gk), wk) in dyr
-                            .iter()
-                            .zip(p.w[2].chunks_exact_mut(b))
-                            .zip(w3t.chunks_exact(b))
-                        {
-                            axpy(gk, g, hr);
-                            axpy(d2r, g, wk);
-                        }
-                    }
+                    // dW3^T[k, :] = sum_r dy[r, k] h2[r, :], d2[r, :] = sum_k dy[r, k] W3^T[k, :].
+                    narrow_backward(&mut p.w[2], d2, h2, dy, w3t, b);
                 } else {
                     mm(b, o, rows, &mut p.w[2], false, h2, 1, b, dy, o, 1);
                     match packed_t {
@@ -586,25 +649,7 @@ impl FusedMlp {
                 }
                 if !m.is_empty() {
                     // m = (1 + d) h1 + beta: dd = d1 h1, dbeta = d1, dh1 = d1 (1 + d).
-                    for (((d1r, hr), gbr), dgbr) in d1
-                        .chunks_exact_mut(a)
-                        .zip(h1.chunks_exact(a))
-                        .zip(gb.chunks_exact(2 * a))
-                        .zip(dgb.chunks_exact_mut(2 * a))
-                    {
-                        let (dg, dbe) = dgbr.split_at_mut(a);
-                        for ((((dv, &h), &g), dg), dbe) in d1r
-                            .iter_mut()
-                            .zip(hr)
-                            .zip(&gbr[..a])
-                            .zip(dg.iter_mut())
-                            .zip(dbe.iter_mut())
-                        {
-                            *dg = *dv * h;
-                            *dbe = *dv;
-                            *dv *= 1.0 + g;
-                        }
-                    }
+                    film_backward(d1, h1, gb, dgb, a);
                 }
                 times_act_grad_colsum(d1, h1, slope, &mut p.b[0]);
                 // Layer 1 (no input gradient needed).
@@ -618,9 +663,7 @@ impl FusedMlp {
                 let n = dst.len();
                 dst.copy_from_slice(&pick(&partial[0])[off..off + n]);
                 for p in &partial[1..] {
-                    for (d, &s) in dst.iter_mut().zip(&pick(p)[off..off + n]) {
-                        *d += s;
-                    }
+                    add_assign(dst, &pick(p)[off..off + n]);
                 }
             };
             let dst = if k == 2 && narrow {
@@ -1009,12 +1052,9 @@ mod tests {
         assert_eq!(pool.take().0.sizes, [0; 4]);
     }
 
-    /// The row blocking does not depend on the thread count: bit-identical results.
-    #[test]
-    fn bit_identical_for_any_thread_count() {
-        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(7);
-        let sizes = [6, 32, 24, 2];
-        let batch = 3 * CHUNK_ROWS + 5;
+    /// A random modulated network of `sizes` and its inputs `x`, `dy` and FiLM `gb` at `batch`.
+    fn random_case(sizes: [usize; 4], batch: usize, seed: u64) -> RandomCase {
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
         let net = FusedMlp {
             sizes,
             w: std::array::from_fn(|k| rand_vec(&mut rng, sizes[k] * sizes[k + 1], 0.5)),
@@ -1025,22 +1065,73 @@ mod tests {
         let x = rand_vec(&mut rng, batch * sizes[0], 1.0);
         let dy = rand_vec(&mut rng, batch * sizes[3], 1.0);
         let gb = rand_vec(&mut rng, batch * 2 * sizes[1], 1.0);
+        RandomCase {
+            net,
+            batch,
+            x,
+            dy,
+            gb,
+        }
+    }
+
+    struct RandomCase {
+        net: FusedMlp,
+        batch: usize,
+        x: Vec<f32>,
+        dy: Vec<f32>,
+        gb: Vec<f32>,
+    }
+
+    impl RandomCase {
+        /// Output, packed parameter gradients and modulation gradient of one forward and
+        /// backward.
+        fn run(&self) -> (Vec<f32>, Vec<f32>, Vec<f32>) {
+            let mut ws = Workspace::default();
+            let mut g = MlpGrads::default();
+            let (net, batch) = (&self.net, self.batch);
+            net.forward_modulated(&self.x, batch, Some(&self.gb), &mut ws);
+            net.backward_modulated(&self.x, batch, Some(&self.gb), &self.dy, &mut ws, &mut g);
+            (ws.y.clone(), g.packed(), ws.d_modulation.clone())
+        }
+    }
+
+    /// The row blocking does not depend on the thread count: bit-identical results.
+    #[test]
+    fn bit_identical_for_any_thread_count() {
+        let case = random_case([6, 32, 24, 2], 3 * CHUNK_ROWS + 5, 7);
         let run = |threads: usize| {
             let pool = rayon::ThreadPoolBuilder::new()
                 .num_threads(threads)
                 .build()
                 .unwrap();
-            pool.install(|| {
-                let mut ws = Workspace::default();
-                let mut g = MlpGrads::default();
-                net.forward_modulated(&x, batch, Some(&gb), &mut ws);
-                net.backward_modulated(&x, batch, Some(&gb), &dy, &mut ws, &mut g);
-                (ws.y.clone(), g.packed(), ws.d_modulation.clone())
-            })
+            pool.install(|| case.run())
         };
         let one = run(1);
         assert_eq!(one, run(3));
         assert_eq!(one, run(2));
+    }
+
+    /// The passes compiled for wider vectors (`crate::simd`) give the baseline's bits, for a
+    /// narrow and a wide output layer, with a row-block remainder and rows of odd widths.
+    #[test]
+    fn wide_passes_change_no_bit() {
+        use crate::simd::{detect, set_level, VectorLevel};
+        let cases = [([46, 128, 128, 4], 3), ([7, 41, 23, 2 * NARROW_OUT + 3], 4)];
+        for (sizes, seed) in cases {
+            let case = random_case(sizes, 2 * CHUNK_ROWS + 37, seed);
+            set_level(VectorLevel::Baseline);
+            let base = case.run();
+            for level in [VectorLevel::Avx2, VectorLevel::Avx512] {
+                set_level(level);
+                assert_eq!(
+                    case.run(),
+                    base,
+                    "{sizes:?} at {level:?} (CPU: {:?})",
+                    detect()
+                );
+            }
+            set_level(detect());
+        }
     }
 
     /// `|a - b| / |b|` over all elements.

@@ -27,7 +27,8 @@
 //!   autograd, as `rl`'s fast PPO update uses them; [`fused::fused_mlp`] is the op itself,
 //!   reusable for other MLPs. [`flat::FlatNet::set_matmul`]`(`[`fused::Matmul::Bf16`]`)` runs
 //!   its products in `bf16` on Intel AMX tiles ([`amx`], `f32` accumulation; opt-in, where the
-//!   CPU has AMX-BF16).
+//!   CPU has AMX-BF16). The kernels' elementwise passes run at the CPU's widest vectors
+//!   (AVX-512 or AVX2, chosen at run time; [`simd`]), with the baseline build's bits.
 //!
 //! ```
 //! use candle_core::{Device, Tensor};
@@ -128,6 +129,7 @@ mod kernels;
 pub mod layers;
 pub mod mlp;
 pub mod policy;
+pub mod simd;
 mod trunk;
 pub mod value;
 

@@ -288,3 +288,36 @@ fn updated_view_written_back_equals_candle_forward() {
     let ls = rows(&p.log_std());
     assert_eq!(ls, net.params()[net.log_std_range().unwrap()].to_vec());
 }
+
+/// The kernels' passes compiled for AVX2 and AVX-512 (`ucnc_policies::simd`) give the
+/// baseline build's bits: output and every gradient of every architecture with a view, at a
+/// width (37) and batch (1100: two full row blocks and a remainder) that leave vector tails.
+#[test]
+fn every_vector_width_gives_the_same_bits() {
+    use ucnc_policies::simd::{detect, set_level, VectorLevel};
+    for (k, arch) in FLAT_ARCHS.into_iter().enumerate() {
+        let seed = 40 + k as u64;
+        let cfg = small_cfg(arch, 37);
+        let mut p = Policy::new(&cfg, seed).unwrap();
+        common::randomize(&mut p, seed, cfg.obs_dim).unwrap();
+        p.set_forward_backend(ForwardBackend::Fused);
+        let net = p.flat_net().unwrap().expect("a view for this architecture");
+        let batch = 1100;
+        let obs = common::pseudo(batch, cfg.obs_dim, -3.0, 3.0, seed ^ 3);
+        let cond = common::cond_rows(batch, seed ^ 4);
+        let r = common::pseudo(batch, cfg.action_dim, -1.0, 1.0, seed ^ 5);
+        let bits = |(y, g): (Vec<f32>, Vec<(String, Vec<f32>)>)| {
+            let mut all: Vec<u32> = y.iter().map(|v| v.to_bits()).collect();
+            all.extend(g.iter().flat_map(|(_, v)| v.iter().map(|x| x.to_bits())));
+            all
+        };
+        set_level(VectorLevel::Baseline);
+        let base = bits(flat_forward_backward(&net, &obs, &cond, &r));
+        for level in [VectorLevel::Avx2, VectorLevel::Avx512] {
+            let used = set_level(level);
+            let got = bits(flat_forward_backward(&net, &obs, &cond, &r));
+            assert!(got == base, "{arch:?}: {used:?} differs from the baseline");
+        }
+        set_level(detect());
+    }
+}

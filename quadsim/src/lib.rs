@@ -156,4 +156,4 @@ pub use replay::{InitialState, ReplaySetup};
 pub use residual::ResidualCoeffs;
 pub use task::{CrashKind, EnvShared, RaceEnv, RaceEnvSnapshot, RaceEnvSnapshotV1, StepResult};
 pub use track::{BuiltinTrack, Crossing, Gate, GateGeom, StartPose, Track, WorldBox};
-pub use vec_env::{RaceVecEnv, RaceVecEnvSnapshot, RaceVecEnvSnapshotV1};
+pub use vec_env::{RaceVecEnv, RaceVecEnvPart, RaceVecEnvSnapshot, RaceVecEnvSnapshotV1};

@@ -15,7 +15,9 @@
 //! that call with its own random stream; `observations()` holds the new episode's first
 //! observation, `final_observations()` the old one's last. Env `i` is seeded with
 //! `(seed, stream i)` ([`RaceEnv::reset_with_stream`]) and owns its RNG and reset buffers,
-//! so results do not depend on the number of rayon threads.
+//! so results do not depend on the number of rayon threads. [`RaceVecEnv::split`] hands out
+//! consecutive envs as [`RaceVecEnvPart`]s, each stepped on its own thread with no
+//! synchronization between steps (a learner's rollout per thread).
 
 use crate::conditioning::ConditioningSampling;
 use crate::config::EnvConfig;
@@ -144,54 +146,55 @@ impl RaceVecEnv {
     /// # Errors
     /// [`QuadsimError::Shape`] if `actions.len() != num_envs * 4`; nothing is stepped.
     pub fn step(&mut self, actions: &[f32]) -> Result<()> {
+        let min_chunk = self.min_chunk;
+        self.rows().step(actions, Some(min_chunk))
+    }
+
+    /// Every env's rows of the buffers.
+    fn rows(&mut self) -> Rows<'_> {
+        Rows {
+            envs: &mut self.envs,
+            results: &mut self.results,
+            obs: &mut self.obs,
+            final_obs: &mut self.final_obs,
+            cond: &mut self.cond,
+            final_cond: &mut self.final_cond,
+            rewards: &mut self.rewards,
+            terminated: &mut self.terminated,
+            truncated: &mut self.truncated,
+            final_returns: &mut self.final_returns,
+            final_lengths: &mut self.final_lengths,
+            obs_dim: self.obs_dim,
+            cond_dim: self.cond_dim,
+        }
+    }
+
+    /// Splits the envs into consecutive parts of `sizes` envs each (they must add up to
+    /// [`Self::num_envs`]) that can be stepped at the same time, one per thread: each
+    /// [`RaceVecEnvPart`] steps its envs on the calling thread and writes their rows of this
+    /// vector env's buffers. Stepping every part once with its rows of the actions is one
+    /// [`Self::step`] of the whole, bit for bit (every env owns its state and random stream).
+    ///
+    /// # Errors
+    /// [`QuadsimError::Shape`] if `sizes` does not add up to the number of envs.
+    pub fn split(&mut self, sizes: &[usize]) -> Result<Vec<RaceVecEnvPart<'_>>> {
         let n = self.envs.len();
-        if actions.len() != n * 4 {
+        let total: usize = sizes.iter().sum();
+        if total != n {
             return Err(QuadsimError::Shape {
-                what: "actions",
-                expected: n * 4,
-                got: actions.len(),
+                what: "part sizes (their sum must be num_envs)",
+                expected: n,
+                got: total,
             });
         }
-        let od = self.obs_dim;
-        let cd = self.cond_dim;
-        // final conditioning must be captured before the reset draws a new one
-        if cd > 0 {
-            self.final_cond.copy_from_slice(&self.cond);
+        let mut rest = self.rows();
+        let mut parts = Vec::with_capacity(sizes.len());
+        for &k in sizes {
+            let (head, tail) = rest.split_at(k);
+            parts.push(RaceVecEnvPart { rows: head });
+            rest = tail;
         }
-        self.envs
-            .par_iter_mut()
-            .zip(actions.par_chunks(4))
-            .zip(self.obs.par_chunks_mut(od))
-            .zip(self.final_obs.par_chunks_mut(od))
-            .zip(self.results.par_iter_mut())
-            .with_min_len(self.min_chunk)
-            .for_each(|((((e, a), o), fo), r)| {
-                // invariant: par_chunks(4) of a slice of length n * 4 yields length-4 chunks
-                let res = e.step(&[a[0], a[1], a[2], a[3]]);
-                let mut slot = Slot {
-                    result: res,
-                    episode_return: 0.0,
-                    length: 0,
-                };
-                if res.terminated || res.truncated {
-                    e.write_observation(fo);
-                    slot.episode_return = e.episode_return() as f32;
-                    slot.length = e.episode_length();
-                    e.reset_episode();
-                }
-                e.write_observation(o);
-                *r = slot;
-            });
-        for (i, s) in self.results.iter().enumerate() {
-            let r = &s.result;
-            self.rewards[i] = r.reward;
-            self.terminated[i] = r.terminated;
-            self.truncated[i] = r.truncated;
-            self.final_returns[i] = s.episode_return;
-            self.final_lengths[i] = s.length;
-        }
-        self.write_all_conditioning();
-        Ok(())
+        Ok(parts)
     }
 
     /// Current observations, `num_envs * obs_dim`.
@@ -402,4 +405,202 @@ struct Slot {
     result: StepResult,
     episode_return: f32,
     length: u32,
+}
+
+/// The rows of consecutive envs in every buffer of a [`RaceVecEnv`].
+#[derive(Debug)]
+struct Rows<'a> {
+    envs: &'a mut [RaceEnv],
+    results: &'a mut [Slot],
+    obs: &'a mut [f32],
+    final_obs: &'a mut [f32],
+    cond: &'a mut [f32],
+    final_cond: &'a mut [f32],
+    rewards: &'a mut [f32],
+    terminated: &'a mut [bool],
+    truncated: &'a mut [bool],
+    final_returns: &'a mut [f32],
+    final_lengths: &'a mut [u32],
+    obs_dim: usize,
+    cond_dim: usize,
+}
+
+impl<'a> Rows<'a> {
+    /// The first `k` envs' rows and the rest's.
+    fn split_at(self, k: usize) -> (Rows<'a>, Rows<'a>) {
+        let (od, cd) = (self.obs_dim, self.cond_dim);
+        let (envs, envs2) = self.envs.split_at_mut(k);
+        let (results, results2) = self.results.split_at_mut(k);
+        let (obs, obs2) = self.obs.split_at_mut(k * od);
+        let (final_obs, final_obs2) = self.final_obs.split_at_mut(k * od);
+        let (cond, cond2) = self.cond.split_at_mut(k * cd);
+        let (final_cond, final_cond2) = self.final_cond.split_at_mut(k * cd);
+        let (rewards, rewards2) = self.rewards.split_at_mut(k);
+        let (terminated, terminated2) = self.terminated.split_at_mut(k);
+        let (truncated, truncated2) = self.truncated.split_at_mut(k);
+        let (final_returns, final_returns2) = self.final_returns.split_at_mut(k);
+        let (final_lengths, final_lengths2) = self.final_lengths.split_at_mut(k);
+        let head = Rows {
+            envs,
+            results,
+            obs,
+            final_obs,
+            cond,
+            final_cond,
+            rewards,
+            terminated,
+            truncated,
+            final_returns,
+            final_lengths,
+            obs_dim: od,
+            cond_dim: cd,
+        };
+        let tail = Rows {
+            envs: envs2,
+            results: results2,
+            obs: obs2,
+            final_obs: final_obs2,
+            cond: cond2,
+            final_cond: final_cond2,
+            rewards: rewards2,
+            terminated: terminated2,
+            truncated: truncated2,
+            final_returns: final_returns2,
+            final_lengths: final_lengths2,
+            obs_dim: od,
+            cond_dim: cd,
+        };
+        (head, tail)
+    }
+
+    /// Steps these envs with their rows of `actions` (same-step autoreset): on rayon's pool
+    /// in chunks of at least `min_chunk` envs, or on the calling thread for `None`.
+    fn step(&mut self, actions: &[f32], min_chunk: Option<usize>) -> Result<()> {
+        let n = self.envs.len();
+        if actions.len() != n * 4 {
+            return Err(QuadsimError::Shape {
+                what: "actions",
+                expected: n * 4,
+                got: actions.len(),
+            });
+        }
+        let od = self.obs_dim;
+        let cd = self.cond_dim;
+        // final conditioning must be captured before the reset draws a new one
+        if cd > 0 {
+            self.final_cond.copy_from_slice(self.cond);
+        }
+        match min_chunk {
+            Some(min_chunk) => self
+                .envs
+                .par_iter_mut()
+                .zip(actions.par_chunks(4))
+                .zip(self.obs.par_chunks_mut(od))
+                .zip(self.final_obs.par_chunks_mut(od))
+                .zip(self.results.par_iter_mut())
+                .with_min_len(min_chunk)
+                .for_each(|((((e, a), o), fo), r)| step_one(e, a, o, fo, r)),
+            None => self
+                .envs
+                .iter_mut()
+                .zip(actions.chunks(4))
+                .zip(self.obs.chunks_mut(od))
+                .zip(self.final_obs.chunks_mut(od))
+                .zip(self.results.iter_mut())
+                .for_each(|((((e, a), o), fo), r)| step_one(e, a, o, fo, r)),
+        }
+        for (i, s) in self.results.iter().enumerate() {
+            let r = &s.result;
+            self.rewards[i] = r.reward;
+            self.terminated[i] = r.terminated;
+            self.truncated[i] = r.truncated;
+            self.final_returns[i] = s.episode_return;
+            self.final_lengths[i] = s.length;
+        }
+        if cd > 0 {
+            for (e, c) in self.envs.iter().zip(self.cond.chunks_mut(cd)) {
+                e.write_conditioning(c);
+            }
+        }
+        Ok(())
+    }
+}
+
+/// One env's step with same-step autoreset: its action row `a` (4), its observation row `o`,
+/// its final-observation row `fo` (written where the episode ended) and its result slot.
+fn step_one(e: &mut RaceEnv, a: &[f32], o: &mut [f32], fo: &mut [f32], r: &mut Slot) {
+    // invariant: chunks(4) of a slice of length n * 4 yields length-4 chunks
+    let res = e.step(&[a[0], a[1], a[2], a[3]]);
+    let mut slot = Slot {
+        result: res,
+        episode_return: 0.0,
+        length: 0,
+    };
+    if res.terminated || res.truncated {
+        e.write_observation(fo);
+        slot.episode_return = e.episode_return() as f32;
+        slot.length = e.episode_length();
+        e.reset_episode();
+    }
+    e.write_observation(o);
+    *r = slot;
+}
+
+/// Consecutive envs of a [`RaceVecEnv`], stepped on the calling thread
+/// ([`RaceVecEnv::split`]). Its buffers are those envs' rows of the whole's, with the same
+/// layout (row `i` here is env `first + i` there).
+#[derive(Debug)]
+pub struct RaceVecEnvPart<'a> {
+    rows: Rows<'a>,
+}
+
+impl RaceVecEnvPart<'_> {
+    /// Number of envs in this part.
+    pub fn num_envs(&self) -> usize {
+        self.rows.envs.len()
+    }
+    /// Steps these envs with their rows of `actions` (`num_envs * 4`), as
+    /// [`RaceVecEnv::step`] does, on the calling thread.
+    ///
+    /// # Errors
+    /// [`QuadsimError::Shape`] if `actions.len() != num_envs * 4`; nothing is stepped.
+    pub fn step(&mut self, actions: &[f32]) -> Result<()> {
+        self.rows.step(actions, None)
+    }
+    /// These envs' current observations.
+    pub fn observations(&self) -> &[f32] {
+        self.rows.obs
+    }
+    /// These envs' current conditioning.
+    pub fn conditioning(&self) -> &[f32] {
+        self.rows.cond
+    }
+    /// These envs' rewards of the last step.
+    pub fn rewards(&self) -> &[f32] {
+        self.rows.rewards
+    }
+    /// These envs' termination flags of the last step.
+    pub fn terminated(&self) -> &[bool] {
+        self.rows.terminated
+    }
+    /// These envs' truncation flags of the last step.
+    pub fn truncated(&self) -> &[bool] {
+        self.rows.truncated
+    }
+    /// These envs' final observations (rows valid where the episode ended).
+    pub fn final_observations(&self) -> &[f32] {
+        self.rows.final_obs
+    }
+    /// These envs' final conditioning (same validity).
+    pub fn final_conditioning(&self) -> &[f32] {
+        self.rows.final_cond
+    }
+    /// These envs' final returns (same validity).
+    pub fn final_returns(&self) -> &[f32] {
+        self.rows.final_returns
+    }
+    /// These envs' final lengths (same validity).
+    pub fn final_lengths(&self) -> &[u32] {
+        self.rows.final_lengths
+    }
 }

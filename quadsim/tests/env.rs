@@ -131,6 +131,62 @@ fn vec_env_is_independent_of_thread_count() {
     assert_eq!(run(1), run(3));
 }
 
+/// Stepping the parts of a split (`RaceVecEnv::split`, unequal parts) once each is one step of
+/// the whole: every buffer bit-identical over 80 steps with resets, and the envs' states too
+/// (snapshots). Sizes that do not add up are refused.
+#[test]
+fn split_parts_step_as_the_whole() {
+    let cfg = short_cfg();
+    let mut whole = RaceVecEnv::new(cfg.clone(), 7).unwrap();
+    let mut split = RaceVecEnv::new(cfg, 7).unwrap();
+    whole.reset(9);
+    split.reset(9);
+    assert!(split.split(&[3, 3]).is_err(), "6 envs of 7");
+    let mut rng = ChaCha8Rng::seed_from_u64(2);
+    let mut ended = 0;
+    for _ in 0..80 {
+        let a = actions(&mut rng, 7 * 4);
+        whole.step(&a).unwrap();
+        let mut parts = split.split(&[3, 1, 3]).unwrap();
+        let mut first = 0;
+        for p in &mut parts {
+            let k = p.num_envs();
+            p.step(&a[first * 4..(first + k) * 4]).unwrap();
+            assert_eq!(p.rewards(), &whole.rewards()[first..first + k]);
+            first += k;
+        }
+        assert!(parts[1].step(&a[..8]).is_err(), "8 actions for 1 env");
+        drop(parts);
+        assert_eq!(split.observations(), whole.observations());
+        assert_eq!(split.conditioning(), whole.conditioning());
+        assert_eq!(split.rewards(), whole.rewards());
+        assert_eq!(split.terminated(), whole.terminated());
+        assert_eq!(split.truncated(), whole.truncated());
+        assert_eq!(split.final_returns(), whole.final_returns());
+        assert_eq!(split.final_lengths(), whole.final_lengths());
+        for (i, (t, u)) in whole.terminated().iter().zip(whole.truncated()).enumerate() {
+            if *t || *u {
+                ended += 1;
+                let (od, cd) = (whole.obs_dim(), whole.cond_dim());
+                let row = |v: &[f32], w: usize| v[i * w..(i + 1) * w].to_vec();
+                assert_eq!(
+                    row(split.final_observations(), od),
+                    row(whole.final_observations(), od)
+                );
+                assert_eq!(
+                    row(split.final_conditioning(), cd),
+                    row(whole.final_conditioning(), cd)
+                );
+            }
+        }
+    }
+    assert!(ended > 0, "episodes ended");
+    assert_eq!(
+        serde_json::to_string(&split.snapshot()).unwrap(),
+        serde_json::to_string(&whole.snapshot()).unwrap()
+    );
+}
+
 #[test]
 fn final_returns_and_lengths_report_ended_episodes() {
     let cfg = EnvConfig {

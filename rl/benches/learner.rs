@@ -13,6 +13,7 @@ use std::time::Instant;
 
 use candle_core::{Device, Tensor};
 use policies::fused::Matmul;
+use policies::simd::VectorLevel;
 use policies::{ConditionedPolicy, ForwardBackend, ValueFunction};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -152,22 +153,35 @@ fn main() -> anyhow::Result<()> {
                 if backend == ForwardBackend::Candle && matmul == Matmul::Bf16 {
                     continue;
                 }
-                let (policy, value) = nets(value_width, backend)?;
-                let macs = (OBS + COND) * 128
-                    + 128 * 128
-                    + 128 * ACT
-                    + COND * 256
-                    + (OBS + COND) * value_width
-                    + value_width * value_width
-                    + value_width;
-                // forward 2 FLOP per MAC; backward about twice the forward.
-                let flop = 6.0 * macs as f64;
-                let (r, e) = trainer_rates(policy, value, matmul)?;
-                println!(
-                "Trainer, film*-c 128 / value {value_width}, {backend:?}, matmul {matmul:?}: {r:.0} sample-epochs/s ({:.1} GFLOP/s, {:.0} % of the f32 matmul), rollout incl. inference {e:.0} env-steps/s",
+                // The kernels' elementwise passes at the CPU's widest vectors, then (A/B, same
+                // minutes) at the build target's baseline width.
+                let best = policies::simd::detect();
+                let levels = match backend {
+                    ForwardBackend::Fused if best != VectorLevel::Baseline => {
+                        vec![best, VectorLevel::Baseline]
+                    }
+                    _ => vec![best],
+                };
+                for level in levels {
+                    policies::simd::set_level(level);
+                    let (policy, value) = nets(value_width, backend)?;
+                    let macs = (OBS + COND) * 128
+                        + 128 * 128
+                        + 128 * ACT
+                        + COND * 256
+                        + (OBS + COND) * value_width
+                        + value_width * value_width
+                        + value_width;
+                    // forward 2 FLOP per MAC; backward about twice the forward.
+                    let flop = 6.0 * macs as f64;
+                    let (r, e) = trainer_rates(policy, value, matmul)?;
+                    println!(
+                "Trainer, film*-c 128 / value {value_width}, {backend:?}, matmul {matmul:?}, passes {level:?}: {r:.0} sample-epochs/s ({:.1} GFLOP/s, {:.0} % of the f32 matmul), rollout incl. inference {e:.0} env-steps/s",
                 r * flop / 1e9,
                 100.0 * r * flop / 1e9 / g_sq
             );
+                }
+                policies::simd::set_level(best);
             }
         }
     }

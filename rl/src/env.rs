@@ -162,4 +162,41 @@ pub trait VecEnv {
             "this environment does not support state restore".into(),
         ))
     }
+    /// Splits the batch into parts of `sizes` consecutive envs (adding up to `num_envs`) that
+    /// can be stepped at the same time, each on its own thread, with no synchronization
+    /// between their steps. Stepping every part once with its rows of the actions must be one
+    /// [`VecEnv::step`] of the whole, bit for bit, and leave the whole's buffers as that step
+    /// would (so every env must own its state and random stream). The trainer then runs a
+    /// whole rollout per part and thread ([`crate::Trainer`]). Default: `None`, not
+    /// splittable (the trainer steps the whole batch, which may parallelize inside `step`).
+    fn split_mut(&mut self, sizes: &[usize]) -> Option<Vec<Box<dyn VecEnvPart + '_>>> {
+        let _ = sizes;
+        None
+    }
+}
+
+/// Consecutive envs of a [`VecEnv`] stepped on their own ([`VecEnv::split_mut`]). Buffers
+/// as the whole's (module docs), over these envs only: row `i` is env `first + i` of the
+/// whole.
+pub trait VecEnvPart: Send {
+    /// Step these envs with `actions` (`num_envs * action_dim` of this part), with
+    /// same-step autoreset.
+    ///
+    /// # Errors
+    /// As [`VecEnv::step`].
+    fn step(&mut self, actions: &[f32]) -> Result<(), EnvError>;
+    /// Current observations of these envs.
+    fn observations(&self) -> &[f32];
+    /// Current conditioning of these envs.
+    fn conditioning(&self) -> &[f32];
+    /// Rewards of the last step.
+    fn rewards(&self) -> &[f32];
+    /// Termination flags of the last step.
+    fn terminated(&self) -> &[bool];
+    /// Truncation flags of the last step.
+    fn truncated(&self) -> &[bool];
+    /// Final observations of episodes that ended in the last step.
+    fn final_observations(&self) -> &[f32];
+    /// Conditioning of episodes that ended in the last step.
+    fn final_conditioning(&self) -> &[f32];
 }

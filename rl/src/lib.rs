@@ -19,7 +19,10 @@
 //!   kernels, clipping and AdamW on the packed parameters, and the rollout's inference on the
 //!   same kernels ([`Trainer::uses_flat_path`]); otherwise through candle's autograd. Both
 //!   paths compute the same update (tested to 1e-4 for every architecture) and share the
-//!   checkpoint format.
+//!   checkpoint format. On more than one thread the flat path splits an env that allows it
+//!   ([`VecEnv::split_mut`]; [`VecEnvAdapter`] does) into one part per thread, each running
+//!   its whole rollout (policy forward, noise, steps) with no synchronization between steps;
+//!   the run is bit-identical to the whole-batch loop's.
 //! - [`evaluate`]: deterministic or stochastic evaluation over whole episodes.
 //!
 //! The networks come from `ucnc-policies` (here under its workspace alias `policies`): the
@@ -65,7 +68,7 @@ pub mod ppo;
 pub mod single;
 
 pub use config::{LrSchedule, PpoConfig};
-pub use env::{collect_episode_infos, EnvError, EnvSpec, EpisodeInfo, VecEnv};
+pub use env::{collect_episode_infos, EnvError, EnvSpec, EpisodeInfo, VecEnv, VecEnvPart};
 pub use error::RlError;
 pub use eval::{evaluate, EvalStats};
 pub use metrics::UpdateMetrics;

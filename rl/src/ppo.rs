@@ -83,6 +83,14 @@ struct Rollout {
 }
 
 impl Rollout {
+    /// Flat path: the final observation `obs` (with `cond`) of rollout row `row`, to be
+    /// valued after the rollout in one batch.
+    fn defer_final_value(&mut self, row: usize, obs: &[f32], cond: &[f32]) {
+        self.final_rows.push(row);
+        self.final_obs.extend_from_slice(obs);
+        self.final_cond.extend_from_slice(cond);
+    }
+
     fn clear(&mut self) {
         self.obs.clear();
         self.cond.clear();
@@ -451,6 +459,18 @@ impl<P: ConditionedPolicy, V: ValueFunction> Trainer<P, V> {
         let mut fb = std::mem::take(&mut self.flat);
         buf.clear();
         let log_std = self.policy.log_std().to_vec1::<f32>()?;
+        if let Some(nets) = nets {
+            let threads = rayon::current_num_threads().min(n);
+            if threads > 1 {
+                let sizes = part_sizes(n, threads);
+                let collected = env.split_mut(&sizes).map(|parts| {
+                    self.collect_in_parts(parts, &sizes, &nets.policy, &log_std, &mut buf)
+                });
+                if let Some(episodes) = collected {
+                    return self.finish_rollout(env, Some(nets), buf, fb, episodes?);
+                }
+            }
+        }
         let (mut mean, mut values) = (Vec::new(), Vec::new());
         let std: Vec<f32> = log_std.iter().map(|l| l.exp()).collect();
         let mut actions = vec![0.0f32; n * ad];
@@ -462,9 +482,6 @@ impl<P: ConditionedPolicy, V: ValueFunction> Trainer<P, V> {
             let cond = env.conditioning();
             check_len("observations", obs.len(), n * obs_dim)?;
             check_len("conditioning", cond.len(), n * cond_dim)?;
-            if self.cfg.normalize_obs {
-                self.obs_rms.update(obs);
-            }
             match nets {
                 // The value of every step is computed after the rollout, in one batch.
                 Some(nets) => {
@@ -512,30 +529,7 @@ impl<P: ConditionedPolicy, V: ValueFunction> Trainer<P, V> {
             check_len("rewards", rewards.len(), n)?;
             check_len("terminated", term.len(), n)?;
             check_len("truncated", trunc.len(), n)?;
-            let done: Vec<bool> = term.iter().zip(trunc).map(|(a, b)| *a || *b).collect();
-            for i in 0..n {
-                self.ep_return[i] += rewards[i] as f64;
-                self.ep_length[i] += 1;
-                if done[i] {
-                    episodes += 1;
-                    if self.recent.len() == EPISODE_WINDOW {
-                        self.recent.pop_front();
-                    }
-                    self.recent
-                        .push_back((self.ep_return[i], self.ep_length[i]));
-                    self.ep_return[i] = 0.0;
-                    self.ep_length[i] = 0;
-                }
-            }
-            match self.reward_scaler.as_mut() {
-                Some(s) => {
-                    s.scale(rewards, &done, &mut scaled);
-                    buf.rewards.extend_from_slice(&scaled);
-                }
-                None => buf.rewards.extend_from_slice(rewards),
-            }
-            buf.terminated.extend_from_slice(term);
-            buf.truncated.extend_from_slice(trunc);
+            episodes += self.account_step(rewards, term, trunc, &mut scaled, &mut buf);
             // Bootstrap values of truncated episodes from their final observations.
             let mut fv = vec![0.0f32; n];
             let rows = bootstrapped_rows(trunc, term);
@@ -548,11 +542,11 @@ impl<P: ConditionedPolicy, V: ValueFunction> Trainer<P, V> {
                     // Valued after the rollout, in one batch.
                     let base = buf.final_values.len();
                     for &i in &rows {
-                        buf.final_rows.push(base + i);
-                        buf.final_obs
-                            .extend_from_slice(&fo[i * obs_dim..(i + 1) * obs_dim]);
-                        buf.final_cond
-                            .extend_from_slice(&fc[i * cond_dim..(i + 1) * cond_dim]);
+                        buf.defer_final_value(
+                            base + i,
+                            &fo[i * obs_dim..(i + 1) * obs_dim],
+                            &fc[i * cond_dim..(i + 1) * cond_dim],
+                        );
                     }
                 } else {
                     let mut o = Vec::with_capacity(rows.len() * obs_dim);
@@ -570,6 +564,20 @@ impl<P: ConditionedPolicy, V: ValueFunction> Trainer<P, V> {
             buf.final_values.extend_from_slice(&fv);
             self.global_step += n as u64;
         }
+        self.finish_rollout(env, nets, buf, fb, episodes)
+    }
+
+    /// The end of every rollout: the values (in one batch on the flat path), GAE, and the
+    /// buffers back in place. Returns `episodes`.
+    fn finish_rollout<E: VecEnv>(
+        &mut self,
+        env: &mut E,
+        nets: Option<&FlatNets>,
+        mut buf: Rollout,
+        mut fb: FlatBuffers,
+        episodes: u64,
+    ) -> Result<u64> {
+        let n = self.spec.num_envs;
         buf.last_values =
             self.values_of(nets, &mut fb, env.observations(), env.conditioning(), n)?;
         if let Some(nets) = nets {
@@ -609,6 +617,197 @@ impl<P: ConditionedPolicy, V: ValueFunction> Trainer<P, V> {
         Ok(episodes)
     }
 
+    /// The bookkeeping of one rollout step, in step order whichever way the step was
+    /// collected: the observation normalizer (on the step's rows of `buf.obs`), episode
+    /// returns and lengths, the step's rewards (scaled where configured) and flags into
+    /// `buf`. Returns the number of episodes that ended.
+    fn account_step(
+        &mut self,
+        rewards: &[f32],
+        term: &[bool],
+        trunc: &[bool],
+        scaled: &mut [f32],
+        buf: &mut Rollout,
+    ) -> u64 {
+        let EnvSpec {
+            num_envs: n,
+            obs_dim,
+            ..
+        } = self.spec;
+        if self.cfg.normalize_obs {
+            let t = buf.rewards.len() / n;
+            self.obs_rms
+                .update(&buf.obs[t * n * obs_dim..(t + 1) * n * obs_dim]);
+        }
+        let done: Vec<bool> = term.iter().zip(trunc).map(|(a, b)| *a || *b).collect();
+        let mut episodes = 0;
+        for i in 0..n {
+            self.ep_return[i] += rewards[i] as f64;
+            self.ep_length[i] += 1;
+            if done[i] {
+                episodes += 1;
+                if self.recent.len() == EPISODE_WINDOW {
+                    self.recent.pop_front();
+                }
+                self.recent
+                    .push_back((self.ep_return[i], self.ep_length[i]));
+                self.ep_return[i] = 0.0;
+                self.ep_length[i] = 0;
+            }
+        }
+        match self.reward_scaler.as_mut() {
+            Some(s) => {
+                s.scale(rewards, &done, scaled);
+                buf.rewards.extend_from_slice(scaled);
+            }
+            None => buf.rewards.extend_from_slice(rewards),
+        }
+        buf.terminated.extend_from_slice(term);
+        buf.truncated.extend_from_slice(trunc);
+        episodes
+    }
+
+    /// The flat path's collection with the env split into `parts` of `sizes` envs: each part
+    /// runs the whole rollout on its own thread (policy forward at the part's batch, the
+    /// action noise of its envs, its steps), with no synchronization between steps; then the
+    /// steps are merged in step and env order and accounted as the whole-batch loop does. The
+    /// noise is drawn up front in the whole loop's order (step, env, action), and the forward
+    /// of a row does not depend on the other rows of its batch, so the result is the
+    /// whole-batch loop's, bit for bit, for any number of parts. Returns the episodes ended.
+    fn collect_in_parts(
+        &mut self,
+        mut parts: Vec<Box<dyn crate::env::VecEnvPart + '_>>,
+        sizes: &[usize],
+        policy: &policies::flat::FlatNet,
+        log_std: &[f32],
+        buf: &mut Rollout,
+    ) -> Result<u64> {
+        use rayon::prelude::*;
+        let EnvSpec {
+            num_envs: n,
+            obs_dim: od,
+            action_dim: ad,
+            cond_dim: cd,
+        } = self.spec;
+        let steps = self.cfg.n_steps;
+        if parts.len() != sizes.len() {
+            return Err(RlError::ShapeMismatch(format!(
+                "the env split into {} parts, asked for {}",
+                parts.len(),
+                sizes.len()
+            )));
+        }
+        let mut noise = vec![0.0f32; steps * n * ad];
+        for z in noise.iter_mut() {
+            *z = StandardNormal.sample(&mut self.rng);
+        }
+        let std: Vec<f32> = log_std.iter().map(|l| l.exp()).collect();
+        let mut firsts = Vec::with_capacity(sizes.len());
+        let mut first = 0;
+        for &k in sizes {
+            firsts.push(first);
+            first += k;
+        }
+        let records: Vec<Result<PartRecord>> = parts
+            .par_iter_mut()
+            .zip(sizes.par_iter().zip(firsts.par_iter()))
+            .map(|(part, (&k, &first))| {
+                let mut rec = PartRecord::with_capacity(steps, k, od, cd, ad);
+                let (mut inp, mut ws, mut mean) = Default::default();
+                let mut actions = vec![0.0f32; k * ad];
+                for t in 0..steps {
+                    let obs = part.observations();
+                    let cond = part.conditioning();
+                    check_len("observations", obs.len(), k * od)?;
+                    check_len("conditioning", cond.len(), k * cd)?;
+                    flat_forward(policy, obs, cond, k, &mut inp, &mut ws, &mut mean);
+                    check_len("policy mean", mean.len(), k * ad)?;
+                    rec.obs.extend_from_slice(obs);
+                    rec.cond.extend_from_slice(cond);
+                    let z_t = &noise[(t * n + first) * ad..(t * n + first + k) * ad];
+                    for ((a, (&m, &z)), j) in actions
+                        .iter_mut()
+                        .zip(mean.iter().zip(z_t))
+                        .zip((0..ad).cycle())
+                    {
+                        *a = m + std[j] * z;
+                    }
+                    for z in z_t.chunks_exact(ad) {
+                        rec.logp.push(gaussian_log_prob_from_noise(z, log_std));
+                    }
+                    rec.actions.extend_from_slice(&actions);
+                    part.step(&actions)?;
+                    let (rewards, term, trunc) =
+                        (part.rewards(), part.terminated(), part.truncated());
+                    check_len("rewards", rewards.len(), k)?;
+                    check_len("terminated", term.len(), k)?;
+                    check_len("truncated", trunc.len(), k)?;
+                    rec.rewards.extend_from_slice(rewards);
+                    rec.terminated.extend_from_slice(term);
+                    rec.truncated.extend_from_slice(trunc);
+                    let rows = bootstrapped_rows(trunc, term);
+                    if !rows.is_empty() {
+                        let (fo, fc) = (part.final_observations(), part.final_conditioning());
+                        check_len("final_observations", fo.len(), k * od)?;
+                        check_len("final_conditioning", fc.len(), k * cd)?;
+                        for i in rows {
+                            rec.finals.push((t, i));
+                            rec.final_obs.extend_from_slice(&fo[i * od..(i + 1) * od]);
+                            rec.final_cond.extend_from_slice(&fc[i * cd..(i + 1) * cd]);
+                        }
+                    }
+                }
+                Ok(rec)
+            })
+            .collect();
+        drop(parts);
+        let records = records.into_iter().collect::<Result<Vec<_>>>()?;
+        // Merge in step order, envs in index order within a step.
+        let (mut rewards, mut term, mut trunc) = (
+            Vec::with_capacity(n),
+            Vec::with_capacity(n),
+            Vec::with_capacity(n),
+        );
+        let mut scaled = vec![0.0f32; n];
+        let mut next_final = vec![0usize; records.len()];
+        let mut episodes = 0;
+        for t in 0..steps {
+            rewards.clear();
+            term.clear();
+            trunc.clear();
+            for (rec, &k) in records.iter().zip(sizes) {
+                buf.obs
+                    .extend_from_slice(&rec.obs[t * k * od..(t + 1) * k * od]);
+                buf.cond
+                    .extend_from_slice(&rec.cond[t * k * cd..(t + 1) * k * cd]);
+                buf.actions
+                    .extend_from_slice(&rec.actions[t * k * ad..(t + 1) * k * ad]);
+                buf.logp.extend_from_slice(&rec.logp[t * k..(t + 1) * k]);
+                rewards.extend_from_slice(&rec.rewards[t * k..(t + 1) * k]);
+                term.extend_from_slice(&rec.terminated[t * k..(t + 1) * k]);
+                trunc.extend_from_slice(&rec.truncated[t * k..(t + 1) * k]);
+            }
+            let base = t * n;
+            episodes += self.account_step(&rewards, &term, &trunc, &mut scaled, buf);
+            for ((rec, next), &first) in records.iter().zip(next_final.iter_mut()).zip(&firsts) {
+                while let Some(&(ft, i)) = rec.finals.get(*next) {
+                    if ft != t {
+                        break;
+                    }
+                    let j = *next;
+                    buf.defer_final_value(
+                        base + first + i,
+                        &rec.final_obs[j * od..(j + 1) * od],
+                        &rec.final_cond[j * cd..(j + 1) * cd],
+                    );
+                    *next += 1;
+                }
+            }
+            buf.final_values.resize(base + n, 0.0);
+            self.global_step += n as u64;
+        }
+        Ok(episodes)
+    }
     /// The rate for the next minibatch step after one with approximate KL `kl` (the
     /// adaptive schedule's state follows it; other schedules keep `lr`).
     /// The policy's learning rate: 0 during the configured warm-up updates.
@@ -1034,6 +1233,49 @@ fn flat_forward(
     let y = net.forward(inp, ws);
     out.clear();
     out.extend_from_slice(y);
+}
+
+/// `parts` sizes of consecutive env ranges covering `n` envs, as equal as they can be (the
+/// first `n % parts` one env larger).
+fn part_sizes(n: usize, parts: usize) -> Vec<usize> {
+    let parts = parts.clamp(1, n.max(1));
+    (0..parts)
+        .map(|p| n / parts + usize::from(p < n % parts))
+        .collect()
+}
+
+/// What one part of a split env collected over a rollout ([`Trainer::collect_in_parts`]):
+/// step-major rows of its envs, and the final observations of its bootstrapped episodes as
+/// `(step, env within the part)`, in step order.
+struct PartRecord {
+    obs: Vec<f32>,
+    cond: Vec<f32>,
+    actions: Vec<f32>,
+    logp: Vec<f32>,
+    rewards: Vec<f32>,
+    terminated: Vec<bool>,
+    truncated: Vec<bool>,
+    finals: Vec<(usize, usize)>,
+    final_obs: Vec<f32>,
+    final_cond: Vec<f32>,
+}
+
+impl PartRecord {
+    fn with_capacity(steps: usize, envs: usize, od: usize, cd: usize, ad: usize) -> Self {
+        let rows = steps * envs;
+        Self {
+            obs: Vec::with_capacity(rows * od),
+            cond: Vec::with_capacity(rows * cd),
+            actions: Vec::with_capacity(rows * ad),
+            logp: Vec::with_capacity(rows),
+            rewards: Vec::with_capacity(rows),
+            terminated: Vec::with_capacity(rows),
+            truncated: Vec::with_capacity(rows),
+            finals: Vec::new(),
+            final_obs: Vec::new(),
+            final_cond: Vec::new(),
+        }
+    }
 }
 
 /// The envs whose episode was cut short by a time limit rather than ended by a terminal state:

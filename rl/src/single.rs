@@ -38,7 +38,7 @@
 //! assert!(venv.step(&[0.0; 3]).is_err()); // wrong action length: an error, not a panic
 //! ```
 
-use crate::env::{EnvError, EnvSpec, EpisodeInfo, VecEnv};
+use crate::env::{EnvError, EnvSpec, EpisodeInfo, VecEnv, VecEnvPart};
 
 /// What one [`Env::step`] returns besides the next observation.
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -99,7 +99,8 @@ fn env_seed(seed: u64, i: usize) -> u64 {
 /// new episode's), and an [`EpisodeInfo`] for every ended episode (return summed in `f64`).
 ///
 /// [`VecEnv::reset`]`(seed)` reseeds env `i` with a SplitMix64 stream of `seed + i`. The envs
-/// are stepped one after another on the calling thread.
+/// are stepped one after another on the calling thread; the trainer may split the batch
+/// ([`VecEnv::split_mut`]) and run a part per thread, which is why the envs must be `Send`.
 #[derive(Debug)]
 pub struct VecEnvAdapter<E> {
     envs: Vec<E>,
@@ -177,7 +178,7 @@ impl<E: Env> VecEnvAdapter<E> {
     }
 }
 
-impl<E: Env> VecEnv for VecEnvAdapter<E> {
+impl<E: Env + Send> VecEnv for VecEnvAdapter<E> {
     fn spec(&self) -> EnvSpec {
         self.spec
     }
@@ -201,40 +202,11 @@ impl<E: Env> VecEnv for VecEnvAdapter<E> {
     }
 
     fn step(&mut self, actions: &[f32]) -> Result<(), EnvError> {
-        let EnvSpec {
-            num_envs: n,
-            obs_dim: od,
-            action_dim: ad,
-            cond_dim: cd,
-        } = self.spec;
-        EnvError::check_len("actions (num_envs * action_dim)", n * ad, actions.len())?;
         self.infos.clear();
-        for (i, e) in self.envs.iter_mut().enumerate() {
-            let obs = &mut self.obs[i * od..(i + 1) * od];
-            let cond = &mut self.cond[i * cd..(i + 1) * cd];
-            let s = e.step(&actions[i * ad..(i + 1) * ad], obs)?;
-            self.rewards[i] = s.reward;
-            self.terminated[i] = s.terminated;
-            self.truncated[i] = s.truncated;
-            self.returns[i] += f64::from(s.reward);
-            self.lengths[i] = self.lengths[i].saturating_add(1);
-            if s.terminated || s.truncated {
-                self.final_obs[i * od..(i + 1) * od].copy_from_slice(obs);
-                // the conditioning the episode ended with, before the reset draws a new one
-                e.write_conditioning(&mut self.final_cond[i * cd..(i + 1) * cd]);
-                self.infos.push(EpisodeInfo {
-                    env: i,
-                    episode_return: self.returns[i] as f32,
-                    length: self.lengths[i],
-                    terminated: s.terminated,
-                });
-                self.returns[i] = 0.0;
-                self.lengths[i] = 0;
-                e.reset(None, obs);
-            }
-            e.write_conditioning(cond);
-        }
-        Ok(())
+        let mut infos = std::mem::take(&mut self.infos);
+        let stepped = self.rows().step(actions, &mut infos);
+        self.infos = infos;
+        stepped
     }
 
     fn observations(&self) -> &[f32] {
@@ -260,6 +232,183 @@ impl<E: Env> VecEnv for VecEnvAdapter<E> {
     }
     fn episode_infos(&self) -> &[EpisodeInfo] {
         &self.infos
+    }
+
+    /// Parts over consecutive envs, each stepped on its own thread: every env owns its state
+    /// and random stream. Needs `E: Send`; the parts record no episode statistics
+    /// (`episode_infos` is emptied).
+    fn split_mut(&mut self, sizes: &[usize]) -> Option<Vec<Box<dyn VecEnvPart + '_>>> {
+        if sizes.iter().sum::<usize>() != self.spec.num_envs {
+            return None;
+        }
+        self.infos.clear();
+        let mut rest = self.rows();
+        let mut parts: Vec<Box<dyn VecEnvPart + '_>> = Vec::with_capacity(sizes.len());
+        for &k in sizes {
+            let (head, tail) = rest.split_at(k);
+            parts.push(Box::new(AdapterPart {
+                rows: head,
+                infos: Vec::new(),
+            }));
+            rest = tail;
+        }
+        Some(parts)
+    }
+}
+
+/// The rows of consecutive envs of a [`VecEnvAdapter`] in every buffer.
+struct Rows<'a, E> {
+    envs: &'a mut [E],
+    spec: EnvSpec,
+    obs: &'a mut [f32],
+    cond: &'a mut [f32],
+    rewards: &'a mut [f32],
+    terminated: &'a mut [bool],
+    truncated: &'a mut [bool],
+    final_obs: &'a mut [f32],
+    final_cond: &'a mut [f32],
+    returns: &'a mut [f64],
+    lengths: &'a mut [u32],
+}
+
+impl<E: Env> VecEnvAdapter<E> {
+    fn rows(&mut self) -> Rows<'_, E> {
+        Rows {
+            envs: &mut self.envs,
+            spec: self.spec,
+            obs: &mut self.obs,
+            cond: &mut self.cond,
+            rewards: &mut self.rewards,
+            terminated: &mut self.terminated,
+            truncated: &mut self.truncated,
+            final_obs: &mut self.final_obs,
+            final_cond: &mut self.final_cond,
+            returns: &mut self.returns,
+            lengths: &mut self.lengths,
+        }
+    }
+}
+
+impl<'a, E: Env> Rows<'a, E> {
+    /// The first `k` envs' rows and the rest's.
+    fn split_at(self, k: usize) -> (Rows<'a, E>, Rows<'a, E>) {
+        let (od, cd) = (self.spec.obs_dim, self.spec.cond_dim);
+        let spec = |n| EnvSpec {
+            num_envs: n,
+            ..self.spec
+        };
+        let n = self.envs.len();
+        let (envs, envs2) = self.envs.split_at_mut(k);
+        let (obs, obs2) = self.obs.split_at_mut(k * od);
+        let (cond, cond2) = self.cond.split_at_mut(k * cd);
+        let (rewards, rewards2) = self.rewards.split_at_mut(k);
+        let (terminated, terminated2) = self.terminated.split_at_mut(k);
+        let (truncated, truncated2) = self.truncated.split_at_mut(k);
+        let (final_obs, final_obs2) = self.final_obs.split_at_mut(k * od);
+        let (final_cond, final_cond2) = self.final_cond.split_at_mut(k * cd);
+        let (returns, returns2) = self.returns.split_at_mut(k);
+        let (lengths, lengths2) = self.lengths.split_at_mut(k);
+        let head = Rows {
+            envs,
+            spec: spec(k),
+            obs,
+            cond,
+            rewards,
+            terminated,
+            truncated,
+            final_obs,
+            final_cond,
+            returns,
+            lengths,
+        };
+        let tail = Rows {
+            envs: envs2,
+            spec: spec(n - k),
+            obs: obs2,
+            cond: cond2,
+            rewards: rewards2,
+            terminated: terminated2,
+            truncated: truncated2,
+            final_obs: final_obs2,
+            final_cond: final_cond2,
+            returns: returns2,
+            lengths: lengths2,
+        };
+        (head, tail)
+    }
+
+    /// Steps these envs one after another with their rows of `actions`, same-step
+    /// autoreset, appending an [`EpisodeInfo`] (env index within these rows) per ended
+    /// episode to `infos`.
+    fn step(&mut self, actions: &[f32], infos: &mut Vec<EpisodeInfo>) -> Result<(), EnvError> {
+        let EnvSpec {
+            num_envs: n,
+            obs_dim: od,
+            action_dim: ad,
+            cond_dim: cd,
+        } = self.spec;
+        EnvError::check_len("actions (num_envs * action_dim)", n * ad, actions.len())?;
+        for (i, e) in self.envs.iter_mut().enumerate() {
+            let obs = &mut self.obs[i * od..(i + 1) * od];
+            let cond = &mut self.cond[i * cd..(i + 1) * cd];
+            let s = e.step(&actions[i * ad..(i + 1) * ad], obs)?;
+            self.rewards[i] = s.reward;
+            self.terminated[i] = s.terminated;
+            self.truncated[i] = s.truncated;
+            self.returns[i] += f64::from(s.reward);
+            self.lengths[i] = self.lengths[i].saturating_add(1);
+            if s.terminated || s.truncated {
+                self.final_obs[i * od..(i + 1) * od].copy_from_slice(obs);
+                // the conditioning the episode ended with, before the reset draws a new one
+                e.write_conditioning(&mut self.final_cond[i * cd..(i + 1) * cd]);
+                infos.push(EpisodeInfo {
+                    env: i,
+                    episode_return: self.returns[i] as f32,
+                    length: self.lengths[i],
+                    terminated: s.terminated,
+                });
+                self.returns[i] = 0.0;
+                self.lengths[i] = 0;
+                e.reset(None, obs);
+            }
+            e.write_conditioning(cond);
+        }
+        Ok(())
+    }
+}
+
+/// A part of a [`VecEnvAdapter`] ([`VecEnv::split_mut`]).
+struct AdapterPart<'a, E> {
+    rows: Rows<'a, E>,
+    /// Scratch for the episode records the part does not keep.
+    infos: Vec<EpisodeInfo>,
+}
+
+impl<E: Env + Send> VecEnvPart for AdapterPart<'_, E> {
+    fn step(&mut self, actions: &[f32]) -> Result<(), EnvError> {
+        self.infos.clear();
+        self.rows.step(actions, &mut self.infos)
+    }
+    fn observations(&self) -> &[f32] {
+        self.rows.obs
+    }
+    fn conditioning(&self) -> &[f32] {
+        self.rows.cond
+    }
+    fn rewards(&self) -> &[f32] {
+        self.rows.rewards
+    }
+    fn terminated(&self) -> &[bool] {
+        self.rows.terminated
+    }
+    fn truncated(&self) -> &[bool] {
+        self.rows.truncated
+    }
+    fn final_observations(&self) -> &[f32] {
+        self.rows.final_obs
+    }
+    fn final_conditioning(&self) -> &[f32] {
+        self.rows.final_cond
     }
 }
 
@@ -380,6 +529,49 @@ mod tests {
     #[test]
     fn empty_or_mismatched_envs_are_refused() {
         assert!(VecEnvAdapter::<Counter>::new(vec![]).is_err());
+    }
+
+    /// Stepping the parts of a split (2 + 1 envs, out of phase) is stepping the whole: every
+    /// buffer equal after each step, resets included; the parts' last-step actions are their
+    /// rows; a split whose sizes do not add up is refused.
+    #[test]
+    fn split_parts_step_as_the_whole() {
+        let three = || {
+            let envs = (0..3).map(|_| Counter { episode: 0, t: 0 }).collect();
+            let mut v = VecEnvAdapter::new(envs).expect("adapter");
+            v.reset(0);
+            v.envs_mut()[1].t = 1;
+            v.envs_mut()[2].episode = 1;
+            v
+        };
+        let (mut whole, mut split) = (three(), three());
+        assert!(split.split_mut(&[2, 2]).is_none(), "4 envs of 3");
+        let buffers = |v: &VecEnvAdapter<Counter>| {
+            (
+                v.observations().to_vec(),
+                v.conditioning().to_vec(),
+                v.rewards().to_vec(),
+                v.terminated().to_vec(),
+                v.truncated().to_vec(),
+                v.final_observations().to_vec(),
+                v.final_conditioning().to_vec(),
+            )
+        };
+        for _ in 0..7 {
+            whole.step(&[0.0; 3]).unwrap();
+            let mut parts = split.split_mut(&[2, 1]).expect("splittable");
+            assert_eq!(parts[0].observations().len(), 4);
+            parts[0].step(&[0.0; 2]).unwrap();
+            assert!(parts[1].step(&[0.0; 2]).is_err(), "2 actions for 1 env");
+            parts[1].step(&[0.0]).unwrap();
+            drop(parts);
+            assert_eq!(buffers(&split), buffers(&whole));
+        }
+        assert!(whole
+            .truncated()
+            .iter()
+            .chain(whole.terminated())
+            .any(|&d| d));
     }
 
     #[test]

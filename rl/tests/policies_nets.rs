@@ -273,6 +273,41 @@ fn flat_path_is_bit_identical_for_any_thread_count() {
     assert_eq!(one, run(3));
 }
 
+/// On more than one thread the flat path splits a splittable env (`VecEnv::split_mut`: here a
+/// `VecEnvAdapter` of envs with their own streams) into one part per thread, each running its
+/// whole rollout alone; the run is the whole-batch loop's (one thread) bit for bit, with 2
+/// and 3 parts of 7 envs (unequal parts), episodes ending by termination and truncation.
+#[test]
+fn split_rollouts_equal_the_whole_batch_loop() {
+    let run = |threads: usize| {
+        let pool = rayon::ThreadPoolBuilder::new()
+            .num_threads(threads)
+            .build()
+            .unwrap();
+        pool.install(|| {
+            let (p, v) = arch_nets(Architecture::FilmStarC, ForwardBackend::Fused, 4);
+            let mut env = common::PointOne::batch(7);
+            let c = PpoConfig {
+                n_steps: 64,
+                n_epochs: 2,
+                num_minibatches: 2,
+                normalize_obs: true,
+                ..cfg()
+            };
+            let mut t = Trainer::new(c, p, v, env.spec(), 12).unwrap();
+            let s = t
+                .train(&mut env, 3 * 7 * 64, &TrainOptions::default())
+                .unwrap();
+            let m = s.last.expect("three updates ran");
+            assert!(m.episodes > 0, "episodes ended in the last rollout");
+            (weights(t.policy(), t.value()), m.ep_return_mean)
+        })
+    };
+    let one = run(1);
+    assert_eq!(one, run(2), "two parts");
+    assert_eq!(one, run(3), "three parts");
+}
+
 /// `PpoConfig::matmul = Bf16` runs the flat path's products on AMX tiles: one update from the
 /// same seed moves every weight by nearly the same step as the `f32` update (the difference,
 /// relative to the step, within the bf16 rounding's effect: below 10 %), for every

@@ -133,3 +133,64 @@ pub fn var_values(vars: Vec<(String, candle_core::Var)>) -> Vec<Vec<f32>> {
         })
         .collect()
 }
+
+/// [`PointEnv`]'s task as a single [`ucnc_rl::Env`] that owns its random stream, so that a
+/// [`ucnc_rl::VecEnvAdapter`] of them can be split into parts (`VecEnv::split_mut`).
+pub struct PointOne {
+    rng: ChaCha8Rng,
+    x: f32,
+    t: u32,
+    target: f32,
+}
+
+impl PointOne {
+    pub fn new() -> Self {
+        Self {
+            rng: ChaCha8Rng::seed_from_u64(0),
+            x: 0.0,
+            t: 0,
+            target: 0.0,
+        }
+    }
+
+    /// `n` of them batched.
+    pub fn batch(n: usize) -> ucnc_rl::VecEnvAdapter<PointOne> {
+        ucnc_rl::VecEnvAdapter::new((0..n).map(|_| PointOne::new()).collect()).unwrap()
+    }
+}
+
+impl ucnc_rl::Env for PointOne {
+    fn obs_dim(&self) -> usize {
+        2
+    }
+    fn action_dim(&self) -> usize {
+        1
+    }
+    fn cond_dim(&self) -> usize {
+        1
+    }
+    fn reset(&mut self, seed: Option<u64>, obs: &mut [f32]) {
+        if let Some(s) = seed {
+            self.rng = ChaCha8Rng::seed_from_u64(s);
+        }
+        self.x = self.rng.gen_range(-1.0..1.0);
+        self.target = self.rng.gen_range(-0.5..0.5);
+        self.t = 0;
+        obs.copy_from_slice(&[self.x, 0.0]);
+    }
+    fn step(&mut self, action: &[f32], obs: &mut [f32]) -> Result<ucnc_rl::Step, EnvError> {
+        self.x += 0.2 * action[0].clamp(-1.0, 1.0);
+        self.t += 1;
+        let d = self.x - self.target;
+        let terminated = self.x.abs() > 2.0;
+        obs.copy_from_slice(&[self.x, self.t as f32 / 20.0]);
+        Ok(ucnc_rl::Step {
+            reward: -d * d,
+            terminated,
+            truncated: !terminated && self.t >= 20,
+        })
+    }
+    fn write_conditioning(&self, cond: &mut [f32]) {
+        cond[0] = self.target;
+    }
+}
