@@ -6,7 +6,9 @@
 //!
 //! `cargo bench -p ucnc-rl --bench learner -- [threads] [value width]` (no width: 256 on both
 //! paths and 512 on the raw-buffer path; the raw-buffer path in `f32` and, where the CPU has
-//! AMX-BF16, with `bf16` products: `PpoConfig::matmul`)
+//! AMX-BF16, with `bf16` products: `PpoConfig::matmul`; on the raw-buffer path the kernels'
+//! elementwise passes at the CPU's widest vectors and at the baseline width, `policies::simd`,
+//! taking turns update by update)
 //! (`RAYON_NUM_THREADS` is set from `threads`, default: every core, before the first matmul.)
 
 use std::time::Instant;
@@ -153,8 +155,9 @@ fn main() -> anyhow::Result<()> {
                 if backend == ForwardBackend::Candle && matmul == Matmul::Bf16 {
                     continue;
                 }
-                // The kernels' elementwise passes at the CPU's widest vectors, then (A/B, same
-                // minutes) at the build target's baseline width.
+                // The kernels' elementwise passes at the CPU's widest vectors and (A/B) at the
+                // build target's baseline width, alternating update by update on one trainer so
+                // that both see the same minutes of this shared machine.
                 let best = policies::simd::detect();
                 let levels = match backend {
                     ForwardBackend::Fused if best != VectorLevel::Baseline => {
@@ -162,19 +165,18 @@ fn main() -> anyhow::Result<()> {
                     }
                     _ => vec![best],
                 };
-                for level in levels {
-                    policies::simd::set_level(level);
-                    let (policy, value) = nets(value_width, backend)?;
-                    let macs = (OBS + COND) * 128
-                        + 128 * 128
-                        + 128 * ACT
-                        + COND * 256
-                        + (OBS + COND) * value_width
-                        + value_width * value_width
-                        + value_width;
-                    // forward 2 FLOP per MAC; backward about twice the forward.
-                    let flop = 6.0 * macs as f64;
-                    let (r, e) = trainer_rates(policy, value, matmul)?;
+                let (policy, value) = nets(value_width, backend)?;
+                let macs = (OBS + COND) * 128
+                    + 128 * 128
+                    + 128 * ACT
+                    + COND * 256
+                    + (OBS + COND) * value_width
+                    + value_width * value_width
+                    + value_width;
+                // forward 2 FLOP per MAC; backward about twice the forward.
+                let flop = 6.0 * macs as f64;
+                let rates = trainer_rates(policy, value, matmul, &levels)?;
+                for (level, (r, e)) in levels.iter().zip(rates) {
                     println!(
                 "Trainer, film*-c 128 / value {value_width}, {backend:?}, matmul {matmul:?}, passes {level:?}: {r:.0} sample-epochs/s ({:.1} GFLOP/s, {:.0} % of the f32 matmul), rollout incl. inference {e:.0} env-steps/s",
                 r * flop / 1e9,
@@ -205,12 +207,18 @@ fn nets(
     Ok((p, v))
 }
 
-/// Updates timed per `Trainer` configuration (the median is reported).
+/// Updates timed per `Trainer` configuration and vector level (the median is reported).
 const UPDATES: u64 = 7;
 
 /// Median learner sample-epochs/s and env steps/s over [`UPDATES`] trainer updates on the
-/// noise env (the recipe's rollout and minibatches, 5 epochs).
-fn trainer_rates<P, V>(policy: P, value: V, matmul: Matmul) -> anyhow::Result<(f64, f64)>
+/// noise env (the recipe's rollout and minibatches, 5 epochs) per entry of `levels`, the
+/// levels taking turns update by update after one warm-up update.
+fn trainer_rates<P, V>(
+    policy: P,
+    value: V,
+    matmul: Matmul,
+    levels: &[VectorLevel],
+) -> anyhow::Result<Vec<(f64, f64)>>
 where
     P: ConditionedPolicy,
     V: ValueFunction,
@@ -225,14 +233,21 @@ where
     let mut env = NoiseEnv::new(ENVS);
     let mut trainer = Trainer::new(cfg, policy, value, env.spec(), 0)?;
     let batch = (ENVS * N_STEPS) as u64;
-    let (mut rates, mut env_rates) = (Vec::new(), Vec::new());
-    for k in 1..=UPDATES {
+    let mut rates = vec![(Vec::new(), Vec::new()); levels.len()];
+    let turns = 1 + UPDATES * levels.len() as u64;
+    for k in 1..=turns {
+        let slot = (k as usize) % levels.len();
+        policies::simd::set_level(levels[slot]);
         let s = trainer.train(&mut env, k * batch, &TrainOptions::default())?;
         let m = s.last.expect("one update ran");
         if k > 1 {
-            rates.push(m.learner_samples_per_s);
-            env_rates.push(m.env_steps_per_s);
+            rates[slot].0.push(m.learner_samples_per_s);
+            rates[slot].1.push(m.env_steps_per_s);
         }
     }
-    Ok((median(rates), median(env_rates)))
+    policies::simd::set_level(policies::simd::detect());
+    Ok(rates
+        .into_iter()
+        .map(|(r, e)| (median(r), median(e)))
+        .collect())
 }
