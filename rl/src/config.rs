@@ -117,6 +117,19 @@ pub struct PpoConfig {
     /// The value network's arithmetic when it should differ from the policy's `matmul`
     /// (e.g. `"f32"` beside a `"bf16"` policy, or the reverse). Default none: `matmul`.
     pub value_matmul: Option<policies::fused::Matmul>,
+    /// With `normalize_advantage`, normalize within this many groups of each minibatch
+    /// instead of over the whole: the rows sorted by their first conditioning value and cut
+    /// into groups of equal count (quantiles; ties in row order), each brought to zero mean
+    /// and unit std on its own. So every part of the conditioning range weighs the same in
+    /// the policy gradient whatever the scale of its returns (e.g. a slow setting of the knob
+    /// earning less progress reward per step). Default 1 (the whole minibatch); ignored
+    /// without conditioning. Not written to config files while 1.
+    #[serde(skip_serializing_if = "is_one")]
+    pub advantage_groups: usize,
+}
+
+fn is_one(x: &usize) -> bool {
+    *x == 1
 }
 
 impl Default for PpoConfig {
@@ -143,6 +156,7 @@ impl Default for PpoConfig {
             policy_warmup_updates: 0,
             matmul: policies::fused::Matmul::F32,
             value_matmul: None,
+            advantage_groups: 1,
         }
     }
 }
@@ -204,6 +218,9 @@ impl PpoConfig {
         }
         if self.num_minibatches == 0 {
             return Err(RlError::config("num_minibatches", "must be >= 1"));
+        }
+        if self.advantage_groups == 0 {
+            return Err(RlError::config("advantage_groups", "must be >= 1"));
         }
         unit("gamma", self.gamma as f64)?;
         unit("gae_lambda", self.gae_lambda as f64)?;
@@ -380,6 +397,13 @@ mod tests {
                 },
                 "target_kl",
             ),
+            (
+                PpoConfig {
+                    advantage_groups: 0,
+                    ..d.clone()
+                },
+                "advantage_groups",
+            ),
         ];
         for (cfg, field) in cases {
             assert_eq!(field_of(cfg.validate().unwrap_err()), field);
@@ -400,6 +424,21 @@ mod tests {
             field_of(PpoConfig::default().validate_for(0).unwrap_err()),
             "num_envs"
         );
+    }
+
+    /// `advantage_groups` is written only where it differs from 1, so configs that do not use
+    /// it read the same in builds without it.
+    #[test]
+    fn advantage_groups_are_written_only_when_set() {
+        let d = PpoConfig::default();
+        assert!(!toml::to_string(&d).unwrap().contains("advantage_groups"));
+        let g = PpoConfig {
+            advantage_groups: 7,
+            ..d
+        };
+        let text = toml::to_string(&g).unwrap();
+        assert!(text.contains("advantage_groups = 7"), "{text}");
+        assert_eq!(PpoConfig::from_toml_str(&text).unwrap(), g);
     }
 
     #[test]

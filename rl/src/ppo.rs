@@ -819,6 +819,18 @@ impl<P: ConditionedPolicy, V: ValueFunction> Trainer<P, V> {
         }
     }
 
+    /// The advantage normalization of this trainer's minibatches.
+    fn advantage_norm(&self) -> AdvantageNorm {
+        let cond_dim = self.spec.cond_dim;
+        match (self.cfg.normalize_advantage, self.cfg.advantage_groups) {
+            (false, _) => AdvantageNorm::None,
+            (true, groups) if groups > 1 && cond_dim > 0 => {
+                AdvantageNorm::Groups { groups, cond_dim }
+            }
+            (true, _) => AdvantageNorm::Whole,
+        }
+    }
+
     fn adapt_lr(&mut self, lr: f64, kl: f64) -> f64 {
         if let crate::LrSchedule::AdaptiveKl { .. } = self.cfg.lr_schedule {
             self.adaptive_lr = self.cfg.lr_schedule.adapt(lr, kl);
@@ -924,7 +936,7 @@ impl<P: ConditionedPolicy, V: ValueFunction> Trainer<P, V> {
         'epochs: for _epoch in 0..self.cfg.n_epochs {
             idx.shuffle(&mut self.rng);
             for chunk in idx.chunks_exact(mb) {
-                tg.gather(&buf, chunk, ad, self.cfg.normalize_advantage);
+                tg.gather(&buf, chunk, ad, self.advantage_norm());
                 fb.mb_p.gather(&fb.full_p, chunk);
                 fb.mb_v.gather(&fb.full_v, chunk);
                 let mean = nets.policy.forward(&fb.mb_p, &mut fb.ws_p);
@@ -1021,7 +1033,7 @@ impl<P: ConditionedPolicy, V: ValueFunction> Trainer<P, V> {
                     c[k * cond_dim..(k + 1) * cond_dim]
                         .copy_from_slice(&buf.cond[i * cond_dim..(i + 1) * cond_dim]);
                 }
-                tg.gather(&buf, chunk, ad, self.cfg.normalize_advantage);
+                tg.gather(&buf, chunk, ad, self.advantage_norm());
                 let (a, lp, adv, ret, ov) = (
                     &tg.actions,
                     &tg.old_logp,
@@ -1149,12 +1161,28 @@ struct MinibatchTargets {
     advantages: Vec<f32>,
     returns: Vec<f32>,
     old_values: Vec<f32>,
+    /// Scratch of the grouped normalization: minibatch rows by conditioning, one group.
+    order: Vec<usize>,
+    group: Vec<f32>,
+}
+
+/// How a minibatch's advantages are normalized ([`PpoConfig::normalize_advantage`],
+/// [`PpoConfig::advantage_groups`]).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+enum AdvantageNorm {
+    None,
+    Whole,
+    /// Within `groups` quantile groups of the first conditioning value (rows `cond_dim` wide).
+    Groups {
+        groups: usize,
+        cond_dim: usize,
+    },
 }
 
 impl MinibatchTargets {
-    /// Copies rows `idx` of the rollout (actions `ad` wide), normalizing the advantages when
-    /// asked (and the minibatch has more than one row).
-    fn gather(&mut self, buf: &Rollout, idx: &[usize], ad: usize, normalize_advantage: bool) {
+    /// Copies rows `idx` of the rollout (actions `ad` wide), normalizing the advantages as
+    /// `norm` says (a minibatch or group of one row is left as it is).
+    fn gather(&mut self, buf: &Rollout, idx: &[usize], ad: usize, norm: AdvantageNorm) {
         let mb = idx.len();
         self.actions.resize(mb * ad, 0.0);
         for v in [
@@ -1172,8 +1200,33 @@ impl MinibatchTargets {
             self.returns[k] = buf.returns[i];
             self.old_values[k] = buf.values[i];
         }
-        if normalize_advantage && mb > 1 {
-            normalize_in_place(&mut self.advantages);
+        match norm {
+            AdvantageNorm::None => {}
+            AdvantageNorm::Whole => {
+                if mb > 1 {
+                    normalize_in_place(&mut self.advantages);
+                }
+            }
+            AdvantageNorm::Groups { groups, cond_dim } => {
+                // Rows in order of their first conditioning value (ties by position).
+                let key = |k: usize| buf.cond[idx[k] * cond_dim];
+                self.order.clear();
+                self.order.extend(0..mb);
+                self.order
+                    .sort_by(|&a, &b| key(a).total_cmp(&key(b)).then(a.cmp(&b)));
+                for g in 0..groups {
+                    let rows = &self.order[g * mb / groups..(g + 1) * mb / groups];
+                    if rows.len() < 2 {
+                        continue;
+                    }
+                    self.group.clear();
+                    self.group.extend(rows.iter().map(|&k| self.advantages[k]));
+                    normalize_in_place(&mut self.group);
+                    for (&k, &a) in rows.iter().zip(&self.group) {
+                        self.advantages[k] = a;
+                    }
+                }
+            }
         }
     }
 
@@ -1402,19 +1455,59 @@ mod tests {
         let buf = rollout_with_advantages(&[1.0, 2.0, 3.0, 6.0]);
         let mut t = MinibatchTargets::default();
         // Rows 3 and 1, two action dimensions, no normalization.
-        t.gather(&buf, &[3, 1], 2, false);
+        t.gather(&buf, &[3, 1], 2, AdvantageNorm::None);
         assert_eq!(t.actions, vec![6.0, 7.0, 2.0, 3.0]);
         assert_eq!(t.old_logp, vec![-3.0, -1.0]);
         assert_eq!(t.advantages, vec![6.0, 2.0]);
         assert_eq!(t.returns, vec![13.0, 11.0]);
         assert_eq!(t.old_values, vec![23.0, 21.0]);
         // Normalized: (6 - 4) / 2 = 1 and (2 - 4) / 2 = -1 (std 2, plus 1e-8).
-        t.gather(&buf, &[3, 1], 2, true);
+        t.gather(&buf, &[3, 1], 2, AdvantageNorm::Whole);
         assert!((t.advantages[0] - 1.0).abs() < 1e-6 && (t.advantages[1] + 1.0).abs() < 1e-6);
         // A single row is left as it is (normalizing it would give 0).
-        t.gather(&buf, &[2], 2, true);
+        t.gather(&buf, &[2], 2, AdvantageNorm::Whole);
         assert_eq!(t.advantages, vec![3.0]);
         assert_eq!(t.actions, vec![4.0, 5.0]);
+    }
+
+    /// By hand: six rows whose conditioning (one value each) puts rows 4, 0, 2 in the low
+    /// half and 5, 1, 3 in the high half. Low advantages 1, 2, 3 (mean 2, std sqrt(2/3)), high
+    /// 10, 20, 30 (mean 20, std sqrt(200/3)): each half becomes -1.2247, 0, 1.2247 on its own,
+    /// where the whole minibatch's normalization would leave the low half near -0.9.
+    #[test]
+    fn grouped_normalization_works_within_conditioning_quantiles() {
+        let mut buf = rollout_with_advantages(&[2.0, 20.0, 3.0, 30.0, 1.0, 10.0]);
+        buf.cond = vec![0.1, 5.0, 0.2, 6.0, 0.0, 4.0];
+        let mut t = MinibatchTargets::default();
+        let groups = AdvantageNorm::Groups {
+            groups: 2,
+            cond_dim: 1,
+        };
+        t.gather(&buf, &[0, 1, 2, 3, 4, 5], 2, groups);
+        let z = 1.5f32.sqrt();
+        for (got, want) in t.advantages.iter().zip([0.0, 0.0, z, z, -z, -z]) {
+            assert!((got - want).abs() < 1e-5, "{:?}", t.advantages);
+        }
+        // One group is the whole minibatch's normalization.
+        let one = AdvantageNorm::Groups {
+            groups: 1,
+            cond_dim: 1,
+        };
+        t.gather(&buf, &[0, 1, 2, 3, 4, 5], 2, one);
+        let grouped = t.advantages.clone();
+        t.gather(&buf, &[0, 1, 2, 3, 4, 5], 2, AdvantageNorm::Whole);
+        assert_eq!(grouped, t.advantages);
+        // Groups of one row are left as they are: three groups of 2 rows of a 3-row batch.
+        t.gather(
+            &buf,
+            &[1, 3, 5],
+            2,
+            AdvantageNorm::Groups {
+                groups: 3,
+                cond_dim: 1,
+            },
+        );
+        assert_eq!(t.advantages, vec![20.0, 30.0, 10.0]);
     }
 
     #[test]
