@@ -131,31 +131,32 @@ fn vec_env_is_independent_of_thread_count() {
     assert_eq!(run(1), run(3));
 }
 
-/// Stepping the parts of a split (`RaceVecEnv::split`, unequal parts) once each is one step of
-/// the whole: every buffer bit-identical over 80 steps with resets, and the envs' states too
-/// (snapshots). Sizes that do not add up are refused.
-#[test]
-fn split_parts_step_as_the_whole() {
-    let cfg = short_cfg();
-    let mut whole = RaceVecEnv::new(cfg.clone(), 7).unwrap();
-    let mut split = RaceVecEnv::new(cfg, 7).unwrap();
-    whole.reset(9);
-    split.reset(9);
-    assert!(split.split(&[3, 3]).is_err(), "6 envs of 7");
-    let mut rng = ChaCha8Rng::seed_from_u64(2);
+/// Steps two equal vector envs `steps` times with the same random actions, one whole and one
+/// through the parts of `split(sizes)`, and asserts every buffer bit-identical after each
+/// step and the envs' states (snapshots) at the end. Returns the number of episodes ended.
+fn split_steps_as_whole(cfg: EnvConfig, sizes: &[usize], seed: u64, steps: usize) -> usize {
+    let n: usize = sizes.iter().sum();
+    let mut whole = RaceVecEnv::new(cfg.clone(), n).unwrap();
+    let mut split = RaceVecEnv::new(cfg, n).unwrap();
+    whole.reset(seed);
+    split.reset(seed);
+    let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 2);
     let mut ended = 0;
-    for _ in 0..80 {
-        let a = actions(&mut rng, 7 * 4);
+    for _ in 0..steps {
+        let a = actions(&mut rng, n * 4);
         whole.step(&a).unwrap();
-        let mut parts = split.split(&[3, 1, 3]).unwrap();
+        let mut parts = split.split(sizes).unwrap();
         let mut first = 0;
         for p in &mut parts {
             let k = p.num_envs();
+            assert!(
+                p.step(&vec![0.0; (k + 1) * 4]).is_err(),
+                "actions for k + 1 envs"
+            );
             p.step(&a[first * 4..(first + k) * 4]).unwrap();
             assert_eq!(p.rewards(), &whole.rewards()[first..first + k]);
             first += k;
         }
-        assert!(parts[1].step(&a[..8]).is_err(), "8 actions for 1 env");
         drop(parts);
         assert_eq!(split.observations(), whole.observations());
         assert_eq!(split.conditioning(), whole.conditioning());
@@ -180,10 +181,22 @@ fn split_parts_step_as_the_whole() {
             }
         }
     }
-    assert!(ended > 0, "episodes ended");
     assert_eq!(
         serde_json::to_string(&split.snapshot()).unwrap(),
         serde_json::to_string(&whole.snapshot()).unwrap()
+    );
+    ended
+}
+
+/// Stepping the parts of a split (`RaceVecEnv::split`, unequal parts) once each is one step of
+/// the whole, over 80 steps with resets; sizes that do not add up are refused.
+#[test]
+fn split_parts_step_as_the_whole() {
+    let mut v = RaceVecEnv::new(short_cfg(), 7).unwrap();
+    assert!(v.split(&[3, 3]).is_err(), "6 envs of 7");
+    assert!(
+        split_steps_as_whole(short_cfg(), &[3, 1, 3], 9, 80) > 0,
+        "episodes ended"
     );
 }
 
@@ -549,6 +562,19 @@ mod prop {
 
     proptest! {
         #![proptest_config(ProptestConfig::with_cases(8))]
+
+        /// Any split of a vector env into parts, for any seed and conditioning kind, steps as
+        /// the whole does (`split_steps_as_whole`).
+        #[test]
+        fn any_split_steps_as_the_whole(seed in any::<u64>(), kind in 0usize..4, sizes in proptest::collection::vec(1usize..4, 1..5)) {
+            let kind = [ConditioningKind::None, ConditioningKind::Twr, ConditioningKind::View, ConditioningKind::TwrView][kind];
+            let cfg = EnvConfig {
+                episode_time_limit: 0.3,
+                conditioning: ConditioningConfig { kind, ..ConditioningConfig::default() },
+                ..EnvConfig::default()
+            };
+            split_steps_as_whole(cfg, &sizes, seed, 30);
+        }
 
         /// For random seeds, conditioning kinds and observation options, env `i` of a vector
         /// env follows exactly the single env seeded with `(seed, i)`.
