@@ -52,9 +52,12 @@ impl RaceVecEnv {
         if num_envs == 0 {
             return Err(crate::error::invalid("num_envs", "must be >= 1"));
         }
-        let sh = Arc::new(EnvShared::new(cfg)?);
+        let sh = EnvShared::new(cfg)?;
+        // Every env gets its own copy of the shared data (a few kB): one `Arc` for all would
+        // put its reference count, touched at every step, on one cache line that the threads
+        // stepping different envs pull back and forth.
         let envs: Vec<RaceEnv> = (0..num_envs)
-            .map(|i| RaceEnv::from_shared(sh.clone(), 0, i as u64))
+            .map(|i| RaceEnv::from_shared(Arc::new(sh.clone()), 0, i as u64))
             .collect();
         let obs_dim = envs[0].obs_dim();
         let cond_dim = envs[0].cond_dim();

@@ -5,7 +5,7 @@
 //! at gate 1 (index 0); a frame hit or a backwards crossing, a miss beside the next gate
 //! within `EnvConfig::miss_radius`, the floor and the world box end the episode.
 
-use super::{CrashKind, RaceEnv, StepTally};
+use super::{CrashKind, EnvShared, RaceEnv, StepTally};
 use crate::track::Crossing;
 use nalgebra::Vector3;
 
@@ -44,15 +44,18 @@ impl RaceEnv {
 
     /// Tests the tick's segment `p0 -> p1` (tick start time `t0`) against the reachable
     /// gates and the miss rule, adding passes, laps, progress and a crash to `tally`.
+    /// `sh` is this env's own [`EnvShared`], handed down by the caller: cloning the `Arc`
+    /// here, once per physics tick, cost an atomic increment and decrement each time.
+    #[allow(clippy::too_many_arguments)]
     pub(super) fn cross_gates(
         &mut self,
+        sh: &EnvShared,
         p0: &Vector3<f64>,
         p1: &Vector3<f64>,
         t0: f64,
         mask: GateMask,
         tally: &mut StepTally,
     ) {
-        let sh = self.sh.clone();
         let rw = &sh.cfg.reward;
         for i in 0..sh.gates.len() {
             if mask.cull && mask.active & (1u64 << i) == 0 {
@@ -202,7 +205,8 @@ mod tests {
             let mut e = env.clone();
             let mut tally = StepTally::default();
             let mask = GateMask { cull: true, active };
-            e.cross_gates(&p0, &p1, 0.0, mask, &mut tally);
+            let sh = e.sh.clone();
+            e.cross_gates(&sh, &p0, &p1, 0.0, mask, &mut tally);
             assert_eq!(tally.passed, passes, "mask {active:#x}");
         }
     }

@@ -86,8 +86,9 @@ pub struct StepResult {
     pub crash: Option<CrashKind>,
 }
 
-/// Immutable data shared by all environments of a batch.
-#[derive(Debug)]
+/// Immutable data of an environment, the same for all environments of a batch (each holds its
+/// own copy, [`crate::RaceVecEnv::new`]).
+#[derive(Clone, Debug)]
 pub struct EnvShared {
     cfg: EnvConfig,
     /// The plant with the fixed model error and the model's controller: every episode's
@@ -292,7 +293,7 @@ impl RaceEnv {
             let t0 = self.time;
             self.time += sh.dt;
             let p1 = self.state.pos_world;
-            self.cross_gates(&p0, &p1, t0, mask, &mut tally);
+            self.cross_gates(&sh, &p0, &p1, t0, mask, &mut tally);
             if tally.crash.is_some() {
                 break;
             }
@@ -317,7 +318,7 @@ impl RaceEnv {
             );
         }
         let terminated = tally.crash.is_some();
-        let reward = self.finish_reward(&tally, m.c_req, m.c_twr, terminated);
+        let reward = self.finish_reward(&sh, &tally, m.c_req, m.c_twr, terminated);
         self.steps += 1;
         let truncated = !terminated && self.time >= cfg.episode_time_limit - 0.5 * sh.dt;
         self.prev_action = m.a;

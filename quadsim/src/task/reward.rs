@@ -17,7 +17,7 @@
 //! * the sum times `(twr_mid / twr)^alpha` when
 //!   [`crate::RewardConfig::twr_normalization`] `= alpha` is not 0.
 
-use super::{RaceEnv, StepTally};
+use super::{EnvShared, RaceEnv, StepTally};
 use crate::config::PerceptionAngle;
 use crate::math::{quat_from_yaw, rotate};
 use nalgebra::Vector3;
@@ -27,12 +27,12 @@ impl RaceEnv {
     /// returns the step's reward; updates the progress reference distance and `delta_cam`.
     pub(super) fn finish_reward(
         &mut self,
+        sh: &EnvShared,
         tally: &StepTally,
         c_req: f64,
         c_twr: f64,
         terminated: bool,
     ) -> f64 {
-        let sh = self.sh.clone();
         let cfg = &sh.cfg;
         let rw = &cfg.reward;
         let mut reward = tally.reward;
