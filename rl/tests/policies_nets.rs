@@ -249,11 +249,7 @@ fn flat_path_resume_equals_uninterrupted() {
 #[test]
 fn flat_path_is_bit_identical_for_any_thread_count() {
     let run = |threads: usize| {
-        let pool = rayon::ThreadPoolBuilder::new()
-            .num_threads(threads)
-            .build()
-            .unwrap();
-        pool.install(|| {
+        common::in_pool(threads, || {
             let (p, v) = arch_nets(Architecture::FilmStarC, ForwardBackend::Fused, 2);
             let mut env = PointEnv::new(8);
             let c = PpoConfig {
@@ -280,11 +276,7 @@ fn flat_path_is_bit_identical_for_any_thread_count() {
 #[test]
 fn split_rollouts_equal_the_whole_batch_loop() {
     let run = |threads: usize| {
-        let pool = rayon::ThreadPoolBuilder::new()
-            .num_threads(threads)
-            .build()
-            .unwrap();
-        pool.install(|| {
+        common::in_pool(threads, || {
             let (p, v) = arch_nets(Architecture::FilmStarC, ForwardBackend::Fused, 4);
             let mut env = common::PointOne::batch(7);
             let c = PpoConfig {

@@ -194,3 +194,12 @@ impl ucnc_rl::Env for PointOne {
         cond[0] = self.target;
     }
 }
+
+/// `f` run on a rayon pool of `threads` threads (for the thread-count determinism tests).
+pub fn in_pool<T: Send>(threads: usize, f: impl FnOnce() -> T + Send) -> T {
+    rayon::ThreadPoolBuilder::new()
+        .num_threads(threads)
+        .build()
+        .expect("a thread pool")
+        .install(f)
+}
