@@ -14,7 +14,10 @@ use film::{
     FilmStar, MultiHead, MultiHeadConfig, OneHotEncoder, SeededVarMap,
 };
 
-use crate::config::{Architecture, PolicyConfig};
+use crate::config::{Architecture, LogStdMode, PolicyConfig};
+
+/// The tensor name of `S` in a [`LogStdMode::Conditioned`] log-std `s + S e(c)`.
+pub const LOG_STD_COND: &str = "log_std_cond";
 use crate::flat::{FlatEncoder, FlatNet};
 use crate::layers::{check_2d, output_linear, Dense, ObsNormalizer};
 use crate::policy::ConditionedPolicy;
@@ -47,6 +50,8 @@ pub struct PolicyCore {
     cfg: PolicyConfig,
     norm: ObsNormalizer,
     log_std: Var,
+    /// `S (a, enc)` of a [`LogStdMode::Conditioned`] log-std, else `None`.
+    log_std_cond: Option<Var>,
     vars: SeededVarMap,
     cont: ContinuousEncoder,
     onehot: OneHotEncoder,
@@ -69,6 +74,7 @@ impl PolicyCore {
             norm: ObsNormalizer::identity(cfg.obs_dim)?,
             // created last by `finish`; placeholder replaced there
             log_std: Var::zeros(cfg.action_dim, DType::F32, &Device::Cpu)?,
+            log_std_cond: None,
             vars,
             cont: ContinuousEncoder::new(&cfg.conditioning.ranges)?,
             onehot: OneHotEncoder::new(&spec.ranges, &bins)?,
@@ -88,7 +94,34 @@ impl PolicyCore {
             .get_var("log_std")
             .ok_or_else(|| PolicyError::InvalidConfig("log_std not created".into()))?;
         debug_assert_eq!(t.dims(), &[self.cfg.action_dim]);
+        if self.cfg.log_std == LogStdMode::Conditioned {
+            let shape = (self.cfg.action_dim, self.cfg.encoded_cond_dim());
+            vb.get_with_hints(shape, LOG_STD_COND, candle_nn::Init::Const(0.0))?;
+            self.log_std_cond = Some(self.vars.get_var(LOG_STD_COND).ok_or_else(|| {
+                PolicyError::InvalidConfig(format!("{LOG_STD_COND} not created"))
+            })?);
+        }
         Ok(self)
+    }
+
+    /// `ln sigma(c) = s + S e(c)` per row for a [`LogStdMode::Conditioned`] log-std, `None`
+    /// for a shared one.
+    ///
+    /// # Shapes
+    /// `cond: (b, cond_dim)` -> `(b, a)`
+    fn conditioned_log_std(&self, cond: &Tensor) -> Result<Option<Tensor>> {
+        let Some(s_cond) = &self.log_std_cond else {
+            return Ok(None);
+        };
+        check_2d(cond, self.cfg.cond_dim(), "policy cond")?;
+        let e = if self.cfg.architecture.is_discrete() {
+            self.onehot.encode(cond)?
+        } else {
+            self.cont.encode(cond)?
+        };
+        let e = e.to_dtype(DType::F32)?;
+        let rows = e.matmul(&s_cond.as_tensor().t()?)?;
+        rows.broadcast_add(self.log_std.as_tensor()).map(Some)
     }
 
     /// The configuration.
@@ -129,6 +162,7 @@ impl PolicyCore {
             encoder,
             norm: &self.norm,
             log_std: Some(&self.log_std),
+            log_std_cond: self.log_std_cond.as_ref(),
         }
     }
 
@@ -196,6 +230,9 @@ macro_rules! impl_policy_common {
             }
             fn log_std(&self) -> Tensor {
                 self.core.log_std.as_tensor().clone()
+            }
+            fn conditioned_log_std(&self, cond: &Tensor) -> Result<Option<Tensor>> {
+                self.core.conditioned_log_std(cond)
             }
             fn named_vars(&self) -> Vec<(String, Var)> {
                 self.core.vars.vars()
@@ -652,6 +689,9 @@ impl ConditionedPolicy for Policy {
     }
     fn log_std(&self) -> Tensor {
         dispatch!(self, p => p.log_std())
+    }
+    fn conditioned_log_std(&self, cond: &Tensor) -> Result<Option<Tensor>> {
+        dispatch!(self, p => p.conditioned_log_std(cond))
     }
     fn named_vars(&self) -> Vec<(String, Var)> {
         dispatch!(self, p => p.named_vars())

@@ -283,6 +283,37 @@ pub struct PolicyConfig {
     /// FiLM generator (FiLM architectures only). Default linear.
     #[serde(default)]
     pub film_generator: GeneratorConfig,
+    /// Whether the log-std depends on the conditioning. Default [`LogStdMode::Shared`]
+    /// (not written to files while shared, so older files read and write unchanged).
+    #[serde(default, skip_serializing_if = "LogStdMode::is_shared")]
+    pub log_std: LogStdMode,
+}
+
+/// How the policy's log standard deviation is parameterized.
+///
+/// - `Shared`: one learned vector `s (a,)` for every state and conditioning, the usual PPO
+///   Gaussian.
+/// - `Conditioned`: `ln sigma(c) = s + S e(c)`, with `e(c)` the encoded conditioning the
+///   architecture sees (`encoded_cond_dim` wide: the normalized knob of a `-c` network, the
+///   one-hot bins of a `-d` one) and `S (a, enc)` learned, initialized to 0 (so a fresh
+///   policy is the shared one). A shared `s` is one exploration noise for every knob
+///   setting; a family of fixed-knob policies would each learn its own, and this lets a
+///   conditioned policy do the same. Not for `fixed` (it has no conditioning).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum LogStdMode {
+    /// One log-std vector for every input.
+    #[default]
+    Shared,
+    /// A log-std affine in the encoded conditioning.
+    Conditioned,
+}
+
+impl LogStdMode {
+    /// Whether this is [`LogStdMode::Shared`].
+    pub fn is_shared(&self) -> bool {
+        *self == LogStdMode::Shared
+    }
 }
 
 fn default_policy_hidden() -> usize {
@@ -316,6 +347,7 @@ impl PolicyConfig {
             activation: Activation::default(),
             log_std_init: default_log_std_init(),
             film_generator: GeneratorConfig::Linear,
+            log_std: LogStdMode::Shared,
         }
     }
 
@@ -334,6 +366,12 @@ impl PolicyConfig {
     /// This config with initial log-std `log_std_init`.
     pub fn with_log_std_init(mut self, log_std_init: f32) -> Self {
         self.log_std_init = log_std_init;
+        self
+    }
+
+    /// This config with log-std parameterization `log_std`.
+    pub fn with_log_std(mut self, log_std: LogStdMode) -> Self {
+        self.log_std = log_std;
         self
     }
 
@@ -431,6 +469,13 @@ impl PolicyConfig {
             return Err(PolicyError::InvalidConfig(
                 "log_std_init must be finite".into(),
             ));
+        }
+        if self.log_std == LogStdMode::Conditioned && self.encoded_cond_dim() == 0 {
+            return Err(PolicyError::InvalidConfig(format!(
+                "log_std = \"conditioned\" needs an architecture that sees the conditioning, \
+                 not {}",
+                self.architecture
+            )));
         }
         if matches!(
             self.architecture,

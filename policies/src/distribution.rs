@@ -17,21 +17,27 @@ pub const HALF_LN_2PI: f64 = 0.918_938_533_204_672_7;
 /// (differentiable in `mean` and `log_std`).
 ///
 /// # Shapes
-/// `actions: (b, d)`, `mean: (b, d)`, `log_std: (d,)` -> `(b,)`
+/// `actions: (b, d)`, `mean: (b, d)`, `log_std: (d,)` (shared) or `(b, d)` (one per row) -> `(b,)`
 pub fn gaussian_log_prob(actions: &Tensor, mean: &Tensor, log_std: &Tensor) -> Result<Tensor> {
-    let d = log_std.dim(0)?;
+    let d = log_std.dim(candle_core::D::Minus1)?;
     let z = (actions - mean)?.broadcast_div(&log_std.exp()?)?;
     let quad = (z.sqr()?.sum(1)? * -0.5)?;
+    if log_std.rank() == 2 {
+        return quad - (log_std.sum(1)? + d as f64 * HALF_LN_2PI)?;
+    }
     quad.broadcast_sub(&(log_std.sum_all()? + d as f64 * HALF_LN_2PI)?)
 }
 
 /// Entropy of a diagonal Gaussian, `sum_j ln sigma_j + 0.5 D (1 + ln(2 pi))` (a scalar: the
-/// std is state independent).
+/// std is state independent); for a log-std per row, the mean of the rows' entropies.
 ///
 /// # Shapes
-/// `log_std: (d,)` -> `()`
+/// `log_std: (d,)` or `(b, d)` -> `()`
 pub fn gaussian_entropy(log_std: &Tensor) -> Result<Tensor> {
-    let d = log_std.dim(0)?;
+    let d = log_std.dim(candle_core::D::Minus1)?;
+    if log_std.rank() == 2 {
+        return log_std.sum(1)?.mean_all()? + d as f64 * (0.5 + HALF_LN_2PI);
+    }
     log_std.sum_all()? + d as f64 * (0.5 + HALF_LN_2PI)
 }
 
@@ -57,12 +63,12 @@ pub fn gaussian_entropy_of_log_std(log_std: &[f32]) -> f64 {
 /// `N(mean, diag(exp(log_std))^2)` for a batch.
 ///
 /// # Shapes
-/// `mean: (b, a)`, `log_std: (a,)`
+/// `mean: (b, a)`, `log_std: (a,)` (shared by the rows) or `(b, a)`
 #[derive(Debug, Clone)]
 pub struct DiagGaussian {
     /// Mean action `(b, a)`.
     pub mean: Tensor,
-    /// Log standard deviation `(a,)`.
+    /// Log standard deviation `(a,)` or `(b, a)`.
     pub log_std: Tensor,
 }
 
@@ -82,7 +88,7 @@ impl DiagGaussian {
     }
 
     /// Entropy `H = sum_i (log sigma_i + 1/2 ln(2 pi e))`, the same for every row (scalar;
-    /// [`gaussian_entropy`]).
+    /// with a log-std per row, the mean over rows; [`gaussian_entropy`]).
     pub fn entropy(&self) -> Result<Tensor> {
         gaussian_entropy(&self.log_std)
     }

@@ -170,6 +170,7 @@ pub struct FlatNet {
     params: Vec<f32>,
     segments: Vec<ParamSegment>,
     log_std: Option<Range<usize>>,
+    log_std_cond: Option<Range<usize>>,
     trunk: FusedMlp,
 }
 
@@ -197,6 +198,9 @@ pub struct FlatNetParts<'a> {
     pub film: Option<(&'a str, &'a Tensor, &'a Tensor)>,
     /// `(name, log_std (a,))`, carried in the packed vector.
     pub log_std: Option<(&'a str, &'a Tensor)>,
+    /// `(name, S (a, enc))` of a log-std `s + S e(c)` that depends on the conditioning
+    /// (needs `log_std` and an `encoder`), carried after `log_std`.
+    pub log_std_cond: Option<(&'a str, &'a Tensor)>,
 }
 
 fn dims2(t: &Tensor) -> Result<(usize, usize)> {
@@ -281,6 +285,22 @@ impl FlatNet {
             }
             None => None,
         };
+        let log_std_cond = match p.log_std_cond {
+            Some((name, t)) => {
+                let a = sizes[3];
+                if log_std.is_none() || enc_dim == 0 || t.dims() != [a, enc_dim] {
+                    candle_core::bail!(
+                        "flat net: {name} is {:?}, expected ({a}, {enc_dim}) beside a log_std \
+                         and an encoder",
+                        t.dims()
+                    );
+                }
+                let start = params.len();
+                push(&mut params, &mut segments, name.to_string(), t, false)?;
+                Some(start..params.len())
+            }
+            None => None,
+        };
         let trunk = FusedMlp::from_packed(sizes, p.slope, &params[..packed_len(sizes)]);
         Ok(Self {
             obs_dim: p.obs_dim,
@@ -296,6 +316,7 @@ impl FlatNet {
             params,
             segments,
             log_std,
+            log_std_cond,
             trunk,
         })
     }
@@ -332,6 +353,84 @@ impl FlatNet {
     /// The range of `log_std` in the packed vector, if carried.
     pub fn log_std_range(&self) -> Option<Range<usize>> {
         self.log_std.clone()
+    }
+
+    /// The range of the conditioned log-std's `S (a, enc)` in the packed vector, if carried.
+    pub fn log_std_cond_range(&self) -> Option<Range<usize>> {
+        self.log_std_cond.clone()
+    }
+
+    /// `ln sigma` of each of `rows` raw conditioning rows (`cond (rows, d)`) into
+    /// `out (rows, a)`: `s_j + sum_q S_jq e_q(c)` with a conditioned log-std, `s_j` on every
+    /// row without one.
+    ///
+    /// # Panics
+    /// If the network carries no `log_std`, or `cond` holds fewer than `rows` rows while the
+    /// log-std is conditioned.
+    pub fn log_std_rows(&self, cond: &[f32], rows: usize, out: &mut Vec<f32>) {
+        let ls = &self.params[self.log_std.clone().expect("flat net: no log_std")];
+        let a = ls.len();
+        out.clear();
+        let (Some(sr), Some(enc)) = (self.log_std_cond.clone(), self.encoder.as_ref()) else {
+            for _ in 0..rows {
+                out.extend_from_slice(ls);
+            }
+            return;
+        };
+        let (k, d) = (self.enc_dim, self.cond_dim);
+        assert!(
+            cond.len() >= rows * d,
+            "flat net: cond holds fewer than rows"
+        );
+        let s_cond = &self.params[sr];
+        let mut e = vec![0.0f32; k];
+        for r in 0..rows {
+            enc.encode_row(&cond[r * d..(r + 1) * d], &mut e);
+            for j in 0..a {
+                let w = &s_cond[j * k..(j + 1) * k];
+                out.push(ls[j] + w.iter().zip(&e).map(|(w, e)| w * e).sum::<f32>());
+            }
+        }
+    }
+
+    /// The gradient of the log-std parameters from `d_ls = dL/d ln sigma (rows, a)` of
+    /// [`FlatNet::log_std_rows`]'s rows, written over `grad`'s log-std ranges:
+    /// `dL/ds_j = sum_r d_ls_rj` and `dL/dS_jq = sum_r d_ls_rj e_q(c_r)`. Other ranges of
+    /// `grad` are left as they were.
+    ///
+    /// # Panics
+    /// If the network carries no `log_std`, or a slice is shorter than its shape.
+    pub fn log_std_backward(&self, cond: &[f32], d_ls: &[f32], rows: usize, grad: &mut [f32]) {
+        let lr = self.log_std.clone().expect("flat net: no log_std");
+        let a = lr.len();
+        assert!(
+            d_ls.len() >= rows * a,
+            "flat net: d_ls holds fewer than rows"
+        );
+        let gs = &mut grad[lr];
+        gs.iter_mut().for_each(|g| *g = 0.0);
+        for row in d_ls[..rows * a].chunks_exact(a) {
+            gs.iter_mut().zip(row).for_each(|(g, d)| *g += d);
+        }
+        let (Some(sr), Some(enc)) = (self.log_std_cond.clone(), self.encoder.as_ref()) else {
+            return;
+        };
+        let (k, d) = (self.enc_dim, self.cond_dim);
+        assert!(
+            cond.len() >= rows * d,
+            "flat net: cond holds fewer than rows"
+        );
+        let gw = &mut grad[sr];
+        gw.iter_mut().for_each(|g| *g = 0.0);
+        let mut e = vec![0.0f32; k];
+        for (r, row) in d_ls[..rows * a].chunks_exact(a).enumerate() {
+            enc.encode_row(&cond[r * d..(r + 1) * d], &mut e);
+            for (j, &dj) in row.iter().enumerate() {
+                for (g, &eq) in gw[j * k..(j + 1) * k].iter_mut().zip(&e) {
+                    *g += dj * eq;
+                }
+            }
+        }
     }
 
     /// `[in, h1, h2, out]` of the trunk.
@@ -439,7 +538,8 @@ impl FlatNet {
 
     /// Backward pass of the last [`FlatNet::forward`] on the same `inp`, given `dy = dL/dy`
     /// `(rows, out)`; overwrites `grad` (the packed layout, [`FlatNet::params`]'s length) with
-    /// `dL/dparams`, except its `log_std` range, which is left as it was.
+    /// `dL/dparams`, except its `log_std` ranges (`log_std`, `log_std_cond`), which are left as
+    /// they were ([`FlatNet::log_std_backward`] fills them).
     ///
     /// # Panics
     /// If `grad` is not as long as the packed parameters, or `ws` does not hold the forward of

@@ -93,6 +93,9 @@
 //! `film.generator.hidden{i}.weight (u, d or u)`, `.bias (u,)`.
 //!
 //! 4. The action distribution is `N(m, diag(exp(log_std))^2)`; the deployed action is the mean `m`.
+//!    With `"log_std":"conditioned"` in the config ([`LogStdMode::Conditioned`]; absent means
+//!    shared) the log-std of a row is `log_std + log_std_cond @ e` with the extra tensor
+//!    `log_std_cond (a, enc)` (`enc` the width of `e`, created last, initialized to 0).
 //!
 //! **Value network** ([`ValueNet`], `kind = "value"`): `V = out(f(fc2(f(fc1([x, c(z)])))))`
 //! squeezed to `(b,)`, tensors `fc1 (W, n + d)`, `fc2 (W, W)`, `out (1, W)`, `obs_norm.*`,
@@ -135,9 +138,9 @@ pub mod value;
 
 pub use arch::{
     FilmC, FilmStarC, FilmStarD, Fixed, ForwardBackend, MultiheadD, NaiveC, NaiveD, Policy,
-    PolicyCore,
+    PolicyCore, LOG_STD_COND,
 };
-pub use config::{Architecture, ConditioningSpec, PolicyConfig, ValueConfig};
+pub use config::{Architecture, ConditioningSpec, LogStdMode, PolicyConfig, ValueConfig};
 pub use custom::{load_net, save_net, CandleDeploy};
 pub use deploy::DeployPolicy;
 pub use distribution::DiagGaussian;

@@ -5,7 +5,9 @@
 //!   observations (the network applies its own frozen observation normalizer first), and `cond`
 //!   of shape `(b, cond_dim)` holding the **raw** user conditioning in physical units (e.g. max
 //!   TWR 3.2); the network applies its own encoder (continuous or one-hot) internally.
-//! - The action distribution is a diagonal Gaussian with a state-independent learned log-std.
+//! - The action distribution is a diagonal Gaussian with a state-independent learned log-std,
+//!   shared by every conditioning (`log_std`) or, where a policy says so
+//!   (`conditioned_log_std` returns rows), a function of the conditioning alone.
 //! - Observation normalization is part of the network: `set_obs_normalizer(mean, std)` freezes
 //!   `(obs - mean) / std` as the first operation (identity until set), and it is saved with it.
 //! - `named_vars()` lists every trainable variable in a stable order with a stable name, so that
@@ -26,8 +28,17 @@ pub trait ConditionedPolicy {
     /// # Shapes
     /// `obs: (b, obs_dim)`, `cond: (b, cond_dim)` -> `(b, action_dim)`
     fn mean(&self, obs: &Tensor, cond: &Tensor) -> Result<Tensor>;
-    /// The state-independent log standard deviation, shape `(action_dim,)`.
+    /// The state-independent log standard deviation, shape `(action_dim,)` (for a
+    /// conditioned log-std, its value at encoded conditioning 0).
     fn log_std(&self) -> Tensor;
+    /// The log standard deviation of each row where it depends on the conditioning, or `None`
+    /// (the default) where every row has [`ConditionedPolicy::log_std`].
+    ///
+    /// # Shapes
+    /// `cond: (b, cond_dim)` -> `(b, action_dim)`
+    fn conditioned_log_std(&self, _cond: &Tensor) -> Result<Option<Tensor>> {
+        Ok(None)
+    }
     /// Every trainable variable, in a stable order, with its tensor name in the saved file.
     fn named_vars(&self) -> Vec<(String, Var)>;
     /// Freeze the observation normalization `(obs - mean) / std` (each of length `obs_dim`).
@@ -46,11 +57,13 @@ pub trait ConditionedPolicy {
     ///
     /// # Shapes
     /// `obs: (b, obs_dim)`, `cond: (b, cond_dim)` -> mean `(b, action_dim)`, log-std `(action_dim,)`
+    /// (or `(b, action_dim)` where [`ConditionedPolicy::conditioned_log_std`] gives rows)
     fn distribution(&self, obs: &Tensor, cond: &Tensor) -> Result<crate::DiagGaussian> {
-        Ok(crate::DiagGaussian::new(
-            self.mean(obs, cond)?,
-            self.log_std(),
-        ))
+        let log_std = match self.conditioned_log_std(cond)? {
+            Some(rows) => rows,
+            None => self.log_std(),
+        };
+        Ok(crate::DiagGaussian::new(self.mean(obs, cond)?, log_std))
     }
 }
 

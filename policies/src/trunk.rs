@@ -27,6 +27,7 @@ pub(crate) struct FlatContext<'a> {
     pub encoder: Option<FlatEncoder>,
     pub norm: &'a ObsNormalizer,
     pub log_std: Option<&'a Var>,
+    pub log_std_cond: Option<&'a Var>,
 }
 
 impl Trunk<'_> {
@@ -117,6 +118,7 @@ impl Trunk<'_> {
             None => None,
         };
         let log_std = ctx.log_std.map(|v| v.as_tensor().clone());
+        let log_std_cond = ctx.log_std_cond.map(|v| v.as_tensor().clone());
         FlatNet::from_parts(FlatNetParts {
             obs_dim: ctx.obs_dim,
             cond_dim: ctx.cond_dim,
@@ -132,6 +134,9 @@ impl Trunk<'_> {
             ],
             film,
             log_std: log_std.as_ref().map(|t| ("log_std", t)),
+            log_std_cond: log_std_cond
+                .as_ref()
+                .map(|t| (crate::arch::LOG_STD_COND, t)),
         })
         .map(Some)
     }

@@ -152,6 +152,7 @@ impl ValueFunction for ValueNet {
             encoder,
             norm: &self.norm,
             log_std: None,
+            log_std_cond: None,
         })
     }
 }

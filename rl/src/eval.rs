@@ -66,9 +66,14 @@ pub fn evaluate<P: ConditionedPolicy, E: VecEnv>(
         let cond = Tensor::from_slice(env.conditioning(), (n, spec.cond_dim), &Device::Cpu)?;
         let mut act = policy.mean(&obs, &cond)?.flatten_all()?.to_vec1::<f32>()?;
         if !deterministic {
+            let row_std = match policy.conditioned_log_std(&cond)? {
+                Some(ls) => Some(ls.exp()?.flatten_all()?.to_vec1::<f32>()?),
+                None => None,
+            };
             for (k, a) in act.iter_mut().enumerate() {
                 let z: f32 = StandardNormal.sample(&mut rng);
-                *a += std[k % spec.action_dim] * z;
+                let sd = row_std.as_ref().map_or(std[k % spec.action_dim], |s| s[k]);
+                *a += sd * z;
             }
         }
         env.step(&act)?;

@@ -86,7 +86,8 @@ pub struct PpoCoefs {
 /// Where [`ppo_output_grads`] writes the gradients at the network outputs.
 ///
 /// # Shapes
-/// `d_mean: (B, d)`, `d_log_std: (d,)`, `d_values: (B,)`
+/// `d_mean: (B, d)`, `d_log_std: (d,)` (shared log-std) or `(B, d)` (one per row),
+/// `d_values: (B,)`
 #[derive(Debug)]
 pub struct PpoOutputGrads<'a> {
     /// `dL/dmu`.
@@ -110,6 +111,18 @@ pub struct PpoTerms {
     pub clip_fraction: f64,
 }
 
+/// The log-std a minibatch was drawn with.
+///
+/// # Shapes
+/// `Shared: (d,)`, `PerRow: (B, d)`
+#[derive(Clone, Copy, Debug)]
+pub enum LogStd<'a> {
+    /// One vector for every row (the usual PPO Gaussian).
+    Shared(&'a [f32]),
+    /// One vector per row (a log-std that depends on the conditioning).
+    PerRow(&'a [f32]),
+}
+
 /// The gradients of PPO's loss at the network outputs, in closed form, for a minibatch of
 /// size `B`: `L = -mean min(r A, clip(r) A) + c_v value_loss - c_e H` with the diagonal
 /// Gaussian `ln p = -0.5 |z|^2 - sum ln sigma - 0.5 d ln(2 pi)`, `z = (a - mu) / sigma`,
@@ -117,7 +130,9 @@ pub struct PpoTerms {
 ///
 /// - `g_i = dL/d ln p_i = -A_i r_i / B` where the unclipped term is the minimum (see
 ///   [`clipped_surrogate`]), else 0;
-/// - `dL/dmu_ij = g_i z_ij / sigma_j`, `dL/d ln sigma_j = sum_i g_i (z_ij^2 - 1) - c_e`;
+/// - `dL/dmu_ij = g_i z_ij / sigma_j`;
+/// - a shared log-std: `dL/d ln sigma_j = sum_i g_i (z_ij^2 - 1) - c_e`; one per row (`H` the
+///   mean of the rows' entropies): `dL/d ln sigma_ij = g_i (z_ij^2 - 1) - c_e / B`;
 /// - `dL/dV_i = c_v (V_i - R_i) / B`; with the value clip `c`, `0` where the clipped error
 ///   `V_old + clip(V - V_old, -c, c) - R` is the larger one (there `V` is outside the clip
 ///   interval and the clipped term does not depend on it).
@@ -126,14 +141,15 @@ pub struct PpoTerms {
 /// candle's autograd in the tests) into `g`.
 ///
 /// # Shapes
-/// `mean: (B, d)`, `log_std: (d,)`, `values: (B,)`; `t` and `g` as their types say
+/// `mean: (B, d)`, `log_std` and `g.d_log_std` as [`LogStd`] says, `values: (B,)`; `t` and
+/// `g` as their types say
 ///
 /// # Panics
 /// If the slices do not have the lengths of the shapes above.
 pub fn ppo_output_grads(
     t: &PpoTargets<'_>,
     mean: &[f32],
-    log_std: &[f32],
+    log_std: LogStd<'_>,
     values: &[f32],
     c: &PpoCoefs,
     g: PpoOutputGrads<'_>,
@@ -143,13 +159,21 @@ pub fn ppo_output_grads(
         d_log_std,
         d_values,
     } = g;
-    let d = log_std.len();
     let bsz = t.old_logp.len();
+    let (d, per_row) = match log_std {
+        LogStd::Shared(ls) => (ls.len(), false),
+        LogStd::PerRow(ls) => (ls.len() / bsz.max(1), true),
+    };
+    let ls_all = match log_std {
+        LogStd::Shared(ls) | LogStd::PerRow(ls) => ls,
+    };
+    let ls_rows = if per_row { bsz } else { 1 };
     assert!(
         mean.len() == bsz * d
             && t.actions.len() == bsz * d
             && d_mean.len() == bsz * d
-            && d_log_std.len() == d
+            && ls_all.len() == ls_rows * d
+            && d_log_std.len() == ls_rows * d
             && [t.advantages.len(), t.old_values.len(), t.returns.len()]
                 .iter()
                 .chain([values.len(), d_values.len()].iter())
@@ -157,27 +181,31 @@ pub fn ppo_output_grads(
         "ppo_output_grads: slice lengths do not match B = {bsz}, d = {d}"
     );
     let inv_b = 1.0 / bsz.max(1) as f32;
-    let mut inv_sigma = [0f32; 16];
-    let inv_sigma_v: Vec<f32>;
-    let inv_sigma: &[f32] = if d <= 16 {
-        for (s, l) in inv_sigma.iter_mut().zip(log_std) {
+    // `1 / sigma` and `sum ln sigma + 0.5 d ln(2 pi)` of one log-std row.
+    let fill = |ls: &[f32], inv: &mut [f32]| -> f32 {
+        for (s, l) in inv.iter_mut().zip(ls) {
             *s = (-l).exp();
         }
-        &inv_sigma[..d]
-    } else {
-        inv_sigma_v = log_std.iter().map(|l| (-l).exp()).collect();
-        &inv_sigma_v
+        ls.iter().sum::<f32>() + d as f32 * HALF_LN_2PI as f32
     };
-    let log_norm: f32 = log_std.iter().sum::<f32>() + d as f32 * HALF_LN_2PI as f32;
-    d_log_std.iter_mut().for_each(|g| *g = -c.ent_coef);
+    let mut inv_sigma = vec![0f32; d];
+    let mut log_norm = fill(&ls_all[..d], &mut inv_sigma);
+    if per_row {
+        d_log_std.iter_mut().for_each(|g| *g = -c.ent_coef * inv_b);
+    } else {
+        d_log_std.iter_mut().for_each(|g| *g = -c.ent_coef);
+    }
     let (mut pg, mut vl, mut kl, mut clipped) = (0.0f64, 0.0f64, 0.0f64, 0usize);
     for i in 0..bsz {
         let row = i * d..(i + 1) * d;
+        if per_row && i > 0 {
+            log_norm = fill(&ls_all[row.clone()], &mut inv_sigma);
+        }
         let mut q = 0.0f32;
         for ((z, &a), (&m, &is)) in d_mean[row.clone()]
             .iter_mut()
             .zip(&t.actions[row.clone()])
-            .zip(mean[row.clone()].iter().zip(inv_sigma))
+            .zip(mean[row.clone()].iter().zip(&inv_sigma))
         {
             *z = (a - m) * is; // holds z until the gradient replaces it
             q += *z * *z;
@@ -201,10 +229,11 @@ pub fn ppo_output_grads(
         } else {
             0.0
         };
+        let d_ls_row = if per_row { row.clone() } else { 0..d };
         for ((dm, gl), &is) in d_mean[row]
             .iter_mut()
-            .zip(d_log_std.iter_mut())
-            .zip(inv_sigma)
+            .zip(d_log_std[d_ls_row].iter_mut())
+            .zip(&inv_sigma)
         {
             let z = *dm;
             *dm = g * z * is;
@@ -280,16 +309,25 @@ mod tests {
 
     /// The closed-form output gradients equal candle's autograd through [`clipped_surrogate`],
     /// [`value_loss`] (with and without the value clip) and the entropy, and the loss terms
-    /// equal the candle ones; for an action of 3 dimensions and of 17 (past the 16 whose inverse
-    /// standard deviations live on the stack).
+    /// equal the candle ones; for an action of 3 dimensions and of 17, with a shared log-std
+    /// and with one per row (the entropy then the mean of the rows').
     #[test]
     fn output_grads_match_candle_autograd() {
         use rand::SeedableRng;
-        for (d, clip_vf) in [(3, None), (3, Some(0.3f32)), (17, None)] {
+        let cases = [
+            (3, None, false),
+            (3, Some(0.3f32), false),
+            (17, None, false),
+            (3, None, true),
+            (5, Some(0.3f32), true),
+        ];
+        for (d, clip_vf, per_row) in cases {
             let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(1);
             let bsz = 64;
             let mean = rand_vec(&mut rng, bsz * d, 1.0);
-            let ls = rand_vec(&mut rng, d, 0.5);
+            let ls_rows = if per_row { bsz } else { 1 };
+            let ls = rand_vec(&mut rng, ls_rows * d, 0.5);
+            let ls_shape: Vec<usize> = if per_row { vec![bsz, d] } else { vec![d] };
             let act = rand_vec(&mut rng, bsz * d, 1.5);
             let old: Vec<f32> = if d == 3 {
                 rand_vec(&mut rng, bsz, 1.0)
@@ -302,7 +340,7 @@ mod tests {
                 let lp = gaussian_log_prob(
                     &Tensor::from_slice(&act, (bsz, d), &dev).unwrap(),
                     &Tensor::from_slice(&mean, (bsz, d), &dev).unwrap(),
-                    &Tensor::from_slice(&ls, d, &dev).unwrap(),
+                    &Tensor::from_slice(&ls, ls_shape.as_slice(), &dev).unwrap(),
                 )
                 .unwrap()
                 .to_vec1::<f32>()
@@ -327,17 +365,23 @@ mod tests {
                 old_values: &old_val,
                 returns: &ret,
             };
-            let (mut dm, mut dls, mut dv) = (vec![0.0; bsz * d], vec![0.0; d], vec![0.0; bsz]);
+            let (mut dm, mut dls, mut dv) =
+                (vec![0.0; bsz * d], vec![0.0; ls_rows * d], vec![0.0; bsz]);
             let grads = PpoOutputGrads {
                 d_mean: &mut dm,
                 d_log_std: &mut dls,
                 d_values: &mut dv,
             };
-            let terms = ppo_output_grads(&t, &mean, &ls, &val, &c, grads);
+            let log_std = if per_row {
+                LogStd::PerRow(&ls)
+            } else {
+                LogStd::Shared(&ls)
+            };
+            let terms = ppo_output_grads(&t, &mean, log_std, &val, &c, grads);
 
             let dev = Device::Cpu;
             let mv = Var::from_slice(&mean, (bsz, d), &dev).unwrap();
-            let lv = Var::from_slice(&ls, d, &dev).unwrap();
+            let lv = Var::from_slice(&ls, ls_shape.as_slice(), &dev).unwrap();
             let vv = Var::from_slice(&val, bsz, &dev).unwrap();
             let t1 = |x: &[f32]| Tensor::from_slice(x, x.len(), &dev).unwrap();
             let at = Tensor::from_slice(&act, (bsz, d), &dev).unwrap();

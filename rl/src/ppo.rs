@@ -18,7 +18,7 @@ use crate::flat::{clip_global_norm, FlatBuffers, FlatNets};
 use crate::gae::compute_gae;
 use crate::loss::{
     clipped_surrogate, gaussian_entropy, gaussian_log_prob, gaussian_log_prob_from_noise,
-    ppo_output_grads, value_loss, PpoCoefs, PpoOutputGrads, PpoTargets, PpoTerms,
+    ppo_output_grads, value_loss, LogStd, PpoCoefs, PpoOutputGrads, PpoTargets, PpoTerms,
 };
 use crate::metrics::{MetricsWriter, UpdateMetrics};
 use crate::normalize::{RewardScaler, RunningMeanStd};
@@ -473,6 +473,8 @@ impl<P: ConditionedPolicy, V: ValueFunction> Trainer<P, V> {
         }
         let (mut mean, mut values) = (Vec::new(), Vec::new());
         let std: Vec<f32> = log_std.iter().map(|l| l.exp()).collect();
+        // A log-std per row where the policy's depends on the conditioning, else empty.
+        let mut row_ls = Vec::new();
         let mut actions = vec![0.0f32; n * ad];
         let mut z = vec![0.0f32; ad];
         let mut scaled = vec![0.0f32; n];
@@ -494,6 +496,9 @@ impl<P: ConditionedPolicy, V: ValueFunction> Trainer<P, V> {
                         &mut fb.ws_p,
                         &mut mean,
                     );
+                    if nets.policy.log_std_cond_range().is_some() {
+                        nets.policy.log_std_rows(cond, n, &mut row_ls);
+                    }
                 }
                 None => {
                     let obs_t = Self::tensor2(obs, n, obs_dim)?;
@@ -503,6 +508,10 @@ impl<P: ConditionedPolicy, V: ValueFunction> Trainer<P, V> {
                         .mean(&obs_t, &cond_t)?
                         .flatten_all()?
                         .to_vec1::<f32>()?;
+                    if let Some(rows) = self.policy.conditioned_log_std(&cond_t)? {
+                        row_ls = rows.flatten_all()?.to_vec1::<f32>()?;
+                        check_len("policy log-std rows", row_ls.len(), n * ad)?;
+                    }
                     values = self.value.value(&obs_t, &cond_t)?.to_vec1::<f32>()?;
                     check_len("value", values.len(), n)?;
                 }
@@ -511,11 +520,16 @@ impl<P: ConditionedPolicy, V: ValueFunction> Trainer<P, V> {
             buf.obs.extend_from_slice(obs);
             buf.cond.extend_from_slice(cond);
             for i in 0..n {
-                for j in 0..ad {
-                    z[j] = StandardNormal.sample(&mut self.rng);
-                    actions[i * ad + j] = mean[i * ad + j] + std[j] * z[j];
+                for zj in z.iter_mut() {
+                    *zj = StandardNormal.sample(&mut self.rng);
                 }
-                buf.logp.push(gaussian_log_prob_from_noise(&z, &log_std));
+                let ls_i = sample_row(
+                    &mean[i * ad..(i + 1) * ad],
+                    &z,
+                    row_log_std(&row_ls, &log_std, &std, i),
+                    &mut actions[i * ad..(i + 1) * ad],
+                );
+                buf.logp.push(gaussian_log_prob_from_noise(&z, ls_i));
             }
             buf.actions.extend_from_slice(&actions);
             if nets.is_none() {
@@ -714,6 +728,7 @@ impl<P: ConditionedPolicy, V: ValueFunction> Trainer<P, V> {
             .map(|(part, (&k, &first))| {
                 let mut rec = PartRecord::with_capacity(steps, k, od, cd, ad);
                 let (mut inp, mut ws, mut mean) = Default::default();
+                let mut row_ls = Vec::new();
                 let mut actions = vec![0.0f32; k * ad];
                 for t in 0..steps {
                     let obs = part.observations();
@@ -724,16 +739,18 @@ impl<P: ConditionedPolicy, V: ValueFunction> Trainer<P, V> {
                     check_len("policy mean", mean.len(), k * ad)?;
                     rec.obs.extend_from_slice(obs);
                     rec.cond.extend_from_slice(cond);
-                    let z_t = &noise[(t * n + first) * ad..(t * n + first + k) * ad];
-                    for ((a, (&m, &z)), j) in actions
-                        .iter_mut()
-                        .zip(mean.iter().zip(z_t))
-                        .zip((0..ad).cycle())
-                    {
-                        *a = m + std[j] * z;
+                    if policy.log_std_cond_range().is_some() {
+                        policy.log_std_rows(cond, k, &mut row_ls);
                     }
-                    for z in z_t.chunks_exact(ad) {
-                        rec.logp.push(gaussian_log_prob_from_noise(z, log_std));
+                    let z_t = &noise[(t * n + first) * ad..(t * n + first + k) * ad];
+                    for (i, z) in z_t.chunks_exact(ad).enumerate() {
+                        let ls_i = sample_row(
+                            &mean[i * ad..(i + 1) * ad],
+                            z,
+                            row_log_std(&row_ls, log_std, &std, i),
+                            &mut actions[i * ad..(i + 1) * ad],
+                        );
+                        rec.logp.push(gaussian_log_prob_from_noise(z, ls_i));
                     }
                     rec.actions.extend_from_slice(&actions);
                     part.step(&actions)?;
@@ -923,8 +940,13 @@ impl<P: ConditionedPolicy, V: ValueFunction> Trainer<P, V> {
         };
         let mut sums = MinibatchSums::default();
         let mut tg = MinibatchTargets::default();
+        // A log-std per row where it depends on the conditioning (`log_std_cond`).
+        let per_row_std = nets.policy.log_std_cond_range().is_some();
+        let cd = self.spec.cond_dim;
+        let (mut mb_cond, mut mb_ls) = (Vec::new(), Vec::new());
         fb.d_mean.resize(mb * ad, 0.0);
-        fb.d_log_std.resize(ad, 0.0);
+        fb.d_log_std
+            .resize(if per_row_std { mb * ad } else { ad }, 0.0);
         fb.d_values.resize(mb, 0.0);
         let coefs = PpoCoefs {
             clip: self.cfg.clip_range,
@@ -941,10 +963,20 @@ impl<P: ConditionedPolicy, V: ValueFunction> Trainer<P, V> {
                 fb.mb_v.gather(&fb.full_v, chunk);
                 let mean = nets.policy.forward(&fb.mb_p, &mut fb.ws_p);
                 let values = nets.value.forward(&fb.mb_v, &mut fb.ws_v);
+                let log_std = if per_row_std {
+                    mb_cond.clear();
+                    for &i in chunk {
+                        mb_cond.extend_from_slice(&buf.cond[i * cd..(i + 1) * cd]);
+                    }
+                    nets.policy.log_std_rows(&mb_cond, mb, &mut mb_ls);
+                    LogStd::PerRow(&mb_ls)
+                } else {
+                    LogStd::Shared(&nets.policy.params()[log_std_range.clone()])
+                };
                 let terms = ppo_output_grads(
                     &tg.as_targets(),
                     mean,
-                    &nets.policy.params()[log_std_range.clone()],
+                    log_std,
                     values,
                     &coefs,
                     PpoOutputGrads {
@@ -961,7 +993,12 @@ impl<P: ConditionedPolicy, V: ValueFunction> Trainer<P, V> {
                 lr = self.adapt_lr(lr, terms.approx_kl);
                 nets.policy
                     .backward(&fb.mb_p, &fb.d_mean, &mut fb.ws_p, &mut fb.grad_p);
-                fb.grad_p[log_std_range.clone()].copy_from_slice(&fb.d_log_std);
+                if per_row_std {
+                    nets.policy
+                        .log_std_backward(&mb_cond, &fb.d_log_std, mb, &mut fb.grad_p);
+                } else {
+                    fb.grad_p[log_std_range.clone()].copy_from_slice(&fb.d_log_std);
+                }
                 nets.value
                     .backward(&fb.mb_v, &fb.d_values, &mut fb.ws_v, &mut fb.grad_v);
                 let gn = clip_global_norm(&mut fb.grad_p, &mut fb.grad_v, self.cfg.max_grad_norm);
@@ -994,9 +1031,11 @@ impl<P: ConditionedPolicy, V: ValueFunction> Trainer<P, V> {
             var.set(&Tensor::from_vec(data, var.shape(), var.device())?)?;
         }
         fb.store_moments(nets, &mut self.opt.m, &mut self.opt.v);
-        let ls = &nets.policy.params()[log_std_range];
-        m.entropy = policies::distribution::gaussian_entropy_of_log_std(ls);
-        m.action_std = ls.iter().map(|l| l.exp() as f64).sum::<f64>() / ls.len().max(1) as f64;
+        if !self.conditioned_std_stats(&buf, &mut m)? {
+            let ls = &nets.policy.params()[log_std_range];
+            m.entropy = policies::distribution::gaussian_entropy_of_log_std(ls);
+            m.action_std = ls.iter().map(|l| l.exp() as f64).sum::<f64>() / ls.len().max(1) as f64;
+        }
         self.buf = buf;
         self.flat = fb;
         Ok(m)
@@ -1051,7 +1090,10 @@ impl<P: ConditionedPolicy, V: ValueFunction> Trainer<P, V> {
                 let ov_t = Tensor::from_slice(ov, mb, &dev)?;
 
                 let mean = self.policy.mean(&obs_t, &cond_t)?;
-                let log_std = self.policy.log_std();
+                let log_std = match self.policy.conditioned_log_std(&cond_t)? {
+                    Some(rows) => rows,
+                    None => self.policy.log_std(),
+                };
                 let logp = gaussian_log_prob(&act_t, &mean, &log_std)?;
                 let (pg_loss, ratio) = clipped_surrogate(&logp, &old_lp_t, &adv_t, clip)?;
                 // approx KL (Schulman's k3 estimator) and clip fraction, from the ratios.
@@ -1102,12 +1144,29 @@ impl<P: ConditionedPolicy, V: ValueFunction> Trainer<P, V> {
             m.epochs += 1;
         }
         sums.write_means(&mut m);
-        let log_std = self.policy.log_std();
-        m.entropy = gaussian_entropy(&log_std)?.to_scalar::<f32>()? as f64;
-        let ls = log_std.to_vec1::<f32>()?;
-        m.action_std = ls.iter().map(|l| l.exp() as f64).sum::<f64>() / ls.len().max(1) as f64;
+        if !self.conditioned_std_stats(&buf, &mut m)? {
+            let log_std = self.policy.log_std();
+            m.entropy = gaussian_entropy(&log_std)?.to_scalar::<f32>()? as f64;
+            let ls = log_std.to_vec1::<f32>()?;
+            m.action_std = ls.iter().map(|l| l.exp() as f64).sum::<f64>() / ls.len().max(1) as f64;
+        }
         self.buf = buf;
         Ok(m)
+    }
+
+    /// Where the policy's log-std depends on the conditioning: `m.entropy` and `m.action_std`
+    /// as means over the rollout's rows (at the updated parameters), and `true`; `false`
+    /// (nothing written) for a shared log-std.
+    fn conditioned_std_stats(&self, buf: &Rollout, m: &mut UpdateMetrics) -> Result<bool> {
+        let rows = buf.logp.len();
+        let cd = self.spec.cond_dim;
+        let cond = Tensor::from_slice(&buf.cond[..rows * cd], (rows, cd), &Device::Cpu)?;
+        let Some(ls) = self.policy.conditioned_log_std(&cond)? else {
+            return Ok(false);
+        };
+        m.entropy = gaussian_entropy(&ls)?.to_scalar::<f32>()? as f64;
+        m.action_std = ls.exp()?.mean_all()?.to_scalar::<f32>()? as f64;
+        Ok(true)
     }
 
     /// Attaches the caller's description of the run (e.g. its full config as TOML): stored
@@ -1268,6 +1327,42 @@ impl MinibatchSums {
             m.grad_norm = self.grad_norm / k;
             m.approx_kl = self.terms.approx_kl / k;
             m.clip_fraction = self.terms.clip_fraction / k;
+        }
+    }
+}
+
+/// The log-std of one rollout row: the policy's shared one (with its `exp`), or the row's own.
+#[derive(Clone, Copy)]
+enum RowStd<'a> {
+    Shared { log_std: &'a [f32], std: &'a [f32] },
+    Own(&'a [f32]),
+}
+
+/// Row `i`'s log-std: its own where `row_ls (rows, a)` holds one per row, else the shared
+/// `log_std (a,)` with `std = exp(log_std)`.
+fn row_log_std<'a>(row_ls: &'a [f32], log_std: &'a [f32], std: &'a [f32], i: usize) -> RowStd<'a> {
+    let ad = log_std.len();
+    if row_ls.is_empty() {
+        RowStd::Shared { log_std, std }
+    } else {
+        RowStd::Own(&row_ls[i * ad..(i + 1) * ad])
+    }
+}
+
+/// One row's action `a = mu + sigma z` into `out`; returns the row's log-std.
+fn sample_row<'a>(mean: &[f32], z: &[f32], s: RowStd<'a>, out: &mut [f32]) -> &'a [f32] {
+    match s {
+        RowStd::Shared { log_std, std } => {
+            for ((a, (&m, &z)), &sd) in out.iter_mut().zip(mean.iter().zip(z)).zip(std) {
+                *a = m + sd * z;
+            }
+            log_std
+        }
+        RowStd::Own(ls) => {
+            for ((a, (&m, &z)), &l) in out.iter_mut().zip(mean.iter().zip(z)).zip(ls) {
+                *a = m + l.exp() * z;
+            }
+            ls
         }
     }
 }

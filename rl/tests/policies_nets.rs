@@ -5,8 +5,8 @@ mod common;
 
 use common::PointEnv;
 use policies::{
-    Architecture, CondRange, ConditionedPolicy, ConditioningSpec, ForwardBackend, Policy,
-    PolicyConfig, ValueConfig, ValueFunction, ValueNet,
+    Architecture, CondRange, ConditionedPolicy, ConditioningSpec, ForwardBackend, LogStdMode,
+    Policy, PolicyConfig, ValueConfig, ValueFunction, ValueNet,
 };
 use ucnc_rl::{PpoConfig, TrainOptions, Trainer, VecEnv, CHECKPOINT_FILE};
 
@@ -99,9 +99,21 @@ fn film_star_c_resume_equals_uninterrupted() {
 
 /// Policy and value of `arch` on `backend` (the flat path runs when both are `Fused`).
 fn arch_nets(arch: Architecture, backend: ForwardBackend, seed: u64) -> (Policy, ValueNet) {
+    arch_nets_std(arch, backend, seed, LogStdMode::Shared)
+}
+
+/// [`arch_nets`] with the policy's log-std parameterized as `log_std`.
+fn arch_nets_std(
+    arch: Architecture,
+    backend: ForwardBackend,
+    seed: u64,
+    log_std: LogStdMode,
+) -> (Policy, ValueNet) {
     // `fixed` ignores the conditioning it is declared with.
     let cond = ConditioningSpec::discrete(vec![CondRange::new(-0.5, 0.5)], vec![4]);
-    let pcfg = PolicyConfig::new(arch, 2, 1, cond).with_hidden(8);
+    let pcfg = PolicyConfig::new(arch, 2, 1, cond)
+        .with_hidden(8)
+        .with_log_std(log_std);
     let vcfg = ValueConfig::new(2, vec![CondRange::new(-0.5, 0.5)]).with_hidden(16);
     let mut p = Policy::new(&pcfg, seed).unwrap();
     p.set_forward_backend(backend);
@@ -124,12 +136,18 @@ const FLAT_ARCHS: [Architecture; 6] = [
 /// minibatch steps; the second rollout passes the 20-step truncation of every env, so the
 /// batched bootstrap of truncated episodes is compared with candle's per-step one) from the
 /// same seed leave every weight of both networks equal within float-rounding noise, for
-/// every architecture the flat path covers.
+/// every architecture the flat path covers, with a shared log-std and (every architecture
+/// that sees the conditioning) with one that depends on it.
 #[test]
 fn flat_path_matches_candle_autograd_for_every_architecture() {
-    for arch in FLAT_ARCHS {
+    let cases = FLAT_ARCHS.iter().map(|&a| (a, LogStdMode::Shared)).chain(
+        FLAT_ARCHS[1..]
+            .iter()
+            .map(|&a| (a, LogStdMode::Conditioned)),
+    );
+    for (arch, mode) in cases {
         let run = |backend| {
-            let (p, v) = arch_nets(arch, backend, 3);
+            let (p, v) = arch_nets_std(arch, backend, 3, mode);
             let mut env = PointEnv::new(4);
             // with an entropy bonus, so that its gradient is compared too, and a clip range
             // narrow enough that some ratios leave it
@@ -150,9 +168,10 @@ fn flat_path_matches_candle_autograd_for_every_architecture() {
                 .last
                 .unwrap();
             let (p, v) = t.into_parts();
-            (weights(&p, &v), m)
+            (weights(&p, &v), m, p)
         };
-        let ((flat, mf), (candle, mc)) = (run(ForwardBackend::Fused), run(ForwardBackend::Candle));
+        let ((flat, mf, mf_policy), (candle, mc, _)) =
+            (run(ForwardBackend::Fused), run(ForwardBackend::Candle));
         // the logged figures of the last update agree too
         let figures = |m: &ucnc_rl::UpdateMetrics| {
             [
@@ -169,7 +188,7 @@ fn flat_path_matches_candle_autograd_for_every_architecture() {
         for (k, (a, b)) in figures(&mf).iter().zip(figures(&mc)).enumerate() {
             assert!(
                 (a - b).abs() <= 1e-3 * (1e-3 + b.abs()),
-                "{arch}: figure {k}: flat {a} vs candle {b}"
+                "{arch} {mode:?}: figure {k}: flat {a} vs candle {b}"
             );
         }
         assert!(
@@ -181,14 +200,23 @@ fn flat_path_matches_candle_autograd_for_every_architecture() {
         assert_eq!(mf.epochs, mc.epochs);
         assert_eq!(mf.learning_rate, mc.learning_rate);
         assert!(mf.learning_rate > 0.0);
-        let (p0, v0) = arch_nets(arch, ForwardBackend::Candle, 3);
+        let (p0, v0) = arch_nets_std(arch, ForwardBackend::Candle, 3, mode);
         let init = weights(&p0, &v0);
+        if mode == LogStdMode::Conditioned {
+            let s = |p: &Policy| p.tensor("log_std_cond").unwrap().flatten_all().unwrap();
+            let (s0, s1) = (s(&p0), s(&mf_policy));
+            assert_ne!(
+                s0.to_vec1::<f32>().unwrap(),
+                s1.to_vec1::<f32>().unwrap(),
+                "{arch}: the conditioned log-std learned"
+            );
+        }
         let mut moved = 0;
         for ((f, c), i) in flat.iter().zip(&candle).zip(&init) {
             for ((a, b), z) in f.iter().zip(c).zip(i) {
                 assert!(
                     (a - b).abs() <= 1e-4 * (1.0 + b.abs()),
-                    "{arch}: flat {a} vs candle {b}"
+                    "{arch} {mode:?}: flat {a} vs candle {b}"
                 );
                 moved += usize::from(a != z);
             }
@@ -272,12 +300,19 @@ fn flat_path_is_bit_identical_for_any_thread_count() {
 /// On more than one thread the flat path splits a splittable env (`VecEnv::split_mut`: here a
 /// `VecEnvAdapter` of envs with their own streams) into one part per thread, each running its
 /// whole rollout alone; the run is the whole-batch loop's (one thread) bit for bit, with 2
-/// and 3 parts of 7 envs (unequal parts), episodes ending by termination and truncation.
+/// and 3 parts of 7 envs (unequal parts), episodes ending by termination and truncation,
+/// with a shared log-std and with one that depends on the conditioning.
 #[test]
 fn split_rollouts_equal_the_whole_batch_loop() {
+    for mode in [LogStdMode::Shared, LogStdMode::Conditioned] {
+        split_rollouts_equal_whole(mode);
+    }
+}
+
+fn split_rollouts_equal_whole(mode: LogStdMode) {
     let run = |threads: usize| {
         common::in_pool(threads, || {
-            let (p, v) = arch_nets(Architecture::FilmStarC, ForwardBackend::Fused, 4);
+            let (p, v) = arch_nets_std(Architecture::FilmStarC, ForwardBackend::Fused, 4, mode);
             let mut env = common::PointOne::batch(7);
             let c = PpoConfig {
                 n_steps: 64,
@@ -296,8 +331,8 @@ fn split_rollouts_equal_the_whole_batch_loop() {
         })
     };
     let one = run(1);
-    assert_eq!(one, run(2), "two parts");
-    assert_eq!(one, run(3), "three parts");
+    assert_eq!(one, run(2), "two parts, {mode:?}");
+    assert_eq!(one, run(3), "three parts, {mode:?}");
 }
 
 /// `PpoConfig::matmul = Bf16` runs the flat path's products on AMX tiles: one update from the

@@ -5,7 +5,8 @@
 use std::path::PathBuf;
 
 use policies::{
-    Architecture, CondRange, ConditioningSpec, ForwardBackend, PolicyConfig, ValueConfig,
+    Architecture, CondRange, ConditioningSpec, ForwardBackend, LogStdMode, PolicyConfig,
+    ValueConfig,
 };
 use quadsim::{ConditioningKind, ConditioningSampling, EnvConfig, TrackSource};
 use rl::PpoConfig;
@@ -28,6 +29,10 @@ pub struct TrainConfig {
     pub bins: usize,
     /// Initial log-std of the Gaussian policy. Default -0.5 (docs/DESIGN.md section 6).
     pub log_std_init: f32,
+    /// `shared` (default: one log-std for every knob setting) or `conditioned` (a log-std
+    /// affine in the encoded knob, `policies::LogStdMode`). Not written while shared.
+    #[serde(skip_serializing_if = "LogStdMode::is_shared")]
+    pub log_std: LogStdMode,
     /// Parallel environments. Default 100 (paper Sec. III-B.4).
     pub num_envs: usize,
     /// Environment steps to train for (all envs together). Default 10,000,000.
@@ -72,6 +77,7 @@ impl Default for TrainConfig {
             value_hidden: 512,
             bins: 14,
             log_std_init: -0.5,
+            log_std: LogStdMode::Shared,
             num_envs: 100,
             total_steps: 10_000_000,
             seed: 0,
@@ -283,7 +289,8 @@ impl TrainConfig {
         Ok(
             PolicyConfig::new(self.architecture, obs_dim, 4, conditioning)
                 .with_hidden(self.hidden)
-                .with_log_std_init(self.log_std_init),
+                .with_log_std_init(self.log_std_init)
+                .with_log_std(self.log_std),
         )
     }
 
