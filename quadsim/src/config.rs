@@ -308,6 +308,10 @@ pub enum ThrustLimitMode {
     /// Both: penalized on the requested thrust, and clamped.
     #[default]
     PenaltyAndClamp,
+    /// The thrust action spans the user's limit: `c = (a0 + 1) / 2 * c_twr`, so full
+    /// throttle means the knob's thrust at every knob setting (not in the paper). The limit
+    /// holds by construction: nothing to clamp or penalize.
+    Scale,
 }
 
 impl ThrustLimitMode {
@@ -318,6 +322,10 @@ impl ThrustLimitMode {
     /// Whether the clamp is active.
     pub fn clamps(self) -> bool {
         matches!(self, Self::Clamp | Self::PenaltyAndClamp)
+    }
+    /// Whether the thrust action is scaled to the user's limit.
+    pub fn scales(self) -> bool {
+        self == Self::Scale
     }
 }
 

@@ -433,6 +433,36 @@ fn thrust_clamp_and_penalty_follow_the_conditioning() {
     assert_relative_eq!(env.last_thrust_cmd(), c_max, epsilon = 1e-9);
 }
 
+/// `thrust_limit = "scale"`: the thrust action spans `[0, twr g]` at every knob setting
+/// (full throttle is the knob's thrust, hover needs `a0 = 2 / twr - 1`), with no penalty.
+#[test]
+fn a_scaled_thrust_action_spans_the_knobs_limit() {
+    let cfg = EnvConfig {
+        thrust_limit: ThrustLimitMode::Scale,
+        ..EnvConfig::default()
+    };
+    let mut env = RaceEnv::new(cfg).unwrap();
+    env.reset_at_start();
+    for twr in [1.6f64, 3.0, 4.5] {
+        env.set_conditioning(&[twr as f32]).unwrap();
+        // (the knob travels as f32)
+        let limit = (twr as f32 as f64 * 9.81).min(env.c_max());
+        for (a0, want) in [(1.0f32, limit), (-1.0, 0.0), (0.0, 0.5 * limit)] {
+            let r = env.step(&[a0, 0.0, 0.0, 0.0]);
+            assert_relative_eq!(env.last_thrust_cmd(), want, epsilon = 1e-9);
+            assert_relative_eq!(env.last_thrust_requested(), want, epsilon = 1e-9);
+            assert!(r.reward.is_finite());
+        }
+        let hover = (2.0 * 9.81 / limit - 1.0) as f32;
+        env.step(&[hover, 0.0, 0.0, 0.0]);
+        assert_relative_eq!(env.last_thrust_cmd(), 9.81, epsilon = 1e-5);
+    }
+    // TWR 4.6 asks for more than the platform's c_max (44.6 m/s^2): full throttle is c_max
+    env.set_conditioning(&[4.6]).unwrap();
+    env.step(&[1.0, 0.0, 0.0, 0.0]);
+    assert_relative_eq!(env.last_thrust_cmd(), env.c_max(), epsilon = 1e-9);
+}
+
 #[test]
 fn conditioning_sampling_ranges_and_fixed_mode() {
     let cfg = EnvConfig {

@@ -21,7 +21,8 @@ pub(super) struct Command {
 pub(super) struct MappedAction {
     /// The action, clipped to `[-1, 1]`, NaN read as 0.
     pub(super) a: [f32; 4],
-    /// Requested thrust `c_req = (a0 + 1) / 2 c_max` (m/s^2).
+    /// Requested thrust `c_req = (a0 + 1) / 2 c_max` (m/s^2; `(a0 + 1) / 2 c_twr` when the
+    /// limit mode scales).
     pub(super) c_req: f64,
     /// The user's thrust limit `c_twr = min(twr g, c_max)` (m/s^2).
     pub(super) c_twr: f64,
@@ -37,14 +38,19 @@ impl RaceEnv {
         let sh = &self.sh;
         let cfg = &sh.cfg;
         let a = action.map(|x| if x.is_nan() { 0.0 } else { x.clamp(-1.0, 1.0) });
-        let c_req = (a[0] as f64 + 1.0) * 0.5 * sh.c_max;
+        let c_twr = (self.cond.twr * cfg.params.gravity).min(sh.c_max);
+        let c_top = if cfg.thrust_limit.scales() {
+            c_twr
+        } else {
+            sh.c_max
+        };
+        let c_req = (a[0] as f64 + 1.0) * 0.5 * c_top;
         let rate_max = self.quad.controller().rate_max();
         let w_ref = Vector3::new(
             a[1] as f64 * rate_max.x,
             a[2] as f64 * rate_max.y,
             a[3] as f64 * rate_max.z,
         );
-        let c_twr = (self.cond.twr * cfg.params.gravity).min(sh.c_max);
         let c_app = if cfg.thrust_limit.clamps() {
             c_req.min(c_twr)
         } else {

@@ -4,7 +4,8 @@
 //! **Action** `a` in `[-1, 1]^4` (clipped; NaN read as 0): collective mass-normalized thrust
 //! `c_req = (a0 + 1) / 2 * c_max` (m/s^2, `c_max` = 44.6 for the defaults) and body-rate
 //! set-point `omega_ref = (a1, a2, a3) * body_rate_max` (rad/s). With a clamping
-//! [`ThrustLimitMode`], the applied thrust is `min(c_req, c_twr)`, `c_twr = min(twr g, c_max)`.
+//! [`ThrustLimitMode`], the applied thrust is `min(c_req, c_twr)`, `c_twr = min(twr g, c_max)`;
+//! with [`ThrustLimitMode::Scale`], `c_req = (a0 + 1) / 2 * c_twr` instead.
 //! The low-level controller runs at every physics step.
 //!
 //! **Step**: `substeps` physics steps (RK4, default 20 x 1 ms), each followed by gate
