@@ -10,9 +10,11 @@ use serde::{Deserialize, Serialize};
 
 use crate::FilmError;
 
-/// The declared range of one conditioning dimension, in its physical unit.
+/// The declared range of one conditioning dimension, in its physical unit, and the scale on
+/// which the encoders read it.
 ///
-/// Serialized as `{"lo": 1.6, "hi": 4.5}`; deserialization also accepts the pair `[1.6, 4.5]`.
+/// Serialized as `{"lo": 1.6, "hi": 4.5}` (with `"warp"` when it is not linear);
+/// deserialization also accepts the pair `[1.6, 4.5]`.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(try_from = "CondRangeRepr")]
 pub struct CondRange {
@@ -20,6 +22,38 @@ pub struct CondRange {
     pub lo: f32,
     /// Upper end (maps to +1, to the last bin); must be `> lo`.
     pub hi: f32,
+    /// The scale the range is divided on. Default [`Warp::Linear`].
+    #[serde(default, skip_serializing_if = "Warp::is_linear")]
+    pub warp: Warp,
+}
+
+/// The scale on which a conditioning dimension is encoded: its value `x` is read as `w(x)`,
+/// and the range `[w(lo), w(hi)]` is what the continuous encoding maps onto `[-1, 1]` and the
+/// one-hot bins divide equally.
+///
+/// - `Linear`: `w(x) = x`.
+/// - `Log { shift }`: `w(x) = ln(x - shift)`, for knobs whose effect grows with their distance
+///   from `shift` in ratio rather than in difference (e.g. a thrust-to-weight ratio, whose
+///   excess over hover `TWR - 1` sets the climb margin: `shift = 1`). Needs `lo > shift`;
+///   a value at or below `shift` reads as `shift + (lo - shift) / 100`.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case", deny_unknown_fields)]
+pub enum Warp {
+    /// The value itself.
+    #[default]
+    Linear,
+    /// `ln(x - shift)`.
+    Log {
+        /// The value the logarithm is taken from.
+        shift: f32,
+    },
+}
+
+impl Warp {
+    /// Whether this is [`Warp::Linear`].
+    pub fn is_linear(&self) -> bool {
+        *self == Warp::Linear
+    }
 }
 
 #[derive(Deserialize)]
@@ -34,25 +68,37 @@ enum CondRangeRepr {
 struct CondRangeMap {
     lo: f32,
     hi: f32,
+    #[serde(default)]
+    warp: Warp,
 }
 
 impl TryFrom<CondRangeRepr> for CondRange {
     type Error = String;
     fn try_from(r: CondRangeRepr) -> std::result::Result<Self, String> {
         Ok(match r {
-            CondRangeRepr::Pair([lo, hi]) => CondRange { lo, hi },
-            CondRangeRepr::Map(m) => CondRange { lo: m.lo, hi: m.hi },
+            CondRangeRepr::Pair([lo, hi]) => CondRange::new(lo, hi),
+            CondRangeRepr::Map(m) => CondRange::new(m.lo, m.hi).with_warp(m.warp),
         })
     }
 }
 
 impl CondRange {
-    /// A range `[lo, hi]`.
-    pub fn new(lo: f32, hi: f32) -> Self {
-        Self { lo, hi }
+    /// A range `[lo, hi]`, read on a linear scale.
+    pub const fn new(lo: f32, hi: f32) -> Self {
+        Self {
+            lo,
+            hi,
+            warp: Warp::Linear,
+        }
     }
 
-    /// Checks `lo < hi`, both finite.
+    /// This range read on the scale `warp`.
+    pub const fn with_warp(mut self, warp: Warp) -> Self {
+        self.warp = warp;
+        self
+    }
+
+    /// Checks `lo < hi`, both finite, and a warp defined on the whole range.
     pub fn validate(&self) -> crate::error::Result<()> {
         if !(self.lo.is_finite() && self.hi.is_finite() && self.lo < self.hi) {
             return Err(FilmError::InvalidConfig(format!(
@@ -60,7 +106,29 @@ impl CondRange {
                 self.lo, self.hi
             )));
         }
+        if let Warp::Log { shift } = self.warp {
+            if !(shift.is_finite() && self.lo > shift) {
+                return Err(FilmError::InvalidConfig(format!(
+                    "a log warp needs a finite shift below the range, got shift {shift} for [{}, {}]",
+                    self.lo, self.hi
+                )));
+            }
+        }
         Ok(())
+    }
+
+    /// `w(x)` of [`Warp`] (`x` itself on a linear scale).
+    #[inline]
+    pub fn warped(&self, x: f32) -> f32 {
+        match self.warp {
+            Warp::Linear => x,
+            Warp::Log { shift } => (x - shift).max((self.lo - shift) * 0.01).ln(),
+        }
+    }
+
+    /// `[w(lo), w(hi)]`.
+    fn warped_ends(&self) -> (f32, f32) {
+        (self.warped(self.lo), self.warped(self.hi))
     }
 }
 
@@ -78,8 +146,9 @@ fn check_cols(x: &Tensor, cols: usize, what: &'static str) -> Result<usize> {
 
 /// Continuous encoding: the affine map of each declared range onto `[-1, 1]`.
 ///
-/// `e_i = 2 (x_i - lo_i) / (hi_i - lo_i) - 1`. Values outside the range are **not** clamped:
-/// they extrapolate linearly (e.g. `x = hi + (hi - lo) / 2` gives `e = 2`).
+/// `e_i = 2 (x_i - lo_i) / (hi_i - lo_i) - 1`, or with a [`Warp`] `w`,
+/// `e_i = 2 (w(x_i) - w(lo_i)) / (w(hi_i) - w(lo_i)) - 1`. Values outside the range are **not**
+/// clamped: they extrapolate (e.g. `x = hi + (hi - lo) / 2` gives `e = 2` on a linear scale).
 #[derive(Debug, Clone, PartialEq)]
 pub struct ContinuousEncoder {
     ranges: Vec<CondRange>,
@@ -93,11 +162,12 @@ impl ContinuousEncoder {
         for r in ranges {
             r.validate()?;
         }
-        let scale: Vec<f32> = ranges.iter().map(|r| 2.0 / (r.hi - r.lo)).collect();
-        let offset: Vec<f32> = ranges
+        let ends: Vec<(f32, f32)> = ranges.iter().map(CondRange::warped_ends).collect();
+        let scale: Vec<f32> = ends.iter().map(|(lo, hi)| 2.0 / (hi - lo)).collect();
+        let offset: Vec<f32> = ends
             .iter()
             .zip(&scale)
-            .map(|(r, s)| -r.lo * s - 1.0)
+            .map(|((lo, _), s)| -lo * s - 1.0)
             .collect();
         Ok(Self {
             ranges: ranges.to_vec(),
@@ -128,11 +198,20 @@ impl ContinuousEncoder {
     /// `(b, d) -> (b, d)`
     pub fn encode(&self, x: &Tensor) -> Result<Tensor> {
         let d = self.in_dim();
-        check_cols(x, d, "continuous encoder input")?;
+        let b = check_cols(x, d, "continuous encoder input")?;
         if d == 0 {
             return Ok(x.clone());
         }
         let dev = x.device();
+        if self.ranges.iter().any(|r| !r.warp.is_linear()) {
+            // row by row, the same operations as `encode_row` (not differentiable)
+            let v = x.to_dtype(DType::F32)?.flatten_all()?.to_vec1::<f32>()?;
+            let mut out = vec![0f32; b * d];
+            for (o, xr) in out.chunks_exact_mut(d).zip(v.chunks_exact(d)) {
+                self.encode_row(xr, o);
+            }
+            return Tensor::from_vec(out, (b, d), dev)?.to_dtype(x.dtype());
+        }
         let s = Tensor::from_slice(&self.scale, (1, d), dev)?.to_dtype(x.dtype())?;
         let o = Tensor::from_slice(&self.offset, (1, d), dev)?.to_dtype(x.dtype())?;
         x.broadcast_mul(&s)?.broadcast_add(&o)
@@ -140,8 +219,14 @@ impl ContinuousEncoder {
 
     /// Encodes one row into `out` (both of length `in_dim`). No allocation.
     pub fn encode_row(&self, x: &[f32], out: &mut [f32]) {
-        for (((o, &xi), s), b) in out.iter_mut().zip(x).zip(&self.scale).zip(&self.offset) {
-            *o = xi * s + b;
+        for ((((o, &xi), s), b), r) in out
+            .iter_mut()
+            .zip(x)
+            .zip(&self.scale)
+            .zip(&self.offset)
+            .zip(&self.ranges)
+        {
+            *o = r.warped(xi) * s + b;
         }
     }
 }
@@ -150,7 +235,8 @@ impl ContinuousEncoder {
 ///
 /// Bin edges of dimension `i`: `e_k = lo + k (hi - lo) / K`, `k = 0..=K`. Bin `k` is
 /// `[e_k, e_{k+1})`, the last bin is closed (`x = hi` is in bin `K - 1`). The bin index is
-/// `k = clamp(floor((x - lo) / (hi - lo) * K), 0, K - 1)`: values below `lo` fall in the
+/// `k = clamp(floor((x - lo) / (hi - lo) * K), 0, K - 1)` (with a [`Warp`] `w`, of `w(x)`
+/// between `w(lo)` and `w(hi)`: equal bins on the warped scale): values below `lo` fall in the
 /// first bin, above `hi` in the last; NaN falls in bin 0. A vector conditioning is encoded
 /// as the concatenation of the per-dimension one-hot vectors (width `sum K_i`), and its
 /// *joint* bin (for multihead routing) is the mixed-radix index
@@ -216,7 +302,13 @@ impl OneHotEncoder {
     pub fn bin(&self, dim: usize, x: f32) -> usize {
         let r = self.ranges[dim];
         let k = self.bins[dim];
-        let t = ((x - r.lo) / (r.hi - r.lo) * k as f32).floor();
+        let t = match r.warp {
+            Warp::Linear => ((x - r.lo) / (r.hi - r.lo) * k as f32).floor(),
+            Warp::Log { .. } => {
+                let (lo, hi) = r.warped_ends();
+                ((r.warped(x) - lo) / (hi - lo) * k as f32).floor()
+            }
+        };
         // `as usize` saturates: negative and NaN -> 0.
         (t as usize).min(k - 1)
     }
@@ -298,6 +390,50 @@ mod tests {
         let mut row = [0f32; 2];
         e.encode_row(&[3.05, 0.0], &mut row);
         assert_eq!(row.to_vec(), y[2]);
+        Ok(())
+    }
+
+    /// `Log { shift: 1 }` on [1.6, 4.5]: `w = ln(TWR - 1)`, so the ends map to -1 and +1 and
+    /// the TWR whose excess is the geometric mean of the ends' (`1 + sqrt(0.6 * 3.5)`) to 0;
+    /// TWR 1.82 (7.6 % of the linear range) lands at `2 ln(0.82 / 0.6) / ln(3.5 / 0.6) - 1`
+    /// = -0.6458; with two bins the edge is that geometric mean. Candle and row paths agree,
+    /// values at or below the shift are read at `shift + (lo - shift) / 100`.
+    #[test]
+    fn log_warp_spreads_the_low_end() -> Result<()> {
+        let r = CondRange::new(1.6, 4.5).with_warp(Warp::Log { shift: 1.0 });
+        let e = ContinuousEncoder::new(&[r]).map_err(candle_core::Error::from)?;
+        let mid = 1.0 + (0.6f32 * 3.5).sqrt();
+        let x = Tensor::new(
+            &[[1.6f32], [4.5], [mid], [1.82], [1.0], [0.5]],
+            &Device::Cpu,
+        )?;
+        let y: Vec<f32> = e.encode(&x)?.flatten_all()?.to_vec1()?;
+        let floor = 2.0 * (0.006f32 / 0.6).ln() / (3.5f32 / 0.6).ln() - 1.0;
+        let want = [-1.0, 1.0, 0.0, -0.645_75, floor, floor];
+        for (a, b) in y.iter().zip(want) {
+            approx::assert_abs_diff_eq!(*a, b, epsilon = 2e-4);
+        }
+        let mut row = [0f32];
+        e.encode_row(&[1.82], &mut row);
+        assert_eq!(row[0], y[3]);
+        let h = OneHotEncoder::new(&[r], &[2]).map_err(candle_core::Error::from)?;
+        assert_eq!(h.bin(0, mid - 0.01), 0);
+        assert_eq!(h.bin(0, mid + 0.01), 1);
+        // linear bins would split at 3.05
+        assert_eq!(h.bin(0, 2.9), 1);
+        assert!(CondRange::new(1.0, 2.0)
+            .with_warp(Warp::Log { shift: 1.0 })
+            .validate()
+            .is_err());
+        // written only when not linear, read back either way
+        let j = serde_json::to_string(&r).unwrap();
+        assert_eq!(j, r#"{"lo":1.6,"hi":4.5,"warp":{"log":{"shift":1.0}}}"#);
+        assert_eq!(serde_json::from_str::<CondRange>(&j).unwrap(), r);
+        let lin = CondRange::new(1.6, 4.5);
+        assert_eq!(
+            serde_json::to_string(&lin).unwrap(),
+            r#"{"lo":1.6,"hi":4.5}"#
+        );
         Ok(())
     }
 

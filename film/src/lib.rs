@@ -50,7 +50,7 @@ pub mod multihead;
 pub mod ops;
 
 pub use activation::Activation;
-pub use encoding::{CondRange, ContinuousEncoder, OneHotEncoder};
+pub use encoding::{CondRange, ContinuousEncoder, OneHotEncoder, Warp};
 pub use error::FilmError;
 pub use init::SeededVarMap;
 pub use modulation::{

@@ -7,7 +7,7 @@ use candle_core::{Device, Tensor};
 use rand::{Rng, SeedableRng};
 use ucnc_policies::{
     Architecture, CondRange, ConditionedPolicy, ConditioningSpec, DeployPolicy, GeneratorConfig,
-    Policy, PolicyConfig,
+    Policy, PolicyConfig, Warp,
 };
 
 fn main() -> Result<(), Box<dyn std::error::Error>> {
@@ -19,7 +19,15 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     let mut cases = Vec::new();
     for (i, arch) in Architecture::ALL.into_iter().enumerate() {
         let cond = ConditioningSpec::discrete(
-            vec![CondRange::new(1.6, 4.5), CondRange::new(-45.0, 45.0)],
+            // every other architecture reads the TWR on a log scale (ln(TWR - 1))
+            vec![
+                CondRange::new(1.6, 4.5).with_warp(if i % 2 == 1 {
+                    Warp::Log { shift: 1.0 }
+                } else {
+                    Warp::Linear
+                }),
+                CondRange::new(-45.0, 45.0),
+            ],
             vec![4, 3],
         );
         let cfg = PolicyConfig::new(arch, 9, 4, cond)

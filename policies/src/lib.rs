@@ -145,7 +145,7 @@ pub use custom::{load_net, save_net, CandleDeploy};
 pub use deploy::DeployPolicy;
 pub use distribution::DiagGaussian;
 pub use error::PolicyError;
-pub use film::{Activation, CondRange, GeneratorConfig};
+pub use film::{Activation, CondRange, GeneratorConfig, Warp};
 pub use io::{
     load_tensors, remove_stale_temporaries, save_tensors, serialize_tensors, temp_path_for,
     write_atomic, TensorFile,

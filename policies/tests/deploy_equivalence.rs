@@ -1,5 +1,6 @@
 //! The plain-Rust deployment path equals the candle forward within 1e-5, for every
-//! architecture, over random weights, normalizers, inputs and conditioning (proptest).
+//! architecture, over random weights, normalizers, inputs and conditioning, the TWR knob on a
+//! linear or a log scale (proptest).
 
 mod common;
 
@@ -8,6 +9,7 @@ use common::small_cfg;
 use proptest::prelude::*;
 use ucnc_policies::{
     Activation, Architecture, ConditionedPolicy, DeployPolicy, GeneratorConfig, Kernel, Policy,
+    Warp,
 };
 
 proptest! {
@@ -19,6 +21,7 @@ proptest! {
         obs_dim in 1usize..20,
         act_i in 0usize..3,
         mlp_gen in any::<bool>(),
+        log_twr in any::<bool>(),
         seed in any::<u64>(),
         obs in prop::collection::vec(-5.0f32..5.0, 20),
         twr in 1.0f32..5.5,
@@ -30,6 +33,10 @@ proptest! {
         cfg.activation = [Activation::default(), Activation::Relu, Activation::Tanh][act_i];
         if mlp_gen {
             cfg.film_generator = GeneratorConfig::Mlp { hidden: 11, hidden_layers: 2, activation: Activation::Tanh };
+        }
+        if log_twr {
+            // TWR read as ln(TWR - 1); the drawn TWR reaches down to 1.0, below the warp's shift
+            cfg.conditioning.ranges[0].warp = Warp::Log { shift: 1.0 };
         }
         let fail = |e: String| TestCaseError::fail(e);
         let mut p = Policy::new(&cfg, seed).map_err(|e| fail(e.to_string()))?;

@@ -52,12 +52,22 @@ def forward(cfg, t, obs, cond):
     ranges = cfg["conditioning"]["ranges"]
     bins = cfg["conditioning"]["bins"]
     cont = []
+    def warp(r, x):
+        # CondRange::warped: ln(x - shift) for a log warp, floored at (lo - shift) / 100
+        w = r.get("warp")
+        if w is None:
+            return x
+        shift = w["log"]["shift"]
+        return math.log(max(x - shift, (r["lo"] - shift) * 0.01))
+
     for z, r in zip(cond, ranges):
-        s = 2.0 / (r["hi"] - r["lo"])
-        cont.append(z * s + (-r["lo"] * s - 1.0))
+        lo, hi = warp(r, r["lo"]), warp(r, r["hi"])
+        s = 2.0 / (hi - lo)
+        cont.append(warp(r, z) * s + (-lo * s - 1.0))
     hot, ks = [], []
     for z, r, k in zip(cond, ranges, bins):
-        u = math.floor((z - r["lo"]) / (r["hi"] - r["lo"]) * k)
+        lo, hi = warp(r, r["lo"]), warp(r, r["hi"])
+        u = math.floor((warp(r, z) - lo) / (hi - lo) * k)
         u = 0 if math.isnan(u) or u < 0 else min(int(u), k - 1)
         ks.append(u)
         hot += [1.0 if j == u else 0.0 for j in range(k)]

@@ -28,7 +28,7 @@ const DT: f32 = 0.05;
 /// Steps per episode (5 s).
 const EPISODE_STEPS: u32 = 100;
 /// The knob's range: target speed (m/s).
-const TARGET: CondRange = CondRange { lo: 0.5, hi: 2.0 };
+const TARGET: CondRange = CondRange::new(0.5, 2.0);
 
 /// `v' = v + dt (2 a - 0.5 v)` (m/s).
 fn cart_speed(v: f32, a: f32) -> f32 {

@@ -6,7 +6,7 @@ use std::path::PathBuf;
 
 use policies::{
     Architecture, CondRange, ConditioningSpec, ForwardBackend, LogStdMode, PolicyConfig,
-    ValueConfig,
+    ValueConfig, Warp,
 };
 use quadsim::{ConditioningKind, ConditioningSampling, EnvConfig, TrackSource};
 use rl::PpoConfig;
@@ -33,6 +33,12 @@ pub struct TrainConfig {
     /// affine in the encoded knob, `policies::LogStdMode`). Not written while shared.
     #[serde(skip_serializing_if = "LogStdMode::is_shared")]
     pub log_std: LogStdMode,
+    /// The scale on which both networks read the TWR knob: linear (default) or e.g.
+    /// `{ log = { shift = 1.0 } }`, `ln(TWR - 1)`, which spreads the slow end, where a step of
+    /// TWR changes the climb margin `(TWR - 1) g` the most (`policies::Warp`). Not written
+    /// while linear.
+    #[serde(skip_serializing_if = "Warp::is_linear")]
+    pub twr_warp: Warp,
     /// Parallel environments. Default 100 (paper Sec. III-B.4).
     pub num_envs: usize,
     /// Environment steps to train for (all envs together). Default 10,000,000.
@@ -78,6 +84,7 @@ impl Default for TrainConfig {
             bins: 14,
             log_std_init: -0.5,
             log_std: LogStdMode::Shared,
+            twr_warp: Warp::Linear,
             num_envs: 100,
             total_steps: 10_000_000,
             seed: 0,
@@ -265,7 +272,8 @@ impl TrainConfig {
     /// Declared conditioning ranges of the env's conditioning kind, in vector order.
     pub fn cond_ranges(&self) -> Vec<CondRange> {
         let c = &self.env.conditioning;
-        let twr = CondRange::new(c.twr_range[0] as f32, c.twr_range[1] as f32);
+        let twr =
+            CondRange::new(c.twr_range[0] as f32, c.twr_range[1] as f32).with_warp(self.twr_warp);
         let view = CondRange::new(c.view_range_deg[0] as f32, c.view_range_deg[1] as f32);
         match c.kind {
             ConditioningKind::None => vec![],

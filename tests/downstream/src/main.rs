@@ -9,8 +9,8 @@ use ucnc_policies::{
 };
 use ucnc_rl::{Env, EnvError, PpoConfig, Step, TrainOptions, Trainer, VecEnv, VecEnvAdapter};
 
-const SPEED: CondRange = CondRange { lo: 0.5, hi: 2.0 };
-const OFFSET: CondRange = CondRange { lo: -1.0, hi: 1.0 };
+const SPEED: CondRange = CondRange::new(0.5, 2.0);
+const OFFSET: CondRange = CondRange::new(-1.0, 1.0);
 
 /// Speed `v` and lateral offset `y` follow `a = (throttle, steer)`; the knobs are the targets.
 struct Car {
