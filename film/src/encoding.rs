@@ -3,7 +3,8 @@
 //! Both encoders work on vector conditioning: one declared range `[lo, hi]` per dimension
 //! (e.g. max TWR in `[1.6, 4.5]` and viewing offset in `[-45, 45]` deg, docs/DESIGN.md section 5).
 //! Each has a candle path (`encode`, batched tensors) and a plain slice path (`encode_row`,
-//! no allocation) that give identical values.
+//! no allocation) that give identical values. A range may be read on a log scale
+//! ([`Warp`]) for knobs whose effect goes by ratio.
 
 use candle_core::{DType, Result, Tensor};
 use serde::{Deserialize, Serialize};
