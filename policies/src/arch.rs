@@ -15,14 +15,14 @@ use film::{
 };
 
 use crate::config::{Architecture, LogStdMode, PolicyConfig};
-
-/// The tensor name of `S` in a [`LogStdMode::Conditioned`] log-std `s + S e(c)`.
-pub const LOG_STD_COND: &str = "log_std_cond";
 use crate::flat::{FlatEncoder, FlatNet};
 use crate::layers::{check_2d, output_linear, Dense, ObsNormalizer};
 use crate::policy::ConditionedPolicy;
 use crate::trunk::{FlatContext, Trunk};
 use crate::PolicyError;
+
+/// The tensor name of `S` in a [`LogStdMode::Conditioned`] log-std `s + S e(c)`.
+pub const LOG_STD_COND: &str = "log_std_cond";
 
 /// Gain of the policy's output layer init (see [`output_linear`]).
 pub const POLICY_OUT_GAIN: f64 = 0.01;
@@ -114,12 +114,7 @@ impl PolicyCore {
             return Ok(None);
         };
         check_2d(cond, self.cfg.cond_dim(), "policy cond")?;
-        let e = if self.cfg.architecture.is_discrete() {
-            self.onehot.encode(cond)?
-        } else {
-            self.cont.encode(cond)?
-        };
-        let e = e.to_dtype(DType::F32)?;
+        let e = self.encode(cond)?.to_dtype(DType::F32)?;
         let rows = e.matmul(&s_cond.as_tensor().t()?)?;
         rows.broadcast_add(self.log_std.as_tensor()).map(Some)
     }
@@ -182,13 +177,17 @@ impl PolicyCore {
             }
             .into());
         }
-        let e = if self.cfg.architecture.is_discrete() {
-            self.onehot.encode(cond)?
-        } else {
-            self.cont.encode(cond)?
-        };
-        let e = e.to_dtype(x.dtype())?;
+        let e = self.encode(cond)?.to_dtype(x.dtype())?;
         Ok((x, e))
+    }
+
+    /// The conditioning as this architecture encodes it: one-hot for `-d`, continuous else.
+    fn encode(&self, cond: &Tensor) -> Result<Tensor> {
+        if self.cfg.architecture.is_discrete() {
+            self.onehot.encode(cond)
+        } else {
+            self.cont.encode(cond)
+        }
     }
 }
 
