@@ -100,6 +100,18 @@ pub struct ConditioningConfig {
     pub edge_probability: f64,
     /// Width of each edge band as a fraction of the range, in `(0, 0.5]`. Default 0.1.
     pub edge_width: f64,
+    /// The part of `twr_range` that `Uniform` draws come from, `[lo, hi]` inside `twr_range`.
+    /// Default `None`: the whole range.
+    ///
+    /// The policy's encoding of the knob stays on `twr_range`, so a policy trained on a
+    /// sub-range can be fine-tuned on the whole range (or the reverse) with the same network:
+    /// a curriculum in stages.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub twr_sample_range: Option<[f64; 2]>,
+    /// The part of `view_range_deg` that `Uniform` draws come from (deg), as
+    /// [`ConditioningConfig::twr_sample_range`]. Default `None`: the whole range.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub view_sample_range_deg: Option<[f64; 2]>,
 }
 
 impl Default for ConditioningConfig {
@@ -111,6 +123,8 @@ impl Default for ConditioningConfig {
             sampling: ConditioningSampling::Uniform,
             edge_probability: 0.0,
             edge_width: 0.1,
+            twr_sample_range: None,
+            view_sample_range_deg: None,
         }
     }
 }
@@ -150,6 +164,16 @@ impl ConditioningConfig {
                 format!("must be in (0, 0.5], got {}", self.edge_width),
             ));
         }
+        check_sub_range(
+            "conditioning.twr_sample_range",
+            self.twr_sample_range,
+            self.twr_range,
+        )?;
+        check_sub_range(
+            "conditioning.view_sample_range_deg",
+            self.view_sample_range_deg,
+            self.view_range_deg,
+        )?;
         if let ConditioningSampling::Fixed {
             twr,
             view_offset_deg,
@@ -169,6 +193,36 @@ impl ConditioningConfig {
         }
         Ok(())
     }
+
+    /// The TWR range `Uniform` draws come from: `twr_sample_range`, else `twr_range`.
+    pub fn twr_draw_range(&self) -> [f64; 2] {
+        self.twr_sample_range.unwrap_or(self.twr_range)
+    }
+
+    /// The viewing-offset range `Uniform` draws come from (deg): `view_sample_range_deg`,
+    /// else `view_range_deg`.
+    pub fn view_draw_range_deg(&self) -> [f64; 2] {
+        self.view_sample_range_deg.unwrap_or(self.view_range_deg)
+    }
+}
+
+/// `sub`, when given, is finite, ordered and inside `range`.
+fn check_sub_range(field: &str, sub: Option<[f64; 2]>, range: [f64; 2]) -> Result<()> {
+    let Some([lo, hi]) = sub else {
+        return Ok(());
+    };
+    check_finite(field, lo)?;
+    check_finite(field, hi)?;
+    if lo > hi || lo < range[0] || hi > range[1] {
+        return Err(invalid(
+            field,
+            format!(
+                "need {} <= lo <= hi <= {} (inside the range the policy encodes), got [{lo}, {hi}]",
+                range[0], range[1]
+            ),
+        ));
+    }
+    Ok(())
 }
 
 /// The conditioning in effect for one environment, physical units.
@@ -236,8 +290,8 @@ impl Conditioning {
         let (twr, view) = match sampling {
             ConditioningSampling::Uniform => {
                 // always draw both so the random stream does not depend on the kind
-                let t = draw(rng, cfg, cfg.twr_range);
-                let v = draw(rng, cfg, cfg.view_range_deg);
+                let t = draw(rng, cfg, cfg.twr_draw_range());
+                let v = draw(rng, cfg, cfg.view_draw_range_deg());
                 (t, v)
             }
             ConditioningSampling::Fixed {
@@ -286,6 +340,7 @@ pub(crate) fn uniform<R: Rng>(rng: &mut R, r: [f64; 2]) -> f64 {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use approx::assert_relative_eq;
     use rand::SeedableRng;
     use rand_chacha::ChaCha8Rng;
 
@@ -345,6 +400,60 @@ mod tests {
         }
         let f = low as f64 / (low + high) as f64;
         assert!((f - 0.5).abs() < 0.03, "low/high split {f}");
+    }
+
+    #[test]
+    fn a_sample_range_maps_the_same_stream_onto_the_sub_range() {
+        // the same uniform numbers as the whole range, rescaled onto [1.6, 2.0] and [-10, 5]
+        let whole = ConditioningConfig {
+            kind: ConditioningKind::TwrView,
+            ..Default::default()
+        };
+        let sub = ConditioningConfig {
+            twr_sample_range: Some([1.6, 2.0]),
+            view_sample_range_deg: Some([-10.0, 5.0]),
+            ..whole.clone()
+        };
+        sub.validate().unwrap();
+        for (a, b) in draws(&whole, 500, 3).iter().zip(draws(&sub, 500, 3)) {
+            let u = (a.twr - 1.6) / 2.9;
+            assert_relative_eq!(b.twr, 1.6 + 0.4 * u, epsilon = 1e-12);
+            assert!((1.6..=2.0).contains(&b.twr), "{}", b.twr);
+            let u = (a.view_offset_deg + 45.0) / 90.0;
+            assert_relative_eq!(b.view_offset_deg, -10.0 + 15.0 * u, epsilon = 1e-9);
+        }
+        // the written config names the field only when it is set
+        let text = toml::to_string(&whole).unwrap();
+        assert!(!text.contains("sample_range"), "{text}");
+        let back: ConditioningConfig = toml::from_str(&toml::to_string(&sub).unwrap()).unwrap();
+        assert_eq!(back, sub);
+    }
+
+    #[test]
+    fn a_sample_range_outside_the_encoded_range_is_refused() {
+        for (twr, view, field) in [
+            (Some([1.5, 2.0]), None, "twr_sample_range"),
+            (Some([2.0, 4.6]), None, "twr_sample_range"),
+            (Some([3.0, 2.0]), None, "twr_sample_range"),
+            (Some([f64::NAN, 2.0]), None, "twr_sample_range"),
+            (None, Some([-50.0, 0.0]), "view_sample_range_deg"),
+            (None, Some([10.0, -10.0]), "view_sample_range_deg"),
+        ] {
+            let cfg = ConditioningConfig {
+                twr_sample_range: twr,
+                view_sample_range_deg: view,
+                ..Default::default()
+            };
+            let e = cfg.validate().unwrap_err().to_string();
+            assert!(e.contains(field), "{e}");
+        }
+        // the range's own ends are allowed: a point range is a fixed value, drawn
+        let cfg = ConditioningConfig {
+            twr_sample_range: Some([4.5, 4.5]),
+            ..Default::default()
+        };
+        cfg.validate().unwrap();
+        assert!(draws(&cfg, 20, 1).iter().all(|c| c.twr == 4.5));
     }
 
     #[test]
