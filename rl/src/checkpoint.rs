@@ -20,7 +20,7 @@
 use std::collections::{HashMap, VecDeque};
 use std::path::Path;
 
-use candle_core::{DType, Device, Tensor};
+use candle_core::{DType, Device, Tensor, Var};
 use policies::{ConditionedPolicy, ValueFunction};
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
@@ -76,6 +76,79 @@ pub struct CheckpointMeta {
     /// in checkpoints written before it existed).
     #[serde(default)]
     pub adaptive_lr: Option<f64>,
+}
+
+/// Which network of a checkpoint [`load_network_weights`] reads.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum CheckpointNet {
+    /// The policy's variables (`policy.<name>` tensors).
+    Policy,
+    /// The value network's variables (`value.<name>` tensors).
+    Value,
+}
+
+impl CheckpointNet {
+    fn prefix(self) -> &'static str {
+        match self {
+            Self::Policy => "policy",
+            Self::Value => "value",
+        }
+    }
+}
+
+/// Copies one network's weights out of a checkpoint written by [`Trainer::save_checkpoint`]
+/// into `vars` (that network's `named_vars()`, e.g. of a fresh [`policies::ValueNet`] built with
+/// the checkpointed run's config): for fine-tuning with the value network an earlier run
+/// trained, instead of a fresh one whose first estimates push a trained policy around.
+///
+/// Reads only the weights: not the optimizer's moments, the normalizers or the counters.
+/// Every variable needs a tensor `<policy|value>.<name>` of its shape and dtype, and every
+/// float must be finite; everything is checked before the first variable is written, so on an
+/// error `vars` keep their values.
+pub fn load_network_weights(path: &Path, net: CheckpointNet, vars: &[(String, Var)]) -> Result<()> {
+    let corrupt = |reason: String| RlError::CorruptCheckpoint {
+        path: path.to_path_buf(),
+        reason,
+    };
+    let mismatch = |reason: String| RlError::CheckpointMismatch {
+        path: path.to_path_buf(),
+        reason,
+    };
+    let bytes = std::fs::read(path).map_err(|e| RlError::io(path, e))?;
+    let tensors = candle_core::safetensors::load_buffer(&bytes, &Device::Cpu)
+        .map_err(|e| corrupt(format!("not a readable safetensors file: {e}")))?;
+    if !tensors.contains_key("meta") {
+        return Err(corrupt(
+            "no `meta` tensor: not a trainer checkpoint (a policy file is read with init_policy)"
+                .into(),
+        ));
+    }
+    let mut loaded = Vec::with_capacity(vars.len());
+    for (name, var) in vars {
+        let key = format!("{}.{name}", net.prefix());
+        let t = tensors
+            .get(&key)
+            .ok_or_else(|| mismatch(format!("missing tensor `{key}`")))?;
+        if t.shape() != var.shape() || t.dtype() != var.dtype() {
+            return Err(mismatch(format!(
+                "`{key}` is {:?} {:?}, the network's variable is {:?} {:?}",
+                t.dtype(),
+                t.shape(),
+                var.dtype(),
+                var.shape()
+            )));
+        }
+        if let Some((index, value)) = first_non_finite(t)? {
+            return Err(corrupt(format!(
+                "tensor `{key}` holds a non-finite value ({value} at flat index {index})"
+            )));
+        }
+        loaded.push(t);
+    }
+    for ((_, var), t) in vars.iter().zip(loaded) {
+        var.set(t)?;
+    }
+    Ok(())
 }
 
 /// The first NaN / infinite entry of a float tensor (`None` for other dtypes or all finite).

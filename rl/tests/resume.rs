@@ -212,3 +212,66 @@ fn mismatched_env_is_rejected() {
         })
     ));
 }
+
+#[test]
+fn one_networks_weights_load_out_of_a_checkpoint_and_bad_files_change_nothing() {
+    use policies::{ConditionedPolicy, ValueFunction};
+    use ucnc_rl::checkpoint::{load_network_weights, CheckpointNet};
+    let dir = tempfile::tempdir().unwrap();
+    let mut env = PointEnv::new(4);
+    let (p, v) = nets(3);
+    let mut t = Trainer::new(cfg(), p, v, env.spec(), 11).unwrap();
+    let opts = TrainOptions {
+        checkpoint_dir: Some(dir.path().to_path_buf()),
+        max_updates: Some(2),
+        ..Default::default()
+    };
+    t.train(&mut env, TOTAL, &opts).unwrap();
+    let path = dir.path().join(CHECKPOINT_FILE);
+
+    // fresh, differently seeded networks take the trained ones' weights, each its own
+    let (fresh_p, fresh_v) = nets(99);
+    let before_p = common::var_values(fresh_p.named_vars());
+    load_network_weights(&path, CheckpointNet::Value, &fresh_v.named_vars()).unwrap();
+    assert_eq!(
+        common::var_values(fresh_v.named_vars()),
+        common::var_values(t.value().named_vars())
+    );
+    assert_ne!(
+        common::var_values(fresh_v.named_vars()),
+        common::var_values(nets(99).1.named_vars()),
+        "the trained value differs from a fresh one"
+    );
+    assert_eq!(common::var_values(fresh_p.named_vars()), before_p);
+    load_network_weights(&path, CheckpointNet::Policy, &fresh_p.named_vars()).unwrap();
+    assert_eq!(
+        common::var_values(fresh_p.named_vars()),
+        common::var_values(t.policy().named_vars())
+    );
+
+    // a wider network: refused, nothing written
+    let wide = MlpValue::new(2, 1, &[16], Activation::Tanh, 5).unwrap();
+    let wide_before = common::var_values(wide.named_vars());
+    let e = load_network_weights(&path, CheckpointNet::Value, &wide.named_vars()).unwrap_err();
+    assert!(matches!(e, RlError::CheckpointMismatch { .. }), "{e}");
+    assert_eq!(common::var_values(wide.named_vars()), wide_before);
+
+    // not a checkpoint (a file of tensors without `meta`), and not a file at all
+    let other = dir.path().join("weights.safetensors");
+    let data: std::collections::HashMap<String, candle_core::Tensor> = fresh_v
+        .named_vars()
+        .into_iter()
+        .map(|(n, v)| (format!("value.{n}"), v.as_tensor().clone()))
+        .collect();
+    candle_core::safetensors::save(&data, &other).unwrap();
+    let e = load_network_weights(&other, CheckpointNet::Value, &wide.named_vars()).unwrap_err();
+    assert!(e.to_string().contains("not a trainer checkpoint"), "{e}");
+    let e = load_network_weights(
+        &dir.path().join("none"),
+        CheckpointNet::Value,
+        &wide.named_vars(),
+    )
+    .unwrap_err();
+    assert!(matches!(e, RlError::Io { .. }), "{e}");
+    assert_eq!(common::var_values(wide.named_vars()), wide_before);
+}

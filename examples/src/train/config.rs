@@ -64,6 +64,15 @@ pub struct TrainConfig {
     /// `ppo.policy_warmup_updates`. A relative path is relative to the working directory.
     /// Default none.
     pub init_policy: Option<PathBuf>,
+    /// Start the value network from the one an earlier run trained: a run folder (its
+    /// `checkpoint.safetensors`) or a checkpoint file; its width and inputs must equal this
+    /// run's. Only the weights are read (`rl::checkpoint::load_network_weights`). With
+    /// [`TrainConfig::init_policy`] from the same run, a fine-tune starts from both trained
+    /// networks: a fresh value network's first estimates otherwise move a trained policy away
+    /// from its line (RESULTS.md exp25). A relative path is relative to the working directory.
+    /// Default none (a fresh value network).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub init_value: Option<PathBuf>,
     /// The racing task.
     pub env: EnvConfig,
     /// The learner. Default [`crate::recipe::racing_ppo`]; fields a `[ppo]` table leaves out
@@ -92,6 +101,7 @@ impl Default for TrainConfig {
             policy_backend: ForwardBackend::Fused,
             value_backend: ForwardBackend::Fused,
             init_policy: None,
+            init_value: None,
             env: default_training_env(),
             ppo: crate::recipe::racing_ppo(),
         }
@@ -259,6 +269,11 @@ impl TrainConfig {
         if let Some(p) = &self.init_policy {
             if p.is_relative() {
                 self.init_policy = Some(std::path::absolute(p).map_err(|e| io_err(p, e))?);
+            }
+        }
+        if let Some(p) = &self.init_value {
+            if p.is_relative() {
+                self.init_value = Some(std::path::absolute(p).map_err(|e| io_err(p, e))?);
             }
         }
         Ok(self)

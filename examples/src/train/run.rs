@@ -90,6 +90,9 @@ pub fn run_training(
     policy.set_forward_backend(cfg.policy_backend);
     let value_seed = cfg.seed.wrapping_add(1);
     let value = value_net(cfg, spec.obs_dim, value_seed)?;
+    if let (Some(from), false) = (&cfg.init_value, opts.resume) {
+        initial_value(from, &value)?;
+    }
     let mut trainer = if opts.resume {
         let tr = Trainer::resume(&ckpt, policy, value, spec)?;
         check_resumed(cfg, &tr, &ckpt)?;
@@ -167,6 +170,22 @@ fn initial_policy(path: &Path, want: &policies::PolicyConfig) -> Result<Policy, 
         )));
     }
     Ok(p)
+}
+
+/// Copies the value network of the run folder or checkpoint file `path` into `value`.
+fn initial_value(path: &Path, value: &ValueNet) -> Result<(), TrainError> {
+    use policies::ValueFunction;
+    let file = if path.is_dir() {
+        path.join(CHECKPOINT_FILE)
+    } else {
+        path.to_path_buf()
+    };
+    rl::checkpoint::load_network_weights(
+        &file,
+        rl::checkpoint::CheckpointNet::Value,
+        &value.named_vars(),
+    )
+    .map_err(|e| TrainError::Config(format!("init_value {}: {e}", file.display())))
 }
 
 /// `MemAvailable` of `/proc/meminfo` (bytes); `None` where it cannot be read.
