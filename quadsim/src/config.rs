@@ -13,6 +13,7 @@
 //! kind = "twr"
 //! twr_range = [1.6, 4.5]
 //! sampling = "uniform"                 # or { fixed = { twr = 3.0, view_offset_deg = 0.0 } }
+//! twr_sample_range = [1.6, 2.0]        # draw from part of twr_range (encoding unchanged)
 //! [reward]
 //! perception = 0.025
 //! [observation]

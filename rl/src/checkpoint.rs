@@ -119,7 +119,7 @@ pub fn load_network_weights(path: &Path, net: CheckpointNet, vars: &[(String, Va
         .map_err(|e| corrupt(format!("not a readable safetensors file: {e}")))?;
     if !tensors.contains_key("meta") {
         return Err(corrupt(
-            "no `meta` tensor: not a trainer checkpoint (a policy file is read with init_policy)"
+            "no `meta` tensor: not a trainer checkpoint (a saved policy or value file is not one)"
                 .into(),
         ));
     }

@@ -126,6 +126,16 @@ fn init_value_starts_from_the_earlier_runs_value_network() {
     run_training(&cfg, fresh.path(), &RunOptions::default()).unwrap();
     assert!(max_diff(&checkpoint_values(fresh.path()), &trained_value) > 1e-3);
 
+    // a value network without the policy whose normalizer it was trained with: refused
+    let mut alone = tiny();
+    alone.init_value = Some(base.path().to_path_buf());
+    let out = tempfile::tempdir().unwrap();
+    let e = run_training(&alone, out.path(), &RunOptions::default()).unwrap_err();
+    assert!(
+        e.to_string().contains("init_value needs init_policy"),
+        "{e}"
+    );
+
     // a value network of another width is refused, naming the key
     cfg.init_value = Some(base.path().to_path_buf());
     cfg.value_hidden = 64;

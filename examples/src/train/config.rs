@@ -65,12 +65,14 @@ pub struct TrainConfig {
     /// Default none.
     pub init_policy: Option<PathBuf>,
     /// Start the value network from the one an earlier run trained: a run folder (its
-    /// `checkpoint.safetensors`) or a checkpoint file; its width and inputs must equal this
-    /// run's. Only the weights are read (`rl::checkpoint::load_network_weights`). With
-    /// [`TrainConfig::init_policy`] from the same run, a fine-tune starts from both trained
-    /// networks: a fresh value network's first estimates otherwise move a trained policy away
-    /// from its line (RESULTS.md exp25). A relative path is relative to the working directory.
-    /// Default none (a fresh value network).
+    /// `checkpoint.safetensors`) or a checkpoint file; its width, inputs and conditioning
+    /// ranges must equal this run's. Only the weights are read
+    /// (`rl::checkpoint::load_network_weights`), so it needs [`TrainConfig::init_policy`]: the
+    /// value network sees the observations through the fine-tuned policy's normalizer. With
+    /// both from the same run, a fine-tune starts from both trained networks; a fresh value
+    /// network's first estimates otherwise move a trained policy away from its line
+    /// (RESULTS.md exp25). A relative path is relative to the working directory. Default none
+    /// (a fresh value network).
     #[serde(skip_serializing_if = "Option::is_none")]
     pub init_value: Option<PathBuf>,
     /// The racing task.
@@ -228,6 +230,13 @@ impl TrainConfig {
                 "num_envs = {} is more than the limit {MAX_NUM_ENVS} (the paper uses 100)",
                 self.num_envs
             )));
+        }
+        if self.init_value.is_some() && self.init_policy.is_none() {
+            return Err(TrainError::Config(
+                "init_value needs init_policy: the value network reads the observations through \
+                 the fine-tuned policy's normalizer"
+                    .into(),
+            ));
         }
         self.env.validate()?;
         self.ppo.validate_for(self.num_envs)?;
