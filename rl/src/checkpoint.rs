@@ -78,6 +78,18 @@ pub struct CheckpointMeta {
     pub adaptive_lr: Option<f64>,
 }
 
+/// Every tensor of the safetensors file at `path`, by name; an unreadable file is an I/O
+/// error, one that does not parse a [`RlError::CorruptCheckpoint`].
+fn read_tensors(path: &Path) -> Result<HashMap<String, Tensor>> {
+    let bytes = std::fs::read(path).map_err(|e| RlError::io(path, e))?;
+    candle_core::safetensors::load_buffer(&bytes, &Device::Cpu).map_err(|e| {
+        RlError::CorruptCheckpoint {
+            path: path.to_path_buf(),
+            reason: format!("not a readable safetensors file: {e}"),
+        }
+    })
+}
+
 /// Which network of a checkpoint [`load_network_weights`] reads.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum CheckpointNet {
@@ -114,9 +126,7 @@ pub fn load_network_weights(path: &Path, net: CheckpointNet, vars: &[(String, Va
         path: path.to_path_buf(),
         reason,
     };
-    let bytes = std::fs::read(path).map_err(|e| RlError::io(path, e))?;
-    let tensors = candle_core::safetensors::load_buffer(&bytes, &Device::Cpu)
-        .map_err(|e| corrupt(format!("not a readable safetensors file: {e}")))?;
+    let tensors = read_tensors(path)?;
     if !tensors.contains_key("meta") {
         return Err(corrupt(
             "no `meta` tensor: not a trainer checkpoint (a saved policy or value file is not one)"
@@ -249,9 +259,7 @@ impl<P: ConditionedPolicy, V: ValueFunction> Trainer<P, V> {
             path: path.to_path_buf(),
             reason,
         };
-        let bytes = std::fs::read(path).map_err(|e| RlError::io(path, e))?;
-        let tensors = candle_core::safetensors::load_buffer(&bytes, &Device::Cpu)
-            .map_err(|e| corrupt(format!("not a readable safetensors file: {e}")))?;
+        let tensors = read_tensors(path)?;
         let get = |name: &str| -> Result<&Tensor> {
             tensors
                 .get(name)
