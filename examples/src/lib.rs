@@ -5,6 +5,7 @@
 pub mod adapter;
 pub mod campaign;
 pub mod cli;
+pub mod distill;
 pub mod eval;
 pub mod lock;
 pub mod plot;

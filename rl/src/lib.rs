@@ -55,6 +55,7 @@
 
 pub mod checkpoint;
 pub mod config;
+pub mod distill;
 pub mod env;
 pub mod error;
 pub mod eval;
@@ -68,6 +69,7 @@ pub mod ppo;
 pub mod single;
 
 pub use config::{LrSchedule, PpoConfig};
+pub use distill::{distill, DistillConfig, DistillIteration, KnobSwitch, Teacher};
 pub use env::{collect_episode_infos, EnvError, EnvSpec, EpisodeInfo, VecEnv, VecEnvPart};
 pub use error::RlError;
 pub use eval::{evaluate, EvalStats};
