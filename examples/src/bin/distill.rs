@@ -3,10 +3,16 @@
 //!
 //! ```sh
 //! # the slow end from a policy trained there alone, the rest from the shipped default
+//! # (RESULTS.md exp27: about 7 minutes on one thread)
 //! cargo run --release -p ucnc-examples --bin distill -- --student examples/assets/default \
-//!     --teacher runs/slow@1.6,1.72 --teacher examples/assets/default@1.72,4.5 --out runs/distilled
+//!     --teacher results/distill/teacher-slow-exp26-s1@1.6,1.72 \
+//!     --teacher examples/assets/default@1.72,4.5 \
+//!     --edge-probability 0.6 --edge-width 0.05 --out runs/distilled
 //! cargo run --release -p ucnc-examples --bin eval -- --policy runs/distilled
 //! ```
+//! The defaults (20 iterations of 100 envs x 500 steps, 8 epochs at lr 1e-3, at most 600k
+//! samples) are the settings of that run; 10 iterations of 4 epochs at 3e-4 crashed at TWR
+//! 1.6.
 //! The student starts from `--student`'s weights and observation normalizer and flies in its
 //! `env.toml` (training randomization off), with the knob drawn per episode as that file says
 //! unless `--edge-probability` / `--twr-sample-range` say otherwise. After each iteration
@@ -49,24 +55,24 @@ struct Args {
     #[arg(long)]
     overwrite: bool,
     /// DAgger iterations.
-    #[arg(long, default_value_t = 10)]
+    #[arg(long, default_value_t = 20)]
     iterations: usize,
     /// Vector-env steps per iteration.
-    #[arg(long, default_value_t = 250)]
+    #[arg(long, default_value_t = 500)]
     steps: usize,
     /// Parallel envs.
     #[arg(long, default_value_t = 100)]
     envs: usize,
     /// Passes over the aggregated data per iteration.
-    #[arg(long, default_value_t = 4)]
+    #[arg(long, default_value_t = 8)]
     epochs: usize,
     /// Rows per AdamW step.
     #[arg(long, default_value_t = 5000)]
     minibatch: usize,
     /// AdamW learning rate.
-    #[arg(long, default_value_t = 3e-4)]
+    #[arg(long, default_value_t = 1e-3)]
     lr: f64,
-    /// Probability that the teacher acts in iteration 0, halved (by --teacher-decay) each
+    /// Probability that the teacher acts in iteration 0, multiplied by --teacher-decay each
     /// iteration after.
     #[arg(long, default_value_t = 1.0)]
     teacher_probability: f64,
@@ -77,7 +83,7 @@ struct Args {
     #[arg(long, default_value_t = 0.0)]
     exploration_std: f32,
     /// Most samples kept over iterations.
-    #[arg(long, default_value_t = 2_000_000)]
+    #[arg(long, default_value_t = 600_000)]
     max_samples: usize,
     /// Share of episodes whose knob comes from the two ends of the range (conditioning
     /// `edge_probability`; default: the student's env.toml).

@@ -1,0 +1,108 @@
+//! The `distill` binary end to end on tiny runs: it writes a policy `eval` can load, its
+//! records, and refuses (writing nothing) an output that holds a policy or teachers that leave
+//! part of the range to no one.
+
+use std::path::Path;
+use std::process::{Command, Output, Stdio};
+
+const TRAIN: &str = env!("CARGO_BIN_EXE_train");
+const DISTILL: &str = env!("CARGO_BIN_EXE_distill");
+
+/// Trains a one-update film*-c run of width 16 / 32 into `out`.
+fn tiny_run(dir: &Path, out: &Path, seed: &str) {
+    let cfg = dir.join("tiny.toml");
+    std::fs::write(
+        &cfg,
+        "hidden = 16\nvalue_hidden = 32\nnum_envs = 4\ntotal_steps = 64\n\
+         [ppo]\nn_steps = 16\nn_epochs = 1\nnum_minibatches = 1\n",
+    )
+    .expect("write config");
+    let o = Command::new(TRAIN)
+        .arg("--config")
+        .arg(&cfg)
+        .arg("--out")
+        .arg(out)
+        .args(["--seed", seed, "--no-progress"])
+        .env("RAYON_NUM_THREADS", "1")
+        .stdout(Stdio::null())
+        .stderr(Stdio::piped())
+        .output()
+        .expect("run train");
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+}
+
+fn distill(student: &Path, teachers: &[String], out: &Path, extra: &[&str]) -> Output {
+    let mut c = Command::new(DISTILL);
+    c.arg("--student").arg(student).arg("--out").arg(out);
+    for t in teachers {
+        c.arg("--teacher").arg(t);
+    }
+    c.args([
+        "--envs",
+        "4",
+        "--steps",
+        "16",
+        "--iterations",
+        "2",
+        "--epochs",
+        "1",
+        "--minibatch",
+        "32",
+    ])
+    .args(extra)
+    .env("RAYON_NUM_THREADS", "1")
+    .output()
+    .expect("run distill")
+}
+
+#[test]
+fn distill_writes_a_loadable_policy_and_refuses_what_would_lose_work() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let (a, b) = (dir.path().join("a"), dir.path().join("b"));
+    tiny_run(dir.path(), &a, "1");
+    tiny_run(dir.path(), &b, "2");
+    let teachers = [
+        format!("{}@1.6,2.5", a.display()),
+        format!("{}@2.5,4.5", b.display()),
+    ];
+    let out = dir.path().join("d");
+    let o = distill(&a, &teachers, &out, &[]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let policy = out.join("policy.safetensors");
+    let loaded = examples::run::LoadedPolicy::load(&out).expect("eval can load the student");
+    assert_eq!(
+        loaded.policy.architecture(),
+        policies::Architecture::FilmStarC
+    );
+    let metrics = std::fs::read_to_string(out.join("metrics.jsonl")).expect("metrics");
+    assert_eq!(metrics.lines().count(), 2, "one line per iteration");
+    let record = std::fs::read_to_string(out.join("distill.toml")).expect("record");
+    assert!(
+        record.contains("@2.5,4.5") && record.contains("iterations = 2"),
+        "{record}"
+    );
+
+    // A second run into the same folder keeps the first one's policy.
+    let before = std::fs::read(&policy).expect("policy");
+    let o = distill(&a, &teachers, &out, &[]);
+    assert!(!o.status.success());
+    assert!(String::from_utf8_lossy(&o.stderr).contains("--overwrite"));
+    assert_eq!(std::fs::read(&policy).expect("policy"), before);
+
+    // Teachers with a gap between them: refused before anything is written.
+    let gap = [
+        format!("{}@1.6,2.4", a.display()),
+        format!("{}@2.5,4.5", b.display()),
+    ];
+    let out2 = dir.path().join("gap");
+    let o = distill(&a, &gap, &out2, &[]);
+    assert!(!o.status.success());
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(err.contains("a gap between 2.4 and 2.5"), "{err}");
+    assert!(!out2.exists());
+
+    // The range the episodes draw from decides what must be covered.
+    let low_only = [format!("{}@1.6,2.0", a.display())];
+    let o = distill(&a, &low_only, &out2, &["--twr-sample-range", "1.6,2.0"]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+}
