@@ -24,6 +24,8 @@
 //!   its whole rollout (policy forward, noise, steps) with no synchronization between steps;
 //!   the run is bit-identical to the whole-batch loop's.
 //! - [`evaluate`]: deterministic or stochastic evaluation over whole episodes.
+//! - [`distill`](mod@distill): DAgger distillation of teachers, each owning an interval of the
+//!   knob ([`KnobSwitch`]), into one conditioned student, on the states the student visits.
 //!
 //! The networks come from `ucnc-policies` (here under its workspace alias `policies`): the
 //! paper's architectures (`policies::Policy`) or a plain MLP (`policies::mlp`). Examples:
