@@ -101,6 +101,16 @@ fn distill_writes_a_loadable_policy_and_refuses_what_would_lose_work() {
     assert!(err.contains("a gap between 2.4 and 2.5"), "{err}");
     assert!(!out2.exists());
 
+    // Into the student's own folder (with --overwrite): its env.toml survives.
+    let env_before = std::fs::read(b.join("env.toml")).expect("env.toml");
+    let o = distill(&b, &teachers, &b, &["--overwrite"]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    assert_eq!(
+        std::fs::read(b.join("env.toml")).expect("env.toml"),
+        env_before
+    );
+    examples::run::LoadedPolicy::load(&b).expect("still loadable");
+
     // The range the episodes draw from decides what must be covered.
     let low_only = [format!("{}@1.6,2.0", a.display())];
     let o = distill(&a, &low_only, &out2, &["--twr-sample-range", "1.6,2.0"]);

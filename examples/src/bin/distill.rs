@@ -173,9 +173,17 @@ fn main() -> Result<()> {
     let mut env = RlRaceEnv::new(RaceVecEnv::new(env_cfg, a.envs)?);
 
     std::fs::create_dir_all(&a.out).with_context(|| format!("creating {}", a.out.display()))?;
-    let env_src = student_dir.join("env.toml");
-    std::fs::copy(&env_src, a.out.join("env.toml"))
-        .with_context(|| format!("copying {}", env_src.display()))?;
+    let (env_src, env_dst) = (student_dir.join("env.toml"), a.out.join("env.toml"));
+    // Distilling into the student's own folder (with --overwrite) keeps its env.toml: a copy
+    // onto itself would truncate it.
+    let same = matches!(
+        (env_src.canonicalize(), env_dst.canonicalize()),
+        (Ok(x), Ok(y)) if x == y
+    );
+    if !same {
+        std::fs::copy(&env_src, &env_dst)
+            .with_context(|| format!("copying {}", env_src.display()))?;
+    }
     let record = Record {
         student: a.student.display().to_string(),
         teachers: a
