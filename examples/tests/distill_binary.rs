@@ -2,34 +2,14 @@
 //! records, and refuses (writing nothing) an output that holds a policy or teachers that leave
 //! part of the range to no one.
 
+mod common;
+
 use std::path::Path;
-use std::process::{Command, Output, Stdio};
+use std::process::{Command, Output};
 
-const TRAIN: &str = env!("CARGO_BIN_EXE_train");
+use common::tiny_run;
+
 const DISTILL: &str = env!("CARGO_BIN_EXE_distill");
-
-/// Trains a one-update film*-c run of width 16 / 32 into `out`.
-fn tiny_run(dir: &Path, out: &Path, seed: &str) {
-    let cfg = dir.join("tiny.toml");
-    std::fs::write(
-        &cfg,
-        "hidden = 16\nvalue_hidden = 32\nnum_envs = 4\ntotal_steps = 64\n\
-         [ppo]\nn_steps = 16\nn_epochs = 1\nnum_minibatches = 1\n",
-    )
-    .expect("write config");
-    let o = Command::new(TRAIN)
-        .arg("--config")
-        .arg(&cfg)
-        .arg("--out")
-        .arg(out)
-        .args(["--seed", seed, "--no-progress"])
-        .env("RAYON_NUM_THREADS", "1")
-        .stdout(Stdio::null())
-        .stderr(Stdio::piped())
-        .output()
-        .expect("run train");
-    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
-}
 
 fn distill(student: &Path, teachers: &[String], out: &Path, extra: &[&str]) -> Output {
     let mut c = Command::new(DISTILL);
@@ -59,8 +39,8 @@ fn distill(student: &Path, teachers: &[String], out: &Path, extra: &[&str]) -> O
 fn distill_writes_a_loadable_policy_and_refuses_what_would_lose_work() {
     let dir = tempfile::tempdir().expect("tempdir");
     let (a, b) = (dir.path().join("a"), dir.path().join("b"));
-    tiny_run(dir.path(), &a, "1");
-    tiny_run(dir.path(), &b, "2");
+    tiny_run(dir.path(), &a, &["--seed", "1"]);
+    tiny_run(dir.path(), &b, &["--seed", "2"]);
     let teachers = [
         format!("{}@1.6,2.5", a.display()),
         format!("{}@2.5,4.5", b.display()),

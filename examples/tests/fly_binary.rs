@@ -2,35 +2,14 @@
 //! (TWR 4.5 first), and one trained at a fixed TWR (a fixed-TWR reference) flies its own TWR,
 //! since flying it at values it never saw would only show it crash.
 
+mod common;
+
 use std::path::Path;
-use std::process::{Command, Stdio};
+use std::process::Command;
 
-const TRAIN: &str = env!("CARGO_BIN_EXE_train");
+use common::tiny_run;
+
 const FLY: &str = env!("CARGO_BIN_EXE_fly");
-
-/// Trains a one-update racing run of width 16 / 32 into `out` with the extra `args`.
-fn tiny_run(dir: &Path, out: &Path, args: &[&str]) {
-    let cfg = dir.join("tiny.toml");
-    std::fs::write(
-        &cfg,
-        "hidden = 16\nvalue_hidden = 32\nnum_envs = 4\ntotal_steps = 64\n\
-         [ppo]\nn_steps = 16\nn_epochs = 1\nnum_minibatches = 1\n",
-    )
-    .expect("write config");
-    let o = Command::new(TRAIN)
-        .arg("--config")
-        .arg(&cfg)
-        .arg("--out")
-        .arg(out)
-        .args(args)
-        .arg("--no-progress")
-        .env("RAYON_NUM_THREADS", "1")
-        .stdout(Stdio::null())
-        .stderr(Stdio::piped())
-        .output()
-        .expect("run train");
-    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
-}
 
 /// The `cond0` column of the trajectory `fly` writes for `policy` with no knob flags.
 fn flown_knob(policy: &Path, out: &Path) -> Vec<f64> {

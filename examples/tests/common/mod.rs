@@ -1,11 +1,13 @@
-//! Helpers of the `fly --serve` tests: start the server as a child process on a free loopback
-//! port, read its output, GET its JSON, stop it with SIGINT (Ctrl-C).
+//! Helpers of the binaries' tests: a tiny training run; for the `fly --serve` tests, start the
+//! server as a child process on a free loopback port, read its output, GET its JSON, stop it
+//! with SIGINT (Ctrl-C).
 
 // each test binary uses a different subset
 #![allow(dead_code)]
 
 use std::io::{BufRead, BufReader, Read, Write};
 use std::net::TcpStream;
+use std::path::Path;
 use std::process::{Child, Command, Stdio};
 use std::sync::mpsc::{channel, Receiver};
 use std::time::{Duration, Instant};
@@ -162,4 +164,28 @@ impl Server {
         assert!(status.success(), "fly --serve exited with {status}");
         wait_line(&self.out, "stopped", Duration::from_secs(1), "fly --serve");
     }
+}
+
+/// Trains a one-update racing run of width 16 / 32 into `out` with the extra `args`.
+pub fn tiny_run(dir: &Path, out: &Path, args: &[&str]) {
+    let cfg = dir.join("tiny.toml");
+    std::fs::write(
+        &cfg,
+        "hidden = 16\nvalue_hidden = 32\nnum_envs = 4\ntotal_steps = 64\n\
+         [ppo]\nn_steps = 16\nn_epochs = 1\nnum_minibatches = 1\n",
+    )
+    .expect("write config");
+    let o = Command::new(env!("CARGO_BIN_EXE_train"))
+        .arg("--config")
+        .arg(&cfg)
+        .arg("--out")
+        .arg(out)
+        .args(args)
+        .arg("--no-progress")
+        .env("RAYON_NUM_THREADS", "1")
+        .stdout(Stdio::null())
+        .stderr(Stdio::piped())
+        .output()
+        .expect("run train");
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
 }
