@@ -79,7 +79,8 @@ pub fn check_coverage(specs: &[TeacherSpec], range: [f64; 2]) -> Result<(), Stri
 }
 
 /// Errors unless a teacher trained in `teacher` reads the observations and means the actions
-/// the student's env `student` gives and takes.
+/// the student's env `student` gives and takes: the same observation layout, thrust mode,
+/// thrust adaptation and policy rate.
 pub fn check_compatible(
     student: &EnvConfig,
     teacher: &EnvConfig,
@@ -100,6 +101,15 @@ pub fn check_compatible(
             path.display(),
             teacher.thrust_limit,
             student.thrust_limit
+        ));
+    }
+    if student.thrust_adaptation != teacher.thrust_adaptation {
+        return Err(format!(
+            "teacher {}: it flew with another thrust adaptation in the flight stack ({:?} \
+             against the student's {:?}), so its actions meant something else",
+            path.display(),
+            teacher.thrust_adaptation,
+            student.thrust_adaptation
         ));
     }
     if student.policy_rate_hz != teacher.policy_rate_hz {
@@ -262,5 +272,10 @@ mod tests {
         assert!(check_compatible(&a, &c, Path::new("t"))
             .unwrap_err()
             .contains("Hz"));
+        let mut d = a.clone();
+        d.thrust_adaptation.enabled = !a.thrust_adaptation.enabled;
+        assert!(check_compatible(&a, &d, Path::new("t"))
+            .unwrap_err()
+            .contains("thrust adaptation"));
     }
 }
