@@ -413,7 +413,7 @@ where
     let student_cond = |cond: &[f32]| -> Vec<f32> {
         cond.chunks(c.max(1))
             .take(n)
-            .flat_map(|row| row[..cs].to_vec())
+            .flat_map(|row| row[..cs].iter().copied())
             .collect()
     };
     let vars: Vec<Var> = student.named_vars().into_iter().map(|(_, v)| v).collect();
