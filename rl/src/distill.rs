@@ -486,6 +486,12 @@ where
                     });
                 }
                 let grads = loss.backward()?;
+                // Variables the mean does not depend on (the log-std) get no gradient and a
+                // rate of 0, so that not even weight decay moves them.
+                let has_grad: Vec<bool> = vars
+                    .iter()
+                    .map(|v| grads.get(v.as_tensor()).is_some())
+                    .collect();
                 let flat = vars
                     .iter()
                     .map(|v| match grads.get(v.as_tensor()) {
@@ -493,7 +499,8 @@ where
                         None => Ok(vec![0.0; v.elem_count()]),
                     })
                     .collect::<candle_core::Result<Vec<_>>>()?;
-                opt.step(&flat, cfg.learning_rate)?;
+                let lr = cfg.learning_rate;
+                opt.step_with(&flat, |i| if has_grad[i] { lr } else { 0.0 })?;
                 sum += value * batch.len() as f64;
                 count += batch.len();
             }

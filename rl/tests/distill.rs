@@ -122,19 +122,25 @@ fn the_student_learns_both_teachers_on_its_own_states() {
 fn equal_seeds_give_equal_students_and_the_log_std_stays() {
     let run = |seed| {
         let mut env = PointEnv::new(8);
-        let mut s = student(1);
+        let mut s = MlpPolicy::new(2, 1, 1, &[32, 32], Activation::Tanh, -0.5, 1).unwrap();
         let c = DistillConfig {
             iterations: 2,
             epochs: 3,
+            // Weight decay must not reach the log-std either (it has no gradient).
+            adam: ucnc_rl::AdamWConfig {
+                weight_decay: 0.1,
+                ..Default::default()
+            },
             ..cfg(seed)
         };
         distill(&mut env, &mut s, &mut switch(), &c, |_, _| Ok(())).unwrap();
         s
     };
     let (a, b, other) = (run(5), run(5), run(6));
+    // The students start at log-std -0.5 and must still be there.
     assert_eq!(var_values(a.named_vars()), var_values(b.named_vars()));
     assert_ne!(var_values(a.named_vars()), var_values(other.named_vars()));
-    assert_eq!(a.log_std().to_vec1::<f32>().unwrap(), [0.0], "not trained");
+    assert_eq!(a.log_std().to_vec1::<f32>().unwrap(), [-0.5], "not trained");
 }
 
 #[test]
