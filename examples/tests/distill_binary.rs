@@ -95,4 +95,42 @@ fn distill_writes_a_loadable_policy_and_refuses_what_would_lose_work() {
     let low_only = [format!("{}@1.6,2.0", a.display())];
     let o = distill(&a, &low_only, &out2, &["--twr-sample-range", "1.6,2.0"]);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+
+    // --randomization-from: a file that randomizes nothing is refused before anything is
+    // written; one that does is flown under (other states, so other losses than the nominal
+    // run with the same seed) and recorded.
+    let out3 = dir.path().join("rand");
+    let o = distill(
+        &a,
+        &teachers,
+        &out3,
+        &["--randomization-from", a.to_str().unwrap()],
+    );
+    assert!(!o.status.success());
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(err.contains("randomizes nothing"), "{err}");
+    assert!(!out3.exists());
+    let mut env = quadsim::EnvConfig::from_toml_file(&a.join("env.toml")).expect("env.toml");
+    env.randomization.mass = [0.5, 0.6];
+    let rand_env = dir.path().join("rand-env.toml");
+    std::fs::write(&rand_env, toml::to_string(&env).expect("toml")).expect("write");
+    let o = distill(
+        &a,
+        &teachers,
+        &out3,
+        &["--randomization-from", rand_env.to_str().unwrap()],
+    );
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let first_loss = |dir: &Path| -> f64 {
+        let m = std::fs::read_to_string(dir.join("metrics.jsonl")).expect("metrics");
+        let v: serde_json::Value = serde_json::from_str(m.lines().next().unwrap()).unwrap();
+        v["loss_on_new"].as_f64().expect("loss_on_new")
+    };
+    assert_ne!(
+        first_loss(&out3),
+        first_loss(&out),
+        "the plant was not randomized"
+    );
+    let record = std::fs::read_to_string(out3.join("distill.toml")).expect("record");
+    assert!(record.contains("randomization_from"), "{record}");
 }

@@ -14,8 +14,9 @@
 //! samples) are the settings of that run; 10 iterations of 4 epochs at 3e-4 crashed at TWR
 //! 1.6.
 //! The student starts from `--student`'s weights and observation normalizer and flies in its
-//! `env.toml` (training randomization off), with the knob drawn per episode as that file says
-//! unless `--edge-probability` / `--twr-sample-range` say otherwise. After each iteration
+//! `env.toml` (training randomization off unless `--randomization-from` names the env.toml whose
+//! randomization to fly under), with the knob drawn per episode as that file says unless
+//! `--edge-probability` / `--twr-sample-range` say otherwise. After each iteration
 //! `policy.safetensors` is written (atomically) to `--out`, beside a copy of the student's
 //! `env.toml`, `distill.toml` (the settings and teachers) and `metrics.jsonl` (one line per
 //! iteration).
@@ -95,6 +96,12 @@ struct Args {
     /// Draw the episodes' TWR from `lo,hi` only (`twr_sample_range`).
     #[arg(long)]
     twr_sample_range: Option<String>,
+    /// Fly the episodes under the domain randomization (plant parameters, latency,
+    /// observation noise) of this env.toml or run folder, instead of none: pass the student's
+    /// own folder to keep what it was trained under. The teachers label the states of the
+    /// randomized plants, so the student learns their answers where the model is wrong.
+    #[arg(long)]
+    randomization_from: Option<PathBuf>,
     /// Seed of the env, the teacher draws, the noise and the shuffles.
     #[arg(long, default_value_t = 0)]
     seed: u64,
@@ -106,6 +113,7 @@ struct Record<'a> {
     student: String,
     teachers: Vec<String>,
     envs: usize,
+    randomization_from: Option<String>,
     command: String,
     distill: &'a DistillConfig,
 }
@@ -140,9 +148,30 @@ fn main() -> Result<()> {
     if let Some(r) = &a.twr_sample_range {
         env_cfg.conditioning.twr_sample_range = Some(parse_range(r).map_err(anyhow::Error::msg)?);
     }
+    if let Some(p) = &a.randomization_from {
+        let file = if p.is_dir() {
+            p.join("env.toml")
+        } else {
+            p.clone()
+        };
+        let source = quadsim::EnvConfig::from_toml_file(&file).with_context(|| {
+            format!(
+                "--randomization-from: reading the randomization of {}",
+                file.display()
+            )
+        })?;
+        if !source.randomization.is_active() {
+            bail!(
+                "--randomization-from: {} randomizes nothing (its [randomization] table is empty or \
+                 its probability is 0)",
+                file.display()
+            );
+        }
+        env_cfg.randomization = source.randomization;
+    }
     env_cfg
         .validate()
-        .context("the student's env with the sampling flags")?;
+        .context("the student's env with the sampling and randomization flags")?;
     let cfg = DistillConfig {
         iterations: a.iterations,
         steps_per_iteration: a.steps,
@@ -192,6 +221,10 @@ fn main() -> Result<()> {
             .map(|t| format!("{}@{},{}", t.path.display(), t.lo, t.hi))
             .collect(),
         envs: a.envs,
+        randomization_from: a
+            .randomization_from
+            .as_ref()
+            .map(|p| p.display().to_string()),
         command: std::env::args().collect::<Vec<_>>().join(" "),
         distill: &cfg,
     };
