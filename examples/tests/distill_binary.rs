@@ -110,7 +110,7 @@ fn distill_writes_a_loadable_policy_and_refuses_what_would_lose_work() {
     let err = String::from_utf8_lossy(&o.stderr);
     assert!(err.contains("randomizes nothing"), "{err}");
     assert!(!out3.exists());
-    let mut env = quadsim::EnvConfig::from_toml_file(&a.join("env.toml")).expect("env.toml");
+    let mut env = quadsim::EnvConfig::from_toml_file(a.join("env.toml")).expect("env.toml");
     env.randomization.mass = [0.5, 0.6];
     let rand_env = dir.path().join("rand-env.toml");
     std::fs::write(&rand_env, toml::to_string(&env).expect("toml")).expect("write");
