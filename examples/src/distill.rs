@@ -41,7 +41,10 @@ impl std::str::FromStr for TeacherSpec {
     }
 }
 
-/// Errors unless the intervals, sorted, cover `[lo, hi]` without gaps or overlaps.
+/// Errors unless the intervals, sorted, cover `[lo, hi]` without gaps or overlaps, and each
+/// of them meets `[lo, hi]` (a teacher no episode can reach is a mistake: most often a
+/// student whose `env.toml` draws the knob from a narrower `twr_sample_range` than the
+/// teachers were given for).
 pub fn check_coverage(specs: &[TeacherSpec], range: [f64; 2]) -> Result<(), String> {
     let mut parts: Vec<(f64, f64)> = specs.iter().map(|s| (s.lo, s.hi)).collect();
     parts.sort_by(|a, b| a.0.total_cmp(&b.0));
@@ -49,6 +52,16 @@ pub fn check_coverage(specs: &[TeacherSpec], range: [f64; 2]) -> Result<(), Stri
         return Err("give one --teacher at least".into());
     };
     let tol = 1e-9 * (range[1] - range[0]).abs().max(1.0);
+    if let Some(out) = parts
+        .iter()
+        .find(|p| p.1 <= range[0] + tol || p.0 > range[1] - tol)
+    {
+        return Err(format!(
+            "the teacher of [{}, {}) is never asked: the episodes draw the knob from [{}, {}] \
+             (the student's env.toml `conditioning.twr_sample_range`, or --twr-sample-range)",
+            out.0, out.1, range[0], range[1]
+        ));
+    }
     if first.0 > range[0] + tol {
         return Err(format!(
             "no teacher covers [{}, {}) of the range [{}, {}]",
@@ -256,6 +269,19 @@ mod tests {
             .contains("(4, 4.5]"));
         assert!(check_coverage(&[], r).is_err());
         check_coverage(&[spec(1.0, 5.0)], r).unwrap();
+        // A teacher beyond the range the episodes draw from would never be asked.
+        let e = check_coverage(
+            &[spec(1.6, 1.9), spec(1.9, 3.0), spec(3.0, 4.5)],
+            [1.6, 2.0],
+        )
+        .unwrap_err();
+        assert!(
+            e.contains("[3, 4.5) is never asked") && e.contains("[1.6, 2]"),
+            "{e}"
+        );
+        assert!(check_coverage(&[spec(1.0, 1.6), spec(1.6, 4.5)], r)
+            .unwrap_err()
+            .contains("[1, 1.6) is never asked"));
     }
 
     #[test]

@@ -235,10 +235,13 @@ fn main() -> Result<()> {
     let metrics_path = a.out.join("metrics.jsonl");
     let mut metrics = std::fs::File::create(&metrics_path)
         .with_context(|| format!("creating {}", metrics_path.display()))?;
+    let draw = env_cfg.conditioning.twr_draw_range();
     println!(
-        "distilling {} teachers into {} ({} envs x {} steps per iteration, {} iterations) -> {}",
+        "distilling {} teachers into {} (TWR drawn from [{}, {}], {} envs x {} steps per iteration, {} iterations) -> {}",
         a.teacher.len(),
         a.student.display(),
+        draw[0],
+        draw[1],
         a.envs,
         a.steps,
         a.iterations,
