@@ -199,6 +199,7 @@ fn main() -> Result<()> {
     if !student.sees_conditioning() {
         bail!("the student is a fixed policy: it reads no knob, so there is nothing to switch");
     }
+    let draw = env_cfg.conditioning.twr_draw_range();
     let mut env = RlRaceEnv::new(RaceVecEnv::new(env_cfg, a.envs)?);
 
     std::fs::create_dir_all(&a.out).with_context(|| format!("creating {}", a.out.display()))?;
@@ -235,7 +236,6 @@ fn main() -> Result<()> {
     let metrics_path = a.out.join("metrics.jsonl");
     let mut metrics = std::fs::File::create(&metrics_path)
         .with_context(|| format!("creating {}", metrics_path.display()))?;
-    let draw = env_cfg.conditioning.twr_draw_range();
     println!(
         "distilling {} teachers into {} (TWR drawn from [{}, {}], {} envs x {} steps per iteration, {} iterations) -> {}",
         a.teacher.len(),
