@@ -3,6 +3,7 @@
 //! adapter, evaluation flights over conditioning grids, conditioning schedules, plots, and
 //! the live-flight server of `fly --serve`.
 pub mod adapter;
+pub mod aim;
 pub mod campaign;
 pub mod cli;
 pub mod distill;

@@ -48,6 +48,15 @@ pub trait Teacher {
     /// # Shapes
     /// `obs: (b, obs_dim)`, `cond: (b, cond_dim)`, `actions: (b, action_dim)`, flat row-major.
     fn act_batch(&mut self, obs: &[f32], cond: &[f32], actions: &mut [f32]) -> Result<()>;
+
+    /// Told after every env step which rows' episodes ended in it (`ended[r]`: terminated or
+    /// truncated, so row `r`'s next observation starts a new episode). A teacher that keeps
+    /// state per row (a filter, an integrator) resets those rows here; [`distill`] calls it
+    /// with one flag per env, in env order, the rows of [`Teacher::act_batch`]. Default:
+    /// nothing (a memoryless teacher).
+    fn episodes_ended(&mut self, ended: &[bool]) {
+        let _ = ended;
+    }
 }
 
 /// One teacher per interval of one conditioning component: row `r` is answered by the first
@@ -138,6 +147,14 @@ impl<T: Teacher> Teacher for KnobSwitch<T> {
             )?;
         }
         Ok(())
+    }
+
+    /// Rows reach the parts one at a time, so a part cannot keep per-row state; the call is
+    /// passed on to every part unchanged for those that keep other state.
+    fn episodes_ended(&mut self, ended: &[bool]) {
+        for (_, _, t) in &mut self.parts {
+            t.episodes_ended(ended);
+        }
     }
 }
 
@@ -431,6 +448,7 @@ where
     let mut records = Vec::with_capacity(cfg.iterations);
     let mut labels = vec![0.0f32; n * a];
     let mut acting = vec![0.0f32; n * a];
+    let mut ended = vec![false; n];
     for it in 0..cfg.iterations {
         let beta = cfg.beta(it);
         let first_new = data.rows();
@@ -461,6 +479,13 @@ where
             clip_into(&mut acting, cfg.action_bounds);
             data.push(&obs, &sc, &labels);
             env.step(&acting)?;
+            for (e, (&term, &trunc)) in ended
+                .iter_mut()
+                .zip(env.terminated().iter().zip(env.truncated()))
+            {
+                *e = term || trunc;
+            }
+            teacher.episodes_ended(&ended);
             for info in env.episode_infos() {
                 episodes += 1;
                 ret_sum += f64::from(info.episode_return);

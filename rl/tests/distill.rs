@@ -118,6 +118,50 @@ fn the_student_learns_both_teachers_on_its_own_states() {
     );
 }
 
+/// Passes everything to a [`KnobSwitch`] and counts the episode ends it is told of.
+struct Counting {
+    inner: KnobSwitch<Proportional>,
+    steps: usize,
+    ended: usize,
+}
+
+impl Teacher for Counting {
+    fn act_batch(&mut self, obs: &[f32], cond: &[f32], actions: &mut [f32]) -> Result<(), RlError> {
+        self.inner.act_batch(obs, cond, actions)
+    }
+    fn episodes_ended(&mut self, ended: &[bool]) {
+        assert_eq!(ended.len(), 8, "one flag per env");
+        self.steps += 1;
+        self.ended += ended.iter().filter(|&&e| e).count();
+        self.inner.episodes_ended(ended);
+    }
+}
+
+#[test]
+fn the_teacher_is_told_of_every_episode_end() {
+    let mut env = PointEnv::new(8);
+    let mut s = student(0);
+    let mut t = Counting {
+        inner: switch(),
+        steps: 0,
+        ended: 0,
+    };
+    // The teacher always acts, without noise: from |x| < 1 toward |target| < 0.5 it never
+    // leaves |x| < 2, so every episode runs its 20 steps and the 8 envs, started together,
+    // end together every 20th step.
+    let c = DistillConfig {
+        iterations: 2,
+        epochs: 1,
+        teacher_probability: 1.0,
+        teacher_decay: 1.0,
+        exploration_std: 0.0,
+        ..cfg(1)
+    };
+    distill(&mut env, &mut s, &mut t, &c, |_, _| Ok(())).unwrap();
+    assert_eq!(t.steps, 2 * 60, "once per env step");
+    assert_eq!(t.ended, 8 * 120 / 20, "every ended episode, and only those");
+}
+
 #[test]
 fn equal_seeds_give_equal_students_and_the_log_std_stays() {
     let run = |seed| {
