@@ -457,6 +457,62 @@ fn drift_in(r: &PlannedRun, dir: &Path) -> Option<String> {
 pub const SUMMARY_FILE: &str = "summary.json";
 /// Wall-clock seconds of the training calls so far, kept in the run folder.
 const WALL_FILE: &str = "campaign_wall_s.txt";
+/// The machines that trained the run ([`machine_line`]), one per line, each once, kept in the
+/// run folder.
+const MACHINES_FILE: &str = "campaign_machines.txt";
+
+/// This machine in one line, for telling apart wall-clocks (and `gemm`'s cache-dependent
+/// blocking) of runs trained on different hardware: the CPU model (`/proc/cpuinfo` on Linux,
+/// else "unknown CPU"), the widest vector level the kernels use ([`policies::simd::detect`]),
+/// whether AMX-BF16 is there, and the threads a training call gets.
+pub fn machine_line() -> String {
+    let model = std::fs::read_to_string("/proc/cpuinfo")
+        .ok()
+        .and_then(|t| {
+            t.lines()
+                .find(|l| l.starts_with("model name"))
+                .and_then(|l| l.split_once(':'))
+                .map(|(_, v)| v.split_whitespace().collect::<Vec<_>>().join(" "))
+        })
+        .filter(|m| !m.is_empty())
+        .unwrap_or_else(|| "unknown CPU".into());
+    format!(
+        "{model}; vectors {:?}; amx-bf16 {}; {} threads",
+        policies::simd::detect(),
+        if policies::amx::available() {
+            "yes"
+        } else {
+            "no"
+        },
+        rayon::current_num_threads()
+    )
+}
+
+/// Adds [`machine_line`] to `dir`'s machines file unless it is there already.
+fn record_machine(dir: &Path) -> Result<()> {
+    let mut known = read_machines(dir);
+    let me = machine_line();
+    if !known.contains(&me) {
+        known.push(me);
+        policies::write_atomic(
+            dir.join(MACHINES_FILE),
+            (known.join("\n") + "\n").as_bytes(),
+        )?;
+    }
+    Ok(())
+}
+
+fn read_machines(dir: &Path) -> Vec<String> {
+    std::fs::read_to_string(dir.join(MACHINES_FILE))
+        .map(|t| {
+            t.lines()
+                .map(str::trim)
+                .filter(|l| !l.is_empty())
+                .map(String::from)
+                .collect()
+        })
+        .unwrap_or_default()
+}
 
 /// Where a run stands.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -516,6 +572,11 @@ pub struct RunSummary {
     pub commit: String,
     /// The command that finalized it.
     pub command: String,
+    /// The machines its training calls ran on ([`machine_line`], each once, in order of first
+    /// use). Empty for runs finalized before this was recorded, and it misses any call made by
+    /// a build that did not record it.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub machines: Vec<String>,
 }
 
 fn git_commit() -> String {
@@ -595,6 +656,7 @@ pub fn train_and_finalize(
         }),
         RunStatus::Missing | RunStatus::Partial => {
             std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
+            record_machine(&dir)?;
             let o = RunOptions {
                 resume: dir.join(rl::CHECKPOINT_FILE).exists(),
                 ..opts.clone()
@@ -660,6 +722,7 @@ pub fn finalize(
         train_time_s: train_time(&dir)?,
         commit: git_commit(),
         command: command.to_string(),
+        machines: read_machines(&dir),
     };
     let out = m.result_dir(r);
     let parent = out.parent().expect("results folder has a parent");
@@ -1036,6 +1099,21 @@ pub fn splice_report(doc: &str, body: &str) -> Result<String> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn machines_are_recorded_once_each_in_order() {
+        let d = tempfile::tempdir().unwrap();
+        assert!(read_machines(d.path()).is_empty());
+        std::fs::write(d.path().join(MACHINES_FILE), "other box; 8 threads\n\n").unwrap();
+        record_machine(d.path()).unwrap();
+        record_machine(d.path()).unwrap();
+        let me = machine_line();
+        assert!(!me.contains('\n') && me.contains("threads"), "{me}");
+        assert_eq!(
+            read_machines(d.path()),
+            ["other box; 8 threads".to_string(), me]
+        );
+    }
 
     #[test]
     fn lexical_join_drops_parent_pairs_only_after_a_name() {

@@ -221,6 +221,9 @@ fixed_twr = [2.0, 4.0]
         assert!(s.wall_s > 0.0, "{}", s.wall_s);
         assert!(s.train_time_s > 0.0 && s.train_time_s <= s.wall_s, "{s:?}");
         assert!(s.command.contains("run --manifest"), "{}", s.command);
+        // trained in three calls on one machine, by one-thread workers: that machine, once
+        assert_eq!(s.machines.len(), 1, "{:?}", s.machines);
+        assert!(s.machines[0].ends_with("; 1 threads"), "{:?}", s.machines);
         let rows = std::fs::read_to_string(dir.join("eval.csv")).unwrap();
         let n = rows.lines().count() - 1;
         assert_eq!(n, if r.role == Role::Conditioned { 3 } else { 1 });

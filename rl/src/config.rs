@@ -196,20 +196,9 @@ fn unit(field: &'static str, x: f64) -> Result<()> {
 
 impl PpoConfig {
     /// Check every field on its own (sizes that depend on the env are checked by
-    /// [`PpoConfig::validate_for`]).
+    /// [`PpoConfig::validate_for`]). Nothing here depends on the machine: a config valid on one
+    /// machine is valid on all; whether this one can run it is [`PpoConfig::check_machine`].
     pub fn validate(&self) -> Result<()> {
-        let bf16 = policies::fused::Matmul::Bf16;
-        if (self.matmul == bf16 || self.value_matmul == Some(bf16)) && !policies::amx::available() {
-            return Err(RlError::config(
-                if self.matmul == bf16 {
-                    "matmul"
-                } else {
-                    "value_matmul"
-                },
-                "\"bf16\" needs a CPU with AMX-BF16 (Intel Xeon 4th generation or later) and \
-                 Linux granting the tile state; this machine has neither or refused: use \"f32\"",
-            ));
-        }
         if self.n_steps == 0 {
             return Err(RlError::config("n_steps", "must be >= 1"));
         }
@@ -240,6 +229,26 @@ impl PpoConfig {
         }
         finite_pos("obs_norm_eps", self.obs_norm_eps)?;
         self.adam.validate()
+    }
+
+    /// Whether this machine can run the config: `bf16` products ([`PpoConfig::matmul`],
+    /// [`PpoConfig::value_matmul`]) need AMX-BF16 ([`policies::amx::available`]). Checked by
+    /// [`crate::Trainer::new`], apart from [`PpoConfig::validate`], so that a config written on
+    /// one machine still parses on another, which refuses only to train it.
+    pub fn check_machine(&self) -> Result<()> {
+        let bf16 = policies::fused::Matmul::Bf16;
+        if (self.matmul == bf16 || self.value_matmul == Some(bf16)) && !policies::amx::available() {
+            return Err(RlError::config(
+                if self.matmul == bf16 {
+                    "matmul"
+                } else {
+                    "value_matmul"
+                },
+                "\"bf16\" needs a CPU with AMX-BF16 (Intel Xeon 4th generation or later) and \
+                 Linux granting the tile state; this machine has neither or refused: use \"f32\"",
+            ));
+        }
+        Ok(())
     }
 
     /// [`PpoConfig::validate`] plus the checks that need the number of envs: the rollout batch
@@ -300,6 +309,42 @@ mod tests {
     #[test]
     fn default_is_valid() {
         PpoConfig::default().validate_for(100).unwrap();
+        PpoConfig::default().check_machine().unwrap();
+    }
+
+    /// A `bf16` config is a valid config on every machine (it parses and validates where it
+    /// cannot run); only `check_machine` asks for AMX-BF16, naming the field that needs it.
+    #[test]
+    fn bf16_configs_validate_everywhere_and_run_only_with_amx() {
+        use policies::fused::Matmul::Bf16;
+        let amx = policies::amx::available();
+        for (cfg, field) in [
+            (
+                PpoConfig {
+                    matmul: Bf16,
+                    ..PpoConfig::default()
+                },
+                "matmul",
+            ),
+            (
+                PpoConfig {
+                    value_matmul: Some(Bf16),
+                    ..PpoConfig::default()
+                },
+                "value_matmul",
+            ),
+        ] {
+            cfg.validate_for(100).unwrap();
+            match cfg.check_machine() {
+                Ok(()) => assert!(amx, "{field}: bf16 accepted without AMX-BF16"),
+                Err(e) => {
+                    assert!(!amx, "{field}: refused with AMX-BF16 present: {e}");
+                    assert_eq!(field_of(e), field);
+                }
+            }
+        }
+        let text = "matmul = \"bf16\"\n";
+        assert_eq!(PpoConfig::from_toml_str(text).unwrap().matmul, Bf16);
     }
 
     fn field_of(e: RlError) -> &'static str {

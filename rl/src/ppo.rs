@@ -149,6 +149,7 @@ impl<P: ConditionedPolicy, V: ValueFunction> Trainer<P, V> {
     /// `seed` drives the env reset, action noise and minibatch shuffles.
     pub fn new(cfg: PpoConfig, policy: P, value: V, spec: EnvSpec, seed: u64) -> Result<Self> {
         cfg.validate_for(spec.num_envs)?;
+        cfg.check_machine()?;
         if policy.obs_dim() != spec.obs_dim
             || policy.cond_dim() != spec.cond_dim
             || policy.action_dim() != spec.action_dim
