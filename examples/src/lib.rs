@@ -8,6 +8,7 @@ pub mod campaign;
 pub mod cli;
 pub mod distill;
 pub mod eval;
+pub mod knob_walk;
 pub mod lock;
 pub mod plot;
 pub mod recipe;

@@ -112,6 +112,78 @@ pub struct ConditioningConfig {
     /// [`ConditioningConfig::twr_sample_range`]. Default `None`: the whole range.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub view_sample_range_deg: Option<[f64; 2]>,
+    /// Knob changes inside `Uniform` (training) episodes, so that a policy learns to recover
+    /// from a turn of the knob it did not plan for, as a person turns it in flight. Default
+    /// `None`: the knob holds for the whole episode, and no extra random number is drawn.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub changes: Option<KnobChanges>,
+}
+
+/// How the knob changes inside a training episode ([`ConditioningConfig::changes`]).
+///
+/// At every multiple of [`KnobChanges::every_s`] of episode time (a whole number of policy
+/// steps) the knob changes with probability [`KnobChanges::probability`]: each component `x`
+/// with a draw range `[lo, hi]` becomes `clamp(x + u (hi - lo) max_step, lo, hi)` with `u`
+/// uniform in `[-1, 1]` (a walk), or, with [`KnobChanges::redraw`], a fresh draw as at an
+/// episode start (edge bands included). Evaluation and flights (`Fixed` sampling, or a knob
+/// set by the caller each step) never change it.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct KnobChanges {
+    /// Seconds of episode time between chances of a change. Default 2.
+    pub every_s: f64,
+    /// Probability of a change at each chance, in `[0, 1]`. Default 0.5.
+    pub probability: f64,
+    /// Largest step of a walk as a fraction of the draw range's width, in `(0, 1]`.
+    /// Default 0.2 (0.58 of TWR on `[1.6, 4.5]`).
+    pub max_step: f64,
+    /// Draw a fresh value instead of walking. Default false.
+    pub redraw: bool,
+}
+
+impl Default for KnobChanges {
+    fn default() -> Self {
+        Self {
+            every_s: 2.0,
+            probability: 0.5,
+            max_step: 0.2,
+            redraw: false,
+        }
+    }
+}
+
+impl KnobChanges {
+    /// Errors unless the interval is positive and finite and the probability and step lie in
+    /// their ranges.
+    pub fn validate(&self) -> Result<()> {
+        check_finite("conditioning.changes.every_s", self.every_s)?;
+        if self.every_s <= 0.0 {
+            return Err(invalid(
+                "conditioning.changes.every_s",
+                format!("must be > 0, got {}", self.every_s),
+            ));
+        }
+        check_finite("conditioning.changes.probability", self.probability)?;
+        if !(0.0..=1.0).contains(&self.probability) {
+            return Err(invalid(
+                "conditioning.changes.probability",
+                format!("must be in [0, 1], got {}", self.probability),
+            ));
+        }
+        check_finite("conditioning.changes.max_step", self.max_step)?;
+        if !(self.max_step > 0.0 && self.max_step <= 1.0) {
+            return Err(invalid(
+                "conditioning.changes.max_step",
+                format!("must be in (0, 1], got {}", self.max_step),
+            ));
+        }
+        Ok(())
+    }
+
+    /// Policy steps between chances at `policy_rate_hz` (at least 1).
+    pub fn period_steps(&self, policy_rate_hz: f64) -> u32 {
+        (self.every_s * policy_rate_hz).round().max(1.0) as u32
+    }
 }
 
 impl Default for ConditioningConfig {
@@ -125,6 +197,7 @@ impl Default for ConditioningConfig {
             edge_width: 0.1,
             twr_sample_range: None,
             view_sample_range_deg: None,
+            changes: None,
         }
     }
 }
@@ -174,6 +247,9 @@ impl ConditioningConfig {
             self.view_sample_range_deg,
             self.view_range_deg,
         )?;
+        if let Some(c) = &self.changes {
+            c.validate()?;
+        }
         if let ConditioningSampling::Fixed {
             twr,
             view_offset_deg,
@@ -302,6 +378,35 @@ impl Conditioning {
         Self {
             twr: if has_twr { twr } else { max_twr },
             view_offset_deg: if has_view { view } else { 0.0 },
+        }
+    }
+}
+
+impl Conditioning {
+    /// The knob after one change of [`KnobChanges`] from `self`: a walk step per component,
+    /// clamped into the draw ranges, or a fresh `Uniform` draw. Always draws the same count
+    /// of random numbers for a given setting, whatever the kind.
+    pub fn changed<R: Rng>(
+        self,
+        cfg: &ConditioningConfig,
+        changes: &KnobChanges,
+        max_twr: f64,
+        rng: &mut R,
+    ) -> Self {
+        if changes.redraw {
+            return Self::sample(cfg, ConditioningSampling::Uniform, max_twr, rng);
+        }
+        let has_twr = matches!(cfg.kind, ConditioningKind::Twr | ConditioningKind::TwrView);
+        let has_view = matches!(cfg.kind, ConditioningKind::View | ConditioningKind::TwrView);
+        let walk = |rng: &mut R, x: f64, [lo, hi]: [f64; 2]| {
+            let u: f64 = rng.gen_range(-1.0..=1.0);
+            (x + u * (hi - lo) * changes.max_step).clamp(lo, hi)
+        };
+        let twr = walk(rng, self.twr, cfg.twr_draw_range());
+        let view = walk(rng, self.view_offset_deg, cfg.view_draw_range_deg());
+        Self {
+            twr: if has_twr { twr } else { self.twr },
+            view_offset_deg: if has_view { view } else { self.view_offset_deg },
         }
     }
 }
@@ -473,5 +578,115 @@ mod tests {
             let e = cfg.validate().unwrap_err().to_string();
             assert!(e.contains(field), "{e}");
         }
+    }
+    #[test]
+    fn a_walk_stays_in_the_draw_range_and_steps_at_most_max_step() {
+        let cfg = ConditioningConfig {
+            kind: ConditioningKind::TwrView,
+            twr_sample_range: Some([2.0, 4.0]),
+            ..Default::default()
+        };
+        let ch = KnobChanges {
+            max_step: 0.25,
+            ..Default::default()
+        };
+        let mut rng = ChaCha8Rng::seed_from_u64(3);
+        let mut c = Conditioning {
+            twr: 3.0,
+            view_offset_deg: 0.0,
+        };
+        let (mut moved_up, mut moved_down, mut at_edge) = (0, 0, 0);
+        for _ in 0..2000 {
+            let n = c.changed(&cfg, &ch, 5.0, &mut rng);
+            // TWR draw range [2, 4]: steps of at most 0.25 * 2 = 0.5; view [-45, 45]: 22.5 deg
+            assert!((2.0..=4.0).contains(&n.twr), "{}", n.twr);
+            assert!((n.twr - c.twr).abs() <= 0.5 + 1e-12);
+            assert!((-45.0..=45.0).contains(&n.view_offset_deg));
+            assert!((n.view_offset_deg - c.view_offset_deg).abs() <= 22.5 + 1e-12);
+            moved_up += (n.twr > c.twr) as usize;
+            moved_down += (n.twr < c.twr) as usize;
+            at_edge += (n.twr == 2.0 || n.twr == 4.0) as usize;
+            c = n;
+        }
+        // a symmetric walk: both ways often, and the clamp reached now and then
+        assert!(
+            moved_up > 700 && moved_down > 700,
+            "{moved_up} {moved_down}"
+        );
+        assert!(at_edge > 0);
+    }
+
+    #[test]
+    fn a_walk_leaves_the_components_the_kind_lacks() {
+        let cfg = ConditioningConfig::default(); // TWR only
+        let mut rng = ChaCha8Rng::seed_from_u64(1);
+        let c = Conditioning {
+            twr: 3.0,
+            view_offset_deg: 7.0,
+        };
+        let n = c.changed(&cfg, &KnobChanges::default(), 5.0, &mut rng);
+        assert_eq!(n.view_offset_deg, 7.0);
+        assert_ne!(n.twr, 3.0);
+    }
+
+    #[test]
+    fn a_redraw_is_a_fresh_uniform_draw() {
+        let cfg = ConditioningConfig {
+            edge_probability: 0.3,
+            ..Default::default()
+        };
+        let ch = KnobChanges {
+            redraw: true,
+            ..Default::default()
+        };
+        let c = Conditioning {
+            twr: 3.0,
+            view_offset_deg: 0.0,
+        };
+        let mut a = ChaCha8Rng::seed_from_u64(11);
+        let mut b = ChaCha8Rng::seed_from_u64(11);
+        for _ in 0..100 {
+            let n = c.changed(&cfg, &ch, 5.0, &mut a);
+            let m = Conditioning::sample(&cfg, ConditioningSampling::Uniform, 5.0, &mut b);
+            assert_eq!(n, m);
+        }
+    }
+
+    #[test]
+    fn knob_change_settings_are_validated() {
+        for bad in [
+            KnobChanges {
+                every_s: 0.0,
+                ..Default::default()
+            },
+            KnobChanges {
+                every_s: f64::NAN,
+                ..Default::default()
+            },
+            KnobChanges {
+                probability: 1.5,
+                ..Default::default()
+            },
+            KnobChanges {
+                max_step: 0.0,
+                ..Default::default()
+            },
+            KnobChanges {
+                max_step: 1.01,
+                ..Default::default()
+            },
+        ] {
+            let cfg = ConditioningConfig {
+                changes: Some(bad),
+                ..Default::default()
+            };
+            assert!(cfg.validate().is_err(), "{bad:?}");
+        }
+        assert_eq!(KnobChanges::default().period_steps(50.0), 100);
+        let short = KnobChanges {
+            every_s: 0.001,
+            ..Default::default()
+        };
+        assert_eq!(short.period_steps(50.0), 1);
     }
 }

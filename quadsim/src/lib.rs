@@ -142,7 +142,9 @@ pub mod track;
 pub mod vec_env;
 
 pub use adaptation::ThrustAdaptation;
-pub use conditioning::{Conditioning, ConditioningConfig, ConditioningKind, ConditioningSampling};
+pub use conditioning::{
+    Conditioning, ConditioningConfig, ConditioningKind, ConditioningSampling, KnobChanges,
+};
 pub use config::{
     EnvConfig, GateEncoding, ObsFrame, ObservationConfig, PerceptionAngle, ResetConfig,
     RewardConfig, ThrustLimitMode, Toggle, TrackSource,

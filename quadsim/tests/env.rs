@@ -1370,3 +1370,96 @@ mod body_radius_props {
         }
     }
 }
+
+#[test]
+fn the_knob_changes_inside_training_episodes_only_when_asked() {
+    let hover = |env: &RaceEnv| {
+        let _ = env;
+        [-0.3f32, 0.0, 0.0, 0.0]
+    };
+    let cfg = |changes: Option<KnobChanges>, sampling: ConditioningSampling| EnvConfig {
+        episode_time_limit: 20.0,
+        conditioning: ConditioningConfig {
+            changes,
+            sampling,
+            ..ConditioningConfig::default()
+        },
+        ..EnvConfig::default()
+    };
+    let every = KnobChanges {
+        every_s: 0.5,
+        probability: 1.0,
+        max_step: 0.5,
+        redraw: false,
+    };
+    // 0.5 s at 50 Hz: a change after steps 25, 50, ... and at no other step
+    let mut env = RaceEnv::new(cfg(Some(every), ConditioningSampling::Uniform)).unwrap();
+    env.reset_at_start();
+    let mut knob = env.conditioning().twr;
+    let mut changes = 0;
+    for k in 1..=60u32 {
+        let a = hover(&env);
+        let r = env.step(&a);
+        assert!(!r.terminated, "hovering crashed at step {k}");
+        let now = env.conditioning().twr;
+        if k % 25 == 0 {
+            assert_ne!(now, knob, "no change at step {k}");
+            assert!((now - knob).abs() <= 0.5 * 2.9 + 1e-12);
+            assert!((1.6..=4.5).contains(&now));
+            changes += 1;
+        } else {
+            assert_eq!(now, knob, "a change at step {k}");
+        }
+        knob = now;
+    }
+    assert_eq!(changes, 2);
+    // a fixed knob (references, evaluation) and no `changes` (the default) never move
+    for c in [
+        cfg(
+            Some(every),
+            ConditioningSampling::Fixed {
+                twr: 3.0,
+                view_offset_deg: 0.0,
+            },
+        ),
+        cfg(None, ConditioningSampling::Uniform),
+    ] {
+        let mut env = RaceEnv::new(c).unwrap();
+        env.reset_at_start();
+        let knob = env.conditioning().twr;
+        for _ in 0..60 {
+            let a = hover(&env);
+            env.step(&a);
+            assert_eq!(env.conditioning().twr, knob);
+        }
+    }
+}
+
+#[test]
+fn knob_changes_reach_the_vector_envs_conditioning_buffer() {
+    let cfg = EnvConfig {
+        conditioning: ConditioningConfig {
+            changes: Some(KnobChanges {
+                every_s: 0.02,
+                probability: 1.0,
+                max_step: 1.0,
+                redraw: true,
+            }),
+            ..ConditioningConfig::default()
+        },
+        ..EnvConfig::default()
+    };
+    let mut v = RaceVecEnv::new(cfg, 8).unwrap();
+    v.reset(4);
+    let before = v.conditioning().to_vec();
+    v.step(&[-0.3, 0.0, 0.0, 0.0].repeat(8)).unwrap();
+    let after = v.conditioning().to_vec();
+    // every env re-draws after every step (or starts a new episode): all eight differ
+    assert!(
+        before.iter().zip(&after).all(|(a, b)| a != b),
+        "{before:?} {after:?}"
+    );
+    for c in &after {
+        assert!((1.6..=4.5).contains(c));
+    }
+}

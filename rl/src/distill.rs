@@ -62,12 +62,21 @@ pub trait Teacher {
 /// One teacher per interval of one conditioning component: row `r` is answered by the first
 /// teacher whose interval `[lo, hi)` holds `cond[r][component]` (the last interval also holds
 /// its upper end), and a row outside every interval is an error.
+///
+/// With a blend width `w` ([`KnobSwitch::with_blend`]) the handover between neighbouring
+/// intervals is a ramp instead of a step: within `w / 2` of a boundary `b` between teachers
+/// `k` and `k + 1` the answer is `(1 - s) a_k + s a_{k+1}` with `s = (c - b + w / 2) / w`, so
+/// the labels are continuous in the knob and a student continuous in the knob can fit them
+/// there. Whether the teachers' blend flies is the caller's to check: fly the switch itself
+/// as a policy.
 pub struct KnobSwitch<T> {
     component: usize,
     cond_dim: usize,
     obs_dim: usize,
     action_dim: usize,
     parts: Vec<(f32, f32, T)>,
+    blend: f32,
+    scratch: Vec<f32>,
 }
 
 impl<T: Teacher> KnobSwitch<T> {
@@ -106,7 +115,58 @@ impl<T: Teacher> KnobSwitch<T> {
             obs_dim,
             action_dim,
             parts,
+            blend: 0.0,
+            scratch: vec![0.0; action_dim],
         })
+    }
+
+    /// Ramps the handover over `width` of the knob around every inner boundary (see the type's
+    /// docs); 0 is a step. Errors unless `width` is finite, at least 0, and no wider than the
+    /// narrowest interval (a ramp must not reach past a neighbour's own interval).
+    pub fn with_blend(mut self, width: f32) -> Result<Self> {
+        let narrowest = self
+            .parts
+            .iter()
+            .map(|(lo, hi, _)| hi - lo)
+            .fold(f32::INFINITY, f32::min);
+        if !(width.is_finite() && width >= 0.0 && (self.parts.len() == 1 || width <= narrowest)) {
+            return Err(RlError::config(
+                "knob_switch.blend",
+                format!(
+                    "is {width}: it must be finite, at least 0 and at most the narrowest \
+                     interval ({narrowest})"
+                ),
+            ));
+        }
+        self.blend = width;
+        Ok(self)
+    }
+
+    /// The blend width (0: a step at each boundary).
+    pub fn blend(&self) -> f32 {
+        self.blend
+    }
+
+    /// The teachers answering knob value `c` and the weight of the second: `(k, None)` for
+    /// teacher `k` alone, `(k, Some((k + 1, s)))` on a ramp.
+    fn weights_of(&self, c: f32) -> Option<(usize, Option<(usize, f32)>)> {
+        let k = self.part_of(c)?;
+        if self.blend > 0.0 {
+            let h = 0.5 * self.blend;
+            if k + 1 < self.parts.len() {
+                let b = self.parts[k].1;
+                if c > b - h {
+                    return Some((k, Some((k + 1, (c - b + h) / self.blend))));
+                }
+            }
+            if k > 0 {
+                let b = self.parts[k].0;
+                if c < b + h {
+                    return Some((k - 1, Some((k, (c - b + h) / self.blend))));
+                }
+            }
+        }
+        Some((k, None))
     }
 
     /// Which teacher answers the knob value `c`, if any.
@@ -134,17 +194,24 @@ impl<T: Teacher> Teacher for KnobSwitch<T> {
         }
         for r in 0..b {
             let knob = cond[r * c + self.component];
-            let k = self.part_of(knob).ok_or_else(|| {
+            let (k, ramp) = self.weights_of(knob).ok_or_else(|| {
                 RlError::ShapeMismatch(format!(
                     "knob switch: conditioning component {} = {knob} lies in no teacher's interval",
                     self.component
                 ))
             })?;
-            self.parts[k].2.act_batch(
-                &obs[r * o..(r + 1) * o],
-                &cond[r * c..(r + 1) * c],
-                &mut actions[r * a..(r + 1) * a],
-            )?;
+            let (orow, crow) = (&obs[r * o..(r + 1) * o], &cond[r * c..(r + 1) * c]);
+            let arow = &mut actions[r * a..(r + 1) * a];
+            self.parts[k].2.act_batch(orow, crow, arow)?;
+            if let Some((k2, s)) = ramp {
+                let mut other = std::mem::take(&mut self.scratch);
+                let res = self.parts[k2].2.act_batch(orow, crow, &mut other);
+                for (x, y) in arow.iter_mut().zip(&other) {
+                    *x = (1.0 - s) * *x + s * y;
+                }
+                self.scratch = other;
+                res?;
+            }
         }
         Ok(())
     }
@@ -612,6 +679,74 @@ mod tests {
         let err = s.act_batch(&[0.0], &[0.0, 3.5], &mut [0.0]).unwrap_err();
         assert!(err.to_string().contains("no teacher's interval"), "{err}");
         assert!(s.act_batch(&[0.0; 2], &[0.0, 1.5], &mut [0.0]).is_err());
+    }
+
+    #[test]
+    fn a_blended_switch_ramps_linearly_across_each_boundary() {
+        // teachers -1 on [1, 2), +1 on [2, 3), 5 on [3, 4]; ramps of width 0.4
+        let parts = vec![
+            (1.0, 2.0, Constant(-1.0)),
+            (2.0, 3.0, Constant(1.0)),
+            (3.0, 4.0, Constant(5.0)),
+        ];
+        let mut s = KnobSwitch::new(0, 1, 1, 1, parts)
+            .unwrap()
+            .with_blend(0.4)
+            .unwrap();
+        let at = |s: &mut KnobSwitch<Constant>, c: f32| {
+            let mut out = [0.0];
+            s.act_batch(&[0.0], &[c], &mut out).unwrap();
+            out[0]
+        };
+        for (c, want) in [
+            (1.0, -1.0),
+            (1.79, -1.0),
+            (1.8, -1.0),
+            (1.9, -0.5),
+            (2.0, 0.0),
+            (2.1, 0.5),
+            (2.2, 1.0),
+            (2.5, 1.0),
+            (2.9, 3.0),
+            (3.0, 3.0),
+            (3.1, 4.0),
+            (4.0, 5.0),
+        ] {
+            approx::assert_abs_diff_eq!(at(&mut s, c), want, epsilon = 1e-5);
+        }
+        // continuous: no jump over a fine sweep
+        let mut prev = at(&mut s, 1.0);
+        for i in 1..=3000 {
+            let v = at(&mut s, 1.0 + i as f32 * 0.001);
+            assert!(
+                (v - prev).abs() < 0.03,
+                "jump at {}",
+                1.0 + i as f32 * 0.001
+            );
+            prev = v;
+        }
+        // a ramp wider than the narrowest interval, or not finite, is refused
+        let two = || vec![(1.0, 2.0, Constant(0.0)), (2.0, 2.5, Constant(1.0))];
+        assert!(KnobSwitch::new(0, 1, 1, 1, two())
+            .unwrap()
+            .with_blend(0.6)
+            .is_err());
+        assert!(KnobSwitch::new(0, 1, 1, 1, two())
+            .unwrap()
+            .with_blend(-0.1)
+            .is_err());
+        assert!(KnobSwitch::new(0, 1, 1, 1, two())
+            .unwrap()
+            .with_blend(f32::NAN)
+            .is_err());
+        assert_eq!(
+            KnobSwitch::new(0, 1, 1, 1, two())
+                .unwrap()
+                .with_blend(0.5)
+                .unwrap()
+                .blend(),
+            0.5
+        );
     }
 
     #[test]

@@ -66,6 +66,16 @@ pub enum RlError {
     /// A tensor operation failed.
     #[error("candle: {0}")]
     Candle(#[from] candle_core::Error),
+    /// The caller's per-update hook of [`crate::Trainer::train_with`] failed (training stops
+    /// there; the checkpoint on disk is the last one written).
+    #[error("after update {update}: {source}")]
+    Hook {
+        /// The update after which the hook ran.
+        update: u64,
+        /// The hook's own error.
+        #[source]
+        source: Box<dyn std::error::Error + Send + Sync>,
+    },
 }
 
 impl From<policies::PolicyError> for RlError {

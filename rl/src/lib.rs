@@ -63,6 +63,7 @@ pub mod error;
 pub mod eval;
 pub(crate) mod flat;
 pub mod gae;
+pub mod kickstart;
 pub mod loss;
 pub mod metrics;
 pub mod normalize;
@@ -75,6 +76,7 @@ pub use distill::{distill, DistillConfig, DistillIteration, KnobSwitch, Teacher}
 pub use env::{collect_episode_infos, EnvError, EnvSpec, EpisodeInfo, VecEnv, VecEnvPart};
 pub use error::RlError;
 pub use eval::{evaluate, EvalStats};
+pub use kickstart::Kickstart;
 pub use metrics::UpdateMetrics;
 pub use normalize::RunningMeanStd;
 pub use optim::{AdamW, AdamWConfig};

@@ -50,6 +50,13 @@ pub struct UpdateMetrics {
     pub rollout_s: f64,
     /// Wall time of the optimization, seconds.
     pub update_s: f64,
+    /// Kickstarting: the imitation term's mean over the minibatches (`rl::kickstart`);
+    /// absent without a teacher.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub kickstart_loss: Option<f64>,
+    /// Kickstarting: the rollout's rows with an imitation weight above 0.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub kickstart_rows: Option<u64>,
 }
 
 /// Appends [`UpdateMetrics`] as JSON lines, flushing after every line.

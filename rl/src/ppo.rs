@@ -16,6 +16,7 @@ use crate::env::{EnvSpec, VecEnv};
 use crate::error::{Result, RlError};
 use crate::flat::{clip_global_norm, FlatBuffers, FlatNets};
 use crate::gae::compute_gae;
+use crate::kickstart::{add_imitation_grad, Kickstart};
 use crate::loss::{
     clipped_surrogate, gaussian_entropy, gaussian_log_prob, gaussian_log_prob_from_noise,
     ppo_output_grads, value_loss, LogStd, PpoCoefs, PpoOutputGrads, PpoTargets, PpoTerms,
@@ -80,6 +81,9 @@ struct Rollout {
     last_values: Vec<f32>,
     advantages: Vec<f32>,
     returns: Vec<f32>,
+    /// Kickstarting: the teacher's action per row and the row's imitation weight.
+    kick_labels: Vec<f32>,
+    kick_weights: Vec<f32>,
 }
 
 impl Rollout {
@@ -142,6 +146,8 @@ pub struct Trainer<P: ConditionedPolicy, V: ValueFunction> {
     pub(crate) run_config: Option<String>,
     buf: Rollout,
     flat: FlatBuffers,
+    /// Teachers of an imitation term ([`Trainer::set_kickstart`]); not in the checkpoint.
+    kickstart: Option<Kickstart>,
 }
 
 impl<P: ConditionedPolicy, V: ValueFunction> Trainer<P, V> {
@@ -213,6 +219,7 @@ impl<P: ConditionedPolicy, V: ValueFunction> Trainer<P, V> {
             adaptive_lr,
             buf: Rollout::default(),
             flat: FlatBuffers::default(),
+            kickstart: None,
         })
     }
 
@@ -335,6 +342,24 @@ impl<P: ConditionedPolicy, V: ValueFunction> Trainer<P, V> {
         total_steps: u64,
         opts: &TrainOptions,
     ) -> Result<TrainSummary> {
+        self.train_with(env, total_steps, opts, &mut |_, _| Ok(()))
+    }
+
+    /// [`Trainer::train`] with `after_update(trainer, metrics)` called after every update of
+    /// this call, once its checkpoint (when one is due) is on disk: the place for evaluation
+    /// during training (as Stable-Baselines3's `EvalCallback`), early stopping, or custom
+    /// logging. The hook sees the trainer with the observation normalizer already pushed into
+    /// both networks ([`Trainer::push_normalizer`], which the next update repeats anyway), so
+    /// `trainer.policy()` is the policy as it would be saved now. It must not change the
+    /// networks or the trainer's state if the run is to stay the run its config describes.
+    /// An error stops training with [`RlError::Hook`].
+    pub fn train_with<E: VecEnv>(
+        &mut self,
+        env: &mut E,
+        total_steps: u64,
+        opts: &TrainOptions,
+        after_update: &mut dyn FnMut(&mut Self, &UpdateMetrics) -> Result<()>,
+    ) -> Result<TrainSummary> {
         let t0 = Instant::now();
         self.prepare_env(env)?;
         let ckpt_path = opts
@@ -378,6 +403,8 @@ impl<P: ConditionedPolicy, V: ValueFunction> Trainer<P, V> {
                     self.save_checkpoint(p, env)?;
                 }
             }
+            self.push_normalizer()?;
+            after_update(self, &m)?;
             summary.last = Some(m);
         }
         bar.finish_and_clear();
@@ -388,6 +415,24 @@ impl<P: ConditionedPolicy, V: ValueFunction> Trainer<P, V> {
         self.push_normalizer()?;
         summary.wall_s = t0.elapsed().as_secs_f64();
         Ok(summary)
+    }
+
+    /// Adds an imitation term toward teachers to every later update ([`crate::kickstart`]), or
+    /// removes it (`None`). It is not part of the checkpoint: a resumed run that was
+    /// kickstarted sets it again before training on.
+    ///
+    /// # Errors
+    /// [`RlError::InvalidConfig`] unless the updates run on raw buffers
+    /// ([`Trainer::uses_flat_path`]): the term's gradient is added there.
+    pub fn set_kickstart(&mut self, kickstart: Option<Kickstart>) -> Result<()> {
+        if kickstart.is_some() && !self.uses_flat_path()? {
+            return Err(RlError::config(
+                "kickstart",
+                "needs the raw-buffer learner: both networks on the fused backend",
+            ));
+        }
+        self.kickstart = kickstart;
+        Ok(())
     }
 
     /// Whether updates run on raw buffers (see the crate docs): both networks give a flat view
@@ -420,6 +465,7 @@ impl<P: ConditionedPolicy, V: ValueFunction> Trainer<P, V> {
         let mut nets = self.flat_nets()?;
         let t_roll = Instant::now();
         let episodes = self.rollout(env, nets.as_ref())?;
+        let kick_rows = self.label_rollout()?;
         let rollout_s = t_roll.elapsed().as_secs_f64();
         let t_upd = Instant::now();
         let mut m = match nets.as_mut() {
@@ -427,6 +473,7 @@ impl<P: ConditionedPolicy, V: ValueFunction> Trainer<P, V> {
             None => self.optimize(lr)?,
         };
         m.update_s = t_upd.elapsed().as_secs_f64();
+        m.kickstart_rows = kick_rows;
         self.updates += 1;
         m.update = self.updates;
         m.global_step = self.global_step;
@@ -441,6 +488,34 @@ impl<P: ConditionedPolicy, V: ValueFunction> Trainer<P, V> {
             m.ep_length_mean = Some(self.recent.iter().map(|e| e.1 as f64).sum::<f64>() / n);
         }
         Ok(m)
+    }
+
+    /// Kickstarting: the teacher's labels and the weights of this rollout's rows. Returns the
+    /// number of weighted rows (`None` without a teacher).
+    fn label_rollout(&mut self) -> Result<Option<u64>> {
+        let Some(k) = self.kickstart.as_mut() else {
+            return Ok(None);
+        };
+        let EnvSpec {
+            obs_dim,
+            cond_dim,
+            action_dim,
+            ..
+        } = self.spec;
+        let buf = &mut self.buf;
+        let rows = buf.rewards.len();
+        buf.kick_labels.resize(rows * action_dim, 0.0);
+        buf.kick_weights.resize(rows, 0.0);
+        k.label(
+            &buf.obs[..rows * obs_dim],
+            &buf.cond[..rows * cond_dim],
+            (obs_dim, cond_dim, action_dim),
+            &mut buf.kick_labels,
+            &mut buf.kick_weights,
+        )?;
+        Ok(Some(
+            buf.kick_weights.iter().filter(|w| **w > 0.0).count() as u64
+        ))
     }
 
     fn tensor2(data: &[f32], rows: usize, cols: usize) -> Result<Tensor> {
@@ -956,6 +1031,7 @@ impl<P: ConditionedPolicy, V: ValueFunction> Trainer<P, V> {
             ent_coef: self.cfg.ent_coef,
         };
         let adam = *self.opt.config();
+        let mut kick = KickSums::default();
         'epochs: for _epoch in 0..self.cfg.n_epochs {
             idx.shuffle(&mut self.rng);
             for chunk in idx.chunks_exact(mb) {
@@ -991,6 +1067,24 @@ impl<P: ConditionedPolicy, V: ValueFunction> Trainer<P, V> {
                         break 'epochs;
                     }
                 }
+                if let Some(k) = &self.kickstart {
+                    kick.labels.clear();
+                    kick.weights.clear();
+                    for &i in chunk {
+                        kick.labels
+                            .extend_from_slice(&buf.kick_labels[i * ad..(i + 1) * ad]);
+                        kick.weights.push(buf.kick_weights[i]);
+                    }
+                    kick.loss += add_imitation_grad(
+                        mean,
+                        &kick.labels,
+                        &kick.weights,
+                        k.coef,
+                        k.action_bounds,
+                        &mut fb.d_mean,
+                    );
+                    kick.minibatches += 1;
+                }
                 lr = self.adapt_lr(lr, terms.approx_kl);
                 nets.policy
                     .backward(&fb.mb_p, &fb.d_mean, &mut fb.ws_p, &mut fb.grad_p);
@@ -1024,6 +1118,9 @@ impl<P: ConditionedPolicy, V: ValueFunction> Trainer<P, V> {
             m.epochs += 1;
         }
         sums.write_means(&mut m);
+        if self.kickstart.is_some() && kick.minibatches > 0 {
+            m.kickstart_loss = Some(kick.loss / kick.minibatches as f64);
+        }
         // Back into the variables and the optimizer's per-variable moments.
         for (i, (net, seg)) in nets.slots.iter().enumerate() {
             let var = &self.opt.vars()[i];
@@ -1299,6 +1396,15 @@ impl MinibatchTargets {
             returns: &self.returns,
         }
     }
+}
+
+/// The imitation term's minibatch buffers and sums over one update (kickstarting).
+#[derive(Default)]
+struct KickSums {
+    labels: Vec<f32>,
+    weights: Vec<f32>,
+    loss: f64,
+    minibatches: usize,
 }
 
 /// Sums of the per-minibatch loss terms of one update, averaged into its metrics.

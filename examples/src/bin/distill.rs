@@ -105,6 +105,16 @@ struct Args {
     /// Seed of the env, the teacher draws, the noise and the shuffles.
     #[arg(long, default_value_t = 0)]
     seed: u64,
+    /// Ramp the handover between neighbouring teachers over this width of TWR around each
+    /// boundary (`rl::KnobSwitch::with_blend`): the labels there blend both teachers' actions
+    /// linearly, so they are continuous in the knob. Default 0: a step at each boundary.
+    #[arg(long, default_value_t = 0.0)]
+    blend_width: f32,
+    /// Fly the teachers, joined as the student would be taught, as one policy at these TWR
+    /// values (comma-separated) from the standing start, print lap time and crash per value,
+    /// and exit without distilling: a check that the labels fly before a student learns them.
+    #[arg(long)]
+    probe: Option<String>,
 }
 
 /// What `distill.toml` records.
@@ -189,15 +199,20 @@ fn main() -> Result<()> {
     cfg.validate()?;
     use policies::ConditionedPolicy;
     let (obs_dim, action_dim) = (student.policy.obs_dim(), student.policy.action_dim());
-    let mut teacher = load_teachers(
+    let teacher = load_teachers(
         &a.teacher,
         &env_cfg,
         env_cfg.conditioning.twr_draw_range(),
         obs_dim,
         action_dim,
     )?;
+    let mut teacher = teacher.with_blend(a.blend_width)?;
     if !student.sees_conditioning() {
         bail!("the student is a fixed policy: it reads no knob, so there is nothing to switch");
+    }
+    if let Some(values) = &a.probe {
+        let values = examples::cli::parse_list(values).map_err(anyhow::Error::msg)?;
+        return probe(&mut teacher, &student.env, &values);
     }
     let draw = env_cfg.conditioning.twr_draw_range();
     let mut env = RlRaceEnv::new(RaceVecEnv::new(env_cfg, a.envs)?);
@@ -282,5 +297,37 @@ fn main() -> Result<()> {
         policy_path.display(),
         a.out.display()
     );
+    Ok(())
+}
+
+/// Flies the joined teachers as one deterministic policy (actions clipped to `[-1, 1]`, as the
+/// env clips them) at each TWR of `values` and prints what each flight did.
+fn probe(teacher: &mut dyn rl::Teacher, env: &quadsim::EnvConfig, values: &[f64]) -> Result<()> {
+    use examples::eval::{eval_point, FlightSettings};
+    let settings = FlightSettings::default();
+    println!("     twr    laps   lap [s]  crash");
+    let mut failed = 0;
+    for &v in values {
+        let mut actor = |o: &[f32], c: &[f32], out: &mut [f32]| {
+            if teacher.act_batch(o, c, out).is_err() {
+                out.fill(f32::NAN);
+            }
+            for x in out.iter_mut() {
+                *x = x.clamp(-1.0, 1.0);
+            }
+        };
+        let f = eval_point(env, &[v as f32], &mut actor, &settings)?;
+        failed += (f.crashed || f.timed_out) as usize;
+        println!(
+            "{:>8.3} {:>7} {:>9.3}  {}",
+            v,
+            f.lap_times.len(),
+            f.mean_lap_time,
+            f.crash
+                .as_deref()
+                .unwrap_or(if f.timed_out { "timeout" } else { "-" })
+        );
+    }
+    println!("{failed} of {} values failed", values.len());
     Ok(())
 }

@@ -67,6 +67,88 @@ struct Args {
     /// Output folder for eval.csv and the plots.
     #[arg(long, default_value = "runs/eval")]
     out: PathBuf,
+    /// Instead of the grid: fly this many seeded random knob walks per policy
+    /// (`examples::knob_walk`: from a standing start, the TWR stepping every --walk-every s by
+    /// up to --walk-step inside the trained range, for --walk-time s), print each crash and
+    /// the count, and write walks.csv.
+    #[arg(long)]
+    knob_walks: Option<u64>,
+    /// Largest TWR step of a knob walk.
+    #[arg(long, default_value_t = 0.6)]
+    walk_step: f64,
+    /// Seconds between a knob walk's steps.
+    #[arg(long, default_value_t = 2.0)]
+    walk_every: f64,
+    /// Flight time of a knob walk, s.
+    #[arg(long, default_value_t = 40.0)]
+    walk_time: f64,
+    /// Seed of the first knob walk (walk k has seed walk_seed + k).
+    #[arg(long, default_value_t = 0)]
+    walk_seed: u64,
+    /// Viewing offset (deg) a two-knob policy holds during a knob walk.
+    #[arg(long, default_value_t = 0.0)]
+    walk_view: f64,
+}
+
+/// `--knob-walks N`: flies the walks for every policy, prints the crashes and writes walks.csv.
+fn knob_walks(a: &Args, loaded: &[LoadedPolicy], n: u64) -> Result<()> {
+    use examples::knob_walk::{fly_walk, KnobWalk};
+    let walk = KnobWalk {
+        every_s: a.walk_every,
+        max_step: a.walk_step,
+        duration_s: a.walk_time,
+        view_deg: a.walk_view,
+    };
+    let path = a.out.join("walks.csv");
+    let mut csv =
+        std::fs::File::create(&path).with_context(|| format!("creating {}", path.display()))?;
+    writeln!(
+        csv,
+        "policy,seed,crashed,crash,flight_time_s,laps,twr_at_end,twr_before_last_step,since_last_step_s"
+    )?;
+    for lp in loaded {
+        let seeds: Vec<u64> = (0..n).map(|k| a.walk_seed + k).collect();
+        let outcomes = seeds
+            .par_iter()
+            .map(|&s| fly_walk(&lp.env, &mut lp.actor(), s, &walk))
+            .collect::<Result<Vec<_>, _>>()
+            .with_context(|| format!("flying the knob walks of {}", lp.label))?;
+        let mut crashed = 0;
+        for o in &outcomes {
+            writeln!(
+                csv,
+                "{},{},{},{},{:.3},{},{:.4},{:.4},{:.3}",
+                lp.label,
+                o.seed,
+                o.crashed,
+                o.crash.as_deref().unwrap_or(""),
+                o.flight_time_s,
+                o.laps,
+                o.twr_at_end,
+                o.twr_before_last_step,
+                o.since_last_step_s
+            )?;
+            if o.crashed {
+                crashed += 1;
+                println!(
+                    "{:<24} walk {:>4}: crashed ({}) at {:.2} s, {:.2} s after TWR {:.3} -> {:.3}",
+                    lp.label,
+                    o.seed,
+                    o.crash.as_deref().unwrap_or("?"),
+                    o.flight_time_s,
+                    o.since_last_step_s,
+                    o.twr_before_last_step,
+                    o.twr_at_end
+                );
+            }
+        }
+        println!(
+            "{:<24} crashed in {crashed} of {n} knob walks (steps up to +-{} every {} s over {} s)",
+            lp.label, a.walk_step, a.walk_every, a.walk_time
+        );
+    }
+    println!("wrote {}", path.display());
+    Ok(())
 }
 
 /// The conditioning grid one policy is flown on, from `--values`, `--views` and the point counts.
@@ -122,6 +204,12 @@ fn main() -> Result<()> {
         loaded.push(lp);
     }
     std::fs::create_dir_all(&a.out).with_context(|| format!("creating {}", a.out.display()))?;
+    if let Some(n) = a.knob_walks {
+        if n == 0 || n > 100_000 {
+            bail!("--knob-walks must be in [1, 100000]");
+        }
+        return knob_walks(&a, &loaded, n);
+    }
     let csv_path = a.out.join("eval.csv");
     let mut csv = std::fs::File::create(&csv_path)
         .with_context(|| format!("creating {}", csv_path.display()))?;

@@ -212,6 +212,20 @@ fn main() -> Result<()> {
         );
     }
     eprintln!("wall-clock of this call: {:.1} s", r.summary.wall_s);
+    if let Some(s) = r.eval_wall_s {
+        eprintln!("of which evaluation during training: {s:.1} s");
+    }
+    if let Some(b) = &r.best {
+        eprintln!(
+            "best evaluation so far: update {} ({} steps), {} of {} points failed, geometric-mean lap {}",
+            b.update,
+            b.global_step,
+            b.failed,
+            b.points,
+            b.geo_mean_lap_s
+                .map_or("-".to_string(), |t| format!("{t:.3} s"))
+        );
+    }
     match r.policy_path {
         Some(p) => println!("policy written to {}", p.display()),
         None => println!(

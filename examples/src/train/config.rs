@@ -12,6 +12,8 @@ use quadsim::{ConditioningKind, ConditioningSampling, EnvConfig, TrackSource};
 use rl::PpoConfig;
 use serde::{Deserialize, Serialize};
 
+use super::kickstart::KickstartConfig;
+use super::select::EvalDuringTraining;
 use super::{io_err, TrainError};
 use std::path::Path;
 
@@ -75,6 +77,14 @@ pub struct TrainConfig {
     /// (a fresh value network).
     #[serde(skip_serializing_if = "Option::is_none")]
     pub init_value: Option<PathBuf>,
+    /// Evaluation during training and the choice of the policy the run writes
+    /// ([`super::select`]): `[eval]` in TOML. Default none: the run writes its last policy.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub eval: Option<EvalDuringTraining>,
+    /// An imitation term toward trained teachers on parts of the TWR range, added to PPO's
+    /// loss ([`super::kickstart`]): `[kickstart]` in TOML. Default none.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub kickstart: Option<KickstartConfig>,
     /// The racing task.
     pub env: EnvConfig,
     /// The learner. Default [`crate::recipe::racing_ppo`]; fields a `[ppo]` table leaves out
@@ -104,6 +114,8 @@ impl Default for TrainConfig {
             value_backend: ForwardBackend::Fused,
             init_policy: None,
             init_value: None,
+            eval: None,
+            kickstart: None,
             env: default_training_env(),
             ppo: crate::recipe::racing_ppo(),
         }
@@ -151,11 +163,12 @@ pub const MAX_NUM_ENVS: usize = 100_000;
 /// The fields of a [`TrainConfig`] that a resumed run may change: how long it runs, how often it
 /// checkpoints and which (equivalent) forward path computes the networks. Everything else
 /// defines the run, and a resume that changes it is refused.
-pub const RESUMABLE_FIELDS: [&str; 4] = [
+pub const RESUMABLE_FIELDS: [&str; 5] = [
     "total_steps",
     "checkpoint_every",
     "policy_backend",
     "value_backend",
+    "eval",
 ];
 
 impl TrainConfig {
@@ -252,6 +265,19 @@ impl TrainConfig {
             )));
         }
         self.policy_config(1)?.validate()?;
+        if let Some(e) = &self.eval {
+            e.validate()?;
+        }
+        if let Some(k) = &self.kickstart {
+            k.validate()?;
+            if self.env.conditioning.kind.dim() == 0 || !self.policy_sees_conditioning() {
+                return Err(TrainError::Config(
+                    "kickstart needs a policy that reads a knob: its teachers answer intervals of \
+                     the TWR"
+                        .into(),
+                ));
+            }
+        }
         Ok(())
     }
 
@@ -283,6 +309,15 @@ impl TrainConfig {
         if let Some(p) = &self.init_value {
             if p.is_relative() {
                 self.init_value = Some(std::path::absolute(p).map_err(|e| io_err(p, e))?);
+            }
+        }
+        if let Some(k) = &mut self.kickstart {
+            for t in &mut k.teacher {
+                if let Some(p) = &t.path {
+                    if p.is_relative() {
+                        t.path = Some(std::path::absolute(p).map_err(|e| io_err(p, e))?);
+                    }
+                }
             }
         }
         Ok(self)

@@ -8,7 +8,8 @@
 //! | `env.toml` | the environment config, read by `eval` / `fly` to rebuild the observation |
 //! | `metrics.jsonl` | one line of `rl::UpdateMetrics` per PPO update |
 //! | `checkpoint.safetensors` | full learner state, written atomically every `checkpoint_every` updates |
-//! | `policy.safetensors` | the trained policy (weights, normalizer, config), written at the end |
+//! | `policy.safetensors` | the trained policy (weights, normalizer, config), written at the end: the last update's, or with `[eval]` the best one evaluated ([`select`]) |
+//! | `policy-last.safetensors`, `policy-best.safetensors`, `evals.jsonl` | with `[eval]` only: see [`select`] |
 //! | `.lock` | the pid of the trainer working in the folder; held locked while it runs ([`crate::lock`]) |
 //!
 //! Every file is written atomically ([`policies::write_atomic`]); the temporaries a killed
@@ -19,12 +20,14 @@
 //!
 //! One job per file: `config.rs` (the config, its TOML and validation), `run_folder.rs` (what a
 //! run folder may hold, its files beside the checkpoint, resume checks), `run.rs` (the training
-//! call), `export.rs` (a policy out of a checkpoint); this file holds the error type.
+//! call), `select.rs` (evaluation during training), `export.rs` (a policy out of a checkpoint); this file holds the error type.
 
 mod config;
 mod export;
+pub mod kickstart;
 mod run;
 mod run_folder;
+pub mod select;
 
 pub use config::{
     config_diff, default_training_env, TrainConfig, INIT_POLICY_OBS_COUNT, MAX_NUM_ENVS,

@@ -10,6 +10,7 @@ use rl::{TrainOptions, TrainSummary, Trainer, VecEnv, CHECKPOINT_FILE};
 
 use super::config::{TrainConfig, INIT_POLICY_OBS_COUNT};
 use super::run_folder::{check_folder, check_resumed, remove_stale_files, write_run_files};
+use super::select::{EvalRecord, Selector};
 use super::{io_err, TrainError};
 use crate::adapter::RlRaceEnv;
 use crate::lock::RunLock;
@@ -46,6 +47,10 @@ pub struct RunResult {
     pub policy_path: Option<PathBuf>,
     /// Environment steps done so far in the run.
     pub global_step: u64,
+    /// Seconds this call spent evaluating during training (`None` without `[eval]`).
+    pub eval_wall_s: Option<f64>,
+    /// The best evaluation so far (`None` without `[eval]` or before the first).
+    pub best: Option<EvalRecord>,
 }
 
 /// Trains `cfg` into the folder `out` (see the module docs for the files).
@@ -67,6 +72,16 @@ pub fn run_training(
     let ckpt = out.join(CHECKPOINT_FILE);
     let text = cfg.to_toml()?;
     check_folder(cfg, out, opts)?;
+    // stage 1 of a kickstarted run: its teachers (trained here, resumed, or found finished)
+    let teacher_paths =
+        super::kickstart::prepare_teachers(cfg, out, opts.overwrite && !opts.resume)?;
+    // a kickstarted run resumed before its own first checkpoint (killed while its teachers
+    // trained) starts its PPO stage afresh
+    let opts = &RunOptions {
+        resume: opts.resume && ckpt.exists(),
+        overwrite: opts.overwrite || (opts.resume && !ckpt.exists()),
+        ..opts.clone()
+    };
 
     let mut env = make_env(cfg)?;
     let spec = env.spec();
@@ -117,6 +132,11 @@ pub fn run_training(
         t
     };
 
+    if let Some(k) = &cfg.kickstart {
+        let action_dim = spec.action_dim;
+        let built = k.build(&cfg.env, spec.obs_dim, action_dim, &teacher_paths)?;
+        trainer.set_kickstart(Some(built))?;
+    }
     let metrics_path = write_run_files(cfg, out, &text, opts.resume, trainer.updates())?;
     let topts = TrainOptions {
         checkpoint_dir: Some(out.to_path_buf()),
@@ -127,13 +147,47 @@ pub fn run_training(
         max_updates: opts.max_updates,
     };
     trainer.set_run_config(text);
-    let summary = trainer.train(&mut env, cfg.total_steps, &topts)?;
+    let mut selector = match &cfg.eval {
+        Some(e) => Some(Selector::new(
+            cfg,
+            e,
+            out,
+            opts.resume.then_some(trainer.updates()),
+        )?),
+        None => None,
+    };
+    let mut hook_error: Option<TrainError> = None;
+    let trained = trainer.train_with(&mut env, cfg.total_steps, &topts, &mut |tr, m| {
+        let Some(sel) = selector.as_mut() else {
+            return Ok(());
+        };
+        match sel.after_update(tr.policy(), m.update, m.global_step) {
+            Ok(_) => Ok(()),
+            Err(e) => {
+                let msg = e.to_string();
+                hook_error = Some(e);
+                Err(rl::RlError::Hook {
+                    update: m.update,
+                    source: msg.into(),
+                })
+            }
+        }
+    });
+    let summary = match (trained, hook_error) {
+        (Err(_), Some(e)) => return Err(e),
+        (r, _) => r?,
+    };
     let global_step = trainer.global_step();
     let (policy, _) = trainer.into_parts();
     let policy_path = if global_step >= cfg.total_steps {
-        let p = out.join("policy.safetensors");
-        policy.save(&p)?;
-        Some(p)
+        Some(match &selector {
+            Some(sel) => sel.finish(&policy)?,
+            None => {
+                let p = out.join("policy.safetensors");
+                policy.save(&p)?;
+                p
+            }
+        })
     } else {
         None
     };
@@ -141,6 +195,8 @@ pub fn run_training(
         summary,
         policy_path,
         global_step,
+        eval_wall_s: selector.as_ref().map(|s| s.wall_s),
+        best: selector.as_ref().and_then(|s| s.best().cloned()),
     })
 }
 

@@ -34,7 +34,8 @@ pub(super) fn check_folder(
                 RESUMABLE_FIELDS.join(", ")
             )));
         }
-        if !ckpt.exists() {
+        // a kickstarted run killed while its teachers trained has their checkpoints only
+        if !ckpt.exists() && !out.join("teachers").is_dir() {
             return Err(TrainError::Config(format!(
                 "--resume: {} has no checkpoint yet (the run stopped before its first); start it \
                  again with --overwrite",

@@ -42,7 +42,7 @@ use crate::track::{GateGeom, Track};
 use action::Command;
 use nalgebra::{Vector3, Vector4};
 use observation::NoiseDraw;
-use rand::SeedableRng;
+use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use reset::StateRing;
 use std::collections::VecDeque;
@@ -322,6 +322,9 @@ impl RaceEnv {
         let reward = self.finish_reward(&sh, &tally, m.c_req, m.c_twr, terminated);
         self.steps += 1;
         let truncated = !terminated && self.time >= cfg.episode_time_limit - 0.5 * sh.dt;
+        if !(terminated || truncated) {
+            self.maybe_change_knob(&sh);
+        }
         self.prev_action = m.a;
         self.c_applied = m.c_app;
         self.c_requested = m.c_req;
@@ -335,6 +338,24 @@ impl RaceEnv {
             gates_passed: tally.passed,
             lap_completed: tally.lap,
             crash: tally.crash,
+        }
+    }
+
+    /// A knob change of [`crate::conditioning::KnobChanges`] when one is due after this
+    /// step: `Uniform` sampling only (training), from this env's random stream.
+    fn maybe_change_knob(&mut self, sh: &EnvShared) {
+        let cfg = &sh.cfg.conditioning;
+        let (Some(ch), ConditioningSampling::Uniform) = (&cfg.changes, self.sampling) else {
+            return;
+        };
+        if !self
+            .steps
+            .is_multiple_of(ch.period_steps(sh.cfg.policy_rate_hz))
+        {
+            return;
+        }
+        if self.rng.gen::<f64>() < ch.probability {
+            self.cond = self.cond.changed(cfg, ch, sh.max_twr, &mut self.rng);
         }
     }
 

@@ -1,0 +1,386 @@
+//! Kickstarting in a training run (`[kickstart]` in a train config): trained policies as the
+//! teachers of an imitation term on parts of the TWR range, added to PPO's loss
+//! ([`rl::kickstart`]).
+//!
+//! ```toml
+//! [kickstart]
+//! coef = 10.0    # c of the imitation term
+//! fade = 0.05    # the weight falls linearly from 1 to 0 over this much TWR beyond an interval
+//! [[kickstart.teacher]]
+//! path = "results/distill/teacher-slow-exp26-s1"   # a run folder or policy file
+//! twr = [1.6, 1.7]                                  # the TWR interval it teaches
+//! ```
+//!
+//! A row of the rollout whose TWR lies inside a teacher's interval has weight 1, one within
+//! `fade` of an interval's end `1 - d / fade` at distance `d`, and every other row 0: PPO alone
+//! there. The teachers are read on the deployment forward ([`crate::distill::DeployTeacher`])
+//! and must read the run's observations and mean its actions ([`crate::distill::check_compatible`]).
+
+use std::path::{Path, PathBuf};
+
+use policies::ConditionedPolicy;
+use serde::{Deserialize, Serialize};
+
+use super::{TrainConfig, TrainError};
+use crate::distill::{check_compatible, DeployTeacher};
+use crate::run::LoadedPolicy;
+
+/// `[kickstart]`: the imitation term's teachers and weights.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct KickstartConfig {
+    /// Coefficient `c` of the imitation term (`rl::kickstart`), >= 0.
+    pub coef: f64,
+    /// TWR over which a teacher's weight falls from 1 to 0 beyond its interval. Default 0.05.
+    #[serde(default = "default_fade")]
+    pub fade: f64,
+    /// The teachers, each with its interval.
+    pub teacher: Vec<KickstartTeacher>,
+}
+
+fn default_fade() -> f64 {
+    0.05
+}
+
+/// One teacher of [`KickstartConfig`]: a trained policy (`path`) or specialists this run
+/// trains first (`train`).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct KickstartTeacher {
+    /// A run folder (its `policy.safetensors` and `env.toml`) or a policy file with `env.toml`
+    /// beside it. A relative path is relative to the working directory.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub path: Option<PathBuf>,
+    /// Train the teacher first, as a stage of this run ([`TeacherTraining`]).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub train: Option<TeacherTraining>,
+    /// The TWR interval `[lo, hi]` it teaches.
+    pub twr: [f64; 2],
+}
+
+/// A teacher trained as the first stage of a kickstarted run: the run's own config (network,
+/// PPO, env, evaluation) with every episode at one TWR (`conditioning.twr_sample_range = [at,
+/// at]`, the knob's encoding still on the whole range), no knob changes and no kickstart.
+/// `candidates` of them train side by side, each on an equal share of the threads, candidate
+/// `k` with seed `run seed + 1000 (k + 1)`, into `<run>/teachers/teacher-<i>-c<k>/`; the one
+/// whose evaluation during training ([`super::select`]) is best at `at` teaches.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct TeacherTraining {
+    /// The TWR the specialists train at.
+    pub at: f64,
+    /// Specialists trained, the best kept. Default 1.
+    #[serde(default = "one")]
+    pub candidates: usize,
+    /// Environment steps of each. Default: the run's `total_steps`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub total_steps: Option<u64>,
+}
+
+fn one() -> usize {
+    1
+}
+
+impl KickstartConfig {
+    /// Errors unless the coefficient and fade are finite and at least 0, and the intervals,
+    /// widened by the fade, are ordered and do not overlap.
+    pub fn validate(&self) -> Result<(), TrainError> {
+        let bad = |m: String| Err(TrainError::Config(format!("kickstart.{m}")));
+        if !(self.coef.is_finite() && self.coef >= 0.0) {
+            return bad(format!("coef must be finite and >= 0, got {}", self.coef));
+        }
+        if !(self.fade.is_finite() && self.fade >= 0.0) {
+            return bad(format!("fade must be finite and >= 0, got {}", self.fade));
+        }
+        if self.teacher.is_empty() {
+            return bad("teacher: give one [[kickstart.teacher]] at least".into());
+        }
+        for t in &self.teacher {
+            match (&t.path, &t.train) {
+                (Some(_), None) => {}
+                (None, Some(tr)) => {
+                    if !tr.at.is_finite() || !(1..=16).contains(&tr.candidates) {
+                        return bad(format!(
+                            "teacher.train: `at` must be finite and `candidates` in [1, 16], got \
+                             {} and {}",
+                            tr.at, tr.candidates
+                        ));
+                    }
+                    if tr.total_steps == Some(0) {
+                        return bad("teacher.train.total_steps must be >= 1".into());
+                    }
+                }
+                _ => {
+                    return bad(format!(
+                        "teacher for TWR {:?}: give exactly one of `path` (a trained policy) and \
+                         `train` (train it first)",
+                        t.twr
+                    ))
+                }
+            }
+        }
+        let mut iv: Vec<[f64; 2]> = self.teacher.iter().map(|t| t.twr).collect();
+        for [lo, hi] in &iv {
+            if !(lo.is_finite() && hi.is_finite() && lo <= hi) {
+                return bad(format!(
+                    "teacher.twr must be finite with lo <= hi, got [{lo}, {hi}]"
+                ));
+            }
+        }
+        iv.sort_by(|a, b| a[0].total_cmp(&b[0]));
+        for w in iv.windows(2) {
+            if w[0][1] + self.fade >= w[1][0] - self.fade {
+                return bad(format!(
+                    "teacher: the intervals [{}, {}] and [{}, {}] overlap once widened by the fade {}",
+                    w[0][0], w[0][1], w[1][0], w[1][1], self.fade
+                ));
+            }
+        }
+        Ok(())
+    }
+
+    /// The imitation weight of a TWR value (see the module docs).
+    pub fn weight(&self, twr: f64) -> f64 {
+        self.teacher
+            .iter()
+            .map(|t| {
+                let d = (t.twr[0] - twr).max(twr - t.twr[1]).max(0.0);
+                if d == 0.0 {
+                    1.0
+                } else if self.fade > 0.0 {
+                    (1.0 - d / self.fade).max(0.0)
+                } else {
+                    0.0
+                }
+            })
+            .fold(0.0, f64::max)
+    }
+
+    /// Loads the teachers (teacher `i` from `paths[i]`: its `path`, or the chosen trained
+    /// specialist) and builds the learner's [`rl::Kickstart`] for a run in `env` (observations
+    /// `obs_dim` long, actions `action_dim`).
+    pub fn build(
+        &self,
+        env: &quadsim::EnvConfig,
+        obs_dim: usize,
+        action_dim: usize,
+        paths: &[PathBuf],
+    ) -> Result<rl::Kickstart, TrainError> {
+        self.validate()?;
+        let cond_dim = env.conditioning.kind.dim();
+        if cond_dim == 0 {
+            return Err(TrainError::Config(
+                "kickstart: the run has no knob to give its teachers intervals of".into(),
+            ));
+        }
+        let mut parts = Vec::new();
+        if paths.len() != self.teacher.len() {
+            return Err(TrainError::Config(format!(
+                "kickstart: {} teacher paths for {} teachers",
+                paths.len(),
+                self.teacher.len()
+            )));
+        }
+        for (t, path) in self.teacher.iter().zip(paths) {
+            let lp = LoadedPolicy::load(path)?;
+            check_compatible(env, &lp.env, path).map_err(TrainError::Mismatch)?;
+            if lp.policy.obs_dim() != obs_dim || lp.policy.action_dim() != action_dim {
+                return Err(TrainError::Mismatch(format!(
+                    "kickstart teacher {}: {} observations and {} actions, the run {obs_dim} and \
+                     {action_dim}",
+                    path.display(),
+                    lp.policy.obs_dim(),
+                    lp.policy.action_dim()
+                )));
+            }
+            let (lo, hi) = (t.twr[0] - self.fade, t.twr[1] + self.fade);
+            // a zero-width interval still holds its point
+            let hi = if hi > lo {
+                hi
+            } else {
+                lo + f64::EPSILON.max(lo.abs() * 1e-6)
+            };
+            parts.push((
+                lo as f32,
+                hi as f32,
+                DeployTeacher::new(&lp.policy, cond_dim)?,
+            ));
+        }
+        parts.sort_by(|a, b| a.0.total_cmp(&b.0));
+        let switch = rl::KnobSwitch::new(0, cond_dim, obs_dim, action_dim, parts)?;
+        let me = self.clone();
+        let weight = move |c: &[f32]| me.weight(c[0] as f64) as f32;
+        Ok(rl::Kickstart::new(
+            Box::new(switch),
+            Box::new(weight),
+            self.coef as f32,
+            Some([-1.0, 1.0]),
+        )?)
+    }
+}
+
+/// The config of candidate `k` of a trained teacher of run `main` (see [`TeacherTraining`]).
+pub fn teacher_config(main: &TrainConfig, t: &TeacherTraining, k: usize) -> TrainConfig {
+    let mut c = main.clone();
+    c.kickstart = None;
+    c.env.conditioning.twr_sample_range = Some([t.at, t.at]);
+    c.env.conditioning.changes = None;
+    c.env.conditioning.edge_probability = 0.0;
+    c.total_steps = t.total_steps.unwrap_or(main.total_steps);
+    c.seed = main.seed.wrapping_add(1000 * (k as u64 + 1));
+    if c.eval.is_none() {
+        c.eval = Some(Default::default());
+    }
+    c
+}
+
+/// The folder of candidate `k` of teacher `i` inside run folder `out`.
+pub fn teacher_dir(out: &Path, i: usize, k: usize) -> PathBuf {
+    out.join("teachers").join(format!("teacher-{i}-c{k}"))
+}
+
+/// The first stage of a kickstarted run: trains (or resumes, or finds finished) the
+/// candidates of every `train` teacher of `cfg` in `out/teachers/`, and returns the path of each
+/// teacher (its `path`, or the best candidate's folder). `fresh` restarts the candidates from
+/// scratch (a run started anew with `--overwrite`).
+pub fn prepare_teachers(
+    cfg: &TrainConfig,
+    out: &Path,
+    fresh: bool,
+) -> Result<Vec<PathBuf>, TrainError> {
+    let Some(k) = &cfg.kickstart else {
+        return Ok(Vec::new());
+    };
+    let mut paths = Vec::new();
+    for (i, t) in k.teacher.iter().enumerate() {
+        let tr = match (&t.path, &t.train) {
+            (Some(p), None) => {
+                paths.push(p.clone());
+                continue;
+            }
+            (None, Some(tr)) => tr,
+            _ => {
+                return Err(TrainError::Config(
+                    "kickstart teacher: give exactly one of `path` and `train`".into(),
+                ))
+            }
+        };
+        let jobs: Vec<(TrainConfig, PathBuf)> = (0..tr.candidates)
+            .map(|c| (teacher_config(cfg, tr, c), teacher_dir(out, i, c)))
+            .collect();
+        let threads = rayon::current_num_threads();
+        let per = (threads / jobs.len()).max(1);
+        let results: Vec<Result<(), TrainError>> = std::thread::scope(|scope| {
+            let handles: Vec<_> = jobs
+                .iter()
+                .map(|(tc, dir)| {
+                    scope.spawn(move || -> Result<(), TrainError> {
+                        let pool = rayon::ThreadPoolBuilder::new()
+                            .num_threads(per)
+                            .build()
+                            .map_err(|e| TrainError::Config(format!("a thread pool: {e}")))?;
+                        let resume = !fresh && dir.join(rl::CHECKPOINT_FILE).is_file();
+                        let opts = super::RunOptions {
+                            resume,
+                            progress_bar: false,
+                            max_updates: None,
+                            overwrite: !resume,
+                        };
+                        pool.install(|| super::run_training(tc, dir, &opts))
+                            .map(|_| ())
+                    })
+                })
+                .collect();
+            handles
+                .into_iter()
+                .map(|h| {
+                    h.join().unwrap_or_else(|_| {
+                        Err(TrainError::Config(
+                            "a teacher's training thread panicked".into(),
+                        ))
+                    })
+                })
+                .collect()
+        });
+        for r in results {
+            r?;
+        }
+        let mut best: Option<(super::select::EvalRecord, PathBuf)> = None;
+        for (_, dir) in &jobs {
+            let recs = super::select::read_records(&dir.join(super::select::EVALS_FILE))?;
+            let Some(b) = recs.into_iter().filter(|r| r.best).last() else {
+                continue;
+            };
+            if best.as_ref().is_none_or(|(x, _)| b.beats(x)) {
+                best = Some((b, dir.clone()));
+            }
+        }
+        let (rec, dir) = best.ok_or_else(|| {
+            TrainError::Config(format!("kickstart teacher {i}: no candidate was evaluated"))
+        })?;
+        eprintln!(
+            "kickstart teacher {i}: {} of {} candidates trained at TWR {}; {} teaches ({})",
+            tr.candidates,
+            tr.candidates,
+            tr.at,
+            dir.display(),
+            rec.geo_mean_lap_s
+                .map_or("no lap".into(), |t| format!("{t:.3} s"))
+        );
+        paths.push(dir);
+    }
+    Ok(paths)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn cfg(fade: f64, iv: &[[f64; 2]]) -> KickstartConfig {
+        KickstartConfig {
+            coef: 1.0,
+            fade,
+            teacher: iv
+                .iter()
+                .map(|&twr| KickstartTeacher {
+                    path: Some("t".into()),
+                    train: None,
+                    twr,
+                })
+                .collect(),
+        }
+    }
+
+    #[test]
+    fn the_weight_is_one_inside_and_fades_linearly_outside() {
+        let c = cfg(0.1, &[[1.6, 1.7], [3.0, 3.0]]);
+        c.validate().unwrap();
+        for (t, w) in [
+            (1.6, 1.0),
+            (1.65, 1.0),
+            (1.7, 1.0),
+            (1.75, 0.5),
+            (1.8, 0.0),
+            (2.5, 0.0),
+            (2.95, 0.5),
+            (3.0, 1.0),
+            (3.02, 0.8),
+            (1.55, 0.5),
+        ] {
+            approx::assert_abs_diff_eq!(c.weight(t), w, epsilon = 1e-9);
+        }
+        assert_eq!(cfg(0.0, &[[1.6, 1.7]]).weight(1.7001), 0.0);
+    }
+
+    #[test]
+    fn overlapping_or_bad_intervals_are_refused() {
+        assert!(cfg(0.1, &[[1.6, 1.7], [1.85, 2.0]]).validate().is_err());
+        cfg(0.05, &[[1.6, 1.7], [1.85, 2.0]]).validate().unwrap();
+        assert!(cfg(0.1, &[[1.7, 1.6]]).validate().is_err());
+        assert!(cfg(-0.1, &[[1.6, 1.7]]).validate().is_err());
+        assert!(cfg(0.1, &[]).validate().is_err());
+        let mut c = cfg(0.1, &[[1.6, 1.7]]);
+        c.coef = f64::NAN;
+        assert!(c.validate().is_err());
+    }
+}
