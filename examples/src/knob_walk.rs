@@ -13,7 +13,7 @@ use rand_chacha::ChaCha8Rng;
 use serde::Serialize;
 
 use crate::eval::{flight_env, fly, Actor, EvalError, FlightSettings};
-use crate::schedule::Schedule;
+use crate::schedule::{Schedule, SlewLimiter};
 use quadsim::{ConditioningKind, EnvConfig};
 
 /// How a walk turns the knob.
@@ -27,6 +27,9 @@ pub struct KnobWalk {
     pub duration_s: f64,
     /// The viewing offset (deg) a two-knob policy holds.
     pub view_deg: f64,
+    /// A slew-rate limit on the TWR flown (per second, [`SlewLimiter`]), or none: each step
+    /// reaches the policy and the thrust clamp at once.
+    pub slew: Option<f64>,
 }
 
 impl Default for KnobWalk {
@@ -36,6 +39,7 @@ impl Default for KnobWalk {
             max_step: 0.6,
             duration_s: 40.0,
             view_deg: 0.0,
+            slew: None,
         }
     }
 }
@@ -59,6 +63,10 @@ pub struct WalkOutcome {
     pub twr_before_last_step: f64,
     /// Seconds from that last step to the end.
     pub since_last_step_s: f64,
+    /// Speed at that last step, m/s.
+    pub speed_at_last_step: f64,
+    /// The gate the drone was flying to at that last step (0-based).
+    pub next_gate_at_last_step: usize,
 }
 
 /// The schedule of walk `seed` over TWR range `range`: breakpoints every `every_s` seconds.
@@ -74,11 +82,13 @@ pub fn walk_schedule(
     if !(lo.is_finite() && hi.is_finite() && lo <= hi) {
         return Err(format!("the TWR range [{lo}, {hi}] is not ordered"));
     }
-    if !(walk.every_s.is_finite() && walk.every_s > 0.0)
-        || !(walk.duration_s.is_finite() && walk.duration_s > 0.0)
-        || !(walk.max_step.is_finite() && walk.max_step >= 0.0)
-        || !walk.view_deg.is_finite()
-    {
+    let positive = |x: f64| x.is_finite() && x > 0.0;
+    let valid = positive(walk.every_s)
+        && positive(walk.duration_s)
+        && walk.max_step.is_finite()
+        && walk.max_step >= 0.0
+        && walk.view_deg.is_finite();
+    if !valid {
         return Err(format!(
             "a walk needs every_s > 0, duration_s > 0 and max_step >= 0, all finite, got {walk:?}"
         ));
@@ -129,12 +139,24 @@ pub fn fly_walk(
         max_time_s: walk.duration_s,
     };
     let mut env = flight_env(base, &settings)?;
+    let mut samples: Vec<(f64, f64, usize)> = Vec::new();
+    let mut slew = walk
+        .slew
+        .map(SlewLimiter::new)
+        .transpose()
+        .map_err(EvalError::Settings)?;
     let f = fly(
         &mut env,
         actor,
         &settings,
-        &mut |t, _| schedule.value_at(t).to_vec(),
-        &mut |_| {},
+        &mut |t, _| {
+            let asked = schedule.value_at(t);
+            match slew.as_mut() {
+                Some(l) => l.apply(t, asked),
+                None => asked.to_vec(),
+            }
+        },
+        &mut |s| samples.push((s.t, s.speed, s.next_gate)),
     )?;
     let end = f.flight_time;
     let k = schedule.segment_at(end);
@@ -145,6 +167,13 @@ pub fn fly_walk(
     } else {
         (twr_at_end, end)
     };
+    // the last sample at or before that step (the start when there was none)
+    let at = end - since;
+    let (speed_at_last_step, next_gate_at_last_step) = samples
+        .iter()
+        .rev()
+        .find(|s| s.0 <= at + 1e-9)
+        .map_or((0.0, 0), |s| (s.1, s.2));
     Ok(WalkOutcome {
         seed,
         crashed: f.crashed,
@@ -154,6 +183,8 @@ pub fn fly_walk(
         twr_at_end,
         twr_before_last_step,
         since_last_step_s: since,
+        speed_at_last_step,
+        next_gate_at_last_step,
     })
 }
 

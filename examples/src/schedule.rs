@@ -65,6 +65,42 @@ impl Schedule {
     }
 }
 
+/// A slew-rate limit on the knob's first component (TWR) between the person and the flight
+/// stack: the value flown moves toward the value asked for by at most `rate` per second, up and
+/// down alike, so a step of the knob reaches the policy and the thrust clamp as a ramp. Other
+/// components pass through unchanged.
+#[derive(Clone, Debug, PartialEq)]
+pub struct SlewLimiter {
+    rate: f64,
+    last: Option<(f64, f32)>,
+}
+
+impl SlewLimiter {
+    /// A limiter of `rate` units of the first component per second (finite, > 0).
+    pub fn new(rate: f64) -> Result<Self, String> {
+        if !(rate.is_finite() && rate > 0.0) {
+            return Err(format!(
+                "a knob slew rate must be finite and > 0, got {rate}"
+            ));
+        }
+        Ok(Self { rate, last: None })
+    }
+
+    /// The value flown at time `t` (s, non-decreasing over calls) when `asked` is asked for;
+    /// the first call passes `asked` through.
+    pub fn apply(&mut self, t: f64, asked: &[f32]) -> Vec<f32> {
+        let mut out = asked.to_vec();
+        if let (Some((t0, v0)), Some(first)) = (self.last, out.first_mut()) {
+            let max = (self.rate * (t - t0).max(0.0)) as f32;
+            *first = v0 + (*first - v0).clamp(-max, max);
+        }
+        if let Some(&first) = out.first() {
+            self.last = Some((t, first));
+        }
+        out
+    }
+}
+
 impl FromStr for Schedule {
     type Err = ScheduleError;
 
@@ -179,5 +215,26 @@ mod tests {
         }
         let e = "0:4.5,3:zz".parse::<Schedule>().unwrap_err();
         assert!(e.to_string().contains("breakpoint 1"), "{e}");
+    }
+
+    #[test]
+    fn a_slew_limiter_ramps_steps_at_its_rate_both_ways() {
+        let mut l = SlewLimiter::new(2.0).unwrap();
+        assert_eq!(l.apply(0.0, &[3.0, 10.0]), vec![3.0, 10.0]);
+        // asked 4.5 at once: 2 per second, 0.02 s steps -> 0.04 per step
+        let v = l.apply(0.02, &[4.5, -5.0]);
+        assert!((v[0] - 3.04).abs() < 1e-5 && v[1] == -5.0, "{v:?}");
+        let mut t = 0.02;
+        let mut last = v[0];
+        while t < 1.0 {
+            t += 0.02;
+            last = l.apply(t, &[4.5, 0.0])[0];
+        }
+        assert!((last - 4.5).abs() < 1e-5, "reached after 0.75 s: {last}");
+        // and down again
+        let d = l.apply(t + 0.5, &[1.6])[0];
+        assert!((d - 3.5).abs() < 1e-4, "{d}");
+        assert!(SlewLimiter::new(0.0).is_err());
+        assert!(SlewLimiter::new(f64::NAN).is_err());
     }
 }

@@ -168,7 +168,10 @@ pub fn add_imitation_grad(
 ) -> f64 {
     let b = weights.len();
     assert!(
-        b > 0 && mean.len() == labels.len() && mean.len() == d_mean.len() && mean.len() % b == 0,
+        b > 0
+            && mean.len() == labels.len()
+            && mean.len() == d_mean.len()
+            && mean.len().is_multiple_of(b),
         "add_imitation_grad: {} means, {} labels, {} gradients for {b} rows",
         mean.len(),
         labels.len(),

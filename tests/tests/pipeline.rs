@@ -111,7 +111,10 @@ fn fixed_reference_policies_do_not_see_the_conditioning() {
 #[test]
 fn shipped_training_configs_parse_and_validate() {
     let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../examples/configs");
-    let mut files = vec![root.join("splits-filmstar-twr.toml")];
+    let mut files = vec![
+        root.join("splits-filmstar-twr.toml"),
+        root.join("fast-recipe-ppo.toml"),
+    ];
     for e in std::fs::read_dir(root.join("experiments")).unwrap() {
         files.push(e.unwrap().path());
     }

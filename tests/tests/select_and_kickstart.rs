@@ -63,7 +63,7 @@ fn the_run_writes_its_best_evaluated_policy_and_keeps_the_last() {
         .iter()
         .all(|r| r.points == 3 && r.lap_times_s.len() == 3));
     // the chosen record beats every record before it and no record after it beats it
-    let best = recs.iter().filter(|r| r.best).last().unwrap().clone();
+    let best = recs.iter().rfind(|r| r.best).unwrap().clone();
     for r in &recs {
         assert!(
             !r.beats(&best),
@@ -153,7 +153,7 @@ fn a_kickstarted_run_trains_its_teacher_first_and_imitates_it() {
         teacher: vec![KickstartTeacher {
             path: None,
             train: Some(TeacherTraining {
-                at: 4.5,
+                twr: [4.5, 4.5],
                 candidates: 2,
                 total_steps: Some(2 * 8 * 32),
             }),

@@ -88,6 +88,10 @@ struct Args {
     /// Viewing offset (deg) a two-knob policy holds during a knob walk.
     #[arg(long, default_value_t = 0.0)]
     walk_view: f64,
+    /// Fly a knob walk's TWR through a slew-rate limit of this many TWR per second
+    /// (`examples::schedule::SlewLimiter`), up and down alike; default: every step at once.
+    #[arg(long)]
+    walk_slew: Option<f64>,
 }
 
 /// `--knob-walks N`: flies the walks for every policy, prints the crashes and writes walks.csv.
@@ -98,13 +102,14 @@ fn knob_walks(a: &Args, loaded: &[LoadedPolicy], n: u64) -> Result<()> {
         max_step: a.walk_step,
         duration_s: a.walk_time,
         view_deg: a.walk_view,
+        slew: a.walk_slew,
     };
     let path = a.out.join("walks.csv");
     let mut csv =
         std::fs::File::create(&path).with_context(|| format!("creating {}", path.display()))?;
     writeln!(
         csv,
-        "policy,seed,crashed,crash,flight_time_s,laps,twr_at_end,twr_before_last_step,since_last_step_s"
+        "policy,seed,crashed,crash,flight_time_s,laps,twr_at_end,twr_before_last_step,since_last_step_s,speed_at_last_step_mps,next_gate_at_last_step"
     )?;
     for lp in loaded {
         let seeds: Vec<u64> = (0..n).map(|k| a.walk_seed + k).collect();
@@ -117,7 +122,7 @@ fn knob_walks(a: &Args, loaded: &[LoadedPolicy], n: u64) -> Result<()> {
         for o in &outcomes {
             writeln!(
                 csv,
-                "{},{},{},{},{:.3},{},{:.4},{:.4},{:.3}",
+                "{},{},{},{},{:.3},{},{:.4},{:.4},{:.3},{:.2},{}",
                 lp.label,
                 o.seed,
                 o.crashed,
@@ -126,19 +131,24 @@ fn knob_walks(a: &Args, loaded: &[LoadedPolicy], n: u64) -> Result<()> {
                 o.laps,
                 o.twr_at_end,
                 o.twr_before_last_step,
-                o.since_last_step_s
+                o.since_last_step_s,
+                o.speed_at_last_step,
+                o.next_gate_at_last_step
             )?;
             if o.crashed {
                 crashed += 1;
                 println!(
-                    "{:<24} walk {:>4}: crashed ({}) at {:.2} s, {:.2} s after TWR {:.3} -> {:.3}",
+                    "{:<24} walk {:>4}: crashed ({}) at {:.2} s, {:.2} s after TWR {:.3} -> {:.3} \
+                     at {:.1} m/s toward gate {}",
                     lp.label,
                     o.seed,
                     o.crash.as_deref().unwrap_or("?"),
                     o.flight_time_s,
                     o.since_last_step_s,
                     o.twr_before_last_step,
-                    o.twr_at_end
+                    o.twr_at_end,
+                    o.speed_at_last_step,
+                    o.next_gate_at_last_step
                 );
             }
         }

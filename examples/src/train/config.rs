@@ -372,6 +372,8 @@ impl TrainConfig {
     /// A fixed-value reference config: `fixed` architecture trained at one TWR.
     pub fn fixed_twr_reference(&self, twr: f64) -> Self {
         let mut c = self.clone();
+        // a fixed policy reads no knob: nothing to kickstart by interval
+        c.kickstart = None;
         c.architecture = Architecture::Fixed;
         c.env.conditioning.kind = ConditioningKind::Twr;
         c.env.conditioning.sampling = ConditioningSampling::Fixed {

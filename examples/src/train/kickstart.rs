@@ -9,6 +9,9 @@
 //! [[kickstart.teacher]]
 //! path = "results/distill/teacher-slow-exp26-s1"   # a run folder or policy file
 //! twr = [1.6, 1.7]                                  # the TWR interval it teaches
+//! [[kickstart.teacher]]
+//! train = { twr = [1.6, 1.6] }   # or: train a specialist first, as a stage of this run
+//! twr = [1.6, 1.7]
 //! ```
 //!
 //! A row of the rollout whose TWR lies inside a teacher's interval has weight 1, one within
@@ -59,16 +62,18 @@ pub struct KickstartTeacher {
 }
 
 /// A teacher trained as the first stage of a kickstarted run: the run's own config (network,
-/// PPO, env, evaluation) with every episode at one TWR (`conditioning.twr_sample_range = [at,
-/// at]`, the knob's encoding still on the whole range), no knob changes and no kickstart.
-/// `candidates` of them train side by side, each on an equal share of the threads, candidate
-/// `k` with seed `run seed + 1000 (k + 1)`, into `<run>/teachers/teacher-<i>-c<k>/`; the one
-/// whose evaluation during training ([`super::select`]) is best at `at` teaches.
+/// PPO, env, evaluation) with the episodes' TWR drawn from `twr` only
+/// (`conditioning.twr_sample_range`, the knob's encoding still on the whole range: `[1.6, 1.6]`
+/// is a specialist at 1.6, the whole range a plain PPO run), no knob changes, no edge bands
+/// and no kickstart. `candidates` of them train, candidate `k` with seed `run seed + 1000 (k +
+/// 1)`, into `<run>/teachers/teacher-<i>-c<k>/`; the one whose evaluation during training
+/// ([`super::select`]) is best on `twr` teaches. Every candidate of every teacher trains at
+/// once, each on an equal share of the threads.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct TeacherTraining {
-    /// The TWR the specialists train at.
-    pub at: f64,
+    /// The TWR range `[lo, hi]` the teacher's episodes draw from.
+    pub twr: [f64; 2],
     /// Specialists trained, the best kept. Default 1.
     #[serde(default = "one")]
     pub candidates: usize,
@@ -99,11 +104,13 @@ impl KickstartConfig {
             match (&t.path, &t.train) {
                 (Some(_), None) => {}
                 (None, Some(tr)) => {
-                    if !tr.at.is_finite() || !(1..=16).contains(&tr.candidates) {
+                    let [lo, hi] = tr.twr;
+                    let ordered = lo.is_finite() && hi.is_finite() && lo <= hi;
+                    if !ordered || !(1..=16).contains(&tr.candidates) {
                         return bad(format!(
-                            "teacher.train: `at` must be finite and `candidates` in [1, 16], got \
-                             {} and {}",
-                            tr.at, tr.candidates
+                            "teacher.train: `twr` must be finite with lo <= hi and `candidates` \
+                             in [1, 16], got {:?} and {}",
+                            tr.twr, tr.candidates
                         ));
                     }
                     if tr.total_steps == Some(0) {
@@ -223,7 +230,7 @@ impl KickstartConfig {
 pub fn teacher_config(main: &TrainConfig, t: &TeacherTraining, k: usize) -> TrainConfig {
     let mut c = main.clone();
     c.kickstart = None;
-    c.env.conditioning.twr_sample_range = Some([t.at, t.at]);
+    c.env.conditioning.twr_sample_range = Some(t.twr);
     c.env.conditioning.changes = None;
     c.env.conditioning.edge_probability = 0.0;
     c.total_steps = t.total_steps.unwrap_or(main.total_steps);
@@ -240,9 +247,9 @@ pub fn teacher_dir(out: &Path, i: usize, k: usize) -> PathBuf {
 }
 
 /// The first stage of a kickstarted run: trains (or resumes, or finds finished) the
-/// candidates of every `train` teacher of `cfg` in `out/teachers/`, and returns the path of each
-/// teacher (its `path`, or the best candidate's folder). `fresh` restarts the candidates from
-/// scratch (a run started anew with `--overwrite`).
+/// candidates of every `train` teacher of `cfg` in `out/teachers/`, all at once, and returns the
+/// path of each teacher (its `path`, or the best candidate's folder). `fresh` restarts the
+/// candidates from scratch (a run started anew with `--overwrite`).
 pub fn prepare_teachers(
     cfg: &TrainConfig,
     out: &Path,
@@ -251,29 +258,21 @@ pub fn prepare_teachers(
     let Some(k) = &cfg.kickstart else {
         return Ok(Vec::new());
     };
-    let mut paths = Vec::new();
+    // (teacher index, candidate config, folder) of every candidate to train
+    let mut jobs: Vec<(usize, TrainConfig, PathBuf)> = Vec::new();
     for (i, t) in k.teacher.iter().enumerate() {
-        let tr = match (&t.path, &t.train) {
-            (Some(p), None) => {
-                paths.push(p.clone());
-                continue;
+        if let Some(tr) = &t.train {
+            for c in 0..tr.candidates {
+                jobs.push((i, teacher_config(cfg, tr, c), teacher_dir(out, i, c)));
             }
-            (None, Some(tr)) => tr,
-            _ => {
-                return Err(TrainError::Config(
-                    "kickstart teacher: give exactly one of `path` and `train`".into(),
-                ))
-            }
-        };
-        let jobs: Vec<(TrainConfig, PathBuf)> = (0..tr.candidates)
-            .map(|c| (teacher_config(cfg, tr, c), teacher_dir(out, i, c)))
-            .collect();
-        let threads = rayon::current_num_threads();
-        let per = (threads / jobs.len()).max(1);
+        }
+    }
+    if !jobs.is_empty() {
+        let per = (rayon::current_num_threads() / jobs.len()).max(1);
         let results: Vec<Result<(), TrainError>> = std::thread::scope(|scope| {
             let handles: Vec<_> = jobs
                 .iter()
-                .map(|(tc, dir)| {
+                .map(|(_, tc, dir)| {
                     scope.spawn(move || -> Result<(), TrainError> {
                         let pool = rayon::ThreadPoolBuilder::new()
                             .num_threads(per)
@@ -305,29 +304,44 @@ pub fn prepare_teachers(
         for r in results {
             r?;
         }
-        let mut best: Option<(super::select::EvalRecord, PathBuf)> = None;
-        for (_, dir) in &jobs {
-            let recs = super::select::read_records(&dir.join(super::select::EVALS_FILE))?;
-            let Some(b) = recs.into_iter().filter(|r| r.best).last() else {
-                continue;
-            };
-            if best.as_ref().is_none_or(|(x, _)| b.beats(x)) {
-                best = Some((b, dir.clone()));
+    }
+    let mut paths = Vec::new();
+    for (i, t) in k.teacher.iter().enumerate() {
+        match (&t.path, &t.train) {
+            (Some(p), None) => paths.push(p.clone()),
+            (None, Some(tr)) => {
+                let mut best: Option<(super::select::EvalRecord, PathBuf)> = None;
+                for (_, _, dir) in jobs.iter().filter(|j| j.0 == i) {
+                    let recs = super::select::read_records(&dir.join(super::select::EVALS_FILE))?;
+                    let Some(b) = recs.into_iter().rfind(|r| r.best) else {
+                        continue;
+                    };
+                    if best.as_ref().is_none_or(|(x, _)| b.beats(x)) {
+                        best = Some((b, dir.clone()));
+                    }
+                }
+                let (rec, dir) = best.ok_or_else(|| {
+                    TrainError::Config(format!("kickstart teacher {i}: no candidate was evaluated"))
+                })?;
+                eprintln!(
+                    "kickstart teacher {i}: the best of {} trained on TWR {:?} is {} ({} of {} \
+                     points failed, geometric-mean lap {})",
+                    tr.candidates,
+                    tr.twr,
+                    dir.display(),
+                    rec.failed,
+                    rec.points,
+                    rec.geo_mean_lap_s
+                        .map_or("-".into(), |t| format!("{t:.3} s"))
+                );
+                paths.push(dir);
+            }
+            _ => {
+                return Err(TrainError::Config(
+                    "kickstart teacher: give exactly one of `path` and `train`".into(),
+                ))
             }
         }
-        let (rec, dir) = best.ok_or_else(|| {
-            TrainError::Config(format!("kickstart teacher {i}: no candidate was evaluated"))
-        })?;
-        eprintln!(
-            "kickstart teacher {i}: {} of {} candidates trained at TWR {}; {} teaches ({})",
-            tr.candidates,
-            tr.candidates,
-            tr.at,
-            dir.display(),
-            rec.geo_mean_lap_s
-                .map_or("no lap".into(), |t| format!("{t:.3} s"))
-        );
-        paths.push(dir);
     }
     Ok(paths)
 }

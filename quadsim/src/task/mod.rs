@@ -348,10 +348,7 @@ impl RaceEnv {
         let (Some(ch), ConditioningSampling::Uniform) = (&cfg.changes, self.sampling) else {
             return;
         };
-        if !self
-            .steps
-            .is_multiple_of(ch.period_steps(sh.cfg.policy_rate_hz))
-        {
+        if self.steps % ch.period_steps(sh.cfg.policy_rate_hz) != 0 {
             return;
         }
         if self.rng.gen::<f64>() < ch.probability {
