@@ -110,6 +110,10 @@ pub enum PolicyError {
     /// An error from candle.
     #[error(transparent)]
     Candle(#[from] candle_core::Error),
+    /// An error from the deployment forward (`ucnc-deploy`), e.g. a non-finite input to
+    /// [`crate::DeployPolicy::act_checked`].
+    #[error(transparent)]
+    Deploy(#[from] ::deploy::Error),
 }
 
 impl From<PolicyError> for candle_core::Error {

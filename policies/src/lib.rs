@@ -17,7 +17,8 @@
 //!   and both deploy paths take *raw* values in physical units.
 //! - [`DeployPolicy`]: the plain-Rust forward for the robot (no candle call and no allocation
 //!   per call; `load` reads the file through candle), one row ([`DeployPolicy::act`]) or a
-//!   batch ([`DeployPolicy::act_batch`]).
+//!   batch ([`DeployPolicy::act_batch`]); a wrapper over the `no_std` crate `ucnc-deploy`
+//!   (folder `deploy/`), which reads the same file on a microcontroller.
 //! - Training speed: [`Policy::set_forward_backend`]`(`[`ForwardBackend::Fused`]`)` (and the
 //!   same on [`ValueNet`]) computes the same function through [`fused`], one differentiable op
 //!   for the whole `fc1 -> FiLM -> fc2 -> out` trunk on hand-blocked `gemm` calls (every
@@ -128,7 +129,6 @@ pub mod error;
 pub mod flat;
 pub mod fused;
 pub mod io;
-mod kernels;
 pub mod layers;
 pub mod mlp;
 pub mod policy;
@@ -136,6 +136,7 @@ pub mod simd;
 mod trunk;
 pub mod value;
 
+pub use ::deploy::Kernel;
 pub use arch::{
     FilmC, FilmStarC, FilmStarD, Fixed, ForwardBackend, MultiheadD, NaiveC, NaiveD, Policy,
     PolicyCore, LOG_STD_COND,
@@ -150,7 +151,6 @@ pub use io::{
     load_tensors, remove_stale_temporaries, save_tensors, serialize_tensors, temp_path_for,
     write_atomic, TensorFile,
 };
-pub use kernels::Kernel;
 pub use layers::ObsNormalizer;
 pub use policy::{ConditionedPolicy, ValueFunction};
 pub use value::ValueNet;

@@ -1,11 +1,20 @@
-//! Dense layer kernels for the deployment path (plain Rust, no allocation).
+//! Dense layer kernels (plain Rust, no allocation per call).
 //!
 //! A layer `y = W x + b` with `W (out, in)` is stored **transposed** (`in` rows of `out_pad`
 //! floats, `out_pad = out` rounded up to 16, padding zero), so the kernel is a sequence of
 //! `y += x_i * W^T[i, :]` updates vectorized along the outputs, with the outputs held in
 //! registers and no horizontal sums. Output buffers hold `out_pad` floats; the padded outputs
-//! are exactly 0. Three kernels, chosen once at construction by run-time CPU detection:
-//! AVX-512F, AVX2+FMA (explicit intrinsics) and a portable loop.
+//! are exactly 0. Three kernels: AVX-512F, AVX2+FMA (explicit intrinsics, x86-64 only) and a
+//! portable loop. The portable loop adds the products in input order, starting from the bias,
+//! one rounding per multiply and per add (Rust never fuses them), so every target computes the
+//! same bits with it; the AVX kernels use fused multiply-adds and split sums (other bits).
+//!
+//! Which kernels a CPU has: with the `std` feature by run-time detection; without it only
+//! those the build enables at compile time (`-C target-feature`), so a no_std build never
+//! runs an instruction its target may lack.
+
+use alloc::vec;
+use alloc::vec::Vec;
 
 /// Rounds `n` up to a multiple of 16.
 pub(crate) fn pad16(n: usize) -> usize {
@@ -19,46 +28,69 @@ pub enum Kernel {
     Avx512,
     /// AVX2 + FMA, 8 lanes.
     Avx2,
-    /// Portable Rust (auto-vectorized by the compiler for the build target).
+    /// Portable Rust (auto-vectorized by the compiler for the build target); the same bits on
+    /// every target.
     Portable,
 }
 
 impl Kernel {
-    /// The fastest kernel this CPU supports.
+    /// Every kernel, fastest first (for tests and timing: filter with [`Kernel::is_supported`]).
+    pub const ALL: [Kernel; 3] = [Kernel::Avx512, Kernel::Avx2, Kernel::Portable];
+
+    /// The fastest kernel this CPU supports (see [`Kernel::is_supported`]).
     pub fn detect() -> Self {
-        #[cfg(target_arch = "x86_64")]
-        {
-            if std::arch::is_x86_feature_detected!("avx512f") {
-                return Kernel::Avx512;
-            }
-            if std::arch::is_x86_feature_detected!("avx2")
-                && std::arch::is_x86_feature_detected!("fma")
-            {
-                return Kernel::Avx2;
-            }
+        if Kernel::Avx512.is_supported() {
+            Kernel::Avx512
+        } else if Kernel::Avx2.is_supported() {
+            Kernel::Avx2
+        } else {
+            Kernel::Portable
         }
-        Kernel::Portable
     }
 
-    /// Whether this CPU can run `self`.
+    /// Whether this CPU can run `self`: run-time detection with the `std` feature, the
+    /// build's target features without it. [`Kernel::Portable`] always.
     pub fn is_supported(&self) -> bool {
         match self {
             Kernel::Portable => true,
-            #[cfg(target_arch = "x86_64")]
-            Kernel::Avx512 => std::arch::is_x86_feature_detected!("avx512f"),
-            #[cfg(target_arch = "x86_64")]
-            Kernel::Avx2 => {
-                std::arch::is_x86_feature_detected!("avx2")
-                    && std::arch::is_x86_feature_detected!("fma")
-            }
-            #[cfg(not(target_arch = "x86_64"))]
-            _ => false,
+            Kernel::Avx512 => has_avx512(),
+            Kernel::Avx2 => has_avx2_fma(),
         }
     }
 }
 
+#[cfg(all(target_arch = "x86_64", feature = "std"))]
+fn has_avx512() -> bool {
+    std::arch::is_x86_feature_detected!("avx512f")
+}
+
+#[cfg(all(target_arch = "x86_64", feature = "std"))]
+fn has_avx2_fma() -> bool {
+    std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma")
+}
+
+#[cfg(all(target_arch = "x86_64", not(feature = "std")))]
+fn has_avx512() -> bool {
+    cfg!(target_feature = "avx512f")
+}
+
+#[cfg(all(target_arch = "x86_64", not(feature = "std")))]
+fn has_avx2_fma() -> bool {
+    cfg!(all(target_feature = "avx2", target_feature = "fma"))
+}
+
+#[cfg(not(target_arch = "x86_64"))]
+fn has_avx512() -> bool {
+    false
+}
+
+#[cfg(not(target_arch = "x86_64"))]
+fn has_avx2_fma() -> bool {
+    false
+}
+
 /// `y = W x + b`, stored transposed and padded.
-#[derive(Debug, Clone)]
+#[derive(Debug, Clone, PartialEq)]
 pub(crate) struct DenseF32 {
     wt: Vec<f32>,
     b: Vec<f32>,
@@ -69,16 +101,30 @@ pub(crate) struct DenseF32 {
 
 impl DenseF32 {
     /// From a row-major `(out, in)` weight and an `out` bias.
+    #[cfg(test)]
     pub(crate) fn new(w: &[f32], b: &[f32], n_out: usize, n_in: usize) -> Self {
+        Self::from_fn(|k| w[k], |r| b[r], n_out, n_in)
+    }
+
+    /// From the entries of a row-major `(out, in)` weight, `w(r * in + i)`, and of an `out`
+    /// bias, `b(r)`.
+    pub(crate) fn from_fn(
+        w: impl Fn(usize) -> f32,
+        b: impl Fn(usize) -> f32,
+        n_out: usize,
+        n_in: usize,
+    ) -> Self {
         let out_pad = pad16(n_out);
         let mut wt = vec![0f32; n_in * out_pad];
         for r in 0..n_out {
             for i in 0..n_in {
-                wt[i * out_pad + r] = w[r * n_in + i];
+                wt[i * out_pad + r] = w(r * n_in + i);
             }
         }
         let mut bp = vec![0f32; out_pad];
-        bp[..n_out].copy_from_slice(&b[..n_out]);
+        for (r, v) in bp.iter_mut().enumerate().take(n_out) {
+            *v = b(r);
+        }
         Self {
             wt,
             b: bp,
@@ -106,8 +152,8 @@ impl DenseF32 {
         let (x, y) = (&x[..self.n_in], &mut y[..self.out_pad]);
         match kernel {
             #[cfg(target_arch = "x86_64")]
-            // SAFETY: `Kernel::Avx512` is only selected after run-time detection of AVX-512F
-            // (`DeployPolicy` checks `is_supported`); slice lengths were fixed just above.
+            // SAFETY: `Kernel::Avx512` is only selected where `Kernel::is_supported` found
+            // AVX-512F (`Policy::set_kernel` checks it); slice lengths were fixed just above.
             Kernel::Avx512 => unsafe { x86::avx512(&self.wt, &self.b, x, y) },
             #[cfg(target_arch = "x86_64")]
             // SAFETY: as above, for AVX2 + FMA.
@@ -130,7 +176,7 @@ fn portable(wt: &[f32], b: &[f32], x: &[f32], y: &mut [f32]) {
 
 #[cfg(target_arch = "x86_64")]
 mod x86 {
-    use std::arch::x86_64::*;
+    use core::arch::x86_64::*;
 
     /// # Safety
     /// Requires AVX-512F; `y.len() % 16 == 0`, `b.len() == y.len()`, `wt.len() == x.len() * y.len()`.
@@ -230,7 +276,7 @@ mod x86 {
 mod tests {
     use super::*;
 
-    const KERNELS: [Kernel; 3] = [Kernel::Portable, Kernel::Avx2, Kernel::Avx512];
+    const KERNELS: [Kernel; 3] = Kernel::ALL;
 
     /// W = [[1, 2, 3], [4, 5, 6]], b = [0.5, -1], x = [1, 1, 2] -> y = [9.5, 20].
     #[test]
