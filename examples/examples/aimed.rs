@@ -4,10 +4,10 @@
 //!
 //! ```sh
 //! # the aim (RESULTS.md section 6.2: it does not keep the flight)
-//! cargo run --release -p ucnc-examples --example aimed -- --policy examples/assets/default \
+//! cargo run --release -p ucnc-examples --example aimed -- --policy examples/assets/exp3 \
 //!     --env examples/assets/twr-view --twr-points 4 --view-points 5 --gain 3 --yaw-accel-max 30
 //! # the invariance check: a constant added yaw rate instead of the aim
-//! cargo run --release -p ucnc-examples --example aimed -- --policy examples/assets/default \
+//! cargo run --release -p ucnc-examples --example aimed -- --policy examples/assets/exp3 \
 //!     --env examples/assets/twr-view --twr-points 4 --view-points 1 --spin 2
 //! ```
 

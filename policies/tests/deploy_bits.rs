@@ -4,7 +4,7 @@
 //! The fixture was recorded with the implementation of `DeployPolicy` that predates the
 //! `ucnc-deploy` crate (the forward in `policies` itself, issue 35), before `DeployPolicy`
 //! became a wrapper over `ucnc_deploy::Policy`; this test is what shows the switch changed no
-//! bit. Cases: the four shipped policies (`examples/assets/{default,robust,view,twr-view}`,
+//! bit. Cases: four shipped policies (`examples/assets/{exp3,robust,view,twr-view}`,
 //! 2048 rows each: observations `mean + std * u` with `u` in `[-3, 3)`, knobs in their trained
 //! ranges, the ends included) and synthetic policies of all seven architectures (randomized
 //! weights and normalizer, 512 rows each), with MLP FiLM generators, `tanh`, `relu` and a
@@ -96,7 +96,7 @@ fn fnv1a(bits: &[u32]) -> u64 {
 /// The test's cases: a name, the policy, the row count and the input seed.
 fn cases() -> Vec<(String, Policy, usize, u64)> {
     let mut out = Vec::new();
-    for (i, name) in ["default", "robust", "view", "twr-view"].iter().enumerate() {
+    for (i, name) in ["exp3", "robust", "view", "twr-view"].iter().enumerate() {
         let path = shipped(name);
         if !path.exists() {
             eprintln!(

@@ -1,4 +1,5 @@
-//! The shipped default policy (`examples/assets/default`) reproduces its RESULTS.md rows:
+//! The shipped default policy (`examples/assets/default`, the recipe's seed 3: RESULTS.md exp34)
+//! reproduces its RESULTS.md rows:
 //! flying laps from the standing start at the grid's TWR values (eval protocol: 3 laps).
 
 use examples::eval::{eval_point, FlightSettings};
@@ -21,8 +22,8 @@ fn shipped_default_is_a_film_star_c_twr_policy() {
 fn shipped_default_reproduces_its_lap_times() {
     let lp = default_policy();
     let settings = FlightSettings::default();
-    // (max TWR, mean lap time in RESULTS.md, s)
-    for (twr, lap) in [(4.5f32, 5.290), (1.6, 9.462)] {
+    // (max TWR, mean lap time in RESULTS.md exp34, seed 3, s)
+    for (twr, lap) in [(4.5f32, 5.307), (1.6, 9.010)] {
         let s = eval_point(&lp.env, &[twr], &mut lp.actor(), &settings).unwrap();
         assert!(!s.crashed, "TWR {twr}: crashed ({:?})", s.crash);
         assert_eq!(s.lap_times.len(), 3, "TWR {twr}");

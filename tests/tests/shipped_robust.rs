@@ -1,5 +1,5 @@
 //! The shipped robust TWR policy (`examples/assets/robust`) keeps what RESULTS.md section 5
-//! says of it: its nominal lap times, within 2 % of the TWR default's at every point of the
+//! says of it: its nominal lap times, within 2 % of the TWR default of sessions 1-22 (exp3) at every point of the
 //! 14-point grid, and every point raced under each case of issue 14's list (drag x0.5 and x2
 //! per body axis, the residual off, mass and thrust coefficient +-10 %, inertia +-20 %, motor
 //! time constant x0.5 and x1.5, 20 ms of command latency), flown from
@@ -46,7 +46,8 @@ fn shipped_robust_policy_is_a_film_star_c_twr_policy_with_the_thrust_adaptation(
 
 #[test]
 fn shipped_robust_policy_reproduces_its_lap_times_within_2_percent_of_the_default() {
-    let (robust, default) = (asset("robust"), asset("default"));
+    // the default it was distilled from and measured against: sessions 1-22's (exp3)
+    let (robust, default) = (asset("robust"), asset("exp3"));
     let settings = FlightSettings::default();
     let grid = default_grid(&robust.env, 14, 0);
     assert_eq!(grid, default_grid(&default.env, 14, 0), "the same grid");

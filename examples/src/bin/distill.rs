@@ -4,9 +4,9 @@
 //! ```sh
 //! # the slow end from a policy trained there alone, the rest from the shipped default
 //! # (RESULTS.md exp27: about 7 minutes on one thread)
-//! cargo run --release -p ucnc-examples --bin distill -- --student examples/assets/default \
+//! cargo run --release -p ucnc-examples --bin distill -- --student examples/assets/exp3 \
 //!     --teacher results/distill/teacher-slow-exp26-s1@1.6,1.72 \
-//!     --teacher examples/assets/default@1.72,4.5 \
+//!     --teacher examples/assets/exp3@1.72,4.5 \
 //!     --edge-probability 0.6 --edge-width 0.05 --out runs/distilled
 //! cargo run --release -p ucnc-examples --bin eval -- --policy runs/distilled
 //! ```

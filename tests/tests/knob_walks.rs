@@ -1,0 +1,46 @@
+//! The knob turned in flight (issue 34): the shipped TWR policy flies seeded random knob walks,
+//! the TWR stepping every 2 s by up to 0.6 and by up to 1.5 inside its trained range over
+//! 40 s flights from the standing start (`examples::knob_walk`, `eval --knob-walks`).
+//! RESULTS.md exp34 has the same walks over 100 seeds and what the crashes are.
+
+use examples::knob_walk::{fly_walk, KnobWalk};
+use examples::run::LoadedPolicy;
+use rayon::prelude::*;
+
+fn crashes(dir: &str, max_step: f64, walks: u64) -> Vec<u64> {
+    let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join(dir);
+    let lp = LoadedPolicy::load(&dir).expect("the shipped policy loads");
+    let walk = KnobWalk {
+        max_step,
+        ..KnobWalk::default()
+    };
+    (0..walks)
+        .into_par_iter()
+        .filter_map(|s| {
+            let o = fly_walk(&lp.env, &mut lp.actor(), s, &walk).expect("the walk flies");
+            assert!(o.flight_time_s > 0.0);
+            o.crashed.then_some(s)
+        })
+        .collect()
+}
+
+/// Issue 34's bar for steps of up to 0.6: no crash. The shipped default (exp34 seed 3) meets it
+/// here and over 100 walks (RESULTS.md exp34).
+#[test]
+fn the_shipped_default_keeps_racing_through_small_turns_of_the_knob() {
+    let c = crashes("../examples/assets/default", 0.6, 20);
+    assert!(c.is_empty(), "walks that crashed: {c:?}");
+}
+
+/// Issue 34's bar for steps of up to 1.5 is at most 1 in 10; the shipped default does not meet
+/// it (31 of 100, RESULTS.md exp34), so this pins what it does: the walks of seeds 0..20 that
+/// crash, as measured when it was shipped. A policy that crashes in more of them fails here;
+/// one that crashes in fewer should update the list.
+#[test]
+fn the_shipped_default_through_large_turns_of_the_knob() {
+    let c = crashes("../examples/assets/default", 1.5, 20);
+    assert_eq!(c, [0, 2, 4, 8, 10, 11, 14, 19], "walks that crashed");
+    // the PPO default of sessions 1-22 crashes in more of the same walks
+    let old = crashes("../examples/assets/exp3", 1.5, 20);
+    assert!(old.len() > c.len(), "exp3 crashed in {old:?}");
+}
