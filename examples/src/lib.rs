@@ -10,6 +10,7 @@ pub mod distill;
 pub mod eval;
 pub mod knob_walk;
 pub mod lock;
+pub mod onnx;
 pub mod plot;
 pub mod recipe;
 pub mod robustness;
