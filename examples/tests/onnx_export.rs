@@ -211,13 +211,13 @@ fn onnx_models_match_the_checked_deploy_forward() {
         .arg(&cases_path)
         .arg(&out_path)
         .output()
-        .expect("running onnx_check.py");
+        .expect("running tools/onnx_check.py");
     let stderr = String::from_utf8_lossy(&run.stderr);
     if run.status.code() == Some(2) {
         println!("skipping the ONNX export check: {stderr}");
         return;
     }
-    assert!(run.status.success(), "onnx_check.py failed: {stderr}");
+    assert!(run.status.success(), "tools/onnx_check.py failed: {stderr}");
     print!("{}", String::from_utf8_lossy(&run.stdout));
     let results: Vec<Value> = serde_json::from_slice(&std::fs::read(&out_path).unwrap()).unwrap();
     assert_eq!(results.len(), prepared.len());
