@@ -419,17 +419,18 @@ impl Dataset {
 /// The interval `[L, U]` each label asks the student's mean to lie in (module docs): the
 /// label itself, opened to infinity on the side of a bound it sits at.
 fn label_interval(label: &[f32], bounds: Option<[f32; 2]>) -> (Vec<f32>, Vec<f32>) {
+    label.iter().map(|&y| label_bounds(y, bounds)).unzip()
+}
+
+/// The interval `[L, U]` one label `y` asks the mean to lie in: `[y, y]`, opened to infinity on
+/// the side of a bound of `bounds` that `y` sits at (shared with [`crate::kickstart`]).
+pub(crate) fn label_bounds(y: f32, bounds: Option<[f32; 2]>) -> (f32, f32) {
     match bounds {
-        None => (label.to_vec(), label.to_vec()),
-        Some([lo, hi]) => label
-            .iter()
-            .map(|&y| {
-                (
-                    if y <= lo { f32::NEG_INFINITY } else { y },
-                    if y >= hi { f32::INFINITY } else { y },
-                )
-            })
-            .unzip(),
+        None => (y, y),
+        Some([lo, hi]) => (
+            if y <= lo { f32::NEG_INFINITY } else { y },
+            if y >= hi { f32::INFINITY } else { y },
+        ),
     }
 }
 

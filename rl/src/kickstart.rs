@@ -23,7 +23,7 @@
 //! The term's gradient at the mean, `dL_k/dmu_ij = 2 c w_i e_ij / (B d)`, is added to PPO's
 //! own ([`add_imitation_grad`]); it runs on the trainer's raw-buffer path only.
 
-use crate::distill::Teacher;
+use crate::distill::{label_bounds, Teacher};
 use crate::error::{Result, RlError};
 
 /// The imitation weight of a row from its conditioning: `w(c)` in `[0, 1]`.
@@ -186,13 +186,7 @@ pub fn add_imitation_grad(
         }
         for j in i * d..(i + 1) * d {
             let (mu, y) = (mean[j], labels[j]);
-            let (lo, hi) = match bounds {
-                Some([l, h]) => (
-                    if y <= l { f32::NEG_INFINITY } else { y },
-                    if y >= h { f32::INFINITY } else { y },
-                ),
-                None => (y, y),
-            };
+            let (lo, hi) = label_bounds(y, bounds);
             let e = mu - mu.clamp(lo, hi);
             loss += (scale * w * e * e) as f64;
             d_mean[j] += 2.0 * scale * w * e;
