@@ -178,98 +178,74 @@ fn portable(wt: &[f32], b: &[f32], x: &[f32], y: &mut [f32]) {
 mod x86 {
     use core::arch::x86_64::*;
 
-    /// # Safety
-    /// Requires AVX-512F; `y.len() % 16 == 0`, `b.len() == y.len()`, `wt.len() == x.len() * y.len()`.
-    #[target_feature(enable = "avx512f")]
-    pub(super) unsafe fn avx512(wt: &[f32], b: &[f32], x: &[f32], y: &mut [f32]) {
-        let n = y.len();
-        assert!(n.is_multiple_of(16) && b.len() == n && wt.len() == x.len() * n);
-        let (wp, bp, yp) = (wt.as_ptr(), b.as_ptr(), y.as_mut_ptr());
-        let mut o = 0;
-        while o + 128 <= n {
-            let mut acc = [_mm512_setzero_ps(); 8];
-            for (v, a) in acc.iter_mut().enumerate() {
-                *a = _mm512_loadu_ps(bp.add(o + 16 * v));
-            }
-            for (i, &xi) in x.iter().enumerate() {
-                let xv = _mm512_set1_ps(xi);
-                let r = wp.add(i * n + o);
-                for (v, a) in acc.iter_mut().enumerate() {
-                    *a = _mm512_fmadd_ps(_mm512_loadu_ps(r.add(16 * v)), xv, *a);
+    /// One kernel `y = b + x W` over `L`-lane vectors (`wt (x.len(), y.len())` row-major),
+    /// written once for both instruction sets: blocks of 8 output vectors with the bias as the
+    /// initial sum and the inputs added in order, then single output vectors whose input sum
+    /// is split over 4 chains `(c0 + c1) + (c2 + c3)` to hide the FMA latency.
+    macro_rules! dense_kernel {
+        ($(#[$doc:meta])* $name:ident, $feature:literal, $lanes:literal, $zero:ident, $load:ident,
+         $set1:ident, $fmadd:ident, $add:ident, $store:ident) => {
+            $(#[$doc])*
+            #[target_feature(enable = $feature)]
+            pub(super) unsafe fn $name(wt: &[f32], b: &[f32], x: &[f32], y: &mut [f32]) {
+                const L: usize = $lanes;
+                let n = y.len();
+                assert!(n.is_multiple_of(L) && b.len() == n && wt.len() == x.len() * n);
+                let (wp, bp, yp) = (wt.as_ptr(), b.as_ptr(), y.as_mut_ptr());
+                let mut o = 0;
+                while o + 8 * L <= n {
+                    let mut acc = [$zero(); 8];
+                    for (v, a) in acc.iter_mut().enumerate() {
+                        *a = $load(bp.add(o + L * v));
+                    }
+                    for (i, &xi) in x.iter().enumerate() {
+                        let xv = $set1(xi);
+                        let r = wp.add(i * n + o);
+                        for (v, a) in acc.iter_mut().enumerate() {
+                            *a = $fmadd($load(r.add(L * v)), xv, *a);
+                        }
+                    }
+                    for (v, a) in acc.iter().enumerate() {
+                        $store(yp.add(o + L * v), *a);
+                    }
+                    o += 8 * L;
+                }
+                while o < n {
+                    let mut acc = [$zero(); 4];
+                    let mut i = 0;
+                    while i + 4 <= x.len() {
+                        for (k, a) in acc.iter_mut().enumerate() {
+                            let xv = $set1(x[i + k]);
+                            *a = $fmadd($load(wp.add((i + k) * n + o)), xv, *a);
+                        }
+                        i += 4;
+                    }
+                    while i < x.len() {
+                        let xv = $set1(x[i]);
+                        acc[0] = $fmadd($load(wp.add(i * n + o)), xv, acc[0]);
+                        i += 1;
+                    }
+                    let s = $add($add(acc[0], acc[1]), $add(acc[2], acc[3]));
+                    $store(yp.add(o), $add($load(bp.add(o)), s));
+                    o += L;
                 }
             }
-            for (v, a) in acc.iter().enumerate() {
-                _mm512_storeu_ps(yp.add(o + 16 * v), *a);
-            }
-            o += 128;
-        }
-        while o < n {
-            // One output vector: split the input sum over 4 chains to hide FMA latency.
-            let mut acc = [_mm512_setzero_ps(); 4];
-            let mut i = 0;
-            while i + 4 <= x.len() {
-                for (k, a) in acc.iter_mut().enumerate() {
-                    let xv = _mm512_set1_ps(x[i + k]);
-                    *a = _mm512_fmadd_ps(_mm512_loadu_ps(wp.add((i + k) * n + o)), xv, *a);
-                }
-                i += 4;
-            }
-            while i < x.len() {
-                let xv = _mm512_set1_ps(x[i]);
-                acc[0] = _mm512_fmadd_ps(_mm512_loadu_ps(wp.add(i * n + o)), xv, acc[0]);
-                i += 1;
-            }
-            let s = _mm512_add_ps(_mm512_add_ps(acc[0], acc[1]), _mm512_add_ps(acc[2], acc[3]));
-            _mm512_storeu_ps(yp.add(o), _mm512_add_ps(_mm512_loadu_ps(bp.add(o)), s));
-            o += 16;
-        }
+        };
     }
 
-    /// # Safety
-    /// Requires AVX2 and FMA; `y.len() % 8 == 0`, `b.len() == y.len()`, `wt.len() == x.len() * y.len()`.
-    #[target_feature(enable = "avx2,fma")]
-    pub(super) unsafe fn avx2(wt: &[f32], b: &[f32], x: &[f32], y: &mut [f32]) {
-        let n = y.len();
-        assert!(n.is_multiple_of(8) && b.len() == n && wt.len() == x.len() * n);
-        let (wp, bp, yp) = (wt.as_ptr(), b.as_ptr(), y.as_mut_ptr());
-        let mut o = 0;
-        while o + 64 <= n {
-            let mut acc = [_mm256_setzero_ps(); 8];
-            for (v, a) in acc.iter_mut().enumerate() {
-                *a = _mm256_loadu_ps(bp.add(o + 8 * v));
-            }
-            for (i, &xi) in x.iter().enumerate() {
-                let xv = _mm256_set1_ps(xi);
-                let r = wp.add(i * n + o);
-                for (v, a) in acc.iter_mut().enumerate() {
-                    *a = _mm256_fmadd_ps(_mm256_loadu_ps(r.add(8 * v)), xv, *a);
-                }
-            }
-            for (v, a) in acc.iter().enumerate() {
-                _mm256_storeu_ps(yp.add(o + 8 * v), *a);
-            }
-            o += 64;
-        }
-        while o < n {
-            let mut acc = [_mm256_setzero_ps(); 4];
-            let mut i = 0;
-            while i + 4 <= x.len() {
-                for (k, a) in acc.iter_mut().enumerate() {
-                    let xv = _mm256_set1_ps(x[i + k]);
-                    *a = _mm256_fmadd_ps(_mm256_loadu_ps(wp.add((i + k) * n + o)), xv, *a);
-                }
-                i += 4;
-            }
-            while i < x.len() {
-                let xv = _mm256_set1_ps(x[i]);
-                acc[0] = _mm256_fmadd_ps(_mm256_loadu_ps(wp.add(i * n + o)), xv, acc[0]);
-                i += 1;
-            }
-            let s = _mm256_add_ps(_mm256_add_ps(acc[0], acc[1]), _mm256_add_ps(acc[2], acc[3]));
-            _mm256_storeu_ps(yp.add(o), _mm256_add_ps(_mm256_loadu_ps(bp.add(o)), s));
-            o += 8;
-        }
-    }
+    dense_kernel!(
+        /// # Safety
+        /// Requires AVX-512F; `y.len() % 16 == 0`, `b.len() == y.len()`, `wt.len() == x.len() * y.len()`.
+        avx512, "avx512f", 16, _mm512_setzero_ps, _mm512_loadu_ps, _mm512_set1_ps,
+        _mm512_fmadd_ps, _mm512_add_ps, _mm512_storeu_ps
+    );
+
+    dense_kernel!(
+        /// # Safety
+        /// Requires AVX2 and FMA; `y.len() % 8 == 0`, `b.len() == y.len()`, `wt.len() == x.len() * y.len()`.
+        avx2, "avx2,fma", 8, _mm256_setzero_ps, _mm256_loadu_ps, _mm256_set1_ps,
+        _mm256_fmadd_ps, _mm256_add_ps, _mm256_storeu_ps
+    );
 }
 
 #[cfg(test)]

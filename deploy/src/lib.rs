@@ -60,16 +60,20 @@ extern crate alloc;
 mod config;
 mod error;
 mod kernels;
+pub mod limits;
 mod math;
 mod policy;
 
 pub use config::{
-    Activation, Architecture, CondRange, ConditioningSpec, GeneratorConfig, LogStdMode,
-    PolicyConfig, Warp, MAX_ACTION_DIM, MAX_BINS, MAX_COND_DIM, MAX_HEADS, MAX_OBS_DIM, MAX_WIDTH,
+    Activation, Architecture, CondRange, ConditioningSpec, Encoding, GeneratorConfig, LogStdMode,
+    PolicyConfig, Warp, Wiring,
 };
 pub use error::{Error, Result};
 pub use kernels::Kernel;
+pub use limits::{
+    MAX_ACTION_DIM, MAX_BINS, MAX_COND_DIM, MAX_HEADS, MAX_OBS_DIM, MAX_PARAMS, MAX_WIDTH,
+};
 pub use policy::{
-    OutOfRange, Policy, TensorData, TensorRef, DEFAULT_ACTION_BOUNDS, FORMAT, OBS_NORM_MEAN,
-    OBS_NORM_STD,
+    OutOfRange, Policy, TensorData, TensorRef, DEFAULT_ACTION_BOUNDS, FORMAT, LOG_STD,
+    LOG_STD_COND, OBS_NORM_MEAN, OBS_NORM_STD,
 };

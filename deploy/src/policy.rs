@@ -6,9 +6,7 @@ use alloc::string::{String, ToString};
 use alloc::vec;
 use alloc::vec::Vec;
 
-use crate::config::{
-    Activation, Architecture, CondRange, GeneratorConfig, LogStdMode, PolicyConfig,
-};
+use crate::config::{Activation, Architecture, CondRange, LogStdMode, PolicyConfig};
 use crate::error::{Error, Result};
 use crate::kernels::{DenseF32, Kernel};
 
@@ -18,6 +16,11 @@ pub const FORMAT: &str = "policies/v1";
 pub const OBS_NORM_MEAN: &str = "obs_norm.mean";
 /// Name of the observation normalizer's std tensor.
 pub const OBS_NORM_STD: &str = "obs_norm.std";
+/// Name of the training distribution's log-std `s (a,)`.
+pub const LOG_STD: &str = "log_std";
+/// Name of `S (a, enc)` of a conditioned log-std `ln sigma(c) = s + S e(c)`
+/// ([`LogStdMode::Conditioned`]).
+pub const LOG_STD_COND: &str = "log_std_cond";
 /// Action bounds used when none are set: every component clamped to `[-1, 1]` (policy files
 /// store no bounds; the networks of this toolkit act in normalized commands).
 pub const DEFAULT_ACTION_BOUNDS: (f32, f32) = (-1.0, 1.0);
@@ -269,25 +272,19 @@ impl Policy {
         let concat = arch.concatenates_conditioning();
         let fc1 = t.dense("fc1", w, n + if concat { c } else { 0 })?;
         let film = if arch.has_film() {
-            let mut hidden = Vec::new();
-            let mut activation = Activation::Identity;
-            let mut in_dim = c;
-            if let GeneratorConfig::Mlp {
-                hidden: u,
-                hidden_layers,
-                activation: g,
-            } = cfg.film_generator
-            {
-                activation = g;
-                for i in 0..hidden_layers {
-                    hidden.push(t.dense(&format!("film.generator.hidden{i}"), u, in_dim)?);
-                    in_dim = u;
-                }
-            }
+            let (activation, layers) = cfg.film_generator.layers(c, w);
+            let mut hidden = layers
+                .iter()
+                .map(|(name, o, i)| t.dense(&format!("film.generator.{name}"), *o, *i))
+                .collect::<Result<Vec<_>>>()?;
+            // `layers` ends with the output layer
+            let out = hidden
+                .pop()
+                .ok_or(Error::InvalidSetting("FiLM generator without layers"))?;
             Some(Film {
                 hidden,
                 activation,
-                out: t.dense("film.generator.out", 2 * w, in_dim)?,
+                out,
             })
         } else {
             None
@@ -312,32 +309,24 @@ impl Policy {
                 "the observation normalizer needs std > 0".into(),
             ));
         }
-        if tensors.iter().any(|x| x.name == "log_std") {
-            t.get("log_std", &[a])?;
+        if tensors.iter().any(|x| x.name == LOG_STD) {
+            t.get(LOG_STD, &[a])?;
         }
-        if cfg.log_std == LogStdMode::Conditioned
-            && tensors.iter().any(|x| x.name == "log_std_cond")
+        if cfg.log_std == LogStdMode::Conditioned && tensors.iter().any(|x| x.name == LOG_STD_COND)
         {
-            t.get("log_std_cond", &[a, c])?;
+            t.get(LOG_STD_COND, &[a, c])?;
         }
         if let Some(i) = t.used.iter().position(|u| !u) {
             return Err(Error::UnexpectedTensor(tensors[i].name.to_string()));
         }
         // The continuous encoding, as `ucnc-film`'s `ContinuousEncoder` precomputes it.
-        let ranges = &cfg.conditioning.ranges;
-        let (scale, offset): (Vec<f32>, Vec<f32>) = ranges
+        let (scale, offset): (Vec<f32>, Vec<f32>) = cfg
+            .conditioning
+            .ranges
             .iter()
-            .map(|r| {
-                let (lo, hi) = r.warped_ends();
-                let s = 2.0 / (hi - lo);
-                (s, -lo * s - 1.0)
-            })
+            .map(CondRange::continuous_affine)
             .unzip();
-        let bins = if cfg.conditioning.bins.len() == d {
-            cfg.conditioning.bins.clone()
-        } else {
-            vec![1; d]
-        };
+        let bins = cfg.conditioning.bins_or_ones();
         let gen_pad = film
             .as_ref()
             .and_then(|f| f.hidden.iter().map(|l| l.out_pad()).max())
@@ -536,21 +525,11 @@ impl Policy {
         Ok(())
     }
 
-    /// One-hot bin of knob `i` with value `z` (as `ucnc-film`'s `OneHotEncoder::bin`: the
-    /// `floor` of a non-negative value is its truncation, and `as usize` saturates negative
-    /// values and NaN to 0).
+    /// One-hot bin of knob `i` with value `z` ([`CondRange::bin`], as `ucnc-film`'s
+    /// `OneHotEncoder::bin`).
     #[inline]
     fn bin(&self, i: usize, z: f32) -> usize {
-        let r = &self.cfg.conditioning.ranges[i];
-        let k = self.bins[i];
-        let t = match r.warp {
-            crate::config::Warp::Linear => (z - r.lo) / (r.hi - r.lo) * k as f32,
-            crate::config::Warp::Log { .. } => {
-                let (lo, hi) = r.warped_ends();
-                (r.warped(z) - lo) / (hi - lo) * k as f32
-            }
-        };
-        (t as usize).min(k - 1)
+        self.cfg.conditioning.ranges[i].bin(z, self.bins[i])
     }
 
     /// The forward into `self.yout` (lengths checked by the caller).

@@ -12,7 +12,7 @@ use ucnc_deploy::{
 /// The shipped policy (film*-c, 46 observations, TWR in [1.6, 4.5], 4 actions).
 static DEFAULT: &[u8] = include_bytes!(concat!(
     env!("CARGO_MANIFEST_DIR"),
-    "/../examples/assets/default/policy.safetensors"
+    "/../racing/assets/default/policy.safetensors"
 ));
 
 /// A `fixed` policy `3 -> 2 -> 2 -> 2` with identity activation and a `[0, 10]` knob it

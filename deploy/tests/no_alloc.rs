@@ -34,7 +34,7 @@ static GLOBAL: Counting = Counting;
 
 static DEFAULT: &[u8] = include_bytes!(concat!(
     env!("CARGO_MANIFEST_DIR"),
-    "/../examples/assets/default/policy.safetensors"
+    "/../racing/assets/default/policy.safetensors"
 ));
 
 #[test]

@@ -25,7 +25,7 @@ mod inputs {
     include!("../firmware/src/inputs.rs");
 }
 
-static POLICY: &[u8] = include_bytes!("../../examples/assets/default/policy.safetensors");
+static POLICY: &[u8] = include_bytes!("../../racing/assets/default/policy.safetensors");
 
 const TARGET: &str = "thumbv7em-none-eabihf";
 
@@ -214,16 +214,19 @@ fn firmware_in_qemu_computes_the_hosts_bits() {
     let out = run_in_qemu(&elf, Duration::from_secs(120));
     let want = host_forward();
     let lines: Vec<&str> = out.lines().collect();
+    let tagged = |tag: &str| -> Vec<&str> {
+        lines
+            .iter()
+            .copied()
+            .filter(|l| l.starts_with(tag))
+            .collect()
+    };
     assert!(
         lines.first().is_some_and(|l| l
             .starts_with("ucnc-deploy firmware: film*-c obs 46 knobs 1 actions 4 kernel Portable")),
         "unexpected header:\n{out}"
     );
-    let rows: Vec<&str> = lines
-        .iter()
-        .copied()
-        .filter(|l| l.starts_with("row "))
-        .collect();
+    let rows = tagged("row ");
     assert_eq!(rows.len(), inputs::ROWS, "row count:\n{out}");
     for (r, (line, (knob, act, mean))) in rows.iter().zip(&want.rows).enumerate() {
         let bits = line.split(" | ").next().expect("bits part");
@@ -248,11 +251,7 @@ fn firmware_in_qemu_computes_the_hosts_bits() {
             "row {r}: mean on the MCU vs the host (bits)\n{line}"
         );
     }
-    let errors: Vec<&str> = lines
-        .iter()
-        .copied()
-        .filter(|l| l.starts_with("err "))
-        .collect();
+    let errors = tagged("err ");
     assert_eq!(errors, want.errors, "refused inputs:\n{out}");
     assert_eq!(lines.last().copied(), Some("done"), "{out}");
     eprintln!(

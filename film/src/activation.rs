@@ -1,51 +1,21 @@
-//! Element-wise activation functions with a candle path and a plain `f32` path that agree.
+//! Element-wise activation functions on candle tensors ([`ActivationExt::forward`]) for
+//! [`Activation`], the one definition of which is `ucnc-deploy`'s (it applies them to plain
+//! `f32` slices with the same operations: [`Activation::apply`], [`Activation::apply_slice`]).
 
 use candle_core::{CpuStorage, CustomOp1, CustomOp2, DType, Layout, Result, Shape, Tensor};
-use serde::{Deserialize, Serialize};
 
-/// An element-wise nonlinearity.
+use crate::ops::contiguous;
+
+/// An element-wise nonlinearity: `relu`, `leaky_relu` (`max(x, s x)`), `tanh` or `identity`.
 ///
 /// Serialized as e.g. `{"kind": "leaky_relu", "negative_slope": 0.2}`, `{"kind": "relu"}`.
 /// Prefer the ReLU family on CPU: candle's `tanh` is scalar libm without the `mkl` feature
 /// (docs/DESIGN.md section 7: 17-35 ms on a 4096x512 tensor vs 0.3 ms for relu).
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
-#[serde(tag = "kind", rename_all = "snake_case", deny_unknown_fields)]
-pub enum Activation {
-    /// `f(x) = max(x, 0)`.
-    Relu,
-    /// `f(x) = x` for `x >= 0`, `negative_slope * x` otherwise; `negative_slope` in `[0, 1]`.
-    LeakyRelu {
-        /// Slope for negative inputs (the paper's setup, docs/DESIGN.md section 6: 0.2).
-        negative_slope: f32,
-    },
-    /// `f(x) = tanh(x)`.
-    Tanh,
-    /// `f(x) = x` (no nonlinearity).
-    Identity,
-}
+pub use deploy::Activation;
 
-impl Default for Activation {
-    /// `LeakyRelu { negative_slope: 0.2 }` (Swift-style setup, docs/DESIGN.md section 6).
-    fn default() -> Self {
-        Activation::LeakyRelu {
-            negative_slope: 0.2,
-        }
-    }
-}
-
-impl Activation {
-    /// Checks that the parameters are in their domain (`negative_slope` finite in `[0, 1]`).
-    pub fn validate(&self) -> crate::error::Result<()> {
-        if let Activation::LeakyRelu { negative_slope } = self {
-            if !(0.0..=1.0).contains(negative_slope) {
-                return Err(crate::FilmError::InvalidConfig(format!(
-                    "leaky_relu negative_slope must be in [0, 1], got {negative_slope}"
-                )));
-            }
-        }
-        Ok(())
-    }
-
+/// The candle forward of an [`Activation`] (the type is `ucnc-deploy`'s, so this is an
+/// extension trait: `use ucnc_film::ActivationExt`).
+pub trait ActivationExt {
     /// Applies the activation to a tensor (differentiable).
     ///
     /// Leaky ReLU on CPU `f32`/`f64` is one fused custom op (one pass forward, one pass
@@ -55,7 +25,11 @@ impl Activation {
     ///
     /// # Shapes
     /// any -> same
-    pub fn forward(&self, xs: &Tensor) -> Result<Tensor> {
+    fn forward(&self, xs: &Tensor) -> Result<Tensor>;
+}
+
+impl ActivationExt for Activation {
+    fn forward(&self, xs: &Tensor) -> Result<Tensor> {
         match *self {
             Activation::Relu => xs.relu(),
             Activation::LeakyRelu { negative_slope } => {
@@ -72,30 +46,6 @@ impl Activation {
             Activation::Identity => Ok(xs.clone()),
         }
     }
-
-    /// Applies the activation to one scalar (the plain-Rust deployment path).
-    #[inline(always)]
-    pub fn apply(&self, x: f32) -> f32 {
-        match *self {
-            Activation::Relu => x.max(0.0),
-            Activation::LeakyRelu { negative_slope } => x.max(negative_slope * x),
-            Activation::Tanh => x.tanh(),
-            Activation::Identity => x,
-        }
-    }
-
-    /// Applies the activation in place to a slice.
-    #[inline]
-    pub fn apply_slice(&self, xs: &mut [f32]) {
-        match *self {
-            Activation::Relu => xs.iter_mut().for_each(|x| *x = x.max(0.0)),
-            Activation::LeakyRelu { negative_slope } => {
-                xs.iter_mut().for_each(|x| *x = x.max(negative_slope * *x))
-            }
-            Activation::Tanh => xs.iter_mut().for_each(|x| *x = x.tanh()),
-            Activation::Identity => {}
-        }
-    }
 }
 
 /// Fused leaky ReLU `y = x >= 0 ? x : s x` (contiguous CPU input).
@@ -103,13 +53,6 @@ struct LeakyReluOp(f32);
 
 /// Its gradient: `(grad, x) -> grad * (x >= 0 ? 1 : s)` (contiguous CPU inputs).
 struct LeakyReluGrad(f32);
-
-fn contiguous<'a, T>(v: &'a [T], l: &Layout) -> Result<&'a [T]> {
-    match l.contiguous_offsets() {
-        Some((a, b)) => Ok(&v[a..b]),
-        None => candle_core::bail!("leaky_relu custom op needs a contiguous input"),
-    }
-}
 
 impl CustomOp1 for LeakyReluOp {
     fn name(&self) -> &'static str {
@@ -184,12 +127,6 @@ impl CustomOp2 for LeakyReluGrad {
     }
 }
 
-impl candle_core::Module for Activation {
-    fn forward(&self, xs: &Tensor) -> Result<Tensor> {
-        Activation::forward(self, xs)
-    }
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -224,9 +161,30 @@ mod tests {
         Ok(())
     }
 
+    /// The tensor forward and the slice forward of `ucnc-deploy` agree: bit for bit for the
+    /// piecewise-linear ones, within rounding for `tanh` (candle's own `tanh` kernel vs std's).
     #[test]
-    fn serde_names() {
-        let s = serde_json::to_string(&Activation::default()).unwrap_or_default();
-        assert_eq!(s, r#"{"kind":"leaky_relu","negative_slope":0.2}"#);
+    fn tensor_and_slice_paths_agree() -> Result<()> {
+        let xs = [-2.0f32, -0.5, 0.0, 0.3, 1.5];
+        for a in [
+            Activation::Relu,
+            Activation::default(),
+            Activation::Tanh,
+            Activation::Identity,
+        ] {
+            let t = a
+                .forward(&Tensor::new(&xs, &Device::Cpu)?)?
+                .to_vec1::<f32>()?;
+            let mut v = xs;
+            a.apply_slice(&mut v);
+            if a == Activation::Tanh {
+                for (x, y) in t.iter().zip(v) {
+                    approx::assert_abs_diff_eq!(*x, y, epsilon = 1e-6);
+                }
+            } else {
+                assert_eq!(t, v.to_vec(), "{a:?}");
+            }
+        }
+        Ok(())
     }
 }

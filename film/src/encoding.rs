@@ -7,131 +7,20 @@
 //! ([`Warp`]) for knobs whose effect goes by ratio.
 
 use candle_core::{DType, Result, Tensor};
-use serde::{Deserialize, Serialize};
 
-use crate::FilmError;
+use crate::error::FilmError;
 
 /// The declared range of one conditioning dimension, in its physical unit, and the scale on
-/// which the encoders read it.
+/// which the encoders read it (`lo`, `hi`, [`Warp`]; `ucnc-deploy`'s type, the one definition).
 ///
 /// Serialized as `{"lo": 1.6, "hi": 4.5}` (with `"warp"` when it is not linear);
 /// deserialization also accepts the pair `[1.6, 4.5]`.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
-#[serde(try_from = "CondRangeRepr")]
-pub struct CondRange {
-    /// Lower end (maps to -1 in the continuous encoding, to the first bin in one-hot).
-    pub lo: f32,
-    /// Upper end (maps to +1, to the last bin); must be `> lo`.
-    pub hi: f32,
-    /// The scale the range is divided on. Default [`Warp::Linear`].
-    #[serde(default, skip_serializing_if = "Warp::is_linear")]
-    pub warp: Warp,
-}
+pub use deploy::CondRange;
 
-/// The scale on which a conditioning dimension is encoded: its value `x` is read as `w(x)`,
-/// and the range `[w(lo), w(hi)]` is what the continuous encoding maps onto `[-1, 1]` and the
-/// one-hot bins divide equally.
-///
-/// - `Linear`: `w(x) = x`.
-/// - `Log { shift }`: `w(x) = ln(x - shift)`, for knobs whose effect grows with their distance
-///   from `shift` in ratio rather than in difference (e.g. a thrust-to-weight ratio, whose
-///   excess over hover `TWR - 1` sets the climb margin: `shift = 1`). Needs `lo > shift`;
-///   a value at or below `shift` reads as `shift + (lo - shift) / 100`.
-#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize)]
-#[serde(rename_all = "snake_case", deny_unknown_fields)]
-pub enum Warp {
-    /// The value itself.
-    #[default]
-    Linear,
-    /// `ln(x - shift)`.
-    Log {
-        /// The value the logarithm is taken from.
-        shift: f32,
-    },
-}
-
-impl Warp {
-    /// Whether this is [`Warp::Linear`].
-    pub fn is_linear(&self) -> bool {
-        *self == Warp::Linear
-    }
-}
-
-#[derive(Deserialize)]
-#[serde(untagged)]
-enum CondRangeRepr {
-    Pair([f32; 2]),
-    Map(CondRangeMap),
-}
-
-#[derive(Deserialize)]
-#[serde(deny_unknown_fields)]
-struct CondRangeMap {
-    lo: f32,
-    hi: f32,
-    #[serde(default)]
-    warp: Warp,
-}
-
-impl TryFrom<CondRangeRepr> for CondRange {
-    type Error = String;
-    fn try_from(r: CondRangeRepr) -> std::result::Result<Self, String> {
-        Ok(match r {
-            CondRangeRepr::Pair([lo, hi]) => CondRange::new(lo, hi),
-            CondRangeRepr::Map(m) => CondRange::new(m.lo, m.hi).with_warp(m.warp),
-        })
-    }
-}
-
-impl CondRange {
-    /// A range `[lo, hi]`, read on a linear scale.
-    pub const fn new(lo: f32, hi: f32) -> Self {
-        Self {
-            lo,
-            hi,
-            warp: Warp::Linear,
-        }
-    }
-
-    /// This range read on the scale `warp`.
-    pub const fn with_warp(mut self, warp: Warp) -> Self {
-        self.warp = warp;
-        self
-    }
-
-    /// Checks `lo < hi`, both finite, and a warp defined on the whole range.
-    pub fn validate(&self) -> crate::error::Result<()> {
-        if !(self.lo.is_finite() && self.hi.is_finite() && self.lo < self.hi) {
-            return Err(FilmError::InvalidConfig(format!(
-                "conditioning range needs finite lo < hi, got [{}, {}]",
-                self.lo, self.hi
-            )));
-        }
-        if let Warp::Log { shift } = self.warp {
-            if !(shift.is_finite() && self.lo > shift) {
-                return Err(FilmError::InvalidConfig(format!(
-                    "a log warp needs a finite shift below the range, got shift {shift} for [{}, {}]",
-                    self.lo, self.hi
-                )));
-            }
-        }
-        Ok(())
-    }
-
-    /// `w(x)` of [`Warp`] (`x` itself on a linear scale).
-    #[inline]
-    pub fn warped(&self, x: f32) -> f32 {
-        match self.warp {
-            Warp::Linear => x,
-            Warp::Log { shift } => (x - shift).max((self.lo - shift) * 0.01).ln(),
-        }
-    }
-
-    /// `[w(lo), w(hi)]`.
-    fn warped_ends(&self) -> (f32, f32) {
-        (self.warped(self.lo), self.warped(self.hi))
-    }
-}
+/// The scale on which a conditioning dimension is encoded: `w(x) = x` (`Linear`) or
+/// `w(x) = ln(x - shift)` (`Log { shift }`, needs `lo > shift`; a value at or below `shift`
+/// reads as `shift + (lo - shift) / 100`). `ucnc-deploy`'s type, the one definition.
+pub use deploy::Warp;
 
 fn check_cols(x: &Tensor, cols: usize, what: &'static str) -> Result<usize> {
     match x.dims() {
@@ -163,13 +52,7 @@ impl ContinuousEncoder {
         for r in ranges {
             r.validate()?;
         }
-        let ends: Vec<(f32, f32)> = ranges.iter().map(CondRange::warped_ends).collect();
-        let scale: Vec<f32> = ends.iter().map(|(lo, hi)| 2.0 / (hi - lo)).collect();
-        let offset: Vec<f32> = ends
-            .iter()
-            .zip(&scale)
-            .map(|((lo, _), s)| -lo * s - 1.0)
-            .collect();
+        let (scale, offset) = ranges.iter().map(CondRange::continuous_affine).unzip();
         Ok(Self {
             ranges: ranges.to_vec(),
             scale,
@@ -295,23 +178,14 @@ impl OneHotEncoder {
         &self.ranges
     }
 
-    /// Bin index of value `x` in dimension `dim` (see the type docs for edges).
+    /// Bin index of value `x` in dimension `dim` (see the type docs for edges;
+    /// [`CondRange::bin`]).
     ///
     /// # Panics
     /// If `dim >= in_dim()` (an internal indexing contract, not user input).
     #[inline]
     pub fn bin(&self, dim: usize, x: f32) -> usize {
-        let r = self.ranges[dim];
-        let k = self.bins[dim];
-        let t = match r.warp {
-            Warp::Linear => ((x - r.lo) / (r.hi - r.lo) * k as f32).floor(),
-            Warp::Log { .. } => {
-                let (lo, hi) = r.warped_ends();
-                ((r.warped(x) - lo) / (hi - lo) * k as f32).floor()
-            }
-        };
-        // `as usize` saturates: negative and NaN -> 0.
-        (t as usize).min(k - 1)
+        self.ranges[dim].bin(x, self.bins[dim])
     }
 
     /// Joint (mixed-radix) bin index of one raw conditioning row.
@@ -443,23 +317,11 @@ mod tests {
     fn one_hot_bin_edges() -> Result<()> {
         let e = OneHotEncoder::new(&[CondRange::new(0.0, 1.0)], &[4])
             .map_err(candle_core::Error::from)?;
-        let cases = [
-            (-5.0, 0),
-            (0.0, 0),
-            (0.2499, 0),
-            (0.25, 1),
-            (0.5, 2),
-            (0.7499, 2),
-            (0.75, 3),
-            (1.0, 3),
-            (7.0, 3),
-            (f32::NAN, 0),
-            (f32::INFINITY, 3),
-            (f32::NEG_INFINITY, 0),
-        ];
-        for (x, k) in cases {
-            assert_eq!(e.bin(0, x), k, "x = {x}");
-        }
+        // (every edge and the non-finite values: `ucnc-deploy`'s `CondRange::bin` tests)
+        let bins: Vec<usize> = [-5.0, 0.2499, 0.25, 0.7499, 1.0, 7.0, f32::NAN]
+            .map(|x| e.bin(0, x))
+            .to_vec();
+        assert_eq!(bins, [0, 0, 1, 2, 3, 3, 0]);
         let t = Tensor::new(&[[0.3f32], [1.0]], &Device::Cpu)?;
         assert_eq!(
             e.encode(&t)?.to_vec2::<f32>()?,
@@ -484,21 +346,6 @@ mod tests {
         // joint = k0 * 3 + k1
         assert_eq!(e.joint_bins(&t)?.to_vec1::<u32>()?, vec![3, 2]);
         Ok(())
-    }
-
-    #[test]
-    fn range_serde_forms() {
-        let a: Option<CondRange> = serde_json::from_str(r#"{"lo": 1.6, "hi": 4.5}"#).ok();
-        let b: Option<CondRange> = serde_json::from_str("[1.6, 4.5]").ok();
-        assert_eq!(a, Some(CondRange::new(1.6, 4.5)));
-        assert_eq!(a, b);
-        assert!(serde_json::from_str::<CondRange>(r#"{"lo": 1, "hi": 2, "x": 3}"#).is_err());
-        assert_eq!(
-            serde_json::to_string(&CondRange::new(1.0, 2.0))
-                .ok()
-                .as_deref(),
-            Some(r#"{"lo":1.0,"hi":2.0}"#)
-        );
     }
 
     #[test]

@@ -21,6 +21,17 @@ pub enum FilmError {
     Candle(#[from] candle_core::Error),
 }
 
+/// A config check of `ucnc-deploy` (where the shared config types live: ranges, activations,
+/// generators) as a [`FilmError::InvalidConfig`] with the same message.
+impl From<deploy::Error> for FilmError {
+    fn from(e: deploy::Error) -> Self {
+        match e {
+            deploy::Error::InvalidConfig(reason) => FilmError::InvalidConfig(reason),
+            other => FilmError::InvalidConfig(other.to_string()),
+        }
+    }
+}
+
 impl From<FilmError> for candle_core::Error {
     fn from(e: FilmError) -> Self {
         match e {

@@ -38,6 +38,10 @@
 //! broadcast-bias backward and `maximum`-based leaky ReLU were the measured bottlenecks of a
 //! training step (see `policies/BENCHMARKS.md`).
 //!
+//! The plain config types [`Activation`], [`CondRange`], [`Warp`] and [`GeneratorConfig`] are
+//! `ucnc-deploy`'s (the `no_std` forward reads the same JSON), re-exported here; an
+//! [`Activation`] runs on tensors through [`ActivationExt::forward`].
+//!
 //! Errors are [`FilmError`]; the alias `film::error::Result` is not re-exported at the root,
 //! so glob imports of several toolkit crates do not bring colliding `Result`s.
 
@@ -49,7 +53,7 @@ pub mod modulation;
 pub mod multihead;
 pub mod ops;
 
-pub use activation::Activation;
+pub use activation::{Activation, ActivationExt};
 pub use encoding::{CondRange, ContinuousEncoder, OneHotEncoder, Warp};
 pub use error::FilmError;
 pub use init::SeededVarMap;

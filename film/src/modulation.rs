@@ -4,7 +4,8 @@ use candle_core::{Module, Result, Tensor};
 use candle_nn::{Init, Linear, VarBuilder};
 use serde::{Deserialize, Serialize};
 
-use crate::{Activation, FilmError};
+use crate::activation::{Activation, ActivationExt};
+use crate::error::FilmError;
 
 /// A layer with a second, conditioning input (the two-input analogue of `candle_core::Module`).
 pub trait ConditionedModule {
@@ -12,24 +13,10 @@ pub trait ConditionedModule {
     fn forward_cond(&self, x: &Tensor, cond: &Tensor) -> Result<Tensor>;
 }
 
-/// The network producing `(gamma - 1, beta)` from the conditioning.
-#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
-#[serde(tag = "kind", rename_all = "snake_case", deny_unknown_fields)]
-pub enum GeneratorConfig {
-    /// One linear map `cond_dim -> 2 width` (the reference implementation, ethanjperez/film).
-    #[default]
-    Linear,
-    /// An MLP: `hidden_layers` layers of `hidden` units with `activation`, then the linear
-    /// output layer `hidden -> 2 width`.
-    Mlp {
-        /// Width of each hidden layer.
-        hidden: usize,
-        /// Number of hidden layers (>= 1).
-        hidden_layers: usize,
-        /// Nonlinearity after each hidden layer.
-        activation: Activation,
-    },
-}
+/// The network producing `(gamma - 1, beta)` from the conditioning: one linear map or an MLP
+/// (`ucnc-deploy`'s type, the one definition; serialized as `{"kind": "linear"}` or
+/// `{"kind": "mlp", "hidden": u, "hidden_layers": L, "activation": {..}}`).
+pub use deploy::GeneratorConfig;
 
 /// Configuration of a [`Film`] layer.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
@@ -77,20 +64,7 @@ impl FilmConfig {
                 self.width, self.cond_dim
             )));
         }
-        if let GeneratorConfig::Mlp {
-            hidden,
-            hidden_layers,
-            activation,
-        } = self.generator
-        {
-            if hidden == 0 || hidden_layers == 0 {
-                return Err(FilmError::InvalidConfig(
-                    "FiLM MLP generator needs hidden >= 1 and hidden_layers >= 1".into(),
-                ));
-            }
-            activation.validate()?;
-        }
-        Ok(())
+        Ok(self.generator.validate()?)
     }
 }
 
@@ -122,22 +96,18 @@ pub struct Film {
 pub fn film(cfg: FilmConfig, vb: VarBuilder) -> Result<Film> {
     cfg.validate()?;
     let vb = vb.pp("generator");
-    let (mut hidden, mut activation, mut in_dim) = (Vec::new(), Activation::Identity, cfg.cond_dim);
-    if let GeneratorConfig::Mlp {
-        hidden: h,
-        hidden_layers,
-        activation: a,
-    } = cfg.generator
-    {
-        activation = a;
-        for i in 0..hidden_layers {
-            hidden.push(candle_nn::linear(in_dim, h, vb.pp(format!("hidden{i}")))?);
-            in_dim = h;
-        }
-    }
-    let vo = vb.pp("out");
-    let w = vo.get_with_hints((2 * cfg.width, in_dim), "weight", Init::Const(0.0))?;
-    let b = vo.get_with_hints(2 * cfg.width, "bias", Init::Const(0.0))?;
+    // hidden layers `hidden{i}` (candle's default init), then `out` (zero init)
+    let (activation, layers) = cfg.generator.layers(cfg.cond_dim, cfg.width);
+    let ((name, o, i), inner) = layers
+        .split_last()
+        .ok_or_else(|| candle_core::Error::Msg("FiLM generator without layers".into()))?;
+    let hidden = inner
+        .iter()
+        .map(|(name, o, i)| candle_nn::linear(*i, *o, vb.pp(name)))
+        .collect::<Result<Vec<_>>>()?;
+    let vo = vb.pp(name);
+    let w = vo.get_with_hints((*o, *i), "weight", Init::Const(0.0))?;
+    let b = vo.get_with_hints(*o, "bias", Init::Const(0.0))?;
     Ok(Film {
         hidden,
         activation,
@@ -266,7 +236,7 @@ impl<M: Module> ConditionedModule for FilmStar<M> {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::SeededVarMap;
+    use crate::init::SeededVarMap;
     use candle_core::{DType, Device, Var};
 
     fn setup(width: usize, cond: usize, dtype: DType) -> Result<(SeededVarMap, Film)> {

@@ -4,7 +4,7 @@ use candle_core::{DType, Result, Tensor};
 use candle_nn::{Init, VarBuilder};
 use serde::{Deserialize, Serialize};
 
-use crate::FilmError;
+use crate::error::FilmError;
 
 /// Configuration of a [`MultiHead`] layer.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
@@ -163,17 +163,23 @@ impl MultiHead {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::SeededVarMap;
+    use crate::init::SeededVarMap;
     use candle_core::{Device, Module};
+
+    /// Four heads `3 -> 2` from seed 5.
+    fn four_heads() -> Result<(SeededVarMap, MultiHead)> {
+        let m = SeededVarMap::new(5);
+        let mh = multihead(
+            MultiHeadConfig::new(3, 2, 4),
+            m.var_builder(DType::F32, &Device::Cpu),
+        )?;
+        Ok((m, mh))
+    }
 
     #[test]
     fn row_routing_equals_each_head_alone() -> Result<()> {
         let dev = Device::Cpu;
-        let m = SeededVarMap::new(5);
-        let mh = multihead(
-            MultiHeadConfig::new(3, 2, 4),
-            m.var_builder(DType::F32, &dev),
-        )?;
+        let (_, mh) = four_heads()?;
         let x = Tensor::new(
             &[
                 [1.0f32, 2.0, 3.0],
@@ -200,11 +206,7 @@ mod tests {
     #[test]
     fn gradients_only_reach_selected_heads() -> Result<()> {
         let dev = Device::Cpu;
-        let m = SeededVarMap::new(5);
-        let mh = multihead(
-            MultiHeadConfig::new(3, 2, 4),
-            m.var_builder(DType::F32, &dev),
-        )?;
+        let (_, mh) = four_heads()?;
         let x = Tensor::new(&[[1.0f32, 2.0, 3.0], [-1.0, 0.5, 0.0]], &dev)?;
         let g = mh.forward_select(&x, &[1, 3])?.sum_all()?.backward()?;
         let gw = g
@@ -219,11 +221,7 @@ mod tests {
 
     #[test]
     fn out_of_range_head_errors() -> Result<()> {
-        let m = SeededVarMap::new(5);
-        let mh = multihead(
-            MultiHeadConfig::new(3, 2, 4),
-            m.var_builder(DType::F32, &Device::Cpu),
-        )?;
+        let (_, mh) = four_heads()?;
         let x = Tensor::zeros((1, 3), DType::F32, &Device::Cpu)?;
         assert!(mh.forward_select(&x, &[4]).is_err());
         Ok(())

@@ -46,7 +46,8 @@ pub fn linear(l: &Linear, x: &Tensor) -> Result<Tensor> {
 struct BiasAdd;
 struct ColSum;
 
-fn contiguous<'a, T>(v: &'a [T], l: &Layout) -> Result<&'a [T]> {
+/// The contiguous data of a custom op's input, or an error for a strided one.
+pub(crate) fn contiguous<'a, T>(v: &'a [T], l: &Layout) -> Result<&'a [T]> {
     match l.contiguous_offsets() {
         Some((a, b)) => Ok(&v[a..b]),
         None => candle_core::bail!("fused op needs a contiguous input"),

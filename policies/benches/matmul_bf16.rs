@@ -6,42 +6,7 @@
 
 use std::time::Instant;
 
-use gemm::Parallelism;
-use ucnc_policies::amx;
-
-fn gemm_f32(
-    (m, n, k): (usize, usize, usize),
-    dst: &mut [f32],
-    lhs: &[f32],
-    (lrs, lcs): (usize, usize),
-    rhs: &[f32],
-    (rrs, rcs): (usize, usize),
-) {
-    // SAFETY: the buffers hold the shapes at these strides (built below).
-    unsafe {
-        gemm::gemm(
-            m,
-            n,
-            k,
-            dst.as_mut_ptr(),
-            1,
-            n as isize,
-            false,
-            lhs.as_ptr(),
-            lcs as isize,
-            lrs as isize,
-            rhs.as_ptr(),
-            rcs as isize,
-            rrs as isize,
-            1.0,
-            1.0,
-            false,
-            false,
-            false,
-            Parallelism::None,
-        )
-    }
-}
+use ucnc_policies::{amx, fused};
 
 fn time(mut f: impl FnMut()) -> f64 {
     let t0 = Instant::now();
@@ -92,7 +57,9 @@ fn main() {
         let ls = if lt { (1, m) } else { (k, 1) };
         let rs = if rt { (1, k) } else { (n, 1) };
         let mut dst = vec![0f32; m * n];
-        let t32 = time(|| gemm_f32((m, n, k), &mut dst, &lhs, ls, &rhs, rs));
+        let t32 = time(|| {
+            fused::matmul_f32(m, n, k, &mut dst, false, &lhs, ls.0, ls.1, &rhs, rs.0, rs.1)
+        });
         let t16 =
             time(|| amx::matmul_bf16(m, n, k, &mut dst, false, &lhs, ls.0, ls.1, &rhs, rs.0, rs.1));
         let mut packed = amx::PackedRhs::default();

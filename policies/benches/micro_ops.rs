@@ -3,7 +3,7 @@
 use std::time::Instant;
 
 use candle_core::{DType, Device, Module, Tensor};
-use film::{Activation, SeededVarMap};
+use film::{Activation, ActivationExt, SeededVarMap};
 
 #[global_allocator]
 static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;

@@ -1,7 +1,7 @@
 //! Host time per `act` call of the deployment forward on a policy file (a plain timed loop).
 //!
 //! `cargo run --release -p ucnc-policies --example deploy_timing -- [policy.safetensors]`
-//! (default: the shipped `examples/assets/default/policy.safetensors`). Times
+//! (default: the shipped `racing/assets/default/policy.safetensors`). Times
 //! `DeployPolicy::act` (the raw mean, as training and distillation use it) and, on the same
 //! file read with `ucnc_deploy::Policy::from_bytes`, the deploy crate's checked
 //! `Policy::act` and raw `Policy::mean`, for every kernel the CPU has, over 64 prepared rows
@@ -38,7 +38,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         .map(PathBuf::from)
         .unwrap_or_else(|| {
             PathBuf::from(env!("CARGO_MANIFEST_DIR"))
-                .join("../examples/assets/default/policy.safetensors")
+                .join("../racing/assets/default/policy.safetensors")
         });
     let p = Policy::load(&path)?;
     let cfg = p.config();

@@ -1,28 +1,40 @@
-//! The seven policy architectures (paper Sec. III-B.2, Fig. 2), each its own type, and the
-//! [`Policy`] enum over them.
+//! The policy network: one type, [`Policy`], for the seven architectures of the paper
+//! (Sec. III-B.2, Fig. 2), wired by the architecture's [`Wiring`] (its row of
+//! [`Architecture::wiring`]).
 //!
 //! Notation: `o` raw observation `(b, n)`, `z` raw conditioning `(b, d)`, `x = (o - mu) / sigma`
 //! the normalized observation, `e(z)` the encoding of `z` (continuous `c(z)`, `d` wide, or
-//! one-hot `h(z)`, `sum K_i` wide), `f` the activation, `[u, v]` concatenation along features.
-//! Every architecture ends in the linear mean head `out` and shares the learned state-independent
-//! `log_std (a,)`; the action distribution is `N(mean, diag(exp(log_std))^2)`.
+//! one-hot `h(z)`, `K = sum K_i` wide; [`Wiring::encoding`]), `f` the activation, `[u, v]`
+//! concatenation along features. Every architecture computes
+//!
+//! - `u = [x, e]` where [`Wiring::concat`] (`naive-*`, `film*-*`), else `u = x`;
+//! - `h1 = f(fc1(u))`, then where [`Wiring::film`] (`film-c`, `film*-*`) the FiLM
+//!   `h1' = (1 + g[:, :w]) * h1 + g[:, w:]` with `g = G(e)` (else `h1' = h1`);
+//! - `t = f(fc2(h1'))` and the mean `m = out(t)`, or for `multihead-d` ([`Wiring::multihead`])
+//!   `m = heads.weight[j] t + heads.bias[j]` with `j` the joint one-hot bin of `z`.
+//!
+//! Every architecture shares the learned state-independent `log_std (a,)` (optionally
+//! `+ log_std_cond e`, [`LogStdMode::Conditioned`]); the action distribution is
+//! `N(m, diag(exp(log_std))^2)`.
 
+use ::deploy::{Encoding, Wiring, LOG_STD};
 use candle_core::{DType, Device, Module, Result, Tensor, Var};
 use candle_nn::Linear;
 use film::{
-    film as film_layer, film_star, ConditionedModule, ContinuousEncoder, Film, FilmConfig,
-    FilmStar, MultiHead, MultiHeadConfig, OneHotEncoder, SeededVarMap,
+    film as film_layer, ConditionedModule, ContinuousEncoder, Film, FilmConfig, MultiHead,
+    MultiHeadConfig, OneHotEncoder, SeededVarMap,
 };
 
 use crate::config::{Architecture, LogStdMode, PolicyConfig};
+use crate::error::PolicyError;
 use crate::flat::{FlatEncoder, FlatNet};
-use crate::layers::{check_2d, output_linear, Dense, ObsNormalizer};
+use crate::layers::{check_2d, check_cond_batch, output_linear, Dense, ObsNormalizer};
 use crate::policy::ConditionedPolicy;
 use crate::trunk::{FlatContext, Trunk};
-use crate::PolicyError;
 
-/// The tensor name of `S` in a [`LogStdMode::Conditioned`] log-std `s + S e(c)`.
-pub const LOG_STD_COND: &str = "log_std_cond";
+/// The tensor name of `S` in a [`LogStdMode::Conditioned`] log-std `s + S e(c)` (defined in
+/// `ucnc-deploy` with the file format's other names).
+pub use ::deploy::LOG_STD_COND;
 
 /// Gain of the policy's output layer init (see [`output_linear`]).
 pub const POLICY_OUT_GAIN: f64 = 0.01;
@@ -35,11 +47,12 @@ pub enum ForwardBackend {
     /// candle ops, layer by layer: the reference, any activation and dtype.
     #[default]
     Candle,
-    /// The fused trunk of [`crate::fused`] (`gemm` on cache-sized row blocks, one op for
-    /// the whole `fc1 -> FiLM -> fc2 -> out` chain; with the fused value net the PPO update of
-    /// the racing recipe is 1.2x faster than with this policy on candle, `BENCHMARKS.md`).
-    /// Used where it applies: CPU, `f32`, ReLU / leaky-ReLU activation, every architecture but
-    /// `multihead-d`; elsewhere the candle path runs. The FiLM generator still runs in candle.
+    /// The fused trunk of [`crate::kernels::fused`] (`gemm` on cache-sized row blocks, one
+    /// op for the whole `fc1 -> FiLM -> fc2 -> out` chain; with the fused value net the PPO
+    /// update of the racing recipe is 1.2x faster than with this policy on candle,
+    /// `BENCHMARKS.md`). Used where it applies: CPU, `f32`, ReLU / leaky-ReLU activation,
+    /// every architecture but `multihead-d`; elsewhere the candle path runs. The FiLM
+    /// generator still runs in candle.
     Fused,
 }
 
@@ -64,11 +77,6 @@ impl PolicyCore {
         // A continuous spec has no bins; its architectures (`fixed`, `-c`) never one-hot
         // encode, so that encoder gets one bin per dimension and stays unused.
         let spec = &cfg.conditioning;
-        let bins = if spec.has_bins() {
-            spec.bins.clone()
-        } else {
-            vec![1; spec.dim()]
-        };
         Ok(Self {
             cfg: cfg.clone(),
             norm: ObsNormalizer::identity(cfg.obs_dim)?,
@@ -76,23 +84,24 @@ impl PolicyCore {
             log_std: Var::zeros(cfg.action_dim, DType::F32, &Device::Cpu)?,
             log_std_cond: None,
             vars,
-            cont: ContinuousEncoder::new(&cfg.conditioning.ranges)?,
-            onehot: OneHotEncoder::new(&spec.ranges, &bins)?,
+            cont: ContinuousEncoder::new(&spec.ranges)?,
+            onehot: OneHotEncoder::new(&spec.ranges, &spec.bins_or_ones())?,
             backend: ForwardBackend::Candle,
         })
     }
 
+    /// Creates `log_std (a,)` (and `log_std_cond (a, enc)`), the last variables.
     fn finish(mut self) -> crate::error::Result<Self> {
         let vb = self.vars.var_builder(DType::F32, &Device::Cpu);
         let t = vb.get_with_hints(
             self.cfg.action_dim,
-            "log_std",
+            LOG_STD,
             candle_nn::Init::Const(f64::from(self.cfg.log_std_init)),
         )?;
         self.log_std = self
             .vars
-            .get_var("log_std")
-            .ok_or_else(|| PolicyError::InvalidConfig("log_std not created".into()))?;
+            .get_var(LOG_STD)
+            .ok_or_else(|| PolicyError::InvalidConfig(format!("{LOG_STD} not created")))?;
         debug_assert_eq!(t.dims(), &[self.cfg.action_dim]);
         if self.cfg.log_std == LogStdMode::Conditioned {
             let shape = (self.cfg.action_dim, self.cfg.encoded_cond_dim());
@@ -146,10 +155,10 @@ impl PolicyCore {
 
     /// The encoder and normalizer as the raw-buffer view needs them.
     fn flat_context(&self) -> FlatContext<'_> {
-        let encoder = match self.cfg.architecture {
-            Architecture::Fixed => None,
-            a if a.is_discrete() => Some(FlatEncoder::OneHot(self.onehot.clone())),
-            _ => Some(FlatEncoder::Continuous(self.cont.clone())),
+        let encoder = match self.cfg.architecture.wiring().encoding {
+            None => None,
+            Some(Encoding::OneHot) => Some(FlatEncoder::OneHot(self.onehot.clone())),
+            Some(Encoding::Continuous) => Some(FlatEncoder::Continuous(self.cont.clone())),
         };
         FlatContext {
             obs_dim: self.cfg.obs_dim,
@@ -161,6 +170,8 @@ impl PolicyCore {
         }
     }
 
+    /// `(x, e)`: the normalized observation and the encoded conditioning (the raw `cond` for
+    /// `fixed`, which ignores it).
     fn inputs(&self, obs: &Tensor, cond: &Tensor) -> Result<(Tensor, Tensor)> {
         let b = check_2d(obs, self.cfg.obs_dim, "policy obs")?;
         let x = self.norm.forward(obs)?;
@@ -168,15 +179,8 @@ impl PolicyCore {
             // `fixed` ignores the conditioning; any `(b, k)` (including `(b, 0)`) is accepted.
             return Ok((x, cond.clone()));
         }
-        let bc = check_2d(cond, self.cfg.cond_dim(), "policy cond")?;
-        if bc != b {
-            return Err(PolicyError::Shape {
-                what: "policy cond batch",
-                expected: b,
-                got: bc,
-            }
-            .into());
-        }
+        let names = ("policy cond", "policy cond batch");
+        check_cond_batch(cond, self.cfg.cond_dim(), b, names)?;
         let e = self.encode(cond)?.to_dtype(x.dtype())?;
         Ok((x, e))
     }
@@ -191,472 +195,117 @@ impl PolicyCore {
     }
 }
 
-macro_rules! impl_policy_common {
-    ($t:ty) => {
-        impl $t {
-            /// The shared state (config, normalizer, encoders).
-            pub fn core(&self) -> &PolicyCore {
-                &self.core
-            }
-
-            /// Chooses how [`ConditionedPolicy::mean`] is computed (default
-            /// [`ForwardBackend::Candle`]).
-            pub fn set_forward_backend(&mut self, backend: ForwardBackend) {
-                self.core.backend = backend;
-            }
-        }
-        impl ConditionedPolicy for $t {
-            fn obs_dim(&self) -> usize {
-                self.core.cfg.obs_dim
-            }
-            fn cond_dim(&self) -> usize {
-                self.core.cfg.cond_dim()
-            }
-            fn action_dim(&self) -> usize {
-                self.core.cfg.action_dim
-            }
-            fn mean(&self, obs: &Tensor, cond: &Tensor) -> Result<Tensor> {
-                let (x, e) = self.core.inputs(obs, cond)?;
-                if self.core.backend == ForwardBackend::Fused {
-                    if let Some(y) = self
-                        .trunk()
-                        .and_then(|t| t.fused_forward(&x, &e).transpose())
-                    {
-                        return y;
-                    }
-                }
-                self.forward_encoded(&x, &e, cond)
-            }
-            fn log_std(&self) -> Tensor {
-                self.core.log_std.as_tensor().clone()
-            }
-            fn conditioned_log_std(&self, cond: &Tensor) -> Result<Option<Tensor>> {
-                self.core.conditioned_log_std(cond)
-            }
-            fn named_vars(&self) -> Vec<(String, Var)> {
-                self.core.vars.vars()
-            }
-            fn set_obs_normalizer(&mut self, mean: &[f32], std: &[f32]) -> Result<()> {
-                self.core.norm = ObsNormalizer::new(self.core.cfg.obs_dim, mean, std)?;
-                Ok(())
-            }
-            fn flat_net(&self) -> Result<Option<FlatNet>> {
-                if self.core.backend != ForwardBackend::Fused {
-                    return Ok(None);
-                }
-                match self.trunk() {
-                    Some(t) => t.flat_net(self.core.flat_context()),
-                    None => Ok(None),
-                }
-            }
-        }
-    };
-}
-
-/// `fixed`: `mean = out(f(fc2(f(fc1(x)))))`; the conditioning is ignored.
-///
-/// Tensors: `fc1.weight (w, n)`, `fc1.bias (w,)`, `fc2.weight (w, w)`, `fc2.bias (w,)`,
-/// `out.weight (a, w)`, `out.bias (a,)`, `log_std (a,)`.
+/// The mean head.
 #[derive(Debug, Clone)]
-pub struct Fixed {
-    core: PolicyCore,
-    fc1: Dense,
-    fc2: Dense,
-    out: Linear,
+enum Head {
+    /// `m = out(t)`: `out.weight (a, w)`, `out.bias (a,)`, init `N(0, 0.01^2 / w)` and 0.
+    Linear(Linear),
+    /// `multihead-d`: `m = heads.weight[j] t + heads.bias[j]`, `heads.weight (H, a, w)`,
+    /// `heads.bias (H, a)` with `H = prod K_i`, init `N(0, 0.01^2 / w)` and 0.
+    PerBin(MultiHead),
 }
 
-impl Fixed {
-    /// Builds a fresh network; weights from `ChaCha8(seed)`.
-    pub fn new(cfg: &PolicyConfig, seed: u64) -> crate::error::Result<Self> {
-        let core = PolicyCore::new(cfg, SeededVarMap::new(seed))?;
-        let vb = core.vars.var_builder(DType::F32, &Device::Cpu);
-        let (n, w, a) = (cfg.obs_dim, cfg.hidden, cfg.action_dim);
-        let fc1 = Dense::new(n, w, cfg.activation, vb.pp("fc1"))?;
-        let fc2 = Dense::new(w, w, cfg.activation, vb.pp("fc2"))?;
-        let out = output_linear(w, a, POLICY_OUT_GAIN, vb.pp("out"))?;
-        Ok(Self {
-            core: core.finish()?,
-            fc1,
-            fc2,
-            out,
-        })
-    }
-
-    fn trunk(&self) -> Option<Trunk<'_>> {
-        Some(Trunk {
-            fc1: &self.fc1,
-            concat_cond: Architecture::Fixed.concatenates_conditioning(),
-            film: None,
-            fc2: &self.fc2,
-            out: &self.out,
-        })
-    }
-
-    fn forward_encoded(&self, x: &Tensor, _e: &Tensor, _z: &Tensor) -> Result<Tensor> {
-        film::ops::linear(&self.out, &self.fc2.forward(&self.fc1.forward(x)?)?)
-    }
-}
-impl_policy_common!(Fixed);
-
-/// `naive-c`: `mean = out(f(fc2(f(fc1([x, c(z)])))))`.
+/// A policy of any of the seven architectures (what a learner or a deployment loader holds):
+/// the layers of the module docs, present as the architecture's [`Wiring`] says.
 ///
-/// Tensors: as [`Fixed`] but `fc1.weight (w, n + d)`.
-#[derive(Debug, Clone)]
-pub struct NaiveC {
-    core: PolicyCore,
-    fc1: Dense,
-    fc2: Dense,
-    out: Linear,
-}
-
-impl NaiveC {
-    /// Builds a fresh network; weights from `ChaCha8(seed)`.
-    pub fn new(cfg: &PolicyConfig, seed: u64) -> crate::error::Result<Self> {
-        let core = PolicyCore::new(cfg, SeededVarMap::new(seed))?;
-        let vb = core.vars.var_builder(DType::F32, &Device::Cpu);
-        let (n, c, w, a) = (
-            cfg.obs_dim,
-            cfg.encoded_cond_dim(),
-            cfg.hidden,
-            cfg.action_dim,
-        );
-        let fc1 = Dense::new(n + c, w, cfg.activation, vb.pp("fc1"))?;
-        let fc2 = Dense::new(w, w, cfg.activation, vb.pp("fc2"))?;
-        let out = output_linear(w, a, POLICY_OUT_GAIN, vb.pp("out"))?;
-        Ok(Self {
-            core: core.finish()?,
-            fc1,
-            fc2,
-            out,
-        })
-    }
-
-    fn trunk(&self) -> Option<Trunk<'_>> {
-        Some(Trunk {
-            fc1: &self.fc1,
-            concat_cond: Architecture::NaiveC.concatenates_conditioning(),
-            film: None,
-            fc2: &self.fc2,
-            out: &self.out,
-        })
-    }
-
-    fn forward_encoded(&self, x: &Tensor, e: &Tensor, _z: &Tensor) -> Result<Tensor> {
-        let xe = Tensor::cat(&[x, e], 1)?;
-        film::ops::linear(&self.out, &self.fc2.forward(&self.fc1.forward(&xe)?)?)
-    }
-}
-impl_policy_common!(NaiveC);
-
-/// `naive-d`: `mean = out(f(fc2(f(fc1([x, h(z)])))))`.
-///
-/// Tensors: as [`Fixed`] but `fc1.weight (w, n + sum K_i)`.
-#[derive(Debug, Clone)]
-pub struct NaiveD {
-    core: PolicyCore,
-    fc1: Dense,
-    fc2: Dense,
-    out: Linear,
-}
-
-impl NaiveD {
-    /// Builds a fresh network; weights from `ChaCha8(seed)`.
-    pub fn new(cfg: &PolicyConfig, seed: u64) -> crate::error::Result<Self> {
-        let core = PolicyCore::new(cfg, SeededVarMap::new(seed))?;
-        let vb = core.vars.var_builder(DType::F32, &Device::Cpu);
-        let (n, c, w, a) = (
-            cfg.obs_dim,
-            cfg.encoded_cond_dim(),
-            cfg.hidden,
-            cfg.action_dim,
-        );
-        let fc1 = Dense::new(n + c, w, cfg.activation, vb.pp("fc1"))?;
-        let fc2 = Dense::new(w, w, cfg.activation, vb.pp("fc2"))?;
-        let out = output_linear(w, a, POLICY_OUT_GAIN, vb.pp("out"))?;
-        Ok(Self {
-            core: core.finish()?,
-            fc1,
-            fc2,
-            out,
-        })
-    }
-
-    fn trunk(&self) -> Option<Trunk<'_>> {
-        Some(Trunk {
-            fc1: &self.fc1,
-            concat_cond: Architecture::NaiveD.concatenates_conditioning(),
-            film: None,
-            fc2: &self.fc2,
-            out: &self.out,
-        })
-    }
-
-    fn forward_encoded(&self, x: &Tensor, e: &Tensor, _z: &Tensor) -> Result<Tensor> {
-        let xe = Tensor::cat(&[x, e], 1)?;
-        film::ops::linear(&self.out, &self.fc2.forward(&self.fc1.forward(&xe)?)?)
-    }
-}
-impl_policy_common!(NaiveD);
-
-/// `multihead-d`: shared trunk `t = f(fc2(f(fc1(x))))`, then head `j(z)` (the joint one-hot
-/// bin, see `film::OneHotEncoder`): `mean = heads.weight[j] t + heads.bias[j]`.
-///
-/// Tensors: `fc1.* (w, n)`, `fc2.* (w, w)`, `heads.weight (H, a, w)`, `heads.bias (H, a)` with
-/// `H = prod K_i`, `log_std (a,)`. Head weights init `N(0, 0.01^2 / w)`, biases 0.
-#[derive(Debug, Clone)]
-pub struct MultiheadD {
-    core: PolicyCore,
-    fc1: Dense,
-    fc2: Dense,
-    heads: MultiHead,
-}
-
-impl MultiheadD {
-    /// Builds a fresh network; weights from `ChaCha8(seed)`.
-    pub fn new(cfg: &PolicyConfig, seed: u64) -> crate::error::Result<Self> {
-        let core = PolicyCore::new(cfg, SeededVarMap::new(seed))?;
-        let vb = core.vars.var_builder(DType::F32, &Device::Cpu);
-        let (n, w, a) = (cfg.obs_dim, cfg.hidden, cfg.action_dim);
-        let fc1 = Dense::new(n, w, cfg.activation, vb.pp("fc1"))?;
-        let fc2 = Dense::new(w, w, cfg.activation, vb.pp("fc2"))?;
-        let h = core.onehot.num_joint_bins();
-        let heads = film::multihead_with_init(
-            MultiHeadConfig::new(w, a, h),
-            candle_nn::Init::Randn {
-                mean: 0.0,
-                stdev: POLICY_OUT_GAIN / (w as f64).sqrt(),
-            },
-            candle_nn::Init::Const(0.0),
-            vb.pp("heads"),
-        )?;
-        Ok(Self {
-            core: core.finish()?,
-            fc1,
-            fc2,
-            heads,
-        })
-    }
-
-    /// The head bank.
-    pub fn heads(&self) -> &MultiHead {
-        &self.heads
-    }
-
-    /// The per-bin heads are not a single output layer: no fused trunk.
-    fn trunk(&self) -> Option<Trunk<'_>> {
-        None
-    }
-
-    fn forward_encoded(&self, x: &Tensor, _e: &Tensor, z: &Tensor) -> Result<Tensor> {
-        let t = self.fc2.forward(&self.fc1.forward(x)?)?;
-        let idx = self.core.onehot.joint_bins(z)?;
-        self.heads.forward_heads(&t, &idx)
-    }
-}
-impl_policy_common!(MultiheadD);
-
-/// `film-c`: `h1 = f(fc1(x))`, `[d, beta] = G(c(z))`, `h1' = (1 + d) * h1 + beta`,
-/// `mean = out(f(fc2(h1')))`.
-///
-/// Tensors: `fc1.* (w, n)`, `film.generator.out.weight (2w, d)`, `film.generator.out.bias (2w,)`
-/// (zero init: fresh FiLM = identity; an MLP generator adds `film.generator.hidden{i}.*`),
-/// `fc2.*`, `out.*`, `log_std`.
-#[derive(Debug, Clone)]
-pub struct FilmC {
-    core: PolicyCore,
-    fc1: Dense,
-    film: Film,
-    fc2: Dense,
-    out: Linear,
-}
-
-impl FilmC {
-    /// Builds a fresh network; weights from `ChaCha8(seed)`.
-    pub fn new(cfg: &PolicyConfig, seed: u64) -> crate::error::Result<Self> {
-        let core = PolicyCore::new(cfg, SeededVarMap::new(seed))?;
-        let vb = core.vars.var_builder(DType::F32, &Device::Cpu);
-        let (n, c, w, a) = (
-            cfg.obs_dim,
-            cfg.encoded_cond_dim(),
-            cfg.hidden,
-            cfg.action_dim,
-        );
-        let fc1 = Dense::new(n, w, cfg.activation, vb.pp("fc1"))?;
-        let film = film_layer(
-            FilmConfig::new(w, c).with_generator(cfg.film_generator),
-            vb.pp("film"),
-        )?;
-        let fc2 = Dense::new(w, w, cfg.activation, vb.pp("fc2"))?;
-        let out = output_linear(w, a, POLICY_OUT_GAIN, vb.pp("out"))?;
-        Ok(Self {
-            core: core.finish()?,
-            fc1,
-            film,
-            fc2,
-            out,
-        })
-    }
-
-    /// The FiLM layer.
-    pub fn film(&self) -> &Film {
-        &self.film
-    }
-
-    fn trunk(&self) -> Option<Trunk<'_>> {
-        Some(Trunk {
-            fc1: &self.fc1,
-            concat_cond: Architecture::FilmC.concatenates_conditioning(),
-            film: Some(&self.film),
-            fc2: &self.fc2,
-            out: &self.out,
-        })
-    }
-
-    fn forward_encoded(&self, x: &Tensor, e: &Tensor, _z: &Tensor) -> Result<Tensor> {
-        let h1 = self.film.forward_cond(&self.fc1.forward(x)?, e)?;
-        film::ops::linear(&self.out, &self.fc2.forward(&h1)?)
-    }
-}
-impl_policy_common!(FilmC);
-
-macro_rules! film_star_arch {
-    ($(#[$m:meta])* $name:ident) => {
-        $(#[$m])*
-        #[derive(Debug, Clone)]
-        pub struct $name {
-            core: PolicyCore,
-            block1: FilmStar<Dense>,
-            fc2: Dense,
-            out: Linear,
-        }
-
-        impl $name {
-            /// Builds a fresh network; weights from `ChaCha8(seed)`.
-            pub fn new(cfg: &PolicyConfig, seed: u64) -> crate::error::Result<Self> {
-                let core = PolicyCore::new(cfg, SeededVarMap::new(seed))?;
-                let vb = core.vars.var_builder(DType::F32, &Device::Cpu);
-                let (n, c, w, a) = (cfg.obs_dim, cfg.encoded_cond_dim(), cfg.hidden, cfg.action_dim);
-                let fc1 = Dense::new(n + c, w, cfg.activation, vb.pp("fc1"))?;
-                let block1 = film_star(
-                    fc1,
-                    FilmConfig::new(w, c).with_generator(cfg.film_generator),
-                    vb.pp("film"),
-                )?;
-                let fc2 = Dense::new(w, w, cfg.activation, vb.pp("fc2"))?;
-                let out = output_linear(w, a, POLICY_OUT_GAIN, vb.pp("out"))?;
-                Ok(Self {
-                    core: core.finish()?,
-                    block1,
-                    fc2,
-                    out,
-                })
-            }
-
-            /// The FiLM layer.
-            pub fn film(&self) -> &Film {
-                self.block1.film()
-            }
-
-            fn trunk(&self) -> Option<Trunk<'_>> {
-                Some(Trunk {
-                    fc1: self.block1.pre(),
-                    concat_cond: Architecture::$name.concatenates_conditioning(),
-                    film: Some(self.block1.film()),
-                    fc2: &self.fc2,
-                    out: &self.out,
-                })
-            }
-
-            fn forward_encoded(&self, x: &Tensor, e: &Tensor, _z: &Tensor) -> Result<Tensor> {
-                let h1 = self.block1.forward_cond(x, e)?;
-                film::ops::linear(&self.out, &self.fc2.forward(&h1)?)
-            }
-        }
-        impl_policy_common!($name);
-    };
-}
-
-film_star_arch!(
-    /// `film*-c` (the paper's choice): `h1 = f(fc1([x, c(z)]))`, `[d, beta] = G(c(z))`,
-    /// `h1' = (1 + d) * h1 + beta`, `mean = out(f(fc2(h1')))`.
-    ///
-    /// Tensors: `fc1.* (w, n + d)`, `film.generator.out.* (2w, d)`, `fc2.*`, `out.*`, `log_std`.
-    FilmStarC
-);
-film_star_arch!(
-    /// `film*-d`: as [`FilmStarC`] with the one-hot encoding `h(z)` in both places.
-    ///
-    /// Tensors: `fc1.* (w, n + sum K_i)`, `film.generator.out.* (2w, sum K_i)`, `fc2.*`,
-    /// `out.*`, `log_std`.
-    FilmStarD
-);
-
-/// Any of the seven architectures (what a learner or a deployment loader holds).
+/// Tensors (besides `log_std (a,)`; `n = obs_dim`, `w = hidden`, `a = action_dim`, `enc` the
+/// encoded width `d` or `K`): `fc1.* (w, n)` or `(w, n + enc)` where the encoding is
+/// concatenated; `film.generator.out.weight (2w, enc)`, `film.generator.out.bias (2w,)` (zero
+/// init: a fresh FiLM layer is the identity; an MLP generator adds `film.generator.hidden{i}.*`)
+/// for the FiLM architectures; `fc2.* (w, w)`; `out.* (a, w)`, or `heads.weight (H, a, w)`,
+/// `heads.bias (H, a)` for `multihead-d`.
 ///
 /// `clone()` is shallow, like a candle `Var`: the clone shares the weights (an optimizer step
 /// on one is seen by the other); the normalizer is copied. For an independent copy, save and
 /// load, or build a new policy and `set` its variables from this one's `named_vars()`.
 #[derive(Debug, Clone)]
-pub enum Policy {
-    /// `fixed`
-    Fixed(Fixed),
-    /// `naive-c`
-    NaiveC(NaiveC),
-    /// `naive-d`
-    NaiveD(NaiveD),
-    /// `multihead-d`
-    MultiheadD(MultiheadD),
-    /// `film-c`
-    FilmC(FilmC),
-    /// `film*-c`
-    FilmStarC(FilmStarC),
-    /// `film*-d`
-    FilmStarD(FilmStarD),
+pub struct Policy {
+    core: PolicyCore,
+    wiring: Wiring,
+    fc1: Dense,
+    film: Option<Film>,
+    fc2: Dense,
+    head: Head,
 }
 
-macro_rules! dispatch {
-    ($s:expr, $p:ident => $e:expr) => {
-        match $s {
-            Policy::Fixed($p) => $e,
-            Policy::NaiveC($p) => $e,
-            Policy::NaiveD($p) => $e,
-            Policy::MultiheadD($p) => $e,
-            Policy::FilmC($p) => $e,
-            Policy::FilmStarC($p) => $e,
-            Policy::FilmStarD($p) => $e,
-        }
-    };
-}
+/// `fixed` (`m = out(f(fc2(f(fc1(x)))))`, `z` ignored): a [`Policy`] whose config names that
+/// architecture. The seven architectures are one type; these names are kept for code that
+/// wrote them. `Fixed::new(&cfg, seed)` builds `cfg.architecture`, as [`Policy::new`].
+pub type Fixed = Policy;
+/// `naive-c` (`m = out(f(fc2(f(fc1([x, c(z)])))))`): a [`Policy`], see [`Fixed`].
+pub type NaiveC = Policy;
+/// `naive-d` (`m = out(f(fc2(f(fc1([x, h(z)])))))`): a [`Policy`], see [`Fixed`].
+pub type NaiveD = Policy;
+/// `multihead-d` (one output head per joint bin): a [`Policy`], see [`Fixed`].
+pub type MultiheadD = Policy;
+/// `film-c` (FiLM from `c(z)` on `f(fc1(x))`): a [`Policy`], see [`Fixed`].
+pub type FilmC = Policy;
+/// `film*-c` (FiLM from `c(z)` on `f(fc1([x, c(z)]))`, the paper's choice): a [`Policy`], see
+/// [`Fixed`].
+pub type FilmStarC = Policy;
+/// `film*-d` (as `film*-c` with `h(z)`): a [`Policy`], see [`Fixed`].
+pub type FilmStarD = Policy;
 
 impl Policy {
     /// Builds a fresh policy of `cfg.architecture`; all weights are drawn from
-    /// `ChaCha8Rng::seed_from_u64(seed)` (equal seeds give bit-equal weights).
+    /// `ChaCha8Rng::seed_from_u64(seed)` (equal seeds give bit-equal weights), in the order
+    /// `fc1`, `film.*`, `fc2`, `out` / `heads`, `log_std` (`log_std_cond`).
     pub fn new(cfg: &PolicyConfig, seed: u64) -> crate::error::Result<Self> {
-        Ok(match cfg.architecture {
-            Architecture::Fixed => Policy::Fixed(Fixed::new(cfg, seed)?),
-            Architecture::NaiveC => Policy::NaiveC(NaiveC::new(cfg, seed)?),
-            Architecture::NaiveD => Policy::NaiveD(NaiveD::new(cfg, seed)?),
-            Architecture::MultiheadD => Policy::MultiheadD(MultiheadD::new(cfg, seed)?),
-            Architecture::FilmC => Policy::FilmC(FilmC::new(cfg, seed)?),
-            Architecture::FilmStarC => Policy::FilmStarC(FilmStarC::new(cfg, seed)?),
-            Architecture::FilmStarD => Policy::FilmStarD(FilmStarD::new(cfg, seed)?),
+        let core = PolicyCore::new(cfg, SeededVarMap::new(seed))?;
+        let wiring = cfg.architecture.wiring();
+        let vb = core.vars.var_builder(DType::F32, &Device::Cpu);
+        let (n, e, w, a) = (
+            cfg.obs_dim,
+            cfg.encoded_cond_dim(),
+            cfg.hidden,
+            cfg.action_dim,
+        );
+        let fc1_in = if wiring.concat { n + e } else { n };
+        let fc1 = Dense::new(fc1_in, w, cfg.activation, vb.pp("fc1"))?;
+        let film = if wiring.film {
+            let fcfg = FilmConfig::new(w, e).with_generator(cfg.film_generator);
+            Some(film_layer(fcfg, vb.pp("film"))?)
+        } else {
+            None
+        };
+        let fc2 = Dense::new(w, w, cfg.activation, vb.pp("fc2"))?;
+        let head = if wiring.multihead {
+            Head::PerBin(film::multihead_with_init(
+                MultiHeadConfig::new(w, a, core.onehot.num_joint_bins()),
+                candle_nn::Init::Randn {
+                    mean: 0.0,
+                    stdev: POLICY_OUT_GAIN / (w as f64).sqrt(),
+                },
+                candle_nn::Init::Const(0.0),
+                vb.pp("heads"),
+            )?)
+        } else {
+            Head::Linear(output_linear(w, a, POLICY_OUT_GAIN, vb.pp("out"))?)
+        };
+        Ok(Self {
+            core: core.finish()?,
+            wiring,
+            fc1,
+            film,
+            fc2,
+            head,
         })
     }
 
     /// The shared state (config, normalizer, encoders).
     pub fn core(&self) -> &PolicyCore {
-        dispatch!(self, p => p.core())
+        &self.core
     }
 
     /// The configuration.
     pub fn config(&self) -> &PolicyConfig {
-        self.core().config()
+        self.core.config()
     }
 
     /// Chooses how [`ConditionedPolicy::mean`] is computed (default
     /// [`ForwardBackend::Candle`]); see [`ForwardBackend`].
     pub fn set_forward_backend(&mut self, backend: ForwardBackend) {
-        dispatch!(self, p => p.set_forward_backend(backend))
+        self.core.backend = backend;
     }
 
     /// The architecture.
@@ -664,41 +313,105 @@ impl Policy {
         self.config().architecture
     }
 
+    /// How the architecture wires the conditioning in.
+    pub fn wiring(&self) -> Wiring {
+        self.wiring
+    }
+
+    /// The FiLM layer of the FiLM architectures (`film-c`, `film*-c`, `film*-d`).
+    pub fn film(&self) -> Option<&Film> {
+        self.film.as_ref()
+    }
+
+    /// The head bank of `multihead-d`.
+    pub fn heads(&self) -> Option<&MultiHead> {
+        match &self.head {
+            Head::PerBin(h) => Some(h),
+            Head::Linear(_) => None,
+        }
+    }
+
     /// The current value of the variable `name` (see the crate docs for the names).
     pub fn tensor(&self, name: &str) -> Option<Tensor> {
-        self.core()
-            .vars
-            .get_var(name)
-            .map(|v| v.as_tensor().clone())
+        self.core.vars.get_var(name).map(|v| v.as_tensor().clone())
+    }
+
+    /// The layers as the fused kernels see them; `None` for `multihead-d` (its per-bin heads
+    /// are not a single output layer).
+    fn trunk(&self) -> Option<Trunk<'_>> {
+        match &self.head {
+            Head::Linear(out) => Some(Trunk {
+                fc1: &self.fc1,
+                concat_cond: self.wiring.concat,
+                film: self.film.as_ref(),
+                fc2: &self.fc2,
+                out,
+            }),
+            Head::PerBin(_) => None,
+        }
+    }
+
+    /// The candle forward of the module docs from `x`, `e` and the raw `z` (for the heads).
+    fn forward_encoded(&self, x: &Tensor, e: &Tensor, z: &Tensor) -> Result<Tensor> {
+        let u = if self.wiring.concat {
+            Tensor::cat(&[x, e], 1)?
+        } else {
+            x.clone()
+        };
+        let mut h1 = self.fc1.forward(&u)?;
+        if let Some(f) = &self.film {
+            h1 = f.forward_cond(&h1, e)?;
+        }
+        let t = self.fc2.forward(&h1)?;
+        match &self.head {
+            Head::Linear(out) => film::ops::linear(out, &t),
+            Head::PerBin(heads) => heads.forward_heads(&t, &self.core.onehot.joint_bins(z)?),
+        }
     }
 }
 
 impl ConditionedPolicy for Policy {
     fn obs_dim(&self) -> usize {
-        dispatch!(self, p => p.obs_dim())
+        self.core.cfg.obs_dim
     }
     fn cond_dim(&self) -> usize {
-        dispatch!(self, p => p.cond_dim())
+        self.core.cfg.cond_dim()
     }
     fn action_dim(&self) -> usize {
-        dispatch!(self, p => p.action_dim())
+        self.core.cfg.action_dim
     }
     fn mean(&self, obs: &Tensor, cond: &Tensor) -> Result<Tensor> {
-        dispatch!(self, p => p.mean(obs, cond))
+        let (x, e) = self.core.inputs(obs, cond)?;
+        if self.core.backend == ForwardBackend::Fused {
+            if let Some(y) = self
+                .trunk()
+                .and_then(|t| t.fused_forward(&x, &e).transpose())
+            {
+                return y;
+            }
+        }
+        self.forward_encoded(&x, &e, cond)
     }
     fn log_std(&self) -> Tensor {
-        dispatch!(self, p => p.log_std())
+        self.core.log_std.as_tensor().clone()
     }
     fn conditioned_log_std(&self, cond: &Tensor) -> Result<Option<Tensor>> {
-        dispatch!(self, p => p.conditioned_log_std(cond))
+        self.core.conditioned_log_std(cond)
     }
     fn named_vars(&self) -> Vec<(String, Var)> {
-        dispatch!(self, p => p.named_vars())
+        self.core.vars.vars()
     }
     fn set_obs_normalizer(&mut self, mean: &[f32], std: &[f32]) -> Result<()> {
-        dispatch!(self, p => p.set_obs_normalizer(mean, std))
+        self.core.norm = ObsNormalizer::new(self.core.cfg.obs_dim, mean, std)?;
+        Ok(())
     }
     fn flat_net(&self) -> Result<Option<FlatNet>> {
-        dispatch!(self, p => p.flat_net())
+        if self.core.backend != ForwardBackend::Fused {
+            return Ok(None);
+        }
+        match self.trunk() {
+            Some(t) => t.flat_net(self.core.flat_context()),
+            None => Ok(None),
+        }
     }
 }

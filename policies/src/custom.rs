@@ -221,8 +221,11 @@ impl<P: ConditionedPolicy> CandleDeploy<P> {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::arch::Policy;
+    use crate::config::{Architecture, ConditioningSpec, PolicyConfig};
+    use crate::deploy::DeployPolicy;
     use crate::mlp::MlpPolicy;
-    use crate::{Architecture, CondRange, ConditioningSpec, DeployPolicy, Policy, PolicyConfig};
+    use film::CondRange;
 
     #[test]
     fn candle_deploy_matches_deploy_policy_and_per_row_calls() {

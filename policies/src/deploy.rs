@@ -25,12 +25,11 @@ use std::path::Path;
 use candle_core::Var;
 
 use crate::arch::Policy;
-use crate::config::{Architecture, LogStdMode, PolicyConfig};
+use crate::config::Architecture;
 use crate::error::{PolicyError, Result};
-use crate::io::{OBS_NORM_MEAN, OBS_NORM_STD};
 use crate::policy::ConditionedPolicy;
 use ::deploy as dp;
-use ::deploy::Kernel;
+use ::deploy::{Kernel, OBS_NORM_MEAN, OBS_NORM_STD};
 
 /// A policy ready for the robot: `&[f32]` in, mean action out, no allocation per call.
 ///
@@ -48,65 +47,8 @@ pub struct DeployPolicy {
     inner: dp::Policy,
 }
 
-/// `policies`' config in `ucnc-deploy`'s types (field by field: every `f32` is copied, not
-/// printed and parsed).
-fn deploy_config(cfg: &PolicyConfig) -> dp::PolicyConfig {
-    let activation = |a: film::Activation| match a {
-        film::Activation::Relu => dp::Activation::Relu,
-        film::Activation::LeakyRelu { negative_slope } => {
-            dp::Activation::LeakyRelu { negative_slope }
-        }
-        film::Activation::Tanh => dp::Activation::Tanh,
-        film::Activation::Identity => dp::Activation::Identity,
-    };
-    let range = |r: &film::CondRange| dp::CondRange {
-        lo: r.lo,
-        hi: r.hi,
-        warp: match r.warp {
-            film::Warp::Linear => dp::Warp::Linear,
-            film::Warp::Log { shift } => dp::Warp::Log { shift },
-        },
-    };
-    dp::PolicyConfig {
-        architecture: match cfg.architecture {
-            Architecture::Fixed => dp::Architecture::Fixed,
-            Architecture::NaiveC => dp::Architecture::NaiveC,
-            Architecture::NaiveD => dp::Architecture::NaiveD,
-            Architecture::MultiheadD => dp::Architecture::MultiheadD,
-            Architecture::FilmC => dp::Architecture::FilmC,
-            Architecture::FilmStarC => dp::Architecture::FilmStarC,
-            Architecture::FilmStarD => dp::Architecture::FilmStarD,
-        },
-        obs_dim: cfg.obs_dim,
-        action_dim: cfg.action_dim,
-        conditioning: dp::ConditioningSpec {
-            ranges: cfg.conditioning.ranges.iter().map(range).collect(),
-            bins: cfg.conditioning.bins.clone(),
-        },
-        hidden: cfg.hidden,
-        activation: activation(cfg.activation),
-        log_std_init: cfg.log_std_init,
-        film_generator: match cfg.film_generator {
-            film::GeneratorConfig::Linear => dp::GeneratorConfig::Linear,
-            film::GeneratorConfig::Mlp {
-                hidden,
-                hidden_layers,
-                activation: g,
-            } => dp::GeneratorConfig::Mlp {
-                hidden,
-                hidden_layers,
-                activation: activation(g),
-            },
-        },
-        log_std: match cfg.log_std {
-            LogStdMode::Shared => dp::LogStdMode::Shared,
-            LogStdMode::Conditioned => dp::LogStdMode::Conditioned,
-        },
-    }
-}
-
 /// A `ucnc-deploy` error as a [`PolicyError`]: wrong lengths as [`PolicyError::Shape`] under
-/// the names `DeployPolicy` always used, the rest as [`PolicyError::Deploy`].
+/// the names `DeployPolicy` always used, the rest as its `From` conversion does.
 fn policy_error(e: dp::Error) -> PolicyError {
     match e {
         dp::Error::Length {
@@ -123,7 +65,7 @@ fn policy_error(e: dp::Error) -> PolicyError {
             expected,
             got,
         },
-        other => PolicyError::Deploy(other),
+        other => PolicyError::from(other),
     }
 }
 
@@ -153,7 +95,7 @@ impl DeployPolicy {
                 data: dp::TensorData::F32(data),
             })
             .collect();
-        let inner = dp::Policy::from_tensors(deploy_config(cfg), &refs).map_err(policy_error)?;
+        let inner = dp::Policy::from_tensors(cfg.clone(), &refs).map_err(policy_error)?;
         Ok(Self {
             arch: cfg.architecture,
             inner,

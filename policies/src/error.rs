@@ -111,9 +111,22 @@ pub enum PolicyError {
     #[error(transparent)]
     Candle(#[from] candle_core::Error),
     /// An error from the deployment forward (`ucnc-deploy`), e.g. a non-finite input to
-    /// [`crate::DeployPolicy::act_checked`].
+    /// [`crate::deploy::DeployPolicy::act_checked`]. (Its config errors, from the config
+    /// types `ucnc-deploy` defines, convert to [`PolicyError::InvalidConfig`].)
     #[error(transparent)]
-    Deploy(#[from] ::deploy::Error),
+    Deploy(::deploy::Error),
+}
+
+/// `ucnc-deploy`'s [`InvalidConfig`](::deploy::Error::InvalidConfig) (the checks of the shared
+/// config types) as [`PolicyError::InvalidConfig`] with the same message; the rest as
+/// [`PolicyError::Deploy`].
+impl From<::deploy::Error> for PolicyError {
+    fn from(e: ::deploy::Error) -> Self {
+        match e {
+            ::deploy::Error::InvalidConfig(reason) => PolicyError::InvalidConfig(reason),
+            other => PolicyError::Deploy(other),
+        }
+    }
 }
 
 impl From<PolicyError> for candle_core::Error {

@@ -10,7 +10,7 @@
 //! - `u = [x, e]` where the architecture concatenates the conditioning, else `u = x`,
 //! - `[dg | beta] = e G + g`: the linear FiLM generator, where the architecture has one,
 //! - `y = W3^T f(W2^T m + b2) + b3` with `m = (1 + dg) * f(W1^T u + b1) + beta` (or
-//!   `m = f(W1^T u + b1)` without FiLM): the fused trunk of [`crate::fused::FusedMlp`].
+//!   `m = f(W1^T u + b1)` without FiLM): the fused trunk of [`crate::kernels::fused::FusedMlp`].
 //!
 //! All trainable numbers live in one packed vector ([`FlatNet::params`]):
 //! `[W1, b1, W2, b2, W3, b3, G, g, log_std]` (the last three only where the network has
@@ -32,7 +32,7 @@ use std::ops::Range;
 use candle_core::{Result, Tensor, Var};
 use film::{ContinuousEncoder, OneHotEncoder};
 
-use crate::fused::{packed_len, transpose_into, FusedMlp, Matmul, MlpGrads, Workspace};
+use crate::kernels::fused::{packed_len, transpose_into, FusedMlp, Matmul, MlpGrads, Workspace};
 
 /// The conditioning encoding of a [`FlatNet`].
 #[derive(Debug, Clone)]
@@ -241,6 +241,16 @@ impl FlatNet {
             segments.push(seg);
             Ok(())
         };
+        // a linear layer: `name.weight` held transposed, `(in, out)`, then `name.bias`
+        let push_layer = |params: &mut Vec<f32>,
+                          segments: &mut Vec<ParamSegment>,
+                          name: &str,
+                          w: &Tensor,
+                          b: &Tensor|
+         -> Result<()> {
+            push(params, segments, format!("{name}.weight"), w, true)?;
+            push(params, segments, format!("{name}.bias"), b, false)
+        };
         for (k, (name, w, b)) in p.layers.iter().enumerate() {
             let (out, inp) = dims2(w)?;
             if inp != sizes[k] || b.dims() != [out] {
@@ -251,14 +261,7 @@ impl FlatNet {
                 );
             }
             sizes[k + 1] = out;
-            push(
-                &mut params,
-                &mut segments,
-                format!("{name}.weight"),
-                w,
-                true,
-            )?;
-            push(&mut params, &mut segments, format!("{name}.bias"), b, false)?;
+            push_layer(&mut params, &mut segments, name, w, b)?;
         }
         if let Some((name, w, b)) = p.film {
             let (out, inp) = dims2(w)?;
@@ -268,14 +271,7 @@ impl FlatNet {
                     2 * sizes[1]
                 );
             }
-            push(
-                &mut params,
-                &mut segments,
-                format!("{name}.weight"),
-                w,
-                true,
-            )?;
-            push(&mut params, &mut segments, format!("{name}.bias"), b, false)?;
+            push_layer(&mut params, &mut segments, name, w, b)?;
         }
         let log_std = match p.log_std {
             Some((name, t)) => {
@@ -593,7 +589,7 @@ impl FlatNet {
     }
 }
 
-crate::simd::wide_fn! {
+crate::kernels::simd::wide_fn! {
     /// The linear FiLM generator for every row: `out[r] = g + sum_j e[r, j] G[j]`, `e` (`(rows,
     /// k)`), `G` (`(k, 2 h1)`), `g` and every row of `out` `2 h1` wide. Codes `e[r, j] = 0`
     /// (one-hot) are skipped.
@@ -612,7 +608,7 @@ crate::simd::wide_fn! {
     }
 }
 
-crate::simd::wide_fn! {
+crate::kernels::simd::wide_fn! {
     /// The backward of [`film_generate`] given `dm = dL/d[dg | beta]`: `dL/dg = sum_r dm[r]`
     /// into `d_b`, `dL/dG[j] = sum_r e[r, j] dm[r]` into `d_w` (both overwritten), summed in
     /// row order.

@@ -30,12 +30,10 @@ use crate::layers::ObsNormalizer;
 use crate::policy::{ConditionedPolicy, ValueFunction};
 use crate::value::ValueNet;
 
-/// Value of the `format` metadata key.
-pub const FORMAT: &str = "policies/v1";
-/// Name of the saved normalizer mean.
-pub const OBS_NORM_MEAN: &str = "obs_norm.mean";
-/// Name of the saved normalizer std.
-pub const OBS_NORM_STD: &str = "obs_norm.std";
+/// The file format's names, defined once in `ucnc-deploy` (which reads the same files):
+/// `FORMAT` (`"policies/v1"`, the `format` metadata value), `OBS_NORM_MEAN`
+/// (`"obs_norm.mean"`) and `OBS_NORM_STD` (`"obs_norm.std"`), the saved normalizer.
+pub use ::deploy::{FORMAT, OBS_NORM_MEAN, OBS_NORM_STD};
 
 fn p2s(p: &Path) -> String {
     p.display().to_string()
@@ -71,20 +69,8 @@ pub fn serialize_tensors(
     for (name, t) in tensors {
         let flat = t.flatten_all()?;
         let (dtype, bytes): (Dtype, Vec<u8>) = match t.dtype() {
-            DType::F32 => (
-                Dtype::F32,
-                flat.to_vec1::<f32>()?
-                    .iter()
-                    .flat_map(|x| x.to_le_bytes())
-                    .collect(),
-            ),
-            DType::F64 => (
-                Dtype::F64,
-                flat.to_vec1::<f64>()?
-                    .iter()
-                    .flat_map(|x| x.to_le_bytes())
-                    .collect(),
-            ),
+            DType::F32 => (Dtype::F32, le_bytes(&flat, f32::to_le_bytes)?),
+            DType::F64 => (Dtype::F64, le_bytes(&flat, f64::to_le_bytes)?),
             DType::U8 => (Dtype::U8, flat.to_vec1::<u8>()?),
             other => return Err(fmt(format!("tensor `{name}`: unsupported dtype {other:?}"))),
         };
@@ -96,6 +82,14 @@ pub fn serialize_tensors(
         views.push((*name, view));
     }
     safetensors::serialize(views, &metadata).map_err(|e| fmt(e.to_string()))
+}
+
+/// The little-endian bytes of a flat tensor's entries of type `T` (`to_le` of each entry).
+fn le_bytes<T: candle_core::WithDType, const N: usize>(
+    flat: &Tensor,
+    to_le: fn(T) -> [u8; N],
+) -> candle_core::Result<Vec<u8>> {
+    Ok(flat.to_vec1::<T>()?.into_iter().flat_map(to_le).collect())
 }
 
 /// Suffix of the temporary files of [`write_atomic`]: `.<file name>.tmp.<pid>`.
@@ -203,12 +197,19 @@ pub fn load_tensors(path: impl AsRef<Path>) -> Result<TensorFile> {
         path: p2s(path),
         source: e,
     })?;
+    load_tensors_from_bytes(&bytes, path)
+}
+
+/// [`load_tensors`] on a file's bytes already in memory (e.g. embedded with `include_bytes!`);
+/// `path` only names the file in errors.
+pub fn load_tensors_from_bytes(bytes: &[u8], path: impl AsRef<Path>) -> Result<TensorFile> {
+    let path = path.as_ref();
     let fmt = |e: safetensors::SafeTensorError| PolicyError::Format {
         path: p2s(path),
         reason: e.to_string(),
     };
-    let (_, meta) = SafeTensors::read_metadata(&bytes).map_err(fmt)?;
-    let st = SafeTensors::deserialize(&bytes).map_err(fmt)?;
+    let (_, meta) = SafeTensors::read_metadata(bytes).map_err(fmt)?;
+    let st = SafeTensors::deserialize(bytes).map_err(fmt)?;
     let mut tensors = HashMap::new();
     for (name, view) in st.tensors() {
         if view.dtype() != Dtype::F32 {
@@ -374,7 +375,17 @@ impl Policy {
     /// metadata, and a missing, extra or misshapen tensor.
     pub fn load(path: impl AsRef<Path>) -> Result<Self> {
         let path = path.as_ref();
-        let f = load_tensors(path)?;
+        Self::from_tensor_file(load_tensors(path)?, path)
+    }
+
+    /// [`Policy::load`] on a policy file's bytes already in memory (e.g. embedded in a binary
+    /// with `include_bytes!`); `name` only names the file in errors.
+    pub fn from_bytes(bytes: &[u8], name: impl AsRef<Path>) -> Result<Self> {
+        let name = name.as_ref();
+        Self::from_tensor_file(load_tensors_from_bytes(bytes, name)?, name)
+    }
+
+    fn from_tensor_file(f: TensorFile, path: &Path) -> Result<Self> {
         let cfg_s = check_header(&f, path, "policy")?;
         let cfg: PolicyConfig =
             serde_json::from_str(&cfg_s).map_err(|e| PolicyError::Metadata {

@@ -3,9 +3,9 @@
 
 use candle_core::{DType, Device, Module, Result, Tensor};
 use candle_nn::{Init, Linear, VarBuilder};
-use film::Activation;
+use film::{Activation, ActivationExt};
 
-use crate::PolicyError;
+use crate::error::PolicyError;
 
 /// `y = act(x W^T + b)`.
 ///
@@ -140,6 +140,25 @@ impl ObsNormalizer {
         };
         obs.broadcast_sub(&m)?.broadcast_div(&s)
     }
+}
+
+/// Checks that the conditioning `cond` is `(b, cols)` for the observation batch `b`; `what`
+/// names the input (`"policy cond"`), `what_batch` its batch size in the error.
+pub(crate) fn check_cond_batch(
+    cond: &Tensor,
+    cols: usize,
+    b: usize,
+    (what, what_batch): (&'static str, &'static str),
+) -> crate::error::Result<()> {
+    let bc = check_2d(cond, cols, what)?;
+    if bc != b {
+        return Err(PolicyError::Shape {
+            what: what_batch,
+            expected: b,
+            got: bc,
+        });
+    }
+    Ok(())
 }
 
 /// Checks that `t` is `(b, cols)` and returns `b`.

@@ -3,9 +3,13 @@
 //! "User-Conditioned Neural Control Policies for Mobile Robotics", ICRA 2023).
 //!
 //! - [`ConditionedPolicy`] / [`ValueFunction`]: the traits a learner (`rl`) programs against.
-//! - [`Policy`]: the seven architectures of the paper ([`Architecture`]), each its own type
-//!   ([`Fixed`], [`NaiveC`], [`NaiveD`], [`MultiheadD`], [`FilmC`], [`FilmStarC`], [`FilmStarD`]),
-//!   built from a [`PolicyConfig`] and a seed: `Policy::new(&cfg, seed)`.
+//! - [`Policy`]: the seven architectures of the paper ([`Architecture`]) as one type, wired by
+//!   the architecture's row of the table [`Architecture::wiring`] ([`Wiring`]: which encoding,
+//!   whether it is concatenated to the input, whether a FiLM layer modulates the first hidden
+//!   layer, one head or one per joint bin), built from a [`PolicyConfig`] and a seed:
+//!   `Policy::new(&cfg, seed)`. (The names [`Fixed`], [`NaiveC`], [`NaiveD`], [`MultiheadD`],
+//!   [`FilmC`], [`FilmStarC`], [`FilmStarD`] are aliases of [`Policy`].) The config types are
+//!   `ucnc-deploy`'s, defined once for the trainer and the robot ([`config`]).
 //! - [`ValueNet`]: the 4x wider value network without FiLM, `ValueNet::new(&ValueConfig, seed)`.
 //! - Save/load: [`Policy::save`] / [`Policy::load`] / [`Policy::load_expecting`], same for
 //!   [`ValueNet`]; raw named tensors (e.g. optimizer moments): [`save_tensors`] / [`load_tensors`].
@@ -20,7 +24,8 @@
 //!   batch ([`DeployPolicy::act_batch`]); a wrapper over the `no_std` crate `ucnc-deploy`
 //!   (folder `deploy/`), which reads the same file on a microcontroller.
 //! - Training speed: [`Policy::set_forward_backend`]`(`[`ForwardBackend::Fused`]`)` (and the
-//!   same on [`ValueNet`]) computes the same function through [`fused`], one differentiable op
+//!   same on [`ValueNet`]) computes the same function through [`fused`] (the compute kernels
+//!   live in [`kernels`]: [`fused`], [`amx`], [`simd`]), one differentiable op
 //!   for the whole `fc1 -> FiLM -> fc2 -> out` trunk on hand-blocked `gemm` calls (every
 //!   architecture but `multihead-d`, ReLU / leaky ReLU, linear FiLM generator), and gives
 //!   learners the raw-buffer view [`flat::FlatNet`] ([`ConditionedPolicy::flat_net`],
@@ -119,7 +124,6 @@
 //! root, so glob imports of several toolkit crates do not bring colliding `Result`s; the one
 //! [`Activation`] is `film`'s, re-exported.
 
-pub mod amx;
 pub mod arch;
 pub mod config;
 pub mod custom;
@@ -127,12 +131,11 @@ pub mod deploy;
 pub mod distribution;
 pub mod error;
 pub mod flat;
-pub mod fused;
 pub mod io;
+pub mod kernels;
 pub mod layers;
 pub mod mlp;
 pub mod policy;
-pub mod simd;
 mod trunk;
 pub mod value;
 
@@ -141,16 +144,19 @@ pub use arch::{
     FilmC, FilmStarC, FilmStarD, Fixed, ForwardBackend, MultiheadD, NaiveC, NaiveD, Policy,
     PolicyCore, LOG_STD_COND,
 };
-pub use config::{Architecture, ConditioningSpec, LogStdMode, PolicyConfig, ValueConfig};
+pub use config::{
+    Architecture, ConditioningSpec, Encoding, LogStdMode, PolicyConfig, ValueConfig, Wiring,
+};
 pub use custom::{load_net, save_net, CandleDeploy};
 pub use deploy::DeployPolicy;
 pub use distribution::DiagGaussian;
 pub use error::PolicyError;
 pub use film::{Activation, CondRange, GeneratorConfig, Warp};
 pub use io::{
-    load_tensors, remove_stale_temporaries, save_tensors, serialize_tensors, temp_path_for,
-    write_atomic, TensorFile,
+    load_tensors, load_tensors_from_bytes, remove_stale_temporaries, save_tensors,
+    serialize_tensors, temp_path_for, write_atomic, TensorFile,
 };
+pub use kernels::{amx, fused, simd};
 pub use layers::ObsNormalizer;
 pub use policy::{ConditionedPolicy, ValueFunction};
 pub use value::ValueNet;

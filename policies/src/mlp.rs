@@ -6,11 +6,11 @@
 //! its `fixed` is the two-hidden-layer special case without conditioning.
 
 use candle_core::{DType, Device, Tensor, Var};
-use film::Activation;
+use film::{Activation, ActivationExt};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
-use crate::{ConditionedPolicy, ValueFunction};
+use crate::policy::{ConditionedPolicy, ValueFunction};
 
 /// A dense MLP `x -> act(x W1 + b1) -> ... -> x Wn + bn` with weights stored `(in, out)`,
 /// applied to `concat((obs - mean) / std, cond)`.
@@ -228,21 +228,10 @@ mod tests {
     fn same_seed_same_weights() {
         let a = MlpPolicy::new(3, 1, 2, &[8], Activation::Tanh, 0.0, 7).unwrap();
         let b = MlpPolicy::new(3, 1, 2, &[8], Activation::Tanh, 0.0, 7).unwrap();
+        let values = |v: &Var| v.as_tensor().flatten_all()?.to_vec1::<f32>();
         for ((na, va), (nb, vb)) in a.named_vars().iter().zip(b.named_vars()) {
             assert_eq!(na, &nb);
-            let x = va
-                .as_tensor()
-                .flatten_all()
-                .unwrap()
-                .to_vec1::<f32>()
-                .unwrap();
-            let y = vb
-                .as_tensor()
-                .flatten_all()
-                .unwrap()
-                .to_vec1::<f32>()
-                .unwrap();
-            assert_eq!(x, y);
+            assert_eq!(values(va).unwrap(), values(&vb).unwrap());
         }
     }
 }

@@ -58,12 +58,19 @@ pub trait ConditionedPolicy {
     /// # Shapes
     /// `obs: (b, obs_dim)`, `cond: (b, cond_dim)` -> mean `(b, action_dim)`, log-std `(action_dim,)`
     /// (or `(b, action_dim)` where [`ConditionedPolicy::conditioned_log_std`] gives rows)
-    fn distribution(&self, obs: &Tensor, cond: &Tensor) -> Result<crate::DiagGaussian> {
+    fn distribution(
+        &self,
+        obs: &Tensor,
+        cond: &Tensor,
+    ) -> Result<crate::distribution::DiagGaussian> {
         let log_std = match self.conditioned_log_std(cond)? {
             Some(rows) => rows,
             None => self.log_std(),
         };
-        Ok(crate::DiagGaussian::new(self.mean(obs, cond)?, log_std))
+        Ok(crate::distribution::DiagGaussian::new(
+            self.mean(obs, cond)?,
+            log_std,
+        ))
     }
 }
 

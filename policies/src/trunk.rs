@@ -1,14 +1,16 @@
 //! The shape every architecture but `multihead-d` shares, and the value network too:
 //! `h1 = f(fc1(u))` with `u = x` or `[x, e]`, an optional FiLM `h1' = gamma(e) * h1 + beta(e)`,
 //! `y = out(f(fc2(h1')))`. One place answers "can this network run on the fused kernels?"
-//! for both fast paths: the differentiable candle op ([`crate::fused::fused_mlp`]) and the
-//! raw-buffer training view ([`crate::flat::FlatNet`]).
+//! for both fast paths: the differentiable candle op ([`crate::kernels::fused::fused_mlp`])
+//! and the raw-buffer training view ([`crate::flat::FlatNet`]).
 
+use ::deploy::{LOG_STD, LOG_STD_COND};
 use candle_core::{DType, Result, Tensor, Var};
 use candle_nn::Linear;
 use film::{Activation, Film};
 
 use crate::flat::{FlatEncoder, FlatNet, FlatNetParts};
+use crate::kernels::fused::fused_mlp;
 use crate::layers::{Dense, ObsNormalizer};
 
 /// Borrowed layers of a two-hidden-layer network (see the module docs).
@@ -49,9 +51,9 @@ impl Trunk<'_> {
         self.film.is_none_or(|f| f.generator_hidden().0.is_empty())
     }
 
-    /// The output through [`crate::fused::fused_mlp`] for normalized observations `x` and
-    /// encoded conditioning `e`, or `None` where the fused path does not apply (activation
-    /// other than ReLU / leaky ReLU, not CPU `f32`).
+    /// The output through [`fused_mlp`] for normalized observations `x` and encoded
+    /// conditioning `e`, or `None` where the fused path does not apply (activation other than
+    /// ReLU / leaky ReLU, not CPU `f32`).
     pub fn fused_forward(&self, x: &Tensor, e: &Tensor) -> Result<Option<Tensor>> {
         let Some(slope) = self.slope() else {
             return Ok(None);
@@ -87,7 +89,7 @@ impl Trunk<'_> {
             Some(f) => Some(f.generator_output(e)?),
             None => None,
         };
-        crate::fused::fused_mlp(&u, &params, modulation.as_ref(), sizes, slope).map(Some)
+        fused_mlp(&u, &params, modulation.as_ref(), sizes, slope).map(Some)
     }
 
     /// The raw-buffer training view, or `None` where the kernels do not apply (activation,
@@ -133,10 +135,8 @@ impl Trunk<'_> {
                 ("out", self.out.weight(), b3),
             ],
             film,
-            log_std: log_std.as_ref().map(|t| ("log_std", t)),
-            log_std_cond: log_std_cond
-                .as_ref()
-                .map(|t| (crate::arch::LOG_STD_COND, t)),
+            log_std: log_std.as_ref().map(|t| (LOG_STD, t)),
+            log_std_cond: log_std_cond.as_ref().map(|t| (LOG_STD_COND, t)),
         })
         .map(Some)
     }

@@ -7,10 +7,9 @@ use film::{ContinuousEncoder, SeededVarMap};
 use crate::arch::ForwardBackend;
 use crate::config::ValueConfig;
 use crate::flat::{FlatEncoder, FlatNet};
-use crate::layers::{check_2d, output_linear, Dense, ObsNormalizer};
+use crate::layers::{check_2d, check_cond_batch, output_linear, Dense, ObsNormalizer};
 use crate::policy::ValueFunction;
 use crate::trunk::{FlatContext, Trunk};
-use crate::PolicyError;
 
 /// `V(o, z) = out(f(fc2(f(fc1([x, c(z)])))))` with `x = (o - mu) / sigma` and `c(z)` the
 /// continuous encoding (omitted when `cond_dim = 0`).
@@ -105,15 +104,8 @@ impl ValueFunction for ValueNet {
         let e = if self.cfg.cond_dim() == 0 {
             None
         } else {
-            let bc = check_2d(cond, self.cfg.cond_dim(), "value cond")?;
-            if bc != b {
-                return Err(PolicyError::Shape {
-                    what: "value cond batch",
-                    expected: b,
-                    got: bc,
-                }
-                .into());
-            }
+            let names = ("value cond", "value cond batch");
+            check_cond_batch(cond, self.cfg.cond_dim(), b, names)?;
             Some(self.cont.encode(cond)?.to_dtype(x.dtype())?)
         };
         if self.backend == ForwardBackend::Fused {

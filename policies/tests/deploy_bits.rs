@@ -4,7 +4,7 @@
 //! The fixture was recorded with the implementation of `DeployPolicy` that predates the
 //! `ucnc-deploy` crate (the forward in `policies` itself, issue 35), before `DeployPolicy`
 //! became a wrapper over `ucnc_deploy::Policy`; this test is what shows the switch changed no
-//! bit. Cases: four shipped policies (`examples/assets/{exp3,robust,view,twr-view}`,
+//! bit. Cases: four shipped policies (`racing/assets/{exp3,robust,view,twr-view}`,
 //! 2048 rows each: observations `mean + std * u` with `u` in `[-3, 3)`, knobs in their trained
 //! ranges, the ends included) and synthetic policies of all seven architectures (randomized
 //! weights and normalizer, 512 rows each), with MLP FiLM generators, `tanh`, `relu` and a
@@ -40,7 +40,7 @@ fn fixture() -> PathBuf {
 
 fn shipped(name: &str) -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR"))
-        .join("../examples/assets")
+        .join("../racing/assets")
         .join(name)
         .join("policy.safetensors")
 }

@@ -7,40 +7,25 @@ mod common;
 use candle_core::{Device, Tensor};
 use common::small_cfg;
 use proptest::prelude::*;
-use ucnc_policies::{
-    Activation, Architecture, ConditionedPolicy, DeployPolicy, GeneratorConfig, Kernel, Policy,
-    Warp,
-};
+use ucnc_policies::{Architecture, ConditionedPolicy, DeployPolicy, Kernel, Policy, Warp};
 
 proptest! {
     #![proptest_config(ProptestConfig::with_cases(64))]
     #[test]
     fn deploy_matches_candle(
-        arch_i in 0usize..7,
-        hidden_i in 0usize..4,
-        obs_dim in 1usize..20,
-        act_i in 0usize..3,
-        mlp_gen in any::<bool>(),
+        (mut cfg, seed) in common::cfg_strategy(&[5, 16, 37, 128]),
         log_twr in any::<bool>(),
-        seed in any::<u64>(),
         obs in prop::collection::vec(-5.0f32..5.0, 20),
         twr in 1.0f32..5.5,
         yaw in -70.0f32..70.0,
     ) {
-        let arch = Architecture::ALL[arch_i];
-        let mut cfg = small_cfg(arch, [5, 16, 37, 128][hidden_i]);
-        cfg.obs_dim = obs_dim;
-        cfg.activation = [Activation::default(), Activation::Relu, Activation::Tanh][act_i];
-        if mlp_gen {
-            cfg.film_generator = GeneratorConfig::Mlp { hidden: 11, hidden_layers: 2, activation: Activation::Tanh };
-        }
+        let (arch, obs_dim) = (cfg.architecture, cfg.obs_dim);
         if log_twr {
             // TWR read as ln(TWR - 1); the drawn TWR reaches down to 1.0, below the warp's shift
             cfg.conditioning.ranges[0].warp = Warp::Log { shift: 1.0 };
         }
         let fail = |e: String| TestCaseError::fail(e);
-        let mut p = Policy::new(&cfg, seed).map_err(|e| fail(e.to_string()))?;
-        common::randomize(&mut p, seed, obs_dim).map_err(|e| fail(e.to_string()))?;
+        let p = common::random_policy(&cfg, seed)?;
         let o = &obs[..obs_dim];
         let z = [twr, yaw];
         let ot = Tensor::from_slice(o, (1, obs_dim), &Device::Cpu).map_err(|e| fail(e.to_string()))?;

@@ -7,9 +7,7 @@ mod common;
 use candle_core::Tensor;
 use common::small_cfg;
 use proptest::prelude::*;
-use ucnc_policies::{
-    Activation, Architecture, ConditionedPolicy, ForwardBackend, GeneratorConfig, Policy,
-};
+use ucnc_policies::{Architecture, ConditionedPolicy, ForwardBackend, Policy};
 
 /// Mean and `d sum(mean * r) / d var` for every variable, in `named_vars` order.
 fn mean_and_grads(
@@ -35,25 +33,13 @@ proptest! {
     #![proptest_config(ProptestConfig::with_cases(48))]
     #[test]
     fn fused_matches_candle(
-        arch_i in 0usize..7,
-        hidden_i in 0usize..3,
-        obs_dim in 1usize..20,
-        act_i in 0usize..3,
-        mlp_gen in any::<bool>(),
+        (cfg, seed) in common::cfg_strategy(&[5, 16, 37]),
         batch_i in 0usize..3,
-        seed in any::<u64>(),
     ) {
-        let arch = Architecture::ALL[arch_i];
-        let mut cfg = small_cfg(arch, [5, 16, 37][hidden_i]);
-        cfg.obs_dim = obs_dim;
-        cfg.activation = [Activation::default(), Activation::Relu, Activation::Tanh][act_i];
-        if mlp_gen {
-            cfg.film_generator = GeneratorConfig::Mlp { hidden: 11, hidden_layers: 2, activation: Activation::Tanh };
-        }
+        let obs_dim = cfg.obs_dim;
         let batch = [1, 9, 600][batch_i];
         let fail = |e: String| TestCaseError::fail(e);
-        let mut p = Policy::new(&cfg, seed).map_err(|e| fail(e.to_string()))?;
-        common::randomize(&mut p, seed, obs_dim).map_err(|e| fail(e.to_string()))?;
+        let mut p = common::random_policy(&cfg, seed)?;
         let obs = common::pseudo(batch, obs_dim, -3.0, 3.0, seed ^ 3);
         let cond = common::cond_rows(batch, seed ^ 4);
         let r = common::pseudo(batch, cfg.action_dim, -1.0, 1.0, seed ^ 5);

@@ -11,7 +11,7 @@
 use nalgebra::Vector3;
 use std::hint::black_box;
 use std::time::Instant;
-use ucnc_quadsim::{EnvConfig, QuadParams, QuadState, Quadrotor, RaceEnv, RaceVecEnv};
+use ucnc_quadsim::{EnvConfig, QuadParams, QuadState, Quadrotor, RaceEnv, RaceVecEnv, VecEnv};
 
 /// CPU time (user + system, s) of this process from `/proc/self/stat` (Linux, 100 ticks/s);
 /// `None` elsewhere. On a shared, overloaded machine wall-clock rates understate the

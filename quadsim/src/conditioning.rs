@@ -31,7 +31,7 @@
 //! `asin(|w . z_body|)`, so accelerating toward the viewing direction costs heading error no
 //! policy can avoid.
 
-use crate::error::{check_finite, invalid, Result};
+use crate::error::{check_finite, check_positive, check_probability, check_up_to, invalid, Result};
 use rand::Rng;
 use serde::{Deserialize, Serialize};
 
@@ -156,28 +156,9 @@ impl KnobChanges {
     /// Errors unless the interval is positive and finite and the probability and step lie in
     /// their ranges.
     pub fn validate(&self) -> Result<()> {
-        check_finite("conditioning.changes.every_s", self.every_s)?;
-        if self.every_s <= 0.0 {
-            return Err(invalid(
-                "conditioning.changes.every_s",
-                format!("must be > 0, got {}", self.every_s),
-            ));
-        }
-        check_finite("conditioning.changes.probability", self.probability)?;
-        if !(0.0..=1.0).contains(&self.probability) {
-            return Err(invalid(
-                "conditioning.changes.probability",
-                format!("must be in [0, 1], got {}", self.probability),
-            ));
-        }
-        check_finite("conditioning.changes.max_step", self.max_step)?;
-        if !(self.max_step > 0.0 && self.max_step <= 1.0) {
-            return Err(invalid(
-                "conditioning.changes.max_step",
-                format!("must be in (0, 1], got {}", self.max_step),
-            ));
-        }
-        Ok(())
+        check_positive("conditioning.changes.every_s", self.every_s)?;
+        check_probability("conditioning.changes.probability", self.probability)?;
+        check_up_to("conditioning.changes.max_step", self.max_step, 1.0)
     }
 
     /// Policy steps between chances at `policy_rate_hz` (at least 1).
@@ -223,20 +204,8 @@ impl ConditioningConfig {
                 format!("need -180 <= lo <= hi <= 180, got [{lo}, {hi}]"),
             ));
         }
-        check_finite("conditioning.edge_probability", self.edge_probability)?;
-        if !(0.0..=1.0).contains(&self.edge_probability) {
-            return Err(invalid(
-                "conditioning.edge_probability",
-                format!("must be in [0, 1], got {}", self.edge_probability),
-            ));
-        }
-        check_finite("conditioning.edge_width", self.edge_width)?;
-        if !(self.edge_width > 0.0 && self.edge_width <= 0.5) {
-            return Err(invalid(
-                "conditioning.edge_width",
-                format!("must be in (0, 0.5], got {}", self.edge_width),
-            ));
-        }
+        check_probability("conditioning.edge_probability", self.edge_probability)?;
+        check_up_to("conditioning.edge_width", self.edge_width, 0.5)?;
         check_sub_range(
             "conditioning.twr_sample_range",
             self.twr_sample_range,
@@ -534,6 +503,15 @@ mod tests {
         assert_eq!(back, sub);
     }
 
+    /// A change of one setting (a table of bad settings).
+    type Change = fn(&mut KnobChanges);
+
+    /// Asserts that `cfg` is refused with an error naming `field`.
+    fn assert_refused(cfg: &ConditioningConfig, field: &str) {
+        let e = cfg.validate().unwrap_err().to_string();
+        assert!(e.contains(field), "{e}");
+    }
+
     #[test]
     fn a_sample_range_outside_the_encoded_range_is_refused() {
         for (twr, view, field) in [
@@ -549,8 +527,7 @@ mod tests {
                 view_sample_range_deg: view,
                 ..Default::default()
             };
-            let e = cfg.validate().unwrap_err().to_string();
-            assert!(e.contains(field), "{e}");
+            assert_refused(&cfg, field);
         }
         // the range's own ends are allowed: a point range is a fixed value, drawn
         let cfg = ConditioningConfig {
@@ -575,8 +552,7 @@ mod tests {
                 edge_width: w,
                 ..Default::default()
             };
-            let e = cfg.validate().unwrap_err().to_string();
-            assert!(e.contains(field), "{e}");
+            assert_refused(&cfg, field);
         }
     }
     #[test]
@@ -654,33 +630,22 @@ mod tests {
 
     #[test]
     fn knob_change_settings_are_validated() {
-        for bad in [
-            KnobChanges {
-                every_s: 0.0,
-                ..Default::default()
-            },
-            KnobChanges {
-                every_s: f64::NAN,
-                ..Default::default()
-            },
-            KnobChanges {
-                probability: 1.5,
-                ..Default::default()
-            },
-            KnobChanges {
-                max_step: 0.0,
-                ..Default::default()
-            },
-            KnobChanges {
-                max_step: 1.01,
-                ..Default::default()
-            },
-        ] {
+        // the default changes with one setting changed -> the field the error names
+        let cases: [(Change, &str); 5] = [
+            (|k| k.every_s = 0.0, "changes.every_s"),
+            (|k| k.every_s = f64::NAN, "changes.every_s"),
+            (|k| k.probability = 1.5, "changes.probability"),
+            (|k| k.max_step = 0.0, "changes.max_step"),
+            (|k| k.max_step = 1.01, "changes.max_step"),
+        ];
+        for (change, field) in cases {
+            let mut bad = KnobChanges::default();
+            change(&mut bad);
             let cfg = ConditioningConfig {
                 changes: Some(bad),
                 ..Default::default()
             };
-            assert!(cfg.validate().is_err(), "{bad:?}");
+            assert_refused(&cfg, field);
         }
         assert_eq!(KnobChanges::default().period_steps(50.0), 100);
         let short = KnobChanges {

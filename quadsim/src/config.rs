@@ -31,11 +31,17 @@
 
 use crate::conditioning::ConditioningConfig;
 use crate::error::{
-    check_finite, check_finite_slice, check_non_negative, check_positive, invalid, Result,
+    check_finite, check_finite_slice, check_non_negative, check_positive, check_probability,
+    from_toml, invalid, prefix, read_toml, validated, Result,
 };
 use crate::params::QuadParams;
 use crate::perturb::{ModelError, ObservationNoise, Randomization};
 use crate::track::{BuiltinTrack, Track};
+// the observation options live with their layout (`crate::observation`); kept here too, where
+// they were first defined, so `quadsim::config::ObservationConfig` and the others still resolve
+pub use crate::observation::{
+    GateEncoding, ObsFrame, ObservationConfig, Toggle, HISTORY_ENTRY, MAX_HISTORY,
+};
 use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};
 
@@ -177,126 +183,6 @@ impl Default for RewardConfig {
         }
     }
 }
-
-/// How the next gate is encoded in the observation.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, Default)]
-#[serde(rename_all = "snake_case")]
-pub enum GateEncoding {
-    /// Gate center relative to the drone (3), paper.
-    Center,
-    /// The four inner corners relative to the drone (12), UZH racing code.
-    #[default]
-    Corners,
-}
-
-/// Frame of the gate vectors in the observation.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, Default)]
-#[serde(rename_all = "snake_case")]
-pub enum ObsFrame {
-    /// World frame.
-    #[default]
-    World,
-    /// Body frame (rotated by `R^T`).
-    Body,
-}
-
-/// An optional observation block.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, Default)]
-#[serde(rename_all = "snake_case")]
-pub enum Toggle {
-    /// Left out.
-    Off,
-    /// Included.
-    #[default]
-    On,
-}
-
-/// Observation options. The layout (in order, `f32`) is:
-///
-/// | block | len | content |
-/// |---|---|---|
-/// | position | 3 | `p` world (m) |
-/// | velocity | 3 | `v` body frame (m/s) |
-/// | attitude | 9 | `R_world_body` row-major |
-/// | body rates (`body_rates = on`) | 3 | `omega` (rad/s) |
-/// | next gate | 3 / 12 | `Center`: `c - p`; `Corners`: `corner_k - p`, k = 0..3 ([`crate::Gate::corners`] order), in `frame` |
-/// | gate after next (`next_next = on`) | 3 / 12 | `Center`: `c' - c`; `Corners`: `corner'_k - corner_k`, in `frame` |
-/// | previous action (`previous_action = on`) | 4 | last action, clipped to `[-1, 1]` |
-///
-/// `obs_dim`: paper (`Center`, all off) 18; default (`Corners`, all on) 46; `Center` with all on 28;
-/// `Corners` with all off 27. The conditioning is *not* in the observation.
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields, default)]
-pub struct ObservationConfig {
-    /// Next-gate encoding. Default `Corners`.
-    pub gate: GateEncoding,
-    /// Frame of the gate vectors. Default `World`.
-    pub frame: ObsFrame,
-    /// Include the gate after next. Default `On`.
-    pub next_next: Toggle,
-    /// Include the body rates. Default `On`.
-    pub body_rates: Toggle,
-    /// Include the previous action. Default `On`.
-    pub previous_action: Toggle,
-    /// Steps of history appended last, newest first: for each of the `history` policy steps
-    /// before this one, the body velocity (3, m/s) and body rates (3, rad/s) observed then
-    /// (noise included) and the action chosen then (4), 10 floats per step. Lets a policy see
-    /// how the robot answered its last commands (latency, drag, thrust). At an episode's start
-    /// every entry holds the first observation's values and a zero action. Default 0, at most
-    /// 50.
-    pub history: usize,
-}
-
-impl Default for ObservationConfig {
-    fn default() -> Self {
-        Self {
-            gate: GateEncoding::Corners,
-            frame: ObsFrame::World,
-            next_next: Toggle::On,
-            body_rates: Toggle::On,
-            previous_action: Toggle::On,
-            history: 0,
-        }
-    }
-}
-
-impl ObservationConfig {
-    /// The paper's observation: position, body velocity, rotation matrix, next gate center (18).
-    pub fn paper() -> Self {
-        Self {
-            gate: GateEncoding::Center,
-            frame: ObsFrame::World,
-            next_next: Toggle::Off,
-            body_rates: Toggle::Off,
-            previous_action: Toggle::Off,
-            history: 0,
-        }
-    }
-
-    /// Length of the observation vector (see the type docs).
-    pub fn dim(&self) -> usize {
-        let g = match self.gate {
-            GateEncoding::Center => 3,
-            GateEncoding::Corners => 12,
-        };
-        let mut d = 15 + g;
-        if self.body_rates == Toggle::On {
-            d += 3;
-        }
-        if self.next_next == Toggle::On {
-            d += g;
-        }
-        if self.previous_action == Toggle::On {
-            d += 4;
-        }
-        d + HISTORY_ENTRY * self.history
-    }
-}
-
-/// Floats per step of [`ObservationConfig::history`]: body velocity, body rates, action.
-pub const HISTORY_ENTRY: usize = 10;
-/// Largest [`ObservationConfig::history`].
-pub const MAX_HISTORY: usize = 50;
 
 /// How the user's TWR limit acts on the commanded thrust (paper III-B.3, docs/DESIGN.md section 5).
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, Default)]
@@ -457,17 +343,14 @@ impl Default for EnvConfig {
 impl EnvConfig {
     /// Parses TOML and validates (including loading the track).
     pub fn from_toml_str(s: &str) -> Result<Self> {
-        let c: Self = crate::error::from_toml(s, None)?;
-        c.validate()?;
-        Ok(c)
+        validated(from_toml(s, None)?, Self::validate)
     }
 
     /// Reads a TOML file and validates. A relative `track = { file = ... }` path is taken
     /// relative to the folder of this file.
     pub fn from_toml_file(path: impl AsRef<Path>) -> Result<Self> {
         let path = path.as_ref();
-        let s = crate::error::read_file(path)?;
-        let mut c: Self = crate::error::from_toml(&s, Some(path.to_path_buf()))?;
+        let mut c: Self = read_toml(path)?;
         // a relative track path is relative to the config file's folder
         if let TrackSource::File(t) = &c.track {
             if t.is_relative() {
@@ -476,8 +359,7 @@ impl EnvConfig {
                 }
             }
         }
-        c.validate()?;
-        Ok(c)
+        validated(c, Self::validate)
     }
 
     /// The configuration without training-only randomization (the per-episode plant and
@@ -556,13 +438,7 @@ impl EnvConfig {
                 format!("must be in [1, 100000], got {}", s.buffer_size),
             ));
         }
-        check_finite("reset.start_probability", s.start_probability)?;
-        if !(0.0..=1.0).contains(&s.start_probability) {
-            return Err(invalid(
-                "reset.start_probability",
-                format!("must be in [0, 1], got {}", s.start_probability),
-            ));
-        }
+        check_probability("reset.start_probability", s.start_probability)?;
         check_non_negative("reset.seed_distance", s.seed_distance)?;
         check_non_negative("reset.position_noise", s.position_noise)?;
         check_non_negative("reset.velocity_noise", s.velocity_noise)?;
@@ -584,16 +460,6 @@ impl EnvConfig {
         crate::perturb::validate_plants(&self.params, &self.model_error, &self.randomization)?;
         self.thrust_adaptation.validate()?;
         Ok(())
-    }
-}
-
-pub(crate) fn prefix(e: crate::QuadsimError, p: &str) -> crate::QuadsimError {
-    match e {
-        crate::QuadsimError::InvalidValue { field, reason } => crate::QuadsimError::InvalidValue {
-            field: format!("{p}{field}"),
-            reason,
-        },
-        other => other,
     }
 }
 

@@ -70,6 +70,18 @@ pub(crate) fn invalid(field: impl Into<String>, reason: impl Into<String>) -> Qu
     }
 }
 
+/// `e` with `p` put before its field name (a nested section's error named from the top,
+/// e.g. `mass` -> `params.mass`); other errors unchanged.
+pub(crate) fn prefix(e: QuadsimError, p: &str) -> QuadsimError {
+    match e {
+        QuadsimError::InvalidValue { field, reason } => QuadsimError::InvalidValue {
+            field: format!("{p}{field}"),
+            reason,
+        },
+        other => other,
+    }
+}
+
 /// Checks that `v` is finite.
 pub(crate) fn check_finite(field: &str, v: f64) -> Result<()> {
     if v.is_finite() {
@@ -112,6 +124,26 @@ pub(crate) fn check_range(field: &str, v: f64, lo: f64, hi: f64) -> Result<()> {
     }
 }
 
+/// Checks that `v` is a probability: finite and in `[0, 1]`.
+pub(crate) fn check_probability(field: &str, v: f64) -> Result<()> {
+    check_in(field, v, "[0, 1]", (0.0..=1.0).contains(&v))
+}
+
+/// Checks that `v` is finite and in `(0, hi]`.
+pub(crate) fn check_up_to(field: &str, v: f64, hi: f64) -> Result<()> {
+    check_in(field, v, &format!("(0, {hi}]"), v > 0.0 && v <= hi)
+}
+
+/// Checks that `v` is finite and `inside` (whether it lies in the interval written `range`).
+fn check_in(field: &str, v: f64, range: &str, inside: bool) -> Result<()> {
+    check_finite(field, v)?;
+    if inside {
+        Ok(())
+    } else {
+        Err(invalid(field, format!("must be in {range}, got {v}")))
+    }
+}
+
 /// Checks that every component is finite.
 pub(crate) fn check_finite_slice(field: &str, v: &[f64]) -> Result<()> {
     for (i, x) in v.iter().enumerate() {
@@ -129,6 +161,17 @@ pub(crate) fn from_toml<T: serde::de::DeserializeOwned>(
         path,
         message: e.to_string(),
     })
+}
+
+/// Reads the TOML file `path` into `T` ([`read_file`], then [`from_toml`] naming the file).
+pub(crate) fn read_toml<T: serde::de::DeserializeOwned>(path: &std::path::Path) -> Result<T> {
+    from_toml(&read_file(path)?, Some(path.to_path_buf()))
+}
+
+/// `v` once `check` accepts it (a parsed input and its `validate`).
+pub(crate) fn validated<T>(v: T, check: impl FnOnce(&T) -> Result<()>) -> Result<T> {
+    check(&v)?;
+    Ok(v)
 }
 
 /// Reads a file to a string, mapping errors to [`QuadsimError::Io`].

@@ -5,7 +5,8 @@
 //! Policies for Mobile Robotics", ICRA 2023) with first-order motors, gray-box residual
 //! aerodynamics and a body-rate low-level controller, gated race tracks, the paper's racing
 //! task with user conditioning, and a batched, deterministic vector environment. No ML
-//! dependency: the learner plugs in through a few-line adapter (below).
+//! dependency: the learner plugs in through the `ucnc-vecenv` contract, which [`RaceVecEnv`]
+//! implements (below).
 //!
 //! ## Frames, units, conventions
 //! * World frame: z up, gravity `g = (0, 0, -9.81)` m/s^2. Body frame: x forward, y left,
@@ -41,9 +42,10 @@
 //!   sampled per episode (default TWR in `[1.6, 4.5]`, view in `[-45, 45]` deg) or fixed,
 //!   settable at any step. The TWR limit acts through the `r_twr` penalty and/or a clamp of
 //!   the commanded thrust ([`ThrustLimitMode`]; evaluation should use a clamping mode).
-//! * [`vec_env`] ([`RaceVecEnv`]): N envs stepped with rayon, flat `f32` buffers, same-step
-//!   autoreset keeping the final observation; env `i` owns a ChaCha8 RNG seeded from
-//!   `(seed, stream i)`, so results are identical for any thread count.
+//! * [`vec_env`] ([`RaceVecEnv`], a [`VecEnv`]): N envs stepped with rayon, flat `f32`
+//!   buffers, same-step autoreset keeping the final observation, episode records, splitting
+//!   into parts stepped on their own threads, state save and restore; env `i` owns a ChaCha8
+//!   RNG seeded from `(seed, stream i)`, so results are identical for any thread count.
 //! * [`replay`]: open-loop replay of motor or CTBR commands from a [`ReplaySetup`] (parameters
 //!   and [`InitialState`]); its command line is the `quadsim-replay` binary of `examples`.
 //! * [`perturb`]: the simulator wrong on purpose, all off by default: a fixed model error
@@ -73,7 +75,10 @@
 //! Other options ([`ObservationConfig`]): `gate = center` (3 + 3 instead of 12 + 12),
 //! `frame = body` (gate vectors rotated into the body frame), each optional block off.
 //! Sizes: paper ([`ObservationConfig::paper`]) 18; `center` with all blocks on 28; `corners`
-//! with all blocks off 27; default 46.
+//! with all blocks off 27; default 46. [`ObservationLayout`] ([`observation`]) is the one
+//! description of where each block sits for given options (name, offset, size, frame; serde
+//! serializable, printable): the observation's length, the writer and any tool that reads
+//! single blocks use it.
 //!
 //! ## Action (`action_dim` = 4)
 //! `[thrust, roll rate, pitch rate, yaw rate]` in `[-1, 1]` (clipped; NaN read as 0):
@@ -81,42 +86,27 @@
 //! Hover is `a0 = 2 g / c_max - 1 = -0.56`.
 //!
 //! ## Quick start
+//! [`RaceVecEnv`] implements the workspace's vector-environment contract, [`VecEnv`] (crate
+//! `ucnc-vecenv`, re-exported here; `rl::VecEnv` is the same trait), so a learner trains on it
+//! with no adapter.
 //! ```
-//! use ucnc_quadsim::{EnvConfig, RaceVecEnv};
+//! use ucnc_quadsim::{EnvConfig, ObsBlock, RaceVecEnv, VecEnv};
 //! let mut env = RaceVecEnv::new(EnvConfig::default(), 4).unwrap();
 //! env.reset(42);
-//! assert_eq!(env.obs_dim(), 46);
-//! assert_eq!(env.cond_dim(), 1); // [twr]
+//! let spec = env.spec();
+//! assert_eq!((spec.obs_dim, spec.action_dim), (46, 4));
+//! assert_eq!(spec.cond_dim, 1); // [twr]
+//! assert_eq!(env.observation_layout().range(ObsBlock::NEXT_GATE), Some(18..30));
 //! let actions = vec![-0.56f32, 0.0, 0.0, 0.0].repeat(4);
 //! env.step(&actions).unwrap();
 //! assert_eq!(env.rewards().len(), 4);
-//! for i in 0..4 {
-//!     if env.terminated()[i] || env.truncated()[i] {
-//!         println!("env {i} ended: return {}", env.final_returns()[i]);
-//!     }
+//! for ep in env.episode_infos() {
+//!     println!("env {} ended: return {}", ep.env, ep.episode_return);
 //! }
 //! assert!(env.step(&actions[..3]).is_err()); // a wrong action length is an error
-//! ```
-//!
-//! ## Adapter to `rl::VecEnv` (in a crate that depends on both)
-//! ```text
-//! struct RaceAdapter(ucnc_quadsim::RaceVecEnv, Vec<rl::EpisodeInfo>);
-//! impl rl::VecEnv for RaceAdapter {
-//!     fn spec(&self) -> rl::EnvSpec { rl::EnvSpec { num_envs: self.0.num_envs(),
-//!         obs_dim: self.0.obs_dim(), action_dim: 4, cond_dim: self.0.cond_dim() } }
-//!     fn reset(&mut self, seed: u64) { self.0.reset(seed); self.1.clear() }
-//!     fn step(&mut self, a: &[f32]) -> Result<(), rl::EnvError> {
-//!         self.0.step(a).map_err(|e| rl::EnvError::Invalid(e.to_string()))?;
-//!         self.1.clear();
-//!         rl::collect_episode_infos(self.0.terminated(), self.0.truncated(),
-//!             self.0.final_returns(), self.0.final_lengths(), &mut self.1);
-//!         Ok(())
-//!     }
-//!     fn observations(&self) -> &[f32] { self.0.observations() }
-//!     // conditioning, rewards, terminated, truncated, final_observations,
-//!     // final_conditioning: forward likewise
-//!     fn episode_infos(&self) -> &[rl::EpisodeInfo] { &self.1 }
-//! }
+//! // a `fixed` policy trained at one knob value sees no conditioning (the sim still applies it)
+//! let hidden = RaceVecEnv::new(EnvConfig::default(), 4).unwrap().without_conditioning();
+//! assert_eq!(hidden.spec().cond_dim, 0);
 //! ```
 //!
 //! ## Configuration files
@@ -133,6 +123,7 @@ pub mod control;
 pub mod dynamics;
 pub mod error;
 pub mod math;
+pub mod observation;
 pub mod params;
 pub mod perturb;
 pub mod replay;
@@ -146,16 +137,23 @@ pub use conditioning::{
     Conditioning, ConditioningConfig, ConditioningKind, ConditioningSampling, KnobChanges,
 };
 pub use config::{
-    EnvConfig, GateEncoding, ObsFrame, ObservationConfig, PerceptionAngle, ResetConfig,
-    RewardConfig, ThrustLimitMode, Toggle, TrackSource,
+    EnvConfig, PerceptionAngle, ResetConfig, RewardConfig, ThrustLimitMode, TrackSource,
 };
 pub use control::RateController;
 pub use dynamics::{QuadState, Quadrotor};
 pub use error::QuadsimError;
+pub use observation::{
+    BlockFrame, GateEncoding, ObsBlock, ObsFrame, ObservationConfig, ObservationLayout, Toggle,
+};
 pub use params::QuadParams;
-pub use perturb::{ModelError, ObservationNoise, PlantFactors, Randomization, ResidualScale};
+pub use perturb::{
+    Factors, ModelError, ObservationNoise, PlantFactors, Randomization, ResidualFactors,
+    ResidualScale,
+};
 pub use replay::{InitialState, ReplaySetup};
 pub use residual::ResidualCoeffs;
 pub use task::{CrashKind, EnvShared, RaceEnv, RaceEnvSnapshot, RaceEnvSnapshotV1, StepResult};
 pub use track::{BuiltinTrack, Crossing, Gate, GateGeom, StartPose, Track, WorldBox};
 pub use vec_env::{RaceVecEnv, RaceVecEnvPart, RaceVecEnvSnapshot, RaceVecEnvSnapshotV1};
+/// The vector-environment contract (crate `ucnc-vecenv`) that [`RaceVecEnv`] implements.
+pub use vecenv::{EnvError, EnvSpec, EpisodeInfo, VecEnv, VecEnvPart};

@@ -18,8 +18,8 @@
 //! about body +z.
 
 use crate::error::{
-    check_finite, check_finite_slice, check_non_negative, check_positive, check_range, invalid,
-    Result,
+    check_finite, check_finite_slice, check_non_negative, check_positive, check_range, from_toml,
+    invalid, read_toml, validated, Result,
 };
 use crate::residual::ResidualCoeffs;
 use nalgebra::Matrix4;
@@ -136,18 +136,12 @@ impl Default for QuadParams {
 impl QuadParams {
     /// Parses TOML (any subset of fields) and validates.
     pub fn from_toml_str(s: &str) -> Result<Self> {
-        let p: Self = crate::error::from_toml(s, None)?;
-        p.validate()?;
-        Ok(p)
+        validated(from_toml(s, None)?, Self::validate)
     }
 
     /// Reads a TOML file and validates.
     pub fn from_toml_file(path: impl AsRef<Path>) -> Result<Self> {
-        let path = path.as_ref();
-        let s = crate::error::read_file(path)?;
-        let p: Self = crate::error::from_toml(&s, Some(path.to_path_buf()))?;
-        p.validate()?;
-        Ok(p)
+        validated(read_toml(path.as_ref())?, Self::validate)
     }
 
     /// Maximum collective thrust `4 * motor_thrust_max` capped by `4 c_l Omega_max^2` (N).

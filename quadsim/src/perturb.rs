@@ -43,7 +43,7 @@
 //! rotor inertia (gyroscopic torques of the spinning rotors), wind and turbulence, and
 //! sensor models (IMU bias, camera exposure, estimator dynamics) beyond white noise.
 
-use crate::error::{check_finite, check_non_negative, invalid, Result};
+use crate::error::{check_finite, check_non_negative, check_probability, invalid, prefix, Result};
 use crate::params::QuadParams;
 use crate::residual::ResidualCoeffs;
 use rand::Rng;
@@ -87,6 +87,18 @@ impl ResidualScale {
         }
     }
 
+    /// The row factors as one factor per residual coefficient.
+    pub fn coeffs(&self) -> ResidualCoeffs {
+        ResidualCoeffs {
+            fx: [self.fx; 5],
+            fy: [self.fy; 5],
+            fz: [self.fz; 10],
+            tx: [self.tx; 3],
+            ty: [self.ty; 3],
+            tz: [self.tz; 3],
+        }
+    }
+
     fn rows(&self) -> [(&'static str, f64); 6] {
         [
             ("fx", self.fx),
@@ -99,17 +111,33 @@ impl ResidualScale {
     }
 }
 
-/// A fixed difference between the plant and the model (see the module docs): factors, 1 =
-/// as modelled.
-///
-/// ```toml
-/// [model_error]
-/// mass = 1.1                          # the real robot is 10 % heavier
-/// residual = { fx = 2.0 }             # and has twice the body-x drag
-/// ```
+/// How the residual rows are scaled in a set of [`Factors`]: per row ([`ResidualScale`], what
+/// a user writes in `model_error`) or per coefficient ([`ResidualCoeffs`], a randomization
+/// draw). Implemented by those two only.
+pub trait ResidualFactors: Clone + std::fmt::Debug + PartialEq {
+    /// The factors that leave every residual coefficient as the model has it (all 1).
+    fn identity() -> Self;
+}
+
+impl ResidualFactors for ResidualScale {
+    fn identity() -> Self {
+        Self::uniform(1.0)
+    }
+}
+
+impl ResidualFactors for ResidualCoeffs {
+    fn identity() -> Self {
+        Self::filled(1.0)
+    }
+}
+
+/// Factors of the plant over the model (see the module docs for how each applies), 1 = as
+/// modelled; the residual scaled as `R` says. One struct for the two uses:
+/// [`ModelError`] (residual per row, the `model_error` section users write) and
+/// [`PlantFactors`] (residual per coefficient, what an episode flies).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
-pub struct ModelError {
+pub struct Factors<R: ResidualFactors> {
     /// Mass factor `s_m`. Default 1.
     pub mass: f64,
     /// Inertia factors per body axis `s_J`. Default (1, 1, 1).
@@ -120,13 +148,15 @@ pub struct ModelError {
     pub torque_coeff: f64,
     /// Motor time constant factor `s_mot`. Default 1.
     pub motor_time_constant: f64,
-    /// Rate-controller gain factors per axis `s_K`. Default (1, 1, 1).
+    /// Rate-controller gain factors per axis `s_K` (the controller's, not the plant's).
+    /// Default (1, 1, 1).
     pub rate_gains: [f64; 3],
-    /// Residual row factors. Default all 1.
-    pub residual: ResidualScale,
+    /// Residual factors: per row ([`ModelError`]) or per coefficient ([`PlantFactors`]).
+    /// Default all 1.
+    pub residual: R,
 }
 
-impl Default for ModelError {
+impl<R: ResidualFactors> Default for Factors<R> {
     fn default() -> Self {
         Self {
             mass: 1.0,
@@ -135,17 +165,42 @@ impl Default for ModelError {
             torque_coeff: 1.0,
             motor_time_constant: 1.0,
             rate_gains: [1.0; 3],
-            residual: ResidualScale::default(),
+            residual: R::identity(),
         }
     }
 }
 
-impl ModelError {
+impl<R: ResidualFactors> Factors<R> {
     /// Whether every factor is 1.
     pub fn is_identity(&self) -> bool {
         *self == Self::default()
     }
 
+    /// The same factors with the residual scaled by `residual` instead.
+    pub fn with_residual<S: ResidualFactors>(&self, residual: S) -> Factors<S> {
+        Factors {
+            mass: self.mass,
+            inertia: self.inertia,
+            thrust_coeff: self.thrust_coeff,
+            torque_coeff: self.torque_coeff,
+            motor_time_constant: self.motor_time_constant,
+            rate_gains: self.rate_gains,
+            residual,
+        }
+    }
+}
+
+/// A fixed difference between the plant and the model (see the module docs): [`Factors`]
+/// with one factor per residual row, 1 = as modelled.
+///
+/// ```toml
+/// [model_error]
+/// mass = 1.1                          # the real robot is 10 % heavier
+/// residual = { fx = 2.0 }             # and has twice the body-x drag
+/// ```
+pub type ModelError = Factors<ResidualScale>;
+
+impl ModelError {
     /// Checks the factors (field names relative to `model_error.`).
     pub fn validate(&self) -> Result<()> {
         check_factor("mass", self.mass, false)?;
@@ -259,13 +314,7 @@ impl Randomization {
 
     /// Checks the ranges (field names relative to `randomization.`).
     pub fn validate(&self) -> Result<()> {
-        check_finite("probability", self.probability)?;
-        if !(0.0..=1.0).contains(&self.probability) {
-            return Err(invalid(
-                "probability",
-                format!("must be in [0, 1], got {}", self.probability),
-            ));
-        }
+        check_probability("probability", self.probability)?;
         for (n, [lo, hi], zero_ok) in self.factor_ranges() {
             check_factor(&format!("{n}[0]"), lo, zero_ok)?;
             check_factor(&format!("{n}[1]"), hi, zero_ok)?;
@@ -282,7 +331,7 @@ impl Randomization {
         }
         self.observation_noise
             .validate()
-            .map_err(|e| crate::config::prefix(e, "observation_noise."))
+            .map_err(|e| prefix(e, "observation_noise."))
     }
 
     /// Three corners of the ranges as fixed factor sets: all low, all high, and heaviest
@@ -352,45 +401,13 @@ impl ObservationNoise {
 }
 
 /// One complete set of plant factors (the product of [`ModelError`] and a randomization
-/// draw); see the module docs for how each applies.
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-pub struct PlantFactors {
-    /// `s_m`.
-    pub mass: f64,
-    /// `s_J` per axis.
-    pub inertia: [f64; 3],
-    /// `s_cl`.
-    pub thrust_coeff: f64,
-    /// `s_kappa`.
-    pub torque_coeff: f64,
-    /// `s_mot`.
-    pub motor_time_constant: f64,
-    /// `s_K` per axis (controller).
-    pub rate_gains: [f64; 3],
-    /// One factor per residual coefficient.
-    pub residual: ResidualCoeffs,
-}
+/// draw): [`Factors`] with one factor per residual coefficient.
+pub type PlantFactors = Factors<ResidualCoeffs>;
 
 impl PlantFactors {
     /// The factors of a fixed model error.
     pub fn from_model_error(e: &ModelError) -> Self {
-        let r = &e.residual;
-        Self {
-            mass: e.mass,
-            inertia: e.inertia,
-            thrust_coeff: e.thrust_coeff,
-            torque_coeff: e.torque_coeff,
-            motor_time_constant: e.motor_time_constant,
-            rate_gains: e.rate_gains,
-            residual: ResidualCoeffs {
-                fx: [r.fx; 5],
-                fy: [r.fy; 5],
-                fz: [r.fz; 10],
-                tx: [r.tx; 3],
-                ty: [r.ty; 3],
-                tz: [r.tz; 3],
-            },
-        }
+        e.with_residual(e.residual.coeffs())
     }
 
     /// `model_error` times one draw from `rand`'s ranges.
@@ -448,10 +465,10 @@ pub fn validate_plants(
 ) -> Result<()> {
     model_error
         .validate()
-        .map_err(|e| crate::config::prefix(e, "model_error."))?;
+        .map_err(|e| prefix(e, "model_error."))?;
     randomization
         .validate()
-        .map_err(|e| crate::config::prefix(e, "randomization."))?;
+        .map_err(|e| prefix(e, "randomization."))?;
     let base = PlantFactors::from_model_error(model_error);
     for (name, corner) in randomization.corners() {
         let mut f = base.clone();
@@ -549,39 +566,28 @@ mod tests {
         assert!(lo < 0.91 && hi > 1.09, "{lo} {hi}");
     }
 
+    /// A change of one range (a table of bad ranges).
+    type Change = fn(&mut Randomization);
+
     #[test]
     fn bad_ranges_name_the_field() {
         let m = QuadParams::default();
-        for (r, want) in [
+        // the default randomization with one range changed -> what the error names
+        let cases: [(Change, &str); 4] = [
+            (|r| r.mass = [1.2, 1.1], "randomization.mass"),
             (
-                Randomization {
-                    mass: [1.2, 1.1],
-                    ..Randomization::default()
-                },
-                "randomization.mass",
-            ),
-            (
-                Randomization {
-                    motor_time_constant: [0.0, 1.0],
-                    ..Randomization::default()
-                },
+                |r| r.motor_time_constant = [0.0, 1.0],
                 "randomization.motor_time_constant[0]",
             ),
             (
-                Randomization {
-                    action_latency_steps: [5, 1],
-                    ..Randomization::default()
-                },
+                |r| r.action_latency_steps = [5, 1],
                 "randomization.action_latency_steps",
             ),
-            (
-                Randomization {
-                    mass: [1.0, 5.0],
-                    ..Randomization::default()
-                },
-                "upper corner",
-            ),
-        ] {
+            (|r| r.mass = [1.0, 5.0], "upper corner"),
+        ];
+        for (change, want) in cases {
+            let mut r = Randomization::default();
+            change(&mut r);
             let e = validate_plants(&m, &ModelError::default(), &r)
                 .unwrap_err()
                 .to_string();

@@ -35,7 +35,8 @@
 //! ```
 
 use crate::error::{
-    check_finite, check_finite_slice, check_non_negative, check_positive, invalid, Result,
+    check_finite, check_finite_slice, check_non_negative, check_positive, from_toml, invalid,
+    read_toml, validated, Result,
 };
 use nalgebra::Vector3;
 use serde::{Deserialize, Serialize};
@@ -175,6 +176,22 @@ impl Track {
         }
     }
 
+    /// A built-in track: `gates` as (center, heading deg), the start pose (position, yaw deg)
+    /// and the world box `[min, max]`.
+    fn built(
+        name: &str,
+        gates: &[([f64; 3], f64)],
+        (position, yaw_deg): ([f64; 3], f64),
+        [min, max]: [[f64; 3]; 2],
+    ) -> Self {
+        Self {
+            name: name.into(),
+            gates: gates.iter().map(|(c, h)| Gate::new(*c, *h)).collect(),
+            start: StartPose { position, yaw_deg },
+            world_box: WorldBox { min, max },
+        }
+    }
+
     /// Split-S (docs/DESIGN.md section 4): start (-5.0, 4.7, 0.61) yaw -45 deg, box
     /// x [-10, 14], y [-8, 9], z [0.05, 6] m.
     pub fn split_s() -> Self {
@@ -187,18 +204,8 @@ impl Track {
             ([4.50, -0.45, 1.05], 80.0),
             ([-1.95, 6.81, 1.05], -150.0),
         ];
-        Self {
-            name: "split_s".into(),
-            gates: g.iter().map(|(c, h)| Gate::new(*c, *h)).collect(),
-            start: StartPose {
-                position: [-5.0, 4.7, 0.61],
-                yaw_deg: -45.0,
-            },
-            world_box: WorldBox {
-                min: [-10.0, -8.0, 0.05],
-                max: [14.0, 9.0, 6.0],
-            },
-        }
+        let world = [[-10.0, -8.0, 0.05], [14.0, 9.0, 6.0]];
+        Self::built("split_s", &g, ([-5.0, 4.7, 0.61], -45.0), world)
     }
 
     /// Square (docs/DESIGN.md section 4, this project's own layout): corners of a 10 m square at
@@ -210,18 +217,8 @@ impl Track {
             ([-5.0, 5.0, 2.0], -135.0),
             ([-5.0, -5.0, 2.0], -45.0),
         ];
-        Self {
-            name: "square".into(),
-            gates: g.iter().map(|(c, h)| Gate::new(*c, *h)).collect(),
-            start: StartPose {
-                position: [0.0, -6.5, 0.5],
-                yaw_deg: 0.0,
-            },
-            world_box: WorldBox {
-                min: [-10.0, -10.0, 0.05],
-                max: [10.0, 10.0, 6.0],
-            },
-        }
+        let world = [[-10.0, -10.0, 0.05], [10.0, 10.0, 6.0]];
+        Self::built("square", &g, ([0.0, -6.5, 0.5], 0.0), world)
     }
 
     /// Figure-8 (docs/DESIGN.md section 4, this project's own layout): 6 gates at z = 2 m, right loop
@@ -236,34 +233,18 @@ impl Track {
             ([-8.0, 0.0, 2.0], 90.0),
             ([-4.5, 3.5, 2.0], 0.0),
         ];
-        Self {
-            name: "figure8".into(),
-            gates: g.iter().map(|(c, h)| Gate::new(*c, *h)).collect(),
-            start: StartPose {
-                position: [0.0, -4.5, 0.5],
-                yaw_deg: 0.0,
-            },
-            world_box: WorldBox {
-                min: [-12.0, -8.0, 0.05],
-                max: [12.0, 8.0, 6.0],
-            },
-        }
+        let world = [[-12.0, -8.0, 0.05], [12.0, 8.0, 6.0]];
+        Self::built("figure8", &g, ([0.0, -4.5, 0.5], 0.0), world)
     }
 
     /// Parses a track from TOML and validates it.
     pub fn from_toml_str(s: &str) -> Result<Self> {
-        let t: Self = crate::error::from_toml(s, None)?;
-        t.validate()?;
-        Ok(t)
+        validated(from_toml(s, None)?, Self::validate)
     }
 
     /// Reads a track TOML file and validates it.
     pub fn from_toml_file(path: impl AsRef<Path>) -> Result<Self> {
-        let path = path.as_ref();
-        let s = crate::error::read_file(path)?;
-        let t: Self = crate::error::from_toml(&s, Some(path.to_path_buf()))?;
-        t.validate()?;
-        Ok(t)
+        validated(read_toml(path.as_ref())?, Self::validate)
     }
 
     /// Checks: at least 2 gates, finite numbers, positive openings, non-negative rims,
@@ -478,65 +459,64 @@ mod tests {
     /// every gate and the start lie inside the world box.
     #[test]
     fn builtin_track_layouts_are_pinned() {
-        let t = Track::split_s();
-        let want = [
-            ([-0.60, -0.86, 3.68], -20.0),
-            ([9.00, 6.45, 1.05], 0.0),
-            ([8.85, -3.80, 1.05], -130.0),
-            ([-4.30, -5.60, 3.40], 180.0),
-            ([-4.30, -5.60, 1.42], 0.0),
-            ([4.50, -0.45, 1.05], 80.0),
-            ([-1.95, 6.81, 1.05], -150.0),
+        // Split-S: the table of docs/DESIGN.md section 4, gate center x, y, z (m), heading (deg)
+        let split_s = [
+            [-0.60, -0.86, 3.68, -20.0],
+            [9.00, 6.45, 1.05, 0.0],
+            [8.85, -3.80, 1.05, -130.0],
+            [-4.30, -5.60, 3.40, 180.0],
+            [-4.30, -5.60, 1.42, 0.0],
+            [4.50, -0.45, 1.05, 80.0],
+            [-1.95, 6.81, 1.05, -150.0],
         ];
-        assert_eq!(t.gates.len(), want.len());
-        for (g, (c, h)) in t.gates.iter().zip(want) {
-            assert_eq!((g.center, g.heading_deg), (c, h));
+        // Square and Figure-8 as their docs describe them: every gate at z = 2 m, center x,
+        // y (m) and heading (deg)
+        let at_2m = |gates: &[[f64; 3]]| -> Vec<[f64; 4]> {
+            gates.iter().map(|&[x, y, h]| [x, y, 2.0, h]).collect()
+        };
+        let square = at_2m(&[
+            [5.0, -5.0, 45.0],
+            [5.0, 5.0, 135.0],
+            [-5.0, 5.0, -135.0],
+            [-5.0, -5.0, -45.0],
+        ]);
+        let figure8 = at_2m(&[
+            [4.5, -3.5, 0.0],
+            [8.0, 0.0, 90.0],
+            [4.5, 3.5, 180.0],
+            [-4.5, -3.5, 180.0],
+            [-8.0, 0.0, 90.0],
+            [-4.5, 3.5, 0.0],
+        ]);
+        // (track, gates, start x, y, z (m) and yaw (deg), world box min and max (m))
+        for (t, gates, start, world) in [
+            (
+                Track::split_s(),
+                &split_s[..],
+                [-5.0, 4.7, 0.61, -45.0],
+                [[-10.0, -8.0, 0.05], [14.0, 9.0, 6.0]],
+            ),
+            (
+                Track::square(),
+                &square,
+                [0.0, -6.5, 0.5, 0.0],
+                [[-10.0, -10.0, 0.05], [10.0, 10.0, 6.0]],
+            ),
+            (
+                Track::figure8(),
+                &figure8,
+                [0.0, -4.5, 0.5, 0.0],
+                [[-12.0, -8.0, 0.05], [12.0, 8.0, 6.0]],
+            ),
+        ] {
+            assert_eq!(t.gates.len(), gates.len(), "{}", t.name);
+            for (g, &[x, y, z, h]) in t.gates.iter().zip(gates) {
+                assert_eq!((g.center, g.heading_deg), ([x, y, z], h), "{}", t.name);
+            }
+            let [x, y, z, yaw] = start;
+            assert_eq!((t.start.position, t.start.yaw_deg), ([x, y, z], yaw));
+            assert_eq!([t.world_box.min, t.world_box.max], world, "{}", t.name);
         }
-        assert_eq!(t.start.position, [-5.0, 4.7, 0.61]);
-        assert_eq!(t.start.yaw_deg, -45.0);
-        assert_eq!(t.world_box.min, [-10.0, -8.0, 0.05]);
-        assert_eq!(t.world_box.max, [14.0, 9.0, 6.0]);
-        // Square and Figure-8, as their docs describe them.
-        let sq = Track::square();
-        let want_sq = [
-            ([5.0, -5.0, 2.0], 45.0),
-            ([5.0, 5.0, 2.0], 135.0),
-            ([-5.0, 5.0, 2.0], -135.0),
-            ([-5.0, -5.0, 2.0], -45.0),
-        ];
-        assert_eq!(sq.gates.len(), 4);
-        for (g, (c, h)) in sq.gates.iter().zip(want_sq) {
-            assert_eq!((g.center, g.heading_deg), (c, h));
-        }
-        assert_eq!(
-            (sq.start.position, sq.start.yaw_deg),
-            ([0.0, -6.5, 0.5], 0.0)
-        );
-        assert_eq!(
-            (sq.world_box.min, sq.world_box.max),
-            ([-10.0, -10.0, 0.05], [10.0, 10.0, 6.0])
-        );
-        let f8 = Track::figure8();
-        let want_f8 = [
-            ([4.5, -3.5, 2.0], 0.0),
-            ([8.0, 0.0, 2.0], 90.0),
-            ([4.5, 3.5, 2.0], 180.0),
-            ([-4.5, -3.5, 2.0], 180.0),
-            ([-8.0, 0.0, 2.0], 90.0),
-            ([-4.5, 3.5, 2.0], 0.0),
-        ];
-        assert_eq!(f8.gates.len(), 6);
-        for (g, (c, h)) in f8.gates.iter().zip(want_f8) {
-            assert_eq!((g.center, g.heading_deg), (c, h));
-        }
-        assert_eq!(
-            (f8.start.position, f8.start.yaw_deg),
-            ([0.0, -4.5, 0.5], 0.0)
-        );
-        assert_eq!(
-            (f8.world_box.min, f8.world_box.max),
-            ([-12.0, -8.0, 0.05], [12.0, 8.0, 6.0])
-        );
         for b in [
             BuiltinTrack::SplitS,
             BuiltinTrack::Square,

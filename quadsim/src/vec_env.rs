@@ -1,36 +1,88 @@
-//! A batch of racing environments stepped in parallel ([`RaceVecEnv`]).
-//!
-//! Buffers (flat, row-major) mirror `rl::VecEnv`:
+//! A batch of racing environments stepped in parallel ([`RaceVecEnv`]), implementing the
+//! workspace's vector-environment contract, [`vecenv::VecEnv`] (whose crate docs give the
+//! buffer table and the autoreset semantics), so that a learner trains on it directly.
 //!
 //! | buffer | length |
 //! |---|---|
-//! | [`RaceVecEnv::observations`] | `num_envs * obs_dim` |
-//! | [`RaceVecEnv::conditioning`] | `num_envs * cond_dim` |
-//! | [`RaceVecEnv::rewards`], [`RaceVecEnv::terminated`], [`RaceVecEnv::truncated`] | `num_envs` |
-//! | [`RaceVecEnv::final_observations`] | `num_envs * obs_dim`, rows valid where the episode ended |
-//! | [`RaceVecEnv::final_conditioning`] | `num_envs * cond_dim`, same validity |
-//! | [`RaceVecEnv::final_returns`], [`RaceVecEnv::final_lengths`] | `num_envs`, same validity |
+//! | `observations` | `num_envs * obs_dim` (blocks: [`RaceVecEnv::observation_layout`]) |
+//! | `conditioning` | `num_envs * cond_dim`, raw units (`[twr]`, `[view_offset_deg]` or both, [`crate::conditioning`]) |
+//! | `rewards`, `terminated` (crash), `truncated` (time limit) | `num_envs` |
+//! | `final_observations` | `num_envs * obs_dim`, rows valid where the episode ended |
+//! | `final_conditioning` | `num_envs * cond_dim`, same validity |
+//! | [`RaceVecEnv::final_returns`], [`RaceVecEnv::final_lengths`] | `num_envs`, same validity (also reported as `episode_infos`) |
 //!
 //! Autoreset is Gymnasium's same-step mode: an env whose episode ends in `step` is reset in
 //! that call with its own random stream; `observations()` holds the new episode's first
 //! observation, `final_observations()` the old one's last. Env `i` is seeded with
 //! `(seed, stream i)` ([`RaceEnv::reset_with_stream`]) and owns its RNG and reset buffers,
-//! so results do not depend on the number of rayon threads. [`RaceVecEnv::split`] hands out
-//! consecutive envs as [`RaceVecEnvPart`]s, each stepped on its own thread with no
-//! synchronization between steps (a learner's rollout per thread).
+//! so results do not depend on the number of rayon threads. [`RaceVecEnv::split`] (and
+//! `VecEnv::split_mut`) hands out consecutive envs as [`RaceVecEnvPart`]s, each stepped on
+//! its own thread with no synchronization between steps (a learner's rollout per thread).
+//! `VecEnv::save_state` / `load_state` are the [`RaceVecEnv::snapshot`] in bincode
+//! (fixed-width integers, `f64` bit-exact), reading format versions 1 and 2.
+//!
+//! A policy trained at one conditioning value (`fixed`) must not see it:
+//! [`RaceVecEnv::without_conditioning`] presents `cond_dim = 0` and empty conditioning
+//! buffers while the simulator still applies the conditioning (reward, thrust clamp).
 
 use crate::conditioning::ConditioningSampling;
 use crate::config::EnvConfig;
 use crate::error::{invalid, QuadsimError, Result};
+use crate::observation::ObservationLayout;
 use crate::task::{EnvShared, RaceEnv, RaceEnvSnapshot, StepResult};
+use bincode::Options;
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 use std::sync::Arc;
+use vecenv::{collect_episode_infos, EnvError, EnvSpec, EpisodeInfo, VecEnv, VecEnvPart};
 
-/// `num_envs` [`RaceEnv`]s with flat output buffers. See the module docs.
+/// The buffer accessors that [`VecEnv`] and [`VecEnvPart`] share, for the whole
+/// (`buffer_accessors!()`, its own buffers) and for a part (`buffer_accessors!(rows)`, its
+/// rows of the whole's): the conditioning ones are empty where it is hidden
+/// ([`RaceVecEnv::without_conditioning`]).
+macro_rules! buffer_accessors {
+    ($($at:ident)?) => {
+        fn observations(&self) -> &[f32] {
+            &self.$($at.)?obs
+        }
+        fn conditioning(&self) -> &[f32] {
+            shown(self.hide_conditioning, &self.$($at.)?cond)
+        }
+        fn rewards(&self) -> &[f32] {
+            &self.$($at.)?rewards
+        }
+        fn terminated(&self) -> &[bool] {
+            &self.$($at.)?terminated
+        }
+        fn truncated(&self) -> &[bool] {
+            &self.$($at.)?truncated
+        }
+        fn final_observations(&self) -> &[f32] {
+            &self.$($at.)?final_obs
+        }
+        fn final_conditioning(&self) -> &[f32] {
+            shown(self.hide_conditioning, &self.$($at.)?final_cond)
+        }
+    };
+}
+
+/// `cond`, or nothing where the conditioning is hidden (`hide`).
+fn shown(hide: bool, cond: &[f32]) -> &[f32] {
+    if hide {
+        &[]
+    } else {
+        cond
+    }
+}
+
+/// `num_envs` [`RaceEnv`]s with flat output buffers, a [`VecEnv`]. See the module docs.
 #[derive(Debug)]
 pub struct RaceVecEnv {
     envs: Vec<RaceEnv>,
+    /// Episodes that ended in the last step (from `final_returns` and `final_lengths`).
+    infos: Vec<EpisodeInfo>,
+    /// Present the conditioning as empty ([`RaceVecEnv::without_conditioning`]).
+    hide_conditioning: bool,
     results: Vec<Slot>,
     obs: Vec<f32>,
     final_obs: Vec<f32>,
@@ -91,30 +143,35 @@ impl RaceVecEnv {
             cond_dim,
             min_chunk: (num_envs / 16).max(1),
             envs,
+            infos: Vec::new(),
+            hide_conditioning: false,
         };
-        v.reset(0);
+        v.reset_envs(0);
         Ok(v)
     }
 
-    /// Number of environments.
-    pub fn num_envs(&self) -> usize {
-        self.envs.len()
-    }
-    /// Observation length.
-    pub fn obs_dim(&self) -> usize {
-        self.obs_dim
-    }
-    /// Action length (4).
-    pub fn action_dim(&self) -> usize {
-        4
-    }
-    /// Conditioning length.
-    pub fn cond_dim(&self) -> usize {
-        self.cond_dim
+    /// This vector env with its conditioning hidden from the policy: `spec().cond_dim` is 0
+    /// and the conditioning buffers are empty, for `fixed` policies trained at one value. The
+    /// simulator still applies the conditioning (reward, thrust clamp) and
+    /// [`Self::set_conditioning`] still sets it.
+    pub fn without_conditioning(mut self) -> Self {
+        self.hide_conditioning = true;
+        self
     }
 
-    /// Reseeds env `i` with `(seed, i)` and resets all; clears rewards and flags.
-    pub fn reset(&mut self, seed: u64) {
+    /// Whether the conditioning is hidden ([`Self::without_conditioning`]).
+    pub fn hides_conditioning(&self) -> bool {
+        self.hide_conditioning
+    }
+
+    /// Where each block of an observation row sits.
+    pub fn observation_layout(&self) -> &ObservationLayout {
+        self.envs[0].observation_layout()
+    }
+
+    /// Reseeds env `i` with `(seed, i)` and resets all; clears rewards, flags and episode
+    /// records.
+    fn reset_envs(&mut self, seed: u64) {
         let od = self.obs_dim;
         self.envs
             .par_iter_mut()
@@ -129,6 +186,7 @@ impl RaceVecEnv {
         self.rewards.fill(0.0);
         self.terminated.fill(false);
         self.truncated.fill(false);
+        self.infos.clear();
     }
 
     fn write_all_conditioning(&mut self) {
@@ -139,18 +197,6 @@ impl RaceVecEnv {
         for (e, c) in self.envs.iter().zip(self.cond.chunks_mut(cd)) {
             e.write_conditioning(c);
         }
-    }
-
-    /// Steps every env with its row of `actions`, same-step autoreset.
-    ///
-    /// # Shapes
-    /// `actions`: `num_envs * 4`.
-    ///
-    /// # Errors
-    /// [`QuadsimError::Shape`] if `actions.len() != num_envs * 4`; nothing is stepped.
-    pub fn step(&mut self, actions: &[f32]) -> Result<()> {
-        let min_chunk = self.min_chunk;
-        self.rows().step(actions, Some(min_chunk))
     }
 
     /// Every env's rows of the buffers.
@@ -173,10 +219,13 @@ impl RaceVecEnv {
     }
 
     /// Splits the envs into consecutive parts of `sizes` envs each (they must add up to
-    /// [`Self::num_envs`]) that can be stepped at the same time, one per thread: each
+    /// `num_envs`) that can be stepped at the same time, one per thread: each
     /// [`RaceVecEnvPart`] steps its envs on the calling thread and writes their rows of this
     /// vector env's buffers. Stepping every part once with its rows of the actions is one
-    /// [`Self::step`] of the whole, bit for bit (every env owns its state and random stream).
+    /// `step` of the whole, bit for bit (every env owns its state and random stream). The
+    /// episode records of steps taken through the parts are not kept (`episode_infos` is
+    /// emptied); the parts' [`RaceVecEnvPart::final_returns`] and
+    /// [`RaceVecEnvPart::final_lengths`] have them.
     ///
     /// # Errors
     /// [`QuadsimError::Shape`] if `sizes` does not add up to the number of envs.
@@ -190,44 +239,21 @@ impl RaceVecEnv {
                 got: total,
             });
         }
+        self.infos.clear();
+        let hide_conditioning = self.hide_conditioning;
         let mut rest = self.rows();
         let mut parts = Vec::with_capacity(sizes.len());
         for &k in sizes {
             let (head, tail) = rest.split_at(k);
-            parts.push(RaceVecEnvPart { rows: head });
+            parts.push(RaceVecEnvPart {
+                rows: head,
+                hide_conditioning,
+            });
             rest = tail;
         }
         Ok(parts)
     }
 
-    /// Current observations, `num_envs * obs_dim`.
-    pub fn observations(&self) -> &[f32] {
-        &self.obs
-    }
-    /// Current conditioning, `num_envs * cond_dim` (raw physical units).
-    pub fn conditioning(&self) -> &[f32] {
-        &self.cond
-    }
-    /// Rewards of the last step, `num_envs`.
-    pub fn rewards(&self) -> &[f32] {
-        &self.rewards
-    }
-    /// Termination (crash) flags of the last step, `num_envs`.
-    pub fn terminated(&self) -> &[bool] {
-        &self.terminated
-    }
-    /// Truncation (time limit) flags of the last step, `num_envs`.
-    pub fn truncated(&self) -> &[bool] {
-        &self.truncated
-    }
-    /// Last observations of the episodes that ended in the last step, `num_envs * obs_dim`.
-    pub fn final_observations(&self) -> &[f32] {
-        &self.final_obs
-    }
-    /// Conditioning of the episodes that ended in the last step, `num_envs * cond_dim`.
-    pub fn final_conditioning(&self) -> &[f32] {
-        &self.final_cond
-    }
     /// Undiscounted returns of the episodes that ended in the last step, `num_envs`; rows
     /// valid where `terminated || truncated` (0 elsewhere).
     pub fn final_returns(&self) -> &[f32] {
@@ -247,7 +273,8 @@ impl RaceVecEnv {
     /// episode, which draws a new one unless sampling is fixed ([`Self::set_sampling`]).
     ///
     /// # Shapes
-    /// `cond`: `cond_dim`.
+    /// `cond`: the simulator's conditioning length ([`RaceEnv::cond_dim`]), also when the
+    /// conditioning is hidden.
     pub fn set_conditioning(&mut self, env: usize, cond: &[f32]) -> Result<()> {
         let n = self.envs.len();
         let e = self.envs.get_mut(env).ok_or(QuadsimError::Shape {
@@ -351,6 +378,7 @@ impl RaceVecEnv {
         self.rewards.fill(0.0);
         self.terminated.fill(false);
         self.truncated.fill(false);
+        self.infos.clear();
         Ok(())
     }
 }
@@ -503,14 +531,13 @@ impl<'a> Rows<'a> {
                 .zip(self.results.par_iter_mut())
                 .with_min_len(min_chunk)
                 .for_each(|((((e, a), o), fo), r)| step_one(e, a, o, fo, r)),
-            None => self
-                .envs
-                .iter_mut()
-                .zip(actions.chunks(4))
-                .zip(self.obs.chunks_mut(od))
-                .zip(self.final_obs.chunks_mut(od))
-                .zip(self.results.iter_mut())
-                .for_each(|((((e, a), o), fo), r)| step_one(e, a, o, fo, r)),
+            None => {
+                let envs = self.envs.iter_mut().zip(actions.chunks(4));
+                let rows = self.obs.chunks_mut(od).zip(self.final_obs.chunks_mut(od));
+                for (((e, a), (o, fo)), r) in envs.zip(rows).zip(self.results.iter_mut()) {
+                    step_one(e, a, o, fo, r);
+                }
+            }
         }
         for (i, s) in self.results.iter().enumerate() {
             let r = &s.result;
@@ -550,11 +577,12 @@ fn step_one(e: &mut RaceEnv, a: &[f32], o: &mut [f32], fo: &mut [f32], r: &mut S
 }
 
 /// Consecutive envs of a [`RaceVecEnv`], stepped on the calling thread
-/// ([`RaceVecEnv::split`]). Its buffers are those envs' rows of the whole's, with the same
-/// layout (row `i` here is env `first + i` there).
+/// ([`RaceVecEnv::split`]), a [`VecEnvPart`]. Its buffers are those envs' rows of the
+/// whole's, with the same layout (row `i` here is env `first + i` there).
 #[derive(Debug)]
 pub struct RaceVecEnvPart<'a> {
     rows: Rows<'a>,
+    hide_conditioning: bool,
 }
 
 impl RaceVecEnvPart<'_> {
@@ -562,48 +590,126 @@ impl RaceVecEnvPart<'_> {
     pub fn num_envs(&self) -> usize {
         self.rows.envs.len()
     }
-    /// Steps these envs with their rows of `actions` (`num_envs * 4`), as
-    /// [`RaceVecEnv::step`] does, on the calling thread.
-    ///
-    /// # Errors
-    /// [`QuadsimError::Shape`] if `actions.len() != num_envs * 4`; nothing is stepped.
-    pub fn step(&mut self, actions: &[f32]) -> Result<()> {
-        self.rows.step(actions, None)
-    }
-    /// These envs' current observations.
-    pub fn observations(&self) -> &[f32] {
-        self.rows.obs
-    }
-    /// These envs' current conditioning.
-    pub fn conditioning(&self) -> &[f32] {
-        self.rows.cond
-    }
-    /// These envs' rewards of the last step.
-    pub fn rewards(&self) -> &[f32] {
-        self.rows.rewards
-    }
-    /// These envs' termination flags of the last step.
-    pub fn terminated(&self) -> &[bool] {
-        self.rows.terminated
-    }
-    /// These envs' truncation flags of the last step.
-    pub fn truncated(&self) -> &[bool] {
-        self.rows.truncated
-    }
-    /// These envs' final observations (rows valid where the episode ended).
-    pub fn final_observations(&self) -> &[f32] {
-        self.rows.final_obs
-    }
-    /// These envs' final conditioning (same validity).
-    pub fn final_conditioning(&self) -> &[f32] {
-        self.rows.final_cond
-    }
-    /// These envs' final returns (same validity).
+    /// These envs' final returns (rows valid where the episode ended).
     pub fn final_returns(&self) -> &[f32] {
         self.rows.final_returns
     }
     /// These envs' final lengths (same validity).
     pub fn final_lengths(&self) -> &[u32] {
         self.rows.final_lengths
+    }
+}
+
+impl VecEnvPart for RaceVecEnvPart<'_> {
+    /// Steps these envs with their rows of `actions` (`num_envs * 4`) as the whole's `step`
+    /// does, on the calling thread; a wrong length is [`EnvError::Shape`] and steps nothing.
+    fn step(&mut self, actions: &[f32]) -> std::result::Result<(), EnvError> {
+        Ok(self.rows.step(actions, None)?)
+    }
+    buffer_accessors!(rows);
+}
+
+/// The simulator's refusal as the contract's error: [`QuadsimError::Shape`] as
+/// [`EnvError::Shape`], anything else as [`EnvError::Invalid`] with its message.
+impl From<QuadsimError> for EnvError {
+    fn from(e: QuadsimError) -> Self {
+        match e {
+            QuadsimError::Shape {
+                what,
+                expected,
+                got,
+            } => EnvError::Shape {
+                what,
+                expected,
+                got,
+            },
+            other => EnvError::Invalid(other.to_string()),
+        }
+    }
+}
+
+/// Largest env state accepted by `load_state` (bytes): far above what any sensible vector env
+/// saves (about 50 kB per env at the default 32 states per reset buffer on a 10-gate track),
+/// and a bound on what a corrupted length field can make bincode allocate.
+const MAX_ENV_STATE_BYTES: u64 = 1 << 30;
+
+/// The binary format of `save_state` / `load_state`: bincode with fixed-width integers
+/// (`f64` bit-exact), the format training checkpoints have always stored.
+fn state_codec() -> impl Options {
+    bincode::DefaultOptions::new()
+        .with_fixint_encoding()
+        .with_limit(MAX_ENV_STATE_BYTES)
+}
+
+impl VecEnv for RaceVecEnv {
+    fn spec(&self) -> EnvSpec {
+        EnvSpec {
+            num_envs: self.envs.len(),
+            obs_dim: self.obs_dim,
+            action_dim: 4,
+            cond_dim: if self.hide_conditioning {
+                0
+            } else {
+                self.cond_dim
+            },
+        }
+    }
+    /// Reseeds env `i` with `(seed, i)` and resets all; clears rewards, flags and episode
+    /// records.
+    fn reset(&mut self, seed: u64) {
+        self.reset_envs(seed);
+    }
+    /// Steps every env with its row of `actions` (`num_envs * 4`), same-step autoreset; a
+    /// wrong length is [`EnvError::Shape`] and steps nothing.
+    fn step(&mut self, actions: &[f32]) -> std::result::Result<(), EnvError> {
+        let min_chunk = self.min_chunk;
+        self.rows().step(actions, Some(min_chunk))?;
+        self.infos.clear();
+        collect_episode_infos(
+            &self.terminated,
+            &self.truncated,
+            &self.final_returns,
+            &self.final_lengths,
+            &mut self.infos,
+        );
+        Ok(())
+    }
+    buffer_accessors!();
+    fn episode_infos(&self) -> &[EpisodeInfo] {
+        &self.infos
+    }
+    /// [`RaceVecEnv::split`]: every env owns its state and random stream. The episode records
+    /// of steps taken through the parts are not kept (`episode_infos` is emptied).
+    fn split_mut(&mut self, sizes: &[usize]) -> Option<Vec<Box<dyn VecEnvPart + '_>>> {
+        let parts = self.split(sizes).ok()?;
+        Some(
+            parts
+                .into_iter()
+                .map(|p| Box::new(p) as Box<dyn VecEnvPart + '_>)
+                .collect(),
+        )
+    }
+    /// [`RaceVecEnv::snapshot`] (every env's state and random streams) in bincode, so a
+    /// resumed training run continues exactly.
+    fn save_state(&self) -> Option<Vec<u8>> {
+        state_codec().serialize(&self.snapshot()).ok()
+    }
+    /// Restores a `save_state` of this or an earlier build (format versions 1 and 2) with
+    /// [`RaceVecEnv::restore`]: the same config and number of envs, all or nothing.
+    fn load_state(&mut self, state: &[u8]) -> std::result::Result<(), EnvError> {
+        let bad = |e: bincode::Error| EnvError::State(format!("unreadable racing env state: {e}"));
+        // the version is the first field of every format: read it, then the whole
+        let version: u32 = state_codec()
+            .allow_trailing_bytes()
+            .deserialize(state)
+            .map_err(bad)?;
+        let snap: RaceVecEnvSnapshot = if version == 1 {
+            let v1: RaceVecEnvSnapshotV1 = state_codec().deserialize(state).map_err(bad)?;
+            RaceVecEnvSnapshot::from_v1(v1).map_err(|e| EnvError::State(e.to_string()))?
+        } else {
+            state_codec().deserialize(state).map_err(bad)?
+        };
+        self.restore(&snap)
+            .map_err(|e| EnvError::State(e.to_string()))
     }
 }

@@ -3,29 +3,23 @@
 
 use approx::assert_relative_eq;
 use nalgebra::Vector3;
-use rand::{Rng, SeedableRng};
+use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
+use std::f64::consts::{FRAC_PI_2, PI};
 use ucnc_quadsim::math::quat_from_yaw;
 use ucnc_quadsim::*;
 
+mod common;
+use common::{assert_same_buffers, hover_biased_actions, time_limited};
+
+/// `n` hover-biased random actions (rows of 4), so that episodes last a while.
 fn actions(rng: &mut ChaCha8Rng, n: usize) -> Vec<f32> {
-    // hover-biased random actions so that episodes last a while
-    (0..n)
-        .map(|k| {
-            if k % 4 == 0 {
-                -0.45 + 0.3 * (rng.gen::<f32>() - 0.5)
-            } else {
-                0.3 * (rng.gen::<f32>() - 0.5)
-            }
-        })
-        .collect()
+    hover_biased_actions(rng, n, [0.3, 0.3])
 }
 
+/// Episodes of at most 1 s.
 fn short_cfg() -> EnvConfig {
-    EnvConfig {
-        episode_time_limit: 1.0,
-        ..EnvConfig::default()
-    }
+    time_limited(1.0)
 }
 
 /// One step of a single env: (observation after autoreset, reward, terminated, truncated, final observation).
@@ -70,7 +64,7 @@ fn vec_env_equals_n_single_envs() {
     let acts: Vec<Vec<f32>> = (0..steps).map(|_| actions(&mut rng, 4 * n)).collect();
     let mut v = RaceVecEnv::new(cfg.clone(), n).unwrap();
     v.reset(11);
-    let od = v.obs_dim();
+    let od = v.spec().obs_dim;
     let mut rows = Vec::new();
     for a in &acts {
         v.step(a).unwrap();
@@ -158,17 +152,11 @@ fn split_steps_as_whole(cfg: EnvConfig, sizes: &[usize], seed: u64, steps: usize
             first += k;
         }
         drop(parts);
-        assert_eq!(split.observations(), whole.observations());
-        assert_eq!(split.conditioning(), whole.conditioning());
-        assert_eq!(split.rewards(), whole.rewards());
-        assert_eq!(split.terminated(), whole.terminated());
-        assert_eq!(split.truncated(), whole.truncated());
-        assert_eq!(split.final_returns(), whole.final_returns());
-        assert_eq!(split.final_lengths(), whole.final_lengths());
+        assert_same_buffers(&split, &whole);
         for (i, (t, u)) in whole.terminated().iter().zip(whole.truncated()).enumerate() {
             if *t || *u {
                 ended += 1;
-                let (od, cd) = (whole.obs_dim(), whole.cond_dim());
+                let (od, cd) = (whole.spec().obs_dim, whole.spec().cond_dim);
                 let row = |v: &[f32], w: usize| v[i * w..(i + 1) * w].to_vec();
                 assert_eq!(
                     row(split.final_observations(), od),
@@ -263,36 +251,52 @@ fn crash_into_floor_terminates_time_limit_truncates() {
     assert!(r.reward < -4.0);
 }
 
-fn line_track() -> Track {
-    // gate 0 at z 2 facing +x, gate 1 stacked above facing -x (a split-S pair)
+/// A track `name` of `gates` with the start at `start` facing world +x (yaw 0) and the world
+/// box `[min, max]`.
+fn track_of(name: &str, gates: Vec<Gate>, start: [f64; 3], [min, max]: [[f64; 3]; 2]) -> Track {
     Track {
-        name: "pair".into(),
-        gates: vec![
-            Gate::new([0.0, 0.0, 2.0], 0.0),
-            Gate::new([0.0, 0.0, 4.5], 180.0),
-        ],
+        name: name.into(),
+        gates,
         start: StartPose {
-            position: [-3.0, 0.0, 0.5],
+            position: start,
             yaw_deg: 0.0,
         },
-        world_box: WorldBox {
-            min: [-20.0, -20.0, 0.05],
-            max: [20.0, 20.0, 8.0],
-        },
+        world_box: WorldBox { min, max },
     }
+}
+
+fn line_track() -> Track {
+    // gate 0 at z 2 facing +x, gate 1 stacked above facing -x (a split-S pair)
+    let gates = vec![
+        Gate::new([0.0, 0.0, 2.0], 0.0),
+        Gate::new([0.0, 0.0, 4.5], 180.0),
+    ];
+    let world = [[-20.0, -20.0, 0.05], [20.0, 20.0, 8.0]];
+    track_of("pair", gates, [-3.0, 0.0, 0.5], world)
+}
+
+/// The default config (residual aerodynamics included) on [`line_track`], after `f` edits it.
+fn on_line_track(f: impl FnOnce(&mut EnvConfig)) -> EnvConfig {
+    let mut cfg = EnvConfig {
+        track: TrackSource::Inline(line_track()),
+        ..EnvConfig::default()
+    };
+    f(&mut cfg);
+    cfg
 }
 
 /// The default env on [`line_track`] without residual aerodynamics (the hover command flies a
 /// straight line).
 fn line_config() -> EnvConfig {
-    EnvConfig {
-        track: TrackSource::Inline(line_track()),
-        params: QuadParams {
-            residual: ResidualCoeffs::zero(),
-            ..QuadParams::default()
-        },
-        ..EnvConfig::default()
-    }
+    on_line_track(|c| c.params.residual = ResidualCoeffs::zero())
+}
+
+/// An env on `cfg` with its hover motor speed and the hover action (thrust `g`, no rates).
+fn hover_env(cfg: EnvConfig) -> (RaceEnv, f64, [f32; 4]) {
+    let env = RaceEnv::new(cfg).unwrap();
+    let w = env.config().params.hover_motor_speed();
+    let a0 = (2.0 * 9.81 / env.c_max() - 1.0) as f32;
+    (env, w, [a0, 0.0, 0.0, 0.0])
 }
 
 /// An env on [`line_track`] without residual aerodynamics (the hover command flies a straight
@@ -300,10 +304,16 @@ fn line_config() -> EnvConfig {
 fn line_env(f: impl FnOnce(&mut EnvConfig)) -> (RaceEnv, f64, [f32; 4]) {
     let mut cfg = line_config();
     f(&mut cfg);
-    let env = RaceEnv::new(cfg).unwrap();
+    hover_env(cfg)
+}
+
+/// One step of the hover command of `env` from a level flight at `pos` with speed `vx` (m/s)
+/// along world x, motors at the hover speed, toward gate 0.
+fn hover_step_from(env: &mut RaceEnv, pos: [f64; 3], vx: f64) -> StepResult {
     let w = env.config().params.hover_motor_speed();
     let a0 = (2.0 * 9.81 / env.c_max() - 1.0) as f32;
-    (env, w, [a0, 0.0, 0.0, 0.0])
+    env.reset_to_state(flying(pos, [vx, 0.0, 0.0], 0.0, w), 0);
+    env.step(&[a0, 0.0, 0.0, 0.0])
 }
 
 fn flying(pos: [f64; 3], vel: [f64; 3], yaw: f64, motor: f64) -> QuadState {
@@ -323,12 +333,7 @@ fn gate_passes_and_flying_lap_time() {
     assert_eq!(env.next_gate(), 1);
     assert!(r.lap_completed.is_none());
     // gate 1 (stacked, facing -x)
-    env.set_state(flying(
-        [0.2, 0.0, 4.5],
-        [-20.0, 0.0, 0.0],
-        std::f64::consts::PI,
-        hover_w,
-    ));
+    env.set_state(flying([0.2, 0.0, 4.5], [-20.0, 0.0, 0.0], PI, hover_w));
     let r = env.step(&hover);
     assert_eq!(r.gates_passed, 1);
     assert_eq!(env.next_gate(), 0);
@@ -344,45 +349,33 @@ fn gate_passes_and_flying_lap_time() {
 
 #[test]
 fn gate_frame_and_backward_crossings_crash() {
-    let cfg = EnvConfig {
-        track: TrackSource::Inline(line_track()),
-        ..EnvConfig::default()
-    };
-    let mut env = RaceEnv::new(cfg).unwrap();
-    let w = env.config().params.hover_motor_speed();
-    let a0 = (2.0 * 9.81 / env.c_max() - 1.0) as f32;
-    // into the rim (y = 0.85)
-    env.reset_to_state(flying([-0.2, 0.85, 2.0], [20.0, 0.0, 0.0], 0.0, w), 0);
-    let r = env.step(&[a0, 0.0, 0.0, 0.0]);
-    assert!(r.terminated);
-    assert_eq!(r.crash, Some(CrashKind::Gate { gate: 0 }));
-    // backwards through gate 0's opening
-    env.reset_to_state(flying([0.2, 0.0, 2.0], [-20.0, 0.0, 0.0], 0.0, w), 0);
-    let r = env.step(&[a0, 0.0, 0.0, 0.0]);
-    assert_eq!(r.crash, Some(CrashKind::Gate { gate: 0 }));
-    // beside the next gate, within the miss radius (default 5 m): a missed gate
-    env.reset_to_state(flying([-0.2, 3.0, 2.0], [20.0, 0.0, 0.0], 0.0, w), 0);
-    let r = env.step(&[a0, 0.0, 0.0, 0.0]);
-    assert!(r.terminated);
-    assert_eq!(r.crash, Some(CrashKind::MissedGate { gate: 0 }));
-    // beside the gate beyond the miss radius: nothing
-    env.reset_to_state(flying([-0.2, 6.0, 2.0], [20.0, 0.0, 0.0], 0.0, w), 0);
-    let r = env.step(&[a0, 0.0, 0.0, 0.0]);
-    assert!(!r.terminated && r.gates_passed == 0);
+    let mut env = RaceEnv::new(on_line_track(|_| {})).unwrap();
+    // (position, speed along x) -> the step's crash
+    for (pos, vx, crash) in [
+        // into the rim (y = 0.85)
+        ([-0.2, 0.85, 2.0], 20.0, Some(CrashKind::Gate { gate: 0 })),
+        // backwards through gate 0's opening
+        ([0.2, 0.0, 2.0], -20.0, Some(CrashKind::Gate { gate: 0 })),
+        // beside the next gate, within the miss radius (default 5 m): a missed gate
+        (
+            [-0.2, 3.0, 2.0],
+            20.0,
+            Some(CrashKind::MissedGate { gate: 0 }),
+        ),
+        // beside the gate beyond the miss radius: nothing
+        ([-0.2, 6.0, 2.0], 20.0, None),
+    ] {
+        let r = hover_step_from(&mut env, pos, vx);
+        assert_eq!(r.crash, crash, "{pos:?}");
+        assert_eq!(r.terminated, crash.is_some(), "{pos:?}");
+        assert_eq!(r.gates_passed, 0, "{pos:?}");
+    }
 }
 
 #[test]
 fn missed_gate_rule_can_be_disabled() {
-    let cfg = EnvConfig {
-        track: TrackSource::Inline(line_track()),
-        miss_radius: 0.0,
-        ..EnvConfig::default()
-    };
-    let mut env = RaceEnv::new(cfg).unwrap();
-    let w = env.config().params.hover_motor_speed();
-    let a0 = (2.0 * 9.81 / env.c_max() - 1.0) as f32;
-    env.reset_to_state(flying([-0.2, 3.0, 2.0], [20.0, 0.0, 0.0], 0.0, w), 0);
-    let r = env.step(&[a0, 0.0, 0.0, 0.0]);
+    let mut env = RaceEnv::new(on_line_track(|c| c.miss_radius = 0.0)).unwrap();
+    let r = hover_step_from(&mut env, [-0.2, 3.0, 2.0], 20.0);
     assert!(!r.terminated && r.gates_passed == 0);
 }
 
@@ -474,7 +467,7 @@ fn conditioning_sampling_ranges_and_fixed_mode() {
     };
     let mut v = RaceVecEnv::new(cfg, 64).unwrap();
     v.reset(9);
-    assert_eq!(v.cond_dim(), 2);
+    assert_eq!(v.spec().cond_dim, 2);
     for c in v.conditioning().chunks(2) {
         assert!((1.6..=4.5).contains(&c[0]));
         assert!((-45.0..=45.0).contains(&c[1]));
@@ -527,21 +520,12 @@ fn observation_layouts_have_documented_sizes_and_values() {
         frame: ObsFrame::Body,
         ..ObservationConfig::paper()
     });
-    e.set_state(flying(
-        [-3.0, 0.0, 2.0],
-        [0.0, 0.0, 0.0],
-        std::f64::consts::FRAC_PI_2,
-        1500.0,
-    ));
+    e.set_state(flying([-3.0, 0.0, 2.0], [0.0, 0.0, 0.0], FRAC_PI_2, 1500.0));
     let o = e.observation();
     assert_relative_eq!(o[15], 0.0, epsilon = 1e-6);
     assert_relative_eq!(o[16], -3.0, epsilon = 1e-6);
     // heading error: camera (body x = world y) vs gate direction (world x): 90 deg
-    assert_relative_eq!(
-        e.heading_error(),
-        std::f64::consts::FRAC_PI_2,
-        epsilon = 1e-9
-    );
+    assert_relative_eq!(e.heading_error(), FRAC_PI_2, epsilon = 1e-9);
 }
 
 #[test]
@@ -569,20 +553,12 @@ fn resets_start_near_gates_or_start_and_inside_the_box() {
 /// moving 4 cm per physics step.
 #[test]
 fn fast_pass_at_40_mps_is_detected() {
-    let cfg = EnvConfig {
-        track: TrackSource::Inline(line_track()),
-        ..EnvConfig::default()
-    };
-    let mut env = RaceEnv::new(cfg).unwrap();
-    let w = env.config().params.hover_motor_speed();
-    let a0 = (2.0 * 9.81 / env.c_max() - 1.0) as f32;
-    env.reset_to_state(flying([-0.7, 0.3, 2.3], [40.0, 0.0, 0.0], 0.0, w), 0);
-    let r = env.step(&[a0, 0.0, 0.0, 0.0]);
+    let mut env = RaceEnv::new(on_line_track(|_| {})).unwrap();
+    let r = hover_step_from(&mut env, [-0.7, 0.3, 2.3], 40.0);
     assert_eq!(r.gates_passed, 1);
     assert!(!r.terminated);
     // and a fast frame hit from the same distance
-    env.reset_to_state(flying([-0.7, 0.9, 2.0], [40.0, 0.0, 0.0], 0.0, w), 0);
-    let r = env.step(&[a0, 0.0, 0.0, 0.0]);
+    let r = hover_step_from(&mut env, [-0.7, 0.9, 2.0], 40.0);
     assert_eq!(r.crash, Some(CrashKind::Gate { gate: 0 }));
 }
 
@@ -623,8 +599,8 @@ mod prop {
             let acts: Vec<Vec<f32>> = (0..40).map(|_| actions(&mut rng, 4 * n)).collect();
             let mut v = RaceVecEnv::new(cfg.clone(), n).unwrap();
             v.reset(seed);
-            let od = v.obs_dim();
-            let cd = v.cond_dim();
+            let od = v.spec().obs_dim;
+            let cd = v.spec().cond_dim;
             prop_assert_eq!(cd, kind.dim());
             let mut singles: Vec<RaceEnv> = (0..n).map(|i| {
                 let mut e = RaceEnv::new(cfg.clone()).unwrap();
@@ -650,6 +626,24 @@ mod prop {
     }
 }
 
+/// A fresh env on `cfg` after one step of `action` (the hover command where `None`) from a
+/// flight at `pos` with velocity `vel` and yaw `yaw` (rad), motors at the hover speed,
+/// toward gate 0, with the TWR knob at `twr`.
+fn knob_step(
+    cfg: &EnvConfig,
+    pos: [f64; 3],
+    vel: [f64; 3],
+    yaw: f64,
+    twr: f32,
+    action: Option<[f32; 4]>,
+) -> (RaceEnv, StepResult) {
+    let (mut env, w, hover) = hover_env(cfg.clone());
+    env.reset_to_state(flying(pos, vel, yaw, w), 0);
+    env.set_conditioning(&[twr]).unwrap();
+    let r = env.step(&action.unwrap_or(hover));
+    (env, r)
+}
+
 /// The perception terms are what `RewardConfig` documents: `lambda2 exp(lambda3 delta^4)` per
 /// step, and `perception_progress exp(lambda3 delta^4) max(0, progress)` paid only while the
 /// drone closes on the next gate (flying away or hovering earns no perception-progress reward).
@@ -663,12 +657,7 @@ fn perception_rewards_follow_their_equations() {
         ..line_config()
     };
     let reward_of = |cfg: &EnvConfig, vel: [f64; 3], yaw: f64| {
-        let mut env = RaceEnv::new(cfg.clone()).unwrap();
-        let hover_w = env.config().params.hover_motor_speed();
-        env.reset_to_state(flying([-5.0, 0.0, 2.0], vel, yaw, hover_w), 0);
-        env.set_conditioning(&[4.5]).unwrap();
-        let a0 = (9.81 / env.c_max() * 2.0 - 1.0) as f32;
-        let r = env.step(&[a0, 0.0, 0.0, 0.0]);
+        let (env, r) = knob_step(cfg, [-5.0, 0.0, 2.0], vel, yaw, 4.5, None);
         assert!(!r.terminated);
         (r.reward as f64, env.heading_error())
     };
@@ -688,8 +677,8 @@ fn perception_rewards_follow_their_equations() {
     let (r, d) = reward_of(&scaled, [10.0, 0.0, 0.0], 0.0);
     assert_relative_eq!(r, progress * (1.0 + 0.5 * aim(d)), epsilon = 1e-6);
     // camera turned away (yaw 90 deg): aim = exp(-10 (pi/2)^4) ~ 0, nothing extra
-    let (r0, _) = reward_of(&base, [10.0, 0.0, 0.0], std::f64::consts::FRAC_PI_2);
-    let (r, d) = reward_of(&scaled, [10.0, 0.0, 0.0], std::f64::consts::FRAC_PI_2);
+    let (r0, _) = reward_of(&base, [10.0, 0.0, 0.0], FRAC_PI_2);
+    let (r, d) = reward_of(&scaled, [10.0, 0.0, 0.0], FRAC_PI_2);
     assert!(d > 1.5);
     assert_relative_eq!(r, r0, epsilon = 1e-6);
     // flying away from the gate while looking at it: negative progress, no perception reward
@@ -709,12 +698,8 @@ fn twr_normalization_scales_the_whole_reward() {
     let mut norm = base.clone();
     norm.reward.twr_normalization = 0.5;
     let step = |cfg: &EnvConfig, twr: f32| {
-        let mut env = RaceEnv::new(cfg.clone()).unwrap();
-        let hover_w = env.config().params.hover_motor_speed();
-        env.reset_to_state(flying([-5.0, 0.0, 2.0], [10.0, 0.0, 0.0], 0.0, hover_w), 0);
-        env.set_conditioning(&[twr]).unwrap();
-        let a0 = (9.81 / env.c_max() * 2.0 - 1.0) as f32;
-        env.step(&[a0, 0.0, 0.0, 0.0]).reward as f64
+        let (_, r) = knob_step(cfg, [-5.0, 0.0, 2.0], [10.0, 0.0, 0.0], 0.0, twr, None);
+        r.reward as f64
     };
     for (twr, k) in [(1.6f32, 1.380_670), (3.05, 1.0), (4.5, 0.823_273)] {
         let (r0, r) = (step(&base, twr), step(&norm, twr));
@@ -722,16 +707,14 @@ fn twr_normalization_scales_the_whole_reward() {
         assert_relative_eq!(r, k * r0, max_relative = 1e-5);
     }
     // a crash: 1 cm above the floor, 2 m/s down, no thrust
+    let floor = line_track().world_box.min[2];
     let crash = |cfg: &EnvConfig| {
-        let mut env = RaceEnv::new(cfg.clone()).unwrap();
-        let hover_w = env.config().params.hover_motor_speed();
-        let floor = env.track().world_box.min[2];
-        env.reset_to_state(
-            flying([-5.0, 0.0, floor + 0.01], [0.0, 0.0, -2.0], 0.0, hover_w),
-            0,
+        let (pos, vel, cut) = (
+            [-5.0, 0.0, floor + 0.01],
+            [0.0, 0.0, -2.0],
+            [-1.0, 0.0, 0.0, 0.0],
         );
-        env.set_conditioning(&[1.6]).unwrap();
-        let r = env.step(&[-1.0, 0.0, 0.0, 0.0]);
+        let (_, r) = knob_step(cfg, pos, vel, 0.0, 1.6, Some(cut));
         assert_eq!(r.crash, Some(CrashKind::Floor));
         r.reward as f64
     };
@@ -746,11 +729,7 @@ fn twr_normalization_scales_the_whole_reward() {
 /// distance to the commanded offset, wrapped to [0, pi]).
 #[test]
 fn view_yaw_and_yaw_error_by_hand() {
-    let mut cfg = EnvConfig {
-        track: TrackSource::Inline(line_track()),
-        ..EnvConfig::default()
-    };
-    cfg.conditioning.kind = ConditioningKind::View;
+    let cfg = on_line_track(|c| c.conditioning.kind = ConditioningKind::View);
     let mut env = RaceEnv::new(cfg).unwrap();
     let deg = f64::to_radians;
     // (yaw of the drone, nose-down pitch, commanded offset)
@@ -846,32 +825,19 @@ fn tracks_of_more_than_64_gates_test_every_gate() {
     let gates: Vec<Gate> = (0..70)
         .map(|i| Gate::new([4.0 * i as f64, 0.0, 2.0], 0.0))
         .collect();
-    let track = Track {
-        name: "long line".into(),
-        gates,
-        start: StartPose {
-            position: [-3.0, 0.0, 2.0],
-            yaw_deg: 0.0,
-        },
-        world_box: WorldBox {
-            min: [-10.0, -20.0, 0.05],
-            max: [300.0, 20.0, 8.0],
-        },
-    };
-    let cfg = EnvConfig {
+    let world = [[-10.0, -20.0, 0.05], [300.0, 20.0, 8.0]];
+    let track = track_of("long line", gates, [-3.0, 0.0, 2.0], world);
+    let (mut env, w, hover) = hover_env(EnvConfig {
         track: TrackSource::Inline(track),
         ..EnvConfig::default()
-    };
-    let mut env = RaceEnv::new(cfg).unwrap();
-    let w = env.config().params.hover_motor_speed();
-    let a0 = (2.0 * 9.81 / env.c_max() - 1.0) as f32;
+    });
     // 1 m before gate 63 at 20 m/s: gates 63, 64 and 65 within 0.5 s
     env.reset_to_state(
         flying([4.0 * 63.0 - 1.0, 0.0, 2.0], [20.0, 0.0, 0.0], 0.0, w),
         63,
     );
     for _ in 0..25 {
-        let r = env.step(&[a0, 0.0, 0.0, 0.0]);
+        let r = env.step(&hover);
         assert!(!r.terminated, "{:?}", r.crash);
     }
     assert_eq!(env.gates_passed(), 3);
@@ -918,12 +884,7 @@ fn lap_times_interpolate_the_crossing_inside_a_physics_tick() {
     // gate 0 crossed 10 ms into the first step (at a tick's end) ...
     env.reset_to_state(flying([-0.2, 0.0, 2.0], [20.0, 0.0, 0.0], 0.0, w), 0);
     env.step(&hover);
-    env.set_state(flying(
-        [0.2, 0.0, 4.5],
-        [-20.0, 0.0, 0.0],
-        std::f64::consts::PI,
-        w,
-    ));
+    env.set_state(flying([0.2, 0.0, 4.5], [-20.0, 0.0, 0.0], PI, w));
     env.step(&hover);
     // ... and again 10.375 ms into the third step (three eighths into a 1 ms tick)
     env.set_state(flying([-0.2075, 0.0, 2.0], [20.0, 0.0, 0.0], 0.0, w));
@@ -1235,12 +1196,7 @@ fn perception_angle_both_pays_the_mean_of_the_two_scores() {
         ..line_config()
     };
     let reward_of = |c: EnvConfig| {
-        let mut env = RaceEnv::new(c).unwrap();
-        let w = env.config().params.hover_motor_speed();
-        env.reset_to_state(flying([-5.0, 0.0, 0.5], [10.0, 0.0, 0.0], 0.3, w), 0);
-        env.set_conditioning(&[4.5]).unwrap();
-        let a0 = (9.81 / env.c_max() * 2.0 - 1.0) as f32;
-        let r = env.step(&[a0, 0.0, 0.0, 0.0]);
+        let (env, r) = knob_step(&c, [-5.0, 0.0, 0.5], [10.0, 0.0, 0.0], 0.3, 4.5, None);
         assert!(!r.terminated);
         (r.reward as f64, env.heading_error(), env.yaw_error())
     };
@@ -1259,11 +1215,7 @@ fn perception_angle_both_pays_the_mean_of_the_two_scores() {
 fn body_rate_penalty_and_a_non_finite_reward_by_hand() {
     let base = line_config();
     let step = |cfg: EnvConfig, action: [f32; 4]| {
-        let mut env = RaceEnv::new(cfg).unwrap();
-        let w = env.config().params.hover_motor_speed();
-        env.reset_to_state(flying([-5.0, 0.0, 2.0], [0.0, 0.0, 0.0], 0.0, w), 0);
-        env.set_conditioning(&[4.5]).unwrap();
-        let r = env.step(&action);
+        let (env, r) = knob_step(&cfg, [-5.0, 0.0, 2.0], [0.0; 3], 0.0, 4.5, Some(action));
         (r, env.state().omega_body)
     };
     // r_rate = body_rate |omega|^2 with omega at the end of the step
@@ -1298,19 +1250,11 @@ fn viewing_angles_at_the_gate_center_and_with_the_camera_vertical() {
     assert_eq!(env.heading_error_floor(), 0.0);
     // pitched up 90 deg: the camera (body +x) points to world +z, no yaw to follow
     let mut s = flying([-5.0, 0.0, 2.0], [0.0, 0.0, 0.0], 0.0, w);
-    s.q_world_body = ucnc_quadsim::math::quat_from_axis_angle(&Vector3::new(
-        0.0,
-        -std::f64::consts::FRAC_PI_2,
-        0.0,
-    ));
+    s.q_world_body = ucnc_quadsim::math::quat_from_axis_angle(&Vector3::new(0.0, -FRAC_PI_2, 0.0));
     env.reset_to_state(s, 0);
     assert!(env.view_yaw().is_nan(), "{}", env.view_yaw());
     assert_eq!(env.yaw_error(), 0.0);
-    assert_relative_eq!(
-        env.heading_error(),
-        std::f64::consts::FRAC_PI_2,
-        epsilon = 1e-9
-    );
+    assert_relative_eq!(env.heading_error(), FRAC_PI_2, epsilon = 1e-9);
 }
 
 /// `view_yaw` with the gate off every axis: the drone 3 m before and 3 m beside gate 0 (the

@@ -8,6 +8,9 @@ use rand_chacha::ChaCha8Rng;
 use ucnc_quadsim::math::rotation_matrix;
 use ucnc_quadsim::*;
 
+mod common;
+use common::{hover_biased_actions, reset_vec_env, time_limited};
+
 /// A model without residual aerodynamics (so constant-thrust motion is a parabola).
 fn no_residual() -> QuadParams {
     QuadParams {
@@ -162,6 +165,9 @@ fn latency_delays_each_command_by_exactly_l_physics_steps() {
     }
 }
 
+/// The spread of one kind of observation noise.
+type NoiseField = fn(&mut ObservationNoise) -> &mut f64;
+
 #[test]
 fn observation_noise_has_the_configured_spread_and_leaves_the_flight_alone() {
     let sd = 0.05;
@@ -184,36 +190,16 @@ fn observation_noise_has_the_configured_spread_and_leaves_the_flight_alone() {
         rows
     };
     let clean = run(ObservationNoise::default());
-    for (which, noise) in [
-        (
-            "position",
-            ObservationNoise {
-                position: sd,
-                ..Default::default()
-            },
-        ),
-        (
-            "velocity",
-            ObservationNoise {
-                velocity: sd,
-                ..Default::default()
-            },
-        ),
-        (
-            "body_rates",
-            ObservationNoise {
-                body_rates: sd,
-                ..Default::default()
-            },
-        ),
-        (
-            "attitude",
-            ObservationNoise {
-                attitude: sd,
-                ..Default::default()
-            },
-        ),
-    ] {
+    // each spread on its own: the noise's field
+    let fields: [(&str, NoiseField); 4] = [
+        ("position", |n| &mut n.position),
+        ("velocity", |n| &mut n.velocity),
+        ("body_rates", |n| &mut n.body_rates),
+        ("attitude", |n| &mut n.attitude),
+    ];
+    for (which, field) in fields {
+        let mut noise = ObservationNoise::default();
+        *field(&mut noise) = sd;
         let noisy = run(noise);
         let mut diffs = Vec::new();
         for ((o0, s0, r0), (o1, s1, r1)) in clean.iter().zip(&noisy) {
@@ -247,10 +233,7 @@ fn observation_noise_has_the_configured_spread_and_leaves_the_flight_alone() {
 
 #[test]
 fn randomization_draws_a_plant_per_episode_without_touching_other_draws() {
-    let base = EnvConfig {
-        episode_time_limit: 1.0,
-        ..EnvConfig::default()
-    };
+    let base = time_limited(1.0);
     let rnd = EnvConfig {
         randomization: Randomization {
             mass: [0.9, 1.1],
@@ -384,22 +367,14 @@ fn everything_on() -> EnvConfig {
 fn record(env: &mut RaceVecEnv, rng: &mut ChaCha8Rng, steps: usize) -> Vec<(Vec<f32>, Vec<f32>)> {
     (0..steps)
         .map(|_| {
-            let a: Vec<f32> = (0..env.num_envs() * 4)
-                .map(|k| {
-                    if k % 4 == 0 {
-                        -0.45 + 0.3 * (rng.gen::<f32>() - 0.5)
-                    } else {
-                        0.3 * (rng.gen::<f32>() - 0.5)
-                    }
-                })
-                .collect();
+            let a = hover_biased_actions(rng, env.spec().num_envs * 4, [0.3, 0.3]);
             env.step(&a).unwrap();
             let mut flags: Vec<f32> = env.rewards().to_vec();
             flags.extend(env.terminated().iter().map(|t| *t as u8 as f32));
             flags.extend(env.truncated().iter().map(|t| *t as u8 as f32));
             // final observations are defined only where an episode ended
-            let od = env.obs_dim();
-            for i in 0..env.num_envs() {
+            let od = env.spec().obs_dim;
+            for i in 0..env.spec().num_envs {
                 if env.terminated()[i] || env.truncated()[i] {
                     flags.extend_from_slice(&env.final_observations()[i * od..(i + 1) * od]);
                 }
@@ -412,8 +387,7 @@ fn record(env: &mut RaceVecEnv, rng: &mut ChaCha8Rng, steps: usize) -> Vec<(Vec<
 #[test]
 fn snapshot_restore_continues_bit_for_bit_with_everything_on() {
     let cfg = everything_on();
-    let mut env = RaceVecEnv::new(cfg.clone(), 6).unwrap();
-    env.reset(11);
+    let mut env = reset_vec_env(&cfg, 6, 11);
     let mut rng = ChaCha8Rng::seed_from_u64(1);
     record(&mut env, &mut rng, 70);
     let snap = env.snapshot();
@@ -421,8 +395,7 @@ fn snapshot_restore_continues_bit_for_bit_with_everything_on() {
     let mut rng_after = rng.clone();
     let want = record(&mut env, &mut rng, 120);
 
-    let mut fresh = RaceVecEnv::new(cfg.clone(), 6).unwrap();
-    fresh.reset(999);
+    let mut fresh = reset_vec_env(&cfg, 6, 999);
     let back: RaceVecEnvSnapshot = bincode::deserialize(&bytes).unwrap();
     assert_eq!(back, snap);
     fresh.restore(&back).unwrap();
@@ -540,14 +513,18 @@ fn hover_with_adaptation_and_latency(
     env
 }
 
-#[test]
-fn thrust_adaptation_learns_the_plants_thrust_scale_and_stops_the_sink() {
-    // 10 % heavier and 10 % weaker: k = 0.9 / 1.1
-    let err = ModelError {
+/// A plant 10 % heavier and 10 % weaker than the model: thrust scale `k = 0.9 / 1.1`.
+fn heavier_and_weaker() -> ModelError {
+    ModelError {
         mass: 1.1,
         thrust_coeff: 0.9,
         ..ModelError::default()
-    };
+    }
+}
+
+#[test]
+fn thrust_adaptation_learns_the_plants_thrust_scale_and_stops_the_sink() {
+    let err = heavier_and_weaker();
     let k = 0.9 / 1.1;
     let off = hover_with_adaptation(err.clone(), false, 100);
     assert_eq!(off.thrust_scale(), 1.0);
@@ -578,11 +555,7 @@ fn thrust_adaptation_learns_the_plants_thrust_scale_and_stops_the_sink() {
 
 #[test]
 fn thrust_adaptation_compensates_the_delayed_command_too() {
-    let err = ModelError {
-        mass: 1.1,
-        thrust_coeff: 0.9,
-        ..ModelError::default()
-    };
+    let err = heavier_and_weaker();
     for latency in [7, 30] {
         let on = hover_with_adaptation_and_latency(err.clone(), true, 100, latency);
         assert_relative_eq!(on.thrust_scale(), 0.9 / 1.1, max_relative = 1e-3);

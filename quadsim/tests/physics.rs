@@ -113,22 +113,28 @@ fn rk4_error_falls_16x_when_step_halves() {
     );
 }
 
+/// The 5 % settling time (s) of a body-rate set-point step `0 -> target` from hover: the
+/// last time in 1 s of 1 ms steps at which the rates are more than 5 % of `|target|` off.
+fn settling_time(target: Vector3<f64>) -> f64 {
+    let q = quad();
+    let p = q.params().clone();
+    let mut s = QuadState::at_rest(Vector3::new(0.0, 0.0, 50.0), p.hover_motor_speed());
+    let mut last_outside = 0.0;
+    for k in 1..=1000 {
+        q.step_ctbr(&mut s, p.gravity, &target, 1e-3);
+        if (s.omega_body - target).norm() > 0.05 * target.norm() {
+            last_outside = k as f64 * 1e-3;
+        }
+    }
+    eprintln!("rate step 0 -> {target:?} rad/s: 5 % settling time {last_outside:.3} s");
+    last_outside
+}
+
 /// Body-rate step response: from hover, a roll-rate set-point step of 0 -> 5 rad/s settles
 /// within 5 % in under 0.25 s (motor lag 33 ms, gain 20 /s) and stays there.
 #[test]
 fn rate_controller_settles_a_step() {
-    let q = quad();
-    let p = q.params().clone();
-    let mut s = QuadState::at_rest(Vector3::new(0.0, 0.0, 50.0), p.hover_motor_speed());
-    let target = Vector3::new(5.0, 0.0, 0.0);
-    let mut last_outside = 0.0;
-    for k in 1..=1000 {
-        q.step_ctbr(&mut s, p.gravity, &target, 1e-3);
-        if (s.omega_body - target).norm() > 0.05 * 5.0 {
-            last_outside = k as f64 * 1e-3;
-        }
-    }
-    eprintln!("roll-rate step 0 -> 5 rad/s: 5 % settling time {last_outside:.3} s");
+    let last_outside = settling_time(Vector3::new(5.0, 0.0, 0.0));
     assert!(last_outside < 0.25, "settling time {last_outside} s");
     assert!(
         last_outside > 0.02,
@@ -139,18 +145,7 @@ fn rate_controller_settles_a_step() {
 /// Yaw step 0 -> 2 rad/s settles within 5 % in under 0.3 s.
 #[test]
 fn rate_controller_settles_a_yaw_step() {
-    let q = quad();
-    let p = q.params().clone();
-    let mut s = QuadState::at_rest(Vector3::new(0.0, 0.0, 50.0), p.hover_motor_speed());
-    let target = Vector3::new(0.0, 0.0, 2.0);
-    let mut last_outside = 0.0;
-    for k in 1..=1000 {
-        q.step_ctbr(&mut s, p.gravity, &target, 1e-3);
-        if (s.omega_body - target).norm() > 0.05 * 2.0 {
-            last_outside = k as f64 * 1e-3;
-        }
-    }
-    eprintln!("yaw-rate step 0 -> 2 rad/s: 5 % settling time {last_outside:.3} s");
+    let last_outside = settling_time(Vector3::new(0.0, 0.0, 2.0));
     assert!(last_outside < 0.3, "settling time {last_outside} s");
 }
 

@@ -7,9 +7,8 @@ use proptest::prelude::*;
 use ucnc_quadsim::replay::{parse_commands, replay, ReplayMode, MAX_REPLAY_STEPS};
 use ucnc_quadsim::*;
 
-fn hover_csv(w: f64, t_end: f64) -> String {
-    format!("t,omega1,omega2,omega3,omega4\n0,{w},{w},{w},{w}\n{t_end},{w},{w},{w},{w}\n")
-}
+mod common;
+use common::{hover_csv, replay_csv};
 
 /// The stability bound of `QuadParams::max_stable_dt` for the defaults, worked by hand:
 /// `1/2 min(2.785 * 0.033, 2 / 41, 2.785 * 0.807 / 0.42) = 1/2 * 0.04878 = 0.02439` s.
@@ -29,29 +28,13 @@ fn max_stable_dt_of_the_defaults_is_the_documented_bound() {
 fn replay_refuses_an_unstable_step_and_is_accurate_below_the_bound() {
     let p = QuadParams::default();
     let quad = Quadrotor::new(p.clone()).expect("model");
-    let rows = parse_commands(
-        hover_csv(p.hover_motor_speed(), 2.0).as_bytes(),
-        ReplayMode::Motors,
-    )
-    .expect("csv");
-    let e = replay(
-        &quad,
-        InitialState::default().to_state(&p),
-        &rows,
-        ReplayMode::Motors,
-        0.1,
-    )
-    .expect_err("dt 0.1 must be refused")
-    .to_string();
+    let csv = hover_csv(p.hover_motor_speed(), &[0.0, 2.0]);
+    let e = replay_csv(&quad, &csv, ReplayMode::Motors, 0.1)
+        .expect_err("dt 0.1 must be refused")
+        .to_string();
     assert!(e.contains("dt") && e.contains("too large"), "{e}");
-    let ok = replay(
-        &quad,
-        InitialState::default().to_state(&p),
-        &rows,
-        ReplayMode::Motors,
-        0.99 * p.max_stable_dt(),
-    )
-    .expect("below the bound");
+    let ok = replay_csv(&quad, &csv, ReplayMode::Motors, 0.99 * p.max_stable_dt())
+        .expect("below the bound");
     assert!(ok[1].1.pos_world.norm() < 1e-6, "{:?}", ok[1].1.pos_world);
 }
 
@@ -95,18 +78,10 @@ fn env_physics_dt_is_bounded_on_both_sides() {
 fn replay_time_gap_beyond_the_step_budget_is_refused_naming_the_line() {
     let p = QuadParams::default();
     let quad = Quadrotor::new(p.clone()).expect("model");
-    let w = p.hover_motor_speed();
-    let src = format!("t,omega1,omega2,omega3,omega4\n0,{w},{w},{w},{w}\n0.5,{w},{w},{w},{w}\n1e7,{w},{w},{w},{w}\n");
-    let rows = parse_commands(src.as_bytes(), ReplayMode::Motors).expect("csv");
-    let e = replay(
-        &quad,
-        InitialState::default().to_state(&p),
-        &rows,
-        ReplayMode::Motors,
-        1e-3,
-    )
-    .expect_err("1e7 s gap")
-    .to_string();
+    let csv = hover_csv(p.hover_motor_speed(), &[0.0, 0.5, 1e7]);
+    let e = replay_csv(&quad, &csv, ReplayMode::Motors, 1e-3)
+        .expect_err("1e7 s gap")
+        .to_string();
     assert!(
         e.contains("line 4") && e.contains(&MAX_REPLAY_STEPS.to_string()),
         "{e}"
@@ -124,7 +99,7 @@ fn non_finite_state_is_an_error_naming_the_row() {
     let p = setup.params.clone();
     let quad = Quadrotor::new(p.clone()).expect("model");
     let rows = parse_commands(
-        hover_csv(p.hover_motor_speed(), 0.01).as_bytes(),
+        hover_csv(p.hover_motor_speed(), &[0.0, 0.01]).as_bytes(),
         ReplayMode::Motors,
     )
     .expect("csv");

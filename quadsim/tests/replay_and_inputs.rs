@@ -3,8 +3,11 @@
 use approx::assert_relative_eq;
 use nalgebra::{Vector3, Vector4};
 use proptest::prelude::*;
-use ucnc_quadsim::replay::{parse_commands, replay, ReplayMode};
+use ucnc_quadsim::replay::{parse_commands, ReplayMode};
 use ucnc_quadsim::*;
+
+mod common;
+use common::{hover_csv, replay_csv};
 
 fn csv_line_of(src: &str, mode: ReplayMode) -> u64 {
     match parse_commands(src.as_bytes(), mode) {
@@ -67,12 +70,9 @@ fn hover_replay_stays_put_and_ctbr_matches_the_closed_loop() {
     let p = QuadParams::default();
     let w = p.hover_motor_speed();
     let quad = Quadrotor::new(p.clone()).unwrap();
-    let src = format!("t,omega1,omega2,omega3,omega4\n0,{w},{w},{w},{w}\n0.5,{w},{w},{w},{w}\n1.0,{w},{w},{w},{w}\n");
-    let rows = parse_commands(src.as_bytes(), ReplayMode::Motors).unwrap();
-    let out = replay(
+    let out = replay_csv(
         &quad,
-        InitialState::default().to_state(&p),
-        &rows,
+        &hover_csv(w, &[0.0, 0.5, 1.0]),
         ReplayMode::Motors,
         1e-3,
     )
@@ -83,15 +83,7 @@ fn hover_replay_stays_put_and_ctbr_matches_the_closed_loop() {
 
     // ctbr: 0.3 s of a roll-rate command equals 300 manual controller steps
     let src = "t,thrust,wx,wy,wz\n0,12.0,2.0,0,0\n0.3,12.0,2.0,0,0\n";
-    let rows = parse_commands(src.as_bytes(), ReplayMode::Ctbr).unwrap();
-    let out = replay(
-        &quad,
-        InitialState::default().to_state(&p),
-        &rows,
-        ReplayMode::Ctbr,
-        1e-3,
-    )
-    .unwrap();
+    let out = replay_csv(&quad, src, ReplayMode::Ctbr, 1e-3).unwrap();
     let mut s = InitialState::default().to_state(&p);
     for _ in 0..300 {
         quad.step_ctbr(&mut s, 12.0, &Vector3::new(2.0, 0.0, 0.0), 1e-3);
@@ -100,12 +92,9 @@ fn hover_replay_stays_put_and_ctbr_matches_the_closed_loop() {
     assert_relative_eq!(out[1].1.omega_body, s.omega_body, epsilon = 1e-12);
     assert!(s.omega_body.x > 1.5);
     // uneven interval: 0.0105 s is split in 11 equal steps
-    let src = format!("t,omega1,omega2,omega3,omega4\n0,{w},{w},{w},{w}\n0.0105,{w},{w},{w},{w}\n");
-    let rows = parse_commands(src.as_bytes(), ReplayMode::Motors).unwrap();
-    let out = replay(
+    let out = replay_csv(
         &quad,
-        InitialState::default().to_state(&p),
-        &rows,
+        &hover_csv(w, &[0.0, 0.0105]),
         ReplayMode::Motors,
         1e-3,
     )

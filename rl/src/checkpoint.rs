@@ -118,14 +118,7 @@ impl CheckpointNet {
 /// float must be finite; everything is checked before the first variable is written, so on an
 /// error `vars` keep their values.
 pub fn load_network_weights(path: &Path, net: CheckpointNet, vars: &[(String, Var)]) -> Result<()> {
-    let corrupt = |reason: String| RlError::CorruptCheckpoint {
-        path: path.to_path_buf(),
-        reason,
-    };
-    let mismatch = |reason: String| RlError::CheckpointMismatch {
-        path: path.to_path_buf(),
-        reason,
-    };
+    let (corrupt, mismatch) = read_errors(path);
     let tensors = read_tensors(path)?;
     if !tensors.contains_key("meta") {
         return Err(corrupt(
@@ -139,15 +132,7 @@ pub fn load_network_weights(path: &Path, net: CheckpointNet, vars: &[(String, Va
         let t = tensors
             .get(&key)
             .ok_or_else(|| mismatch(format!("missing tensor `{key}`")))?;
-        if t.shape() != var.shape() || t.dtype() != var.dtype() {
-            return Err(mismatch(format!(
-                "`{key}` is {:?} {:?}, the network's variable is {:?} {:?}",
-                t.dtype(),
-                t.shape(),
-                var.dtype(),
-                var.shape()
-            )));
-        }
+        fits(&key, t, var).map_err(&mismatch)?;
         if let Some((index, value)) = first_non_finite(t)? {
             return Err(corrupt(format!(
                 "tensor `{key}` holds a non-finite value ({value} at flat index {index})"
@@ -159,6 +144,42 @@ pub fn load_network_weights(path: &Path, net: CheckpointNet, vars: &[(String, Va
         var.set(t)?;
     }
     Ok(())
+}
+
+/// The two ways reading the checkpoint at `path` fails, from their reason: its contents are
+/// not a consistent checkpoint ([`RlError::CorruptCheckpoint`]), or it does not fit the
+/// networks or env it is loaded for ([`RlError::CheckpointMismatch`]).
+fn read_errors(
+    path: &Path,
+) -> (
+    impl Fn(String) -> RlError + '_,
+    impl Fn(String) -> RlError + '_,
+) {
+    let corrupt = move |reason| RlError::CorruptCheckpoint {
+        path: path.to_path_buf(),
+        reason,
+    };
+    let mismatch = move |reason| RlError::CheckpointMismatch {
+        path: path.to_path_buf(),
+        reason,
+    };
+    (corrupt, mismatch)
+}
+
+/// Why tensor `key` of a checkpoint cannot be loaded into `var`, unless it has its shape and
+/// dtype.
+fn fits(key: &str, t: &Tensor, var: &Var) -> std::result::Result<(), String> {
+    if t.shape() == var.shape() && t.dtype() == var.dtype() {
+        Ok(())
+    } else {
+        Err(format!(
+            "`{key}` is {:?} {:?}, the network's variable is {:?} {:?}",
+            t.dtype(),
+            t.shape(),
+            var.dtype(),
+            var.shape()
+        ))
+    }
 }
 
 /// The first NaN / infinite entry of a float tensor (`None` for other dtypes or all finite).
@@ -251,14 +272,7 @@ impl<P: ConditionedPolicy, V: ValueFunction> Trainer<P, V> {
     /// the checkpoint. At the next [`Trainer::train`] the env is restored from the saved env
     /// state (exact resume) or, if there is none, reset with a seed derived from the update count.
     pub fn resume(path: &Path, policy: P, value: V, spec: EnvSpec) -> Result<Self> {
-        let corrupt = |reason: String| RlError::CorruptCheckpoint {
-            path: path.to_path_buf(),
-            reason,
-        };
-        let mismatch = |reason: String| RlError::CheckpointMismatch {
-            path: path.to_path_buf(),
-            reason,
-        };
+        let (corrupt, mismatch) = read_errors(path);
         let tensors = read_tensors(path)?;
         let get = |name: &str| -> Result<&Tensor> {
             tensors
@@ -320,15 +334,7 @@ impl<P: ConditionedPolicy, V: ValueFunction> Trainer<P, V> {
                 format!("adam.v.{name}"),
             ] {
                 let t = get(&key)?;
-                if t.shape() != var.shape() || t.dtype() != var.dtype() {
-                    return Err(mismatch(format!(
-                        "`{key}` is {:?} {:?}, the network's variable is {:?} {:?}",
-                        t.dtype(),
-                        t.shape(),
-                        var.dtype(),
-                        var.shape()
-                    )));
-                }
+                fits(&key, t, var).map_err(&mismatch)?;
                 three.push(t.clone());
             }
             loaded.push(three);

@@ -162,36 +162,15 @@ impl Default for PpoConfig {
 }
 
 fn finite_pos(field: &'static str, x: f64) -> Result<()> {
-    if x > 0.0 && x.is_finite() {
-        Ok(())
-    } else {
-        Err(RlError::config(
-            field,
-            format!("must be > 0 and finite, got {x}"),
-        ))
-    }
+    RlError::require(x > 0.0 && x.is_finite(), field, "> 0 and finite", x)
 }
 
 fn finite_nonneg(field: &'static str, x: f64) -> Result<()> {
-    if x >= 0.0 && x.is_finite() {
-        Ok(())
-    } else {
-        Err(RlError::config(
-            field,
-            format!("must be >= 0 and finite, got {x}"),
-        ))
-    }
+    RlError::require(x >= 0.0 && x.is_finite(), field, ">= 0 and finite", x)
 }
 
 fn unit(field: &'static str, x: f64) -> Result<()> {
-    if (0.0..=1.0).contains(&x) {
-        Ok(())
-    } else {
-        Err(RlError::config(
-            field,
-            format!("must be in [0, 1], got {x}"),
-        ))
-    }
+    RlError::require((0.0..=1.0).contains(&x), field, "in [0, 1]", x)
 }
 
 impl PpoConfig {

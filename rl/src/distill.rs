@@ -39,6 +39,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::env::VecEnv;
 use crate::error::{Result, RlError};
+use crate::loss::{check_action_bounds, label_bounds};
 use crate::optim::{AdamW, AdamWConfig};
 
 /// An expert whose actions the student learns.
@@ -292,38 +293,21 @@ impl DistillConfig {
         positive("distill.epochs", self.epochs)?;
         positive("distill.minibatch_size", self.minibatch_size)?;
         positive("distill.max_samples", self.max_samples)?;
-        if !(self.learning_rate > 0.0 && self.learning_rate.is_finite()) {
-            return Err(RlError::config(
-                "distill.learning_rate",
-                format!("must be > 0, got {}", self.learning_rate),
-            ));
-        }
-        if !(0.0..=1.0).contains(&self.teacher_probability) {
-            return Err(RlError::config(
-                "distill.teacher_probability",
-                format!("must be in [0, 1], got {}", self.teacher_probability),
-            ));
-        }
-        if !(0.0..=1.0).contains(&self.teacher_decay) {
-            return Err(RlError::config(
-                "distill.teacher_decay",
-                format!("must be in [0, 1], got {}", self.teacher_decay),
-            ));
-        }
-        if !(self.exploration_std >= 0.0 && self.exploration_std.is_finite()) {
-            return Err(RlError::config(
-                "distill.exploration_std",
-                format!("must be >= 0, got {}", self.exploration_std),
-            ));
-        }
-        if let Some([lo, hi]) = self.action_bounds {
-            if !(lo.is_finite() && hi.is_finite() && lo < hi) {
-                return Err(RlError::config(
-                    "distill.action_bounds",
-                    format!("must be finite with lo < hi, got [{lo}, {hi}]"),
-                ));
-            }
-        }
+        let DistillConfig {
+            learning_rate: lr,
+            teacher_probability: p,
+            teacher_decay: decay,
+            exploration_std: std,
+            ..
+        } = *self;
+        let ok = lr > 0.0 && lr.is_finite();
+        RlError::require(ok, "distill.learning_rate", "> 0", lr)?;
+        let unit = |x: f64| (0.0..=1.0).contains(&x);
+        RlError::require(unit(p), "distill.teacher_probability", "in [0, 1]", p)?;
+        RlError::require(unit(decay), "distill.teacher_decay", "in [0, 1]", decay)?;
+        let ok = std >= 0.0 && std.is_finite();
+        RlError::require(ok, "distill.exploration_std", ">= 0", std)?;
+        check_action_bounds("distill.action_bounds", self.action_bounds)?;
         self.adam.validate()
     }
 
@@ -420,18 +404,6 @@ impl Dataset {
 /// label itself, opened to infinity on the side of a bound it sits at.
 fn label_interval(label: &[f32], bounds: Option<[f32; 2]>) -> (Vec<f32>, Vec<f32>) {
     label.iter().map(|&y| label_bounds(y, bounds)).unzip()
-}
-
-/// The interval `[L, U]` one label `y` asks the mean to lie in: `[y, y]`, opened to infinity on
-/// the side of a bound of `bounds` that `y` sits at (shared with [`crate::kickstart`]).
-pub(crate) fn label_bounds(y: f32, bounds: Option<[f32; 2]>) -> (f32, f32) {
-    match bounds {
-        None => (y, y),
-        Some([lo, hi]) => (
-            if y <= lo { f32::NEG_INFINITY } else { y },
-            if y >= hi { f32::INFINITY } else { y },
-        ),
-    }
 }
 
 /// Mean squared distance of the policy's mean action from the intervals `[lower, upper]`

@@ -96,6 +96,21 @@ impl RlError {
         }
     }
 
+    /// `Ok` where `ok`, else [`RlError::InvalidConfig`] of `field` with the reason
+    /// "must be {rule}, got {got}".
+    pub(crate) fn require(
+        ok: bool,
+        field: &'static str,
+        rule: &str,
+        got: impl std::fmt::Display,
+    ) -> Result<()> {
+        if ok {
+            Ok(())
+        } else {
+            Err(RlError::config(field, format!("must be {rule}, got {got}")))
+        }
+    }
+
     /// Shorthand for [`RlError::Io`].
     pub(crate) fn io(path: impl Into<PathBuf>, source: std::io::Error) -> Self {
         RlError::Io {

@@ -69,6 +69,33 @@ mod tests {
     use super::*;
     use approx::assert_relative_eq;
 
+    /// [`compute_gae`] into fresh buffers: `(advantages, returns)`.
+    fn gae(
+        rewards: &[f32],
+        values: &[f32],
+        (terminated, truncated): (&[bool], &[bool]),
+        final_values: &[f32],
+        last_values: &[f32],
+        gamma: f32,
+        lambda: f32,
+    ) -> (Vec<f32>, Vec<f32>) {
+        let mut adv = vec![0.0; rewards.len()];
+        let mut ret = vec![0.0; rewards.len()];
+        compute_gae(
+            rewards,
+            values,
+            terminated,
+            truncated,
+            final_values,
+            last_values,
+            gamma,
+            lambda,
+            &mut adv,
+            &mut ret,
+        );
+        (adv, ret)
+    }
+
     /// One env, 5 steps, gamma 0.5, lambda 0.5 (gamma * lambda = 0.25).
     /// Step 1 terminates, step 3 is truncated with V(final) = 8, V(after last step) = 4.
     ///
@@ -86,19 +113,14 @@ mod tests {
         let term = [false, true, false, false, false];
         let trunc = [false, false, false, true, false];
         let finals = [0.0, 99.0, 0.0, 8.0, 0.0]; // 99 must be ignored: terminated
-        let mut adv = [0.0; 5];
-        let mut ret = [0.0; 5];
-        compute_gae(
+        let (adv, ret) = gae(
             &rewards,
             &values,
-            &term,
-            &trunc,
+            (&term, &trunc),
             &finals,
             &[4.0],
             0.5,
             0.5,
-            &mut adv,
-            &mut ret,
         );
         let expected = [0.75, -1.0, 1.5, 2.0, 1.0];
         for t in 0..5 {
@@ -116,27 +138,18 @@ mod tests {
         let trunc = [false, true, false, false, false, false];
         let fin = [0.0, 3.0, 0.0, 0.0, 0.0, 0.0];
         let last = [0.7, 0.8];
-        let mut adv = [0.0; 6];
-        let mut ret = [0.0; 6];
-        compute_gae(
-            &r, &v, &term, &trunc, &fin, &last, 0.9, 0.95, &mut adv, &mut ret,
-        );
+        let (adv, _) = gae(&r, &v, (&term, &trunc), &fin, &last, 0.9, 0.95);
         for env in 0..2 {
             let pick = |x: &[f32]| [x[env], x[2 + env], x[4 + env]];
             let pickb = |x: &[bool]| [x[env], x[2 + env], x[4 + env]];
-            let mut a1 = [0.0; 3];
-            let mut r1 = [0.0; 3];
-            compute_gae(
+            let (a1, _) = gae(
                 &pick(&r),
                 &pick(&v),
-                &pickb(&term),
-                &pickb(&trunc),
+                (&pickb(&term), &pickb(&trunc)),
                 &pick(&fin),
                 &[last[env]],
                 0.9,
                 0.95,
-                &mut a1,
-                &mut r1,
             );
             assert_eq!(a1, pick(&adv));
         }
@@ -148,20 +161,7 @@ mod tests {
         let r = [1.0, 1.0, 1.0];
         let v = [0.0, 0.0, 0.0];
         let f = [false; 3];
-        let mut adv = [0.0; 3];
-        let mut ret = [0.0; 3];
-        compute_gae(
-            &r,
-            &v,
-            &f,
-            &f,
-            &[0.0; 3],
-            &[2.0],
-            0.5,
-            1.0,
-            &mut adv,
-            &mut ret,
-        );
+        let (_, ret) = gae(&r, &v, (&f, &f), &[0.0; 3], &[2.0], 0.5, 1.0);
         // R2 = 1 + 0.5*2 = 2; R1 = 1 + 0.5*2 = 2; R0 = 2.
         assert_eq!(ret, [2.0, 2.0, 2.0]);
     }

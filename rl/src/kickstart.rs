@@ -1,12 +1,12 @@
 //! Kickstarting: PPO with an imitation term toward teachers on part of the knob's range
 //! (Schmitt et al. 2018, "Kickstarting deep reinforcement learning").
 //!
-//! Distillation ([`crate::distill`]) copies teachers into a student by supervised learning
-//! alone, so where two teachers' behaviours cannot be blended (two lines through a track that
-//! pass a gate on either side of its frame) a student that is continuous in the knob flies
-//! their average there and crashes. PPO on the whole range makes every knob value fly, but
-//! settles on one behaviour family. Kickstarting joins the two: every PPO update adds to the
-//! loss
+//! Distillation ([`crate::distill`](mod@crate::distill)) copies teachers into a student by
+//! supervised learning alone, so where two teachers' behaviours cannot be blended (two lines
+//! through a track that pass a gate on either side of its frame) a student that is continuous
+//! in the knob flies their average there and crashes. PPO on the whole range makes every knob
+//! value fly, but settles on one behaviour family. Kickstarting joins the two: every PPO update
+//! adds to the loss
 //!
 //! `L_k = c / B sum_i w(c_i) / d sum_j e_ij^2`
 //!
@@ -14,17 +14,18 @@
 //! row's imitation weight (0 where no teacher answers its knob, so pure PPO there), `c` the
 //! coefficient [`Kickstart::coef`], and `e_ij = mu_ij - clamp(mu_ij, L_ij, U_ij)` the distance
 //! of the policy's mean from the teacher's action `y_ij` after the env's action clip (as in
-//! [`crate::distill`]: a label at a bound asks only for a mean beyond it). The labels are the
-//! teacher's answers on the states the policy itself visits (DAgger's states), computed once
-//! per rollout. Where imitation and reward disagree (the handover between a teacher's
-//! behaviour and PPO's own) the reward decides, so a crash there is learned away instead of
-//! being copied.
+//! [distillation](mod@crate::distill): a label at a bound asks only for a mean beyond it). The
+//! labels are the teacher's answers on the states the policy itself visits (DAgger's states),
+//! computed once per rollout. Where imitation and reward disagree (the handover between a
+//! teacher's behaviour and PPO's own) the reward decides, so a crash there is learned away
+//! instead of being copied.
 //!
 //! The term's gradient at the mean, `dL_k/dmu_ij = 2 c w_i e_ij / (B d)`, is added to PPO's
 //! own ([`add_imitation_grad`]); it runs on the trainer's raw-buffer path only.
 
-use crate::distill::{label_bounds, Teacher};
+use crate::distill::Teacher;
 use crate::error::{Result, RlError};
+use crate::loss::{check_action_bounds, label_bounds};
 
 /// The imitation weight of a row from its conditioning: `w(c)` in `[0, 1]`.
 pub type WeightFn = dyn Fn(&[f32]) -> f32 + Send;
@@ -52,20 +53,9 @@ impl Kickstart {
         coef: f32,
         action_bounds: Option<[f32; 2]>,
     ) -> Result<Self> {
-        if !(coef.is_finite() && coef >= 0.0) {
-            return Err(RlError::config(
-                "kickstart.coef",
-                format!("must be finite and >= 0, got {coef}"),
-            ));
-        }
-        if let Some([lo, hi]) = action_bounds {
-            if !(lo.is_finite() && hi.is_finite() && lo < hi) {
-                return Err(RlError::config(
-                    "kickstart.action_bounds",
-                    format!("must be finite with lo < hi, got [{lo}, {hi}]"),
-                ));
-            }
-        }
+        let ok = coef.is_finite() && coef >= 0.0;
+        RlError::require(ok, "kickstart.coef", "finite and >= 0", coef)?;
+        check_action_bounds("kickstart.action_bounds", action_bounds)?;
         Ok(Self {
             teacher,
             weight,

@@ -5,7 +5,8 @@
 //! - [`env`](mod@env): the [`VecEnv`] trait any batched simulator implements (flat `f32`
 //!   buffers, separate `terminated` / `truncated`, same-step autoreset with final observations,
 //!   per-env conditioning, `step` returning [`EnvError`] on bad input) and the one
-//!   [`EpisodeInfo`] record.
+//!   [`EpisodeInfo`] record: the workspace's one contract, defined in `ucnc-vecenv` (which a
+//!   simulator can implement without depending on this crate) and re-exported here.
 //! - [`single`]: the [`Env`] trait for one environment and [`VecEnvAdapter`], which batches
 //!   any number of them into a [`VecEnv`] (autoreset, final observation and conditioning,
 //!   episode statistics): a new task is its dynamics, reward and observation.

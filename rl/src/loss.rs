@@ -1,4 +1,5 @@
-//! The PPO loss terms, as differentiable candle expressions.
+//! The PPO loss terms, as differentiable candle expressions, their closed-form gradients at
+//! the networks' outputs, and the label interval of the imitation terms.
 
 use candle_core::{Result, Tensor};
 
@@ -50,6 +51,37 @@ pub fn value_loss(
         }
     };
     sq.mean_all()? * 0.5
+}
+
+/// The interval `[L, U]` one label `y` asks the mean to lie in: `[y, y]`, opened to infinity on
+/// the side of a bound of `bounds` that `y` sits at. The imitation terms of distillation and
+/// kickstarting measure the mean's distance from it: a label at the env's action clip asks
+/// only for a mean beyond it.
+pub(crate) fn label_bounds(y: f32, bounds: Option<[f32; 2]>) -> (f32, f32) {
+    match bounds {
+        None => (y, y),
+        Some([lo, hi]) => (
+            if y <= lo { f32::NEG_INFINITY } else { y },
+            if y >= hi { f32::INFINITY } else { y },
+        ),
+    }
+}
+
+/// Errors ([`crate::RlError::InvalidConfig`] of `field`) unless `bounds`, where given, are
+/// finite with `lo < hi`: the action bounds [`label_bounds`] takes.
+pub(crate) fn check_action_bounds(
+    field: &'static str,
+    bounds: Option<[f32; 2]>,
+) -> crate::error::Result<()> {
+    match bounds {
+        Some([lo, hi]) => crate::RlError::require(
+            lo.is_finite() && hi.is_finite() && lo < hi,
+            field,
+            "finite with lo < hi",
+            format_args!("[{lo}, {hi}]"),
+        ),
+        None => Ok(()),
+    }
 }
 
 /// One minibatch of rollout data as [`ppo_output_grads`] reads it.
@@ -448,27 +480,23 @@ mod tests {
     fn log_prob_matches_closed_form() {
         // 1-D standard normal at a = 1: -0.5 - 0.5 ln(2 pi) = -1.4189385.
         let dev = Device::Cpu;
-        let a = Tensor::new(&[[1.0f32]], &dev).unwrap();
-        let m = Tensor::new(&[[0.0f32]], &dev).unwrap();
-        let ls = Tensor::new(&[0.0f32], &dev).unwrap();
-        let lp = gaussian_log_prob(&a, &m, &ls)
-            .unwrap()
-            .to_vec1::<f32>()
-            .unwrap();
-        assert_relative_eq!(lp[0], -1.418_938_5, epsilon = 1e-6);
+        let log_prob = |a: f32, m: f32, ls: f32| {
+            let a = Tensor::new(&[[a]], &dev).unwrap();
+            let m = Tensor::new(&[[m]], &dev).unwrap();
+            let ls = Tensor::new(&[ls], &dev).unwrap();
+            gaussian_log_prob(&a, &m, &ls)
+                .unwrap()
+                .to_vec1::<f32>()
+                .unwrap()[0]
+        };
+        assert_relative_eq!(log_prob(1.0, 0.0, 0.0), -1.418_938_5, epsilon = 1e-6);
         // sigma = e: z = (3 - 1) / e; ln p = -0.5 z^2 - 1 - 0.9189385.
-        let a = Tensor::new(&[[3.0f32]], &dev).unwrap();
-        let m = Tensor::new(&[[1.0f32]], &dev).unwrap();
-        let ls = Tensor::new(&[1.0f32], &dev).unwrap();
-        let lp = gaussian_log_prob(&a, &m, &ls)
-            .unwrap()
-            .to_vec1::<f32>()
-            .unwrap();
+        let lp = log_prob(3.0, 1.0, 1.0);
         let z = 2.0 / std::f32::consts::E;
-        assert_relative_eq!(lp[0], -0.5 * z * z - 1.0 - 0.918_938_5, epsilon = 1e-6);
+        assert_relative_eq!(lp, -0.5 * z * z - 1.0 - 0.918_938_5, epsilon = 1e-6);
         assert_relative_eq!(
             gaussian_log_prob_from_noise(&[z], &[1.0]),
-            lp[0],
+            lp,
             epsilon = 1e-6
         );
         // entropy of N(0, 1) = 0.5 ln(2 pi e) = 1.4189385.

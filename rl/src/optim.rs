@@ -37,30 +37,27 @@ impl Default for AdamWConfig {
 impl AdamWConfig {
     /// Reject out-of-range values.
     pub fn validate(&self) -> Result<()> {
-        if !(0.0..1.0).contains(&self.beta1) {
-            return Err(RlError::config(
-                "adam.beta1",
-                format!("must be in [0, 1), got {}", self.beta1),
-            ));
-        }
-        if !(0.0..1.0).contains(&self.beta2) {
-            return Err(RlError::config(
-                "adam.beta2",
-                format!("must be in [0, 1), got {}", self.beta2),
-            ));
-        }
-        if !(self.eps > 0.0 && self.eps.is_finite()) {
-            return Err(RlError::config(
-                "adam.eps",
-                format!("must be > 0, got {}", self.eps),
-            ));
-        }
-        if !(self.weight_decay >= 0.0 && self.weight_decay.is_finite()) {
-            return Err(RlError::config(
-                "adam.weight_decay",
-                format!("must be >= 0, got {}", self.weight_decay),
-            ));
-        }
+        let AdamWConfig {
+            beta1,
+            beta2,
+            eps,
+            weight_decay,
+        } = *self;
+        RlError::require(
+            (0.0..1.0).contains(&beta1),
+            "adam.beta1",
+            "in [0, 1)",
+            beta1,
+        )?;
+        RlError::require(
+            (0.0..1.0).contains(&beta2),
+            "adam.beta2",
+            "in [0, 1)",
+            beta2,
+        )?;
+        RlError::require(eps > 0.0 && eps.is_finite(), "adam.eps", "> 0", eps)?;
+        let ok = weight_decay >= 0.0 && weight_decay.is_finite();
+        RlError::require(ok, "adam.weight_decay", ">= 0", weight_decay)?;
         Ok(())
     }
 }

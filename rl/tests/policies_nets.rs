@@ -3,12 +3,12 @@
 
 mod common;
 
-use common::PointEnv;
+use common::{weights, PointEnv};
 use policies::{
     Architecture, CondRange, ConditionedPolicy, ConditioningSpec, ForwardBackend, LogStdMode,
     Policy, PolicyConfig, ValueConfig, ValueFunction, ValueNet,
 };
-use ucnc_rl::{PpoConfig, TrainOptions, Trainer, VecEnv, CHECKPOINT_FILE};
+use ucnc_rl::{PpoConfig, TrainOptions, Trainer, VecEnv};
 
 fn nets(seed: u64) -> (Policy, ValueNet) {
     let cond = ConditioningSpec::discrete(vec![CondRange::new(-0.5, 0.5)], vec![4]);
@@ -30,71 +30,32 @@ fn cfg() -> PpoConfig {
     }
 }
 
-fn weights(p: &Policy, v: &ValueNet) -> Vec<Vec<f32>> {
-    let mut vars = p.named_vars();
-    vars.extend(v.named_vars());
-    common::var_values(vars)
-}
-
 #[test]
 fn film_star_c_resume_equals_uninterrupted() {
-    let total = 5 * 64;
-    let mut env = PointEnv::new(4);
-    let (p, v) = nets(1);
-    let mut full = Trainer::new(cfg(), p, v, env.spec(), 7).unwrap();
-    full.train(&mut env, total, &TrainOptions::default())
-        .unwrap();
-
-    let dir = tempfile::tempdir().unwrap();
-    let mut env2 = PointEnv::new(4);
-    let (p, v) = nets(1);
-    let mut a = Trainer::new(cfg(), p, v, env2.spec(), 7).unwrap();
-    let opts = TrainOptions {
-        checkpoint_dir: Some(dir.path().into()),
-        max_updates: Some(3),
-        ..Default::default()
+    let case = common::ResumeCase {
+        net_seeds: (1, 50),
+        trainer_seed: 7,
+        total: 5 * 64,
+        stop: 3,
+        checkpoint_every: None,
+        label: "film*-c",
     };
-    a.train(&mut env2, total, &opts).unwrap();
-    let mut env3 = PointEnv::new(4);
-    let (p, v) = nets(50);
-    let mut b = Trainer::resume(&dir.path().join(CHECKPOINT_FILE), p, v, env3.spec()).unwrap();
-    b.train(&mut env3, total, &TrainOptions::default()).unwrap();
+    let (full, _, b) = common::resume_equals_uninterrupted(&cfg(), nets, case);
     assert_eq!(b.updates(), 5);
-    assert_eq!(
-        weights(b.policy(), b.value()),
-        weights(full.policy(), full.value())
-    );
 
     // The latest statistics are frozen into the policy after training: the same raw
-    // observation gives the same mean in both.
+    // observation gives the same mean (and value) in both.
     let obs = candle_core::Tensor::new(&[[0.3f32, 0.5]], &candle_core::Device::Cpu).unwrap();
     let cond = candle_core::Tensor::new(&[[0.1f32]], &candle_core::Device::Cpu).unwrap();
-    let m1 = full
-        .policy()
-        .mean(&obs, &cond)
-        .unwrap()
-        .to_vec2::<f32>()
-        .unwrap();
-    let m2 = b
-        .policy()
-        .mean(&obs, &cond)
-        .unwrap()
-        .to_vec2::<f32>()
-        .unwrap();
-    assert_eq!(m1, m2);
-    let v1 = full
-        .value()
-        .value(&obs, &cond)
-        .unwrap()
-        .to_vec1::<f32>()
-        .unwrap();
-    let v2 = b
-        .value()
-        .value(&obs, &cond)
-        .unwrap()
-        .to_vec1::<f32>()
-        .unwrap();
-    assert_eq!(v1, v2);
+    let outputs = |t: &Trainer<Policy, ValueNet>| {
+        let mean = t.policy().mean(&obs, &cond).unwrap();
+        let value = t.value().value(&obs, &cond).unwrap();
+        (
+            mean.to_vec2::<f32>().unwrap(),
+            value.to_vec1::<f32>().unwrap(),
+        )
+    };
+    assert_eq!(outputs(&b), outputs(&full));
 }
 
 /// Policy and value of `arch` on `backend` (the flat path runs when both are `Fused`).
@@ -122,15 +83,12 @@ fn arch_nets_std(
     (p, v)
 }
 
-/// The architectures the flat path covers (every one but multihead-d).
-const FLAT_ARCHS: [Architecture; 6] = [
-    Architecture::Fixed,
-    Architecture::NaiveC,
-    Architecture::NaiveD,
-    Architecture::FilmC,
-    Architecture::FilmStarC,
-    Architecture::FilmStarD,
-];
+/// The architectures the flat path covers (every one but multihead-d), in the paper's order.
+fn flat_archs() -> impl Iterator<Item = Architecture> {
+    Architecture::ALL
+        .into_iter()
+        .filter(|&a| a != Architecture::MultiheadD)
+}
 
 /// The raw-buffer update trains the same function as candle's autograd: two updates (8
 /// minibatch steps; the second rollout passes the 20-step truncation of every env, so the
@@ -140,10 +98,11 @@ const FLAT_ARCHS: [Architecture; 6] = [
 /// that sees the conditioning) with one that depends on it.
 #[test]
 fn flat_path_matches_candle_autograd_for_every_architecture() {
-    let cases = FLAT_ARCHS.iter().map(|&a| (a, LogStdMode::Shared)).chain(
-        FLAT_ARCHS[1..]
-            .iter()
-            .map(|&a| (a, LogStdMode::Conditioned)),
+    let sees_the_conditioning = |a: &Architecture| *a != Architecture::Fixed;
+    let cases = flat_archs().map(|a| (a, LogStdMode::Shared)).chain(
+        flat_archs()
+            .filter(sees_the_conditioning)
+            .map(|a| (a, LogStdMode::Conditioned)),
     );
     for (arch, mode) in cases {
         let run = |backend| {
@@ -238,37 +197,21 @@ fn flat_path_resume_equals_uninterrupted() {
             lr_schedule: schedule,
             ..cfg()
         };
-        let total = 5 * 64;
-        let mut env = PointEnv::new(4);
-        let (p, v) = arch_nets(Architecture::FilmStarC, ForwardBackend::Fused, 1);
-        let mut full = Trainer::new(c.clone(), p, v, env.spec(), 7).unwrap();
-        let s = full
-            .train(&mut env, total, &TrainOptions::default())
-            .unwrap();
+        let case = common::ResumeCase {
+            net_seeds: (1, 40),
+            trainer_seed: 7,
+            total: 5 * 64,
+            stop: 2,
+            checkpoint_every: None,
+            label: &format!("{schedule:?}"),
+        };
+        let film_star_c = |seed| arch_nets(Architecture::FilmStarC, ForwardBackend::Fused, seed);
+        let (_, s, b) = common::resume_equals_uninterrupted(&c, film_star_c, case);
+        assert!(b.uses_flat_path().unwrap());
         if schedule != ucnc_rl::LrSchedule::Linear {
             let lr = s.last.unwrap().learning_rate;
             assert_ne!(lr, c.learning_rate, "the adaptive rate moved");
         }
-        let dir = tempfile::tempdir().unwrap();
-        let mut env2 = PointEnv::new(4);
-        let (p, v) = arch_nets(Architecture::FilmStarC, ForwardBackend::Fused, 1);
-        let mut a = Trainer::new(c.clone(), p, v, env2.spec(), 7).unwrap();
-        let opts = TrainOptions {
-            checkpoint_dir: Some(dir.path().into()),
-            max_updates: Some(2),
-            ..Default::default()
-        };
-        a.train(&mut env2, total, &opts).unwrap();
-        let mut env3 = PointEnv::new(4);
-        let (p, v) = arch_nets(Architecture::FilmStarC, ForwardBackend::Fused, 40);
-        let mut b = Trainer::resume(&dir.path().join(CHECKPOINT_FILE), p, v, env3.spec()).unwrap();
-        assert!(b.uses_flat_path().unwrap());
-        b.train(&mut env3, total, &TrainOptions::default()).unwrap();
-        assert_eq!(
-            weights(b.policy(), b.value()),
-            weights(full.policy(), full.value()),
-            "{schedule:?}"
-        );
     }
 }
 
@@ -354,7 +297,7 @@ fn bf16_products_take_nearly_the_f32_step() {
         assert!(e.to_string().contains("AMX"), "{e}");
         return;
     }
-    for arch in FLAT_ARCHS {
+    for arch in flat_archs() {
         let run = |cfg: PpoConfig| {
             let (p, v) = arch_nets(arch, ForwardBackend::Fused, 3);
             let mut env = PointEnv::new(4);
@@ -427,24 +370,33 @@ fn value_matmul_sets_the_value_networks_arithmetic_alone() {
     let (p16, v16) = run(Bf16, None);
     let dv = dist(&v32, &v16);
     assert!(dv > 0.0 && p32 != p16, "the bf16 products did not run");
-    let (p, v) = run(Bf16, Some(F32));
-    assert!(
-        dist(&v, &v32) < 0.1 * dv,
-        "an f32 value network beside a bf16 policy"
-    );
-    assert!(
-        dist(&p, &p16) < dist(&p, &p32),
-        "the policy's products are bf16"
-    );
-    let (p, v) = run(F32, Some(Bf16));
-    assert!(
-        dist(&v, &v16) < 0.1 * dv,
-        "a bf16 value network beside an f32 policy"
-    );
-    assert!(
-        dist(&p, &p32) < dist(&p, &p16),
-        "the policy's products are f32"
-    );
+    // each network on the other arithmetic than its neighbour's: the value network lies near
+    // the run of its own arithmetic, the policy nearer its own arithmetic's run than the other
+    let mixed = [
+        (
+            (Bf16, F32),
+            &v32,
+            (&p16, &p32),
+            [
+                "an f32 value network beside a bf16 policy",
+                "the policy's products are bf16",
+            ],
+        ),
+        (
+            (F32, Bf16),
+            &v16,
+            (&p32, &p16),
+            [
+                "a bf16 value network beside an f32 policy",
+                "the policy's products are f32",
+            ],
+        ),
+    ];
+    for ((policy, value), v_own, (p_own, p_other), [value_says, policy_says]) in mixed {
+        let (p, v) = run(policy, Some(value));
+        assert!(dist(&v, v_own) < 0.1 * dv, "{value_says}");
+        assert!(dist(&p, p_own) < dist(&p, p_other), "{policy_says}");
+    }
     assert_eq!(run(F32, Some(F32)), (p32, v32), "Some(matmul) is matmul");
 }
 

@@ -6,81 +6,40 @@ mod common;
 
 use std::collections::HashMap;
 
-use common::PointEnv;
-use policies::mlp::{MlpPolicy, MlpValue};
-use policies::Activation;
+use common::batch::{Buffers, Dynamics};
+use common::{mlp_nets, short_ppo, Point, PointEnv};
 use proptest::prelude::*;
+use serde::{Deserialize, Serialize};
 use ucnc_rl::CHECKPOINT_FILE;
-use ucnc_rl::{EnvError, EnvSpec, PpoConfig, RlError, TrainOptions, Trainer, VecEnv};
+use ucnc_rl::{EnvError, EnvSpec, RlError, TrainOptions, Trainer, VecEnv};
 
-fn nets(seed: u64) -> (MlpPolicy, MlpValue) {
-    (
-        MlpPolicy::new(2, 1, 1, &[8], Activation::Tanh, 0.0, seed).expect("policy"),
-        MlpValue::new(2, 1, &[8], Activation::Tanh, seed + 1).expect("value"),
-    )
+fn nets(seed: u64) -> (policies::mlp::MlpPolicy, policies::mlp::MlpValue) {
+    mlp_nets(8, seed)
 }
 
-fn cfg() -> PpoConfig {
-    PpoConfig {
-        n_steps: 16,
-        n_epochs: 2,
-        num_minibatches: 4,
-        learning_rate: 3e-3,
-        ..Default::default()
-    }
-}
-
-/// [`PointEnv`] whose rewards turn NaN after `good_steps` steps (a diverging simulator or
+/// [`Point`] whose rewards turn NaN after `good_steps` steps (a diverging simulator or
 /// reward): the update that sees them must not be kept.
-struct PoisonedEnv {
-    inner: PointEnv,
+#[derive(Serialize, Deserialize)]
+struct Poisoned {
+    inner: Point,
     steps: u64,
     good_steps: u64,
-    rew: Vec<f32>,
 }
 
-impl VecEnv for PoisonedEnv {
+impl Dynamics for Poisoned {
     fn spec(&self) -> EnvSpec {
         self.inner.spec()
     }
-    fn reset(&mut self, seed: u64) {
-        self.inner.reset(seed)
+    fn reset(&mut self, seed: u64, out: &mut Buffers) {
+        self.inner.reset(seed, out)
     }
-    fn step(&mut self, actions: &[f32]) -> Result<(), EnvError> {
-        self.inner.step(actions)?;
+    fn step(&mut self, actions: &[f32], out: &mut Buffers) -> Result<(), EnvError> {
+        self.inner.step(actions, out)?;
         self.steps += 1;
-        self.rew = self.inner.rewards().to_vec();
         if self.steps > self.good_steps {
-            self.rew.iter_mut().for_each(|r| *r = f32::NAN);
+            out.rew.iter_mut().for_each(|r| *r = f32::NAN);
         }
         Ok(())
-    }
-    fn observations(&self) -> &[f32] {
-        self.inner.observations()
-    }
-    fn conditioning(&self) -> &[f32] {
-        self.inner.conditioning()
-    }
-    fn rewards(&self) -> &[f32] {
-        &self.rew
-    }
-    fn terminated(&self) -> &[bool] {
-        self.inner.terminated()
-    }
-    fn truncated(&self) -> &[bool] {
-        self.inner.truncated()
-    }
-    fn final_observations(&self) -> &[f32] {
-        self.inner.final_observations()
-    }
-    fn final_conditioning(&self) -> &[f32] {
-        self.inner.final_conditioning()
-    }
-    fn save_state(&self) -> Option<Vec<u8>> {
-        self.inner.save_state()
-    }
-    fn load_state(&mut self, state: &[u8]) -> Result<(), EnvError> {
-        self.inner.load_state(state)
     }
 }
 
@@ -90,20 +49,17 @@ impl VecEnv for PoisonedEnv {
 #[test]
 fn diverging_training_stops_and_keeps_the_last_good_checkpoint() {
     let dir = tempfile::tempdir().expect("temp dir");
-    let mut env = PoisonedEnv {
-        inner: PointEnv::new(4),
+    let mut env = PointEnv::new(4).map(|inner| Poisoned {
+        inner,
         steps: 0,
         good_steps: 2 * 16,
-        rew: vec![0.0; 4],
-    };
+    });
     let (p, v) = nets(3);
-    let mut t = Trainer::new(cfg(), p, v, env.spec(), 11).expect("trainer");
+    let mut t = Trainer::new(short_ppo(), p, v, env.spec(), 11).expect("trainer");
     let metrics = dir.path().join("metrics.jsonl");
     let opts = TrainOptions {
-        checkpoint_dir: Some(dir.path().to_path_buf()),
-        checkpoint_every: 1,
         metrics_path: Some(metrics.clone()),
-        ..Default::default()
+        ..common::checkpoints(dir.path(), 1, None)
     };
     match t.train(&mut env, 10 * 16 * 4, &opts) {
         Err(RlError::Diverged { update, what }) => {
@@ -122,12 +78,9 @@ fn diverging_training_stops_and_keeps_the_last_good_checkpoint() {
 fn good_checkpoint(dir: &std::path::Path) -> std::path::PathBuf {
     let mut env = PointEnv::new(4);
     let (p, v) = nets(3);
-    let mut t = Trainer::new(cfg(), p, v, env.spec(), 11).expect("trainer");
-    let opts = TrainOptions {
-        checkpoint_dir: Some(dir.to_path_buf()),
-        ..Default::default()
-    };
-    t.train(&mut env, 16 * 4, &opts).expect("train");
+    let mut t = Trainer::new(short_ppo(), p, v, env.spec(), 11).expect("trainer");
+    t.train(&mut env, 16 * 4, &common::checkpoints(dir, 0, None))
+        .expect("train");
     dir.join(CHECKPOINT_FILE)
 }
 

@@ -9,74 +9,37 @@ use policies::Activation;
 use ucnc_rl::{PpoConfig, RlError, TrainOptions, Trainer, VecEnv, CHECKPOINT_FILE};
 
 fn nets(seed: u64) -> (MlpPolicy, MlpValue) {
-    (
-        MlpPolicy::new(2, 1, 1, &[8], Activation::Tanh, 0.0, seed).unwrap(),
-        MlpValue::new(2, 1, &[8], Activation::Tanh, seed + 1).unwrap(),
-    )
+    common::mlp_nets(8, seed)
 }
 
 fn cfg() -> PpoConfig {
     PpoConfig {
-        n_steps: 16,
-        n_epochs: 2,
-        num_minibatches: 4,
-        learning_rate: 3e-3,
         scale_rewards: true,
         clip_range_vf: Some(0.5),
-        ..Default::default()
+        ..common::short_ppo()
     }
 }
 
 fn weights(t: &Trainer<MlpPolicy, MlpValue>) -> Vec<Vec<f32>> {
-    use policies::{ConditionedPolicy, ValueFunction};
-    let mut vars = t.policy().named_vars();
-    vars.extend(t.value().named_vars());
-    common::var_values(vars)
+    common::weights(t.policy(), t.value())
 }
 
 const TOTAL: u64 = 6 * 16 * 4; // 6 updates of 4 envs x 16 steps
 
+/// Stopped after 2 of 6 updates and resumed (fresh env object, differently seeded nets,
+/// writing a checkpoint after every update), the run equals the uninterrupted one.
 #[test]
 fn resumed_run_equals_uninterrupted() {
-    let dir = tempfile::tempdir().unwrap();
-    // Uninterrupted.
-    let mut env = PointEnv::new(4);
-    let (p, v) = nets(3);
-    let mut full = Trainer::new(cfg(), p, v, env.spec(), 11).unwrap();
-    full.train(&mut env, TOTAL, &TrainOptions::default())
-        .unwrap();
+    let case = common::ResumeCase {
+        net_seeds: (3, 99),
+        trainer_seed: 11,
+        total: TOTAL,
+        stop: 2,
+        checkpoint_every: Some(1),
+        label: "mlp",
+    };
+    let (full, _, _) = common::resume_equals_uninterrupted(&cfg(), nets, case);
     assert_eq!(full.updates(), 6);
-
-    // Stopped after 2 updates (checkpoint at the end of the call) ...
-    let opts = TrainOptions {
-        checkpoint_dir: Some(dir.path().to_path_buf()),
-        max_updates: Some(2),
-        ..Default::default()
-    };
-    let mut env2 = PointEnv::new(4);
-    let (p, v) = nets(3);
-    let mut first = Trainer::new(cfg(), p, v, env2.spec(), 11).unwrap();
-    first.train(&mut env2, TOTAL, &opts).unwrap();
-    assert_eq!(first.updates(), 2);
-    drop(first);
-
-    // ... and resumed in a new process-like setting: fresh env object, differently seeded nets.
-    let mut env3 = PointEnv::new(4);
-    let (p, v) = nets(99);
-    let path = dir.path().join(CHECKPOINT_FILE);
-    let mut resumed = Trainer::resume(&path, p, v, env3.spec()).unwrap();
-    assert_eq!(resumed.updates(), 2);
-    let opts = TrainOptions {
-        checkpoint_dir: Some(dir.path().to_path_buf()),
-        checkpoint_every: 1,
-        ..Default::default()
-    };
-    resumed.train(&mut env3, TOTAL, &opts).unwrap();
-    assert_eq!(resumed.updates(), 6);
-    assert_eq!(resumed.global_step(), full.global_step());
-    assert_eq!(weights(&resumed), weights(&full));
-    assert_eq!(resumed.obs_normalizer(), full.obs_normalizer());
-    assert_eq!(env3.observations(), env.observations());
 }
 
 #[test]
@@ -109,11 +72,7 @@ fn bad_checkpoints_give_errors_and_are_not_overwritten() {
     let mut env_a = PointEnv::new(4);
     let (p, v) = nets(1);
     let mut t = Trainer::new(cfg(), p, v, env_a.spec(), 0).unwrap();
-    let opts = TrainOptions {
-        checkpoint_dir: Some(dir.path().to_path_buf()),
-        max_updates: Some(1),
-        ..Default::default()
-    };
+    let opts = common::checkpoints(dir.path(), 0, Some(1));
     assert!(matches!(
         t.train(&mut env_a, TOTAL, &opts),
         Err(RlError::CheckpointExists(_))
@@ -163,21 +122,10 @@ fn bad_checkpoints_give_errors_and_are_not_overwritten() {
 
 #[test]
 fn metrics_file_has_one_line_per_update() {
-    let dir = tempfile::tempdir().unwrap();
-    let mpath = dir.path().join("m.jsonl");
     let mut env = PointEnv::new(4);
     let (p, v) = nets(1);
     let mut t = Trainer::new(cfg(), p, v, env.spec(), 0).unwrap();
-    let opts = TrainOptions {
-        metrics_path: Some(mpath.clone()),
-        ..Default::default()
-    };
-    t.train(&mut env, 3 * 64, &opts).unwrap();
-    let text = std::fs::read_to_string(&mpath).unwrap();
-    let lines: Vec<ucnc_rl::UpdateMetrics> = text
-        .lines()
-        .map(|l| serde_json::from_str(l).unwrap())
-        .collect();
+    let lines = common::train_logged(&mut t, &mut env, 3 * 64);
     assert_eq!(lines.len(), 3);
     assert_eq!(lines[2].update, 3);
     assert_eq!(lines[2].global_step, 192);
@@ -221,11 +169,7 @@ fn one_networks_weights_load_out_of_a_checkpoint_and_bad_files_change_nothing() 
     let mut env = PointEnv::new(4);
     let (p, v) = nets(3);
     let mut t = Trainer::new(cfg(), p, v, env.spec(), 11).unwrap();
-    let opts = TrainOptions {
-        checkpoint_dir: Some(dir.path().to_path_buf()),
-        max_updates: Some(2),
-        ..Default::default()
-    };
+    let opts = common::checkpoints(dir.path(), 0, Some(2));
     t.train(&mut env, TOTAL, &opts).unwrap();
     let path = dir.path().join(CHECKPOINT_FILE);
 

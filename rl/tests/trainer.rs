@@ -4,14 +4,10 @@ mod common;
 
 use common::PointEnv;
 use policies::mlp::{MlpPolicy, MlpValue};
-use policies::Activation;
 use ucnc_rl::{evaluate, PpoConfig, TrainOptions, Trainer, VecEnv};
 
 fn nets() -> (MlpPolicy, MlpValue) {
-    (
-        MlpPolicy::new(2, 1, 1, &[16], Activation::Tanh, 0.0, 1).unwrap(),
-        MlpValue::new(2, 1, &[16], Activation::Tanh, 2).unwrap(),
-    )
+    common::mlp_nets(16, 1)
 }
 
 #[test]

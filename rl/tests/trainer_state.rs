@@ -3,16 +3,15 @@
 mod common;
 
 use candle_core::{Device, Tensor};
+use common::batch::{Batch, Buffers, Dynamics};
 use common::PointEnv;
 use policies::mlp::{MlpPolicy, MlpValue};
 use policies::{Activation, ConditionedPolicy};
+use serde::{Deserialize, Serialize};
 use ucnc_rl::{PpoConfig, RunningMeanStd, TrainOptions, Trainer, VecEnv};
 
 fn nets() -> (MlpPolicy, MlpValue) {
-    (
-        MlpPolicy::new(2, 1, 1, &[16], Activation::Tanh, 0.0, 1).unwrap(),
-        MlpValue::new(2, 1, &[16], Activation::Tanh, 2).unwrap(),
-    )
+    common::mlp_nets(16, 1)
 }
 
 fn cfg() -> PpoConfig {
@@ -122,74 +121,21 @@ fn push_normalizer_is_a_no_op_without_observation_normalization() {
     assert_eq!(mean_action(t.policy(), [1.0, 0.5]), untouched);
 }
 
-/// [`PointEnv`] counting how often its state is saved (once per checkpoint written).
-struct CountingSaves {
-    inner: PointEnv,
-    saves: std::sync::atomic::AtomicUsize,
-}
-
-impl VecEnv for CountingSaves {
-    fn spec(&self) -> ucnc_rl::EnvSpec {
-        self.inner.spec()
-    }
-    fn reset(&mut self, seed: u64) {
-        self.inner.reset(seed)
-    }
-    fn step(&mut self, actions: &[f32]) -> Result<(), ucnc_rl::EnvError> {
-        self.inner.step(actions)
-    }
-    fn observations(&self) -> &[f32] {
-        self.inner.observations()
-    }
-    fn conditioning(&self) -> &[f32] {
-        self.inner.conditioning()
-    }
-    fn rewards(&self) -> &[f32] {
-        self.inner.rewards()
-    }
-    fn terminated(&self) -> &[bool] {
-        self.inner.terminated()
-    }
-    fn truncated(&self) -> &[bool] {
-        self.inner.truncated()
-    }
-    fn final_observations(&self) -> &[f32] {
-        self.inner.final_observations()
-    }
-    fn final_conditioning(&self) -> &[f32] {
-        self.inner.final_conditioning()
-    }
-    fn save_state(&self) -> Option<Vec<u8>> {
-        self.saves
-            .fetch_add(1, std::sync::atomic::Ordering::Relaxed);
-        self.inner.save_state()
-    }
-    fn load_state(&mut self, state: &[u8]) -> Result<(), ucnc_rl::EnvError> {
-        self.inner.load_state(state)
-    }
-}
-
 /// Checkpoints are written every `checkpoint_every` updates and once at the end; with 0 only
 /// at the end.
 #[test]
 fn checkpoints_are_written_every_k_updates_and_at_the_end() {
     for (every, want) in [(3u64, 3usize), (1, 8), (0, 1)] {
         let dir = tempfile::tempdir().unwrap();
-        let mut env = CountingSaves {
-            inner: PointEnv::new(2),
-            saves: Default::default(),
-        };
+        // its `saves` count how often its state is saved: once per checkpoint written
+        let mut env = PointEnv::new(2);
         let (p, v) = nets();
         let mut t = Trainer::new(cfg(), p, v, env.spec(), 0).unwrap();
-        let opts = TrainOptions {
-            checkpoint_dir: Some(dir.path().to_path_buf()),
-            checkpoint_every: every,
-            ..TrainOptions::default()
-        };
+        let opts = common::checkpoints(dir.path(), every, None);
         // 7 updates of 2 envs x 8 steps
         t.train(&mut env, 7 * 16, &opts).unwrap();
         assert_eq!(t.updates(), 7);
-        assert_eq!(env.saves.into_inner(), want, "checkpoint_every = {every}");
+        assert_eq!(env.saves.get(), want, "checkpoint_every = {every}");
     }
 }
 
@@ -204,19 +150,8 @@ fn update_metrics_follow_their_definitions() {
     let mut env = PointEnv::new(2);
     let (p, v) = nets();
     let mut t = Trainer::new(cfg.clone(), p, v, env.spec(), 0).unwrap();
-    let dir = tempfile::tempdir().unwrap();
-    let log = dir.path().join("metrics.jsonl");
-    let opts = TrainOptions {
-        metrics_path: Some(log.clone()),
-        ..TrainOptions::default()
-    };
     let total = 5 * 16;
-    t.train(&mut env, total, &opts).unwrap();
-    let text = std::fs::read_to_string(&log).unwrap();
-    let rows: Vec<ucnc_rl::UpdateMetrics> = text
-        .lines()
-        .map(|l| serde_json::from_str(l).unwrap())
-        .collect();
+    let rows = common::train_logged(&mut t, &mut env, total);
     assert_eq!(rows.len(), 5);
     let mut episodes = 0;
     for (k, m) in rows.iter().enumerate() {
@@ -254,7 +189,8 @@ fn update_metrics_follow_their_definitions() {
 }
 
 /// Every step pays 1 and every episode is truncated after `len` steps, whatever the actions.
-struct ConstEnv {
+#[derive(Serialize, Deserialize)]
+struct Const {
     n: usize,
     len: u32,
     cond_dim: usize,
@@ -267,15 +203,12 @@ struct ConstEnv {
     terminate: bool,
     /// Added to the observation reported as an ended episode's final one.
     final_shift: f32,
-    final_obs: Vec<f32>,
     steps: u32,
     t: Vec<u32>,
-    obs: Vec<f32>,
-    cond: Vec<f32>,
-    rew: Vec<f32>,
-    term: Vec<bool>,
-    trunc: Vec<bool>,
 }
+
+/// [`Const`] as a [`VecEnv`]: a different observation per env, conditioning 0.1.
+type ConstEnv = Batch<Const>;
 
 impl ConstEnv {
     fn new(n: usize, len: u32) -> Self {
@@ -283,7 +216,7 @@ impl ConstEnv {
     }
 
     fn with_dims(n: usize, len: u32, cond_dim: usize, action_dim: usize) -> Self {
-        Self {
+        let mut e = Batch::around(Const {
             n,
             len,
             cond_dim,
@@ -292,20 +225,19 @@ impl ConstEnv {
             switch_after: u32::MAX,
             terminate: false,
             final_shift: 0.0,
-            final_obs: Vec::new(),
             steps: 0,
             t: vec![0; n],
-            // a different observation per env
-            obs: (0..2 * n).map(|k| 0.7 * k as f32 - 1.0).collect(),
-            cond: vec![0.1; n * cond_dim],
-            rew: vec![1.0; n],
-            term: vec![false; n],
-            trunc: vec![false; n],
-        }
+        });
+        // a different observation per env
+        e.out.obs = (0..2 * n).map(|k| 0.7 * k as f32 - 1.0).collect();
+        e.out.cond = vec![0.1; n * cond_dim];
+        e.out.fcond = e.out.cond.clone();
+        e.out.rew = vec![1.0; n];
+        e
     }
 }
 
-impl VecEnv for ConstEnv {
+impl Dynamics for Const {
     fn spec(&self) -> ucnc_rl::EnvSpec {
         ucnc_rl::EnvSpec {
             num_envs: self.n,
@@ -314,10 +246,10 @@ impl VecEnv for ConstEnv {
             cond_dim: self.cond_dim,
         }
     }
-    fn reset(&mut self, _seed: u64) {
+    fn reset(&mut self, _seed: u64, _out: &mut Buffers) {
         self.t.iter_mut().for_each(|t| *t = 0);
     }
-    fn step(&mut self, actions: &[f32]) -> Result<(), ucnc_rl::EnvError> {
+    fn step(&mut self, actions: &[f32], out: &mut Buffers) -> Result<(), ucnc_rl::EnvError> {
         ucnc_rl::EnvError::check_len("actions", self.n * self.action_dim, actions.len())?;
         self.seen.extend_from_slice(actions);
         self.steps += 1;
@@ -326,39 +258,18 @@ impl VecEnv for ConstEnv {
         } else {
             1.0
         };
-        self.rew.iter_mut().for_each(|x| *x = r);
+        out.rew.iter_mut().for_each(|x| *x = r);
         for i in 0..self.n {
             self.t[i] += 1;
             let ended = self.t[i] == self.len;
-            self.trunc[i] = ended && !self.terminate;
-            self.term[i] = ended && self.terminate;
+            out.trunc[i] = ended && !self.terminate;
+            out.term[i] = ended && self.terminate;
             if ended {
                 self.t[i] = 0;
             }
         }
-        self.final_obs = self.obs.iter().map(|o| o + self.final_shift).collect();
+        out.fobs = out.obs.iter().map(|o| o + self.final_shift).collect();
         Ok(())
-    }
-    fn observations(&self) -> &[f32] {
-        &self.obs
-    }
-    fn conditioning(&self) -> &[f32] {
-        &self.cond
-    }
-    fn rewards(&self) -> &[f32] {
-        &self.rew
-    }
-    fn terminated(&self) -> &[bool] {
-        &self.term
-    }
-    fn truncated(&self) -> &[bool] {
-        &self.trunc
-    }
-    fn final_observations(&self) -> &[f32] {
-        &self.final_obs
-    }
-    fn final_conditioning(&self) -> &[f32] {
-        &self.cond
     }
 }
 
@@ -369,19 +280,8 @@ fn episode_figures_by_hand() {
     let mut env = ConstEnv::new(3, 5);
     let (p, v) = nets();
     let mut t = Trainer::new(cfg(), p, v, env.spec(), 0).unwrap();
-    let dir = tempfile::tempdir().unwrap();
-    let log = dir.path().join("metrics.jsonl");
-    let opts = TrainOptions {
-        metrics_path: Some(log.clone()),
-        ..TrainOptions::default()
-    };
     // 8 steps per env per update: episodes end at steps 5, 10, 15, ...
-    t.train(&mut env, 2 * 24, &opts).unwrap();
-    let rows: Vec<ucnc_rl::UpdateMetrics> = std::fs::read_to_string(&log)
-        .unwrap()
-        .lines()
-        .map(|l| serde_json::from_str(l).unwrap())
-        .collect();
+    let rows = common::train_logged(&mut t, &mut env, 2 * 24);
     assert_eq!(rows.len(), 2);
     // update 1 (steps 1-8): one episode per env; update 2 (steps 9-16): two per env
     assert_eq!((rows[0].episodes, rows[1].episodes), (3, 6));
@@ -459,9 +359,10 @@ fn rollout_actions_are_the_mean_plus_std_times_a_standard_normal() {
         };
         let mut t = Trainer::new(cfg, p, v, env.spec(), 0).unwrap();
         t.train(&mut env, 256, &TrainOptions::default()).unwrap();
-        assert_eq!(env.seen.len(), 256 * ad);
+        assert_eq!(env.sim.seen.len(), 256 * ad);
         for j in 0..ad {
             let a: Vec<f64> = env
+                .sim
                 .seen
                 .iter()
                 .skip(j)
@@ -488,7 +389,7 @@ fn each_env_acts_on_its_own_observation() {
         let mk = || MlpPolicy::new(2, 1, ad, &[16], Activation::Tanh, -10.0, 1).unwrap();
         let v = MlpValue::new(2, 1, &[16], Activation::Tanh, 2).unwrap();
         let mut t = Trainer::new(cfg(), mk(), v, env.spec(), 0).unwrap();
-        let start = env.obs.clone();
+        let start = env.out.obs.clone();
         // the update after this first rollout diverges (a std of 5e-5 overflows the ratios)
         // and `train` refuses it; the rollout's actions are what is checked
         assert!(t.train(&mut env, 32, &TrainOptions::default()).is_err());
@@ -507,7 +408,7 @@ fn each_env_acts_on_its_own_observation() {
             })
             .collect();
         assert_eq!(want.len(), 4 * ad);
-        for (k, (a, w)) in env.seen.iter().zip(&want).enumerate() {
+        for (k, (a, w)) in env.sim.seen.iter().zip(&want).enumerate() {
             assert!((a - w).abs() < 2e-4, "dims {ad}, entry {k}: {a} vs {w}");
         }
         let spread = want.iter().cloned().fold(f32::MIN, f32::max)
@@ -522,7 +423,7 @@ fn each_env_acts_on_its_own_observation() {
 #[test]
 fn the_mean_return_is_over_the_recent_episodes() {
     let mut env = ConstEnv::new(3, 5);
-    env.switch_after = 8;
+    env.sim.switch_after = 8;
     let (p, v) = nets();
     let mut t = Trainer::new(cfg(), p, v, env.spec(), 0).unwrap();
     let s = t.train(&mut env, 2 * 24, &TrainOptions::default()).unwrap();
@@ -624,8 +525,8 @@ fn only_truncated_episodes_bootstrap_from_their_final_observation() {
         final_shift: f32,
     ) -> Vec<f32> {
         let mut env = ConstEnv::new(2, 3);
-        env.terminate = terminate;
-        env.final_shift = final_shift;
+        env.sim.terminate = terminate;
+        env.sim.final_shift = final_shift;
         let mut t = Trainer::new(cfg(), p, v, env.spec(), 0).unwrap();
         t.train(&mut env, 16, &TrainOptions::default()).unwrap();
         flat_weights(t.value().named_vars())
@@ -661,11 +562,8 @@ fn run_config_and_checkpoint_path_survive_a_resume() {
     let mut t = Trainer::new(cfg(), p, v, env.spec(), 0).unwrap();
     assert_eq!(t.checkpoint_path(), None);
     t.set_run_config("lr = 3\n");
-    let opts = TrainOptions {
-        checkpoint_dir: Some(dir.path().to_path_buf()),
-        ..TrainOptions::default()
-    };
-    t.train(&mut env, 16, &opts).unwrap();
+    t.train(&mut env, 16, &common::checkpoints(dir.path(), 0, None))
+        .unwrap();
     let ckpt = dir.path().join(ucnc_rl::CHECKPOINT_FILE);
     assert_eq!(t.checkpoint_path(), Some(ckpt.as_path()));
     let (p, v) = nets();
@@ -736,7 +634,7 @@ fn logged_losses_are_means_over_minibatches_and_epochs() {
 #[test]
 fn an_env_returning_the_wrong_number_of_observations_is_refused() {
     let mut env = ConstEnv::new(2, 5);
-    env.obs.pop();
+    env.out.obs.pop();
     let (p, v) = nets();
     let mut t = Trainer::new(cfg(), p, v, env.spec(), 0).unwrap();
     let e = t

@@ -1,55 +1,46 @@
-//! The `rl::VecEnv` adapter forwards the simulator's buffers unchanged (and hides the
-//! conditioning for `fixed` policies), reports episodes as `rl::EpisodeInfo`, and returns
-//! errors where the simulator used to panic.
+//! No adapter between the simulator and the learner any more: `quadsim::RaceVecEnv`
+//! implements the one vector-environment contract (`ucnc-vecenv`), which `rl` re-exports as
+//! `rl::VecEnv`. Pinned here: the learner's view of the racing env reports the simulator's
+//! own rows (episode records from its final returns and lengths), hides the conditioning for
+//! `fixed` policies, and returns errors where the simulator used to panic.
 
-use examples::RlRaceEnv;
 use quadsim::{EnvConfig, RaceVecEnv};
 use rl::VecEnv;
 
+/// The learner's generic code takes the simulator's batch as it is.
+fn learner_view<E: rl::VecEnv + ?Sized>(env: &mut E) -> rl::EnvSpec {
+    env.reset(3);
+    env.spec()
+}
+
 #[test]
-fn adapter_buffers_equal_the_simulators() {
-    let cfg = EnvConfig::default();
-    let mut direct = RaceVecEnv::new(cfg.clone(), 6).unwrap();
-    let mut adapted = RlRaceEnv::new(RaceVecEnv::new(cfg, 6).unwrap());
-    direct.reset(3);
-    adapted.reset(3);
-    let spec = adapted.spec();
+fn the_racing_env_is_an_rl_vec_env_with_its_own_episode_records() {
+    let mut env = RaceVecEnv::new(EnvConfig::default(), 6).unwrap();
+    let spec = learner_view(&mut env);
     assert_eq!(spec.num_envs, 6);
-    assert_eq!(spec.obs_dim, direct.obs_dim());
+    assert_eq!(spec.obs_dim, env.observation_layout().dim());
     assert_eq!(spec.cond_dim, 1);
+    // the same trait under its three names
+    let as_vecenv: &mut dyn vecenv::VecEnv = &mut env;
+    let _: &mut dyn rl::env::VecEnv = as_vecenv;
     let mut ended = 0;
     for k in 0..200 {
         let actions: Vec<f32> = (0..6 * 4)
             .map(|i| (((i + k) % 7) as f32 / 3.0) - 1.0)
             .collect();
-        direct.step(&actions).unwrap();
-        adapted.step(&actions).unwrap();
-        assert_eq!(direct.observations(), adapted.observations());
-        assert_eq!(direct.conditioning(), adapted.conditioning());
-        assert_eq!(direct.rewards(), adapted.rewards());
-        assert_eq!(direct.terminated(), adapted.terminated());
-        assert_eq!(direct.truncated(), adapted.truncated());
-        for e in 0..6 {
-            if direct.terminated()[e] || direct.truncated()[e] {
-                let n = spec.obs_dim;
-                assert_eq!(
-                    direct.final_observations()[e * n..(e + 1) * n],
-                    adapted.final_observations()[e * n..(e + 1) * n]
-                );
-            }
-        }
+        env.step(&actions).unwrap();
         let ended_now: Vec<usize> = (0..6)
-            .filter(|&e| direct.terminated()[e] || direct.truncated()[e])
+            .filter(|&e| env.terminated()[e] || env.truncated()[e])
             .collect();
-        assert_eq!(ended_now.len(), adapted.episode_infos().len());
-        for (&e, a) in ended_now.iter().zip(adapted.episode_infos()) {
+        assert_eq!(ended_now.len(), env.episode_infos().len());
+        for (&e, a) in ended_now.iter().zip(env.episode_infos()) {
             assert_eq!(
-                (e, direct.final_lengths()[e], direct.terminated()[e]),
+                (e, env.final_lengths()[e], env.terminated()[e]),
                 (a.env, a.length, a.terminated)
             );
-            assert_eq!(direct.final_returns()[e], a.episode_return);
+            assert_eq!(env.final_returns()[e], a.episode_return);
         }
-        ended += adapted.episode_infos().len();
+        ended += env.episode_infos().len();
     }
     assert!(
         ended > 0,
@@ -59,8 +50,9 @@ fn adapter_buffers_equal_the_simulators() {
 
 #[test]
 fn hidden_conditioning_has_zero_width() {
-    let mut env =
-        RlRaceEnv::without_conditioning(RaceVecEnv::new(EnvConfig::default(), 3).unwrap());
+    let mut env = RaceVecEnv::new(EnvConfig::default(), 3)
+        .unwrap()
+        .without_conditioning();
     env.reset(0);
     assert_eq!(env.spec().cond_dim, 0);
     assert!(env.conditioning().is_empty());
@@ -69,19 +61,15 @@ fn hidden_conditioning_has_zero_width() {
     assert_eq!(env.observations().len(), 3 * env.spec().obs_dim);
 }
 
-/// What broke: `RaceVecEnv::step` panicked on a wrong action length, and `rl::VecEnv::step`
-/// could not report it. Now both return an error and step nothing.
+/// What broke once: `RaceVecEnv::step` panicked on a wrong action length, and
+/// `rl::VecEnv::step` could not report it. Now it returns the contract's error and steps
+/// nothing.
 #[test]
 fn wrong_action_length_is_an_error_not_a_panic() {
-    let mut direct = RaceVecEnv::new(EnvConfig::default(), 3).unwrap();
-    direct.reset(1);
-    let before = direct.observations().to_vec();
-    let err = direct.step(&[0.0; 11]).unwrap_err();
-    assert!(err.to_string().contains("expected 12, got 11"), "{err}");
-    assert_eq!(direct.observations(), before.as_slice());
-    let mut adapted = RlRaceEnv::new(RaceVecEnv::new(EnvConfig::default(), 3).unwrap());
-    adapted.reset(1);
-    let err = adapted.step(&[0.0; 13]).unwrap_err();
+    let mut env = RaceVecEnv::new(EnvConfig::default(), 3).unwrap();
+    env.reset(1);
+    let before = env.observations().to_vec();
+    let err = env.step(&[0.0; 13]).unwrap_err();
     assert_eq!(
         err,
         rl::EnvError::Shape {
@@ -90,4 +78,9 @@ fn wrong_action_length_is_an_error_not_a_panic() {
             got: 13
         }
     );
+    assert!(
+        err.to_string().contains("expected length 12, got 13"),
+        "{err}"
+    );
+    assert_eq!(env.observations(), before.as_slice());
 }

@@ -7,7 +7,7 @@
 //! `.py` (`docs/DESIGN.md`, `RESULTS.md`, `policies/tools/reference_forward.py`) whose file
 //! stem has at least three characters (so `s.py`, a field, is not one), and a path ending in
 //! `.rs` or `.toml` whose first folder is one of the repository's (`quadsim/tests/env.rs`,
-//! `examples/configs/splits-filmstar-twr.toml`; not `runs/a/train.toml`, a run's output). A
+//! `racing/configs/splits-filmstar-twr.toml`; not `runs/a/train.toml`, a run's output). A
 //! citation resolves when the file exists relative to the workspace root, to the citing file's
 //! folder or to the citing file's crate. Files of other projects (named beside their URL or listed in [`EXTERNAL`]) and
 //! files our binaries write into their output folders ([`WRITTEN`]) are not checked.
@@ -24,9 +24,9 @@ const EXTERNAL: [&str; 2] = [
 
 /// Files the binaries write into their `--out` folder (not documents of the repository).
 const WRITTEN: [&str; 2] = [
-    // examples/src/bin/robustness.rs
+    // racing-cli/src/bin/robustness.rs
     "robustness.md",
-    // examples/src/bin/campaign.rs (into the campaign's results folder)
+    // racing-cli/src/bin/campaign.rs (into the campaign's results folder)
     "REPORT.md",
 ];
 

@@ -3,36 +3,16 @@
 //! network learns, and a policy of another shape is refused; `TrainConfig::init_value` starts
 //! the value network from an earlier run's checkpoint.
 
-use examples::train::{run_training, RunOptions, TrainConfig};
-use policies::{ConditionedPolicy, Policy};
-use quadsim::{BuiltinTrack, TrackSource};
+use policies::Policy;
+use racing::train::{run_training, RunOptions, TrainConfig};
 use std::path::Path;
 
 fn tiny() -> TrainConfig {
-    let mut c = TrainConfig {
-        hidden: 16,
-        value_hidden: 32,
-        num_envs: 6,
-        total_steps: 2 * 6 * 32,
-        checkpoint_every: 1,
-        ..TrainConfig::default()
-    };
-    c.env.track = TrackSource::Builtin(BuiltinTrack::Square);
-    c.ppo.n_steps = 32;
-    c.ppo.n_epochs = 2;
-    c.ppo.num_minibatches = 2;
-    c
+    TrainConfig::tiny(6, 2)
 }
 
-fn weights(p: &Policy) -> Vec<(String, Vec<f32>)> {
-    let mut w: Vec<(String, Vec<f32>)> = p
-        .named_vars()
-        .into_iter()
-        .map(|(n, v)| (n, v.as_tensor().flatten_all().unwrap().to_vec1().unwrap()))
-        .collect();
-    w.sort_by(|a, b| a.0.cmp(&b.0));
-    w
-}
+mod common;
+use common::weights;
 
 fn trained(dir: &Path) -> Policy {
     Policy::load(dir.join("policy.safetensors")).unwrap()

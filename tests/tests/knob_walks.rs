@@ -1,10 +1,10 @@
 //! The knob turned in flight (issue 34): the shipped TWR policy flies seeded random knob walks,
 //! the TWR stepping every 2 s by up to 0.6 and by up to 1.5 inside its trained range over
-//! 40 s flights from the standing start (`examples::knob_walk`, `eval --knob-walks`).
+//! 40 s flights from the standing start (`racing::knob_walk`, `eval --knob-walks`).
 //! RESULTS.md exp34 has the same walks over 100 seeds and what the crashes are.
 
-use examples::knob_walk::{fly_walk, KnobWalk};
-use examples::run::LoadedPolicy;
+use racing::knob_walk::{fly_walk, KnobWalk};
+use racing::run::LoadedPolicy;
 use rayon::prelude::*;
 
 fn crashes(dir: &str, max_step: f64, walks: u64) -> Vec<u64> {
@@ -28,7 +28,7 @@ fn crashes(dir: &str, max_step: f64, walks: u64) -> Vec<u64> {
 /// here and over 100 walks (RESULTS.md exp34).
 #[test]
 fn the_shipped_default_keeps_racing_through_small_turns_of_the_knob() {
-    let c = crashes("../examples/assets/default", 0.6, 20);
+    let c = crashes("../racing/assets/default", 0.6, 20);
     assert!(c.is_empty(), "walks that crashed: {c:?}");
 }
 
@@ -39,9 +39,9 @@ fn the_shipped_default_keeps_racing_through_small_turns_of_the_knob() {
 /// allows two more; a policy that crashes in more fails here.
 #[test]
 fn the_shipped_default_through_large_turns_of_the_knob() {
-    let c = crashes("../examples/assets/default", 1.5, 20);
+    let c = crashes("../racing/assets/default", 1.5, 20);
     assert!(c.len() <= 10, "walks that crashed: {c:?} (8 when shipped)");
     // the PPO default of sessions 1-22 crashes in more of the same walks
-    let old = crashes("../examples/assets/exp3", 1.5, 20);
+    let old = crashes("../racing/assets/exp3", 1.5, 20);
     assert!(old.len() > c.len(), "exp3 crashed in {old:?}");
 }

@@ -2,25 +2,12 @@
 //! Square track with a tiny network give finite losses, a saved policy that loads, and an
 //! evaluation table row (issue 5). No full training here.
 
-use examples::eval::{csv_row, eval_point, FlightSettings};
-use examples::run::LoadedPolicy;
-use examples::train::{run_training, RunOptions, TrainConfig};
-use quadsim::{BuiltinTrack, TrackSource};
+use racing::eval::{csv_row, eval_point, FlightSettings};
+use racing::run::LoadedPolicy;
+use racing::train::{run_training, RunOptions, TrainConfig};
 
 fn tiny_config() -> TrainConfig {
-    let mut c = TrainConfig {
-        hidden: 16,
-        value_hidden: 32,
-        num_envs: 8,
-        total_steps: 3 * 8 * 32,
-        checkpoint_every: 1,
-        ..TrainConfig::default()
-    };
-    c.env.track = TrackSource::Builtin(BuiltinTrack::Square);
-    c.ppo.n_steps = 32;
-    c.ppo.n_epochs = 2;
-    c.ppo.num_minibatches = 2;
-    c
+    TrainConfig::tiny(8, 3)
 }
 
 #[test]
@@ -53,7 +40,7 @@ fn tiny_training_run_saves_a_policy_that_loads_and_flies() {
     let row = csv_row(&lp.label, &s);
     assert_eq!(
         row.split(',').count(),
-        examples::eval::CSV_HEADER.split(',').count()
+        racing::eval::CSV_HEADER.split(',').count()
     );
 }
 
@@ -110,7 +97,7 @@ fn fixed_reference_policies_do_not_see_the_conditioning() {
 
 #[test]
 fn shipped_training_configs_parse_and_validate() {
-    let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../examples/configs");
+    let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../racing/configs");
     let mut files = vec![
         root.join("splits-filmstar-twr.toml"),
         root.join("fast-recipe-ppo.toml"),

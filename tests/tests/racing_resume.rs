@@ -3,21 +3,15 @@
 //! env's vehicle, episode, reset buffers, random streams, plant draw, latency pipeline and
 //! noise) travels in the checkpoint.
 
-use examples::train::{run_training, RunOptions, TrainConfig};
-use policies::{ConditionedPolicy, Policy};
-use quadsim::{BuiltinTrack, ObservationNoise, Randomization, TrackSource};
+use policies::Policy;
+use quadsim::{ObservationNoise, Randomization};
+mod common;
+
+use racing::train::{run_training, RunOptions, TrainConfig};
 use std::path::Path;
 
 fn tiny_racing_config() -> TrainConfig {
-    let mut c = TrainConfig {
-        hidden: 16,
-        value_hidden: 32,
-        num_envs: 6,
-        total_steps: 5 * 6 * 32,
-        checkpoint_every: 1,
-        ..TrainConfig::default()
-    };
-    c.env.track = TrackSource::Builtin(BuiltinTrack::Square);
+    let mut c = TrainConfig::tiny(6, 5);
     c.env.episode_time_limit = 0.5; // several episodes per rollout: resets matter
     c.env.action_latency_steps = 5;
     c.env.observation_noise = ObservationNoise {
@@ -32,9 +26,6 @@ fn tiny_racing_config() -> TrainConfig {
         action_latency_steps: [0, 25],
         ..Randomization::default()
     };
-    c.ppo.n_steps = 32;
-    c.ppo.n_epochs = 2;
-    c.ppo.num_minibatches = 2;
     c
 }
 
@@ -97,12 +88,7 @@ fn stopped_and_resumed_racing_run_equals_the_uninterrupted_one() {
     // the same final network: every weight and the normalizer, bit for bit
     let policy = |d: &Path| {
         let p = Policy::load(d.join("policy.safetensors")).unwrap();
-        let mut w: Vec<(String, Vec<f32>)> = p
-            .named_vars()
-            .into_iter()
-            .map(|(n, v)| (n, v.as_tensor().flatten_all().unwrap().to_vec1().unwrap()))
-            .collect();
-        w.sort_by(|a, b| a.0.cmp(&b.0));
+        let w = common::weights(&p);
         let n = p.core().normalizer();
         (w, n.mean().to_vec(), n.std().to_vec())
     };

@@ -2,11 +2,11 @@
 //! action, a NaN table or a wrong label); training configs are bounded; arbitrary or
 //! valid-looking-but-wrong train configs give an error, never a panic.
 
-use examples::eval::{eval_point, Actor, FlightSettings};
-use examples::run::LoadedPolicy;
-use examples::train::{TrainConfig, MAX_NUM_ENVS};
 use policies::{Architecture, Policy};
 use proptest::prelude::*;
+use racing::eval::{eval_point, Actor, FlightSettings};
+use racing::run::LoadedPolicy;
+use racing::train::{TrainConfig, MAX_NUM_ENVS};
 
 /// A run folder holding an untrained film*-c policy (TWR in [1.6, 4.5]) and its `env.toml`.
 fn policy_folder(dir: &std::path::Path) -> TrainConfig {

@@ -2,12 +2,11 @@
 //! the last beside it) and kickstarting (`[kickstart]`: an imitation term toward teachers,
 //! trained first as a stage of the same run), on tiny runs.
 
-use examples::eval::{eval_point, FlightSettings};
-use examples::run::LoadedPolicy;
-use examples::train::kickstart::{KickstartConfig, KickstartTeacher, TeacherTraining};
-use examples::train::select::{read_records, EvalDuringTraining, EVALS_FILE, LAST_POLICY_FILE};
-use examples::train::{run_training, RunOptions, TrainConfig};
-use quadsim::{BuiltinTrack, TrackSource};
+use racing::eval::{eval_point, FlightSettings};
+use racing::run::LoadedPolicy;
+use racing::train::kickstart::{KickstartConfig, KickstartTeacher, TeacherTraining};
+use racing::train::select::{read_records, EvalDuringTraining, EVALS_FILE, LAST_POLICY_FILE};
+use racing::train::{run_training, RunOptions, TrainConfig};
 
 /// Whether two safetensors files hold the same tensors, value for value (the bytes of two
 /// saves of one policy may differ in the order of the header's entries).
@@ -24,11 +23,7 @@ fn same_tensors(a: &std::path::Path, b: &std::path::Path) -> bool {
 }
 
 fn tiny_config() -> TrainConfig {
-    let mut c = TrainConfig {
-        hidden: 16,
-        value_hidden: 32,
-        num_envs: 8,
-        total_steps: 6 * 8 * 32,
+    TrainConfig {
         checkpoint_every: 2,
         seed: 5,
         eval: Some(EvalDuringTraining {
@@ -39,13 +34,8 @@ fn tiny_config() -> TrainConfig {
             max_time_s: 3.0,
             ..Default::default()
         }),
-        ..TrainConfig::default()
-    };
-    c.env.track = TrackSource::Builtin(BuiltinTrack::Square);
-    c.ppo.n_steps = 32;
-    c.ppo.n_epochs = 2;
-    c.ppo.num_minibatches = 2;
-    c
+        ..TrainConfig::tiny(8, 6)
+    }
 }
 
 #[test]
@@ -116,7 +106,7 @@ fn a_resumed_run_makes_the_choice_an_uninterrupted_one_makes() {
     run_training(&cfg, parts.path(), &resume).unwrap();
     let a = read_records(&whole.path().join(EVALS_FILE)).unwrap();
     let b = read_records(&parts.path().join(EVALS_FILE)).unwrap();
-    let key = |v: &[examples::train::select::EvalRecord]| {
+    let key = |v: &[racing::train::select::EvalRecord]| {
         v.iter()
             .map(|r| (r.update, r.failed, r.lap_times_s.clone(), r.best))
             .collect::<Vec<_>>()

@@ -1,19 +1,18 @@
-//! The shipped robust TWR policy (`examples/assets/robust`) keeps what RESULTS.md section 5
+//! The shipped robust TWR policy (`racing/assets/robust`) keeps what RESULTS.md section 5
 //! says of it: its nominal lap times, within 2 % of the TWR default of sessions 1-22 (exp3) at every point of the
 //! 14-point grid, and every point raced under each case of issue 14's list (drag x0.5 and x2
 //! per body axis, the residual off, mass and thrust coefficient +-10 %, inertia +-20 %, motor
 //! time constant x0.5 and x1.5, 20 ms of command latency), flown from
-//! `examples/configs/perturbations.toml` as the `robustness` binary flies them.
+//! `racing/configs/perturbations.toml` as the `robustness` binary flies them.
 
-use examples::eval::{default_grid, eval_point, FlightSettings};
-use examples::robustness::{fly_cases, summarize, PerturbationSet};
-use examples::run::LoadedPolicy;
+use racing::eval::{default_grid, eval_point, FlightSettings};
+use racing::robustness::{fly_cases, summarize, PerturbationSet};
+use racing::run::LoadedPolicy;
+
+mod common;
 
 fn asset(name: &str) -> LoadedPolicy {
-    let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
-        .join("../examples/assets")
-        .join(name);
-    LoadedPolicy::load(&dir).unwrap_or_else(|e| panic!("examples/assets/{name} loads: {e}"))
+    common::shipped(name)
 }
 
 /// Issue 14's must-show cases, by their names in the shipped perturbation set.
@@ -69,11 +68,7 @@ fn shipped_robust_policy_reproduces_its_lap_times_within_2_percent_of_the_defaul
         );
         for (twr, lap) in pinned {
             if (cond[0] - twr).abs() < 1e-4 {
-                assert!(
-                    (r.mean_lap_time - lap).abs() < 0.01,
-                    "TWR {twr}: mean lap {} s, RESULTS.md says {lap} s",
-                    r.mean_lap_time
-                );
+                common::assert_lap(&format!("TWR {twr}"), &r, lap);
             }
         }
     }
@@ -83,7 +78,7 @@ fn shipped_robust_policy_reproduces_its_lap_times_within_2_percent_of_the_defaul
 fn shipped_robust_policy_races_every_point_under_each_must_show_case() {
     let lp = asset("robust");
     let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
-        .join("../examples/configs/perturbations.toml");
+        .join("../racing/configs/perturbations.toml");
     let set = PerturbationSet::from_toml_file(&path, &lp.env).expect("the shipped set");
     let grid = default_grid(&lp.env, 14, 0);
     let flown = fly_cases(&lp.env, &set, &grid, &FlightSettings::default(), &|| {

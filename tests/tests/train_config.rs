@@ -1,8 +1,8 @@
 //! A training config's `[env]` tables fill in from the training defaults, not the
 //! simulator's (regression: `[env.reset]` alone switched the thrust limit to the penalty).
 
-use examples::train::{default_training_env, TrainConfig};
 use quadsim::{BuiltinTrack, ThrustLimitMode, TrackSource};
+use racing::train::{default_training_env, TrainConfig};
 
 #[test]
 fn partial_env_tables_keep_the_training_defaults() {
@@ -46,7 +46,7 @@ fn typos_in_env_tables_are_still_named() {
 
 #[test]
 fn shipped_recipes_train_with_the_clamp_alone() {
-    let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../examples/configs");
+    let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../racing/configs");
     for f in [
         "splits-filmstar-twr.toml",
         "splits-filmstar-twr-robust.toml",

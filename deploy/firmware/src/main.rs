@@ -27,7 +27,7 @@ use ucnc_deploy::{OutOfRange, Policy};
 mod inputs;
 
 /// The policy file, in flash.
-static POLICY: &[u8] = include_bytes!("../../../examples/assets/default/policy.safetensors");
+static POLICY: &[u8] = include_bytes!("../../../racing/assets/default/policy.safetensors");
 
 /// Heap for the loaded weights (transposed and padded) and the forward's buffers; the load
 /// also allocates temporarily while parsing the header (peak 105 672 bytes for the shipped

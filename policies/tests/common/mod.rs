@@ -2,7 +2,12 @@
 #![allow(dead_code)]
 
 use candle_core::{Device, Tensor};
-use ucnc_policies::{Architecture, ConditionedPolicy, ConditioningSpec, Policy, PolicyConfig};
+use proptest::prelude::*;
+use proptest::test_runner::TestCaseError;
+use ucnc_policies::{
+    Activation, Architecture, ConditionedPolicy, ConditioningSpec, GeneratorConfig, Policy,
+    PolicyConfig,
+};
 
 /// A small config (fast tests) of `arch` with TWR-and-yaw vector conditioning.
 pub fn small_cfg(arch: Architecture, hidden: usize) -> PolicyConfig {
@@ -54,4 +59,54 @@ pub fn randomize(p: &mut Policy, seed: u64, obs_dim: usize) -> candle_core::Resu
         .flatten_all()?
         .to_vec1::<f32>()?;
     p.set_obs_normalizer(&mean, &std)
+}
+
+/// [`small_cfg`] varied as the property tests vary it: `obs_dim` observations, hidden
+/// activation `[leaky ReLU 0.2, ReLU, tanh][act_i]` and, if `mlp_gen`, an MLP FiLM generator
+/// (11 units, 2 layers, tanh; used by the FiLM architectures only).
+pub fn varied_cfg(
+    arch: Architecture,
+    hidden: usize,
+    obs_dim: usize,
+    act_i: usize,
+    mlp_gen: bool,
+) -> PolicyConfig {
+    let mut cfg = small_cfg(arch, hidden);
+    cfg.obs_dim = obs_dim;
+    cfg.activation = [Activation::default(), Activation::Relu, Activation::Tanh][act_i];
+    if mlp_gen {
+        cfg.film_generator = GeneratorConfig::Mlp {
+            hidden: 11,
+            hidden_layers: 2,
+            activation: Activation::Tanh,
+        };
+    }
+    cfg
+}
+
+/// `(config, seed)` over every architecture, the widths `hiddens`, 1 to 19 observations,
+/// the three activations and both FiLM generators ([`varied_cfg`]).
+pub fn cfg_strategy(hiddens: &'static [usize]) -> impl Strategy<Value = (PolicyConfig, u64)> {
+    (
+        0usize..Architecture::ALL.len(),
+        0..hiddens.len(),
+        1usize..20,
+        0usize..3,
+        any::<bool>(),
+        any::<u64>(),
+    )
+        .prop_map(move |(a, h, n, act, mlp, seed)| {
+            (
+                varied_cfg(Architecture::ALL[a], hiddens[h], n, act, mlp),
+                seed,
+            )
+        })
+}
+
+/// A fresh policy of `cfg` from `seed`, [`randomize`]d, for a property test.
+pub fn random_policy(cfg: &PolicyConfig, seed: u64) -> Result<Policy, TestCaseError> {
+    let fail = |e: String| TestCaseError::fail(e);
+    let mut p = Policy::new(cfg, seed).map_err(|e| fail(e.to_string()))?;
+    randomize(&mut p, seed, cfg.obs_dim).map_err(|e| fail(e.to_string()))?;
+    Ok(p)
 }

@@ -2,19 +2,9 @@
 //! the affine map of `a` in `[-1, 1]^4` to thrust and body rates, the user's thrust clamp
 //! ([`crate::ThrustLimitMode`]), and the command latency pipeline ([`crate::perturb`]).
 
+use super::state::Command;
 use super::RaceEnv;
 use nalgebra::Vector3;
-use serde::{Deserialize, Serialize};
-
-/// A body-rate command as the controller receives it: mass-normalized thrust (m/s^2) and
-/// rate set-point (rad/s).
-#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
-pub(super) struct Command {
-    /// Mass-normalized collective thrust (m/s^2).
-    pub(super) c: f64,
-    /// Body-rate set-point (rad/s).
-    pub(super) omega_ref: Vector3<f64>,
-}
 
 /// One action mapped to physical units.
 #[derive(Clone, Copy, Debug)]

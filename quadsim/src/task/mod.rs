@@ -19,8 +19,10 @@
 //! **Files** (one concern each, all `impl RaceEnv` blocks on the same type): `action.rs`
 //! (action to command, thrust clamp, latency pipeline), `gates.rs` (gate crossing, laps,
 //! world box), `reward.rs` (paper eq. 3), `observation.rs` (observation and its noise),
-//! `reset.rs` (reset buffers, episode starts, randomized plant), `snapshot.rs` (exact resume);
-//! this file holds the types, the step that joins them and the accessors.
+//! `reset.rs` (reset buffers, episode starts, randomized plant), `snapshot.rs` (exact resume),
+//! `state.rs` (the state's own types and the snapshot formats: plain data that the other
+//! files use and that uses none of them); this file holds the env's types, the step that
+//! joins them and the accessors.
 
 mod action;
 mod gates;
@@ -28,8 +30,9 @@ mod observation;
 mod reset;
 mod reward;
 mod snapshot;
+mod state;
 
-pub use snapshot::{RaceEnvSnapshot, RaceEnvSnapshotV1};
+pub use state::{RaceEnvSnapshot, RaceEnvSnapshotV1};
 
 use crate::conditioning::{
     Conditioning, ConditioningConfig, ConditioningKind, ConditioningSampling,
@@ -37,14 +40,13 @@ use crate::conditioning::{
 use crate::config::{EnvConfig, ThrustLimitMode};
 use crate::dynamics::{QuadState, Quadrotor};
 use crate::error::{QuadsimError, Result};
+use crate::observation::ObservationLayout;
 use crate::perturb::{ObservationNoise, PlantFactors};
 use crate::track::{GateGeom, Track};
-use action::Command;
 use nalgebra::{Vector3, Vector4};
-use observation::NoiseDraw;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
-use reset::StateRing;
+use state::{Command, NoiseDraw, StateRing};
 use std::collections::VecDeque;
 use std::sync::Arc;
 
@@ -109,6 +111,8 @@ pub struct EnvShared {
     c_max: f64,
     max_twr: f64,
     camera_axis_body: Vector3<f64>,
+    /// Where the observation's blocks sit (from `cfg.observation`).
+    layout: ObservationLayout,
     obs_dim: usize,
     cond_dim: usize,
     a_max: f64,
@@ -146,13 +150,15 @@ impl EnvShared {
             .map(|g| GateGeom::for_body(g, cfg.body_radius))
             .collect();
         let axis = Vector3::from(cfg.camera_axis_body).normalize();
+        let layout = cfg.observation.layout();
         Ok(Self {
             substeps: cfg.substeps(),
             dt: cfg.physics_dt,
             c_max: cfg.params.c_max(),
             max_twr: cfg.params.max_twr(),
             camera_axis_body: axis,
-            obs_dim: cfg.observation.dim(),
+            obs_dim: layout.dim(),
+            layout,
             cond_dim: cfg.conditioning.kind.dim(),
             a_max: (2.0 * (cfg.params.c_max() + cfg.params.gravity)).max(500.0),
             randomize: cfg.randomization.is_active(),
@@ -202,7 +208,7 @@ pub struct RaceEnv {
     d_prev: f64,
     prev_action: [f32; 4],
     /// Observation history (`observation.history` entries of
-    /// [`crate::config::HISTORY_ENTRY`] floats, newest first; empty without).
+    /// [`crate::observation::HISTORY_ENTRY`] floats, newest first; empty without).
     history: Vec<f32>,
     c_applied: f64,
     c_requested: f64,

@@ -1,25 +1,17 @@
-//! The observation of a [`RaceEnv`] (layout in [`crate::ObservationConfig`], docs/DESIGN.md
-//! section 5 "Observation") and its noise ([`crate::perturb`]): the true state with one
+//! The observation of a [`RaceEnv`] (its blocks where [`crate::ObservationLayout`] puts them,
+//! docs/DESIGN.md section 5 "Observation") and its noise ([`crate::perturb`]): the true state with one
 //! Gaussian draw per policy step on position, body velocity, attitude and body rates.
 
+use super::state::NoiseDraw;
 use super::RaceEnv;
-use crate::config::{GateEncoding, ObsFrame, Toggle, HISTORY_ENTRY};
 use crate::dynamics::QuadState;
 use crate::math::{quat_from_axis_angle, rotate_inv, rotation_matrix};
+use crate::observation::{
+    GateEncoding, ObsBlock, ObsFrame, ObservationLayout, Toggle, HISTORY_ENTRY,
+};
 use nalgebra::Vector3;
 use rand::Rng;
 use rand_distr::StandardNormal;
-use serde::{Deserialize, Serialize};
-
-/// One draw of the observation noise ([`crate::perturb`]): position (m), body velocity
-/// (m/s), attitude axis-angle (rad), body rates (rad/s).
-#[derive(Clone, Copy, Debug, Default, PartialEq, Serialize, Deserialize)]
-pub(super) struct NoiseDraw {
-    position: Vector3<f64>,
-    velocity: Vector3<f64>,
-    attitude: Vector3<f64>,
-    body_rates: Vector3<f64>,
-}
 
 impl RaceEnv {
     /// Draws this policy step's observation noise (no-op when the noise is off).
@@ -43,7 +35,10 @@ impl RaceEnv {
         };
     }
 
-    /// Writes the observation (layout in [`crate::ObservationConfig`]) into `out`.
+    /// Writes the observation into `out`, block by block in the order and at the offsets of
+    /// the env's [`crate::ObservationLayout`] ([`Self::observation_layout`]): debug builds
+    /// check that each block ends where the layout says, and the tests that the writer fills
+    /// exactly the layout's floats for every option combination.
     ///
     /// # Shapes
     /// `out`: `obs_dim`.
@@ -51,28 +46,21 @@ impl RaceEnv {
         let o = &self.sh.cfg.observation;
         let s = &self.observed_state();
         let q = &s.q_world_body;
-        let mut k = 0;
-        let mut put = |out: &mut [f32], v: f64| {
-            out[k] = v as f32;
-            k += 1;
-        };
-        for i in 0..3 {
-            put(out, s.pos_world[i]);
-        }
-        let vb = rotate_inv(q, &s.vel_world) + self.noise.velocity;
-        for i in 0..3 {
-            put(out, vb[i]);
-        }
+        let mut w = Writer { out, k: 0 };
+        w.put3(&s.pos_world);
+        self.block_ends(ObsBlock::POSITION, w.k);
+        w.put3(&(rotate_inv(q, &s.vel_world) + self.noise.velocity));
+        self.block_ends(ObsBlock::VELOCITY, w.k);
         let r = rotation_matrix(q);
         for i in 0..3 {
             for j in 0..3 {
-                put(out, r[(i, j)]);
+                w.put(r[(i, j)]);
             }
         }
+        self.block_ends(ObsBlock::ATTITUDE, w.k);
         if o.body_rates == Toggle::On {
-            for i in 0..3 {
-                put(out, s.omega_body[i]);
-            }
+            w.put3(&s.omega_body);
+            self.block_ends(ObsBlock::BODY_RATES, w.k);
         }
         let fr = |v: Vector3<f64>| match o.frame {
             ObsFrame::World => v,
@@ -82,42 +70,47 @@ impl RaceEnv {
         let g = &self.sh.gates[self.next_gate];
         let g2 = &self.sh.gates[(self.next_gate + 1) % n];
         match o.gate {
-            GateEncoding::Center => {
-                let v = fr(g.center - s.pos_world);
-                for i in 0..3 {
-                    put(out, v[i]);
-                }
-                if o.next_next == Toggle::On {
-                    let v = fr(g2.center - g.center);
-                    for i in 0..3 {
-                        put(out, v[i]);
-                    }
-                }
-            }
+            GateEncoding::Center => w.put3(&fr(g.center - s.pos_world)),
             GateEncoding::Corners => {
                 for c in &g.corners {
-                    let v = fr(c - s.pos_world);
-                    for i in 0..3 {
-                        put(out, v[i]);
-                    }
+                    w.put3(&fr(c - s.pos_world));
                 }
-                if o.next_next == Toggle::On {
+            }
+        }
+        self.block_ends(ObsBlock::NEXT_GATE, w.k);
+        if o.next_next == Toggle::On {
+            match o.gate {
+                GateEncoding::Center => w.put3(&fr(g2.center - g.center)),
+                GateEncoding::Corners => {
                     for (c2, c) in g2.corners.iter().zip(&g.corners) {
-                        let v = fr(c2 - c);
-                        for i in 0..3 {
-                            put(out, v[i]);
-                        }
+                        w.put3(&fr(c2 - c));
                     }
                 }
             }
+            self.block_ends(ObsBlock::NEXT_NEXT_GATE, w.k);
         }
         if o.previous_action == Toggle::On {
             for a in self.prev_action {
-                put(out, a as f64);
+                w.put(a as f64);
             }
+            self.block_ends(ObsBlock::PREVIOUS_ACTION, w.k);
         }
-        out[k..k + self.history.len()].copy_from_slice(&self.history);
-        debug_assert_eq!(k + self.history.len(), self.sh.obs_dim);
+        let k = w.k;
+        w.out[k..k + self.history.len()].copy_from_slice(&self.history);
+        if !self.history.is_empty() {
+            self.block_ends(ObsBlock::HISTORY, k + self.history.len());
+        }
+        debug_assert_eq!(k + self.history.len(), self.sh.layout.dim());
+    }
+
+    /// Debug builds: the layout's block `name` ends at float `k`, where the writer is.
+    fn block_ends(&self, name: &str, k: usize) {
+        debug_assert_eq!(
+            self.sh.layout.range(name).map(|r| r.end),
+            Some(k),
+            "observation block `{name}` against {}",
+            self.sh.layout
+        );
     }
 
     /// Body velocity (m/s) and body rates (rad/s) as this step's observation shows them
@@ -176,10 +169,33 @@ impl RaceEnv {
         s
     }
 
+    /// Where each block of the observation sits (from the config's observation options).
+    pub fn observation_layout(&self) -> &ObservationLayout {
+        &self.sh.layout
+    }
+
     /// The observation as a new vector (convenience; [`Self::write_observation`] does not allocate).
     pub fn observation(&self) -> Vec<f32> {
         let mut v = vec![0.0; self.sh.obs_dim];
         self.write_observation(&mut v);
         v
+    }
+}
+
+/// The observation buffer and the next float to write.
+struct Writer<'a> {
+    out: &'a mut [f32],
+    k: usize,
+}
+
+impl Writer<'_> {
+    fn put(&mut self, v: f64) {
+        self.out[self.k] = v as f32;
+        self.k += 1;
+    }
+    fn put3(&mut self, v: &Vector3<f64>) {
+        for i in 0..3 {
+            self.put(v[i]);
+        }
     }
 }

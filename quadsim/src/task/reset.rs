@@ -4,7 +4,7 @@
 //! with a bounded perturbation ([`crate::ResetConfig`]); this episode's plant and latency are
 //! drawn when randomization is on ([`crate::perturb`]).
 
-use super::action::Command;
+use super::state::{Command, StateRing};
 use super::RaceEnv;
 use crate::conditioning::{uniform, Conditioning};
 use crate::control::RateController;
@@ -15,31 +15,10 @@ use crate::track::Track;
 use nalgebra::Vector3;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
-use serde::{Deserialize, Serialize};
 
 /// Salt of the seed of each env's second random stream (observation noise and domain
 /// randomization), so that switching those on leaves the other random draws as they were.
 const AUX_SEED_SALT: u64 = 0x6E6F_6973_655F_646F;
-
-/// A fixed-capacity ring buffer of states.
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-pub(super) struct StateRing {
-    pub(super) items: Vec<QuadState>,
-    pub(super) next: usize,
-    pub(super) cap: usize,
-}
-
-impl StateRing {
-    /// Appends `s`, overwriting the oldest state once full.
-    pub(super) fn push(&mut self, s: QuadState) {
-        if self.items.len() < self.cap {
-            self.items.push(s);
-        } else {
-            self.items[self.next] = s;
-        }
-        self.next = (self.next + 1) % self.cap;
-    }
-}
 
 impl RaceEnv {
     /// Reseeds (`ChaCha8Rng::seed_from_u64(seed)`, stream 0), refills the reset buffers and
@@ -238,36 +217,6 @@ fn clamp_into_box(track: &Track, p: Vector3<f64>) -> Vector3<f64> {
 #[cfg(test)]
 mod tests {
     use super::*;
-
-    fn state(i: usize) -> QuadState {
-        QuadState::at_rest(Vector3::new(i as f64, 0.0, 0.0), 0.0)
-    }
-
-    fn xs(r: &StateRing) -> Vec<f64> {
-        r.items.iter().map(|s| s.pos_world.x).collect()
-    }
-
-    #[test]
-    fn state_ring_fills_then_overwrites_its_oldest_entry() {
-        let mut r = StateRing {
-            items: Vec::new(),
-            next: 0,
-            cap: 3,
-        };
-        for i in 0..3 {
-            r.push(state(i));
-        }
-        assert_eq!(xs(&r), [0.0, 1.0, 2.0]);
-        assert_eq!(r.next, 0);
-        // full: each push replaces the oldest, in order, and the length stays at `cap`
-        r.push(state(3));
-        assert_eq!(xs(&r), [3.0, 1.0, 2.0]);
-        r.push(state(4));
-        r.push(state(5));
-        r.push(state(6));
-        assert_eq!(xs(&r), [6.0, 4.0, 5.0]);
-        assert_eq!(r.next, 1);
-    }
 
     #[test]
     fn clamp_into_box_keeps_a_tenth_of_a_metre_inside_each_face() {

@@ -1,16 +1,10 @@
 //! Exact resume of a [`RaceEnv`]: everything that changes while it runs, serde-serializable
 //! ([`RaceEnvSnapshot`]).
 
-use super::action::Command;
-use super::observation::NoiseDraw;
-use super::reset::StateRing;
+use super::state::RaceEnvSnapshot;
 use super::RaceEnv;
-use crate::conditioning::{Conditioning, ConditioningSampling};
-use crate::dynamics::QuadState;
+use crate::conditioning::Conditioning;
 use crate::error::{invalid, Result};
-use crate::perturb::PlantFactors;
-use rand_chacha::ChaCha8Rng;
-use serde::{Deserialize, Serialize};
 
 impl RaceEnv {
     /// Everything that changes while the env runs (vehicle state, episode bookkeeping, both
@@ -84,7 +78,7 @@ impl RaceEnv {
                 snap.latency
             )));
         }
-        let want_history = crate::config::HISTORY_ENTRY * self.sh.cfg.observation.history;
+        let want_history = crate::observation::HISTORY_ENTRY * self.sh.cfg.observation.history;
         if snap.history.len() != want_history {
             return Err(bad(format!(
                 "{} history floats, this config's observation has {want_history}",
@@ -128,111 +122,6 @@ impl RaceEnv {
         self.commands = snap.commands.iter().copied().collect();
         self.noise = snap.noise;
         Ok(())
-    }
-}
-
-/// The mutable state of a [`RaceEnv`] ([`RaceEnv::snapshot`]); serde-serializable, fields
-/// private.
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-pub struct RaceEnvSnapshot {
-    state: QuadState,
-    time: f64,
-    steps: u32,
-    next_gate: usize,
-    d_prev: f64,
-    prev_action: [f32; 4],
-    /// Absent in snapshots written before the observation history existed: none.
-    #[serde(default)]
-    history: Vec<f32>,
-    c_applied: f64,
-    c_requested: f64,
-    /// Absent in snapshots written before the thrust adaptation existed: 1.
-    #[serde(default = "one")]
-    thrust_scale: f64,
-    heading_error: f64,
-    twr: f64,
-    view_offset_deg: f64,
-    sampling: ConditioningSampling,
-    rng: ChaCha8Rng,
-    aux_rng: ChaCha8Rng,
-    buffers: Vec<StateRing>,
-    lap_times: Vec<f64>,
-    last_gate0_time: Option<f64>,
-    gates_passed: u32,
-    episode_return: f64,
-    done: bool,
-    plant: PlantFactors,
-    latency: usize,
-    commands: Vec<Command>,
-    noise: NoiseDraw,
-}
-
-fn one() -> f64 {
-    1.0
-}
-
-/// [`RaceEnvSnapshot`] as format version 1 wrote it (before the thrust adaptation and the
-/// observation history): read by [`crate::RaceVecEnvSnapshot::from_v1`] so that runs
-/// checkpointed by earlier builds still resume. Fields private.
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-pub struct RaceEnvSnapshotV1 {
-    state: QuadState,
-    time: f64,
-    steps: u32,
-    next_gate: usize,
-    d_prev: f64,
-    prev_action: [f32; 4],
-    c_applied: f64,
-    c_requested: f64,
-    heading_error: f64,
-    twr: f64,
-    view_offset_deg: f64,
-    sampling: ConditioningSampling,
-    rng: ChaCha8Rng,
-    aux_rng: ChaCha8Rng,
-    buffers: Vec<StateRing>,
-    lap_times: Vec<f64>,
-    last_gate0_time: Option<f64>,
-    gates_passed: u32,
-    episode_return: f64,
-    done: bool,
-    plant: PlantFactors,
-    latency: usize,
-    commands: Vec<Command>,
-    noise: NoiseDraw,
-}
-
-impl From<RaceEnvSnapshotV1> for RaceEnvSnapshot {
-    /// Version 1 had no thrust adaptation (estimate 1) and no observation history.
-    fn from(v: RaceEnvSnapshotV1) -> Self {
-        Self {
-            state: v.state,
-            time: v.time,
-            steps: v.steps,
-            next_gate: v.next_gate,
-            d_prev: v.d_prev,
-            prev_action: v.prev_action,
-            history: Vec::new(),
-            c_applied: v.c_applied,
-            c_requested: v.c_requested,
-            thrust_scale: 1.0,
-            heading_error: v.heading_error,
-            twr: v.twr,
-            view_offset_deg: v.view_offset_deg,
-            sampling: v.sampling,
-            rng: v.rng,
-            aux_rng: v.aux_rng,
-            buffers: v.buffers,
-            lap_times: v.lap_times,
-            last_gate0_time: v.last_gate0_time,
-            gates_passed: v.gates_passed,
-            episode_return: v.episode_return,
-            done: v.done,
-            plant: v.plant,
-            latency: v.latency,
-            commands: v.commands,
-            noise: v.noise,
-        }
     }
 }
 
@@ -285,7 +174,7 @@ mod tests {
         let good = env.snapshot();
         let cap = env.config().reset.buffer_size;
         let s0 = good.buffers[2].items[0];
-        let edit = |f: &dyn Fn(&mut super::StateRing)| {
+        let edit = |f: &dyn Fn(&mut crate::task::state::StateRing)| {
             let mut s = good.clone();
             f(&mut s.buffers[2]);
             s

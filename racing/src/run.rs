@@ -1,0 +1,250 @@
+//! Loading trained policies for evaluation and flight: a policy file plus the environment
+//! config it was trained with (`env.toml` beside it), so the observation is rebuilt exactly.
+
+use std::path::{Path, PathBuf};
+
+use candle_core::{Device, Tensor};
+use policies::{ConditionedPolicy, Policy};
+use quadsim::EnvConfig;
+
+use crate::eval::Actor;
+use crate::RacingError;
+
+/// A trained policy ready to fly.
+pub struct LoadedPolicy {
+    /// Display name (the run folder or file stem, or a user label).
+    pub label: String,
+    /// The file it came from.
+    pub path: PathBuf,
+    /// The network.
+    pub policy: Policy,
+    /// The environment it was trained in, without the training-only randomization
+    /// ([`EnvConfig::without_randomization`]): what evaluation and flight use.
+    pub env: EnvConfig,
+}
+
+impl LoadedPolicy {
+    /// Loads `path`: a run folder (holding `policy.safetensors` and `env.toml`) or a policy
+    /// file with `env.toml` in the same folder, or `shipped:NAME`, a policy embedded in the
+    /// library ([`crate::shipped`], [`Self::shipped`]).
+    pub fn load(path: &Path) -> Result<Self, RacingError> {
+        if let Some(name) = path
+            .to_str()
+            .and_then(|p| p.strip_prefix(crate::shipped::PREFIX))
+        {
+            let s = crate::shipped::find(name).ok_or_else(|| {
+                let known: Vec<&str> = crate::shipped::SHIPPED.iter().map(|s| s.name).collect();
+                RacingError::Input(format!(
+                    "no shipped policy `{name}`; the shipped ones are {}",
+                    known.join(", ")
+                ))
+            })?;
+            return Self::shipped(s);
+        }
+        let (file, dir) = if path.is_dir() {
+            (path.join("policy.safetensors"), path.to_path_buf())
+        } else {
+            (
+                path.to_path_buf(),
+                path.parent().map(Path::to_path_buf).unwrap_or_default(),
+            )
+        };
+        let policy = Policy::load(&file)?;
+        let env_path = dir.join("env.toml");
+        let env = EnvConfig::from_toml_file(&env_path).map_err(|e| {
+            RacingError::io(
+                &env_path,
+                format!("the environment config of this policy: {e}"),
+            )
+        })?;
+        let label = if path.is_dir() {
+            path.file_name()
+        } else {
+            path.file_stem()
+        }
+        .map(|s| s.to_string_lossy().into_owned())
+        .unwrap_or_else(|| "policy".into());
+        Self::checked(label, file, policy, env, &env_path)
+    }
+
+    /// Loads a shipped policy from the bytes embedded in the library: no file is read.
+    pub fn shipped(s: &crate::shipped::ShippedPolicy) -> Result<Self, RacingError> {
+        let file = PathBuf::from(format!("{}{}", crate::shipped::PREFIX, s.name));
+        let policy = Policy::from_bytes(s.policy, &file)?;
+        let env_path = file.join("env.toml");
+        let env = EnvConfig::from_toml_str(s.env_toml).map_err(|e| {
+            RacingError::io(
+                &env_path,
+                format!("the environment config of this policy: {e}"),
+            )
+        })?;
+        Self::checked(s.name.to_string(), file, policy, env, &env_path)
+    }
+
+    /// Joins a policy and its environment after checking that they fit (observation length,
+    /// conditioning layout).
+    fn checked(
+        label: String,
+        file: PathBuf,
+        policy: Policy,
+        env: EnvConfig,
+        env_path: &Path,
+    ) -> Result<Self, RacingError> {
+        let env = env.without_randomization();
+        let expect = env.observation.dim();
+        if policy.obs_dim() != expect {
+            return Err(RacingError::Mismatch(format!(
+                "{}: the policy takes {} observations but {} describes {}",
+                file.display(),
+                policy.obs_dim(),
+                env_path.display(),
+                expect
+            )));
+        }
+        check_conditioning_layout(&policy, &env, &file, env_path)?;
+        Ok(Self {
+            label,
+            path: file,
+            policy,
+            env,
+        })
+    }
+
+    /// Loads `path` as [`Self::load`] does, or the shipped default
+    /// ([`crate::shipped::default_policy`], embedded) when `None`.
+    pub fn load_or_default(path: Option<&Path>) -> Result<Self, RacingError> {
+        match path {
+            Some(p) => Self::load(p),
+            None => Self::shipped(crate::shipped::default_policy()),
+        }
+    }
+
+    /// Checks a conditioning value against the range the policy was trained on (the ranges
+    /// stored in the policy file). Outside the range by more than [`FAR_OUTSIDE`] times its
+    /// width the result would be extrapolation with no meaning: an error naming the component.
+    /// Merely outside: `Ok(Some(warning))`. Inside (or `fixed`, which ignores it): `Ok(None)`.
+    pub fn check_conditioning(&self, cond: &[f32]) -> Result<Option<String>, RacingError> {
+        let ranges = &self.policy.config().conditioning.ranges;
+        if ranges.is_empty() {
+            return Ok(None);
+        }
+        if cond.len() != ranges.len() {
+            return Err(RacingError::Mismatch(format!(
+                "{}: conditioning {cond:?} has {} components, the policy takes {}",
+                self.path.display(),
+                cond.len(),
+                ranges.len()
+            )));
+        }
+        let mut warnings = Vec::new();
+        for (i, (&c, r)) in cond.iter().zip(ranges).enumerate() {
+            let (lo, hi) = (r.lo, r.hi);
+            let width = (hi - lo).max(f32::EPSILON * hi.abs().max(1.0));
+            if !c.is_finite() || c < lo - FAR_OUTSIDE * width || c > hi + FAR_OUTSIDE * width {
+                return Err(RacingError::Mismatch(format!(
+                    "{}: conditioning component {i} = {c} is far outside the trained range \
+                     [{lo}, {hi}] (at most {FAR_OUTSIDE} range widths outside is flown); the \
+                     policy's response there means nothing",
+                    self.path.display()
+                )));
+            }
+            if c < lo || c > hi {
+                warnings.push(format!(
+                    "conditioning component {i} = {c} is outside the trained range [{lo}, {hi}]: \
+                     extrapolating"
+                ));
+            }
+        }
+        Ok((!warnings.is_empty()).then(|| warnings.join("; ")))
+    }
+
+    /// Errors unless the policy file holds `expected` (the architecture stored in the file, not
+    /// the folder name, decides what the policy is).
+    pub fn expect_architecture(&self, expected: policies::Architecture) -> Result<(), RacingError> {
+        let found = self.policy.config().architecture;
+        if found == expected {
+            Ok(())
+        } else {
+            Err(RacingError::Mismatch(format!(
+                "{} holds a {found} policy, expected {expected}",
+                self.path.display()
+            )))
+        }
+    }
+
+    /// Whether the network reads the conditioning (all but `fixed`).
+    pub fn sees_conditioning(&self) -> bool {
+        self.policy.cond_dim() > 0
+    }
+
+    /// A deterministic actor (mean action, clipped to `[-1, 1]`).
+    pub fn actor(&self) -> PolicyActor<'_> {
+        PolicyActor {
+            policy: &self.policy,
+        }
+    }
+}
+
+/// How far outside its trained range (in range widths) [`LoadedPolicy::check_conditioning`]
+/// still flies a conditioning value (with a warning).
+pub const FAR_OUTSIDE: f32 = 0.5;
+
+/// Errors unless the conditioning the environment of `env_path` produces (its kind's size and
+/// training ranges) is the one the policy was trained with.
+fn check_conditioning_layout(
+    policy: &Policy,
+    env: &EnvConfig,
+    file: &Path,
+    env_path: &Path,
+) -> Result<(), RacingError> {
+    let cfg = policy.config();
+    if !cfg.architecture.uses_conditioning() {
+        return Ok(());
+    }
+    let kind = env.conditioning.kind;
+    if kind.dim() != cfg.cond_dim() {
+        return Err(RacingError::Mismatch(format!(
+            "{}: the policy takes {} conditioning values but {} describes {:?} conditioning \
+             ({} values); this env.toml does not belong to this policy",
+            file.display(),
+            cfg.cond_dim(),
+            env_path.display(),
+            kind,
+            kind.dim()
+        )));
+    }
+    Ok(())
+}
+
+/// Deterministic actor over a candle [`Policy`] (batch 1).
+pub struct PolicyActor<'a> {
+    policy: &'a Policy,
+}
+
+impl Actor for PolicyActor<'_> {
+    fn act(&mut self, obs: &[f32], cond: &[f32], action: &mut [f32]) -> Result<(), RacingError> {
+        let d = self.policy.cond_dim();
+        let cond = &cond[..d.min(cond.len())];
+        let run = || -> candle_core::Result<Vec<f32>> {
+            let o = Tensor::from_slice(obs, (1, obs.len()), &Device::Cpu)?;
+            let c = Tensor::from_slice(cond, (1, cond.len()), &Device::Cpu)?;
+            self.policy.mean(&o, &c)?.flatten_all()?.to_vec1::<f32>()
+        };
+        // An error is the flight's error: flying a zero action instead made a broken policy
+        // look like an ordinary crash. (`fly` fills in the flight time.)
+        let a = run().map_err(|e| RacingError::Inference {
+            t: f64::NAN,
+            message: e.to_string(),
+        })?;
+        if a.len() != action.len() {
+            return Err(RacingError::Inference {
+                t: f64::NAN,
+                message: format!("{} action values, expected {}", a.len(), action.len()),
+            });
+        }
+        for (dst, src) in action.iter_mut().zip(a) {
+            *dst = src.clamp(-1.0, 1.0);
+        }
+        Ok(())
+    }
+}
