@@ -56,3 +56,34 @@ fn a_fixed_twr_policy_flies_its_own_twr_by_default() {
         "the demo schedule starts at 4.5: {knob:?}"
     );
 }
+
+/// The shipped policies travel inside the binary: run from an empty folder, `fly` flies the
+/// default (and `--policy shipped:NAME` another) without reading a policy file, and an unknown
+/// name is refused with the list of shipped ones.
+#[test]
+fn the_shipped_policies_fly_from_an_empty_folder() {
+    let empty = tempfile::tempdir().expect("temp dir");
+    let fly = |args: &[&str]| {
+        Command::new(FLY)
+            .args(args)
+            .args(["--max-time", "0.5", "--out", "out"])
+            .current_dir(empty.path())
+            .env("RAYON_NUM_THREADS", "1")
+            .output()
+            .expect("run fly")
+    };
+    let o = fly(&[]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let text = String::from_utf8_lossy(&o.stdout);
+    assert!(text.contains("policy default (film*-c)"), "{text}");
+    let o = fly(&["--policy", "shipped:view", "--values=0"]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    assert!(String::from_utf8_lossy(&o.stdout).contains("policy view (film*-c)"));
+    let o = fly(&["--policy", "shipped:nope"]);
+    assert!(!o.status.success());
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        err.contains("no shipped policy `nope`") && err.contains("twr-view"),
+        "{err}"
+    );
+}
