@@ -47,7 +47,7 @@
 //!   into parts stepped on their own threads, state save and restore; env `i` owns a ChaCha8
 //!   RNG seeded from `(seed, stream i)`, so results are identical for any thread count.
 //! * [`replay`]: open-loop replay of motor or CTBR commands from a [`ReplaySetup`] (parameters
-//!   and [`InitialState`]); its command line is the `quadsim-replay` binary of `examples`.
+//!   and [`InitialState`]); its command line is the `quadsim-replay` binary of `racing-cli`.
 //! * [`perturb`]: the simulator wrong on purpose, all off by default: a fixed model error
 //!   (the integrated plant's mass, inertia, thrust and torque coefficients, motor time
 //!   constant and residual rows times factors, while the controller and action mapping keep

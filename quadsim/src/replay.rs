@@ -17,7 +17,7 @@
 //!
 //! The replay's setup ([`ReplaySetup`]) is a [`QuadParams`] TOML file with an optional
 //! `[initial]` table ([`InitialState`]); the command line lives in the `quadsim-replay`
-//! binary of the `examples` crate, so this library needs no CLI dependency.
+//! binary of the `racing-cli` crate, so this library needs no CLI dependency.
 
 use crate::dynamics::{QuadState, Quadrotor};
 use crate::error::{check_finite, check_finite_slice, invalid, QuadsimError, Result};

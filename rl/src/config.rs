@@ -59,7 +59,7 @@ impl LrSchedule {
 /// advantage and observation normalization), which are also Stable-Baselines3's `PPO`
 /// defaults where both define the setting (SB3 leaves the value loss unclipped, as here, and
 /// the rewards unscaled). A task's own recipe overrides fields, e.g. the racing recipe of the
-/// `examples` crate (250 steps per env, 8 minibatches). The rollout batch is
+/// `racing` crate (250 steps per env, 8 minibatches). The rollout batch is
 /// `n_steps * num_envs` samples, split into `num_minibatches` equal minibatches per epoch.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]

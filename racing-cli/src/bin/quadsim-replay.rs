@@ -2,7 +2,7 @@
 //!
 //! Replays recorded commands open loop through the quadrotor model and writes the state at
 //! every input time. Formats: see `quadsim::replay`. The command line lives here, in
-//! `examples`, so the simulator library needs neither `clap` nor `anyhow`.
+//! `racing-cli`, so the simulator library needs neither `clap` nor `anyhow`.
 
 use anyhow::Context;
 use clap::{Parser, ValueEnum};
