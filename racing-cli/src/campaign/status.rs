@@ -182,12 +182,12 @@ pub(super) fn read_wall(dir: &Path) -> f64 {
         .unwrap_or(0.0)
 }
 
-/// The error of [`train_and_finalize`] for a [`RunStatus::Stale`] run.
+/// The error of [`train_and_finalize`](super::train_and_finalize) for a [`RunStatus::Stale`] run.
 #[derive(Debug)]
 pub struct StaleRun {
     /// `study/name`.
     pub id: String,
-    /// [`Manifest::drift`].
+    /// [`Manifest::drift`](super::Manifest::drift).
     pub why: String,
 }
 

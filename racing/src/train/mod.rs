@@ -1,5 +1,5 @@
 //! Training a conditioned racing policy: one TOML-serializable [`TrainConfig`] joining the
-//! simulator's [`EnvConfig`], the learner's [`PpoConfig`] and the network's architecture, and
+//! simulator's [`EnvConfig`](quadsim::EnvConfig), the learner's [`PpoConfig`](rl::PpoConfig) and the network's architecture, and
 //! [`run_training`], which trains (or resumes) into a run folder:
 //!
 //! | file | what |

@@ -47,7 +47,7 @@ pub struct RunResult {
 /// Takes the folder's lock first ([`RunLock`]: a second trainer on the same folder gets
 /// [`RacingError::Locked`]) and removes temporaries a killed trainer left. On resume, `cfg` may
 /// differ from the run's `train.toml` and from the config recorded in its checkpoint only in
-/// [`RESUMABLE_FIELDS`]; a changed `total_steps` is applied (and written to `train.toml`).
+/// [`RESUMABLE_FIELDS`](super::RESUMABLE_FIELDS); a changed `total_steps` is applied (and written to `train.toml`).
 pub fn run_training(
     cfg: &TrainConfig,
     out: &Path,
