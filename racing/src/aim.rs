@@ -172,19 +172,19 @@ impl AimSettings {
     /// the spin finite.
     pub fn validate(&self) -> Result<(), RacingError> {
         if !(self.gain.is_finite() && self.gain > 0.0) {
-            return Err(RacingError::Config(format!(
+            return Err(RacingError::Input(format!(
                 "the aim's gain must be positive, not {}",
                 self.gain
             )));
         }
         if self.yaw_accel_max.is_nan() || self.yaw_accel_max <= 0.0 {
-            return Err(RacingError::Config(format!(
+            return Err(RacingError::Input(format!(
                 "the aim's yaw acceleration limit must be positive, not {}",
                 self.yaw_accel_max
             )));
         }
         if self.spin.is_some_and(|x| !x.is_finite()) {
-            return Err(RacingError::Config("the spin rate must be finite".into()));
+            return Err(RacingError::Input("the spin rate must be finite".into()));
         }
         Ok(())
     }
@@ -269,7 +269,7 @@ impl<T: Teacher> Aimed<T> {
         settings: AimSettings,
     ) -> Result<Self, RacingError> {
         if env.conditioning.kind != ConditioningKind::TwrView {
-            return Err(RacingError::Config(format!(
+            return Err(RacingError::Input(format!(
                 "an aimed policy flies an env conditioned on `[twr, view_offset_deg]` (kind \
                  \"twr_view\"), not {:?}",
                 env.conditioning.kind
@@ -279,7 +279,7 @@ impl<T: Teacher> Aimed<T> {
         let outer = Layout::of(&env.observation)?;
         let virt = Layout::of(&inner_env.observation)?;
         if (outer.gate_vectors, outer.next_vectors) != (virt.gate_vectors, virt.next_vectors) {
-            return Err(RacingError::Config(format!(
+            return Err(RacingError::Input(format!(
                 "the racing policy's observation holds other gate vectors ({:?} against the env's \
                  {:?}); only the frame may differ",
                 inner_env.observation, env.observation
@@ -290,7 +290,7 @@ impl<T: Teacher> Aimed<T> {
             || env.policy_rate_hz != inner_env.policy_rate_hz
             || env.thrust_adaptation != inner_env.thrust_adaptation
         {
-            return Err(RacingError::Config(
+            return Err(RacingError::Input(
                 "the racing policy was trained with other body-rate limits, thrust action, \
                  thrust adaptation or policy rate than this env flies"
                     .into(),
@@ -299,7 +299,7 @@ impl<T: Teacher> Aimed<T> {
         settings.validate()?;
         let camera = Vector3::from(env.camera_axis_body);
         if camera.x.hypot(camera.y) < 1e-6 {
-            return Err(RacingError::Config(
+            return Err(RacingError::Input(
                 "the camera axis lies along body z: no yaw turns it".into(),
             ));
         }

@@ -11,7 +11,9 @@ pub enum RacingError {
     /// A config or a value the user gave is inconsistent or malformed.
     #[error("invalid training config: {0}")]
     Config(String),
-    /// A text form the user typed (a track, a range, a list, a knob kind) does not parse.
+    /// Something the user gave outside a training config is malformed or inconsistent: a text
+    /// form typed on the command line (a track, a range, a list, a knob kind), a perturbation
+    /// set, aim settings. Shown as it is, without a prefix.
     #[error("{0}")]
     Input(String),
     /// A policy file and what it is used with disagree (its `env.toml`, a conditioning value,

@@ -80,35 +80,35 @@ impl PerturbationSet {
     /// every case valid on `base` (errors name the case and the field).
     pub fn from_toml_file(path: &Path, base: &EnvConfig) -> Result<Self, RacingError> {
         let text = std::fs::read_to_string(path)
-            .map_err(|e| RacingError::Config(format!("reading {}: {e}", path.display())))?;
+            .map_err(|e| RacingError::Input(format!("reading {}: {e}", path.display())))?;
         let set: Self = toml::from_str(&text)
-            .map_err(|e| RacingError::Config(format!("parsing {}: {e}", path.display())))?;
+            .map_err(|e| RacingError::Input(format!("parsing {}: {e}", path.display())))?;
         set.validate(base)
-            .map_err(|e| RacingError::Config(format!("{}: {e}", path.display())))?;
+            .map_err(|e| RacingError::Input(format!("{}: {e}", path.display())))?;
         Ok(set)
     }
 
     /// See [`Self::from_toml_file`].
     pub fn validate(&self, base: &EnvConfig) -> Result<(), RacingError> {
         if self.cases.is_empty() {
-            return Err(RacingError::Config(
+            return Err(RacingError::Input(
                 "no [[case]] in the perturbation set".into(),
             ));
         }
         let mut seen = std::collections::HashSet::new();
         for c in &self.cases {
             if c.name.trim().is_empty() {
-                return Err(RacingError::Config("a case has an empty name".into()));
+                return Err(RacingError::Input("a case has an empty name".into()));
             }
             if !seen.insert(c.name.as_str()) {
-                return Err(RacingError::Config(format!(
+                return Err(RacingError::Input(format!(
                     "case name `{}` appears twice",
                     c.name
                 )));
             }
             c.apply(base)
                 .validate()
-                .map_err(|e| RacingError::Config(format!("case `{}`: {e}", c.name)))?;
+                .map_err(|e| RacingError::Input(format!("case `{}`: {e}", c.name)))?;
         }
         Ok(())
     }
