@@ -56,6 +56,9 @@ pub enum Error {
         /// What is wrong.
         reason: String,
     },
+    /// The caller's observation layout is not the one the policy file records
+    /// ([`crate::Policy::check_observation_layout`]).
+    ObservationLayout(String),
     /// The configuration is outside its documented domain.
     InvalidConfig(String),
     /// A tensor the configuration needs is missing.
@@ -119,6 +122,7 @@ impl fmt::Display for Error {
             ),
             Error::Format(reason) => write!(f, "not a valid safetensors file: {reason}"),
             Error::Metadata { key, reason } => write!(f, "bad metadata `{key}`: {reason}"),
+            Error::ObservationLayout(reason) => write!(f, "another observation layout: {reason}"),
             Error::InvalidConfig(reason) => write!(f, "invalid configuration: {reason}"),
             Error::MissingTensor(name) => write!(f, "missing tensor `{name}`"),
             Error::UnexpectedTensor(name) => write!(

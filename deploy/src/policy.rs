@@ -10,6 +10,10 @@ use crate::config::{Activation, Architecture, CondRange, LogStdMode, PolicyConfi
 use crate::error::{Error, Result};
 use crate::kernels::{DenseF32, Kernel};
 
+/// The metadata key of a policy file's recorded observation layout
+/// ([`Policy::observation_layout`]).
+pub const OBSERVATION_LAYOUT: &str = "observation_layout";
+
 /// Value of the `format` metadata key of a policy file.
 pub const FORMAT: &str = "policies/v1";
 /// Name of the observation normalizer's mean tensor.
@@ -117,6 +121,8 @@ pub struct Policy {
     kernel: Kernel,
     bounds: (f32, f32),
     out_of_range: OutOfRange,
+    /// The file's `observation_layout` metadata, if any ([`Policy::observation_layout`]).
+    observation_layout: Option<String>,
     // scratch (padded, pads stay zero)
     xin: Vec<f32>,
     enc: Vec<f32>,
@@ -253,7 +259,56 @@ impl Policy {
                 data: TensorData::F32Le(raw),
             });
         }
-        Self::from_tensors(cfg, &list)
+        let mut p = Self::from_tensors(cfg, &list)?;
+        p.observation_layout = meta
+            .metadata()
+            .as_ref()
+            .and_then(|m| m.get(OBSERVATION_LAYOUT))
+            .cloned();
+        Ok(p)
+    }
+
+    /// The observation layout the file records (metadata `observation_layout`, JSON
+    /// `{"blocks": [{"name", "offset", "size", "frame"}, ...]}` as the training environment
+    /// described it), or `None` for a file that records none.
+    pub fn observation_layout(&self) -> Option<&str> {
+        self.observation_layout.as_deref()
+    }
+
+    /// Errors with [`Error::ObservationLayout`], naming the first block that differs, unless
+    /// `layout` (the same JSON form, as the caller's sensor pipeline fills the observation)
+    /// describes the layout the file records. A file that records none passes: only the
+    /// observation length (checked on every call) is known for it.
+    pub fn check_observation_layout(&self, layout: &str) -> Result<()> {
+        let Some(trained) = &self.observation_layout else {
+            return Ok(());
+        };
+        let parse = |s: &str, whose: &str| -> Result<Vec<serde_json::Value>> {
+            let v: serde_json::Value = serde_json::from_str(s).map_err(|e| {
+                Error::ObservationLayout(format!("the {whose} layout does not parse: {e}"))
+            })?;
+            match v.get("blocks").and_then(|b| b.as_array()) {
+                Some(b) => Ok(b.clone()),
+                None => Err(Error::ObservationLayout(format!(
+                    "the {whose} layout has no `blocks` list"
+                ))),
+            }
+        };
+        let a = parse(trained, "recorded")?;
+        let b = parse(layout, "given")?;
+        for i in 0..a.len().max(b.len()) {
+            let show = |x: Option<&serde_json::Value>| {
+                x.map_or_else(|| "nothing".into(), |v| v.to_string())
+            };
+            if a.get(i) != b.get(i) {
+                return Err(Error::ObservationLayout(format!(
+                    "block {i}: the policy was trained on {}, the given layout has {}",
+                    show(a.get(i)),
+                    show(b.get(i))
+                )));
+            }
+        }
+        Ok(())
     }
 
     /// Builds the policy from its configuration and named tensors (names, shapes and layout
@@ -353,6 +408,7 @@ impl Policy {
             kernel: Kernel::detect(),
             bounds: DEFAULT_ACTION_BOUNDS,
             out_of_range: OutOfRange::Clamp,
+            observation_layout: None,
             enc: vec![0.0; c.max(1)],
             gen_a: vec![0.0; gen_pad],
             gen_b: vec![0.0; gen_pad],

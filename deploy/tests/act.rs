@@ -488,3 +488,44 @@ fn error_messages_name_the_input() {
     };
     assert_eq!(e.to_string(), "observation[3] = NaN is not finite");
 }
+
+#[test]
+fn the_recorded_observation_layout_is_checked_block_by_block() {
+    let p = default_policy();
+    let recorded = p
+        .observation_layout()
+        .expect("the shipped default records its observation layout")
+        .to_string();
+    assert!(recorded.contains("\"next_gate\""), "{recorded}");
+    p.check_observation_layout(&recorded).unwrap();
+    // the gate corners in the body frame: same length, another meaning
+    let body = recorded.replace(
+        r#"{"name":"next_gate","offset":18,"size":12,"frame":"world"}"#,
+        r#"{"name":"next_gate","offset":18,"size":12,"frame":"body"}"#,
+    );
+    assert_ne!(body, recorded);
+    let e = p.check_observation_layout(&body).unwrap_err();
+    assert!(matches!(e, Error::ObservationLayout(_)), "{e}");
+    let msg = e.to_string();
+    assert!(
+        msg.contains("block 4") && msg.contains("world") && msg.contains("body"),
+        "{msg}"
+    );
+    // a block missing, and text that is not a layout
+    let fewer = recorded.replace(
+        r#",{"name":"previous_action","offset":42,"size":4,"frame":"none"}"#,
+        "",
+    );
+    assert_ne!(fewer, recorded);
+    assert!(p
+        .check_observation_layout(&fewer)
+        .unwrap_err()
+        .to_string()
+        .contains("nothing"));
+    assert!(p.check_observation_layout("not json").is_err());
+    assert!(p.check_observation_layout("{}").is_err());
+    // a file without a recorded layout passes any
+    let tiny = tiny_fixed([0.0, 0.0]);
+    assert_eq!(tiny.observation_layout(), None);
+    tiny.check_observation_layout("{}").unwrap();
+}

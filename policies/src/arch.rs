@@ -69,6 +69,9 @@ pub struct PolicyCore {
     cont: ContinuousEncoder,
     onehot: OneHotEncoder,
     backend: ForwardBackend,
+    /// What the observation holds, as the environment that trained the policy described it
+    /// (opaque to this crate; see [`Policy::observation_layout`]).
+    observation_layout: Option<String>,
 }
 
 impl PolicyCore {
@@ -87,6 +90,7 @@ impl PolicyCore {
             cont: ContinuousEncoder::new(&spec.ranges)?,
             onehot: OneHotEncoder::new(&spec.ranges, &spec.bins_or_ones())?,
             backend: ForwardBackend::Candle,
+            observation_layout: None,
         })
     }
 
@@ -306,6 +310,21 @@ impl Policy {
     /// [`ForwardBackend::Candle`]); see [`ForwardBackend`].
     pub fn set_forward_backend(&mut self, backend: ForwardBackend) {
         self.core.backend = backend;
+    }
+
+    /// The observation layout recorded with the policy, if any: a description of which
+    /// observation entries hold what (blocks, order, sizes, frames), written by the
+    /// environment that trained it and saved in the policy file (metadata key
+    /// `observation_layout`). This crate stores it and never reads it; an application
+    /// compares it with its environment's before flying the policy (the racing application
+    /// records a JSON `quadsim::ObservationLayout` and refuses another).
+    pub fn observation_layout(&self) -> Option<&str> {
+        self.core.observation_layout.as_deref()
+    }
+
+    /// Records the observation layout saved with the policy ([`Self::observation_layout`]).
+    pub fn set_observation_layout(&mut self, layout: Option<String>) {
+        self.core.observation_layout = layout;
     }
 
     /// The architecture.

@@ -2,7 +2,9 @@
 //!
 //! File layout (safetensors, all tensors `F32`, little-endian):
 //! - metadata `format = "policies/v1"`, `kind = "policy" | "value"`, `config = <JSON of
-//!   PolicyConfig / ValueConfig>`;
+//!   PolicyConfig / ValueConfig>`, and for a policy optionally `observation_layout = <what
+//!   the observation holds, as the training environment described it>`
+//!   ([`Policy::observation_layout`]);
 //! - every trainable variable under its name (see the crate docs), plus `obs_norm.mean (n,)`
 //!   and `obs_norm.std (n,)`.
 //!
@@ -352,6 +354,9 @@ fn with_norm(
     Ok(t)
 }
 
+/// The metadata key of a policy's recorded observation layout ([`Policy::observation_layout`]).
+pub const OBSERVATION_LAYOUT: &str = "observation_layout";
+
 fn metadata(kind: &str, config: String) -> HashMap<String, String> {
     HashMap::from([
         ("format".to_string(), FORMAT.to_string()),
@@ -366,7 +371,11 @@ impl Policy {
         let cfg = serde_json::to_string(self.config())
             .map_err(|e| PolicyError::InvalidConfig(e.to_string()))?;
         let tensors = with_norm(self.named_vars(), self.core().normalizer())?;
-        save_tensors(path, &tensors, metadata("policy", cfg))
+        let mut meta = metadata("policy", cfg);
+        if let Some(l) = self.observation_layout() {
+            meta.insert(OBSERVATION_LAYOUT.to_string(), l.to_string());
+        }
+        save_tensors(path, &tensors, meta)
     }
 
     /// Loads a policy saved by [`Policy::save`]; the architecture and sizes come from the file.
@@ -396,6 +405,7 @@ impl Policy {
         let mut p = Policy::new(&cfg, 0).map_err(|e| in_file(e, path))?;
         let norm = restore(&f, path, &p.named_vars(), cfg.obs_dim)?;
         p.set_obs_normalizer(norm.mean(), norm.std())?;
+        p.set_observation_layout(f.metadata.get(OBSERVATION_LAYOUT).cloned());
         Ok(p)
     }
 

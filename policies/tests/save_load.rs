@@ -54,6 +54,35 @@ fn save_load_bit_identical_all_architectures() -> Result<()> {
 }
 
 #[test]
+fn the_observation_layout_travels_with_the_policy_file() -> Result<()> {
+    let dir = tempfile::tempdir()?;
+    let mut p = Policy::new(&small_cfg(Architecture::FilmStarC, 8), 1)?;
+    assert_eq!(p.observation_layout(), None);
+    let path = dir.path().join("plain.safetensors");
+    p.save(&path)?;
+    assert_eq!(Policy::load(&path)?.observation_layout(), None);
+    let layout = r#"{"blocks":[{"name":"position","offset":0,"size":7,"frame":"world"}]}"#;
+    p.set_observation_layout(Some(layout.into()));
+    let path = dir.path().join("with-layout.safetensors");
+    p.save(&path)?;
+    let q = Policy::load(&path)?;
+    assert_eq!(q.observation_layout(), Some(layout));
+    let bytes = std::fs::read(&path)?;
+    assert_eq!(
+        Policy::from_bytes(&bytes, "embedded")?.observation_layout(),
+        Some(layout)
+    );
+    // the weights are the same with or without it
+    let obs = pseudo(5, 7, -1.0, 1.0, 3);
+    let cond = cond_rows(5, 2);
+    assert_eq!(
+        p.mean(&obs, &cond)?.to_vec2::<f32>()?,
+        q.mean(&obs, &cond)?.to_vec2::<f32>()?
+    );
+    Ok(())
+}
+
+#[test]
 fn value_save_load_bit_identical() -> Result<()> {
     let dir = tempfile::tempdir()?;
     let mut cfg = ValueConfig::for_policy(&small_cfg(Architecture::FilmStarC, 8));

@@ -28,8 +28,19 @@
 //! What it cannot learn: an error in the drag model (it enters `o_pred` and biases `k_obs` by
 //! its component along the thrust axis), inertia, motor lag or latency. `k_hat` starts at 1
 //! every episode.
+//!
+//! **The reference drag.** `o_pred` uses the residual in
+//! [`ThrustAdaptation::reference_residual`] when it is set, the airframe's otherwise. A
+//! policy trained with the adaptation on and the plant's drag randomized learns to fly a
+//! robot whose drag along the thrust axis the estimator pulls back to the *training*
+//! airframe's: with the estimator's drag taken from a newly described airframe instead, the
+//! same robot stops being pulled back and flies worse described than unmodelled (measured:
+//! `racing/assets/robust` with the residual off crashed at TWR 1.6-2.49 described, raced every
+//! point unmodelled; RESULTS.md "Your own airframe"). So the reference belongs to the policy:
+//! `train` records the training airframe's residual in the run's `env.toml`.
 
-use crate::error::{check_finite, check_positive, invalid, Result};
+use crate::error::{check_finite, check_positive, invalid, prefix, Result};
+use crate::residual::ResidualCoeffs;
 use nalgebra::Vector3;
 use serde::{Deserialize, Serialize};
 
@@ -46,6 +57,10 @@ pub struct ThrustAdaptation {
     pub min_thrust: f64,
     /// Range the estimate is clamped to. Default [0.5, 2].
     pub scale_range: [f64; 2],
+    /// The residual aerodynamics `o_pred` predicts with (see the module docs, "The reference
+    /// drag"). Default (absent): the airframe's (`params.residual`).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub reference_residual: Option<ResidualCoeffs>,
 }
 
 impl Default for ThrustAdaptation {
@@ -55,6 +70,7 @@ impl Default for ThrustAdaptation {
             time_constant: 0.1,
             min_thrust: 2.0,
             scale_range: [0.5, 2.0],
+            reference_residual: None,
         }
     }
 }
@@ -78,6 +94,10 @@ impl ThrustAdaptation {
                 "thrust_adaptation.scale_range",
                 format!("need 0 < lo <= 1 <= hi, got [{lo}, {hi}]"),
             ));
+        }
+        if let Some(r) = &self.reference_residual {
+            r.validate()
+                .map_err(|e| prefix(e, "thrust_adaptation.reference_residual."))?;
         }
         Ok(())
     }

@@ -268,6 +268,19 @@ pub struct EnvConfig {
     pub observation: ObservationConfig,
     /// Thrust-limit mode. Default `PenaltyAndClamp`.
     pub thrust_limit: ThrustLimitMode,
+    /// The mass-normalized thrust a thrust action of +1 asks for, `c_act` (m/s^2): the
+    /// action maps to `c_req = (a0 + 1) / 2 c_act` (limit modes that do not scale). Default
+    /// (absent): the airframe's `c_max` ([`QuadParams::c_max`], 44.6 for the defaults).
+    ///
+    /// It belongs to the policy, not to the airframe: a policy learns what its thrust action
+    /// means in m/s^2, so a robot described differently in `params` must not change it. `train`
+    /// writes the value it trained with into the run's `env.toml`. Measured without it
+    /// (RESULTS.md "Your own airframe"): `racing/assets/default` with its mass described 10 %
+    /// higher asked 9 % less thrust for every action and crashed at TWR 4.28, where the same
+    /// robot left unmodelled raced. Commands above the airframe's own `c_max` saturate in the
+    /// rate controller, as every command does.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub thrust_action_max: Option<f64>,
     /// Policy (action) rate (Hz). Default 50.
     pub policy_rate_hz: f64,
     /// Physics step (s). Default 0.001. `1 / (policy_rate_hz * physics_dt)` must be an integer.
@@ -324,6 +337,7 @@ impl Default for EnvConfig {
             reward: RewardConfig::default(),
             observation: ObservationConfig::default(),
             thrust_limit: ThrustLimitMode::default(),
+            thrust_action_max: None,
             policy_rate_hz: 50.0,
             physics_dt: 0.001,
             episode_time_limit: 20.0,
@@ -372,6 +386,28 @@ impl EnvConfig {
         }
     }
 
+    /// `c_act` (m/s^2): [`Self::thrust_action_max`], or the airframe's `c_max` where absent.
+    pub fn thrust_action_scale(&self) -> f64 {
+        self.thrust_action_max
+            .unwrap_or_else(|| self.params.c_max())
+    }
+
+    /// The configuration as a policy's run folder records it: what belongs to the policy
+    /// rather than to the airframe written out, so that describing another airframe in
+    /// `params` beside the policy later keeps what the policy learned. That is
+    /// [`Self::thrust_action_max`] (the airframe's `c_max` where absent) and, with the thrust
+    /// adaptation on, its reference drag
+    /// ([`crate::adaptation::ThrustAdaptation::reference_residual`], the airframe's residual
+    /// where absent). The environment it describes flies exactly as `self` does.
+    pub fn recorded_for_policy(&self) -> Self {
+        let mut c = self.clone();
+        c.thrust_action_max = Some(self.thrust_action_scale());
+        if c.thrust_adaptation.enabled && c.thrust_adaptation.reference_residual.is_none() {
+            c.thrust_adaptation.reference_residual = Some(self.params.residual);
+        }
+        c
+    }
+
     /// Number of physics steps per policy step, `round(1 / (policy_rate_hz * physics_dt))`.
     pub fn substeps(&self) -> usize {
         (1.0 / (self.policy_rate_hz * self.physics_dt)).round() as usize
@@ -395,6 +431,9 @@ impl EnvConfig {
             ("reward.twr_normalization", r.twr_normalization),
         ] {
             check_finite(n, v)?;
+        }
+        if let Some(c) = self.thrust_action_max {
+            check_positive("thrust_action_max", c)?;
         }
         check_positive("policy_rate_hz", self.policy_rate_hz)?;
         check_positive("physics_dt", self.physics_dt)?;

@@ -145,7 +145,7 @@ impl Quadrotor {
             omega_min: params.motor_omega_min,
             omega_max: params.motor_omega_max,
             residual_terms: params.residual.active_terms(),
-            residual: params.residual.clone(),
+            residual: params.residual,
             controller,
             params,
         }

@@ -23,7 +23,7 @@ use nalgebra::Vector3;
 use serde::{Deserialize, Serialize};
 
 /// Coefficients of the residual polynomial, regressor order as in the module docs.
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct ResidualCoeffs {
     /// `fx` coefficients for `1, vx, vx|vx|, vx m_mean, vx^3`. Default `(0, -0.26, 0, 0, 0)`.
@@ -102,7 +102,7 @@ impl ResidualCoeffs {
                 *o = x * s;
             }
         };
-        let mut r = self.clone();
+        let mut r = *self;
         mul(&self.fx, &factors.fx, &mut r.fx);
         mul(&self.fy, &factors.fy, &mut r.fy);
         mul(&self.fz, &factors.fz, &mut r.fz);

@@ -379,6 +379,47 @@ fn missed_gate_rule_can_be_disabled() {
     assert!(!r.terminated && r.gates_passed == 0);
 }
 
+/// The thrust a policy's action asks for is a property of the policy: describing a heavier
+/// airframe in `params` must not change it once the run recorded its scale
+/// (`EnvConfig::thrust_action_max`, which `train` writes). Without the record it moves with the
+/// airframe's `c_max`, which made a correctly described heavier robot fly worse than the same
+/// robot left unmodelled (RESULTS.md "Your own airframe").
+#[test]
+fn a_described_airframe_keeps_the_recorded_action_scale() {
+    let requested = |cfg: &EnvConfig| {
+        let mut env = RaceEnv::new(cfg.clone()).unwrap();
+        env.reset_at_start();
+        env.set_conditioning(&[4.0]).unwrap();
+        env.step(&[0.5, 0.0, 0.0, 0.0]);
+        env.last_thrust_requested()
+    };
+    let heavier = |c: &EnvConfig| {
+        let mut c = c.clone();
+        c.params.mass *= 1.1;
+        c
+    };
+    let nominal = EnvConfig::default();
+    let recorded = nominal.recorded_for_policy();
+    assert_eq!(recorded.thrust_action_max, Some(36.0 / 0.807));
+    let base = requested(&nominal);
+    // (0.5 + 1) / 2 of c_max = 36 N / 0.807 kg
+    assert_relative_eq!(base, 0.75 * 36.0 / 0.807, epsilon = 1e-9);
+    assert_eq!(requested(&recorded), base);
+    assert_eq!(requested(&heavier(&recorded)), base);
+    // unrecorded, the action's meaning follows the airframe: 1 / 1.1 of it
+    assert_relative_eq!(requested(&heavier(&nominal)), base / 1.1, epsilon = 1e-9);
+    // and a recorded scale must be a positive number
+    let bad = EnvConfig {
+        thrust_action_max: Some(0.0),
+        ..EnvConfig::default()
+    };
+    assert!(bad
+        .validate()
+        .unwrap_err()
+        .to_string()
+        .contains("thrust_action_max"));
+}
+
 #[test]
 fn thrust_clamp_and_penalty_follow_the_conditioning() {
     let mut cfg = EnvConfig {

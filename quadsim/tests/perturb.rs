@@ -274,7 +274,7 @@ fn randomization_draws_a_plant_per_episode_without_touching_other_draws() {
         ..EnvConfig::default()
     })
     .unwrap();
-    let model = c.config().params.residual.clone();
+    let model = c.config().params.residual;
     for _ in 0..20 {
         c.reset_episode();
         let r = &c.quadrotor().params().residual;
@@ -671,4 +671,68 @@ fn observation_history_holds_the_last_steps_observed_motion_and_actions_newest_f
     cfg.observation.history = 51;
     let e = cfg.validate().unwrap_err().to_string();
     assert!(e.contains("observation.history"), "{e}");
+}
+
+/// A drag change described in `params` flies bit for bit as the same change left unmodelled
+/// once the thrust adaptation keeps the policy's reference drag
+/// (`ThrustAdaptation::reference_residual`, which `EnvConfig::recorded_for_policy` writes):
+/// the plant is the same and the estimator pulls it back to the same reference. Without the
+/// reference the described change moves the estimator's prediction instead, and the flights
+/// differ (the cause of the "correct description flies worse" crashes, RESULTS.md "Your own
+/// airframe").
+#[test]
+fn a_described_drag_change_flies_as_the_unmodelled_one_with_the_reference_recorded() {
+    let scale = ResidualScale {
+        fx: 0.0,
+        fz: 2.0,
+        ..ResidualScale::default()
+    };
+    let trained = cfg_with(|c| {
+        c.params = QuadParams::default();
+        c.thrust_adaptation.enabled = true;
+        c.conditioning.sampling = ConditioningSampling::Fixed {
+            twr: 2.5,
+            view_offset_deg: 0.0,
+        };
+    })
+    .recorded_for_policy();
+    assert_eq!(
+        trained.thrust_adaptation.reference_residual,
+        Some(QuadParams::default().residual)
+    );
+    let unmodelled = EnvConfig {
+        model_error: ModelError {
+            residual: scale,
+            ..ModelError::default()
+        },
+        ..trained.clone()
+    };
+    let described = |c: &EnvConfig| {
+        let mut c = c.clone();
+        c.params.residual = c.params.residual.scaled_by(&scale.coeffs());
+        c
+    };
+    let fly = |cfg: EnvConfig| {
+        let mut env = RaceEnv::new(cfg).unwrap();
+        env.reset_at_start();
+        let mut rng = ChaCha8Rng::seed_from_u64(5);
+        let mut out = Vec::new();
+        for _ in 0..60 {
+            let a: [f32; 4] = [
+                rng.gen_range(0.0..0.6),
+                rng.gen_range(-0.2..0.2),
+                rng.gen_range(-0.2..0.2),
+                0.0,
+            ];
+            env.step(&a);
+            out.push((env.observation(), env.thrust_scale()));
+        }
+        out
+    };
+    let reference = fly(unmodelled);
+    assert!(reference.iter().any(|(_, k)| (k - 1.0).abs() > 1e-3));
+    assert_eq!(fly(described(&trained)), reference);
+    let mut unrecorded = described(&trained);
+    unrecorded.thrust_adaptation.reference_residual = None;
+    assert_ne!(fly(unrecorded), reference);
 }

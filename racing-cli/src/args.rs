@@ -17,6 +17,12 @@ pub struct PolicyArgs {
     /// Labels for the policies, in order (default: folder or file names).
     #[arg(long)]
     pub label: Vec<String>,
+    /// Fly every policy on this airframe (a TOML file of `quadsim::QuadParams` fields, e.g.
+    /// `racing/airframes/agilicious.toml`) instead of the one in its `env.toml`; what the
+    /// policy learned (its action's thrust scale, the thrust adaptation's reference drag)
+    /// stays its own (`racing::airframe`).
+    #[arg(long)]
+    pub airframe: Option<PathBuf>,
 }
 
 impl PolicyArgs {
@@ -30,6 +36,10 @@ impl PolicyArgs {
                     LoadedPolicy::load(p).with_context(|| format!("loading {}", p.display()))?;
                 if let Some(l) = self.label.get(i) {
                     lp.label = l.clone();
+                }
+                if let Some(f) = &self.airframe {
+                    lp.env =
+                        racing::airframe::describe(&lp.env, racing::airframe::read_airframe(f)?);
                 }
                 Ok(lp)
             })

@@ -9,6 +9,7 @@
 //! `RaceVecEnv::without_conditioning` for `fixed` policies), so no adapter sits between them.
 //! Every fallible call returns [`RacingError`] ([`error`]).
 pub mod aim;
+pub mod airframe;
 pub mod distill;
 pub mod error;
 pub mod eval;

@@ -16,13 +16,20 @@
 //! action_latency_steps = 20
 //! ```
 //!
+//! A case can also be *described*: [`CaseTarget::Airframe`] writes the same factors into the
+//! airframe (`[params]`: mass, inertia, thrust and torque coefficients, motor time constant,
+//! rate gains, residual), so the simulator, the rate controller, the thrust adaptation and
+//! the action mapping all know the truth. That is what a team does when it writes its own
+//! robot into `env.toml`; a correct description should never fly worse than the same robot
+//! left unmodelled ([`CaseTarget::Plant`]).
+//!
 //! Figures per case and policy ([`CaseSummary`]): points crashed (of the grid), points timed
 //! out, and the lap-time change against the same policy's nominal flight at the same point,
 //! `100 (t_case / t_nominal - 1)` %, averaged (and maximised) over the points both complete.
 
 use crate::eval::{eval_point, mean, Actor, FlightSettings, FlightSummary};
 use crate::RacingError;
-use quadsim::{EnvConfig, ModelError, ObservationNoise};
+use quadsim::{EnvConfig, ModelError, ObservationNoise, PlantFactors, QuadParams};
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 use std::path::Path;
@@ -44,6 +51,27 @@ pub struct Perturbation {
     pub observation_noise: ObservationNoise,
 }
 
+/// Where a case's model error goes.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+pub enum CaseTarget {
+    /// The plant alone: the robot differs from the model the flight stack knows
+    /// (`model_error`).
+    Plant,
+    /// The described airframe: the model itself is the robot (`[params]`), every component
+    /// knows it.
+    Airframe,
+}
+
+impl CaseTarget {
+    /// The suffix of a case name under this target in tables (`""` or `" (described)"`).
+    pub fn suffix(self) -> &'static str {
+        match self {
+            CaseTarget::Plant => "",
+            CaseTarget::Airframe => " (described)",
+        }
+    }
+}
+
 impl Perturbation {
     /// The nominal case: the model is right.
     pub fn nominal() -> Self {
@@ -63,6 +91,23 @@ impl Perturbation {
             observation_noise: self.observation_noise,
             ..base.without_randomization()
         }
+    }
+
+    /// `base` with this case applied to `target`: [`Self::apply`] for the plant; for the
+    /// airframe, `[params]` become the plant this case's factors make of `base.params` (rate
+    /// gains included) and the model error is none, latency and noise as in [`Self::apply`].
+    pub fn apply_to(&self, base: &EnvConfig, target: CaseTarget) -> EnvConfig {
+        let mut env = self.apply(base);
+        if target == CaseTarget::Airframe {
+            let (plant, ctrl) =
+                PlantFactors::from_model_error(&self.model_error).apply(&base.params);
+            env.params = QuadParams {
+                rate_gains: ctrl.rate_gains,
+                ..plant
+            };
+            env.model_error = ModelError::default();
+        }
+        env
     }
 }
 
@@ -106,9 +151,11 @@ impl PerturbationSet {
                     c.name
                 )));
             }
-            c.apply(base)
-                .validate()
-                .map_err(|e| RacingError::Input(format!("case `{}`: {e}", c.name)))?;
+            for target in [CaseTarget::Plant, CaseTarget::Airframe] {
+                c.apply_to(base, target).validate().map_err(|e| {
+                    RacingError::Input(format!("case `{}`{}: {e}", c.name, target.suffix()))
+                })?;
+            }
         }
         Ok(())
     }
@@ -117,25 +164,34 @@ impl PerturbationSet {
 /// The flights of one case: one [`FlightSummary`] per grid point, grid order.
 #[derive(Clone, Debug)]
 pub struct CaseFlights {
-    /// The case.
+    /// The case (its name carries the target's [`CaseTarget::suffix`]).
     pub case: Perturbation,
+    /// Where the case's model error went.
+    pub target: CaseTarget,
     /// One flight per grid point.
     pub flights: Vec<FlightSummary>,
 }
 
-/// Flies `grid` under the nominal model and under every case (all flights in parallel);
-/// the nominal flights come first in the result.
+/// Flies `grid` under the nominal model and under every case for every target, in that
+/// order (case by case, the targets in `targets`' order; all flights in parallel); the
+/// nominal flights come first in the result.
 pub fn fly_cases<A: Actor>(
     base: &EnvConfig,
     set: &PerturbationSet,
+    targets: &[CaseTarget],
     grid: &[Vec<f32>],
     settings: &FlightSettings,
     make_actor: &(dyn Fn() -> A + Sync),
 ) -> Result<Vec<CaseFlights>, RacingError> {
-    let cases: Vec<Perturbation> = std::iter::once(Perturbation::nominal())
-        .chain(set.cases.iter().cloned())
-        .collect();
-    let envs: Vec<EnvConfig> = cases.iter().map(|c| c.apply(base)).collect();
+    let mut cases = vec![(Perturbation::nominal(), CaseTarget::Plant)];
+    for c in &set.cases {
+        for &t in targets {
+            let mut named = c.clone();
+            named.name.push_str(t.suffix());
+            cases.push((named, t));
+        }
+    }
+    let envs: Vec<EnvConfig> = cases.iter().map(|(c, t)| c.apply_to(base, *t)).collect();
     let jobs: Vec<(usize, usize)> = (0..cases.len())
         .flat_map(|c| (0..grid.len()).map(move |p| (c, p)))
         .collect();
@@ -146,11 +202,53 @@ pub fn fly_cases<A: Actor>(
     let mut it = flights.into_iter();
     Ok(cases
         .into_iter()
-        .map(|case| CaseFlights {
+        .map(|(case, target)| CaseFlights {
             case,
+            target,
             flights: it.by_ref().take(grid.len()).collect(),
         })
         .collect())
+}
+
+/// One case flown both ways where the described airframe did worse: grid points that crashed
+/// or timed out described but raced with the same robot unmodelled.
+#[derive(Clone, Debug, PartialEq)]
+pub struct DescribedWorse {
+    /// The case's name (without suffix).
+    pub name: String,
+    /// The conditioning of each such point.
+    pub points: Vec<Vec<f32>>,
+}
+
+/// For every case flown with both targets (in [`fly_cases`]' order), the points that a
+/// correct description loses: not raced described, raced unmodelled. Cases without such a
+/// point are left out, so an empty result means the description never hurt.
+pub fn described_worse(flown: &[CaseFlights]) -> Vec<DescribedWorse> {
+    let raced = |f: &FlightSummary| !f.crashed && !f.timed_out;
+    let mut out = Vec::new();
+    for d in flown.iter().filter(|c| c.target == CaseTarget::Airframe) {
+        let base = d.case.name.trim_end_matches(CaseTarget::Airframe.suffix());
+        let Some(u) = flown
+            .iter()
+            .find(|c| c.target == CaseTarget::Plant && c.case.name == base)
+        else {
+            continue;
+        };
+        let points: Vec<Vec<f32>> = d
+            .flights
+            .iter()
+            .zip(&u.flights)
+            .filter(|(fd, fu)| !raced(fd) && raced(fu))
+            .map(|(fd, _)| fd.cond.clone())
+            .collect();
+        if !points.is_empty() {
+            out.push(DescribedWorse {
+                name: base.to_string(),
+                points,
+            });
+        }
+    }
+    out
 }
 
 /// The figures of one case against the nominal flights of the same policy.
@@ -299,6 +397,7 @@ mod tests {
         let flown = vec![
             CaseFlights {
                 case: Perturbation::nominal(),
+                target: CaseTarget::Plant,
                 flights: nominal,
             },
             CaseFlights {
@@ -306,6 +405,7 @@ mod tests {
                     name: "heavy".into(),
                     ..Perturbation::nominal()
                 },
+                target: CaseTarget::Plant,
                 flights: case,
             },
         ];
@@ -338,6 +438,97 @@ mod tests {
         assert_eq!(e.action_latency_steps, 20);
         assert!(!e.randomization.is_active());
         assert_eq!(Perturbation::nominal().apply(&base).action_latency_steps, 0);
+    }
+
+    #[test]
+    fn a_described_case_flies_the_same_plant_with_the_model_told() {
+        let base = EnvConfig::default();
+        let c = Perturbation {
+            name: "x".into(),
+            model_error: ModelError {
+                mass: 1.1,
+                inertia: [0.8, 1.0, 1.2],
+                thrust_coeff: 0.95,
+                rate_gains: [1.2, 1.0, 1.0],
+                residual: quadsim::perturb::ResidualScale {
+                    fx: 0.0,
+                    ..Default::default()
+                },
+                ..ModelError::default()
+            },
+            action_latency_steps: 7,
+            observation_noise: ObservationNoise::default(),
+        };
+        // what flies: the plant's body, motors and residual, and the controller's gains
+        let flown = |e: &EnvConfig| {
+            let (plant, ctrl) = PlantFactors::from_model_error(&e.model_error).apply(&e.params);
+            QuadParams {
+                rate_gains: ctrl.rate_gains,
+                ..plant
+            }
+        };
+        let unmodelled = c.apply_to(&base, CaseTarget::Plant);
+        let described = c.apply_to(&base, CaseTarget::Airframe);
+        assert_eq!(unmodelled, c.apply(&base));
+        // the same robot flies ...
+        assert_eq!(flown(&described), flown(&unmodelled));
+        // ... and the flight stack knows it: no model error, the model is the plant
+        assert!(described.model_error.is_identity());
+        assert_eq!(described.params, flown(&described));
+        assert_eq!(described.params.mass, 1.1 * base.params.mass);
+        assert_eq!(described.params.inertia[2], 1.2 * base.params.inertia[2]);
+        assert_eq!(
+            described.params.rate_gains[0],
+            1.2 * base.params.rate_gains[0]
+        );
+        assert_eq!(described.params.residual.fx, [0.0; 5]);
+        assert_eq!(described.params.residual.fy, base.params.residual.fy);
+        assert_eq!(described.action_latency_steps, 7);
+        described.validate().unwrap();
+    }
+
+    #[test]
+    fn described_worse_lists_points_lost_by_the_description_only() {
+        let raced = flight(8.0, false);
+        let crashed = flight(f64::NAN, true);
+        let case = |name: &str, target, flights| CaseFlights {
+            case: Perturbation {
+                name: name.into(),
+                ..Perturbation::nominal()
+            },
+            target,
+            flights,
+        };
+        let mut p = [raced.clone(), crashed.clone(), raced.clone()];
+        p[2].cond = vec![4.0];
+        let flown = vec![
+            case("nominal", CaseTarget::Plant, vec![raced.clone(); 3]),
+            case(
+                "a",
+                CaseTarget::Plant,
+                vec![raced.clone(), crashed.clone(), crashed.clone()],
+            ),
+            case(
+                "a (described)",
+                CaseTarget::Airframe,
+                vec![raced.clone(), crashed.clone(), p[2].clone()],
+            ),
+            case(
+                "b",
+                CaseTarget::Plant,
+                vec![raced.clone(), raced.clone(), raced.clone()],
+            ),
+            case("b (described)", CaseTarget::Airframe, p.to_vec()),
+        ];
+        // a: described is better or equal everywhere; b: point 1 lost by the description
+        let w = described_worse(&flown);
+        assert_eq!(
+            w,
+            vec![DescribedWorse {
+                name: "b".into(),
+                points: vec![vec![3.0]]
+            }]
+        );
     }
 
     #[test]

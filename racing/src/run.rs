@@ -5,7 +5,7 @@ use std::path::{Path, PathBuf};
 
 use candle_core::{Device, Tensor};
 use policies::{ConditionedPolicy, Policy};
-use quadsim::EnvConfig;
+use quadsim::{EnvConfig, ObservationLayout};
 
 use crate::eval::Actor;
 use crate::RacingError;
@@ -102,6 +102,7 @@ impl LoadedPolicy {
             )));
         }
         check_conditioning_layout(&policy, &env, &file, env_path)?;
+        check_observation_layout(&policy, &env, &file, env_path)?;
         Ok(Self {
             label,
             path: file,
@@ -191,6 +192,43 @@ pub const FAR_OUTSIDE: f32 = 0.5;
 
 /// Errors unless the conditioning the environment of `env_path` produces (its kind's size and
 /// training ranges) is the one the policy was trained with.
+/// The JSON a policy file records as its observation layout
+/// ([`policies::Policy::observation_layout`]).
+pub fn layout_json(layout: &ObservationLayout) -> String {
+    // a layout is plain data (names, numbers, frame names): serializing cannot fail
+    serde_json::to_string(layout).expect("an observation layout serializes")
+}
+
+/// Errors when the policy file records an observation layout (blocks, order, sizes, frames)
+/// other than the one `env` describes, naming the first difference; a file that records none
+/// (trained before the layout was recorded) passes, as the length check above is all it has.
+fn check_observation_layout(
+    policy: &Policy,
+    env: &EnvConfig,
+    file: &Path,
+    env_path: &Path,
+) -> Result<(), RacingError> {
+    let Some(recorded) = policy.observation_layout() else {
+        return Ok(());
+    };
+    let trained: ObservationLayout = serde_json::from_str(recorded).map_err(|e| {
+        RacingError::Input(format!(
+            "{}: its recorded observation layout does not parse: {e}",
+            file.display()
+        ))
+    })?;
+    let here = env.observation.layout();
+    match trained.difference(&here) {
+        None => Ok(()),
+        Some(d) => Err(RacingError::Mismatch(format!(
+            "{}: the policy was trained on another observation layout than {} describes \
+             (`here` is the policy's, `the other layout` the environment's): {d}",
+            file.display(),
+            env_path.display(),
+        ))),
+    }
+}
+
 fn check_conditioning_layout(
     policy: &Policy,
     env: &EnvConfig,
@@ -246,5 +284,81 @@ impl Actor for PolicyActor<'_> {
             *dst = src.clamp(-1.0, 1.0);
         }
         Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A copy of a shipped policy folder with `edit` applied to its `env.toml`.
+    fn edited_copy(name: &str, tag: &str, edit: impl Fn(&str) -> String) -> PathBuf {
+        let src = Path::new(env!("CARGO_MANIFEST_DIR"))
+            .join("assets")
+            .join(name);
+        let dir =
+            std::env::temp_dir().join(format!("ucnc-layout-{name}-{tag}-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        std::fs::copy(
+            src.join("policy.safetensors"),
+            dir.join("policy.safetensors"),
+        )
+        .unwrap();
+        let env = std::fs::read_to_string(src.join("env.toml")).unwrap();
+        std::fs::write(dir.join("env.toml"), edit(&env)).unwrap();
+        dir
+    }
+
+    #[test]
+    fn a_policy_refuses_an_environment_with_another_observation_layout() {
+        // the shipped default records its layout; as shipped it loads
+        let ok = edited_copy("default", "as-shipped", |s| s.to_string());
+        let lp = LoadedPolicy::load(&ok).unwrap();
+        assert!(lp.policy.observation_layout().is_some());
+        // the gate corners in the body frame instead of the world frame: same length, other
+        // meaning, and refused naming the block and both frames
+        let body = edited_copy("default", "body-frame", |s| {
+            s.replace(
+                "[observation]\ngate = \"corners\"\nframe = \"world\"",
+                "[observation]\ngate = \"corners\"\nframe = \"body\"",
+            )
+        });
+        assert_ne!(
+            std::fs::read_to_string(body.join("env.toml")).unwrap(),
+            std::fs::read_to_string(ok.join("env.toml")).unwrap()
+        );
+        let Err(e) = LoadedPolicy::load(&body) else {
+            panic!("a policy flew an environment with another observation layout");
+        };
+        assert!(matches!(e, RacingError::Mismatch(_)), "{e}");
+        let msg = e.to_string();
+        assert!(
+            msg.contains("next_gate") && msg.contains("world") && msg.contains("body"),
+            "{msg}"
+        );
+        // a policy file without a recorded layout (trained before it was recorded) still loads
+        let mut p = Policy::load(ok.join("policy.safetensors")).unwrap();
+        p.set_observation_layout(None);
+        p.save(body.join("policy.safetensors")).unwrap();
+        assert!(LoadedPolicy::load(&body).is_ok());
+        for d in [ok, body] {
+            std::fs::remove_dir_all(d).unwrap();
+        }
+    }
+
+    #[test]
+    fn every_shipped_policy_records_the_layout_its_environment_describes() {
+        for s in &crate::shipped::SHIPPED {
+            let lp = LoadedPolicy::shipped(s).unwrap();
+            let recorded = lp.policy.observation_layout().unwrap_or_else(|| {
+                panic!("shipped policy {} records no observation layout", s.name)
+            });
+            assert_eq!(
+                recorded,
+                layout_json(&lp.env.observation.layout()),
+                "{}",
+                s.name
+            );
+        }
     }
 }

@@ -6,7 +6,7 @@
 //! `racing/configs/perturbations.toml` as the `robustness` binary flies them.
 
 use racing::eval::{default_grid, eval_point, FlightSettings};
-use racing::robustness::{fly_cases, summarize, PerturbationSet};
+use racing::robustness::{fly_cases, summarize, CaseTarget, PerturbationSet};
 use racing::run::LoadedPolicy;
 
 mod common;
@@ -81,9 +81,14 @@ fn shipped_robust_policy_races_every_point_under_each_must_show_case() {
         .join("../racing/configs/perturbations.toml");
     let set = PerturbationSet::from_toml_file(&path, &lp.env).expect("the shipped set");
     let grid = default_grid(&lp.env, 14, 0);
-    let flown = fly_cases(&lp.env, &set, &grid, &FlightSettings::default(), &|| {
-        lp.actor()
-    })
+    let flown = fly_cases(
+        &lp.env,
+        &set,
+        &[CaseTarget::Plant],
+        &grid,
+        &FlightSettings::default(),
+        &|| lp.actor(),
+    )
     .expect("flights");
     let summaries = summarize(&flown);
     for name in MUST_RACE {

@@ -11,8 +11,9 @@ use nalgebra::Vector3;
 pub(super) struct MappedAction {
     /// The action, clipped to `[-1, 1]`, NaN read as 0.
     pub(super) a: [f32; 4],
-    /// Requested thrust `c_req = (a0 + 1) / 2 c_max` (m/s^2; `(a0 + 1) / 2 c_twr` when the
-    /// limit mode scales).
+    /// Requested thrust `c_req = (a0 + 1) / 2 c_act` (m/s^2; `(a0 + 1) / 2 c_twr` when the
+    /// limit mode scales). `c_act` is [`crate::EnvConfig::thrust_action_scale`], the
+    /// airframe's `c_max` unless the policy's config records another.
     pub(super) c_req: f64,
     /// The user's thrust limit `c_twr = min(twr g, c_max)` (m/s^2).
     pub(super) c_twr: f64,
@@ -32,7 +33,7 @@ impl RaceEnv {
         let c_top = if cfg.thrust_limit.scales() {
             c_twr
         } else {
-            sh.c_max
+            sh.c_act
         };
         let c_req = (a[0] as f64 + 1.0) * 0.5 * c_top;
         let rate_max = self.quad.controller().rate_max();

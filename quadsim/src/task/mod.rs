@@ -2,7 +2,8 @@
 //! resets, lap timing and conditioning (paper Sec. III-B, docs/DESIGN.md section 5).
 //!
 //! **Action** `a` in `[-1, 1]^4` (clipped; NaN read as 0): collective mass-normalized thrust
-//! `c_req = (a0 + 1) / 2 * c_max` (m/s^2, `c_max` = 44.6 for the defaults) and body-rate
+//! `c_req = (a0 + 1) / 2 * c_act` (m/s^2; `c_act` is the policy's
+//! [`EnvConfig::thrust_action_max`], by default the airframe's `c_max`, 44.6) and body-rate
 //! set-point `omega_ref = (a1, a2, a3) * body_rate_max` (rad/s). With a clamping
 //! [`ThrustLimitMode`], the applied thrust is `min(c_req, c_twr)`, `c_twr = min(twr g, c_max)`;
 //! with [`ThrustLimitMode::Scale`], `c_req = (a0 + 1) / 2 * c_twr` instead.
@@ -97,7 +98,8 @@ pub struct EnvShared {
     /// The plant with the fixed model error and the model's controller: every episode's
     /// vehicle when randomization is off.
     quad: Quadrotor,
-    /// The model itself (no model error): the thrust adaptation's prediction.
+    /// The model itself (no model error, the reference drag where recorded): the thrust
+    /// adaptation's prediction.
     model: Quadrotor,
     plant0: PlantFactors,
     randomize: bool,
@@ -108,7 +110,10 @@ pub struct EnvShared {
     gates: Vec<GateGeom>,
     substeps: usize,
     dt: f64,
+    /// The airframe's `c_max` (m/s^2): the thrust clamp's ceiling.
     c_max: f64,
+    /// `c_act` (m/s^2): what a thrust action of +1 asks for ([`EnvConfig::thrust_action_max`]).
+    c_act: f64,
     max_twr: f64,
     camera_axis_body: Vector3<f64>,
     /// Where the observation's blocks sit (from `cfg.observation`).
@@ -129,7 +134,13 @@ impl EnvShared {
             .combined(&cfg.randomization.observation_noise);
         let (plant, ctrl) = plant0.apply(&cfg.params);
         let quad = Quadrotor::with_controller_model(plant, &ctrl)?;
-        let model = Quadrotor::new(cfg.params.clone())?;
+        // the adaptation's prediction: the airframe, with the policy's reference drag where
+        // its config records one (`ThrustAdaptation::reference_residual`)
+        let mut model_params = cfg.params.clone();
+        if let Some(r) = cfg.thrust_adaptation.reference_residual {
+            model_params.residual = r;
+        }
+        let model = Quadrotor::new(model_params)?;
         if let Some(g) = track
             .gates
             .iter()
@@ -155,6 +166,7 @@ impl EnvShared {
             substeps: cfg.substeps(),
             dt: cfg.physics_dt,
             c_max: cfg.params.c_max(),
+            c_act: cfg.thrust_action_scale(),
             max_twr: cfg.params.max_twr(),
             camera_axis_body: axis,
             obs_dim: layout.dim(),

@@ -11,7 +11,7 @@
 //!   scores) as
 //!   [`crate::RewardConfig::perception_angle`] says, `progress_m` the metres flown toward the
 //!   next gate this step.
-//! * `r_twr = max(lambda4 exp(lambda5 (c_req - c_twr) / c_max) - 1, 0)` when the thrust-limit
+//! * `r_twr = max(lambda4 exp(lambda5 (c_req - c_twr) / c_act) - 1, 0)` when the thrust-limit
 //!   mode penalizes.
 //! * `r_crash` on termination; a non-finite reward is replaced by `-r_crash`.
 //! * the sum times `(twr_mid / twr)^alpha` when
@@ -55,7 +55,7 @@ impl RaceEnv {
             reward += rw.perception_progress * aim * progress_m.max(0.0);
         }
         if cfg.thrust_limit.penalizes() {
-            reward -= (rw.twr_scale * (rw.twr_exponent * (c_req - c_twr) / sh.c_max).exp() - 1.0)
+            reward -= (rw.twr_scale * (rw.twr_exponent * (c_req - c_twr) / sh.c_act).exp() - 1.0)
                 .max(0.0);
         }
         if rw.body_rate != 0.0 {

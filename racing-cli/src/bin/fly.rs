@@ -45,6 +45,10 @@ struct Args {
     /// film*-c Split-S policy, `shipped:default`.
     #[arg(long)]
     policy: Option<PathBuf>,
+    /// Fly on this airframe (a TOML file of `quadsim::QuadParams` fields, e.g.
+    /// `racing/airframes/agilicious.toml`) instead of the policy's own (`racing::airframe`).
+    #[arg(long)]
+    airframe: Option<PathBuf>,
     /// Knob values, each flown for `--laps-per-value` laps, switched at the gate-1 pass.
     /// For two-component conditioning write `twr/offset`. Default: 4.5,3.6,2.7,1.8 (TWR) or
     /// -30,0,30 (view offset).
@@ -130,6 +134,9 @@ fn main() -> Result<()> {
     })?;
     if let Some(t) = &a.track {
         lp.env.track = parse_track(t);
+    }
+    if let Some(f) = &a.airframe {
+        lp.env = racing::airframe::describe(&lp.env, racing::airframe::read_airframe(f)?);
     }
     if let Some(t) = a.max_time {
         if !(t.is_finite() && t > 0.0) {

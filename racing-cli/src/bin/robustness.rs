@@ -6,6 +6,10 @@
 //! cargo run --release -p ucnc-racing-cli --bin robustness -- --policy racing/assets/default \
 //!     --perturbations racing/configs/perturbations.toml --out runs/robustness
 //! ```
+//! `--apply-to airframe` writes each case into the described airframe (`[params]`) instead,
+//! so that every component knows the robot (`racing::robustness::CaseTarget`); `--apply-to
+//! both` flies each case both ways and lists the points a correct description loses.
+//!
 //! Prints a table per policy and a side-by-side markdown table; writes `robustness.csv`
 //! (every flight), `robustness.md`, `crashes.png` and `laptime_change.png` to `--out`.
 
@@ -16,7 +20,9 @@ use anyhow::{bail, Context, Result};
 use clap::Parser;
 use mimalloc::MiMalloc;
 use racing::eval::{csv_row, default_grid, CSV_HEADER};
-use racing::robustness::{fly_cases, markdown_table, summarize, PerturbationSet};
+use racing::robustness::{
+    described_worse, fly_cases, markdown_table, summarize, CaseTarget, PerturbationSet,
+};
 use racing_cli::args::EvaluationArgs;
 use racing_cli::plot::bar_chart;
 
@@ -38,6 +44,13 @@ struct Args {
     /// The perturbation set (TOML `[[case]]` tables).
     #[arg(long, default_value = "racing/configs/perturbations.toml")]
     perturbations: PathBuf,
+    /// Where each case's model error goes: `plant` (the robot differs from the model the
+    /// flight stack knows), `airframe` (the airframe is described as that robot, so the rate
+    /// controller, the thrust adaptation and the action mapping know it), or `both` (each
+    /// case twice, the described one named "NAME (described)", and the points where the
+    /// description does worse listed).
+    #[arg(long, default_value = "plant", value_parser = ["plant", "airframe", "both"])]
+    apply_to: String,
     /// Output folder.
     #[arg(long, default_value = "runs/robustness")]
     out: PathBuf,
@@ -53,6 +66,11 @@ fn main() -> Result<()> {
     let mut csv = std::fs::File::create(&csv_path)
         .with_context(|| format!("creating {}", csv_path.display()))?;
     writeln!(csv, "case,{CSV_HEADER}")?;
+    let targets: &[CaseTarget] = match a.apply_to.as_str() {
+        "plant" => &[CaseTarget::Plant],
+        "airframe" => &[CaseTarget::Airframe],
+        _ => &[CaseTarget::Plant, CaseTarget::Airframe],
+    };
     let mut tables = Vec::new();
     let mut case_names = Vec::new();
     for (i, mut lp) in a.eval.policies.load()?.into_iter().enumerate() {
@@ -63,7 +81,7 @@ fn main() -> Result<()> {
             .map_err(anyhow::Error::msg)?;
         let grid = default_grid(&lp.env, a.eval.grid.twr_points, a.eval.grid.view_points);
         let t0 = std::time::Instant::now();
-        let flown = fly_cases(&lp.env, &set, &grid, &settings, &|| lp.actor())
+        let flown = fly_cases(&lp.env, &set, targets, &grid, &settings, &|| lp.actor())
             .with_context(|| format!("flying {}", lp.label))?;
         for cf in &flown {
             for f in &cf.flights {
@@ -104,6 +122,25 @@ fn main() -> Result<()> {
                 format!("; failing: {}", failing.join(", "))
             }
         );
+        if targets.len() == 2 {
+            let worse = described_worse(&flown);
+            if worse.is_empty() {
+                println!(
+                    "{}: no point crashes described that races unmodelled",
+                    lp.label
+                );
+            }
+            for w in &worse {
+                let pts: Vec<String> = w.points.iter().map(|c| format!("{c:?}")).collect();
+                println!(
+                    "{}: `{}` described loses {} point(s) that race unmodelled: {}",
+                    lp.label,
+                    w.name,
+                    pts.len(),
+                    pts.join(" ")
+                );
+            }
+        }
         if case_names.is_empty() {
             case_names = sums.iter().map(|s| s.name.clone()).collect();
         } else if case_names != sums.iter().map(|s| s.name.clone()).collect::<Vec<_>>() {

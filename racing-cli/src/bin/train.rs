@@ -32,6 +32,10 @@ struct Args {
     /// Track: split-s, square, figure-8, or a track TOML file.
     #[arg(long)]
     track: Option<String>,
+    /// Train for this airframe (a TOML file of `quadsim::QuadParams` fields, e.g.
+    /// `racing/airframes/agilicious.toml`): it replaces `[env.params]` of the config.
+    #[arg(long)]
+    airframe: Option<PathBuf>,
     /// Conditioning: twr, view, twr-view.
     #[arg(long)]
     cond: Option<String>,
@@ -99,6 +103,9 @@ fn apply_flags(mut c: TrainConfig, a: &Args) -> Result<TrainConfig> {
     }
     if let Some(s) = &a.track {
         c.env.track = parse_track(s);
+    }
+    if let Some(f) = &a.airframe {
+        c.env.params = racing::airframe::read_airframe(f)?;
     }
     if let Some(s) = &a.cond {
         c.env.conditioning.kind = parse_cond_kind(s).map_err(anyhow::Error::msg)?;

@@ -96,6 +96,9 @@ pub fn run_training(
         _ => Policy::new(&cfg.policy_config(spec.obs_dim)?, cfg.seed)?,
     };
     policy.set_forward_backend(cfg.policy_backend);
+    // the policy file records what its observation holds, so that a reader with another
+    // layout is refused (`LoadedPolicy::load`)
+    policy.set_observation_layout(Some(crate::run::layout_json(&cfg.env.observation.layout())));
     let value_seed = cfg.seed.wrapping_add(1);
     let value = value_net(cfg, spec.obs_dim, value_seed)?;
     if let (Some(from), false) = (&cfg.init_value, opts.resume) {

@@ -75,7 +75,10 @@ pub(super) fn write_run_files(
     updates: u64,
 ) -> Result<PathBuf, RacingError> {
     write_atomic(out.join("train.toml"), text.as_bytes())?;
-    let env_text = toml::to_string(&cfg.env).map_err(|e| RacingError::Config(e.to_string()))?;
+    // the action's thrust scale is recorded, so that a later description of another airframe
+    // beside the policy keeps what its actions mean (`EnvConfig::thrust_action_max`)
+    let env_text = toml::to_string(&cfg.env.recorded_for_policy())
+        .map_err(|e| RacingError::Config(e.to_string()))?;
     write_atomic(out.join("env.toml"), env_text.as_bytes())?;
     let metrics_path = out.join("metrics.jsonl");
     if resume {
