@@ -41,18 +41,21 @@ pub const POLICY_OUT_GAIN: f64 = 0.01;
 
 /// How a policy computes [`ConditionedPolicy::mean`]. Both give the same function (within
 /// `1e-5`, the summation order differs) and both are differentiable by candle's autograd.
+/// The default is [`ForwardBackend::Fused`] (new networks start on it): where it applies a
+/// PPO update runs without candle's autograd (`BENCHMARKS.md` has the learner's figures for
+/// both), and where it does not the candle path runs.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum ForwardBackend {
     /// candle ops, layer by layer: the reference, any activation and dtype.
-    #[default]
     Candle,
     /// The fused trunk of [`crate::kernels::fused`] (`gemm` on cache-sized row blocks, one
     /// op for the whole `fc1 -> FiLM -> fc2 -> out` chain; with the fused value net the PPO
     /// update of the racing recipe is 1.2x faster than with this policy on candle,
     /// `BENCHMARKS.md`). Used where it applies: CPU, `f32`, ReLU / leaky-ReLU activation,
     /// every architecture but `multihead-d`; elsewhere the candle path runs. The FiLM
-    /// generator still runs in candle.
+    /// generator still runs in candle. The default.
+    #[default]
     Fused,
 }
 
@@ -89,7 +92,7 @@ impl PolicyCore {
             vars,
             cont: ContinuousEncoder::new(&spec.ranges)?,
             onehot: OneHotEncoder::new(&spec.ranges, &spec.bins_or_ones())?,
-            backend: ForwardBackend::Candle,
+            backend: ForwardBackend::default(),
             observation_layout: None,
         })
     }
@@ -307,9 +310,14 @@ impl Policy {
     }
 
     /// Chooses how [`ConditionedPolicy::mean`] is computed (default
-    /// [`ForwardBackend::Candle`]); see [`ForwardBackend`].
+    /// [`ForwardBackend::Fused`], candle where it does not apply); see [`ForwardBackend`].
     pub fn set_forward_backend(&mut self, backend: ForwardBackend) {
         self.core.backend = backend;
+    }
+
+    /// How [`ConditionedPolicy::mean`] is computed ([`Self::set_forward_backend`]).
+    pub fn forward_backend(&self) -> ForwardBackend {
+        self.core.backend
     }
 
     /// The observation layout recorded with the policy, if any: a description of which

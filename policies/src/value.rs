@@ -48,7 +48,7 @@ impl ValueNet {
         let out = output_linear(w, 1, 1.0, vb.pp("out"))?;
         Ok(Self {
             cfg: cfg.clone(),
-            backend: ForwardBackend::Candle,
+            backend: ForwardBackend::default(),
             norm: ObsNormalizer::identity(n)?,
             vars,
             cont: ContinuousEncoder::new(&cfg.cond_ranges)?,
@@ -68,7 +68,8 @@ impl ValueNet {
         &self.norm
     }
 
-    /// Chooses how [`ValueFunction::value`] is computed (default [`ForwardBackend::Candle`]).
+    /// Chooses how [`ValueFunction::value`] is computed (default [`ForwardBackend::Fused`],
+    /// candle where it does not apply).
     pub fn set_forward_backend(&mut self, backend: ForwardBackend) {
         self.backend = backend;
     }

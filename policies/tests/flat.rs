@@ -128,6 +128,8 @@ fn check_policy_case(
     }
     let batch = [1, 9, 1100][batch_i];
     let mut p = Policy::new(&cfg, seed).unwrap();
+    // the reference: candle's forward and autograd (new policies start on the fused backend)
+    p.set_forward_backend(ForwardBackend::Candle);
     common::randomize(&mut p, seed, obs_dim).unwrap();
     let obs = common::pseudo(batch, obs_dim, -3.0, 3.0, seed ^ 3);
     let cond = common::cond_rows(batch, seed ^ 4);
@@ -209,6 +211,7 @@ proptest! {
         .with_hidden(hidden);
         let batch = [1, 9, 1100][batch_i];
         let mut v = ValueNet::new(&cfg, seed).unwrap();
+        v.set_forward_backend(ForwardBackend::Candle);
         for (i, (_, var)) in v.named_vars().into_iter().enumerate() {
             let noise = common::pseudo(1, var.elem_count(), -0.3, 0.3, seed ^ (i as u64 * 31))
                 .reshape(var.shape())

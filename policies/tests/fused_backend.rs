@@ -92,3 +92,27 @@ fn fused_path_is_taken_where_it_applies() {
         run(Architecture::MultiheadD, ForwardBackend::Fused)
     );
 }
+
+/// New networks start on the fused backend (it falls back to candle where its kernels do not
+/// apply, e.g. `multihead-d`, whose mean then equals candle's bit for bit).
+#[test]
+fn new_networks_default_to_the_fused_backend() {
+    let cfg = small_cfg(Architecture::FilmStarC, 8);
+    assert_eq!(ForwardBackend::default(), ForwardBackend::Fused);
+    assert_eq!(
+        Policy::new(&cfg, 0).unwrap().forward_backend(),
+        ForwardBackend::Fused
+    );
+    let v = ucnc_policies::ValueNet::new(&ucnc_policies::ValueConfig::for_policy(&cfg), 0).unwrap();
+    assert_eq!(v.forward_backend(), ForwardBackend::Fused);
+    let mh = small_cfg(Architecture::MultiheadD, 8);
+    let mut p = Policy::new(&mh, 2).unwrap();
+    let obs = common::pseudo(4, mh.obs_dim, -1.0, 1.0, 1);
+    let cond = common::cond_rows(4, 2);
+    let fused = p.mean(&obs, &cond).unwrap().to_vec2::<f32>().unwrap();
+    p.set_forward_backend(ForwardBackend::Candle);
+    assert_eq!(
+        p.mean(&obs, &cond).unwrap().to_vec2::<f32>().unwrap(),
+        fused
+    );
+}

@@ -3,8 +3,7 @@
 
 use std::path::{Path, PathBuf};
 
-use candle_core::{Device, Tensor};
-use policies::{ConditionedPolicy, Policy};
+use policies::{ConditionedPolicy, DeployPolicy, Policy};
 use quadsim::{EnvConfig, ObservationLayout};
 
 use crate::eval::Actor;
@@ -178,11 +177,22 @@ impl LoadedPolicy {
         self.policy.cond_dim() > 0
     }
 
-    /// A deterministic actor (mean action, clipped to `[-1, 1]`).
-    pub fn actor(&self) -> PolicyActor<'_> {
-        PolicyActor {
-            policy: &self.policy,
-        }
+    /// A deterministic actor: the deployment forward a robot runs (`ucnc-deploy` through
+    /// [`policies::DeployPolicy`]), its checked call (a non-finite input is an error, the
+    /// action clamped to `[-1, 1]`), on the portable kernel, whose bits are the same on every
+    /// CPU and on the flight controller's Cortex-M (`deploy/tests/qemu.rs`). So what `eval`,
+    /// `fly`, `robustness` and the live page fly is what a robot would run, and their figures
+    /// do not depend on the machine's vector instructions. A knob outside the trained range
+    /// extrapolates here, as [`Self::check_conditioning`] has already allowed or refused it.
+    pub fn actor(&self) -> PolicyActor {
+        // a policy that loaded has the config and finite tensors the deploy forward needs
+        let mut d = DeployPolicy::from_policy(&self.policy)
+            .expect("a loaded policy converts to the deployment forward");
+        d.inner_mut()
+            .set_out_of_range(deploy::OutOfRange::Extrapolate);
+        d.set_kernel(deploy::Kernel::Portable)
+            .expect("the portable kernel runs everywhere");
+        PolicyActor { policy: d }
     }
 }
 
@@ -254,36 +264,24 @@ fn check_conditioning_layout(
     Ok(())
 }
 
-/// Deterministic actor over a candle [`Policy`] (batch 1).
-pub struct PolicyActor<'a> {
-    policy: &'a Policy,
+/// The deterministic actor of [`LoadedPolicy::actor`].
+#[derive(Debug, Clone)]
+pub struct PolicyActor {
+    policy: DeployPolicy,
 }
 
-impl Actor for PolicyActor<'_> {
+impl Actor for PolicyActor {
     fn act(&mut self, obs: &[f32], cond: &[f32], action: &mut [f32]) -> Result<(), RacingError> {
         let d = self.policy.cond_dim();
         let cond = &cond[..d.min(cond.len())];
-        let run = || -> candle_core::Result<Vec<f32>> {
-            let o = Tensor::from_slice(obs, (1, obs.len()), &Device::Cpu)?;
-            let c = Tensor::from_slice(cond, (1, cond.len()), &Device::Cpu)?;
-            self.policy.mean(&o, &c)?.flatten_all()?.to_vec1::<f32>()
-        };
         // An error is the flight's error: flying a zero action instead made a broken policy
         // look like an ordinary crash. (`fly` fills in the flight time.)
-        let a = run().map_err(|e| RacingError::Inference {
-            t: f64::NAN,
-            message: e.to_string(),
-        })?;
-        if a.len() != action.len() {
-            return Err(RacingError::Inference {
+        self.policy
+            .act_checked(obs, cond, action)
+            .map_err(|e| RacingError::Inference {
                 t: f64::NAN,
-                message: format!("{} action values, expected {}", a.len(), action.len()),
-            });
-        }
-        for (dst, src) in action.iter_mut().zip(a) {
-            *dst = src.clamp(-1.0, 1.0);
-        }
-        Ok(())
+                message: e.to_string(),
+            })
     }
 }
 

@@ -273,10 +273,14 @@ fn main() -> anyhow::Result<()> {
             let p_seed = args.seed.wrapping_mul(2).wrapping_add(1);
             let mut policy = policies::Policy::new(&pcfg, p_seed)?;
             let mut value = policies::ValueNet::new(&vcfg, p_seed.wrapping_add(1))?;
-            if flat {
-                policy.set_forward_backend(policies::ForwardBackend::Fused);
-                value.set_forward_backend(policies::ForwardBackend::Fused);
-            }
+            // `--net flat` runs the fused backend (the default), `--net policies` the candle one
+            let backend = if flat {
+                policies::ForwardBackend::Fused
+            } else {
+                policies::ForwardBackend::Candle
+            };
+            policy.set_forward_backend(backend);
+            value.set_forward_backend(backend);
             run(&args, cfg, env, policy, value)
         }
         other => anyhow::bail!("--net must be flat, policies or mlp, got {other}"),

@@ -33,14 +33,14 @@ fn the_shipped_default_keeps_racing_through_small_turns_of_the_knob() {
 }
 
 /// Issue 34's bar for steps of up to 1.5 is at most 1 in 10; the shipped default does not meet
-/// it (31 of 100, RESULTS.md exp34), so this pins what it does. Measured when it was shipped,
-/// on the AMD EPYC with AVX-512: walks 0, 2, 4, 8, 10, 11, 14 and 19 of seeds 0..20 crash. A
-/// machine whose kernels round differently may flip a walk that flies on an edge, so the test
-/// allows two more; a policy that crashes in more fails here.
+/// it (29 of 100, RESULTS.md section 4.1), so this pins what it does: walks 0, 2, 4, 8, 10, 14
+/// and 19 of seeds 0..20 crash. The flights run the deployment forward on its portable kernel
+/// (`LoadedPolicy::actor`), whose bits do not depend on the CPU, so the list is exact. (With
+/// the candle forward of sessions 23-24 it was 8 walks, 11 too, on the AVX-512 machine.)
 #[test]
 fn the_shipped_default_through_large_turns_of_the_knob() {
     let c = crashes("../racing/assets/default", 1.5, 20);
-    assert!(c.len() <= 10, "walks that crashed: {c:?} (8 when shipped)");
+    assert_eq!(c, vec![0, 2, 4, 8, 10, 14, 19], "walks that crashed");
     // the PPO default of sessions 1-22 crashes in more of the same walks
     let old = crashes("../racing/assets/exp3", 1.5, 20);
     assert!(old.len() > c.len(), "exp3 crashed in {old:?}");
