@@ -288,7 +288,9 @@ impl<T: Teacher> Aimed<T> {
         if env.params.body_rate_max != inner_env.params.body_rate_max
             || env.thrust_limit != inner_env.thrust_limit
             || env.policy_rate_hz != inner_env.policy_rate_hz
-            || env.thrust_adaptation != inner_env.thrust_adaptation
+            || env.recorded_for_policy().thrust_adaptation
+                != inner_env.recorded_for_policy().thrust_adaptation
+            || env.thrust_action_scale() != inner_env.thrust_action_scale()
         {
             return Err(RacingError::Input(
                 "the racing policy was trained with other body-rate limits, thrust action, \

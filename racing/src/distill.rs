@@ -121,13 +121,25 @@ pub fn check_compatible(
             student.thrust_limit
         )));
     }
-    if student.thrust_adaptation != teacher.thrust_adaptation {
+    // compared as the run folders record them: a config that leaves the action's thrust scale
+    // or the adaptation's reference drag to the airframe means what a recorded one says
+    let (s, t) = (student.recorded_for_policy(), teacher.recorded_for_policy());
+    if s.thrust_action_max != t.thrust_action_max {
+        return Err(RacingError::Mismatch(format!(
+            "teacher {}: a thrust action of +1 asks it for {:?} m/s^2, the student {:?} \
+             (thrust_action_max), so its actions meant something else",
+            path.display(),
+            t.thrust_action_max,
+            s.thrust_action_max
+        )));
+    }
+    if s.thrust_adaptation != t.thrust_adaptation {
         return Err(RacingError::Mismatch(format!(
             "teacher {}: it flew with another thrust adaptation in the flight stack ({:?} \
              against the student's {:?}), so its actions meant something else",
             path.display(),
-            teacher.thrust_adaptation,
-            student.thrust_adaptation
+            t.thrust_adaptation,
+            s.thrust_adaptation
         )));
     }
     if student.policy_rate_hz != teacher.policy_rate_hz {
@@ -319,6 +331,32 @@ mod tests {
         let mut d = a.clone();
         d.thrust_adaptation.enabled = !a.thrust_adaptation.enabled;
         assert!(check_compatible(&a, &d, Path::new("t"))
+            .unwrap_err()
+            .to_string()
+            .contains("thrust adaptation"));
+    }
+
+    /// A teacher's run folder records its action scale and reference drag
+    /// (`EnvConfig::recorded_for_policy`); a student config that leaves them to the same
+    /// airframe means the same, and is not refused for it (a kickstart with the thrust
+    /// adaptation on was, session 25). Another recorded scale or drag is refused.
+    #[test]
+    fn recorded_and_unrecorded_figures_of_the_same_airframe_are_compatible() {
+        let mut student = EnvConfig::default();
+        student.thrust_adaptation.enabled = true;
+        let teacher = student.recorded_for_policy();
+        assert_ne!(teacher, student);
+        check_compatible(&student, &teacher, Path::new("t")).unwrap();
+        check_compatible(&teacher, &student, Path::new("t")).unwrap();
+        let mut other_scale = teacher.clone();
+        other_scale.thrust_action_max = Some(40.0);
+        assert!(check_compatible(&student, &other_scale, Path::new("t"))
+            .unwrap_err()
+            .to_string()
+            .contains("thrust_action_max"));
+        let mut other_drag = teacher.clone();
+        other_drag.thrust_adaptation.reference_residual = Some(quadsim::ResidualCoeffs::zero());
+        assert!(check_compatible(&student, &other_drag, Path::new("t"))
             .unwrap_err()
             .to_string()
             .contains("thrust adaptation"));
