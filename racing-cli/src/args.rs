@@ -38,8 +38,7 @@ impl PolicyArgs {
                     lp.label = l.clone();
                 }
                 if let Some(f) = &self.airframe {
-                    lp.env =
-                        racing::airframe::describe(&lp.env, racing::airframe::read_airframe(f)?);
+                    lp.describe_airframe_file(f)?;
                 }
                 Ok(lp)
             })

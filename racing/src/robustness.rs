@@ -95,18 +95,25 @@ impl Perturbation {
 
     /// `base` with this case applied to `target`: [`Self::apply`] for the plant; for the
     /// airframe, `[params]` become the plant this case's factors make of `base.params` (rate
-    /// gains included) and the model error is none, latency and noise as in [`Self::apply`].
+    /// gains included, through [`crate::airframe::describe`], so the policy's action scale and
+    /// reference drag stay its own) and the model error is none, latency and noise as in
+    /// [`Self::apply`].
     pub fn apply_to(&self, base: &EnvConfig, target: CaseTarget) -> EnvConfig {
-        let mut env = self.apply(base);
-        if target == CaseTarget::Airframe {
-            let (plant, ctrl) =
-                PlantFactors::from_model_error(&self.model_error).apply(&base.params);
-            env.params = QuadParams {
+        let env = self.apply(base);
+        if target == CaseTarget::Plant {
+            return env;
+        }
+        let (plant, ctrl) = PlantFactors::from_model_error(&self.model_error).apply(&base.params);
+        // described as `racing::airframe` describes any airframe: the policy's own figures
+        // (action scale, reference drag) kept, computed from `base` where it records none
+        let mut env = crate::airframe::describe(
+            &env,
+            QuadParams {
                 rate_gains: ctrl.rate_gains,
                 ..plant
-            };
-            env.model_error = ModelError::default();
-        }
+            },
+        );
+        env.model_error = ModelError::default();
         env
     }
 }

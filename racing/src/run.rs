@@ -172,6 +172,13 @@ impl LoadedPolicy {
         }
     }
 
+    /// Flies this policy on the airframe in `path` from now on ([`crate::airframe`]: the
+    /// airframe replaces `params`, the policy's own figures are kept).
+    pub fn describe_airframe_file(&mut self, path: &Path) -> Result<(), RacingError> {
+        self.env = crate::airframe::describe(&self.env, crate::airframe::read_airframe(path)?);
+        Ok(())
+    }
+
     /// Whether the network reads the conditioning (all but `fixed`).
     pub fn sees_conditioning(&self) -> bool {
         self.policy.cond_dim() > 0

@@ -136,7 +136,7 @@ fn main() -> Result<()> {
         lp.env.track = parse_track(t);
     }
     if let Some(f) = &a.airframe {
-        lp.env = racing::airframe::describe(&lp.env, racing::airframe::read_airframe(f)?);
+        lp.describe_airframe_file(f)?;
     }
     if let Some(t) = a.max_time {
         if !(t.is_finite() && t > 0.0) {
