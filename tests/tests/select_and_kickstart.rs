@@ -146,6 +146,7 @@ fn a_kickstarted_run_trains_its_teacher_first_and_imitates_it() {
                 twr: [4.5, 4.5],
                 candidates: 2,
                 total_steps: Some(2 * 8 * 32),
+                nominal: false,
             }),
             // the whole range: every row is labelled
             twr: [1.6, 4.5],

@@ -104,6 +104,12 @@ pub fn teacher_config(main: &TrainConfig, t: &TeacherTraining, k: usize) -> Trai
     c.env.conditioning.edge_probability = 0.0;
     c.total_steps = t.total_steps.unwrap_or(main.total_steps);
     c.seed = main.seed.wrapping_add(1000 * (k as u64 + 1));
+    if t.nominal {
+        c.env.randomization = Default::default();
+        c.env.action_latency_steps = 0;
+        c.env.observation_noise = Default::default();
+        c.env.model_error = Default::default();
+    }
     if c.eval.is_none() {
         c.eval = Some(Default::default());
     }
@@ -257,6 +263,40 @@ mod tests {
             approx::assert_abs_diff_eq!(c.weight(t), w, epsilon = 1e-9);
         }
         assert_eq!(cfg(0.0, &[[1.6, 1.7]]).weight(1.7001), 0.0);
+    }
+
+    #[test]
+    fn a_nominal_teacher_drops_the_model_errors_and_keeps_the_flight_stack() {
+        // exp35's randomization, plus a fixed latency, noise and model error
+        let text = format!(
+            "{}\n[env]\naction_latency_steps = 5\nobservation_noise = {{ position = 0.01 }}\n\
+             model_error = {{ mass = 1.1 }}\n",
+            include_str!("../../configs/experiments/exp35-robust-recipe.toml")
+        );
+        let main = crate::train::TrainConfig::parse_toml(&text).unwrap();
+        assert!(main.env.randomization != Default::default());
+        assert!(main.env.observation_noise != Default::default());
+        assert!(!main.env.model_error.is_identity());
+        let mut t = TeacherTraining {
+            twr: [1.6, 1.6],
+            candidates: 2,
+            total_steps: None,
+            nominal: false,
+        };
+        let as_is = teacher_config(&main, &t, 1);
+        assert_eq!(as_is.env.randomization, main.env.randomization);
+        assert_eq!(as_is.env.observation_noise, main.env.observation_noise);
+        assert_eq!(as_is.env.action_latency_steps, 5);
+        t.nominal = true;
+        let nominal = teacher_config(&main, &t, 1);
+        assert_eq!(nominal.env.randomization, Default::default());
+        assert_eq!(nominal.env.observation_noise, Default::default());
+        assert_eq!(nominal.env.model_error, Default::default());
+        assert_eq!(nominal.env.action_latency_steps, 0);
+        assert!(nominal.env.thrust_adaptation.enabled);
+        assert_eq!(nominal.env.thrust_adaptation, main.env.thrust_adaptation);
+        assert_eq!(nominal.seed, main.seed + 2000);
+        assert_eq!(nominal.env.conditioning.twr_sample_range, Some([1.6, 1.6]));
     }
 
     #[test]

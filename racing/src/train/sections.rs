@@ -62,6 +62,13 @@ pub struct TeacherTraining {
     /// Environment steps of each. Default: the run's `total_steps`.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub total_steps: Option<u64>,
+    /// Train the teacher on the nominal model: without the run's domain randomization,
+    /// command latency, observation noise and model error, with its flight stack (the thrust
+    /// adaptation) kept, so its actions mean what the student's do. Default false (the run's
+    /// env as it is). A teacher trained under randomization learns a slower line: RESULTS.md
+    /// exp35 measured 9.665 s at TWR 1.6 against 8.92-9.06 s on the nominal model.
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub nominal: bool,
 }
 
 fn one() -> usize {
