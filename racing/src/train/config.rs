@@ -6,8 +6,8 @@ use crate::RacingError;
 use std::path::PathBuf;
 
 use policies::{
-    Architecture, CondRange, ConditioningSpec, ForwardBackend, LogStdMode, PolicyConfig,
-    ValueConfig, Warp,
+    Architecture, CondRange, ConditioningSpec, ForwardBackend, GeneratorConfig, LogStdMode,
+    PolicyConfig, ValueConfig, Warp,
 };
 use quadsim::{BuiltinTrack, ConditioningKind, ConditioningSampling, EnvConfig, TrackSource};
 use rl::PpoConfig;
@@ -41,6 +41,14 @@ pub struct TrainConfig {
     /// while linear.
     #[serde(skip_serializing_if = "Warp::is_linear")]
     pub twr_warp: Warp,
+    /// The FiLM generator of the `film` architectures, the map from the encoded knob to the
+    /// modulation `(gamma - 1, beta)`: `{ kind = "linear" }` (default, the paper's; the
+    /// modulation is affine in the knob) or e.g. `{ kind = "mlp", hidden = 32, hidden_layers
+    /// = 1, activation = { kind = "tanh" } }` (a modulation that can bend along the range,
+    /// `policies::GeneratorConfig`). With an MLP generator the policy trains on the candle
+    /// path (the fused trunk takes the linear generator only). Not written while linear.
+    #[serde(skip_serializing_if = "is_linear_generator")]
+    pub film_generator: GeneratorConfig,
     /// Parallel environments. Default 100 (paper Sec. III-B.4).
     pub num_envs: usize,
     /// Environment steps to train for (all envs together). Default 10,000,000.
@@ -92,6 +100,10 @@ pub struct TrainConfig {
     pub ppo: PpoConfig,
 }
 
+fn is_linear_generator(g: &GeneratorConfig) -> bool {
+    *g == GeneratorConfig::Linear
+}
+
 /// Weight (in observations) of the statistics a fine-tuned policy's normalizer brings: the
 /// new run's observations move them at the rate of a run that had already seen ten million.
 pub const INIT_POLICY_OBS_COUNT: f64 = 1e7;
@@ -106,6 +118,7 @@ impl Default for TrainConfig {
             log_std_init: -0.5,
             log_std: LogStdMode::Shared,
             twr_warp: Warp::Linear,
+            film_generator: GeneratorConfig::Linear,
             num_envs: 100,
             total_steps: 10_000_000,
             seed: 0,
@@ -285,6 +298,12 @@ impl TrainConfig {
             )));
         }
         self.policy_config(1)?.validate()?;
+        if !is_linear_generator(&self.film_generator) && !self.architecture.has_film() {
+            return Err(RacingError::Config(format!(
+                "film_generator is for the film architectures (film-c, film*-c, film*-d), got {}",
+                self.architecture
+            )));
+        }
         if let Some(e) = &self.eval {
             e.validate()?;
         }
@@ -377,7 +396,8 @@ impl TrainConfig {
             PolicyConfig::new(self.architecture, obs_dim, 4, conditioning)
                 .with_hidden(self.hidden)
                 .with_log_std_init(self.log_std_init)
-                .with_log_std(self.log_std),
+                .with_log_std(self.log_std)
+                .with_film_generator(self.film_generator),
         )
     }
 
