@@ -21,7 +21,8 @@
 //! instead of being copied.
 //!
 //! The term's gradient at the mean, `dL_k/dmu_ij = 2 c w_i e_ij / (B d)`, is added to PPO's
-//! own ([`add_imitation_grad`]); it runs on the trainer's raw-buffer path only.
+//! own ([`add_imitation_grad`]), on the trainer's raw-buffer path and on its autograd path
+//! alike.
 
 use crate::distill::Teacher;
 use crate::error::{Result, RlError};

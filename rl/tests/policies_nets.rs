@@ -429,3 +429,80 @@ fn flat_path_counts_epochs_and_stops_early_on_kl() {
         }
     }
 }
+
+/// Answers every row with `0.9 - x` (toward a point the task does not reward).
+struct PullTeacher;
+impl ucnc_rl::Teacher for PullTeacher {
+    fn act_batch(
+        &mut self,
+        obs: &[f32],
+        _cond: &[f32],
+        actions: &mut [f32],
+    ) -> Result<(), ucnc_rl::RlError> {
+        for (a, o) in actions.iter_mut().zip(obs.chunks(2)) {
+            *a = 0.9 - o[0];
+        }
+        Ok(())
+    }
+}
+
+/// Kickstarting trains the same function on both update paths: two kickstarted updates of
+/// film*-c on the fused kernels and through candle's autograd (an MLP FiLM generator, say, has
+/// only the latter) leave every weight equal within rounding and log the same imitation loss;
+/// and the term is felt: the weights differ from a run without it.
+#[test]
+fn kickstart_trains_the_same_on_both_update_paths() {
+    let run = |backend, kick: bool| {
+        let (p, v) = arch_nets(Architecture::FilmStarC, backend, 3);
+        let mut env = PointEnv::new(4);
+        let mut t = Trainer::new(cfg(), p, v, env.spec(), 5).unwrap();
+        if kick {
+            // the rows whose target is below 0.1, half-weighted above -0.1
+            let weight = |c: &[f32]| {
+                if c[0] < -0.1 {
+                    1.0
+                } else if c[0] < 0.1 {
+                    0.5
+                } else {
+                    0.0
+                }
+            };
+            let k = ucnc_rl::Kickstart::new(
+                Box::new(PullTeacher),
+                Box::new(weight),
+                5.0,
+                Some([-1.0, 1.0]),
+            )
+            .unwrap();
+            t.set_kickstart(Some(k));
+        }
+        let m = t
+            .train(&mut env, 128, &TrainOptions::default())
+            .unwrap()
+            .last
+            .unwrap();
+        let (p, v) = t.into_parts();
+        (weights(&p, &v), m)
+    };
+    let (flat, mf) = run(ForwardBackend::Fused, true);
+    let (candle, mc) = run(ForwardBackend::Candle, true);
+    let (plain, mp) = run(ForwardBackend::Candle, false);
+    let (lf, lc) = (mf.kickstart_loss.unwrap(), mc.kickstart_loss.unwrap());
+    assert!(
+        lc > 0.0 && (lf - lc).abs() <= 1e-3 * lc,
+        "imitation loss: flat {lf} vs candle {lc}"
+    );
+    assert!(mp.kickstart_loss.is_none());
+    assert_eq!(mf.kickstart_rows, mc.kickstart_rows);
+    let mut differs = 0;
+    for ((f, c), p) in flat.iter().zip(&candle).zip(&plain) {
+        for ((a, b), z) in f.iter().zip(c).zip(p) {
+            assert!(
+                (a - b).abs() <= 1e-4 * (1.0 + b.abs()),
+                "flat {a} vs candle {b}"
+            );
+            differs += usize::from((b - z).abs() > 1e-5);
+        }
+    }
+    assert!(differs > 0, "the imitation term changed the weights");
+}

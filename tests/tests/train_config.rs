@@ -1,6 +1,7 @@
 //! A training config's `[env]` tables fill in from the training defaults, not the
 //! simulator's (regression: `[env.reset]` alone switched the thrust limit to the penalty).
 
+use policies::ConditionedPolicy;
 use quadsim::{BuiltinTrack, ThrustLimitMode, TrackSource};
 use racing::train::{default_training_env, TrainConfig};
 
@@ -55,4 +56,43 @@ fn shipped_recipes_train_with_the_clamp_alone() {
         let c = TrainConfig::from_toml_file(&dir.join(f)).unwrap();
         assert_eq!(c.env.thrust_limit, ThrustLimitMode::Clamp, "{f}");
     }
+}
+
+#[test]
+fn an_mlp_film_generator_reaches_the_policy_and_its_file() {
+    let text = "film_generator = { kind = \"mlp\", hidden = 8, hidden_layers = 1, activation = { kind = \"tanh\" } }\n";
+    let mut c = TrainConfig::parse_toml(text).unwrap();
+    let mlp = policies::GeneratorConfig::Mlp {
+        hidden: 8,
+        hidden_layers: 1,
+        activation: policies::Activation::Tanh,
+    };
+    assert_eq!(c.film_generator, mlp);
+    assert_eq!(c.policy_config(46).unwrap().film_generator, mlp);
+    // written into train.toml, and read back the same
+    let back = TrainConfig::parse_toml(&c.to_toml().unwrap()).unwrap();
+    assert_eq!(back.film_generator, mlp);
+    // a linear generator is not written at all
+    assert!(!TrainConfig::default()
+        .to_toml()
+        .unwrap()
+        .contains("film_generator"));
+    // only the FiLM architectures have a generator
+    c.architecture = policies::Architecture::NaiveC;
+    let e = c.validate().unwrap_err().to_string();
+    assert!(e.contains("film_generator"), "{e}");
+
+    // a tiny run trains with it, and its policy file carries the generator's tensors
+    let dir = tempfile::tempdir().unwrap();
+    let mut tiny = TrainConfig::tiny(4, 2);
+    tiny.film_generator = mlp;
+    let r = racing::train::run_training(&tiny, dir.path(), &Default::default()).unwrap();
+    assert!(r.policy_path.is_some());
+    let lp = racing::run::LoadedPolicy::load(dir.path()).unwrap();
+    assert_eq!(lp.policy.config().film_generator, mlp);
+    let names: Vec<String> = lp.policy.named_vars().into_iter().map(|(n, _)| n).collect();
+    assert!(
+        names.iter().any(|n| n == "film.generator.hidden0.weight"),
+        "{names:?}"
+    );
 }

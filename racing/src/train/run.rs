@@ -131,7 +131,7 @@ pub fn run_training(
     if let Some(k) = &cfg.kickstart {
         let action_dim = spec.action_dim;
         let built = k.build(&cfg.env, spec.obs_dim, action_dim, &teacher_paths)?;
-        trainer.set_kickstart(Some(built))?;
+        trainer.set_kickstart(Some(built));
     }
     let metrics_path = write_run_files(cfg, out, &text, opts.resume, trainer.updates())?;
     let topts = TrainOptions {

@@ -3,14 +3,18 @@
 //! ([`crate::loss::clipped_surrogate`], [`crate::loss::value_loss`],
 //! [`crate::loss::gaussian_entropy`]), its gradients by `backward`, global-norm clipping
 //! ([`crate::optim::clip_grad_norm`]) and the trainer's [`crate::AdamW`] on the variables.
+//! When kickstarting, the imitation term's gradient at the mean is the raw-buffer path's
+//! ([`crate::kickstart::add_imitation_grad`]), entered into the graph as `sum(mu * g)` with
+//! `g` held constant, so both paths train the same function.
 
 use candle_core::{Device, Tensor};
 use policies::{ConditionedPolicy, ValueFunction};
 
-use super::minibatch::Minibatch;
+use super::minibatch::{KickSums, Minibatch};
 use super::state::Trainer;
 use super::update::Learner;
 use crate::error::Result;
+use crate::kickstart::add_imitation_grad;
 use crate::loss::{clipped_surrogate, gaussian_entropy, gaussian_log_prob, value_loss, PpoTerms};
 use crate::metrics::UpdateMetrics;
 use crate::optim::clip_grad_norm;
@@ -22,6 +26,10 @@ pub(super) struct CandleLearner {
     c: Vec<f32>,
     /// The total loss whose step [`Learner::step`] takes.
     loss: Option<Tensor>,
+    /// Kickstarting's minibatch labels and weights, and its loss over the update.
+    kick: KickSums,
+    /// The imitation term's value `L_k` of the last [`Learner::loss`].
+    kick_loss: Option<f64>,
 }
 
 impl CandleLearner {
@@ -32,6 +40,8 @@ impl CandleLearner {
             o: vec![0.0f32; mb * tr.spec.obs_dim],
             c: vec![0.0f32; mb * tr.spec.cond_dim],
             loss: None,
+            kick: KickSums::default(),
+            kick_loss: None,
         }
     }
 }
@@ -82,8 +92,33 @@ impl<P: ConditionedPolicy, V: ValueFunction> Learner<P, V> for CandleLearner {
             tr.cfg.clip_range_vf.map(|x| x as f64),
         )?;
         let entropy = gaussian_entropy(&log_std)?;
-        let loss = ((&pg_loss + (&v_loss * tr.cfg.vf_coef as f64)?)?
+        let mut loss = ((&pg_loss + (&v_loss * tr.cfg.vf_coef as f64)?)?
             - (&entropy * tr.cfg.ent_coef as f64)?)?;
+        self.kick_loss = None;
+        if let Some(k) = &tr.kickstart {
+            let kick = &mut self.kick;
+            kick.labels.clear();
+            kick.weights.clear();
+            for &i in idx {
+                kick.labels
+                    .extend_from_slice(&buf.kick_labels[i * ad..(i + 1) * ad]);
+                kick.weights.push(buf.kick_weights[i]);
+            }
+            let mu = mean.flatten_all()?.to_vec1::<f32>()?;
+            let mut g = vec![0.0f32; mu.len()];
+            let lk = add_imitation_grad(
+                &mu,
+                &kick.labels,
+                &kick.weights,
+                k.coef,
+                k.action_bounds,
+                &mut g,
+            );
+            // d/dmu sum(mu * g) = g = dL_k/dmu (the term's value is not L_k: that is `lk`)
+            let g = Tensor::from_vec(g, (mb, ad), &dev)?;
+            loss = (loss + (&mean * &g)?.sum_all()?)?;
+            self.kick_loss = Some(lk);
+        }
         self.loss = Some(loss);
         Ok(PpoTerms {
             policy_loss: pg_loss.to_scalar::<f32>()? as f64,
@@ -100,6 +135,10 @@ impl<P: ConditionedPolicy, V: ValueFunction> Learner<P, V> for CandleLearner {
             .loss
             .take()
             .expect("Learner::step follows Learner::loss");
+        if let Some(lk) = self.kick_loss.take() {
+            self.kick.loss += lk;
+            self.kick.minibatches += 1;
+        }
         let grads = loss.backward()?;
         let mut flat = Vec::with_capacity(tr.opt.vars().len());
         for var in tr.opt.vars() {
@@ -115,8 +154,11 @@ impl<P: ConditionedPolicy, V: ValueFunction> Learner<P, V> for CandleLearner {
         Ok(gn)
     }
 
-    /// Nothing: the variables are the parameters.
-    fn finish(&mut self, _tr: &mut Trainer<P, V>, _m: &mut UpdateMetrics) -> Result<()> {
+    /// The imitation term's mean over the minibatches (the variables are the parameters).
+    fn finish(&mut self, tr: &mut Trainer<P, V>, m: &mut UpdateMetrics) -> Result<()> {
+        if tr.kickstart.is_some() && self.kick.minibatches > 0 {
+            m.kickstart_loss = Some(self.kick.loss / self.kick.minibatches as f64);
+        }
         Ok(())
     }
 

@@ -7,8 +7,8 @@
 //! - `rollout`: collecting `n_steps` per env into the rollout buffer (policy inference,
 //!   action noise, env steps, bootstrapped final values) and GAE; `parts`: the flat path's
 //!   collection with the env split into one part per thread.
-//! - `flat_learner` (raw buffers on the fused kernels, kickstarting included) and
-//!   `candle_learner` (candle's autograd): the two minibatch-step backends of
+//! - `flat_learner` (raw buffers on the fused kernels) and `candle_learner` (candle's
+//!   autograd): the two minibatch-step backends, kickstarting's imitation term in both, of
 //! - `update`: the one optimization loop of an update (epochs, minibatch shuffles, KL early
 //!   stop, adaptive learning rate, entropy / std statistics, metric means), which knows a
 //!   backend only by its `Learner` trait.
@@ -356,20 +356,10 @@ impl<P: ConditionedPolicy, V: ValueFunction> Trainer<P, V> {
 
     /// Adds an imitation term toward teachers to every later update ([`crate::kickstart`]), or
     /// removes it (`None`). It is not part of the checkpoint: a resumed run that was
-    /// kickstarted sets it again before training on.
-    ///
-    /// # Errors
-    /// [`RlError::InvalidConfig`] unless the updates run on raw buffers
-    /// ([`Trainer::uses_flat_path`]): the term's gradient is added there.
-    pub fn set_kickstart(&mut self, kickstart: Option<Kickstart>) -> Result<()> {
-        if kickstart.is_some() && !self.uses_flat_path()? {
-            return Err(RlError::config(
-                "kickstart",
-                "needs the raw-buffer learner: both networks on the fused backend",
-            ));
-        }
+    /// kickstarted sets it again before training on. Both update paths (raw buffers and
+    /// candle's autograd) add the same gradient.
+    pub fn set_kickstart(&mut self, kickstart: Option<Kickstart>) {
         self.kickstart = kickstart;
-        Ok(())
     }
 
     /// Whether updates run on raw buffers (see the crate docs): both networks give a flat view
