@@ -121,12 +121,69 @@ fn a_resumed_run_makes_the_choice_an_uninterrupted_one_makes() {
     );
 }
 
+/// With `knob_walks` set, every evaluation flies those walks too, records their crashes, and
+/// a crashed walk weighs as a failed grid point in the choice; the chosen policy flown again on
+/// the same walk seeds crashes in exactly the recorded ones.
+#[test]
+fn knob_walks_in_the_evaluation_count_as_failures() {
+    let mut cfg = tiny_config();
+    {
+        let e = cfg.eval.as_mut().unwrap();
+        e.knob_walks = 3;
+        e.walk_step = 1.5;
+    }
+    let dir = tempfile::tempdir().unwrap();
+    let r = run_training(&cfg, dir.path(), &RunOptions::default()).unwrap();
+    let recs = read_records(&dir.path().join(EVALS_FILE)).unwrap();
+    assert_eq!(recs.len(), 6);
+    assert!(recs.iter().all(|r| r.walks == 3 && r.walks_crashed <= 3));
+    let best = r.best.unwrap();
+    let lp = LoadedPolicy::load(dir.path()).unwrap();
+    let walk = racing::knob_walk::KnobWalk {
+        max_step: 1.5,
+        ..Default::default()
+    };
+    let crashed = (1_000_000..1_000_003)
+        .filter(|&s| {
+            racing::knob_walk::fly_walk(&lp.env, &mut lp.actor(), s, &walk)
+                .unwrap()
+                .crashed
+        })
+        .count();
+    assert_eq!(crashed, best.walks_crashed);
+
+    // the order, by hand: a crashed walk weighs as a failed point, then the lap time decides
+    let rec = |failed, walks_crashed, geo| racing::train::select::EvalRecord {
+        update: 1,
+        global_step: 1,
+        points: 3,
+        failed,
+        walks: 2,
+        walks_crashed,
+        geo_mean_lap_s: Some(geo),
+        lap_times_s: vec![],
+        best: false,
+        wall_s: 0.0,
+    };
+    assert!(rec(1, 0, 9.0).beats(&rec(0, 2, 6.0)));
+    assert!(rec(0, 1, 6.0).beats(&rec(1, 0, 6.5)));
+    assert!(!rec(0, 1, 6.5).beats(&rec(1, 0, 6.0)));
+    // records written before the walks existed still read, as no walks flown
+    let old = r#"{"update":3,"global_step":9,"points":3,"failed":1,"geo_mean_lap_s":6.5,"lap_times_s":[6.5,null,6.5],"best":true,"wall_s":0.1}"#;
+    let o: racing::train::select::EvalRecord = serde_json::from_str(old).unwrap();
+    assert_eq!((o.walks, o.walks_crashed, o.failures()), (0, 0, 1));
+}
+
 #[test]
 fn a_bad_eval_table_is_refused_with_its_field() {
     let mut cfg = tiny_config();
     cfg.eval.as_mut().unwrap().every = 0;
     let e = cfg.validate().unwrap_err().to_string();
     assert!(e.contains("eval.every"), "{e}");
+    cfg.eval.as_mut().unwrap().every = 5;
+    cfg.eval.as_mut().unwrap().walk_step = f64::NAN;
+    let e = cfg.validate().unwrap_err().to_string();
+    assert!(e.contains("eval.knob_walks"), "{e}");
     let text = "[eval]\nevery = 5\nbogus = 1\n";
     assert!(TrainConfig::parse_toml(text).is_err());
 }

@@ -224,11 +224,16 @@ fn main() -> Result<()> {
     }
     if let Some(b) = &r.best {
         eprintln!(
-            "best evaluation so far: update {} ({} steps), {} of {} points failed, geometric-mean lap {}",
+            "best evaluation so far: update {} ({} steps), {} of {} points failed{}, geometric-mean lap {}",
             b.update,
             b.global_step,
             b.failed,
             b.points,
+            if b.walks > 0 {
+                format!(", {} of {} knob walks crashed", b.walks_crashed, b.walks)
+            } else {
+                String::new()
+            },
             b.geo_mean_lap_s
                 .map_or("-".to_string(), |t| format!("{t:.3} s"))
         );

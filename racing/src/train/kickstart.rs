@@ -110,8 +110,11 @@ pub fn teacher_config(main: &TrainConfig, t: &TeacherTraining, k: usize) -> Trai
         c.env.observation_noise = Default::default();
         c.env.model_error = Default::default();
     }
-    if c.eval.is_none() {
-        c.eval = Some(Default::default());
+    match c.eval.as_mut() {
+        // a teacher flies one knob value: no knob walks (its config then matches a teacher
+        // trained before the walks existed, so a finished one is found finished)
+        Some(e) => e.knob_walks = 0,
+        None => c.eval = Some(Default::default()),
     }
     c
 }

@@ -172,6 +172,17 @@ pub struct EvalDuringTraining {
     pub laps: usize,
     /// Flight time limit per point, s. Default 40, as `eval`.
     pub max_time_s: f64,
+    /// Seeded knob walks flown beside the grid ([`crate::knob_walk`]: 40 s flights from the
+    /// standing start whose TWR steps every 2 s by up to [`Self::walk_step`] inside the trained
+    /// range), kinds with TWR over a TWR range only. A crashed walk counts as a failed point.
+    /// Default 0 (none).
+    pub knob_walks: u64,
+    /// Largest TWR step of those walks. Default 0.6.
+    pub walk_step: f64,
+    /// Seed of the first walk; the walks are `walk_seed, walk_seed + 1, ...`. Default
+    /// 1 000 000, apart from the seeds `eval --knob-walks` flies (0, 1, ...), so that a policy
+    /// chosen on its walks is judged on others.
+    pub walk_seed: u64,
 }
 
 impl Default for EvalDuringTraining {
@@ -183,6 +194,9 @@ impl Default for EvalDuringTraining {
             view_points: 5,
             laps: 3,
             max_time_s: 40.0,
+            knob_walks: 0,
+            walk_step: 0.6,
+            walk_seed: 1_000_000,
         }
     }
 }
@@ -204,6 +218,12 @@ impl EvalDuringTraining {
             return bad(format!(
                 "twr_points and view_points must be in [1, 1000], got {} and {}",
                 self.twr_points, self.view_points
+            ));
+        }
+        if self.knob_walks > 1000 || !(self.walk_step.is_finite() && self.walk_step >= 0.0) {
+            return bad(format!(
+                "knob_walks must be in [0, 1000] and walk_step finite and >= 0, got {} and {}",
+                self.knob_walks, self.walk_step
             ));
         }
         let settings = self.flight_settings();

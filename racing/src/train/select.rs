@@ -8,7 +8,8 @@
 //! update, exactly as `eval` flies a finished policy ([`crate::eval::eval_point`]), and keeps
 //! the best policy by
 //!
-//! 1. the number of grid points that did not race (crash or timeout), fewer first, then
+//! 1. the number of grid points that did not race (crash or timeout), plus the knob walks
+//!    that crashed where [`EvalDuringTraining::knob_walks`] are flown too, fewer first, then
 //! 2. the geometric mean of the mean lap times over the grid, `exp(mean_i ln T_i)`, smaller
 //!    first: every point weighs by its relative lap time, as the tables against the references
 //!    do, so the slow end does not outweigh the fast one.
@@ -39,6 +40,7 @@ use super::run_folder::trim_metrics;
 pub use super::sections::EvalDuringTraining;
 
 use crate::eval::{eval_point, grid_from, linspace, FlightSummary};
+use crate::knob_walk::{fly_walk, KnobWalk};
 use crate::run::LoadedPolicy;
 
 /// File of the evaluation records inside a run folder.
@@ -61,6 +63,12 @@ pub struct EvalRecord {
     pub points: usize,
     /// Points that crashed or timed out.
     pub failed: usize,
+    /// Knob walks flown (0 when none are configured).
+    #[serde(default)]
+    pub walks: usize,
+    /// Knob walks that crashed.
+    #[serde(default)]
+    pub walks_crashed: usize,
     /// Geometric mean of the mean lap times over the points that raced, s (`None` if none did).
     pub geo_mean_lap_s: Option<f64>,
     /// Mean lap time per point, s, grid order (`None` where it failed).
@@ -89,6 +97,8 @@ impl EvalRecord {
             global_step,
             points: flights.len(),
             failed: lap_times_s.iter().filter(|t| t.is_none()).count(),
+            walks: 0,
+            walks_crashed: 0,
             geo_mean_lap_s,
             lap_times_s,
             best: false,
@@ -96,11 +106,16 @@ impl EvalRecord {
         }
     }
 
-    /// Whether this evaluation beats `other`: fewer failed points, then a smaller geometric
-    /// mean lap time. Equal records do not beat each other.
+    /// Failed grid points plus crashed knob walks.
+    pub fn failures(&self) -> usize {
+        self.failed + self.walks_crashed
+    }
+
+    /// Whether this evaluation beats `other`: fewer failures ([`Self::failures`]), then a
+    /// smaller geometric mean lap time. Equal records do not beat each other.
     pub fn beats(&self, other: &EvalRecord) -> bool {
-        if self.failed != other.failed {
-            return self.failed < other.failed;
+        if self.failures() != other.failures() {
+            return self.failures() < other.failures();
         }
         match (self.geo_mean_lap_s, other.geo_mean_lap_s) {
             (Some(a), Some(b)) => a < b,
@@ -114,6 +129,9 @@ impl EvalRecord {
 pub struct Selector {
     cfg: EvalDuringTraining,
     grid: Vec<Vec<f32>>,
+    /// The seeds of the knob walks flown beside the grid (none where the knob is not TWR or
+    /// the episodes draw one TWR only).
+    walk_seeds: Vec<u64>,
     dir: PathBuf,
     best: Option<EvalRecord>,
     total_steps: u64,
@@ -132,6 +150,18 @@ impl Selector {
         resume_update: Option<u64>,
     ) -> Result<Self, RacingError> {
         cfg.validate()?;
+        let c = &train.env.conditioning;
+        let [tl, th] = c.twr_draw_range();
+        let walks_fly = matches!(
+            c.kind,
+            quadsim::ConditioningKind::Twr | quadsim::ConditioningKind::TwrView
+        ) && tl < th
+            && train.policy_sees_conditioning();
+        let walk_seeds: Vec<u64> = if walks_fly {
+            (0..cfg.knob_walks).map(|k| cfg.walk_seed + k).collect()
+        } else {
+            Vec::new()
+        };
         let grid = match train.env.conditioning.sampling {
             // a fixed-TWR reference is flown at its own point only
             quadsim::ConditioningSampling::Fixed { twr, .. }
@@ -181,6 +211,7 @@ impl Selector {
         Ok(Self {
             cfg: cfg.clone(),
             grid,
+            walk_seeds,
             dir: dir.to_path_buf(),
             best,
             total_steps: train.total_steps,
@@ -224,6 +255,19 @@ impl Selector {
             .collect::<Result<Vec<_>, _>>()
             .map_err(|e| RacingError::Config(format!("evaluation after update {update}: {e}")))?;
         let mut rec = EvalRecord::from_flights(update, global_step, &flights);
+        if !self.walk_seeds.is_empty() {
+            let walk = KnobWalk {
+                max_step: self.cfg.walk_step,
+                ..KnobWalk::default()
+            };
+            let crashed = self
+                .walk_seeds
+                .par_iter()
+                .map(|&s| fly_walk(&lp.env, &mut lp.actor(), s, &walk).map(|o| o.crashed))
+                .collect::<Result<Vec<_>, _>>()?;
+            rec.walks = crashed.len();
+            rec.walks_crashed = crashed.iter().filter(|c| **c).count();
+        }
         rec.best = self.best.as_ref().is_none_or(|b| rec.beats(b));
         if rec.best {
             let best = self.dir.join(BEST_POLICY_FILE);
