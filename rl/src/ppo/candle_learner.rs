@@ -14,7 +14,6 @@ use super::minibatch::{KickSums, Minibatch};
 use super::state::Trainer;
 use super::update::Learner;
 use crate::error::Result;
-use crate::kickstart::add_imitation_grad;
 use crate::loss::{clipped_surrogate, gaussian_entropy, gaussian_log_prob, value_loss, PpoTerms};
 use crate::metrics::UpdateMetrics;
 use crate::optim::clip_grad_norm;
@@ -96,24 +95,9 @@ impl<P: ConditionedPolicy, V: ValueFunction> Learner<P, V> for CandleLearner {
             - (&entropy * tr.cfg.ent_coef as f64)?)?;
         self.kick_loss = None;
         if let Some(k) = &tr.kickstart {
-            let kick = &mut self.kick;
-            kick.labels.clear();
-            kick.weights.clear();
-            for &i in idx {
-                kick.labels
-                    .extend_from_slice(&buf.kick_labels[i * ad..(i + 1) * ad]);
-                kick.weights.push(buf.kick_weights[i]);
-            }
             let mu = mean.flatten_all()?.to_vec1::<f32>()?;
             let mut g = vec![0.0f32; mu.len()];
-            let lk = add_imitation_grad(
-                &mu,
-                &kick.labels,
-                &kick.weights,
-                k.coef,
-                k.action_bounds,
-                &mut g,
-            );
+            let lk = self.kick.minibatch_term(k, buf, idx, ad, &mu, &mut g);
             // d/dmu sum(mu * g) = g = dL_k/dmu (the term's value is not L_k: that is `lk`)
             let g = Tensor::from_vec(g, (mb, ad), &dev)?;
             loss = (loss + (&mean * &g)?.sum_all()?)?;
@@ -135,10 +119,7 @@ impl<P: ConditionedPolicy, V: ValueFunction> Learner<P, V> for CandleLearner {
             .loss
             .take()
             .expect("Learner::step follows Learner::loss");
-        if let Some(lk) = self.kick_loss.take() {
-            self.kick.loss += lk;
-            self.kick.minibatches += 1;
-        }
+        self.kick.add(self.kick_loss.take());
         let grads = loss.backward()?;
         let mut flat = Vec::with_capacity(tr.opt.vars().len());
         for var in tr.opt.vars() {
@@ -155,10 +136,8 @@ impl<P: ConditionedPolicy, V: ValueFunction> Learner<P, V> for CandleLearner {
     }
 
     /// The imitation term's mean over the minibatches (the variables are the parameters).
-    fn finish(&mut self, tr: &mut Trainer<P, V>, m: &mut UpdateMetrics) -> Result<()> {
-        if tr.kickstart.is_some() && self.kick.minibatches > 0 {
-            m.kickstart_loss = Some(self.kick.loss / self.kick.minibatches as f64);
-        }
+    fn finish(&mut self, _tr: &mut Trainer<P, V>, m: &mut UpdateMetrics) -> Result<()> {
+        self.kick.write_mean(m);
         Ok(())
     }
 

@@ -15,7 +15,6 @@ use super::state::Trainer;
 use super::update::Learner;
 use crate::error::{Result, RlError};
 use crate::flat::{clip_global_norm, FlatBuffers, FlatNets};
-use crate::kickstart::add_imitation_grad;
 use crate::loss::{ppo_output_grads, LogStd, PpoCoefs, PpoOutputGrads, PpoTerms};
 use crate::metrics::UpdateMetrics;
 use crate::optim::{adamw_update, AdamWConfig};
@@ -140,37 +139,17 @@ impl<P: ConditionedPolicy, V: ValueFunction> Learner<P, V> for FlatLearner<'_> {
                 d_values: &mut fb.d_values,
             },
         );
-        self.kick_loss = match &tr.kickstart {
-            Some(k) => {
-                let kick = &mut self.kick;
-                kick.labels.clear();
-                kick.weights.clear();
-                for &i in idx {
-                    kick.labels
-                        .extend_from_slice(&buf.kick_labels[i * ad..(i + 1) * ad]);
-                    kick.weights.push(buf.kick_weights[i]);
-                }
-                Some(add_imitation_grad(
-                    mean,
-                    &kick.labels,
-                    &kick.weights,
-                    k.coef,
-                    k.action_bounds,
-                    &mut fb.d_mean,
-                ))
-            }
-            None => None,
-        };
+        self.kick_loss = tr.kickstart.as_ref().map(|k| {
+            self.kick
+                .minibatch_term(k, buf, idx, ad, mean, &mut fb.d_mean)
+        });
         Ok(terms)
     }
 
     /// Backward through the fused kernels (the shared log-std's gradient is its output
     /// gradient), clipping over both networks, AdamW on the packed parameters.
     fn step(&mut self, tr: &mut Trainer<P, V>, lr_policy: f64, lr: f64) -> Result<f32> {
-        if let Some(loss) = self.kick_loss.take() {
-            self.kick.loss += loss;
-            self.kick.minibatches += 1;
-        }
+        self.kick.add(self.kick_loss.take());
         let (nets, fb) = (&mut *self.nets, &mut self.fb);
         nets.policy
             .backward(&fb.mb_p, &fb.d_mean, &mut fb.ws_p, &mut fb.grad_p);
@@ -205,9 +184,7 @@ impl<P: ConditionedPolicy, V: ValueFunction> Learner<P, V> for FlatLearner<'_> {
     /// The imitation term's mean, the packed parameters and moments back into the variables
     /// and the optimizer, and the buffers back into the trainer.
     fn finish(&mut self, tr: &mut Trainer<P, V>, m: &mut UpdateMetrics) -> Result<()> {
-        if tr.kickstart.is_some() && self.kick.minibatches > 0 {
-            m.kickstart_loss = Some(self.kick.loss / self.kick.minibatches as f64);
-        }
+        self.kick.write_mean(m);
         let nets = &*self.nets;
         for (i, (net, seg)) in nets.slots.iter().enumerate() {
             let var = &tr.opt.vars()[i];

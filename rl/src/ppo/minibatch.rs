@@ -4,6 +4,7 @@
 //! update's metrics, and [`KickSums`] holds kickstarting's imitation term.
 
 use super::buffer::Rollout;
+use crate::kickstart::{add_imitation_grad, Kickstart};
 use crate::loss::{PpoTargets, PpoTerms};
 use crate::metrics::UpdateMetrics;
 
@@ -111,6 +112,51 @@ pub(super) struct KickSums {
     pub(super) weights: Vec<f32>,
     pub(super) loss: f64,
     pub(super) minibatches: usize,
+}
+
+impl KickSums {
+    /// The imitation term of `k` over the minibatch rows `idx` of `buf` at the policy's means
+    /// `mean` (`(B, ad)`): returns its value and adds its gradient to `d_mean`.
+    pub(super) fn minibatch_term(
+        &mut self,
+        k: &Kickstart,
+        buf: &Rollout,
+        idx: &[usize],
+        ad: usize,
+        mean: &[f32],
+        d_mean: &mut [f32],
+    ) -> f64 {
+        self.labels.clear();
+        self.weights.clear();
+        for &i in idx {
+            self.labels
+                .extend_from_slice(&buf.kick_labels[i * ad..(i + 1) * ad]);
+            self.weights.push(buf.kick_weights[i]);
+        }
+        add_imitation_grad(
+            mean,
+            &self.labels,
+            &self.weights,
+            k.coef,
+            k.action_bounds,
+            d_mean,
+        )
+    }
+
+    /// Counts the value of a minibatch's term once its step is taken.
+    pub(super) fn add(&mut self, loss: Option<f64>) {
+        if let Some(l) = loss {
+            self.loss += l;
+            self.minibatches += 1;
+        }
+    }
+
+    /// The term's mean over the update's minibatches into `m` (nothing when none ran).
+    pub(super) fn write_mean(&self, m: &mut UpdateMetrics) {
+        if self.minibatches > 0 {
+            m.kickstart_loss = Some(self.loss / self.minibatches as f64);
+        }
+    }
 }
 
 /// Sums of the per-minibatch loss terms of one update, averaged into its metrics.
