@@ -83,6 +83,21 @@ fn arch_nets_std(
     (p, v)
 }
 
+/// Trains `t` for 128 steps of `env`: every weight of both networks after, the last update's
+/// metrics, and the policy.
+fn train_128(
+    mut t: Trainer<Policy, ValueNet>,
+    env: &mut PointEnv,
+) -> (Vec<Vec<f32>>, ucnc_rl::UpdateMetrics, Policy) {
+    let m = t
+        .train(env, 128, &TrainOptions::default())
+        .unwrap()
+        .last
+        .unwrap();
+    let (p, v) = t.into_parts();
+    (weights(&p, &v), m, p)
+}
+
 /// The architectures the flat path covers (every one but multihead-d), in the paper's order.
 fn flat_archs() -> impl Iterator<Item = Architecture> {
     Architecture::ALL
@@ -115,19 +130,13 @@ fn flat_path_matches_candle_autograd_for_every_architecture() {
                 clip_range: 0.01,
                 ..cfg()
             };
-            let mut t = Trainer::new(c, p, v, env.spec(), 5).unwrap();
+            let t = Trainer::new(c, p, v, env.spec(), 5).unwrap();
             assert_eq!(
                 t.uses_flat_path().unwrap(),
                 backend == ForwardBackend::Fused,
                 "{arch}"
             );
-            let m = t
-                .train(&mut env, 128, &TrainOptions::default())
-                .unwrap()
-                .last
-                .unwrap();
-            let (p, v) = t.into_parts();
-            (weights(&p, &v), m, p)
+            train_128(t, &mut env)
         };
         let ((flat, mf, mf_policy), (candle, mc, _)) =
             (run(ForwardBackend::Fused), run(ForwardBackend::Candle));
@@ -476,13 +485,8 @@ fn kickstart_trains_the_same_on_both_update_paths() {
             .unwrap();
             t.set_kickstart(Some(k));
         }
-        let m = t
-            .train(&mut env, 128, &TrainOptions::default())
-            .unwrap()
-            .last
-            .unwrap();
-        let (p, v) = t.into_parts();
-        (weights(&p, &v), m)
+        let (w, m, _) = train_128(t, &mut env);
+        (w, m)
     };
     let (flat, mf) = run(ForwardBackend::Fused, true);
     let (candle, mc) = run(ForwardBackend::Candle, true);
