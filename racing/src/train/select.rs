@@ -172,8 +172,6 @@ impl Selector {
             _ => {
                 // over the range the episodes draw from (a stage trained on part of the range
                 // is judged there), ends included
-                let c = &train.env.conditioning;
-                let [tl, th] = c.twr_draw_range();
                 let [vl, vh] = c.view_draw_range_deg();
                 let twr = if tl == th {
                     vec![tl]
