@@ -125,8 +125,12 @@ pub struct ConditioningConfig {
 /// steps) the knob changes with probability [`KnobChanges::probability`]: each component `x`
 /// with a draw range `[lo, hi]` becomes `clamp(x + u (hi - lo) max_step, lo, hi)` with `u`
 /// uniform in `[-1, 1]` (a walk), or, with [`KnobChanges::redraw`], a fresh draw as at an
-/// episode start (edge bands included). Evaluation and flights (`Fixed` sampling, or a knob
-/// set by the caller each step) never change it.
+/// episode start (edge bands included). With [`KnobChanges::focus`], a change that starts
+/// with the TWR inside the focus's `from` interval jumps, with the focus's probability, to a
+/// TWR drawn uniformly from its `to` interval instead (the other components walk as usual):
+/// a transition the policy fails at is then trained far more often than a walk reaches it.
+/// Evaluation and flights (`Fixed` sampling, or a knob set by the caller each step) never
+/// change it.
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct KnobChanges {
@@ -139,6 +143,21 @@ pub struct KnobChanges {
     pub max_step: f64,
     /// Draw a fresh value instead of walking. Default false.
     pub redraw: bool,
+    /// A transition of the TWR trained more often than a walk reaches it. Default none.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub focus: Option<FocusedChange>,
+}
+
+/// A jump of the TWR from one interval to another ([`KnobChanges::focus`]).
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct FocusedChange {
+    /// TWR interval `[lo, hi]` a change must start in.
+    pub from: [f64; 2],
+    /// TWR interval `[lo, hi]` the jump lands in (uniformly), inside the draw range.
+    pub to: [f64; 2],
+    /// Probability, in `[0, 1]`, that a change starting in `from` jumps.
+    pub probability: f64,
 }
 
 impl Default for KnobChanges {
@@ -148,6 +167,7 @@ impl Default for KnobChanges {
             probability: 0.5,
             max_step: 0.2,
             redraw: false,
+            focus: None,
         }
     }
 }
@@ -158,7 +178,28 @@ impl KnobChanges {
     pub fn validate(&self) -> Result<()> {
         check_positive("conditioning.changes.every_s", self.every_s)?;
         check_probability("conditioning.changes.probability", self.probability)?;
-        check_up_to("conditioning.changes.max_step", self.max_step, 1.0)
+        check_up_to("conditioning.changes.max_step", self.max_step, 1.0)?;
+        if let Some(f) = &self.focus {
+            check_probability("conditioning.changes.focus.probability", f.probability)?;
+            for (field, [lo, hi]) in [
+                ("conditioning.changes.focus.from", f.from),
+                ("conditioning.changes.focus.to", f.to),
+            ] {
+                if !(lo.is_finite() && hi.is_finite() && lo <= hi) {
+                    return Err(invalid(
+                        field,
+                        format!("need finite lo <= hi, got [{lo}, {hi}]"),
+                    ));
+                }
+            }
+            if self.redraw {
+                return Err(invalid(
+                    "conditioning.changes.focus",
+                    "a focus refines a walk; it has no meaning with `redraw`",
+                ));
+            }
+        }
+        Ok(())
     }
 
     /// Policy steps between chances at `policy_rate_hz` (at least 1).
@@ -371,7 +412,15 @@ impl Conditioning {
             let u: f64 = rng.gen_range(-1.0..=1.0);
             (x + u * (hi - lo) * changes.max_step).clamp(lo, hi)
         };
-        let twr = walk(rng, self.twr, cfg.twr_draw_range());
+        let twr_range = cfg.twr_draw_range();
+        let mut twr = walk(rng, self.twr, twr_range);
+        if let Some(f) = &changes.focus {
+            // two draws whether or not the focus applies: the same count for a setting
+            let (jump, u): (f64, f64) = (rng.gen(), rng.gen());
+            if (f.from[0]..=f.from[1]).contains(&self.twr) && jump < f.probability {
+                twr = (f.to[0] + u * (f.to[1] - f.to[0])).clamp(twr_range[0], twr_range[1]);
+            }
+        }
         let view = walk(rng, self.view_offset_deg, cfg.view_draw_range_deg());
         Self {
             twr: if has_twr { twr } else { self.twr },
@@ -626,6 +675,56 @@ mod tests {
             let m = Conditioning::sample(&cfg, ConditioningSampling::Uniform, 5.0, &mut b);
             assert_eq!(n, m);
         }
+    }
+
+    #[test]
+    fn a_focused_change_jumps_from_its_interval_to_its_target_at_its_rate() {
+        let cfg = ConditioningConfig::default(); // TWR on [1.6, 4.5]
+        let ch = KnobChanges {
+            max_step: 0.05,
+            focus: Some(FocusedChange {
+                from: [1.6, 2.0],
+                to: [2.1, 2.5],
+                probability: 0.25,
+            }),
+            ..Default::default()
+        };
+        let mut rng = ChaCha8Rng::seed_from_u64(5);
+        let (mut jumps, n) = (0, 4000);
+        for i in 0..n {
+            let inside = Conditioning {
+                twr: 1.6 + 0.4 * (i as f64 / n as f64),
+                view_offset_deg: 0.0,
+            };
+            let c = inside.changed(&cfg, &ch, 5.0, &mut rng);
+            // a walk step is at most 0.05 * 2.9 = 0.145; anything farther is a jump into `to`
+            if (c.twr - inside.twr).abs() > 0.145 + 1e-12 {
+                assert!((2.1..=2.5).contains(&c.twr), "{}", c.twr);
+                jumps += 1;
+            }
+            // outside `from`: never a jump
+            let outside = Conditioning {
+                twr: 3.0,
+                view_offset_deg: 0.0,
+            };
+            let o = outside.changed(&cfg, &ch, 5.0, &mut rng);
+            assert!((o.twr - 3.0).abs() <= 0.145 + 1e-12, "{}", o.twr);
+        }
+        // 25 % of 4000, less the few starts near 2.0 whose jump stays within a walk step
+        assert!((850..=1100).contains(&jumps), "{jumps} jumps of {n}");
+        let bad = KnobChanges {
+            focus: Some(FocusedChange {
+                from: [2.0, 1.6],
+                to: [2.1, 2.5],
+                probability: 0.5,
+            }),
+            ..Default::default()
+        };
+        let cfg_bad = ConditioningConfig {
+            changes: Some(bad),
+            ..Default::default()
+        };
+        assert_refused(&cfg_bad, "changes.focus.from");
     }
 
     #[test]

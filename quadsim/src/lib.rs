@@ -134,7 +134,8 @@ pub mod vec_env;
 
 pub use adaptation::ThrustAdaptation;
 pub use conditioning::{
-    Conditioning, ConditioningConfig, ConditioningKind, ConditioningSampling, KnobChanges,
+    Conditioning, ConditioningConfig, ConditioningKind, ConditioningSampling, FocusedChange,
+    KnobChanges,
 };
 pub use config::{
     EnvConfig, PerceptionAngle, ResetConfig, RewardConfig, ThrustLimitMode, TrackSource,

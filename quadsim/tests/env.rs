@@ -1376,6 +1376,7 @@ fn the_knob_changes_inside_training_episodes_only_when_asked() {
         probability: 1.0,
         max_step: 0.5,
         redraw: false,
+        focus: None,
     };
     // 0.5 s at 50 Hz: a change after steps 25, 50, ... and at no other step
     let mut env = RaceEnv::new(cfg(Some(every), ConditioningSampling::Uniform)).unwrap();
@@ -1429,6 +1430,7 @@ fn knob_changes_reach_the_vector_envs_conditioning_buffer() {
                 probability: 1.0,
                 max_step: 1.0,
                 redraw: true,
+                focus: None,
             }),
             ..ConditioningConfig::default()
         },

@@ -13,10 +13,16 @@ const FLY: &str = env!("CARGO_BIN_EXE_fly");
 
 /// The `cond0` column of the trajectory `fly` writes for `policy` with no knob flags.
 fn flown_knob(policy: &Path, out: &Path) -> Vec<f64> {
+    flown_knob_with(policy, out, &["--max-time", "0.5"])
+}
+
+/// The same with `args` for the knob and the flight time.
+fn flown_knob_with(policy: &Path, out: &Path, args: &[&str]) -> Vec<f64> {
     let o = Command::new(FLY)
         .arg("--policy")
         .arg(policy)
-        .args(["--max-time", "0.5", "--out"])
+        .args(args)
+        .arg("--out")
         .arg(out)
         .env("RAYON_NUM_THREADS", "1")
         .output()
@@ -55,6 +61,58 @@ fn a_fixed_twr_policy_flies_its_own_twr_by_default() {
         (knob[0] - 4.5).abs() < 1e-6,
         "the demo schedule starts at 4.5: {knob:?}"
     );
+}
+
+/// `--knob-slew R` ramps a step of a `--schedule` at R TWR per second; `--knob-slew-up` limits
+/// rises alone, so a fall arrives at once; and a slew with the lap-switched `--values` is
+/// refused rather than ignored.
+#[test]
+fn a_knob_slew_ramps_the_schedule_steps() {
+    let dir = tempfile::tempdir().expect("temp dir");
+    let p = Path::new("shipped:default");
+    let sched = ["--schedule", "0:4.5,0.2:2.5,0.8:4.5", "--max-time", "1.2"];
+    let ramp = flown_knob_with(
+        p,
+        &dir.path().join("a"),
+        &[&sched[..], &["--knob-slew", "2"]].concat(),
+    );
+    // 50 Hz: sample k is flown at t = k / 50; from 0.2 s the knob falls 2 TWR/s from 4.5
+    let at = |k: &[f64], t: f64| k[(t * 50.0).round() as usize];
+    assert!((at(&ramp, 0.1) - 4.5).abs() < 1e-6, "{ramp:?}");
+    assert!(
+        (at(&ramp, 0.5) - (4.5 - 2.0 * 0.3)).abs() < 0.05,
+        "{ramp:?}"
+    );
+    // it never reached 2.5 by 0.8 s (1.2 s at 2/s needed) and climbs back from where it was
+    assert!(ramp.iter().all(|&v| v > 3.2), "{ramp:?}");
+    let up = flown_knob_with(
+        p,
+        &dir.path().join("b"),
+        &[&sched[..], &["--knob-slew-up", "2"]].concat(),
+    );
+    assert!(
+        (at(&up, 0.5) - 2.5).abs() < 1e-6,
+        "the fall arrives at once: {up:?}"
+    );
+    assert!(
+        (at(&up, 1.0) - (2.5 + 2.0 * 0.2)).abs() < 0.05,
+        "the rise ramps: {up:?}"
+    );
+    let o = Command::new(FLY)
+        .args([
+            "--values",
+            "3.0",
+            "--knob-slew",
+            "1",
+            "--max-time",
+            "0.2",
+            "--out",
+        ])
+        .arg(dir.path().join("c"))
+        .output()
+        .expect("run fly");
+    assert!(!o.status.success());
+    assert!(String::from_utf8_lossy(&o.stderr).contains("--knob-slew applies to --schedule"));
 }
 
 /// The shipped policies travel inside the binary: run from an empty folder, `fly` flies the

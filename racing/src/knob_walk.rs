@@ -28,9 +28,11 @@ pub struct KnobWalk {
     pub duration_s: f64,
     /// The viewing offset (deg) a two-knob policy holds.
     pub view_deg: f64,
-    /// A slew-rate limit on the TWR flown (per second, [`SlewLimiter`]), or none: each step
-    /// reaches the policy and the thrust clamp at once.
-    pub slew: Option<f64>,
+    /// A slew-rate limit on the TWR flown when it rises (TWR per second, [`SlewLimiter`]), or
+    /// none: each rise reaches the policy and the thrust clamp at once.
+    pub slew_up: Option<f64>,
+    /// The same for falls.
+    pub slew_down: Option<f64>,
 }
 
 impl Default for KnobWalk {
@@ -40,7 +42,8 @@ impl Default for KnobWalk {
             max_step: 0.6,
             duration_s: 40.0,
             view_deg: 0.0,
-            slew: None,
+            slew_up: None,
+            slew_down: None,
         }
     }
 }
@@ -143,7 +146,7 @@ pub fn fly_walk(
     };
     let mut env = flight_env(base, &settings)?;
     let mut samples: Vec<(f64, f64, usize)> = Vec::new();
-    let mut slew = walk.slew.map(SlewLimiter::new).transpose()?;
+    let mut slew = SlewLimiter::from_rates(walk.slew_up, walk.slew_down)?;
     let f = fly(
         &mut env,
         actor,

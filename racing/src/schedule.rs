@@ -67,24 +67,65 @@ impl Schedule {
 }
 
 /// A slew-rate limit on the knob's first component (TWR) between the person and the flight
-/// stack: the value flown moves toward the value asked for by at most `rate` per second, up and
-/// down alike, so a step of the knob reaches the policy and the thrust clamp as a ramp. Other
-/// components pass through unchanged.
+/// stack: the value flown moves toward the value asked for by at most `up` per second when it
+/// rises and `down` per second when it falls, so a step of the knob reaches the policy and the
+/// thrust clamp as a ramp. An infinite rate passes that direction's steps at once (a limit on
+/// rises alone: more thrust allowed arrives over a ramp, less at once). Other components pass
+/// through unchanged.
 #[derive(Clone, Debug, PartialEq)]
 pub struct SlewLimiter {
-    rate: f64,
+    up: f64,
+    down: f64,
     last: Option<(f64, f32)>,
 }
 
 impl SlewLimiter {
-    /// A limiter of `rate` units of the first component per second (finite, > 0).
+    /// A limiter of `rate` units of the first component per second, up and down alike (finite,
+    /// > 0).
     pub fn new(rate: f64) -> Result<Self, RacingError> {
-        if !(rate.is_finite() && rate > 0.0) {
+        if !rate.is_finite() {
             return Err(RacingError::Input(format!(
                 "a knob slew rate must be finite and > 0, got {rate}"
             )));
         }
-        Ok(Self { rate, last: None })
+        Self::asymmetric(rate, rate)
+    }
+
+    /// A limiter of `up` units per second on rises and `down` on falls; each > 0, and
+    /// `f64::INFINITY` for no limit in that direction.
+    pub fn asymmetric(up: f64, down: f64) -> Result<Self, RacingError> {
+        for (which, r) in [("rise", up), ("fall", down)] {
+            if r.is_nan() || r <= 0.0 {
+                return Err(RacingError::Input(format!(
+                    "a knob slew rate ({which}) must be > 0 (infinite for none), got {r}"
+                )));
+            }
+        }
+        Ok(Self {
+            up,
+            down,
+            last: None,
+        })
+    }
+
+    /// A limiter of the given rates (each `None` for no limit that way), or `None` when both
+    /// are `None`.
+    pub fn from_rates(up: Option<f64>, down: Option<f64>) -> Result<Option<Self>, RacingError> {
+        match (up, down) {
+            (None, None) => Ok(None),
+            (up, down) => {
+                Self::asymmetric(up.unwrap_or(f64::INFINITY), down.unwrap_or(f64::INFINITY))
+                    .map(Some)
+            }
+        }
+    }
+
+    /// A fresh copy with the same rates and no value flown yet (a new flight).
+    pub fn restarted(&self) -> Self {
+        Self {
+            last: None,
+            ..self.clone()
+        }
     }
 
     /// The value flown at time `t` (s, non-decreasing over calls) when `asked` is asked for;
@@ -92,8 +133,12 @@ impl SlewLimiter {
     pub fn apply(&mut self, t: f64, asked: &[f32]) -> Vec<f32> {
         let mut out = asked.to_vec();
         if let (Some((t0, v0)), Some(first)) = (self.last, out.first_mut()) {
-            let max = (self.rate * (t - t0).max(0.0)) as f32;
-            *first = v0 + (*first - v0).clamp(-max, max);
+            let dt = (t - t0).max(0.0);
+            let step = *first - v0;
+            let max = if step >= 0.0 { self.up } else { self.down } * dt;
+            if f64::from(step.abs()) > max {
+                *first = v0 + step.signum() * max as f32;
+            }
         }
         if let Some(&first) = out.first() {
             self.last = Some((t, first));
@@ -237,5 +282,25 @@ mod tests {
         assert!((d - 3.5).abs() < 1e-4, "{d}");
         assert!(SlewLimiter::new(0.0).is_err());
         assert!(SlewLimiter::new(f64::NAN).is_err());
+        assert!(SlewLimiter::new(f64::INFINITY).is_err());
+    }
+
+    #[test]
+    fn a_rise_only_limiter_ramps_rises_and_passes_falls_at_once() {
+        let mut l = SlewLimiter::asymmetric(1.0, f64::INFINITY).unwrap();
+        assert_eq!(l.apply(0.0, &[2.0]), vec![2.0]);
+        // asked 4.0: 1 per second -> 2.5 after 0.5 s
+        assert!((l.apply(0.5, &[4.0])[0] - 2.5).abs() < 1e-6);
+        // asked 1.6 at once: passes at once
+        assert_eq!(l.apply(0.52, &[1.6]), vec![1.6]);
+        // and up again from there at 1 per second
+        assert!((l.apply(1.52, &[4.5])[0] - 2.6).abs() < 1e-5);
+        let mut f = SlewLimiter::asymmetric(f64::INFINITY, 0.5).unwrap();
+        f.apply(0.0, &[3.0]);
+        assert_eq!(f.apply(0.1, &[4.5]), vec![4.5]);
+        assert!((f.apply(1.1, &[1.6])[0] - 4.0).abs() < 1e-6);
+        assert!(SlewLimiter::asymmetric(0.0, 1.0).is_err());
+        assert!(SlewLimiter::asymmetric(1.0, f64::NAN).is_err());
+        assert!(SlewLimiter::asymmetric(1.0, -1.0).is_err());
     }
 }

@@ -8,10 +8,17 @@ use racing::run::LoadedPolicy;
 use rayon::prelude::*;
 
 fn crashes(dir: &str, max_step: f64, walks: u64) -> Vec<u64> {
+    crashes_through(dir, max_step, walks, None)
+}
+
+/// The walks of `crashes`, the TWR flown through a slew-rate limit of `slew` TWR/s both ways.
+fn crashes_through(dir: &str, max_step: f64, walks: u64, slew: Option<f64>) -> Vec<u64> {
     let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join(dir);
     let lp = LoadedPolicy::load(&dir).expect("the shipped policy loads");
     let walk = KnobWalk {
         max_step,
+        slew_up: slew,
+        slew_down: slew,
         ..KnobWalk::default()
     };
     (0..walks)
@@ -44,4 +51,23 @@ fn the_shipped_default_through_large_turns_of_the_knob() {
     // the PPO default of sessions 1-22 crashes in more of the same walks
     let old = crashes("../racing/assets/exp3", 1.5, 20);
     assert!(old.len() > c.len(), "exp3 crashed in {old:?}");
+}
+
+/// Through a slew-rate limit of 1 TWR/s (`eval --walk-slew 1`, `fly --knob-slew 1`: a step of
+/// the knob reaches the policy as a ramp), the default meets the bar for steps of up to 1.5 over
+/// walks 0..100: 9 crash (29 without the limit), and every one is the same failure, a rise from
+/// TWR 1.6-1.96 while flying to gate 3, into gate 4 (RESULTS.md exp42). The small walks stay
+/// clean.
+#[test]
+fn a_slew_limit_on_the_knob_cuts_the_large_walks_crashes_threefold() {
+    let dir = "../racing/assets/default";
+    let c = crashes_through(dir, 1.5, 100, Some(1.0));
+    assert_eq!(
+        c,
+        vec![6, 11, 15, 48, 50, 54, 55, 84, 96],
+        "walks that crashed"
+    );
+    let raw = crashes(dir, 1.5, 100);
+    assert_eq!(raw.len(), 29, "without the limit: {raw:?}");
+    assert!(crashes_through(dir, 0.6, 100, Some(1.0)).is_empty());
 }

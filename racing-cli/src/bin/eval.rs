@@ -75,6 +75,12 @@ struct Args {
     /// (`racing::schedule::SlewLimiter`), up and down alike; default: every step at once.
     #[arg(long)]
     walk_slew: Option<f64>,
+    /// The slew-rate limit on rises alone (TWR per second; overrides `--walk-slew` for rises).
+    #[arg(long)]
+    walk_slew_up: Option<f64>,
+    /// The slew-rate limit on falls alone (TWR per second; overrides `--walk-slew` for falls).
+    #[arg(long)]
+    walk_slew_down: Option<f64>,
 }
 
 /// `--knob-walks N`: flies the walks for every policy, prints the crashes and writes walks.csv.
@@ -85,7 +91,8 @@ fn knob_walks(a: &Args, loaded: &[LoadedPolicy], n: u64) -> Result<()> {
         max_step: a.walk_step,
         duration_s: a.walk_time,
         view_deg: a.walk_view,
-        slew: a.walk_slew,
+        slew_up: a.walk_slew_up.or(a.walk_slew),
+        slew_down: a.walk_slew_down.or(a.walk_slew),
     };
     let path = a.out.join("walks.csv");
     let mut csv =

@@ -29,7 +29,7 @@ use quadsim::ConditioningKind;
 use racing::eval::{flight_env, fly, FlightSettings, TrajectorySample};
 use racing::parse::{parse_list, parse_track};
 use racing::run::LoadedPolicy;
-use racing::schedule::Schedule;
+use racing::schedule::{Schedule, SlewLimiter};
 use racing_cli::plot::{line_chart, track_top_view, GateGlyph, Series};
 use racing_cli::serve::live::LiveSettings;
 use racing_cli::serve::{parse_addr, serve, ServeOptions};
@@ -76,6 +76,18 @@ struct Args {
     /// With `--serve`: allow a non-loopback address (anyone who reaches it can turn the knob).
     #[arg(long, requires = "serve")]
     allow_remote: bool,
+    /// Pass the TWR knob through a slew-rate limit of this many TWR per second, up and down
+    /// alike (`racing::schedule::SlewLimiter`), with `--schedule` and `--serve`: a step of the
+    /// knob reaches the policy as a ramp. 1 TWR/s cuts the crashes of large knob steps several
+    /// fold (RESULTS.md exp42). Default: every value at once.
+    #[arg(long)]
+    knob_slew: Option<f64>,
+    /// The slew-rate limit on rises alone (overrides `--knob-slew` for rises).
+    #[arg(long)]
+    knob_slew_up: Option<f64>,
+    /// The slew-rate limit on falls alone (overrides `--knob-slew` for falls).
+    #[arg(long)]
+    knob_slew_down: Option<f64>,
 }
 
 /// The conditioning vector of a policy trained at fixed values
@@ -143,12 +155,20 @@ fn main() -> Result<()> {
             bail!("--max-time must be a positive number of seconds, got {t}");
         }
     }
+    let slew = SlewLimiter::from_rates(
+        a.knob_slew_up.or(a.knob_slew),
+        a.knob_slew_down.or(a.knob_slew),
+    )?;
+    if slew.is_some() && a.schedule.is_none() && a.serve.is_none() {
+        bail!("--knob-slew applies to --schedule and --serve (values switch at gate passes)");
+    }
     if let Some(addr) = a.serve {
         let opts = ServeOptions {
             addr,
             allow_remote: a.allow_remote,
             live: LiveSettings {
                 max_flight_s: a.max_time.unwrap_or(600.0),
+                knob_slew: slew,
                 ..LiveSettings::default()
             },
         };
@@ -207,10 +227,14 @@ fn main() -> Result<()> {
     let mut env = flight_env(&lp.env, &settings).context("building the environment")?;
     let mut samples: Vec<TrajectorySample> = Vec::new();
     let lpv = a.laps_per_value;
+    let mut slew = slew;
     let mut schedule = |t: f64, laps: usize| -> Vec<f32> {
         match (&values, &a.schedule) {
             (Some(v), _) => v[(laps / lpv).min(v.len() - 1)].clone(),
-            (None, Some(s)) => s.value_at(t).to_vec(),
+            (None, Some(s)) => match slew.as_mut() {
+                Some(l) => l.apply(t, s.value_at(t)),
+                None => s.value_at(t).to_vec(),
+            },
             (None, None) => vec![],
         }
     };

@@ -19,6 +19,7 @@ use std::time::{Duration, Instant};
 use quadsim::math::rotate;
 use quadsim::RaceEnv;
 
+use racing::schedule::SlewLimiter;
 use racing::RacingError;
 use tokio::sync::{broadcast, watch};
 
@@ -37,6 +38,9 @@ pub struct LiveSettings {
     /// Lateness (s) past which pacing restarts its schedule instead of catching up
     /// ([`Pacer`]). Default 0.1.
     pub max_lag: Duration,
+    /// A slew-rate limit between the viewers' knob and the flight (`racing::schedule::SlewLimiter`,
+    /// restarted every flight), or none: each value asked for is flown at once. Default none.
+    pub knob_slew: Option<SlewLimiter>,
 }
 
 impl Default for LiveSettings {
@@ -45,6 +49,7 @@ impl Default for LiveSettings {
             max_flight_s: 600.0,
             restart_pause: Duration::from_millis(1500),
             max_lag: Duration::from_millis(100),
+            knob_slew: None,
         }
     }
 }
@@ -108,13 +113,18 @@ pub fn run(
         let busy = Cell::new(Duration::ZERO);
         let mut steps = 0u32;
         let mut slips_seen = 0;
+        let mut slew = settings.knob_slew.as_ref().map(SlewLimiter::restarted);
         let summary = fly_until(
             env,
             &mut actor,
             &flight_settings,
-            &mut |_, _| {
+            &mut |t, _| {
                 step_began.set(Instant::now());
-                links.knob.borrow().clone()
+                let asked = links.knob.borrow().clone();
+                match slew.as_mut() {
+                    Some(l) => l.apply(t, &asked),
+                    None => asked,
+                }
             },
             &mut |sample, env| {
                 busy.set(busy.get() + step_began.get().elapsed());
