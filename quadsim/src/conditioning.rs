@@ -146,6 +146,12 @@ pub struct KnobChanges {
     /// A transition of the TWR trained more often than a walk reaches it. Default none.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub focus: Option<FocusedChange>,
+    /// Move to a changed knob as a ramp instead of at once: each component at most this
+    /// fraction of its draw range's width per second (so `1 / 2.9` is 1 TWR/s on `[1.6, 4.5]`),
+    /// as a slew-rate limit between a person and the flight stack passes a turn of the knob.
+    /// A change due while a ramp runs retargets it. Default none (at once).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub ramp_per_s: Option<f64>,
 }
 
 /// A jump of the TWR from one interval to another ([`KnobChanges::focus`]).
@@ -168,6 +174,7 @@ impl Default for KnobChanges {
             max_step: 0.2,
             redraw: false,
             focus: None,
+            ramp_per_s: None,
         }
     }
 }
@@ -179,6 +186,9 @@ impl KnobChanges {
         check_positive("conditioning.changes.every_s", self.every_s)?;
         check_probability("conditioning.changes.probability", self.probability)?;
         check_up_to("conditioning.changes.max_step", self.max_step, 1.0)?;
+        if let Some(r) = self.ramp_per_s {
+            check_positive("conditioning.changes.ramp_per_s", r)?;
+        }
         if let Some(f) = &self.focus {
             check_probability("conditioning.changes.focus.probability", f.probability)?;
             for (field, [lo, hi]) in [
@@ -393,6 +403,31 @@ impl Conditioning {
 }
 
 impl Conditioning {
+    /// One step of `dt_s` seconds of a ramp from `self` toward `target`: each component moves
+    /// by at most `ramp_per_s` of its draw range's width per second ([`KnobChanges::ramp_per_s`]);
+    /// `None` once `target` is reached.
+    pub fn ramp_toward(
+        self,
+        target: Self,
+        cfg: &ConditioningConfig,
+        ramp_per_s: f64,
+        dt_s: f64,
+    ) -> (Self, Option<Self>) {
+        let toward = |x: f64, to: f64, [lo, hi]: [f64; 2]| {
+            let max = ramp_per_s * (hi - lo) * dt_s;
+            x + (to - x).clamp(-max, max)
+        };
+        let next = Self {
+            twr: toward(self.twr, target.twr, cfg.twr_draw_range()),
+            view_offset_deg: toward(
+                self.view_offset_deg,
+                target.view_offset_deg,
+                cfg.view_draw_range_deg(),
+            ),
+        };
+        (next, (next != target).then_some(target))
+    }
+
     /// The knob after one change of [`KnobChanges`] from `self`: a walk step per component,
     /// clamped into the draw ranges, or a fresh `Uniform` draw. Always draws the same count
     /// of random numbers for a given setting, whatever the kind.
@@ -728,9 +763,40 @@ mod tests {
     }
 
     #[test]
+    fn a_ramp_moves_each_component_at_its_rate_and_ends_on_the_target() {
+        let cfg = ConditioningConfig {
+            kind: ConditioningKind::TwrView,
+            ..Default::default()
+        }; // TWR [1.6, 4.5], view [-45, 45]
+        let from = Conditioning {
+            twr: 4.5,
+            view_offset_deg: 0.0,
+        };
+        let to = Conditioning {
+            twr: 1.6,
+            view_offset_deg: 9.0,
+        };
+        // 1 / 2.9 of the width per second: 1 TWR/s and 90 / 2.9 deg/s; 0.02 s steps
+        let (mut c, mut target) = (from, Some(to));
+        let mut steps = 0;
+        while let Some(t) = target {
+            let (n, left) = c.ramp_toward(t, &cfg, 1.0 / 2.9, 0.02);
+            assert!((c.twr - n.twr).abs() <= 0.02 + 1e-9);
+            assert!((c.view_offset_deg - n.view_offset_deg).abs() <= 0.02 * 90.0 / 2.9 + 1e-9);
+            (c, target) = (n, left);
+            steps += 1;
+        }
+        assert_eq!(c, to);
+        // 2.9 TWR at 1 TWR/s: 2.9 s, 145 steps (the view offset arrives after 0.29 s)
+        assert!((144..=146).contains(&steps), "{steps}");
+    }
+
+    #[test]
     fn knob_change_settings_are_validated() {
         // the default changes with one setting changed -> the field the error names
-        let cases: [(Change, &str); 5] = [
+        let cases: [(Change, &str); 7] = [
+            (|k| k.ramp_per_s = Some(0.0), "changes.ramp_per_s"),
+            (|k| k.ramp_per_s = Some(f64::INFINITY), "changes.ramp_per_s"),
             (|k| k.every_s = 0.0, "changes.every_s"),
             (|k| k.every_s = f64::NAN, "changes.every_s"),
             (|k| k.probability = 1.5, "changes.probability"),

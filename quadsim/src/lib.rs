@@ -153,8 +153,13 @@ pub use perturb::{
 };
 pub use replay::{InitialState, ReplaySetup};
 pub use residual::ResidualCoeffs;
-pub use task::{CrashKind, EnvShared, RaceEnv, RaceEnvSnapshot, RaceEnvSnapshotV1, StepResult};
+pub use task::{
+    CrashKind, EnvShared, RaceEnv, RaceEnvSnapshot, RaceEnvSnapshotV1, RaceEnvSnapshotV2,
+    StepResult,
+};
 pub use track::{BuiltinTrack, Crossing, Gate, GateGeom, StartPose, Track, WorldBox};
-pub use vec_env::{RaceVecEnv, RaceVecEnvPart, RaceVecEnvSnapshot, RaceVecEnvSnapshotV1};
+pub use vec_env::{
+    RaceVecEnv, RaceVecEnvPart, RaceVecEnvSnapshot, RaceVecEnvSnapshotV1, RaceVecEnvSnapshotV2,
+};
 /// The vector-environment contract (crate `ucnc-vecenv`) that [`RaceVecEnv`] implements.
 pub use vecenv::{EnvError, EnvSpec, EpisodeInfo, VecEnv, VecEnvPart};

@@ -383,9 +383,10 @@ impl RaceVecEnv {
     }
 }
 
-/// Format version of [`RaceVecEnvSnapshot`]: 2 since the thrust adaptation and the
-/// observation history (version 1 is read through [`RaceVecEnvSnapshot::from_v1`]).
-pub const SNAPSHOT_VERSION: u32 = 2;
+/// Format version of [`RaceVecEnvSnapshot`]: 3 since ramped knob changes (version 2, since the
+/// thrust adaptation and the observation history, is read through
+/// [`RaceVecEnvSnapshot::from_v2`], version 1 through [`RaceVecEnvSnapshot::from_v1`]).
+pub const SNAPSHOT_VERSION: u32 = 3;
 
 fn config_fingerprint(cfg: &EnvConfig) -> String {
     toml::to_string(cfg).unwrap_or_else(|e| format!("unserializable config: {e}"))
@@ -409,7 +410,30 @@ pub struct RaceVecEnvSnapshotV1 {
     envs: Vec<crate::task::RaceEnvSnapshotV1>,
 }
 
+/// A [`RaceVecEnvSnapshot`] of format version 2. Fields private.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct RaceVecEnvSnapshotV2 {
+    version: u32,
+    config_toml: String,
+    envs: Vec<crate::task::RaceEnvSnapshotV2>,
+}
+
 impl RaceVecEnvSnapshot {
+    /// Upgrades a version-2 snapshot (errors if its version field is not 2).
+    pub fn from_v2(v: RaceVecEnvSnapshotV2) -> Result<Self> {
+        if v.version != 2 {
+            return Err(invalid(
+                "env state",
+                format!("expected a version 2 snapshot, got version {}", v.version),
+            ));
+        }
+        Ok(Self {
+            version: SNAPSHOT_VERSION,
+            config_toml: v.config_toml,
+            envs: v.envs.into_iter().map(Into::into).collect(),
+        })
+    }
+
     /// Upgrades a version-1 snapshot (errors if its version field is not 1).
     pub fn from_v1(v: RaceVecEnvSnapshotV1) -> Result<Self> {
         if v.version != 1 {
@@ -694,7 +718,7 @@ impl VecEnv for RaceVecEnv {
     fn save_state(&self) -> Option<Vec<u8>> {
         state_codec().serialize(&self.snapshot()).ok()
     }
-    /// Restores a `save_state` of this or an earlier build (format versions 1 and 2) with
+    /// Restores a `save_state` of this or an earlier build (format versions 1 to 3) with
     /// [`RaceVecEnv::restore`]: the same config and number of envs, all or nothing.
     fn load_state(&mut self, state: &[u8]) -> std::result::Result<(), EnvError> {
         let bad = |e: bincode::Error| EnvError::State(format!("unreadable racing env state: {e}"));
@@ -703,13 +727,51 @@ impl VecEnv for RaceVecEnv {
             .allow_trailing_bytes()
             .deserialize(state)
             .map_err(bad)?;
-        let snap: RaceVecEnvSnapshot = if version == 1 {
-            let v1: RaceVecEnvSnapshotV1 = state_codec().deserialize(state).map_err(bad)?;
-            RaceVecEnvSnapshot::from_v1(v1).map_err(|e| EnvError::State(e.to_string()))?
-        } else {
-            state_codec().deserialize(state).map_err(bad)?
+        let upgrade = |e: crate::QuadsimError| EnvError::State(e.to_string());
+        let snap: RaceVecEnvSnapshot = match version {
+            1 => RaceVecEnvSnapshot::from_v1(state_codec().deserialize(state).map_err(bad)?)
+                .map_err(upgrade)?,
+            2 => RaceVecEnvSnapshot::from_v2(state_codec().deserialize(state).map_err(bad)?)
+                .map_err(upgrade)?,
+            _ => state_codec().deserialize(state).map_err(bad)?,
         };
         self.restore(&snap)
             .map_err(|e| EnvError::State(e.to_string()))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::{ConditioningConfig, KnobChanges};
+
+    /// A checkpoint of a version-2 build (no ramped knob changes) still loads: the state comes
+    /// back whole, with no ramp running.
+    #[test]
+    fn a_version_2_env_state_loads() {
+        let cfg = EnvConfig {
+            conditioning: ConditioningConfig {
+                changes: Some(KnobChanges::default()),
+                ..ConditioningConfig::default()
+            },
+            ..EnvConfig::default()
+        };
+        let mut env = RaceVecEnv::new(cfg.clone(), 3).unwrap();
+        env.reset(7);
+        env.step(&[-0.3, 0.0, 0.0, 0.0].repeat(3)).unwrap();
+        let snap = env.snapshot();
+        let v2 = RaceVecEnvSnapshotV2 {
+            version: 2,
+            config_toml: snap.config_toml.clone(),
+            envs: snap.envs.iter().cloned().map(Into::into).collect(),
+        };
+        let bytes = state_codec().serialize(&v2).unwrap();
+        let mut other = RaceVecEnv::new(cfg, 3).unwrap();
+        other.load_state(&bytes).expect("a version 2 state loads");
+        assert_eq!(other.snapshot(), snap);
+        // a version field that does not match its layout is refused, not misread
+        let mut wrong = v2;
+        wrong.version = 1;
+        assert!(RaceVecEnvSnapshot::from_v2(wrong).is_err());
     }
 }

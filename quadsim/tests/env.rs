@@ -1377,6 +1377,7 @@ fn the_knob_changes_inside_training_episodes_only_when_asked() {
         max_step: 0.5,
         redraw: false,
         focus: None,
+        ramp_per_s: None,
     };
     // 0.5 s at 50 Hz: a change after steps 25, 50, ... and at no other step
     let mut env = RaceEnv::new(cfg(Some(every), ConditioningSampling::Uniform)).unwrap();
@@ -1421,6 +1422,55 @@ fn the_knob_changes_inside_training_episodes_only_when_asked() {
     }
 }
 
+/// With `ramp_per_s` a change reaches the knob as a ramp of at most that share of the range per
+/// second (1 TWR/s here: 0.02 per 50 Hz step), and a snapshot taken mid-ramp resumes it.
+#[test]
+fn a_ramped_knob_change_moves_at_its_rate_and_resumes_from_a_snapshot() {
+    let cfg = EnvConfig {
+        episode_time_limit: 20.0,
+        conditioning: ConditioningConfig {
+            changes: Some(KnobChanges {
+                every_s: 0.5,
+                probability: 1.0,
+                max_step: 0.5,
+                ramp_per_s: Some(1.0 / 2.9),
+                ..KnobChanges::default()
+            }),
+            ..ConditioningConfig::default()
+        },
+        ..EnvConfig::default()
+    };
+    let hover = [-0.3f32, 0.0, 0.0, 0.0];
+    let mut env = RaceEnv::new(cfg.clone()).unwrap();
+    env.reset_at_start();
+    let mut knob = env.conditioning().twr;
+    let (mut moving, mut largest) = (0, 0.0f64);
+    let mut snap = None;
+    let mut after_snap = Vec::new();
+    for k in 1..=70u32 {
+        assert!(!env.step(&hover).terminated, "hovering crashed at step {k}");
+        let now = env.conditioning().twr;
+        largest = largest.max((now - knob).abs());
+        moving += (now != knob) as usize;
+        assert!((1.6..=4.5).contains(&now));
+        knob = now;
+        if k == 30 {
+            snap = Some(env.snapshot());
+        } else if k > 30 {
+            after_snap.push(now);
+        }
+    }
+    assert!(largest <= 0.02 + 1e-9, "a step of {largest}");
+    // the first change is due after step 25; the ramp moves it over many steps, not one
+    assert!(moving > 10, "the knob moved at {moving} steps");
+    let mut resumed = RaceEnv::new(cfg).unwrap();
+    resumed.restore(&snap.expect("taken")).unwrap();
+    for (k, want) in after_snap.iter().enumerate() {
+        resumed.step(&hover);
+        assert_eq!(resumed.conditioning().twr, *want, "step {}", k + 31);
+    }
+}
+
 #[test]
 fn knob_changes_reach_the_vector_envs_conditioning_buffer() {
     let cfg = EnvConfig {
@@ -1431,6 +1481,7 @@ fn knob_changes_reach_the_vector_envs_conditioning_buffer() {
                 max_step: 1.0,
                 redraw: true,
                 focus: None,
+                ramp_per_s: None,
             }),
             ..ConditioningConfig::default()
         },

@@ -33,7 +33,7 @@ mod reward;
 mod snapshot;
 mod state;
 
-pub use state::{RaceEnvSnapshot, RaceEnvSnapshotV1};
+pub use state::{RaceEnvSnapshot, RaceEnvSnapshotV1, RaceEnvSnapshotV2};
 
 use crate::conditioning::{
     Conditioning, ConditioningConfig, ConditioningKind, ConditioningSampling,
@@ -228,6 +228,9 @@ pub struct RaceEnv {
     thrust_scale: f64,
     heading_error: f64,
     cond: Conditioning,
+    /// Where a ramped knob change ([`crate::KnobChanges::ramp_per_s`]) is heading, while it
+    /// runs.
+    knob_target: Option<Conditioning>,
     sampling: ConditioningSampling,
     rng: ChaCha8Rng,
     buffers: Vec<StateRing>,
@@ -270,6 +273,7 @@ impl RaceEnv {
                 twr: sh.max_twr,
                 view_offset_deg: 0.0,
             },
+            knob_target: None,
             sampling: sh.cfg.conditioning.sampling,
             rng: ChaCha8Rng::seed_from_u64(0),
             buffers: Vec::new(),
@@ -360,17 +364,28 @@ impl RaceEnv {
     }
 
     /// A knob change of [`crate::conditioning::KnobChanges`] when one is due after this
-    /// step: `Uniform` sampling only (training), from this env's random stream.
+    /// step: `Uniform` sampling only (training), from this env's random stream. With
+    /// `ramp_per_s` a change sets the target of a ramp, which moves the knob one step each
+    /// policy step.
     fn maybe_change_knob(&mut self, sh: &EnvShared) {
         let cfg = &sh.cfg.conditioning;
         let (Some(ch), ConditioningSampling::Uniform) = (&cfg.changes, self.sampling) else {
             return;
         };
+        if let (Some(target), Some(rate)) = (self.knob_target, ch.ramp_per_s) {
+            let dt = 1.0 / sh.cfg.policy_rate_hz;
+            (self.cond, self.knob_target) = self.cond.ramp_toward(target, cfg, rate, dt);
+        }
         if self.steps % ch.period_steps(sh.cfg.policy_rate_hz) != 0 {
             return;
         }
         if self.rng.gen::<f64>() < ch.probability {
-            self.cond = self.cond.changed(cfg, ch, sh.max_twr, &mut self.rng);
+            let from = self.knob_target.unwrap_or(self.cond);
+            let next = from.changed(cfg, ch, sh.max_twr, &mut self.rng);
+            match ch.ramp_per_s {
+                Some(_) => self.knob_target = (next != self.cond).then_some(next),
+                None => self.cond = next,
+            }
         }
     }
 
@@ -389,6 +404,7 @@ impl RaceEnv {
     /// `cond`: `cond_dim`.
     pub fn set_conditioning(&mut self, cond: &[f32]) -> Result<()> {
         self.cond = Conditioning::read(self.sh.cfg.conditioning.kind, cond, self.cond)?;
+        self.knob_target = None;
         self.heading_error = self.compute_heading_error();
         Ok(())
     }
@@ -396,6 +412,7 @@ impl RaceEnv {
     /// Sets the conditioning from physical values.
     pub fn set_conditioning_values(&mut self, cond: Conditioning) {
         self.cond = cond;
+        self.knob_target = None;
         self.heading_error = self.compute_heading_error();
     }
 

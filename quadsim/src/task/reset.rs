@@ -74,6 +74,7 @@ impl RaceEnv {
         let cfg = &sh.cfg;
         self.cond =
             Conditioning::sample(&cfg.conditioning, self.sampling, sh.max_twr, &mut self.rng);
+        self.knob_target = None;
         let from_start = self.rng.gen::<f64>() < cfg.reset.start_probability;
         let (mut s, gate) = if from_start {
             (self.start_state(), 0)

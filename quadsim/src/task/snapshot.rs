@@ -39,6 +39,7 @@ impl RaceEnv {
             latency: self.latency,
             commands: self.commands.iter().copied().collect(),
             noise: self.noise,
+            knob_target: self.knob_target.map(|c| (c.twr, c.view_offset_deg)),
         }
     }
 
@@ -121,6 +122,10 @@ impl RaceEnv {
         self.latency = snap.latency;
         self.commands = snap.commands.iter().copied().collect();
         self.noise = snap.noise;
+        self.knob_target = snap.knob_target.map(|(twr, view_offset_deg)| Conditioning {
+            twr,
+            view_offset_deg,
+        });
         Ok(())
     }
 }

@@ -50,13 +50,15 @@ impl StateRing {
     }
 }
 
-/// Defines [`RaceEnvSnapshot`] (format version 2) and [`RaceEnvSnapshotV1`] from one list of
-/// their fields (all `pub(super)`), in serialization order, and version 1's conversion:
-/// version 2 is version 1 with `history` after `prev_action` and `thrust_scale` after
-/// `c_requested`, both absent in snapshots of earlier builds.
+/// Defines [`RaceEnvSnapshot`] (format version 3), [`RaceEnvSnapshotV2`] and
+/// [`RaceEnvSnapshotV1`] from one list of their fields (all `pub(super)`), in serialization
+/// order, and the older versions' conversions: version 2 is version 1 with `history` after
+/// `prev_action` and `thrust_scale` after `c_requested`, both absent in snapshots of earlier
+/// builds; version 3 is version 2 with `knob_target` at the end.
 macro_rules! snapshots {
     (
-        $(#[$v2:meta])* v2;
+        $(#[$v2:meta])* v3;
+        $(#[$v2old:meta])* v2;
         $(#[$v1:meta])* v1;
         { $($a:ident: $at:ty,)* }
         { $($b:ident: $bt:ty,)* }
@@ -74,6 +76,49 @@ macro_rules! snapshots {
             #[serde(default = "one")]
             pub(super) thrust_scale: f64,
             $(pub(super) $c: $ct,)*
+            /// The target `(twr, view_offset_deg)` of a ramped knob change while one runs
+            /// (format version 3).
+            pub(super) knob_target: Option<(f64, f64)>,
+        }
+
+        $(#[$v2old])*
+        #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+        pub struct RaceEnvSnapshotV2 {
+            $(pub(super) $a: $at,)*
+            #[serde(default)]
+            pub(super) history: Vec<f32>,
+            $(pub(super) $b: $bt,)*
+            #[serde(default = "one")]
+            pub(super) thrust_scale: f64,
+            $(pub(super) $c: $ct,)*
+        }
+
+        #[cfg(test)]
+        impl From<RaceEnvSnapshot> for RaceEnvSnapshotV2 {
+            /// What a version-2 build wrote for the same state (tests of the upgrade).
+            fn from(v: RaceEnvSnapshot) -> Self {
+                Self {
+                    $($a: v.$a,)*
+                    history: v.history,
+                    $($b: v.$b,)*
+                    thrust_scale: v.thrust_scale,
+                    $($c: v.$c,)*
+                }
+            }
+        }
+
+        impl From<RaceEnvSnapshotV2> for RaceEnvSnapshot {
+            /// Version 2 had no ramped knob changes.
+            fn from(v: RaceEnvSnapshotV2) -> Self {
+                Self {
+                    $($a: v.$a,)*
+                    history: v.history,
+                    $($b: v.$b,)*
+                    thrust_scale: v.thrust_scale,
+                    $($c: v.$c,)*
+                    knob_target: None,
+                }
+            }
         }
 
         $(#[$v1])*
@@ -93,6 +138,7 @@ macro_rules! snapshots {
                     $($b: v.$b,)*
                     thrust_scale: 1.0,
                     $($c: v.$c,)*
+                    knob_target: None,
                 }
             }
         }
@@ -102,6 +148,9 @@ macro_rules! snapshots {
 snapshots! {
     /// The mutable state of a [`RaceEnv`](super::RaceEnv)
     /// ([`RaceEnv::snapshot`](super::RaceEnv::snapshot)); serde-serializable, fields private.
+    v3;
+    /// [`RaceEnvSnapshot`] as format version 2 wrote it (before ramped knob changes): read by
+    /// [`crate::RaceVecEnvSnapshot::from_v2`]. Fields private.
     v2;
     /// [`RaceEnvSnapshot`] as format version 1 wrote it (before the thrust adaptation and the
     /// observation history): read by [`crate::RaceVecEnvSnapshot::from_v1`] so that runs
