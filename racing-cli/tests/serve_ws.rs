@@ -113,3 +113,36 @@ fn a_websocket_viewer_flies_and_turns_the_knob() {
         }
     }
 }
+
+/// `fly --serve --knob-slew 2`: a slider jump from 4.5 to 3.0 reaches the flight as a ramp of at
+/// most 2 TWR/s, 0.04 per 20 ms frame, and arrives after about 0.75 s of frames; the state
+/// reports the value asked for at once.
+#[test]
+fn a_slew_limited_live_knob_ramps_to_the_asked_value() {
+    let server = Server::start_with(&["--knob-slew", "2"]);
+    let (mut ws, _) = tungstenite::connect(format!("ws://{}/ws", server.host)).unwrap();
+    next_of(&mut ws, "hello");
+    let first = next_of(&mut ws, "frame");
+    assert_eq!(first["knob"], json!([4.5]));
+    set_knob(&mut ws, "twr", 3.0);
+    let mut last = 4.5;
+    let mut ramp = 0;
+    for _ in 0..250 {
+        let k = next_of(&mut ws, "frame")["knob"][0].as_f64().unwrap();
+        assert!(last - k <= 0.04 + 1e-5 && k <= last + 1e-9, "{last} -> {k}");
+        if k < last {
+            ramp += 1;
+        }
+        last = k;
+        if (k - 3.0).abs() < 1e-6 {
+            break;
+        }
+    }
+    assert!(
+        (last - 3.0).abs() < 1e-6,
+        "not at 3.0 after 5 s of frames: {last}"
+    );
+    assert!((36..=39).contains(&ramp), "{ramp} frames of ramp");
+    assert_eq!(server.state()["knob_requested"], json!([3.0]));
+    server.interrupt();
+}

@@ -112,8 +112,14 @@ pub struct Server {
 impl Server {
     /// Starts `fly --serve 127.0.0.1:0` (the shipped default policy) and waits for its address.
     pub fn start() -> Self {
+        Self::start_with(&[])
+    }
+
+    /// The same with more `fly` flags.
+    pub fn start_with(args: &[&str]) -> Self {
         let mut child = Command::new(env!("CARGO_BIN_EXE_fly"))
             .args(["--serve", "127.0.0.1:0"])
+            .args(args)
             .env("RAYON_NUM_THREADS", "1")
             .stdout(Stdio::piped())
             .stderr(Stdio::inherit())
