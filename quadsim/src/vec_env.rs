@@ -421,31 +421,31 @@ pub struct RaceVecEnvSnapshotV2 {
 impl RaceVecEnvSnapshot {
     /// Upgrades a version-2 snapshot (errors if its version field is not 2).
     pub fn from_v2(v: RaceVecEnvSnapshotV2) -> Result<Self> {
-        if v.version != 2 {
-            return Err(invalid(
-                "env state",
-                format!("expected a version 2 snapshot, got version {}", v.version),
-            ));
-        }
-        Ok(Self {
-            version: SNAPSHOT_VERSION,
-            config_toml: v.config_toml,
-            envs: v.envs.into_iter().map(Into::into).collect(),
-        })
+        Self::upgraded(2, v.version, v.config_toml, v.envs)
     }
 
     /// Upgrades a version-1 snapshot (errors if its version field is not 1).
     pub fn from_v1(v: RaceVecEnvSnapshotV1) -> Result<Self> {
-        if v.version != 1 {
+        Self::upgraded(1, v.version, v.config_toml, v.envs)
+    }
+
+    /// The current format of an older snapshot whose layout is that of `expected`.
+    fn upgraded<E: Into<RaceEnvSnapshot>>(
+        expected: u32,
+        version: u32,
+        config_toml: String,
+        envs: Vec<E>,
+    ) -> Result<Self> {
+        if version != expected {
             return Err(invalid(
                 "env state",
-                format!("expected a version 1 snapshot, got version {}", v.version),
+                format!("expected a version {expected} snapshot, got version {version}"),
             ));
         }
         Ok(Self {
             version: SNAPSHOT_VERSION,
-            config_toml: v.config_toml,
-            envs: v.envs.into_iter().map(Into::into).collect(),
+            config_toml,
+            envs: envs.into_iter().map(Into::into).collect(),
         })
     }
 
