@@ -151,13 +151,7 @@ pub fn fly_walk(
         &mut env,
         actor,
         &settings,
-        &mut |t, _| {
-            let asked = schedule.value_at(t);
-            match slew.as_mut() {
-                Some(l) => l.apply(t, asked),
-                None => asked.to_vec(),
-            }
-        },
+        &mut |t, _| SlewLimiter::flown(slew.as_mut(), t, schedule.value_at(t)),
         &mut |s| samples.push((s.t, s.speed, s.next_gate)),
     )?;
     let end = f.flight_time;

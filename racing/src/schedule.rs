@@ -128,6 +128,14 @@ impl SlewLimiter {
         }
     }
 
+    /// [`Self::apply`] through `limiter` where there is one, `asked` itself where there is none.
+    pub fn flown(limiter: Option<&mut Self>, t: f64, asked: &[f32]) -> Vec<f32> {
+        match limiter {
+            Some(l) => l.apply(t, asked),
+            None => asked.to_vec(),
+        }
+    }
+
     /// The value flown at time `t` (s, non-decreasing over calls) when `asked` is asked for;
     /// the first call passes `asked` through.
     pub fn apply(&mut self, t: f64, asked: &[f32]) -> Vec<f32> {

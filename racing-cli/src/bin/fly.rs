@@ -231,10 +231,7 @@ fn main() -> Result<()> {
     let mut schedule = |t: f64, laps: usize| -> Vec<f32> {
         match (&values, &a.schedule) {
             (Some(v), _) => v[(laps / lpv).min(v.len() - 1)].clone(),
-            (None, Some(s)) => match slew.as_mut() {
-                Some(l) => l.apply(t, s.value_at(t)),
-                None => s.value_at(t).to_vec(),
-            },
+            (None, Some(s)) => SlewLimiter::flown(slew.as_mut(), t, s.value_at(t)),
             (None, None) => vec![],
         }
     };

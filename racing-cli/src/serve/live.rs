@@ -120,11 +120,7 @@ pub fn run(
             &flight_settings,
             &mut |t, _| {
                 step_began.set(Instant::now());
-                let asked = links.knob.borrow().clone();
-                match slew.as_mut() {
-                    Some(l) => l.apply(t, &asked),
-                    None => asked,
-                }
+                SlewLimiter::flown(slew.as_mut(), t, &links.knob.borrow())
             },
             &mut |sample, env| {
                 busy.set(busy.get() + step_began.get().elapsed());
