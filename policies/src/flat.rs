@@ -8,13 +8,15 @@
 //! - `e = enc(z)`: the continuous or one-hot encoding of the crate docs (absent for `fixed`
 //!   and for a value net without conditioning),
 //! - `u = [x, e]` where the architecture concatenates the conditioning, else `u = x`,
-//! - `[dg | beta] = e G + g`: the linear FiLM generator, where the architecture has one,
+//! - `[dg | beta] = q G + g` with `q = e` (the linear FiLM generator) or `q = a_L` of an MLP
+//!   generator, `a_0 = e`, `a_i = s(a_{i-1} V_i + c_i)` (its activation `s`: ReLU, leaky
+//!   ReLU, tanh or identity), where the architecture has one,
 //! - `y = W3^T f(W2^T m + b2) + b3` with `m = (1 + dg) * f(W1^T u + b1) + beta` (or
 //!   `m = f(W1^T u + b1)` without FiLM): the fused trunk of [`crate::kernels::fused::FusedMlp`].
 //!
 //! All trainable numbers live in one packed vector ([`FlatNet::params`]):
-//! `[W1, b1, W2, b2, W3, b3, G, g, log_std]` (the last three only where the network has
-//! them), weights row-major `(in, out)`, the transpose of the candle `Linear.weight`. Each
+//! `[W1, b1, W2, b2, W3, b3, V_1, c_1, .., V_L, c_L, G, g, log_std]` (the generator and
+//! `log_std` only where the network has them), weights row-major `(in, out)`, the transpose of the candle `Linear.weight`. Each
 //! [`ParamSegment`] names the candle variable a range of it comes from, so a learner can copy
 //! results back into the variables and optimizer moments kept by name.
 //!
@@ -23,16 +25,19 @@
 //! is the learner's, in closed form).
 //!
 //! Built by [`crate::ConditionedPolicy::flat_net`] / [`crate::ValueFunction::flat_net`] for
-//! every architecture but `multihead-d`, with ReLU or leaky-ReLU hidden layers and the linear
-//! FiLM generator, when the network's forward backend is [`crate::ForwardBackend::Fused`];
+//! every architecture but `multihead-d`, with ReLU or leaky-ReLU hidden layers and a linear or
+//! MLP FiLM generator, when the network's forward backend is [`crate::ForwardBackend::Fused`];
 //! checked against candle's autograd for every parameter in `tests/flat.rs`.
 
 use std::ops::Range;
 
 use candle_core::{Result, Tensor, Var};
-use film::{ContinuousEncoder, OneHotEncoder};
+use film::{Activation, ContinuousEncoder, OneHotEncoder};
+use rayon::prelude::*;
 
-use crate::kernels::fused::{packed_len, transpose_into, FusedMlp, Matmul, MlpGrads, Workspace};
+use crate::kernels::fused::{
+    matmul_f32, packed_len, transpose_into, FusedMlp, Matmul, MlpGrads, Workspace, CHUNK_ROWS,
+};
 
 /// The conditioning encoding of a [`FlatNet`].
 #[derive(Debug, Clone)]
@@ -152,6 +157,33 @@ pub struct FlatWorkspace {
     trunk: Workspace,
     modulation: Vec<f32>,
     grads: MlpGrads,
+    /// An MLP generator's hidden activations `a_1 .. a_L`, `(rows, u_i)` each.
+    gen_act: Vec<Vec<f32>>,
+    /// `dL/da_i` of the generator's backward, and its next layer's.
+    gen_d: Vec<f32>,
+    gen_d_next: Vec<f32>,
+    /// Per row block partial `dL/dG` and `dL/dg` of an MLP generator's output layer.
+    gen_partial: Vec<(Vec<f32>, Vec<f32>)>,
+}
+
+/// One hidden layer of an MLP FiLM generator in [`FlatNet::params`]: `V (in, out)` at
+/// `offset`, then `c (out,)`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+struct GenLayer {
+    in_dim: usize,
+    out_dim: usize,
+    offset: usize,
+}
+
+impl GenLayer {
+    fn weight<'p>(&self, params: &'p [f32]) -> &'p [f32] {
+        &params[self.offset..self.offset + self.in_dim * self.out_dim]
+    }
+
+    fn bias<'p>(&self, params: &'p [f32]) -> &'p [f32] {
+        let start = self.offset + self.in_dim * self.out_dim;
+        &params[start..start + self.out_dim]
+    }
 }
 
 /// A conditioned two-hidden-layer network on raw buffers (see the module docs).
@@ -163,6 +195,11 @@ pub struct FlatNet {
     concat_cond: bool,
     film: bool,
     enc_dim: usize,
+    /// An MLP generator's hidden layers (empty: the linear generator) and their activation.
+    gen_hidden: Vec<GenLayer>,
+    gen_activation: Activation,
+    /// Where the generator's output layer `G, g` starts in `params`.
+    gen_out: usize,
     obs_mean: Vec<f32>,
     obs_std: Vec<f32>,
     sizes: [usize; 4],
@@ -194,13 +231,24 @@ pub struct FlatNetParts<'a> {
     pub slope: f32,
     /// `(name prefix, weight (out, in), bias (out,))` of `fc1`, `fc2`, `out`.
     pub layers: [(&'a str, &'a Tensor, &'a Tensor); 3],
-    /// The linear FiLM generator `(name prefix, weight (2 h1, enc), bias (2 h1,))`.
-    pub film: Option<(&'a str, &'a Tensor, &'a Tensor)>,
+    /// The FiLM generator, where the network has one.
+    pub film: Option<FlatFilmParts<'a>>,
     /// `(name, log_std (a,))`, carried in the packed vector.
     pub log_std: Option<(&'a str, &'a Tensor)>,
     /// `(name, S (a, enc))` of a log-std `s + S e(c)` that depends on the conditioning
     /// (needs `log_std` and an `encoder`), carried after `log_std`.
     pub log_std_cond: Option<(&'a str, &'a Tensor)>,
+}
+
+/// The FiLM generator of a [`FlatNetParts`]: `[dg | beta] = q G + g`, `q` the encoded
+/// conditioning through the hidden layers (none: the linear generator).
+pub struct FlatFilmParts<'a> {
+    /// `(name prefix, weight (u_i, in), bias (u_i,))` of each hidden layer, input first.
+    pub hidden: Vec<(String, &'a Tensor, &'a Tensor)>,
+    /// The hidden layers' activation (unused without hidden layers).
+    pub activation: Activation,
+    /// `(name prefix, weight (2 h1, u_L or enc), bias (2 h1,))` of the output layer.
+    pub out: (&'a str, &'a Tensor, &'a Tensor),
 }
 
 fn dims2(t: &Tensor) -> Result<(usize, usize)> {
@@ -263,14 +311,41 @@ impl FlatNet {
             sizes[k + 1] = out;
             push_layer(&mut params, &mut segments, name, w, b)?;
         }
-        if let Some((name, w, b)) = p.film {
+        let mut gen_hidden = Vec::new();
+        let mut gen_activation = Activation::Identity;
+        let mut gen_out = params.len();
+        if let Some(f) = &p.film {
+            if enc_dim == 0 {
+                candle_core::bail!("flat net: a FiLM generator needs a conditioning encoder");
+            }
+            gen_activation = f.activation;
+            let mut width = enc_dim;
+            for (name, w, b) in &f.hidden {
+                let (out, inp) = dims2(w)?;
+                if inp != width || out == 0 || b.dims() != [out] {
+                    candle_core::bail!(
+                        "flat net: FiLM generator layer {name} is {out}x{inp} with bias {:?}, \
+                         expected {width} inputs",
+                        b.dims()
+                    );
+                }
+                gen_hidden.push(GenLayer {
+                    in_dim: inp,
+                    out_dim: out,
+                    offset: params.len(),
+                });
+                push_layer(&mut params, &mut segments, name, w, b)?;
+                width = out;
+            }
+            let (name, w, b) = f.out;
             let (out, inp) = dims2(w)?;
-            if out != 2 * sizes[1] || inp != enc_dim || b.dims() != [out] {
+            if out != 2 * sizes[1] || inp != width || b.dims() != [out] {
                 candle_core::bail!(
-                    "flat net: FiLM generator {name} is {out}x{inp}, expected {}x{enc_dim}",
+                    "flat net: FiLM generator {name} is {out}x{inp}, expected {}x{width}",
                     2 * sizes[1]
                 );
             }
+            gen_out = params.len();
             push_layer(&mut params, &mut segments, name, w, b)?;
         }
         let log_std = match p.log_std {
@@ -305,6 +380,9 @@ impl FlatNet {
             concat_cond: p.concat_cond,
             film: p.film.is_some(),
             enc_dim,
+            gen_hidden,
+            gen_activation,
+            gen_out,
             obs_mean: p.obs_mean.to_vec(),
             obs_std: p.obs_std.to_vec(),
             sizes,
@@ -503,7 +581,7 @@ impl FlatNet {
     pub fn forward<'w>(&self, inp: &FlatInputs, ws: &'w mut FlatWorkspace) -> &'w [f32] {
         let rows = inp.rows;
         let modulation = if self.film {
-            self.modulation(inp, &mut ws.modulation);
+            self.modulation(inp, ws);
             Some(&ws.modulation[..])
         } else {
             None
@@ -513,23 +591,154 @@ impl FlatNet {
         &ws.trunk.y
     }
 
-    /// `[dg | beta] = e G + g` for every row.
-    fn modulation(&self, inp: &FlatInputs, out: &mut Vec<f32>) {
+    /// `[dg | beta] = q G + g` for every row (`q = e` or the MLP generator's last hidden
+    /// activation, kept in `ws.gen_act`).
+    fn modulation(&self, inp: &FlatInputs, ws: &mut FlatWorkspace) {
         let (g_w, g_b) = self.generator();
         let w2 = g_b.len();
-        let k = self.enc_dim;
-        out.resize(inp.rows * w2, 0.0);
-        film_generate(out, &inp.e, g_w, g_b, k);
+        let rows = inp.rows;
+        ws.modulation.resize(rows * w2, 0.0);
+        if self.gen_hidden.is_empty() {
+            film_generate(&mut ws.modulation, &inp.e, g_w, g_b, self.enc_dim);
+            return;
+        }
+        ws.gen_act.resize_with(self.gen_hidden.len(), Vec::new);
+        for (i, l) in self.gen_hidden.iter().enumerate() {
+            let (done, rest) = ws.gen_act.split_at_mut(i);
+            let q = if i == 0 { &inp.e[..] } else { &done[i - 1][..] };
+            let a = &mut rest[0];
+            a.resize(rows * l.out_dim, 0.0);
+            if rows > 0 {
+                let (w, b) = (l.weight(&self.params), l.bias(&self.params));
+                matmul_f32(
+                    rows, l.out_dim, l.in_dim, a, false, q, l.in_dim, 1, w, l.out_dim, 1,
+                );
+                generator_bias_act(a, b, self.gen_activation);
+            }
+        }
+        let u = self.gen_hidden.last().map_or(self.enc_dim, |l| l.out_dim);
+        let q = &ws.gen_act[self.gen_hidden.len() - 1];
+        // The output layer (`u x 2 h1` per row, the generator's largest product), by row blocks
+        // on the rayon pool.
+        ws.modulation
+            .par_chunks_mut(CHUNK_ROWS * w2)
+            .zip(q.par_chunks(CHUNK_ROWS * u))
+            .for_each(|(m, q)| {
+                let n = m.len() / w2;
+                matmul_f32(n, w2, u, m, false, q, u, 1, g_w, w2, 1);
+                for row in m.chunks_exact_mut(w2) {
+                    row.iter_mut().zip(g_b).for_each(|(v, &c)| *v += c);
+                }
+            });
     }
 
-    /// The generator's packed `(G (enc, 2 h1), g (2 h1))`.
+    /// The generator's packed `(G (u, 2 h1), g (2 h1))`, `u` its input width.
     fn generator(&self) -> (&[f32], &[f32]) {
-        let start = packed_len(self.sizes);
+        let start = self.gen_out;
         let w2 = 2 * self.sizes[1];
-        let k = self.enc_dim;
-        let g_w = &self.params[start..start + k * w2];
-        let g_b = &self.params[start + k * w2..start + k * w2 + w2];
+        let u = self.gen_hidden.last().map_or(self.enc_dim, |l| l.out_dim);
+        let g_w = &self.params[start..start + u * w2];
+        let g_b = &self.params[start + u * w2..start + u * w2 + w2];
         (g_w, g_b)
+    }
+
+    /// The generator's backward from `ws.trunk.d_modulation` into `grad` (its ranges
+    /// overwritten): `dG = q^T dm`, `dg = sum_r dm`, and through each hidden layer `i` from the
+    /// last, `dz = da_i * s'(a_i)`, `dV_i = a_{i-1}^T dz`, `dc_i = sum_r dz`,
+    /// `da_{i-1} = dz V_i^T`. Partial sums run in fixed row blocks and are added in block order,
+    /// so the bits do not depend on the number of threads.
+    fn generator_backward(&self, inp: &FlatInputs, ws: &mut FlatWorkspace, grad: &mut [f32]) {
+        let w2 = 2 * self.sizes[1];
+        let start = self.gen_out;
+        if self.gen_hidden.is_empty() {
+            let k = self.enc_dim;
+            let (d_w, rest) = grad[start..].split_at_mut(k * w2);
+            film_generator_backward(d_w, &mut rest[..w2], &ws.trunk.d_modulation, &inp.e, k);
+            return;
+        }
+        let rows = inp.rows;
+        let (g_w, _) = self.generator();
+        let u = self.gen_hidden.last().map_or(self.enc_dim, |l| l.out_dim);
+        let last = self.gen_hidden.len() - 1;
+        let dm = &ws.trunk.d_modulation[..rows * w2];
+        let q = &ws.gen_act[last][..rows * u];
+        let blocks = rows.div_ceil(CHUNK_ROWS);
+        ws.gen_partial
+            .resize_with(blocks, || (Vec::new(), Vec::new()));
+        ws.gen_d.resize(rows * u, 0.0);
+        ws.gen_partial[..blocks]
+            .par_iter_mut()
+            .zip(dm.par_chunks(CHUNK_ROWS * w2))
+            .zip(q.par_chunks(CHUNK_ROWS * u))
+            .zip(ws.gen_d.par_chunks_mut(CHUNK_ROWS * u))
+            .for_each(|((((pw, pb), dm), q), dq)| {
+                let n = dm.len() / w2;
+                pw.resize(u * w2, 0.0);
+                // dG (u, 2 h1) = q^T dm
+                matmul_f32(u, w2, n, pw, false, q, 1, u, dm, w2, 1);
+                pb.clear();
+                pb.resize(w2, 0.0);
+                for row in dm.chunks_exact(w2) {
+                    pb.iter_mut().zip(row).for_each(|(s, &v)| *s += v);
+                }
+                // dq (n, u) = dm G^T
+                matmul_f32(n, u, w2, dq, false, dm, w2, 1, g_w, 1, w2);
+            });
+        {
+            let (d_w, rest) = grad[start..].split_at_mut(u * w2);
+            let d_b = &mut rest[..w2];
+            d_w.iter_mut().for_each(|v| *v = 0.0);
+            d_b.iter_mut().for_each(|v| *v = 0.0);
+            for (pw, pb) in &ws.gen_partial[..blocks] {
+                d_w.iter_mut().zip(pw).for_each(|(s, &v)| *s += v);
+                d_b.iter_mut().zip(pb).for_each(|(s, &v)| *s += v);
+            }
+        }
+        let act = self.gen_activation;
+        for i in (0..=last).rev() {
+            let l = self.gen_hidden[i];
+            let a = &ws.gen_act[i][..rows * l.out_dim];
+            // dz = da * s'(a), in place
+            for (d, &y) in ws.gen_d.iter_mut().zip(a) {
+                *d *= activation_grad_from_output(act, y);
+            }
+            let q = if i == 0 {
+                &inp.e[..]
+            } else {
+                &ws.gen_act[i - 1][..]
+            };
+            let (d_w, rest) = grad[l.offset..].split_at_mut(l.in_dim * l.out_dim);
+            let d_b = &mut rest[..l.out_dim];
+            if rows == 0 {
+                d_w.iter_mut().for_each(|v| *v = 0.0);
+            } else {
+                matmul_f32(
+                    l.in_dim, l.out_dim, rows, d_w, false, q, 1, l.in_dim, &ws.gen_d, l.out_dim, 1,
+                );
+            }
+            d_b.iter_mut().for_each(|v| *v = 0.0);
+            for row in ws.gen_d.chunks_exact(l.out_dim) {
+                d_b.iter_mut().zip(row).for_each(|(s, &v)| *s += v);
+            }
+            if i > 0 && rows > 0 {
+                ws.gen_d_next.resize(rows * l.in_dim, 0.0);
+                let w = l.weight(&self.params);
+                matmul_f32(
+                    rows,
+                    l.in_dim,
+                    l.out_dim,
+                    &mut ws.gen_d_next,
+                    false,
+                    &ws.gen_d,
+                    l.out_dim,
+                    1,
+                    w,
+                    1,
+                    l.out_dim,
+                );
+                std::mem::swap(&mut ws.gen_d, &mut ws.gen_d_next);
+            }
+        }
     }
 
     /// Backward pass of the last [`FlatNet::forward`] on the same `inp`, given `dy = dL/dy`
@@ -553,12 +762,11 @@ impl FlatNet {
                 off += src.len();
             }
         }
+        debug_assert!(
+            !self.film || self.gen_hidden.first().map_or(self.gen_out, |l| l.offset) == off
+        );
         if self.film {
-            let w2 = 2 * self.sizes[1];
-            let k = self.enc_dim;
-            let (d_w, rest) = grad[off..].split_at_mut(k * w2);
-            let d_b = &mut rest[..w2];
-            film_generator_backward(d_w, d_b, &ws.trunk.d_modulation, &inp.e, k);
+            self.generator_backward(inp, ws, grad);
         }
     }
 
@@ -586,6 +794,74 @@ impl FlatNet {
             )?)?;
         }
         Ok(())
+    }
+}
+
+/// `tanh x` in `f32` without a libm call, so that a loop of it vectorizes: Eigen's rational
+/// approximation `x P(x^2) / Q(x^2)` (degrees 13 and 6) on `x` clamped to `+-7.9053`, where it
+/// reaches 1 in `f32`; within `4.1e-7` of `tanh` on `[-10, 10]` (`tests::fast_tanh_is_tanh`).
+/// The training view's MLP generators use it; the deployment forward (`ucnc-deploy`, which
+/// evaluation flies) keeps libm's `tanhf`.
+#[inline(always)]
+pub fn fast_tanh(x: f32) -> f32 {
+    const A: [f32; 7] = [
+        4.893_524_6e-3,
+        6.372_619_3e-4,
+        1.485_722_4e-5,
+        5.122_297e-8,
+        -8.604_672e-11,
+        2.000_188e-13,
+        -2.760_768_5e-16,
+    ];
+    const B: [f32; 4] = [4.893_525e-3, 2.268_434_6e-3, 1.185_347_1e-4, 1.198_258_4e-6];
+    let x = x.clamp(-7.905_311, 7.905_311);
+    let x2 = x * x;
+    let mut p = A[6];
+    for &c in A[..6].iter().rev() {
+        p = p * x2 + c;
+    }
+    let mut q = B[3];
+    for &c in B[..3].iter().rev() {
+        q = q * x2 + c;
+    }
+    x * p / q
+}
+
+crate::kernels::simd::wide_fn! {
+    /// `a[r] = s(a[r] + c)` for every row of `a` (`c.len()` wide): an MLP generator's hidden
+    /// layer after its product, tanh by [`fast_tanh`].
+    fn generator_bias_act(a: &mut [f32], c: &[f32], act: Activation) {
+        for row in a.chunks_exact_mut(c.len().max(1)) {
+            match act {
+                Activation::Tanh => {
+                    for (v, &b) in row.iter_mut().zip(c) {
+                        *v = fast_tanh(*v + b);
+                    }
+                }
+                other => {
+                    for (v, &b) in row.iter_mut().zip(c) {
+                        *v = other.apply(*v + b);
+                    }
+                }
+            }
+        }
+    }
+}
+
+/// `s'(x)` of an activation, read off its output `y = s(x)`: 1 or 0 / the slope by the sign
+/// of `y` for (leaky) ReLU, `1 - y^2` for tanh.
+fn activation_grad_from_output(act: Activation, y: f32) -> f32 {
+    match act {
+        Activation::Relu => f32::from(y > 0.0),
+        Activation::LeakyRelu { negative_slope } => {
+            if y > 0.0 {
+                1.0
+            } else {
+                negative_slope
+            }
+        }
+        Activation::Tanh => 1.0 - y * y,
+        Activation::Identity => 1.0,
     }
 }
 
@@ -651,6 +927,22 @@ mod tests {
         let mut back = [0.0; 6];
         seg.packed_to_var(&packed, &mut back);
         assert_eq!(back, var);
+    }
+
+    #[test]
+    fn fast_tanh_is_tanh() {
+        let mut worst = 0.0f64;
+        for i in -200_000..=200_000 {
+            let x = i as f32 * 5e-5; // [-10, 10]
+            let err = (fast_tanh(x) as f64 - (x as f64).tanh()).abs();
+            worst = worst.max(err);
+            assert_eq!(fast_tanh(-x), -fast_tanh(x), "odd at {x}");
+        }
+        assert!(worst < 5e-7, "max error {worst}");
+        assert_eq!(fast_tanh(0.0), 0.0);
+        assert!((fast_tanh(1e-6) - 1e-6).abs() < 1e-12);
+        assert!((fast_tanh(50.0) - 1.0).abs() < 5e-7);
+        assert!(fast_tanh(f32::NAN).is_nan());
     }
 
     #[test]

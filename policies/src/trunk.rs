@@ -9,7 +9,7 @@ use candle_core::{DType, Result, Tensor, Var};
 use candle_nn::Linear;
 use film::{Activation, Film};
 
-use crate::flat::{FlatEncoder, FlatNet, FlatNetParts};
+use crate::flat::{FlatEncoder, FlatFilmParts, FlatNet, FlatNetParts};
 use crate::kernels::fused::fused_mlp;
 use crate::layers::{Dense, ObsNormalizer};
 
@@ -44,11 +44,6 @@ impl Trunk<'_> {
             ) if s1 == s2 => Some(s1),
             _ => None,
         }
-    }
-
-    /// Whether the FiLM generator (if any) is the single linear map the kernels support.
-    fn linear_generator(&self) -> bool {
-        self.film.is_none_or(|f| f.generator_hidden().0.is_empty())
     }
 
     /// The output through [`fused_mlp`] for normalized observations `x` and encoded
@@ -92,15 +87,13 @@ impl Trunk<'_> {
         fused_mlp(&u, &params, modulation.as_ref(), sizes, slope).map(Some)
     }
 
-    /// The raw-buffer training view, or `None` where the kernels do not apply (activation,
-    /// an MLP FiLM generator, a layer without bias, weights not `f32` on the CPU).
+    /// The raw-buffer training view, or `None` where the kernels do not apply (the trunk's
+    /// activation, a layer without bias, weights not `f32` on the CPU). Linear and MLP FiLM
+    /// generators both have one.
     pub fn flat_net(&self, ctx: FlatContext<'_>) -> Result<Option<FlatNet>> {
         let Some(slope) = self.slope() else {
             return Ok(None);
         };
-        if !self.linear_generator() {
-            return Ok(None);
-        }
         let w = self.fc1.linear.weight();
         if !w.device().is_cpu() || w.dtype() != DType::F32 {
             return Ok(None);
@@ -113,10 +106,24 @@ impl Trunk<'_> {
             return Ok(None);
         };
         let film = match self.film {
-            Some(f) => match f.generator_out().bias() {
-                Some(b) => Some(("film.generator.out", f.generator_out().weight(), b)),
-                None => return Ok(None),
-            },
+            Some(f) => {
+                let (layers, activation) = f.generator_hidden();
+                let mut hidden = Vec::with_capacity(layers.len());
+                for (i, l) in layers.iter().enumerate() {
+                    let Some(b) = l.bias() else {
+                        return Ok(None);
+                    };
+                    hidden.push((format!("film.generator.hidden{i}"), l.weight(), b));
+                }
+                let Some(b) = f.generator_out().bias() else {
+                    return Ok(None);
+                };
+                Some(FlatFilmParts {
+                    hidden,
+                    activation,
+                    out: ("film.generator.out", f.generator_out().weight(), b),
+                })
+            }
             None => None,
         };
         let log_std = ctx.log_std.map(|v| v.as_tensor().clone());

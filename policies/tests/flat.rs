@@ -1,9 +1,9 @@
 //! The raw-buffer view (`ucnc_policies::flat::FlatNet`) computes the same output as the candle
 //! forward, and its backward the same gradient of a loss w.r.t. every variable as candle's
 //! autograd, for every architecture it covers and for the value net, over random weights,
-//! normalizers, inputs and conditioning (inside and outside the declared ranges). Where it
-//! does not apply (multihead-d, tanh, an MLP FiLM generator, the candle backend) there is no
-//! view.
+//! normalizers, inputs and conditioning (inside and outside the declared ranges), with the
+//! linear FiLM generator and with MLP generators (tanh, ReLU, leaky ReLU hidden layers). Where
+//! it does not apply (multihead-d, a tanh trunk, the candle backend) there is no view.
 
 mod common;
 
@@ -112,6 +112,30 @@ const FLAT_ARCHS: [Architecture; 6] = [
 
 /// One case of `flat_policy_matches_candle_autograd`: the flat view's forward and every
 /// parameter gradient against candle's autograd.
+/// The FiLM generators of the cases: linear, then MLPs (`gen_i` 1-3).
+fn generator(gen_i: usize) -> GeneratorConfig {
+    match gen_i {
+        0 => GeneratorConfig::Linear,
+        1 => GeneratorConfig::Mlp {
+            hidden: 11,
+            hidden_layers: 2,
+            activation: Activation::Tanh,
+        },
+        2 => GeneratorConfig::Mlp {
+            hidden: 32,
+            hidden_layers: 1,
+            activation: Activation::Relu,
+        },
+        _ => GeneratorConfig::Mlp {
+            hidden: 5,
+            hidden_layers: 3,
+            activation: Activation::LeakyRelu {
+                negative_slope: 0.1,
+            },
+        },
+    }
+}
+
 fn check_policy_case(
     arch_i: usize,
     hidden_i: usize,
@@ -120,12 +144,25 @@ fn check_policy_case(
     batch_i: usize,
     seed: u64,
 ) -> Result<(), TestCaseError> {
+    check_policy_case_with(arch_i, hidden_i, obs_dim, relu, batch_i, 0, seed)
+}
+
+fn check_policy_case_with(
+    arch_i: usize,
+    hidden_i: usize,
+    obs_dim: usize,
+    relu: bool,
+    batch_i: usize,
+    gen_i: usize,
+    seed: u64,
+) -> Result<(), TestCaseError> {
     let arch = FLAT_ARCHS[arch_i];
     let mut cfg = small_cfg(arch, [5, 16, 37][hidden_i]);
     cfg.obs_dim = obs_dim;
     if relu {
         cfg.activation = Activation::Relu;
     }
+    cfg.film_generator = generator(gen_i);
     let batch = [1, 9, 1100][batch_i];
     let mut p = Policy::new(&cfg, seed).unwrap();
     // the reference: candle's forward and autograd (new policies start on the fused backend)
@@ -192,6 +229,21 @@ proptest! {
         check_policy_case(arch_i, hidden_i, obs_dim, relu, batch_i, seed)?;
     }
 
+    /// The FiLM architectures (film-c, film*-c, film*-d) with MLP generators: the generator's
+    /// hidden layers get gradients too, and every one matches.
+    #[test]
+    fn flat_policy_with_an_mlp_generator_matches_candle_autograd(
+        arch_i in 3usize..6,
+        hidden_i in 0usize..3,
+        obs_dim in 1usize..20,
+        relu in any::<bool>(),
+        batch_i in 0usize..3,
+        gen_i in 1usize..4,
+        seed in any::<u64>(),
+    ) {
+        check_policy_case_with(arch_i, hidden_i, obs_dim, relu, batch_i, gen_i, seed)?;
+    }
+
     #[test]
     fn flat_value_matches_candle_autograd(
         with_cond in any::<bool>(),
@@ -242,7 +294,8 @@ proptest! {
     }
 }
 
-/// No view where the kernels do not apply: multihead-d, tanh, an MLP FiLM generator.
+/// No view where the kernels do not apply: multihead-d, a tanh trunk. An MLP FiLM generator
+/// has one (its generator runs beside the fused trunk).
 #[test]
 fn no_flat_view_where_the_kernels_do_not_apply() {
     let view = |cfg: ucnc_policies::PolicyConfig| {
@@ -261,7 +314,7 @@ fn no_flat_view_where_the_kernels_do_not_apply() {
         hidden_layers: 1,
         activation: Activation::Relu,
     };
-    assert!(!view(mlp_gen));
+    assert!(view(mlp_gen));
 }
 
 /// `update_params` changes what the view computes, and `write_to_vars` carries the change
@@ -293,14 +346,19 @@ fn updated_view_written_back_equals_candle_forward() {
 }
 
 /// The kernels' passes compiled for AVX2 and AVX-512 (`ucnc_policies::simd`) give the
-/// baseline build's bits: output and every gradient of every architecture with a view, at a
-/// width (37) and batch (1100: two full row blocks and a remainder) that leave vector tails.
+/// baseline build's bits: output and every gradient of every architecture with a view (and
+/// film*-c with a tanh MLP generator), at a width (37) and batch (1100: two full row blocks and a remainder) that leave vector tails.
 #[test]
 fn every_vector_width_gives_the_same_bits() {
     use ucnc_policies::simd::{detect, set_level, VectorLevel};
-    for (k, arch) in FLAT_ARCHS.into_iter().enumerate() {
+    let cases = FLAT_ARCHS
+        .into_iter()
+        .map(|a| (a, generator(0)))
+        .chain([(Architecture::FilmStarC, generator(1))]);
+    for (k, (arch, gen)) in cases.enumerate() {
         let seed = 40 + k as u64;
-        let cfg = small_cfg(arch, 37);
+        let mut cfg = small_cfg(arch, 37);
+        cfg.film_generator = gen;
         let mut p = Policy::new(&cfg, seed).unwrap();
         common::randomize(&mut p, seed, cfg.obs_dim).unwrap();
         p.set_forward_backend(ForwardBackend::Fused);
@@ -323,4 +381,36 @@ fn every_vector_width_gives_the_same_bits() {
         }
         set_level(detect());
     }
+}
+
+/// An MLP generator's view gives the same bits on 1, 2 and 3 threads (its row blocks are fixed
+/// and their partial gradients are added in block order), as the trunk does: film*-c with a
+/// two-layer tanh generator, 1100 rows (two full blocks and a remainder).
+#[test]
+fn an_mlp_generator_gives_the_same_bits_on_any_thread_count() {
+    let mut cfg = small_cfg(Architecture::FilmStarC, 37);
+    cfg.film_generator = generator(1);
+    let mut p = Policy::new(&cfg, 7).unwrap();
+    common::randomize(&mut p, 7, cfg.obs_dim).unwrap();
+    p.set_forward_backend(ForwardBackend::Fused);
+    let net = p.flat_net().unwrap().expect("a view with an MLP generator");
+    let batch = 1100;
+    let obs = common::pseudo(batch, cfg.obs_dim, -3.0, 3.0, 8);
+    let cond = common::cond_rows(batch, 9);
+    let r = common::pseudo(batch, cfg.action_dim, -1.0, 1.0, 10);
+    let on = |threads: usize| {
+        let pool = rayon::ThreadPoolBuilder::new()
+            .num_threads(threads)
+            .build()
+            .unwrap();
+        let (y, g) = pool.install(|| flat_forward_backward(&net, &obs, &cond, &r));
+        let mut all: Vec<u32> = y.iter().map(|v| v.to_bits()).collect();
+        all.extend(g.iter().flat_map(|(_, v)| v.iter().map(|x| x.to_bits())));
+        all
+    };
+    let one = on(1);
+    assert!(
+        on(2) == one && on(3) == one,
+        "bits differ across thread counts"
+    );
 }

@@ -5,8 +5,8 @@ mod common;
 
 use common::{weights, PointEnv};
 use policies::{
-    Architecture, CondRange, ConditionedPolicy, ConditioningSpec, ForwardBackend, LogStdMode,
-    Policy, PolicyConfig, ValueConfig, ValueFunction, ValueNet,
+    Activation, Architecture, CondRange, ConditionedPolicy, ConditioningSpec, ForwardBackend,
+    GeneratorConfig, LogStdMode, Policy, PolicyConfig, ValueConfig, ValueFunction, ValueNet,
 };
 use ucnc_rl::{PpoConfig, TrainOptions, Trainer, VecEnv};
 
@@ -70,11 +70,23 @@ fn arch_nets_std(
     seed: u64,
     log_std: LogStdMode,
 ) -> (Policy, ValueNet) {
+    arch_nets_gen(arch, backend, seed, log_std, GeneratorConfig::Linear)
+}
+
+/// [`arch_nets_std`] with the FiLM generator `generator` (FiLM architectures).
+fn arch_nets_gen(
+    arch: Architecture,
+    backend: ForwardBackend,
+    seed: u64,
+    log_std: LogStdMode,
+    generator: GeneratorConfig,
+) -> (Policy, ValueNet) {
     // `fixed` ignores the conditioning it is declared with.
     let cond = ConditioningSpec::discrete(vec![CondRange::new(-0.5, 0.5)], vec![4]);
-    let pcfg = PolicyConfig::new(arch, 2, 1, cond)
+    let mut pcfg = PolicyConfig::new(arch, 2, 1, cond)
         .with_hidden(8)
         .with_log_std(log_std);
+    pcfg.film_generator = generator;
     let vcfg = ValueConfig::new(2, vec![CondRange::new(-0.5, 0.5)]).with_hidden(16);
     let mut p = Policy::new(&pcfg, seed).unwrap();
     p.set_forward_backend(backend);
@@ -120,77 +132,115 @@ fn flat_path_matches_candle_autograd_for_every_architecture() {
             .map(|a| (a, LogStdMode::Conditioned)),
     );
     for (arch, mode) in cases {
-        let run = |backend| {
-            let (p, v) = arch_nets_std(arch, backend, 3, mode);
-            let mut env = PointEnv::new(4);
-            // with an entropy bonus, so that its gradient is compared too, and a clip range
-            // narrow enough that some ratios leave it
-            let c = PpoConfig {
-                ent_coef: 0.01,
-                clip_range: 0.01,
-                ..cfg()
-            };
-            let t = Trainer::new(c, p, v, env.spec(), 5).unwrap();
-            assert_eq!(
-                t.uses_flat_path().unwrap(),
-                backend == ForwardBackend::Fused,
-                "{arch}"
-            );
-            train_128(t, &mut env)
-        };
-        let ((flat, mf, mf_policy), (candle, mc, _)) =
-            (run(ForwardBackend::Fused), run(ForwardBackend::Candle));
-        // the logged figures of the last update agree too
-        let figures = |m: &ucnc_rl::UpdateMetrics| {
-            [
-                m.policy_loss,
-                m.value_loss,
-                m.entropy,
-                m.approx_kl,
-                m.clip_fraction,
-                m.grad_norm,
-                m.action_std,
-                m.explained_variance.unwrap(),
-            ]
-        };
-        for (k, (a, b)) in figures(&mf).iter().zip(figures(&mc)).enumerate() {
-            assert!(
-                (a - b).abs() <= 1e-3 * (1e-3 + b.abs()),
-                "{arch} {mode:?}: figure {k}: flat {a} vs candle {b}"
-            );
-        }
-        assert!(
-            mc.clip_fraction > 0.0 && mc.clip_fraction < 1.0 && mc.approx_kl > 0.0,
-            "{arch}: clip fraction {} and KL {} are compared where they are not 0",
-            mc.clip_fraction,
-            mc.approx_kl
-        );
-        assert_eq!(mf.epochs, mc.epochs);
-        assert_eq!(mf.learning_rate, mc.learning_rate);
-        assert!(mf.learning_rate > 0.0);
-        let (p0, v0) = arch_nets_std(arch, ForwardBackend::Candle, 3, mode);
-        let init = weights(&p0, &v0);
-        if mode == LogStdMode::Conditioned {
-            let s = |p: &Policy| p.tensor("log_std_cond").unwrap().flatten_all().unwrap();
-            let (s0, s1) = (s(&p0), s(&mf_policy));
-            assert_ne!(
-                s0.to_vec1::<f32>().unwrap(),
-                s1.to_vec1::<f32>().unwrap(),
-                "{arch}: the conditioned log-std learned"
-            );
-        }
-        let mut moved = 0;
-        for ((f, c), i) in flat.iter().zip(&candle).zip(&init) {
-            for ((a, b), z) in f.iter().zip(c).zip(i) {
-                assert!(
-                    (a - b).abs() <= 1e-4 * (1.0 + b.abs()),
-                    "{arch} {mode:?}: flat {a} vs candle {b}"
-                );
-                moved += usize::from(a != z);
-            }
-        }
-        assert!(moved > 0, "{arch}: the update changed the weights");
+        flat_matches_candle(arch, mode, GeneratorConfig::Linear, 0.01);
     }
+}
+
+/// The same with MLP FiLM generators (one tanh layer, two ReLU layers) on film-c, film*-c and
+/// film*-d: the generator's hidden layers train the same on both paths.
+#[test]
+fn flat_path_matches_candle_autograd_with_an_mlp_generator() {
+    let generators = [
+        GeneratorConfig::Mlp {
+            hidden: 6,
+            hidden_layers: 1,
+            activation: Activation::Tanh,
+        },
+        GeneratorConfig::Mlp {
+            hidden: 5,
+            hidden_layers: 2,
+            activation: Activation::Relu,
+        },
+    ];
+    for arch in [
+        Architecture::FilmC,
+        Architecture::FilmStarC,
+        Architecture::FilmStarD,
+    ] {
+        for generator in generators {
+            flat_matches_candle(arch, LogStdMode::Shared, generator, 0.002);
+        }
+    }
+}
+
+/// One case of the two tests above, at PPO clip range `clip` (narrow enough that some
+/// ratios leave it).
+fn flat_matches_candle(
+    arch: Architecture,
+    mode: LogStdMode,
+    generator: GeneratorConfig,
+    clip: f32,
+) {
+    let run = |backend| {
+        let (p, v) = arch_nets_gen(arch, backend, 3, mode, generator);
+        let mut env = PointEnv::new(4);
+        // with an entropy bonus, so that its gradient is compared too, and a clip range
+        // narrow enough that some ratios leave it
+        let c = PpoConfig {
+            ent_coef: 0.01,
+            clip_range: clip,
+            ..cfg()
+        };
+        let t = Trainer::new(c, p, v, env.spec(), 5).unwrap();
+        assert_eq!(
+            t.uses_flat_path().unwrap(),
+            backend == ForwardBackend::Fused,
+            "{arch}"
+        );
+        train_128(t, &mut env)
+    };
+    let ((flat, mf, mf_policy), (candle, mc, _)) =
+        (run(ForwardBackend::Fused), run(ForwardBackend::Candle));
+    // the logged figures of the last update agree too
+    let figures = |m: &ucnc_rl::UpdateMetrics| {
+        [
+            m.policy_loss,
+            m.value_loss,
+            m.entropy,
+            m.approx_kl,
+            m.clip_fraction,
+            m.grad_norm,
+            m.action_std,
+            m.explained_variance.unwrap(),
+        ]
+    };
+    for (k, (a, b)) in figures(&mf).iter().zip(figures(&mc)).enumerate() {
+        assert!(
+            (a - b).abs() <= 1e-3 * (1e-3 + b.abs()),
+            "{arch} {mode:?}: figure {k}: flat {a} vs candle {b}"
+        );
+    }
+    assert!(
+        mc.clip_fraction > 0.0 && mc.clip_fraction < 1.0 && mc.approx_kl > 0.0,
+        "{arch}: clip fraction {} and KL {} are compared where they are not 0",
+        mc.clip_fraction,
+        mc.approx_kl
+    );
+    assert_eq!(mf.epochs, mc.epochs);
+    assert_eq!(mf.learning_rate, mc.learning_rate);
+    assert!(mf.learning_rate > 0.0);
+    let (p0, v0) = arch_nets_gen(arch, ForwardBackend::Candle, 3, mode, generator);
+    let init = weights(&p0, &v0);
+    if mode == LogStdMode::Conditioned {
+        let s = |p: &Policy| p.tensor("log_std_cond").unwrap().flatten_all().unwrap();
+        let (s0, s1) = (s(&p0), s(&mf_policy));
+        assert_ne!(
+            s0.to_vec1::<f32>().unwrap(),
+            s1.to_vec1::<f32>().unwrap(),
+            "{arch}: the conditioned log-std learned"
+        );
+    }
+    let mut moved = 0;
+    for ((f, c), i) in flat.iter().zip(&candle).zip(&init) {
+        for ((a, b), z) in f.iter().zip(c).zip(i) {
+            assert!(
+                (a - b).abs() <= 1e-4 * (1.0 + b.abs()),
+                "{arch} {mode:?}: flat {a} vs candle {b}"
+            );
+            moved += usize::from(a != z);
+        }
+    }
+    assert!(moved > 0, "{arch}: the update changed the weights");
 }
 
 /// On the flat path a resumed run equals the uninterrupted one (weights, moments and the
@@ -456,8 +506,8 @@ impl ucnc_rl::Teacher for PullTeacher {
 }
 
 /// Kickstarting trains the same function on both update paths: two kickstarted updates of
-/// film*-c on the fused kernels and through candle's autograd (an MLP FiLM generator, say, has
-/// only the latter) leave every weight equal within rounding and log the same imitation loss;
+/// film*-c on the fused kernels and through candle's autograd (a tanh trunk, say, has only the
+/// latter) leave every weight equal within rounding and log the same imitation loss;
 /// and the term is felt: the weights differ from a run without it.
 #[test]
 fn kickstart_trains_the_same_on_both_update_paths() {

@@ -45,8 +45,8 @@ pub struct TrainConfig {
     /// modulation `(gamma - 1, beta)`: `{ kind = "linear" }` (default, the paper's; the
     /// modulation is affine in the knob) or e.g. `{ kind = "mlp", hidden = 32, hidden_layers
     /// = 1, activation = { kind = "tanh" } }` (a modulation that can bend along the range,
-    /// `policies::GeneratorConfig`). With an MLP generator the policy trains on the candle
-    /// path (the fused trunk takes the linear generator only). Not written while linear.
+    /// `policies::GeneratorConfig`). Both train on the raw-buffer path (the generator's
+    /// products beside the fused trunk). Not written while linear.
     #[serde(skip_serializing_if = "is_linear_generator")]
     pub film_generator: GeneratorConfig,
     /// Parallel environments. Default 100 (paper Sec. III-B.4).
