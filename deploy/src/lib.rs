@@ -61,7 +61,7 @@ mod config;
 mod error;
 mod kernels;
 pub mod limits;
-mod math;
+pub mod math;
 mod policy;
 
 pub use config::{

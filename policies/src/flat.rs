@@ -797,45 +797,15 @@ impl FlatNet {
     }
 }
 
-/// `tanh x` in `f32` without a libm call, so that a loop of it vectorizes: Eigen's rational
-/// approximation `x P(x^2) / Q(x^2)` (degrees 13 and 6) on `x` clamped to `+-7.9053`, where it
-/// reaches 1 in `f32`; within `4.1e-7` of `tanh` on `[-10, 10]` (`tests::fast_tanh_is_tanh`).
-/// The training view's MLP generators use it; the deployment forward (`ucnc-deploy`, which
-/// evaluation flies) keeps libm's `tanhf`.
-#[inline(always)]
-pub fn fast_tanh(x: f32) -> f32 {
-    const A: [f32; 7] = [
-        4.893_524_6e-3,
-        6.372_619_3e-4,
-        1.485_722_4e-5,
-        5.122_297e-8,
-        -8.604_672e-11,
-        2.000_188e-13,
-        -2.760_768_5e-16,
-    ];
-    const B: [f32; 4] = [4.893_525e-3, 2.268_434_6e-3, 1.185_347_1e-4, 1.198_258_4e-6];
-    let x = x.clamp(-7.905_311, 7.905_311);
-    let x2 = x * x;
-    let mut p = A[6];
-    for &c in A[..6].iter().rev() {
-        p = p * x2 + c;
-    }
-    let mut q = B[3];
-    for &c in B[..3].iter().rev() {
-        q = q * x2 + c;
-    }
-    x * p / q
-}
-
 crate::kernels::simd::wide_fn! {
     /// `a[r] = s(a[r] + c)` for every row of `a` (`c.len()` wide): an MLP generator's hidden
-    /// layer after its product, tanh by [`fast_tanh`].
+    /// layer after its product (tanh: [`deploy::math::tanh`], the deployment forward's).
     fn generator_bias_act(a: &mut [f32], c: &[f32], act: Activation) {
         for row in a.chunks_exact_mut(c.len().max(1)) {
             match act {
                 Activation::Tanh => {
                     for (v, &b) in row.iter_mut().zip(c) {
-                        *v = fast_tanh(*v + b);
+                        *v = deploy::math::tanh(*v + b);
                     }
                 }
                 other => {
@@ -927,22 +897,6 @@ mod tests {
         let mut back = [0.0; 6];
         seg.packed_to_var(&packed, &mut back);
         assert_eq!(back, var);
-    }
-
-    #[test]
-    fn fast_tanh_is_tanh() {
-        let mut worst = 0.0f64;
-        for i in -200_000..=200_000 {
-            let x = i as f32 * 5e-5; // [-10, 10]
-            let err = (fast_tanh(x) as f64 - (x as f64).tanh()).abs();
-            worst = worst.max(err);
-            assert_eq!(fast_tanh(-x), -fast_tanh(x), "odd at {x}");
-        }
-        assert!(worst < 5e-7, "max error {worst}");
-        assert_eq!(fast_tanh(0.0), 0.0);
-        assert!((fast_tanh(1e-6) - 1e-6).abs() < 1e-12);
-        assert!((fast_tanh(50.0) - 1.0).abs() < 5e-7);
-        assert!(fast_tanh(f32::NAN).is_nan());
     }
 
     #[test]

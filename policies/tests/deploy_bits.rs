@@ -15,6 +15,10 @@
 //! 1.13e-6 on the shipped policies and 7.0e-6 on the synthetic ones, so `1e-6` would be too
 //! tight).
 //!
+//! Session 28 re-recorded the one case with a tanh (`synthetic/film*-d-mlp-tanh`) when the
+//! forward's tanh became `ucnc_deploy::math::tanh` (the same bits on every target); every other
+//! line stayed as it was.
+//!
 //! Re-recording (only where the function is meant to change):
 //! `UCNC_RECORD_DEPLOY_BITS=1 cargo test --release -p ucnc-policies --test deploy_bits`.
 

@@ -137,19 +137,30 @@ fn main() -> anyhow::Result<()> {
     let g_sq = matmul_gflops(4096, 512, 512, 20)?;
     let g_pol = matmul_gflops(mb, 128, 128, 50)?;
     println!("f32 matmul GFLOP/s (candle / gemm): 4096x512x512 {g_sq:.1}, {mb}x128x128 {g_pol:.1}");
-    let widths: Vec<(usize, &[ForwardBackend])> = match args.get(2).map(|w| w.parse::<usize>()) {
-        Some(Ok(w)) => vec![(w, &[ForwardBackend::Fused][..])],
-        Some(Err(e)) => anyhow::bail!("value width: {e}"),
-        None => vec![
-            (256, &[ForwardBackend::Fused, ForwardBackend::Candle][..]),
-            (512, &[ForwardBackend::Fused][..]),
-        ],
-    };
+    // (value width, backends, whether the policy's FiLM generator is an MLP of 32 tanh units)
+    let widths: Vec<(usize, &[ForwardBackend], bool)> =
+        match args.get(2).map(|w| w.parse::<usize>()) {
+            Some(Ok(w)) => vec![(w, &[ForwardBackend::Fused][..], false)],
+            Some(Err(e)) => anyhow::bail!("value width: {e}"),
+            None => vec![
+                (
+                    256,
+                    &[ForwardBackend::Fused, ForwardBackend::Candle][..],
+                    false,
+                ),
+                (512, &[ForwardBackend::Fused][..], false),
+                (
+                    256,
+                    &[ForwardBackend::Fused, ForwardBackend::Candle][..],
+                    true,
+                ),
+            ],
+        };
     let mut arithmetics = vec![Matmul::F32];
     if policies::amx::available() {
         arithmetics.push(Matmul::Bf16);
     }
-    for (value_width, backends) in widths {
+    for (value_width, backends, mlp_gen) in widths {
         for &backend in backends {
             for &matmul in &arithmetics {
                 if backend == ForwardBackend::Candle && matmul == Matmul::Bf16 {
@@ -165,11 +176,16 @@ fn main() -> anyhow::Result<()> {
                     }
                     _ => vec![best],
                 };
-                let (policy, value) = nets(value_width, backend)?;
+                let (policy, value) = nets(value_width, backend, mlp_gen)?;
+                let generator_macs = if mlp_gen {
+                    COND * MLP_GEN + MLP_GEN * 256
+                } else {
+                    COND * 256
+                };
                 let macs = (OBS + COND) * 128
                     + 128 * 128
                     + 128 * ACT
-                    + COND * 256
+                    + generator_macs
                     + (OBS + COND) * value_width
                     + value_width * value_width
                     + value_width;
@@ -178,7 +194,8 @@ fn main() -> anyhow::Result<()> {
                 let rates = trainer_rates(policy, value, matmul, &levels)?;
                 for (level, (r, e)) in levels.iter().zip(rates) {
                     println!(
-                "Trainer, film*-c 128 / value {value_width}, {backend:?}, matmul {matmul:?}, passes {level:?}: {r:.0} sample-epochs/s ({:.1} GFLOP/s, {:.0} % of the f32 matmul), rollout incl. inference {e:.0} env-steps/s",
+                "Trainer, film*-c 128{} / value {value_width}, {backend:?}, matmul {matmul:?}, passes {level:?}: {r:.0} sample-epochs/s ({:.1} GFLOP/s, {:.0} % of the f32 matmul), rollout incl. inference {e:.0} env-steps/s",
+                if mlp_gen { " (MLP generator 32 tanh)" } else { "" },
                 r * flop / 1e9,
                 100.0 * r * flop / 1e9 / g_sq
             );
@@ -190,14 +207,26 @@ fn main() -> anyhow::Result<()> {
     Ok(())
 }
 
-/// The recipe's networks: film*-c 2x128 policy and a 2x`value_width` value net, LeakyReLU(0.2).
+/// Hidden units of the MLP FiLM generator case (RESULTS.md exp38, exp45).
+const MLP_GEN: usize = 32;
+
+/// The recipe's networks: film*-c 2x128 policy and a 2x`value_width` value net, LeakyReLU(0.2);
+/// with `mlp_gen`, the policy's FiLM generator has one hidden layer of [`MLP_GEN`] tanh units.
 fn nets(
     value_width: usize,
     backend: ForwardBackend,
+    mlp_gen: bool,
 ) -> anyhow::Result<(policies::Policy, policies::ValueNet)> {
     let twr =
         policies::ConditioningSpec::discrete(vec![policies::CondRange::new(1.6, 4.5)], vec![14]);
-    let pcfg = policies::PolicyConfig::new(policies::Architecture::FilmStarC, OBS, ACT, twr);
+    let mut pcfg = policies::PolicyConfig::new(policies::Architecture::FilmStarC, OBS, ACT, twr);
+    if mlp_gen {
+        pcfg.film_generator = policies::GeneratorConfig::Mlp {
+            hidden: MLP_GEN,
+            hidden_layers: 1,
+            activation: policies::Activation::Tanh,
+        };
+    }
     let mut vcfg = policies::ValueConfig::for_policy(&pcfg);
     vcfg.hidden = value_width;
     let mut p = policies::Policy::new(&pcfg, 1)?;

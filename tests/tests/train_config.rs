@@ -81,6 +81,20 @@ fn an_mlp_film_generator_reaches_the_policy_and_its_file() {
     c.architecture = policies::Architecture::NaiveC;
     let e = c.validate().unwrap_err().to_string();
     assert!(e.contains("film_generator"), "{e}");
+    // ... and one recipe trains every architecture: `with_architecture` (`train --arch`, the
+    // campaign's `arch` lists, fixed references) keeps the generator where there is FiLM only
+    c.architecture = policies::Architecture::FilmStarC;
+    for (arch, kept) in [
+        ("naive-c", false),
+        ("fixed", false),
+        ("film-c", true),
+        ("film*-d", true),
+    ] {
+        let d = c.clone().with_architecture(arch.parse().unwrap());
+        d.validate().unwrap_or_else(|e| panic!("{arch}: {e}"));
+        assert_eq!(d.film_generator == mlp, kept, "{arch}");
+    }
+    assert!(c.fixed_twr_reference(2.0).validate().is_ok());
 
     // a tiny run trains with it, and its policy file carries the generator's tensors
     let dir = tempfile::tempdir().unwrap();

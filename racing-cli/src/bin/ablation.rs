@@ -167,8 +167,7 @@ fn main() -> Result<()> {
             .collect(),
     }];
     for &arch in &archs {
-        let mut cfg = base.clone();
-        cfg.architecture = arch;
+        let cfg = base.clone().with_architecture(arch);
         let dir = a.dir.join(arch_dir(arch));
         let lp = ensure_run(&dir, &cfg, a.train)?;
         let flights: Vec<FlightSummary> = points

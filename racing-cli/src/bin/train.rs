@@ -99,7 +99,7 @@ fn build_config(a: &Args) -> Result<TrainConfig> {
 /// `c` with the flags given on the command line applied.
 fn apply_flags(mut c: TrainConfig, a: &Args) -> Result<TrainConfig> {
     if let Some(s) = &a.arch {
-        c.architecture = s.parse().map_err(anyhow::Error::msg)?;
+        c = c.with_architecture(s.parse().map_err(anyhow::Error::msg)?);
     }
     if let Some(s) = &a.track {
         c.env.track = parse_track(s);

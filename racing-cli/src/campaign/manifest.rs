@@ -235,8 +235,7 @@ impl Manifest {
                 }
             }
             for (arch, hidden, steps, twr, seed) in combos {
-                let mut c = base_cfg.clone();
-                c.architecture = arch;
+                let mut c = base_cfg.clone().with_architecture(arch);
                 c.hidden = hidden;
                 if let Some(k) = g.value_factor {
                     c.value_hidden = k * hidden;

@@ -409,12 +409,22 @@ impl TrainConfig {
         Ok(v)
     }
 
+    /// The same config for architecture `arch`: a FiLM generator other than the linear one
+    /// is kept where `arch` has FiLM (film-c, film*-c, film*-d) and reset to linear (not
+    /// written) where it has none, so that one recipe trains every architecture.
+    pub fn with_architecture(mut self, arch: Architecture) -> Self {
+        self.architecture = arch;
+        if !arch.has_film() {
+            self.film_generator = GeneratorConfig::Linear;
+        }
+        self
+    }
+
     /// A fixed-value reference config: `fixed` architecture trained at one TWR.
     pub fn fixed_twr_reference(&self, twr: f64) -> Self {
-        let mut c = self.clone();
         // a fixed policy reads no knob: nothing to kickstart by interval
+        let mut c = self.clone().with_architecture(Architecture::Fixed);
         c.kickstart = None;
-        c.architecture = Architecture::Fixed;
         c.env.conditioning.kind = ConditioningKind::Twr;
         c.env.conditioning.sampling = ConditioningSampling::Fixed {
             twr,
