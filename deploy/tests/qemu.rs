@@ -7,8 +7,9 @@
 //! outside), and the error messages of the inputs `act` refuses.
 //!
 //! Bit equality holds because the portable kernel's operations are the same IEEE-754 `f32`
-//! operations in the same order on both machines, and the shipped default (linear knob, leaky
-//! ReLU) calls no `ln` or `tanh` (which come from std on the host and from `libm` on the MCU).
+//! operations in the same order on both machines, the `tanh` of the shipped default's MLP FiLM
+//! generator is made of such operations too (`ucnc_deploy::math::tanh`), and the default's
+//! linear knob calls no `ln` (which comes from std on the host and from `libm` on the MCU).
 //!
 //! Skips, printing why, where the `thumbv7em-none-eabihf` standard library (`rustup target
 //! add thumbv7em-none-eabihf`) or `qemu-system-arm` (Debian: `apt-get install

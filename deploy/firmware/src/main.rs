@@ -30,9 +30,9 @@ mod inputs;
 static POLICY: &[u8] = include_bytes!("../../../racing/assets/default/policy.safetensors");
 
 /// Heap for the loaded weights (transposed and padded) and the forward's buffers; the load
-/// also allocates temporarily while parsing the header (peak 105 672 bytes for the shipped
-/// default, 103 768 in use after it).
-const HEAP_SIZE: usize = 112 * 1024;
+/// also allocates temporarily while parsing the header (peak 139 396 bytes for the shipped
+/// default, 136 604 in use after it: its MLP FiLM generator is 8 512 of its 31 780 numbers).
+const HEAP_SIZE: usize = 160 * 1024;
 
 static HEAP: Heap = Heap::empty();
 
