@@ -38,9 +38,12 @@ pub fn train_and_finalize(
                 resume: dir.join(rl::CHECKPOINT_FILE).exists(),
                 ..opts.clone()
             };
+            // the whole call: a kickstarted recipe's teacher stage as well as its PPO stage
+            // (`res.summary.wall_s` is the PPO stage's alone)
+            let t0 = std::time::Instant::now();
             let res = run_training(&r.config, &dir, &o)
                 .with_context(|| format!("training {}", r.id()))?;
-            let wall = read_wall(&dir) + res.summary.wall_s;
+            let wall = read_wall(&dir) + t0.elapsed().as_secs_f64();
             policies::write_atomic(dir.join(WALL_FILE), format!("{wall:.4}\n").as_bytes())?;
             if res.policy_path.is_none() {
                 return Ok(false);

@@ -293,7 +293,7 @@ fn variant_row(m: &Manifest, study: &str, v: &Variant, refs: &[(f64, f64)]) -> (
         .file_name()
         .map_or("results".into(), |s| s.to_string_lossy().to_string());
     let row = format!(
-        "| {} | {} | {} | {} | {} | {} ({sd_cell}) | {} | {failed_cell} | `{results}/{study}/{}` |\n",
+        "| {} | {} | {} | {} | {} | {} ({sd_cell}) | {} | {} of {} | {failed_cell} | `{results}/{study}/{}` |\n",
         v.key,
         v.runs.len(),
         pct(b.mean_pct),
@@ -301,6 +301,8 @@ fn variant_row(m: &Manifest, study: &str, v: &Variant, refs: &[(f64, f64)]) -> (
         twr_list(&b.failed),
         pct(mu),
         pct(max_all),
+        failed_all.len(),
+        v.runs.len(),
         v.runs[best].summary.name
     );
     (row, best)
@@ -336,8 +338,8 @@ pub fn report(m: &Manifest) -> Result<String> {
             md.push_str(
                 "Conditioned runs against the references (lap time relative to the best \
                  reference at each point; failed = crashed or timed out):\n\n\
-                 | architecture (policy/value width) | seeds | best: mean | best: max | best: failed at TWR | mean over seeds (sd) | max over seeds | failed, all seeds | best run |\n\
-                 |---|---|---|---|---|---|---|---|---|\n",
+                 | architecture (policy/value width) | seeds | best: mean | best: max | best: failed at TWR | mean over seeds (sd) | max over seeds | seeds failing a point | failed, all seeds | best run |\n\
+                 |---|---|---|---|---|---|---|---|---|---|\n",
             );
             for v in &runs.variants {
                 let (row, best) = variant_row(m, study, v, &refs);

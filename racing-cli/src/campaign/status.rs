@@ -127,8 +127,10 @@ pub struct RunSummary {
     pub role: Role,
     /// Environment steps trained.
     pub steps: u64,
-    /// Wall-clock seconds of the training calls that finished (a call killed part-way is not
-    /// counted; see `train_time_s`).
+    /// Wall-clock seconds of the training calls that finished, a kickstarted run's teacher
+    /// stage included (a call killed part-way is not counted; see `train_time_s`). Before
+    /// session 28 a kickstarted run counted its PPO stage only; its three film*-c runs of
+    /// `splits-twr-recipe` were corrected by hand from the campaign's log.
     pub wall_s: f64,
     /// Rollout plus learning seconds of every update (`rollout_s + update_s` summed over
     /// `metrics.jsonl`, which holds each update once however often the run was resumed).
