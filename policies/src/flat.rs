@@ -608,13 +608,12 @@ impl FlatNet {
             let q = if i == 0 { &inp.e[..] } else { &done[i - 1][..] };
             let a = &mut rest[0];
             a.resize(rows * l.out_dim, 0.0);
-            if rows > 0 {
-                let (w, b) = (l.weight(&self.params), l.bias(&self.params));
-                matmul_f32(
-                    rows, l.out_dim, l.in_dim, a, false, q, l.in_dim, 1, w, l.out_dim, 1,
-                );
-                generator_bias_act(a, b, self.gen_activation);
-            }
+            // (no rows: `matmul_f32` writes nothing)
+            let (w, b) = (l.weight(&self.params), l.bias(&self.params));
+            matmul_f32(
+                rows, l.out_dim, l.in_dim, a, false, q, l.in_dim, 1, w, l.out_dim, 1,
+            );
+            generator_bias_act(a, b, self.gen_activation);
         }
         let u = self.gen_hidden.last().map_or(self.enc_dim, |l| l.out_dim);
         let q = &ws.gen_act[self.gen_hidden.len() - 1];
@@ -709,18 +708,15 @@ impl FlatNet {
             };
             let (d_w, rest) = grad[l.offset..].split_at_mut(l.in_dim * l.out_dim);
             let d_b = &mut rest[..l.out_dim];
-            if rows == 0 {
-                d_w.iter_mut().for_each(|v| *v = 0.0);
-            } else {
-                matmul_f32(
-                    l.in_dim, l.out_dim, rows, d_w, false, q, 1, l.in_dim, &ws.gen_d, l.out_dim, 1,
-                );
-            }
+            // (no rows: `matmul_f32` zeroes `d_w`)
+            matmul_f32(
+                l.in_dim, l.out_dim, rows, d_w, false, q, 1, l.in_dim, &ws.gen_d, l.out_dim, 1,
+            );
             d_b.iter_mut().for_each(|v| *v = 0.0);
             for row in ws.gen_d.chunks_exact(l.out_dim) {
                 d_b.iter_mut().zip(row).for_each(|(s, &v)| *s += v);
             }
-            if i > 0 && rows > 0 {
+            if i > 0 {
                 ws.gen_d_next.resize(rows * l.in_dim, 0.0);
                 let w = l.weight(&self.params);
                 matmul_f32(
