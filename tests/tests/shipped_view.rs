@@ -67,28 +67,37 @@ fn shipped_twr_view_policy_reproduces_its_rows() {
     }
 }
 
-/// A known failure, pinned so that a re-shipped policy that fixes it updates RESULTS.md: the
-/// two-knob policy crashes at the corner TWR 4.5, offset +45 deg (RESULTS.md section 6.2).
+/// Every point of a 9 x 9 grid over both ranges (the corners included, where the two-knob
+/// policy shipped until session 29, run twrview2, crashed at (1.6, +45) and (4.5, +45)) races,
+/// with a mean yaw error of at most 25 deg: issue 34's bar, RESULTS.md exp47 (`eval --policy
+/// racing/assets/twr-view --twr-points 9 --view-points 9`).
 #[test]
-fn shipped_twr_view_policy_still_crashes_where_results_md_says() {
+fn shipped_twr_view_policy_races_a_9_by_9_grid_with_the_camera_on_the_gate() {
     let lp = load("twr-view");
-    let s = eval_point(
-        &lp.env,
-        &[4.5, 45.0],
-        &mut lp.actor(),
-        &FlightSettings::default(),
-    )
-    .unwrap();
-    assert!(
-        s.crashed,
-        "TWR 4.5 / +45 deg no longer crashes: update RESULTS.md section 6.2"
-    );
+    let mut flown = 0;
+    for i in 0..9 {
+        let twr = 1.6 + (4.5 - 1.6) * i as f32 / 8.0;
+        for j in 0..9 {
+            let offset = -45.0 + 90.0 * j as f32 / 8.0;
+            let cond = [twr, offset];
+            let s =
+                eval_point(&lp.env, &cond, &mut lp.actor(), &FlightSettings::default()).unwrap();
+            assert!(!s.crashed && !s.timed_out, "{cond:?}: did not race");
+            assert!(
+                s.mean_yaw_error_deg <= 25.0,
+                "{cond:?}: mean yaw error {} deg, over 25",
+                s.mean_yaw_error_deg
+            );
+            flown += 1;
+        }
+    }
+    assert_eq!(flown, 81);
 }
 
-/// `racing/assets/twr-view` (run twrview2): TWR, offset (deg), mean lap time (s), mean yaw
+/// `racing/assets/twr-view` (run exp47b-s1): TWR, offset (deg), mean lap time (s), mean yaw
 /// error (deg), from `eval --policy racing/assets/twr-view --twr-points 4 --view-points 5`.
 const TWR_VIEW_ROWS: [(f32, f32, f64, f64); 3] = [
-    (1.6, -45.0, 10.384, 10.534),
-    (4.5, 0.0, 5.596, 15.545),
-    (4.5, -45.0, 5.664, 24.343),
+    (1.6, -45.0, 9.773, 15.904),
+    (4.5, 0.0, 5.584, 15.088),
+    (4.5, 45.0, 5.688, 22.902),
 ];
