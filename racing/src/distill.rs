@@ -142,6 +142,19 @@ pub fn check_compatible(
             s.thrust_adaptation
         )));
     }
+    // a teacher teaches the line of the track it learned: on another track its actions lead
+    // into frames (a recipe config with a Split-S teacher flown with `--track square` would
+    // otherwise train toward Split-S's line without a word)
+    let (s_track, t_track) = (student.track.load()?, teacher.track.load()?);
+    if s_track.gates != t_track.gates || s_track.start != t_track.start {
+        return Err(RacingError::Mismatch(format!(
+            "teacher {}: it was trained on track `{}`, the student flies `{}`; give a teacher \
+             trained on the student's track",
+            path.display(),
+            t_track.name,
+            s_track.name
+        )));
+    }
     if student.policy_rate_hz != teacher.policy_rate_hz {
         return Err(RacingError::Mismatch(format!(
             "teacher {}: it acts at {} Hz, the student at {} Hz",
@@ -334,6 +347,16 @@ mod tests {
             .unwrap_err()
             .to_string()
             .contains("thrust adaptation"));
+        let mut e = a.clone();
+        e.track = quadsim::config::TrackSource::Builtin(quadsim::BuiltinTrack::Square);
+        let err = check_compatible(&a, &e, Path::new("t"))
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains("track `square`"), "{err}");
+        // the same gates given inline are the same track
+        let mut f = a.clone();
+        f.track = quadsim::config::TrackSource::Inline(a.track.load().unwrap());
+        check_compatible(&a, &f, Path::new("t")).unwrap();
     }
 
     /// A teacher's run folder records its action scale and reference drag
