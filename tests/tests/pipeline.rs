@@ -100,6 +100,9 @@ fn shipped_training_configs_parse_and_validate() {
     let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../racing/configs");
     let mut files = vec![
         root.join("splits-filmstar-twr.toml"),
+        root.join("square-filmstar-twr.toml"),
+        root.join("figure8-filmstar-twr.toml"),
+        root.join("filmstar-twr-own-robot.toml"),
         root.join("fast-recipe-ppo.toml"),
     ];
     for e in std::fs::read_dir(root.join("experiments")).unwrap() {
@@ -118,6 +121,42 @@ fn shipped_training_configs_parse_and_validate() {
         };
         assert_eq!(c.architecture.to_string(), expected, "{}", f.display());
     }
+}
+
+/// The recipe's top-of-range teachers are committed files (paths relative to the repository
+/// root, where `train` runs): each exists, loads, and fits its config's run (the same track,
+/// observations and actions: `racing::distill::check_compatible`, which `train` applies too).
+/// The config for your own robot names no such file, so it trains on any airframe or track.
+#[test]
+fn the_recipes_committed_teachers_exist_and_fit_their_runs() {
+    let repo = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
+    let configs = repo.join("racing/configs");
+    for (file, track) in [
+        ("splits-filmstar-twr.toml", "split_s"),
+        ("square-filmstar-twr.toml", "square"),
+        ("figure8-filmstar-twr.toml", "figure8"),
+    ] {
+        let text = std::fs::read_to_string(configs.join(file)).unwrap();
+        let cfg = TrainConfig::parse_toml(&text).unwrap();
+        let teachers = &cfg.kickstart.as_ref().expect("the recipe kickstarts").teacher;
+        let paths: Vec<_> = teachers.iter().filter_map(|t| t.path.clone()).collect();
+        assert_eq!(paths.len(), 1, "{file}: one committed teacher");
+        for p in paths {
+            assert!(p.is_relative(), "{file}: {}", p.display());
+            let lp = LoadedPolicy::load(&repo.join(&p))
+                .unwrap_or_else(|e| panic!("{file}: teacher {}: {e}", p.display()));
+            racing::distill::check_compatible(&cfg.env, &lp.env, &p)
+                .unwrap_or_else(|e| panic!("{file}: {e}"));
+            assert_eq!(lp.env.track.load().unwrap().name, track, "{file}");
+        }
+    }
+    let text = std::fs::read_to_string(configs.join("filmstar-twr-own-robot.toml")).unwrap();
+    let own = TrainConfig::parse_toml(&text).unwrap();
+    let k = own.kickstart.expect("the own-robot recipe kickstarts");
+    assert!(
+        k.teacher.iter().all(|t| t.path.is_none() && t.train.is_some()),
+        "the own-robot recipe trains its teachers"
+    );
 }
 
 #[test]

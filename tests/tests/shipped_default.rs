@@ -23,8 +23,8 @@ fn shipped_default_is_a_film_star_c_twr_policy() {
 fn shipped_default_reproduces_its_lap_times() {
     let lp = default_policy();
     let settings = FlightSettings::default();
-    // (max TWR, mean lap time in RESULTS.md exp45, seed 2, s)
-    for (twr, lap) in [(4.5f32, 5.1895), (1.6, 9.0378)] {
+    // (max TWR, mean lap time in RESULTS.md exp48, seed 3, s)
+    for (twr, lap) in [(4.5f32, 5.1943), (1.6, 9.1284)] {
         let s = eval_point(&lp.env, &[twr], &mut lp.actor(), &settings).unwrap();
         common::assert_lap(&format!("TWR {twr}"), &s, lap);
     }

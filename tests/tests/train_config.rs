@@ -50,6 +50,9 @@ fn shipped_recipes_train_with_the_clamp_alone() {
     let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../racing/configs");
     for f in [
         "splits-filmstar-twr.toml",
+        "square-filmstar-twr.toml",
+        "figure8-filmstar-twr.toml",
+        "filmstar-twr-own-robot.toml",
         "splits-filmstar-twr-robust.toml",
         "splits-filmstar-twr-robust-finetune.toml",
     ] {
