@@ -138,7 +138,11 @@ fn the_recipes_committed_teachers_exist_and_fit_their_runs() {
     ] {
         let text = std::fs::read_to_string(configs.join(file)).unwrap();
         let cfg = TrainConfig::parse_toml(&text).unwrap();
-        let teachers = &cfg.kickstart.as_ref().expect("the recipe kickstarts").teacher;
+        let teachers = &cfg
+            .kickstart
+            .as_ref()
+            .expect("the recipe kickstarts")
+            .teacher;
         let paths: Vec<_> = teachers.iter().filter_map(|t| t.path.clone()).collect();
         assert_eq!(paths.len(), 1, "{file}: one committed teacher");
         for p in paths {
@@ -154,7 +158,9 @@ fn the_recipes_committed_teachers_exist_and_fit_their_runs() {
     let own = TrainConfig::parse_toml(&text).unwrap();
     let k = own.kickstart.expect("the own-robot recipe kickstarts");
     assert!(
-        k.teacher.iter().all(|t| t.path.is_none() && t.train.is_some()),
+        k.teacher
+            .iter()
+            .all(|t| t.path.is_none() && t.train.is_some()),
         "the own-robot recipe trains its teachers"
     );
 }

@@ -270,3 +270,52 @@ fn a_kickstart_teacher_needs_exactly_one_source() {
     let e = cfg.validate().unwrap_err().to_string();
     assert!(e.contains("exactly one of `path`"), "{e}");
 }
+
+/// A committed teacher that cannot teach the run (here: trained on Square, as tiny runs fly,
+/// the run flies Split-S) is refused before the run's other teachers train, with the track named: the
+/// recipe config flown with `--track square` would otherwise spend minutes on its slow-end
+/// teacher first, or, before the track was compared, teach Split-S's line on Square.
+#[test]
+fn a_teacher_from_another_track_is_refused_before_anything_trains() {
+    let square = tempfile::tempdir().unwrap();
+    let mut teacher_cfg = tiny_config();
+    teacher_cfg.eval = None;
+    teacher_cfg.total_steps = 2 * 8 * 32;
+    run_training(&teacher_cfg, square.path(), &RunOptions::default()).unwrap();
+
+    let dir = tempfile::tempdir().unwrap();
+    let mut cfg = tiny_config();
+    cfg.env.track = quadsim::config::TrackSource::Builtin(quadsim::BuiltinTrack::SplitS);
+    cfg.kickstart = Some(KickstartConfig {
+        coef: 1.0,
+        fade: 0.0,
+        teacher: vec![
+            KickstartTeacher {
+                path: None,
+                train: Some(TeacherTraining {
+                    twr: [1.6, 1.6],
+                    candidates: 1,
+                    total_steps: Some(2 * 8 * 32),
+                    nominal: false,
+                }),
+                twr: [1.6, 1.7],
+            },
+            KickstartTeacher {
+                path: Some(square.path().to_path_buf()),
+                train: None,
+                twr: [4.4, 4.5],
+            },
+        ],
+    });
+    let e = run_training(&cfg, dir.path(), &RunOptions::default())
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("trained on track `square`"), "{e}");
+    assert!(
+        !dir.path().join("teachers").exists(),
+        "a teacher trained before the refusal"
+    );
+    // on its own track the same teacher teaches
+    cfg.env.track = teacher_cfg.env.track.clone();
+    run_training(&cfg, dir.path(), &RunOptions::default()).unwrap();
+}

@@ -139,6 +139,14 @@ pub fn prepare_teachers(
     let Some(k) = &cfg.kickstart else {
         return Ok(Vec::new());
     };
+    // a committed teacher that cannot teach this run (another track, airframe or observation)
+    // is refused now, not after the other teachers have trained for minutes
+    for t in &k.teacher {
+        if let Some(p) = &t.path {
+            let lp = LoadedPolicy::load(p)?;
+            check_compatible(&cfg.env, &lp.env, p)?;
+        }
+    }
     // (teacher index, candidate config, folder) of every candidate to train
     let mut jobs: Vec<(usize, TrainConfig, PathBuf)> = Vec::new();
     for (i, t) in k.teacher.iter().enumerate() {
