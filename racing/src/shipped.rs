@@ -34,7 +34,7 @@ macro_rules! shipped {
 pub const SHIPPED: [ShippedPolicy; 5] = [
     shipped!(
         "default",
-        "film*-c on Split-S, knob: max TWR in [1.6, 4.5] (the recipe, seed 2: RESULTS.md exp45)"
+        "film*-c on Split-S, knob: max TWR in [1.6, 4.5] (the recipe, seed 3: RESULTS.md exp48)"
     ),
     shipped!(
         "robust",

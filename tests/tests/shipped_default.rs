@@ -1,4 +1,4 @@
-//! The shipped default policy (`racing/assets/default`, the recipe's seed 2: RESULTS.md exp45)
+//! The shipped default policy (`racing/assets/default`, the recipe's seed 3: RESULTS.md exp48)
 //! reproduces its RESULTS.md rows:
 //! flying laps from the standing start at the grid's TWR values (eval protocol: 3 laps).
 
