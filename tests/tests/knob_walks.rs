@@ -1,8 +1,8 @@
 //! The knob turned in flight (issue 34): the shipped TWR policy flies seeded random knob walks,
 //! the TWR stepping every 2 s by up to 0.6 and by up to 1.5 inside its trained range over
 //! 40 s flights from the standing start (`racing::knob_walk`, `eval --knob-walks`).
-//! RESULTS.md exp34, exp42, exp45 and exp48 have the same walks over 100 and 500 seeds and what the
-//! crashes are.
+//! RESULTS.md exp34, exp42, exp45 and exp48 have the same walks over 100 and 500 seeds and
+//! what the crashes are.
 
 use racing::knob_walk::{fly_walk, KnobWalk};
 use racing::run::LoadedPolicy;
@@ -44,8 +44,9 @@ fn the_shipped_default_keeps_racing_through_small_turns_of_the_knob() {
 
 /// Issue 34's bar for steps of up to 1.5 is at most 1 in 10; with the steps reaching the
 /// policy at once the shipped default does not meet it (25 of walks 0..100, RESULTS.md exp48),
-/// so this pins what it does: walks 0, 3, 8, 9, 10, 11, 14, 17 and 19 of seeds 0..20 crash. The flights run the deployment forward on its portable kernel
-/// (`LoadedPolicy::actor`), whose bits do not depend on the CPU, so the list is exact.
+/// so this pins what it does: walks 0, 3, 8, 9, 10, 11, 14, 17 and 19 of seeds 0..20 crash.
+/// The flights run the deployment forward on its portable kernel (`LoadedPolicy::actor`),
+/// whose bits do not depend on the CPU, so the list is exact.
 #[test]
 fn the_shipped_default_through_large_turns_of_the_knob() {
     let c = crashes("../racing/assets/default", 1.5, 20);

@@ -272,9 +272,9 @@ fn a_kickstart_teacher_needs_exactly_one_source() {
 }
 
 /// A committed teacher that cannot teach the run (here: trained on Square, as tiny runs fly,
-/// the run flies Split-S) is refused before the run's other teachers train, with the track named: the
-/// recipe config flown with `--track square` would otherwise spend minutes on its slow-end
-/// teacher first, or, before the track was compared, teach Split-S's line on Square.
+/// the run flies Split-S) is refused before the run's other teachers train, with the track
+/// named: the recipe config flown with `--track square` would otherwise spend minutes on its
+/// slow-end teacher first, or, before the track was compared, teach Split-S's line on Square.
 #[test]
 fn a_teacher_from_another_track_is_refused_before_anything_trains() {
     let square = tempfile::tempdir().unwrap();

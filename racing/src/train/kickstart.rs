@@ -58,8 +58,7 @@ impl KickstartConfig {
             )));
         }
         for (t, path) in self.teacher.iter().zip(paths) {
-            let lp = LoadedPolicy::load(path)?;
-            check_compatible(env, &lp.env, path)?;
+            let lp = load_teacher(env, path)?;
             if lp.policy.obs_dim() != obs_dim || lp.policy.action_dim() != action_dim {
                 return Err(RacingError::Mismatch(format!(
                     "kickstart teacher {}: {} observations and {} actions, the run {obs_dim} and \
@@ -93,6 +92,14 @@ impl KickstartConfig {
             Some([-1.0, 1.0]),
         )?)
     }
+}
+
+/// A teacher's policy from `path`, refused unless it can teach a run in `env` (the same track,
+/// observations and action meaning: [`check_compatible`]).
+fn load_teacher(env: &quadsim::EnvConfig, path: &Path) -> Result<LoadedPolicy, RacingError> {
+    let lp = LoadedPolicy::load(path)?;
+    check_compatible(env, &lp.env, path)?;
+    Ok(lp)
 }
 
 /// The config of candidate `k` of a trained teacher of run `main` (see [`TeacherTraining`]).
@@ -141,11 +148,8 @@ pub fn prepare_teachers(
     };
     // a committed teacher that cannot teach this run (another track, airframe or observation)
     // is refused now, not after the other teachers have trained for minutes
-    for t in &k.teacher {
-        if let Some(p) = &t.path {
-            let lp = LoadedPolicy::load(p)?;
-            check_compatible(&cfg.env, &lp.env, p)?;
-        }
+    for p in k.teacher.iter().filter_map(|t| t.path.as_ref()) {
+        load_teacher(&cfg.env, p)?;
     }
     // (teacher index, candidate config, folder) of every candidate to train
     let mut jobs: Vec<(usize, TrainConfig, PathBuf)> = Vec::new();
