@@ -59,6 +59,7 @@ extern crate alloc;
 
 mod config;
 mod error;
+pub mod governor;
 mod kernels;
 pub mod limits;
 pub mod math;
@@ -69,6 +70,7 @@ pub use config::{
     PolicyConfig, Warp, Wiring,
 };
 pub use error::{Error, Result};
+pub use governor::SlewLimit;
 pub use kernels::Kernel;
 pub use limits::{
     MAX_ACTION_DIM, MAX_BINS, MAX_COND_DIM, MAX_HEADS, MAX_OBS_DIM, MAX_PARAMS, MAX_WIDTH,

@@ -200,6 +200,12 @@ pub fn serve(lp: LoadedPolicy, opts: &ServeOptions) -> Result<(), ServeError> {
                 source,
             })?;
         println!("serving {label} on http://{local}/ (Ctrl-C to stop)");
+        match opts.live.knob_slew.as_ref().map(|l| l.rates()) {
+            Some((up, down)) => println!(
+                "the first knob reaches the flight at most {up} per second up and {down} down"
+            ),
+            None => println!("every knob value is flown at once"),
+        }
         let signal = shutdown_signal(ended_rx, shutdown_tx);
         let served = axum::serve(listener, http::router(state.clone()))
             .with_graceful_shutdown(signal)

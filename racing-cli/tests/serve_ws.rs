@@ -43,7 +43,8 @@ fn frames_until_knob(ws: &mut Ws, knob: f64) -> usize {
 
 #[test]
 fn a_websocket_viewer_flies_and_turns_the_knob() {
-    let server = Server::start();
+    // at once, so that the value asked is flown from the next frame (the default ramps it)
+    let server = Server::start_with(&["--knob-at-once"]);
 
     let page = http_get(&server.host, "/");
     assert!(
@@ -114,22 +115,21 @@ fn a_websocket_viewer_flies_and_turns_the_knob() {
     }
 }
 
-/// `fly --serve --knob-slew 2`: a slider jump from 4.5 to 3.0 reaches the flight as a ramp of at
-/// most 2 TWR/s, 0.04 per 20 ms frame, and arrives after about 0.75 s of frames; the state
-/// reports the value asked for at once.
-#[test]
-fn a_slew_limited_live_knob_ramps_to_the_asked_value() {
-    let server = Server::start_with(&["--knob-slew", "2"]);
+/// Jumps the live knob from 4.5 to 3.0 and checks that the flight gets it as a ramp of at most
+/// `rate` TWR/s (`rate / 50` per 20 ms frame) that arrives after `ramp_frames` frames of ramp,
+/// while the state reports the value asked for at once.
+fn the_live_knob_ramps_at(server: Server, rate: f64, ramp_frames: std::ops::RangeInclusive<usize>) {
     let (mut ws, _) = tungstenite::connect(format!("ws://{}/ws", server.host)).unwrap();
     next_of(&mut ws, "hello");
     let first = next_of(&mut ws, "frame");
     assert_eq!(first["knob"], json!([4.5]));
     set_knob(&mut ws, "twr", 3.0);
+    let per_frame = rate / 50.0;
     let mut last = 4.5;
     let mut ramp = 0;
     for _ in 0..250 {
         let k = next_of(&mut ws, "frame")["knob"][0].as_f64().unwrap();
-        assert!(last - k <= 0.04 + 1e-5 && k <= last + 1e-9, "{last} -> {k}");
+        assert!(last - k <= per_frame + 1e-5 && k <= last + 1e-9, "{last} -> {k}");
         if k < last {
             ramp += 1;
         }
@@ -142,7 +142,19 @@ fn a_slew_limited_live_knob_ramps_to_the_asked_value() {
         (last - 3.0).abs() < 1e-6,
         "not at 3.0 after 5 s of frames: {last}"
     );
-    assert!((36..=39).contains(&ramp), "{ramp} frames of ramp");
+    assert!(ramp_frames.contains(&ramp), "{ramp} frames of ramp");
     assert_eq!(server.state()["knob_requested"], json!([3.0]));
     server.interrupt();
+}
+
+/// `fly --serve --knob-slew 2`: 0.04 per frame, about 0.75 s of frames.
+#[test]
+fn a_slew_limited_live_knob_ramps_to_the_asked_value() {
+    the_live_knob_ramps_at(Server::start_with(&["--knob-slew", "2"]), 2.0, 36..=39);
+}
+
+/// `fly --serve` alone limits a TWR knob to 1 TWR/s: 0.02 per frame, about 1.5 s of frames.
+#[test]
+fn the_live_twr_knob_ramps_at_1_twr_per_second_by_default() {
+    the_live_knob_ramps_at(Server::start(), 1.0, 73..=77);
 }

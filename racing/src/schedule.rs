@@ -74,9 +74,7 @@ impl Schedule {
 /// through unchanged.
 #[derive(Clone, Debug, PartialEq)]
 pub struct SlewLimiter {
-    up: f64,
-    down: f64,
-    last: Option<(f64, f32)>,
+    limit: deploy::SlewLimit,
 }
 
 impl SlewLimiter {
@@ -101,11 +99,9 @@ impl SlewLimiter {
                 )));
             }
         }
-        Ok(Self {
-            up,
-            down,
-            last: None,
-        })
+        let limit = deploy::SlewLimit::new(up, down)
+            .map_err(|e| RacingError::Input(e.to_string()))?;
+        Ok(Self { limit })
     }
 
     /// A limiter of the given rates (each `None` for no limit that way), or `None` when both
@@ -120,12 +116,16 @@ impl SlewLimiter {
         }
     }
 
+    /// The rise and fall rates (per second; infinite for none).
+    pub fn rates(&self) -> (f64, f64) {
+        (self.limit.up(), self.limit.down())
+    }
+
     /// A fresh copy with the same rates and no value flown yet (a new flight).
     pub fn restarted(&self) -> Self {
-        Self {
-            last: None,
-            ..self.clone()
-        }
+        let mut limit = self.limit;
+        limit.reset();
+        Self { limit }
     }
 
     /// [`Self::apply`] through `limiter` where there is one, `asked` itself where there is none.
@@ -137,19 +137,12 @@ impl SlewLimiter {
     }
 
     /// The value flown at time `t` (s, non-decreasing over calls) when `asked` is asked for;
-    /// the first call passes `asked` through.
+    /// the first call passes `asked` through. The first component goes through
+    /// [`deploy::SlewLimit`] (the limit a flight controller runs), the others pass.
     pub fn apply(&mut self, t: f64, asked: &[f32]) -> Vec<f32> {
         let mut out = asked.to_vec();
-        if let (Some((t0, v0)), Some(first)) = (self.last, out.first_mut()) {
-            let dt = (t - t0).max(0.0);
-            let step = *first - v0;
-            let max = if step >= 0.0 { self.up } else { self.down } * dt;
-            if f64::from(step.abs()) > max {
-                *first = v0 + step.signum() * max as f32;
-            }
-        }
-        if let Some(&first) = out.first() {
-            self.last = Some((t, first));
+        if let Some(first) = out.first_mut() {
+            *first = self.limit.apply(t, *first);
         }
         out
     }

@@ -37,6 +37,13 @@ use racing_cli::serve::{parse_addr, serve, ServeOptions};
 #[global_allocator]
 static GLOBAL: MiMalloc = MiMalloc;
 
+/// The slew-rate limit (TWR per second) between a person's TWR slider and the flight with
+/// `--serve`, unless `--knob-slew*` or `--knob-at-once` says otherwise: a jump over the whole
+/// range [1.6, 4.5] arrives over 2.9 s. With it the shipped default crashes in 4 of 500 seeded
+/// walks of steps up to 1.5 TWR every 2 s, and in 25 of the first 100 without it (RESULTS.md
+/// exp48).
+const LIVE_KNOB_SLEW_TWR_PER_S: f64 = 1.0;
+
 #[derive(Parser, Debug)]
 #[command(about = "Fly a trained policy with a conditioning schedule", long_about = None)]
 struct Args {
@@ -77,11 +84,17 @@ struct Args {
     #[arg(long, requires = "serve")]
     allow_remote: bool,
     /// Pass the TWR knob through a slew-rate limit of this many TWR per second, up and down
-    /// alike (`racing::schedule::SlewLimiter`), with `--schedule` and `--serve`: a step of the
-    /// knob reaches the policy as a ramp. 1 TWR/s cuts the crashes of large knob steps several
-    /// fold (RESULTS.md exp42). Default: every value at once.
-    #[arg(long)]
+    /// alike (`racing::schedule::SlewLimiter`, the `ucnc_deploy::SlewLimit` a flight controller
+    /// runs), with `--schedule` and `--serve`: a step of the knob reaches the policy as a ramp.
+    /// 1 TWR/s cuts the crashes of large knob steps several fold (RESULTS.md exp42, exp48).
+    /// Default: 1 TWR/s with `--serve` for a policy with a TWR knob (the person's slider; see
+    /// `--knob-at-once`), every value at once with `--schedule` (a scripted flight flies its
+    /// script).
+    #[arg(long, conflicts_with = "knob_at_once")]
     knob_slew: Option<f64>,
+    /// With `--serve`: fly every slider value at once, without the default 1 TWR/s limit.
+    #[arg(long, requires = "serve", conflicts_with_all = ["knob_slew_up", "knob_slew_down"])]
+    knob_at_once: bool,
     /// The slew-rate limit on rises alone (overrides `--knob-slew` for rises).
     #[arg(long)]
     knob_slew_up: Option<f64>,
@@ -155,10 +168,17 @@ fn main() -> Result<()> {
             bail!("--max-time must be a positive number of seconds, got {t}");
         }
     }
-    let slew = SlewLimiter::from_rates(
+    let mut slew = SlewLimiter::from_rates(
         a.knob_slew_up.or(a.knob_slew),
         a.knob_slew_down.or(a.knob_slew),
     )?;
+    let twr_knob = matches!(
+        lp.env.conditioning.kind,
+        ConditioningKind::Twr | ConditioningKind::TwrView
+    );
+    if slew.is_none() && a.serve.is_some() && twr_knob && !a.knob_at_once {
+        slew = Some(SlewLimiter::new(LIVE_KNOB_SLEW_TWR_PER_S)?);
+    }
     if slew.is_some() && a.schedule.is_none() && a.serve.is_none() {
         bail!("--knob-slew applies to --schedule and --serve (values switch at gate passes)");
     }
