@@ -4,7 +4,8 @@
 //! bit** with this crate's forward on the host on the same inputs (`firmware/src/inputs.rs`,
 //! shared), with the portable kernel (the AVX kernels round differently; see the crate docs):
 //! the checked `act` and the raw `mean` of 16 rows (knobs at the range's ends, inside and
-//! outside), and the error messages of the inputs `act` refuses.
+//! outside), the error messages of the inputs `act` refuses, and the knob a `SlewLimit`
+//! flies at each step of `inputs::SLEW_ASKED`.
 //!
 //! Bit equality holds because the portable kernel's operations are the same IEEE-754 `f32`
 //! operations in the same order on both machines, the `tanh` of the shipped default's MLP FiLM
@@ -20,7 +21,7 @@ use std::path::{Path, PathBuf};
 use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
-use ucnc_deploy::{Kernel, OutOfRange, Policy};
+use ucnc_deploy::{Kernel, OutOfRange, Policy, SlewLimit};
 
 mod inputs {
     include!("../firmware/src/inputs.rs");
@@ -153,6 +154,7 @@ fn hex(s: &str) -> u32 {
 struct Expected {
     rows: Vec<(u32, [u32; 4], [u32; 4])>,
     errors: Vec<String>,
+    slew: String,
 }
 
 fn host_forward() -> Expected {
@@ -202,7 +204,15 @@ fn host_forward() -> Expected {
         "err knob-out-of-range: {}",
         err(p.act(&obs[0], &[5.0], &mut a))
     ));
-    Expected { rows, errors }
+    let mut limit = SlewLimit::symmetric(inputs::SLEW_RATE).expect("slew limit");
+    let mut flown = [0u32; inputs::SLEW_ASKED.len()];
+    for (k, (&asked, f)) in inputs::SLEW_ASKED.iter().zip(flown.iter_mut()).enumerate() {
+        *f = limit.apply(k as f64 * inputs::SLEW_DT_S, asked).to_bits();
+    }
+    // the ramp itself, by hand: 0.02 per step from 4.5 toward 1.6
+    assert!((f32::from_bits(flown[5]) - 4.4).abs() < 1e-5, "{flown:?}");
+    let slew = format!("slew {flown:08x?}");
+    Expected { rows, errors, slew }
 }
 
 #[test]
@@ -254,9 +264,16 @@ fn firmware_in_qemu_computes_the_hosts_bits() {
     }
     let errors = tagged("err ");
     assert_eq!(errors, want.errors, "refused inputs:\n{out}");
+    assert_eq!(
+        tagged("slew "),
+        vec![want.slew.as_str()],
+        "the knob governor on the MCU vs the host (bits)"
+    );
     assert_eq!(lines.last().copied(), Some("done"), "{out}");
     eprintln!(
-        "QEMU mps2-an386: {} rows x (act, mean) x 4 actions bit-identical to the host",
-        inputs::ROWS
+        "QEMU mps2-an386: {} rows x (act, mean) x 4 actions and {} steps of the knob governor \
+         bit-identical to the host",
+        inputs::ROWS,
+        inputs::SLEW_ASKED.len()
     );
 }

@@ -40,3 +40,16 @@ pub fn observation(r: usize, i: usize, mean: f32, std: f32) -> f32 {
     let u = (s >> 40) as f32 / (1u32 << 24) as f32 * 6.0 - 3.0;
     mean + std * u
 }
+
+/// The knob a person asks for at each of 16 control steps [`SLEW_DT_S`] apart (a jump from 4.5
+/// to 1.6, back up to 4.5, then down to 2.0), flown through a [`SLEW_RATE`] per second
+/// `SlewLimit` on both machines (the limit's `f64` clock is software arithmetic on the MCU).
+pub const SLEW_ASKED: [f32; 16] = [
+    4.5, 1.6, 1.6, 1.6, 1.6, 1.6, 4.5, 4.5, 4.5, 4.5, 2.0, 2.0, 2.0, 2.0, 2.0, 2.0,
+];
+
+/// Seconds between the steps of [`SLEW_ASKED`].
+pub const SLEW_DT_S: f64 = 0.02;
+
+/// The limit's rate both ways, units per second.
+pub const SLEW_RATE: f64 = 1.0;

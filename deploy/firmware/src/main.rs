@@ -7,7 +7,8 @@
 //! Output, one line per row `r` (`act`: the checked call, knob clamped to its range and
 //! action to [-1, 1]; `mean`: the raw network output):
 //! `row r knob <bits> act <4 x bits> mean <4 x bits> | act <4 decimals> mean <4 decimals>`,
-//! then `err <name>: <message>` lines for inputs `act` refuses, and `done`.
+//! then `err <name>: <message>` lines for inputs `act` refuses, `slew [<bits>, ...]` (the knob
+//! flown through a `SlewLimit` at each step of `inputs::SLEW_ASKED`), and `done`.
 
 #![no_std]
 #![no_main]
@@ -22,7 +23,7 @@ use cortex_m_rt::entry;
 use cortex_m_semihosting::{debug, hprintln};
 use embedded_alloc::LlffHeap as Heap;
 use panic_semihosting as _;
-use ucnc_deploy::{OutOfRange, Policy};
+use ucnc_deploy::{OutOfRange, Policy, SlewLimit};
 
 mod inputs;
 
@@ -133,6 +134,12 @@ fn run() -> Result<(), ucnc_deploy::Error> {
         Err(e) => hprintln!("err knob-out-of-range: {}", e),
         Ok(()) => hprintln!("err knob-out-of-range: accepted"),
     }
+    let mut slew = SlewLimit::symmetric(inputs::SLEW_RATE)?;
+    let mut flown = [0u32; inputs::SLEW_ASKED.len()];
+    for (k, (&asked, f)) in inputs::SLEW_ASKED.iter().zip(flown.iter_mut()).enumerate() {
+        *f = slew.apply(k as f64 * inputs::SLEW_DT_S, asked).to_bits();
+    }
+    hprintln!("slew {:08x?}", flown);
     hprintln!("done");
     Ok(())
 }
