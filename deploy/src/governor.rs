@@ -133,11 +133,18 @@ mod tests {
     fn time_going_back_and_bad_inputs_move_nothing() {
         let mut l = SlewLimit::symmetric(1.0).unwrap();
         l.apply(5.0, 3.0);
-        assert_eq!(l.apply(4.0, 1.6), 3.0, "a clock going back is no time passed");
+        assert_eq!(
+            l.apply(4.0, 1.6),
+            3.0,
+            "a clock going back is no time passed"
+        );
         // and the clock it keeps is the later one: 0.5 s after t = 5, not after t = 4
         assert!((l.apply(5.5, 1.6) - 2.5).abs() < 1e-6);
         assert!(l.apply(6.0, f32::NAN).is_nan());
-        assert!((l.last().unwrap() - 2.5).abs() < 1e-6, "NaN is not remembered");
+        assert!(
+            (l.last().unwrap() - 2.5).abs() < 1e-6,
+            "NaN is not remembered"
+        );
         l.reset();
         assert_eq!(l.apply(7.0, 1.6), 1.6);
         for (up, down) in [(0.0, 1.0), (1.0, -1.0), (f64::NAN, 1.0)] {

@@ -129,7 +129,10 @@ fn the_live_knob_ramps_at(server: Server, rate: f64, ramp_frames: std::ops::Rang
     let mut ramp = 0;
     for _ in 0..250 {
         let k = next_of(&mut ws, "frame")["knob"][0].as_f64().unwrap();
-        assert!(last - k <= per_frame + 1e-5 && k <= last + 1e-9, "{last} -> {k}");
+        assert!(
+            last - k <= per_frame + 1e-5 && k <= last + 1e-9,
+            "{last} -> {k}"
+        );
         if k < last {
             ramp += 1;
         }

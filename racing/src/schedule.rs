@@ -99,8 +99,8 @@ impl SlewLimiter {
                 )));
             }
         }
-        let limit = deploy::SlewLimit::new(up, down)
-            .map_err(|e| RacingError::Input(e.to_string()))?;
+        let limit =
+            deploy::SlewLimit::new(up, down).map_err(|e| RacingError::Input(e.to_string()))?;
         Ok(Self { limit })
     }
 

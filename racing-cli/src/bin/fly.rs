@@ -247,7 +247,6 @@ fn main() -> Result<()> {
     let mut env = flight_env(&lp.env, &settings).context("building the environment")?;
     let mut samples: Vec<TrajectorySample> = Vec::new();
     let lpv = a.laps_per_value;
-    let mut slew = slew;
     let mut schedule = |t: f64, laps: usize| -> Vec<f32> {
         match (&values, &a.schedule) {
             (Some(v), _) => v[(laps / lpv).min(v.len() - 1)].clone(),
