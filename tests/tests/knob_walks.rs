@@ -60,8 +60,9 @@ fn the_shipped_default_through_large_turns_of_the_knob() {
     assert!(old.len() > c.len(), "exp3 crashed in {old:?}");
 }
 
-/// Through a slew-rate limit of 1 TWR/s (`eval --walk-slew 1`, `fly --knob-slew 1`: a step of
-/// the knob reaches the policy as a ramp), the default meets the bar for steps of up to 1.5 over
+/// Through a slew-rate limit of 1 TWR/s (`eval --walk-slew 1`; `fly --serve` flies a TWR slider
+/// through it by default, `ucnc_deploy::SlewLimit`: a step of the knob reaches the policy as a
+/// ramp), the default meets the bar for steps of up to 1.5 over
 /// walks 0..100 with room to spare: walk 37 alone crashes (a rise from TWR 1.6 to 2.61 toward
 /// gate 6; 25 without the limit, 4 of 500 with it), and none of the small walks (none of 500;
 /// RESULTS.md exp48).
