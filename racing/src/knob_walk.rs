@@ -15,7 +15,8 @@ use serde::Serialize;
 use crate::eval::{flight_env, fly, Actor, FlightSettings};
 use crate::schedule::{Schedule, SlewLimiter};
 use crate::RacingError;
-use quadsim::{ConditioningKind, EnvConfig};
+use nalgebra::Vector3;
+use quadsim::{ConditioningKind, EnvConfig, Gate};
 
 /// How a walk turns the knob.
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -71,6 +72,59 @@ pub struct WalkOutcome {
     pub speed_at_last_step: f64,
     /// The gate the drone was flying to at that last step (0-based).
     pub next_gate_at_last_step: usize,
+    /// The least thrust acceleration (m/s^2) with which a point mass at the drone's position
+    /// and velocity at that last step reaches that gate's opening within
+    /// [`REACH_HORIZON_S`] ([`least_accel_to_opening`]; no drag or lift).
+    pub least_accel_to_gate: f64,
+    /// The thrust acceleration the knob allows after that last step: `twr_at_end * g` (m/s^2).
+    pub accel_allowed: f64,
+}
+
+/// How far ahead (s) [`least_accel_to_opening`] looks when a walk's crash is explained.
+pub const REACH_HORIZON_S: f64 = 3.0;
+
+/// The least thrust acceleration (m/s^2) a point mass needs to reach the opening of `gate`
+/// (shrunk by `body_radius` on each side) within `horizon_s` seconds from position `pos` (m)
+/// and velocity `vel` (m/s), under gravity `g` (m/s^2, along world -z), with the thrust's
+/// direction free at every instant; and the time (s) at which that least one arrives.
+///
+/// With `p'' = u - g e_z` and `|u| <= a`, the positions reachable at time `t` are exactly the
+/// ball of radius `a t^2 / 2` around the drift point `c(t) = pos + vel t - g t^2 / 2 e_z` (a
+/// constant `u` reaches its surface, and `|int int u| <= a t^2 / 2`). So the opening is reached
+/// at time `t` iff `a >= 2 dist(c(t), opening) / t^2`, and the least `a` is that minimised over
+/// `t` (here on a 1 ms grid). A drone has less freedom than this point mass: its thrust
+/// turns with its attitude, through the motors' lag, and it must not cross the gate's plane
+/// outside the opening first. So when the knob allows less than this, no policy can pass that
+/// gate from that state. Drag and lift are left out; they act as a force of at most the
+/// residual's size at the speeds flown (for the default airframe about `(0.42 v + 0.01 v^2) /
+/// 0.807` m/s^2, 9.7 at 14 m/s) and could lower the figure by up to that much.
+pub fn least_accel_to_opening(
+    pos: &Vector3<f64>,
+    vel: &Vector3<f64>,
+    gate: &Gate,
+    body_radius: f64,
+    g: f64,
+    horizon_s: f64,
+) -> (f64, f64) {
+    let (center, normal, lateral) = (gate.center_vec(), gate.normal(), gate.lateral());
+    let half = (0.5 * gate.opening - body_radius).max(0.0);
+    let dt = 1e-3;
+    let steps = (horizon_s / dt).ceil().max(1.0) as usize;
+    let mut best = (f64::INFINITY, f64::NAN);
+    for k in 1..=steps {
+        let t = k as f64 * dt;
+        let mut c = pos + vel * t;
+        c.z -= 0.5 * g * t * t;
+        let d = c - center;
+        let x = d.dot(&normal);
+        let y = (d.dot(&lateral).abs() - half).max(0.0);
+        let z = (d.z.abs() - half).max(0.0);
+        let a = 2.0 * (x * x + y * y + z * z).sqrt() / (t * t);
+        if a < best.0 {
+            best = (a, t);
+        }
+    }
+    best
 }
 
 /// The schedule of walk `seed` over TWR range `range`: breakpoints every `every_s` seconds.
@@ -145,14 +199,22 @@ pub fn fly_walk(
         max_time_s: walk.duration_s,
     };
     let mut env = flight_env(base, &settings)?;
-    let mut samples: Vec<(f64, f64, usize)> = Vec::new();
+    let mut samples: Vec<(f64, f64, usize, Vector3<f64>, Vector3<f64>)> = Vec::new();
     let mut slew = SlewLimiter::from_rates(walk.slew_up, walk.slew_down)?;
     let f = fly(
         &mut env,
         actor,
         &settings,
         &mut |t, _| SlewLimiter::flown(slew.as_mut(), t, schedule.value_at(t)),
-        &mut |s| samples.push((s.t, s.speed, s.next_gate)),
+        &mut |s| {
+            samples.push((
+                s.t,
+                s.speed,
+                s.next_gate,
+                Vector3::new(s.px, s.py, s.pz),
+                Vector3::new(s.vx, s.vy, s.vz),
+            ))
+        },
     )?;
     let end = f.flight_time;
     let k = schedule.segment_at(end);
@@ -165,11 +227,17 @@ pub fn fly_walk(
     };
     // the last sample at or before that step (the start when there was none)
     let at = end - since;
-    let (speed_at_last_step, next_gate_at_last_step) = samples
-        .iter()
-        .rev()
-        .find(|s| s.0 <= at + 1e-9)
-        .map_or((0.0, 0), |s| (s.1, s.2));
+    let last = samples.iter().rev().find(|s| s.0 <= at + 1e-9);
+    let (speed_at_last_step, next_gate_at_last_step) = last.map_or((0.0, 0), |s| (s.1, s.2));
+    let g = env.config().params.gravity;
+    let least_accel_to_gate = match last {
+        Some((_, _, gate, pos, vel)) => {
+            let gate = &env.track().gates[*gate];
+            let body = env.config().body_radius;
+            least_accel_to_opening(pos, vel, gate, body, g, REACH_HORIZON_S).0
+        }
+        None => f64::NAN,
+    };
     Ok(WalkOutcome {
         seed,
         crashed: f.crashed,
@@ -181,6 +249,8 @@ pub fn fly_walk(
         since_last_step_s: since,
         speed_at_last_step,
         next_gate_at_last_step,
+        least_accel_to_gate,
+        accel_allowed: twr_at_end * g,
     })
 }
 
@@ -223,6 +293,76 @@ mod tests {
         )
         .unwrap();
         assert!(v.points().iter().all(|p| p.1.len() == 2 && p.1[1] == 20.0));
+    }
+
+    /// Hand-checkable cases of the point-mass bound, gate 1.5 m square at (10, 0, 2) facing +x.
+    #[test]
+    fn the_least_acceleration_to_an_opening_by_hand() {
+        let gate = Gate::new([10.0, 0.0, 2.0], 0.0);
+        let at = |x: f64, y: f64, z: f64| Vector3::new(x, y, z);
+        // without gravity, at rest 10 m in front of it: the distance stays 10 m, so the least
+        // acceleration is 2 * 10 / T^2 at the horizon T
+        let (a, t) =
+            least_accel_to_opening(&at(0.0, 0.0, 2.0), &at(0.0, 0.0, 0.0), &gate, 0.0, 0.0, 2.0);
+        assert!(
+            (a - 5.0).abs() < 1e-9 && (t - 2.0).abs() < 1e-9,
+            "{a} at {t}"
+        );
+        // flying straight through its centre without gravity: nothing needed, on arrival at
+        // the plane at 1 s (the opening has no depth)
+        let (a, t) = least_accel_to_opening(
+            &at(0.0, 0.0, 2.0),
+            &at(10.0, 0.0, 0.0),
+            &gate,
+            0.0,
+            0.0,
+            3.0,
+        );
+        assert!(a < 1e-9 && (t - 1.0).abs() < 1e-9, "{a} at {t}");
+        // with gravity the same line needs thrust: at 1 s the drift point is 4.905 m low, 4.155
+        // m below the opening's lower edge, so at most 2 * 4.155 = 8.31 m/s^2
+        let (a, _) = least_accel_to_opening(
+            &at(0.0, 0.0, 2.0),
+            &at(10.0, 0.0, 0.0),
+            &gate,
+            0.0,
+            9.81,
+            3.0,
+        );
+        assert!(a > 0.0 && a <= 8.31 + 1e-9, "{a}");
+        // falling onto its centre: 4.905 m above, 10 m/s toward it, 1 s of free fall
+        let (a, t) = least_accel_to_opening(
+            &at(0.0, 0.0, 6.905),
+            &at(10.0, 0.0, 0.0),
+            &gate,
+            0.0,
+            9.81,
+            3.0,
+        );
+        assert!(a < 1e-9 && (t - 1.0).abs() < 1e-9, "{a} at {t}");
+        // 3 m to the side, flying parallel at 10 m/s, no gravity: at 1 s the drift point is
+        // 3 - 0.75 = 2.25 m from the opening's edge, 2 * 2.25 / 1 = 4.5 m/s^2; arriving later
+        // costs less (the along-track miss grows slower than t^2), so the least is below that
+        let (a, t) = least_accel_to_opening(
+            &at(0.0, 3.0, 2.0),
+            &at(10.0, 0.0, 0.0),
+            &gate,
+            0.0,
+            0.0,
+            3.0,
+        );
+        assert!(a < 4.5 && a > 2.0 * 2.25 / 9.0, "{a} at {t}");
+        assert!(t > 1.0, "{t}");
+        // a body radius shrinks the opening: 0.25 m more to cover
+        let (b, _) = least_accel_to_opening(
+            &at(0.0, 3.0, 2.0),
+            &at(10.0, 0.0, 0.0),
+            &gate,
+            0.25,
+            0.0,
+            3.0,
+        );
+        assert!(b > a, "{b} vs {a}");
     }
 
     #[test]

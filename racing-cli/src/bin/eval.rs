@@ -99,7 +99,7 @@ fn knob_walks(a: &Args, loaded: &[LoadedPolicy], n: u64) -> Result<()> {
         std::fs::File::create(&path).with_context(|| format!("creating {}", path.display()))?;
     writeln!(
         csv,
-        "policy,seed,crashed,crash,flight_time_s,laps,twr_at_end,twr_before_last_step,since_last_step_s,speed_at_last_step_mps,next_gate_at_last_step"
+        "policy,seed,crashed,crash,flight_time_s,laps,twr_at_end,twr_before_last_step,since_last_step_s,speed_at_last_step_mps,next_gate_at_last_step,least_accel_to_gate_mps2,accel_allowed_mps2"
     )?;
     for lp in loaded {
         let seeds: Vec<u64> = (0..n).map(|k| a.walk_seed + k).collect();
@@ -112,7 +112,7 @@ fn knob_walks(a: &Args, loaded: &[LoadedPolicy], n: u64) -> Result<()> {
         for o in &outcomes {
             writeln!(
                 csv,
-                "{},{},{},{},{:.3},{},{:.4},{:.4},{:.3},{:.2},{}",
+                "{},{},{},{},{:.3},{},{:.4},{:.4},{:.3},{:.2},{},{:.2},{:.2}",
                 lp.label,
                 o.seed,
                 o.crashed,
@@ -123,13 +123,16 @@ fn knob_walks(a: &Args, loaded: &[LoadedPolicy], n: u64) -> Result<()> {
                 o.twr_before_last_step,
                 o.since_last_step_s,
                 o.speed_at_last_step,
-                o.next_gate_at_last_step
+                o.next_gate_at_last_step,
+                o.least_accel_to_gate,
+                o.accel_allowed
             )?;
             if o.crashed {
                 crashed += 1;
                 println!(
                     "{:<24} walk {:>4}: crashed ({}) at {:.2} s, {:.2} s after TWR {:.3} -> {:.3} \
-                     at {:.1} m/s toward gate {}",
+                     at {:.1} m/s toward gate {} (a point mass needs {:.1} m/s^2 to reach it, \
+                     the knob allows {:.1})",
                     lp.label,
                     o.seed,
                     o.crash.as_deref().unwrap_or("?"),
@@ -138,7 +141,9 @@ fn knob_walks(a: &Args, loaded: &[LoadedPolicy], n: u64) -> Result<()> {
                     o.twr_before_last_step,
                     o.twr_at_end,
                     o.speed_at_last_step,
-                    o.next_gate_at_last_step
+                    o.next_gate_at_last_step,
+                    o.least_accel_to_gate,
+                    o.accel_allowed
                 );
             }
         }
