@@ -12,7 +12,7 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::Serialize;
 
-use crate::eval::{flight_env, fly, Actor, FlightSettings};
+use crate::eval::{flight_env, fly, Actor, FlightSettings, TrajectorySample};
 use crate::schedule::{Schedule, SlewLimiter};
 use crate::RacingError;
 use nalgebra::Vector3;
@@ -199,22 +199,14 @@ pub fn fly_walk(
         max_time_s: walk.duration_s,
     };
     let mut env = flight_env(base, &settings)?;
-    let mut samples: Vec<(f64, f64, usize, Vector3<f64>, Vector3<f64>)> = Vec::new();
+    let mut samples: Vec<TrajectorySample> = Vec::new();
     let mut slew = SlewLimiter::from_rates(walk.slew_up, walk.slew_down)?;
     let f = fly(
         &mut env,
         actor,
         &settings,
         &mut |t, _| SlewLimiter::flown(slew.as_mut(), t, schedule.value_at(t)),
-        &mut |s| {
-            samples.push((
-                s.t,
-                s.speed,
-                s.next_gate,
-                Vector3::new(s.px, s.py, s.pz),
-                Vector3::new(s.vx, s.vy, s.vz),
-            ))
-        },
+        &mut |s| samples.push(s.clone()),
     )?;
     let end = f.flight_time;
     let k = schedule.segment_at(end);
@@ -227,14 +219,17 @@ pub fn fly_walk(
     };
     // the last sample at or before that step (the start when there was none)
     let at = end - since;
-    let last = samples.iter().rev().find(|s| s.0 <= at + 1e-9);
-    let (speed_at_last_step, next_gate_at_last_step) = last.map_or((0.0, 0), |s| (s.1, s.2));
+    let last = samples.iter().rev().find(|s| s.t <= at + 1e-9);
+    let (speed_at_last_step, next_gate_at_last_step) =
+        last.map_or((0.0, 0), |s| (s.speed, s.next_gate));
     let g = env.config().params.gravity;
     let least_accel_to_gate = match last {
-        Some((_, _, gate, pos, vel)) => {
-            let gate = &env.track().gates[*gate];
+        Some(s) => {
+            let pos = Vector3::new(s.px, s.py, s.pz);
+            let vel = Vector3::new(s.vx, s.vy, s.vz);
+            let gate = &env.track().gates[s.next_gate];
             let body = env.config().body_radius;
-            least_accel_to_opening(pos, vel, gate, body, g, REACH_HORIZON_S).0
+            least_accel_to_opening(&pos, &vel, gate, body, g, REACH_HORIZON_S).0
         }
         None => f64::NAN,
     };
