@@ -82,7 +82,7 @@ impl SlewLimit {
         let flown = match self.last {
             None => asked,
             Some((t0, v0)) => {
-                let dt = if t > t0 { t - t0 } else { 0.0 };
+                let dt = (t - t0).max(0.0);
                 let step = asked - v0;
                 let max = if step >= 0.0 { self.up } else { self.down } * dt;
                 if f64::from(step.abs()) > max {
@@ -92,10 +92,7 @@ impl SlewLimit {
                 }
             }
         };
-        let t_kept = match self.last {
-            Some((t0, _)) if t0 > t => t0,
-            _ => t,
-        };
+        let t_kept = self.last.map_or(t, |(t0, _)| t0.max(t));
         self.last = Some((t_kept, flown));
         flown
     }

@@ -81,26 +81,16 @@ impl SlewLimiter {
     /// A limiter of `rate` units of the first component per second, up and down alike (finite,
     /// > 0).
     pub fn new(rate: f64) -> Result<Self, RacingError> {
-        if !rate.is_finite() {
-            return Err(RacingError::Input(format!(
-                "a knob slew rate must be finite and > 0, got {rate}"
-            )));
-        }
-        Self::asymmetric(rate, rate)
+        let limit = deploy::SlewLimit::symmetric(rate)
+            .map_err(|e| RacingError::Input(format!("{e}, got {rate}")))?;
+        Ok(Self { limit })
     }
 
     /// A limiter of `up` units per second on rises and `down` on falls; each > 0, and
     /// `f64::INFINITY` for no limit in that direction.
     pub fn asymmetric(up: f64, down: f64) -> Result<Self, RacingError> {
-        for (which, r) in [("rise", up), ("fall", down)] {
-            if r.is_nan() || r <= 0.0 {
-                return Err(RacingError::Input(format!(
-                    "a knob slew rate ({which}) must be > 0 (infinite for none), got {r}"
-                )));
-            }
-        }
-        let limit =
-            deploy::SlewLimit::new(up, down).map_err(|e| RacingError::Input(e.to_string()))?;
+        let limit = deploy::SlewLimit::new(up, down)
+            .map_err(|e| RacingError::Input(format!("{e}, got rise {up}, fall {down}")))?;
         Ok(Self { limit })
     }
 
