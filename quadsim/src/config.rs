@@ -455,6 +455,14 @@ impl EnvConfig {
             ));
         }
         check_positive("episode_time_limit", self.episode_time_limit)?;
+        if self.randomization.described && self.thrust_adaptation.enabled {
+            return Err(invalid(
+                "randomization.described",
+                "described airframes with the thrust adaptation on: the adaptation predicts \
+                 with the fixed model, not with each episode's airframe; switch one off"
+                    .to_string(),
+            ));
+        }
         if self.observation.history > MAX_HISTORY {
             return Err(invalid(
                 "observation.history",

@@ -70,7 +70,8 @@
 //! | 18..30 | 12 | next gate's 4 inner corners minus position, world frame (`gate = corners`) |
 //! | 30..42 | 12 | gate after next: its corners minus the next gate's corners (`next_next = on`) |
 //! | 42..46 | 4 | previous action in `[-1, 1]` (`previous_action = on`) |
-//! | 46.. | 10 k | `history = k` (default 0): per earlier step, newest first, the body velocity and body rates observed then and the action chosen then |
+//! | after the previous action | 9 | airframe figures ([`figures`]: thrust ceiling, inertia over mass, motor lag, yaw torque, drag; `airframe = on`, default off) |
+//! | then | 10 k | `history = k` (default 0): per earlier step, newest first, the body velocity and body rates observed then and the action chosen then |
 //!
 //! Other options ([`ObservationConfig`]): `gate = center` (3 + 3 instead of 12 + 12),
 //! `frame = body` (gate vectors rotated into the body frame), each optional block off.
@@ -122,6 +123,7 @@ pub mod config;
 pub mod control;
 pub mod dynamics;
 pub mod error;
+pub mod figures;
 pub mod math;
 pub mod observation;
 pub mod params;
@@ -143,6 +145,7 @@ pub use config::{
 pub use control::RateController;
 pub use dynamics::{QuadState, Quadrotor};
 pub use error::QuadsimError;
+pub use figures::{airframe_figures, AIRFRAME_FIGURES};
 pub use observation::{
     BlockFrame, GateEncoding, ObsBlock, ObsFrame, ObservationConfig, ObservationLayout, Toggle,
 };

@@ -73,6 +73,7 @@ pub enum Toggle {
 /// | next gate | 3 / 12 | `Center`: `c - p`; `Corners`: `corner_k - p`, k = 0..3 ([`crate::Gate::corners`] order), in `frame` |
 /// | gate after next (`next_next = on`) | 3 / 12 | `Center`: `c' - c`; `Corners`: `corner'_k - corner_k`, in `frame` |
 /// | previous action (`previous_action = on`) | 4 | last action, clipped to `[-1, 1]` |
+/// | airframe (`airframe = on`) | 9 | this episode's airframe figures ([`crate::figures`]) |
 ///
 /// `obs_dim`: paper (`Center`, all off) 18; default (`Corners`, all on) 46; `Center` with all on 28;
 /// `Corners` with all off 27. The conditioning is *not* in the observation.
@@ -89,6 +90,11 @@ pub struct ObservationConfig {
     pub body_rates: Toggle,
     /// Include the previous action. Default `On`.
     pub previous_action: Toggle,
+    /// Include the airframe figures of the episode's described airframe
+    /// ([`crate::figures`]): the airframe as an input of the policy, for a policy trained
+    /// over a distribution of described airframes (`randomization.described = true`,
+    /// [`crate::Randomization`]). Default `Off`.
+    pub airframe: Toggle,
     /// Steps of history appended last, newest first: for each of the `history` policy steps
     /// before this one, the body velocity (3, m/s) and body rates (3, rad/s) observed then
     /// (noise included) and the action chosen then (4), 10 floats per step. Lets a policy see
@@ -106,6 +112,7 @@ impl Default for ObservationConfig {
             next_next: Toggle::On,
             body_rates: Toggle::On,
             previous_action: Toggle::On,
+            airframe: Toggle::Off,
             history: 0,
         }
     }
@@ -120,6 +127,7 @@ impl ObservationConfig {
             next_next: Toggle::Off,
             body_rates: Toggle::Off,
             previous_action: Toggle::Off,
+            airframe: Toggle::Off,
             history: 0,
         }
     }
@@ -151,7 +159,7 @@ pub enum BlockFrame {
     Body,
     /// The rotation matrix `R_world_body` (body to world), row-major.
     WorldFromBody,
-    /// No frame: normalized actions in `[-1, 1]`.
+    /// No frame: normalized actions in `[-1, 1]`, or airframe figures.
     None,
 }
 
@@ -209,6 +217,9 @@ impl ObsBlock {
     pub const NEXT_NEXT_GATE: &'static str = "next_next_gate";
     /// The previous action, clipped to `[-1, 1]`, with `previous_action = on`. 4 floats.
     pub const PREVIOUS_ACTION: &'static str = "previous_action";
+    /// The episode's airframe figures ([`crate::figures`]), with `airframe = on`.
+    /// [`crate::AIRFRAME_FIGURES`] floats.
+    pub const AIRFRAME: &'static str = "airframe";
     /// [`ObservationConfig::history`] entries of [`HISTORY_ENTRY`] floats, newest first:
     /// body velocity (m/s), body rates (rad/s) and the action chosen then.
     pub const HISTORY: &'static str = "history";
@@ -233,6 +244,9 @@ impl ObsBlock {
             Self::NEXT_GATE => gate("next gate minus position:"),
             Self::NEXT_NEXT_GATE => gate("gate after next minus next gate:"),
             Self::PREVIOUS_ACTION => "previous action, in [-1, 1]".into(),
+            Self::AIRFRAME => {
+                "airframe figures: ln(c_max/g), ln(J/m) x3, ln(k_mot), kappa/0.01, drag x3".into()
+            }
             Self::HISTORY => format!(
                 "{} earlier steps, newest first: velocity (m/s), body rates (rad/s), action",
                 self.size / HISTORY_ENTRY
@@ -289,7 +303,7 @@ impl From<ObservationLayout> for LayoutRepr {
 impl ObservationLayout {
     /// The layout of the observation `o` configures, in the order the writer fills it:
     /// position, velocity, attitude, body rates, next gate, gate after next, previous action,
-    /// history (the optional ones only where switched on).
+    /// airframe figures, history (the optional ones only where switched on).
     pub fn new(o: &ObservationConfig) -> Self {
         let gate = match o.gate {
             GateEncoding::Center => 3,
@@ -309,6 +323,12 @@ impl ObservationLayout {
                 4,
                 BlockFrame::None,
                 on(o.previous_action),
+            ),
+            (
+                ObsBlock::AIRFRAME,
+                crate::figures::AIRFRAME_FIGURES,
+                BlockFrame::None,
+                on(o.airframe),
             ),
             (
                 ObsBlock::HISTORY,

@@ -269,6 +269,20 @@ pub struct Randomization {
     /// `EnvConfig::observation_noise` (standard deviations combine as `sqrt(a^2 + b^2)`).
     /// Default none.
     pub observation_noise: ObservationNoise,
+    /// Whether the drawn airframe is *described*: known to the flight stack, as a robot team's
+    /// own airframe written into `[params]` is. Default false: the draw is an unmodelled
+    /// error of the plant, as [`ModelError`] is.
+    ///
+    /// Described, each episode flies the airframe `D` that the drawn factors make of the
+    /// model (rate gains included), as if `[params]` held `D`: the rate controller, the
+    /// thrust ceiling `c_max` and the airframe figures of the observation
+    /// (`observation.airframe`, [`crate::figures`]) are `D`'s, and the fixed [`ModelError`]
+    /// acts on top of `D` as it acts on `[params]`. What stays the policy's own is what a
+    /// described airframe keeps too: the thrust action scale (`thrust_action_max`). Latency
+    /// and observation noise are drawn as usual and stay unmodelled. For a policy that takes
+    /// the airframe as an input: trained over described airframes, it is told which one it
+    /// flies. Refused with the thrust adaptation on, whose prediction is the fixed model's.
+    pub described: bool,
 }
 
 impl Default for Randomization {
@@ -285,6 +299,7 @@ impl Default for Randomization {
             residual_all: [1.0; 2],
             action_latency_steps: [0; 2],
             observation_noise: ObservationNoise::default(),
+            described: false,
         }
     }
 }
@@ -294,6 +309,7 @@ impl Randomization {
     pub fn is_active(&self) -> bool {
         let off = Self {
             probability: self.probability,
+            described: self.described,
             ..Self::default()
         };
         *self != off && self.probability > 0.0

@@ -14,7 +14,7 @@ fn every_option() -> Vec<ObservationConfig> {
     let mut all = Vec::new();
     for gate in [GateEncoding::Center, GateEncoding::Corners] {
         for frame in [ObsFrame::World, ObsFrame::Body] {
-            for bits in 0..8u8 {
+            for bits in 0..16u8 {
                 for history in [0, 1, 3] {
                     let t = |k: u8| {
                         if bits & (1 << k) != 0 {
@@ -29,6 +29,7 @@ fn every_option() -> Vec<ObservationConfig> {
                         next_next: t(0),
                         body_rates: t(1),
                         previous_action: t(2),
+                        airframe: t(3),
                         history,
                     });
                 }
@@ -161,6 +162,14 @@ fn every_block_holds_what_the_layout_says() {
             Some(a) => assert_eq!(a, env.last_action()),
             None => assert_eq!(o.previous_action, Toggle::Off),
         }
+        match block(ObsBlock::AIRFRAME) {
+            Some(f) => close(
+                f,
+                &ucnc_quadsim::airframe_figures(&env.config().params),
+                "airframe",
+            ),
+            None => assert_eq!(o.airframe, Toggle::Off),
+        }
         match block(ObsBlock::HISTORY) {
             Some(h) => {
                 assert_eq!(h.len(), HISTORY_ENTRY * o.history);
@@ -206,6 +215,7 @@ fn counted(o: &ObservationConfig) -> usize {
         + 3 * on(o.body_rates)
         + g * on(o.next_next)
         + 4 * on(o.previous_action)
+        + 9 * on(o.airframe)
         + HISTORY_ENTRY * o.history
 }
 
@@ -238,6 +248,7 @@ fn blocks_are_present_exactly_where_switched_on() {
             has(ObsBlock::PREVIOUS_ACTION),
             o.previous_action == Toggle::On
         );
+        assert_eq!(has(ObsBlock::AIRFRAME), o.airframe == Toggle::On);
         assert_eq!(has(ObsBlock::HISTORY), o.history > 0);
         let gate = l.block(ObsBlock::NEXT_GATE).unwrap();
         assert_eq!(gate.frame, BlockFrame::from(o.frame));

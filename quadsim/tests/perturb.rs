@@ -736,3 +736,145 @@ fn a_described_drag_change_flies_as_the_unmodelled_one_with_the_reference_record
     unrecorded.thrust_adaptation.reference_residual = None;
     assert_ne!(fly(unrecorded), reference);
 }
+
+/// Described airframes over every factor the randomization draws, a model error on top and
+/// the airframe figures in the observation.
+fn described_everywhere() -> EnvConfig {
+    EnvConfig {
+        episode_time_limit: 1.0,
+        thrust_action_max: Some(QuadParams::default().c_max()),
+        observation: ObservationConfig {
+            airframe: Toggle::On,
+            ..ObservationConfig::default()
+        },
+        model_error: ModelError {
+            mass: 1.05,
+            residual: ResidualScale {
+                fx: 1.5,
+                ..ResidualScale::default()
+            },
+            ..ModelError::default()
+        },
+        conditioning: ConditioningConfig {
+            sampling: ConditioningSampling::Fixed {
+                twr: 3.0,
+                view_offset_deg: 0.0,
+            },
+            ..ConditioningConfig::default()
+        },
+        randomization: Randomization {
+            described: true,
+            mass: [0.85, 1.15],
+            inertia: [0.7, 1.3],
+            thrust_coeff: [0.85, 1.15],
+            torque_coeff: [0.8, 1.2],
+            motor_time_constant: [0.5, 1.6],
+            rate_gains: [0.8, 1.2],
+            residual: [0.5, 1.5],
+            residual_all: [0.0, 2.0],
+            ..Randomization::default()
+        },
+        ..EnvConfig::default()
+    }
+}
+
+/// Observations, rewards and thrust ceilings of `env` flown from `start` by seeded actions.
+fn flown_from(env: &mut RaceEnv, start: QuadState) -> Vec<(Vec<f32>, f32, f64)> {
+    env.reset_to_state(start, 0);
+    let mut rng = ChaCha8Rng::seed_from_u64(8);
+    let mut out = vec![(env.observation(), 0.0, env.c_max())];
+    for _ in 0..50 {
+        let a: [f32; 4] = [
+            rng.gen_range(-0.2..0.9),
+            rng.gen_range(-0.3..0.3),
+            rng.gen_range(-0.3..0.3),
+            rng.gen_range(-0.2..0.2),
+        ];
+        let r = env.step(&a);
+        out.push((env.observation(), r.reward, env.c_max()));
+    }
+    out
+}
+
+/// The described airframe an episode's drawn factors make: `params` times them, rate gains
+/// included (what `robustness --apply-to airframe` writes into `[params]`).
+fn described_airframe(cfg: &EnvConfig, f: &PlantFactors) -> QuadParams {
+    let (body, ctrl) = f.apply(&cfg.params);
+    QuadParams {
+        rate_gains: ctrl.rate_gains,
+        ..body
+    }
+}
+
+#[test]
+fn a_described_draw_flies_as_that_airframe_written_into_params() {
+    let cfg = described_everywhere();
+    let mut drawn = RaceEnv::new(cfg.clone()).unwrap();
+    let start = *drawn.state();
+    for seed in 0..4 {
+        drawn.reset(seed);
+        let want = flown_from(&mut drawn, start);
+        let f = drawn.plant_factors().clone();
+        assert!(f.mass != 1.0 && f.inertia[2] != 1.0, "a draw: {f:?}");
+        let airframe = described_airframe(&cfg, &f);
+        assert_eq!(
+            drawn.airframe_figures(),
+            airframe_figures(&airframe).map(|x| x as f32)
+        );
+        let written = EnvConfig {
+            params: airframe.clone(),
+            randomization: Randomization::default(),
+            ..cfg.clone()
+        };
+        let mut env = RaceEnv::new(written).unwrap();
+        let got = flown_from(&mut env, start);
+        assert_eq!(got, want, "seed {seed}");
+        // the model error still acts on top: the same airframe without it flies otherwise
+        let exact = EnvConfig {
+            params: airframe,
+            randomization: Randomization::default(),
+            model_error: ModelError::default(),
+            ..cfg.clone()
+        };
+        assert_ne!(flown_from(&mut RaceEnv::new(exact).unwrap(), start), want);
+    }
+}
+
+#[test]
+fn unmodelled_draws_keep_the_models_controller_figures_and_ceiling() {
+    let mut cfg = described_everywhere();
+    cfg.randomization.described = false;
+    let mut env = RaceEnv::new(cfg.clone()).unwrap();
+    let base = airframe_figures(&cfg.params).map(|x| x as f32);
+    for seed in 0..3 {
+        env.reset(seed);
+        assert!(env.plant_factors().mass != 1.05);
+        assert_eq!(env.airframe_figures(), base);
+        assert_eq!(env.c_max(), cfg.params.c_max());
+        let obs = env.observation();
+        let r = env.observation_layout().range(ObsBlock::AIRFRAME).unwrap();
+        assert_eq!(&obs[r], &base[..]);
+    }
+}
+
+#[test]
+fn described_draws_snapshot_and_restore_bit_for_bit() {
+    let cfg = described_everywhere();
+    let mut env = reset_vec_env(&cfg, 5, 3);
+    let mut rng = ChaCha8Rng::seed_from_u64(2);
+    record(&mut env, &mut rng, 60);
+    let snap = env.snapshot();
+    let mut rng_after = rng.clone();
+    let want = record(&mut env, &mut rng, 90);
+    let mut fresh = reset_vec_env(&cfg, 5, 77);
+    fresh.restore(&snap).unwrap();
+    assert_eq!(record(&mut fresh, &mut rng_after, 90), want);
+}
+
+#[test]
+fn described_draws_with_the_thrust_adaptation_are_refused_by_name() {
+    let mut cfg = described_everywhere();
+    cfg.thrust_adaptation.enabled = true;
+    let e = RaceEnv::new(cfg).unwrap_err().to_string();
+    assert!(e.contains("randomization.described"), "{e}");
+}

@@ -77,15 +77,16 @@ impl Layout {
 
     fn read(o: &ObservationConfig) -> Result<Self, String> {
         let layout = o.layout();
-        let (Some(rates), Some(prev), None) = (
+        let (Some(rates), Some(prev), None, None) = (
             layout.block(ObsBlock::BODY_RATES),
             layout.block(ObsBlock::PREVIOUS_ACTION),
             layout.block(ObsBlock::HISTORY),
+            layout.block(ObsBlock::AIRFRAME),
         ) else {
             return Err(
                 "an aimed policy needs observations with the body rates and the previous action \
-                 and without history (observation.body_rates = \"on\", previous_action = \"on\", \
-                 history = 0)"
+                 and without history or airframe figures (observation.body_rates = \"on\", \
+                 previous_action = \"on\", history = 0, airframe = \"off\")"
                     .into(),
             );
         };
@@ -641,6 +642,24 @@ mod tests {
         let c = dir * 4.0;
         let corners = [c + side + up, c - side + up, c - side - up, c + side - up];
         (corners, [dir * 6.0; 4])
+    }
+
+    #[test]
+    fn observations_the_aim_cannot_rewrite_are_refused_by_name() {
+        use quadsim::Toggle;
+        let history = ObservationConfig {
+            history: 1,
+            ..ObservationConfig::default()
+        };
+        let airframe = ObservationConfig {
+            airframe: Toggle::On,
+            ..ObservationConfig::default()
+        };
+        assert!(Layout::read(&ObservationConfig::default()).is_ok());
+        for o in [history, airframe] {
+            let e = Layout::read(&o).err().unwrap();
+            assert!(e.contains("history = 0, airframe = \"off\""), "{e}");
+        }
     }
 
     #[test]

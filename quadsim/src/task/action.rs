@@ -29,7 +29,7 @@ impl RaceEnv {
         let sh = &self.sh;
         let cfg = &sh.cfg;
         let a = action.map(|x| if x.is_nan() { 0.0 } else { x.clamp(-1.0, 1.0) });
-        let c_twr = (self.cond.twr * cfg.params.gravity).min(sh.c_max);
+        let c_twr = (self.cond.twr * cfg.params.gravity).min(self.c_ceiling);
         let c_top = if cfg.thrust_limit.scales() {
             c_twr
         } else {

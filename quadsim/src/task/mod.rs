@@ -41,7 +41,9 @@ use crate::conditioning::{
 use crate::config::{EnvConfig, ThrustLimitMode};
 use crate::dynamics::{QuadState, Quadrotor};
 use crate::error::{QuadsimError, Result};
+use crate::figures::{airframe_figures, AIRFRAME_FIGURES};
 use crate::observation::ObservationLayout;
+use crate::params::QuadParams;
 use crate::perturb::{ObservationNoise, PlantFactors};
 use crate::track::{GateGeom, Track};
 use nalgebra::{Vector3, Vector4};
@@ -103,6 +105,10 @@ pub struct EnvShared {
     model: Quadrotor,
     plant0: PlantFactors,
     randomize: bool,
+    /// Whether the randomized airframe is described ([`crate::Randomization::described`]).
+    described: bool,
+    /// The airframe figures of `cfg.params` ([`crate::figures`]).
+    figures: [f32; AIRFRAME_FIGURES],
     /// Observation noise in effect (the env's and, when randomizing, the randomization's).
     noise_sd: ObservationNoise,
     noisy: bool,
@@ -174,6 +180,8 @@ impl EnvShared {
             cond_dim: cfg.conditioning.kind.dim(),
             a_max: (2.0 * (cfg.params.c_max() + cfg.params.gravity)).max(500.0),
             randomize: cfg.randomization.is_active(),
+            described: cfg.randomization.described,
+            figures: airframe_figures(&cfg.params).map(|x| x as f32),
             noise_sd,
             noisy: noise_sd.is_active(),
             plant0,
@@ -183,6 +191,37 @@ impl EnvShared {
             gates,
             cfg,
         })
+    }
+}
+
+impl EnvShared {
+    /// The drawn factors of an episode that draws nothing: the model error's, or with
+    /// described airframes none (the described airframe is `params`).
+    fn base_factors(&self) -> PlantFactors {
+        if self.described {
+            PlantFactors::default()
+        } else {
+            self.plant0.clone()
+        }
+    }
+
+    /// The episode vehicle that drawn factors `f` make: `(plant, controller model, described
+    /// airframe)`. Unmodelled, the plant is `params` times `f` and the flight stack knows
+    /// `params`; described, the airframe `D` is `params` times `f` (its rate gains scaled
+    /// too), the flight stack knows `D`, and the plant is `D` times the model error.
+    fn vehicle(&self, f: &PlantFactors) -> (QuadParams, QuadParams, QuadParams) {
+        let params = &self.cfg.params;
+        if !self.described {
+            let (plant, ctrl) = f.apply(params);
+            return (plant, ctrl, params.clone());
+        }
+        let (body, ctrl) = f.apply(params);
+        let airframe = QuadParams {
+            rate_gains: ctrl.rate_gains,
+            ..body
+        };
+        let (plant, ctrl) = self.plant0.apply(&airframe);
+        (plant, ctrl, airframe)
     }
 }
 
@@ -207,7 +246,13 @@ pub struct RaceEnv {
     sh: Arc<EnvShared>,
     /// This episode's vehicle (the shared one unless randomized).
     quad: Quadrotor,
+    /// This episode's drawn factors: the plant's ([`PlantFactors`], model error included),
+    /// or with described airframes the described airframe's (the model error acts on top).
     plant: PlantFactors,
+    /// This episode's airframe figures (the described airframe's; `cfg.params`' otherwise).
+    figures: [f32; AIRFRAME_FIGURES],
+    /// This episode's thrust ceiling `c_max` (m/s^2): the described airframe's.
+    c_ceiling: f64,
     latency: usize,
     /// Commands of the last policy steps, newest last (only with latency).
     commands: VecDeque<Command>,
@@ -252,7 +297,9 @@ impl RaceEnv {
         let hover = sh.cfg.params.hover_motor_speed();
         let mut env = Self {
             quad: sh.quad.clone(),
-            plant: sh.plant0.clone(),
+            plant: sh.base_factors(),
+            figures: sh.figures,
+            c_ceiling: sh.c_max,
             latency: sh.cfg.action_latency_steps,
             commands: VecDeque::new(),
             noise: NoiseDraw::default(),
@@ -505,9 +552,17 @@ impl RaceEnv {
     pub fn quadrotor(&self) -> &Quadrotor {
         &self.quad
     }
-    /// Maximum mass-normalized thrust `c_max` (m/s^2).
+    /// Maximum mass-normalized thrust `c_max` (m/s^2) of the airframe described for this
+    /// episode: the thrust clamp's ceiling.
     pub fn c_max(&self) -> f64 {
-        self.sh.c_max
+        self.c_ceiling
+    }
+    /// This episode's airframe figures ([`crate::figures`]): those of the airframe the
+    /// flight stack knows (the episode's described airframe with
+    /// [`crate::Randomization::described`], `params` otherwise), as the observation's
+    /// `airframe` block shows them.
+    pub fn airframe_figures(&self) -> [f32; AIRFRAME_FIGURES] {
+        self.figures
     }
     /// The conditioning configuration.
     pub fn conditioning_config(&self) -> &ConditioningConfig {
@@ -525,7 +580,10 @@ impl RaceEnv {
     pub fn motor_speeds(&self) -> Vector4<f64> {
         self.state.motor_speeds
     }
-    /// This episode's plant factors ([`crate::perturb`]).
+    /// This episode's drawn factors ([`crate::perturb`]): the plant's relative to `params`
+    /// (model error included), or, with described airframes
+    /// ([`crate::Randomization::described`]), the described airframe's relative to `params`
+    /// (the model error acts on top of it).
     pub fn plant_factors(&self) -> &PlantFactors {
         &self.plant
     }

@@ -95,6 +95,12 @@ impl RaceEnv {
             }
             self.block_ends(ObsBlock::PREVIOUS_ACTION, w.k);
         }
+        if o.airframe == Toggle::On {
+            for f in self.figures {
+                w.put(f as f64);
+            }
+            self.block_ends(ObsBlock::AIRFRAME, w.k);
+        }
         let k = w.k;
         w.out[k..k + self.history.len()].copy_from_slice(&self.history);
         if !self.history.is_empty() {

@@ -9,8 +9,10 @@ use super::RaceEnv;
 use crate::conditioning::{uniform, Conditioning};
 use crate::control::RateController;
 use crate::dynamics::{QuadState, Quadrotor};
+use crate::error::Result;
+use crate::figures::airframe_figures;
 use crate::math::{quat_from_axis_angle, quat_from_yaw};
-use crate::perturb::PlantFactors;
+use crate::perturb::{ModelError, PlantFactors};
 use crate::track::Track;
 use nalgebra::Vector3;
 use rand::{Rng, SeedableRng};
@@ -179,12 +181,21 @@ impl RaceEnv {
         let cfg = &self.sh.cfg;
         let r = &cfg.randomization;
         if r.probability < 1.0 && self.aux_rng.gen::<f64>() >= r.probability {
-            self.plant = self.sh.plant0.clone();
+            self.plant = self.sh.base_factors();
             self.latency = cfg.action_latency_steps;
             self.quad = self.sh.quad.clone();
+            self.figures = self.sh.figures;
+            self.c_ceiling = self.sh.c_max;
             return;
         }
-        self.plant = PlantFactors::sample(&cfg.model_error, r, &mut self.aux_rng);
+        // described: the draw is the airframe's, and the model error acts on top of it
+        // (`EnvShared::vehicle`); the same random numbers are drawn either way
+        let error = if r.described {
+            ModelError::default()
+        } else {
+            cfg.model_error.clone()
+        };
+        self.plant = PlantFactors::sample(&error, r, &mut self.aux_rng);
         let [lo, hi] = r.action_latency_steps;
         let extra = if lo == hi {
             lo
@@ -195,11 +206,22 @@ impl RaceEnv {
         self.rebuild_quad();
     }
 
-    /// Rebuilds this episode's vehicle from its plant factors.
+    /// Rebuilds this episode's vehicle (and, with described airframes, its figures and thrust
+    /// ceiling) from its drawn factors.
     pub(super) fn rebuild_quad(&mut self) {
-        let (plant, ctrl) = self.plant.apply(&self.sh.cfg.params);
+        let (plant, ctrl, airframe) = self.sh.vehicle(&self.plant);
         // validated for every factor in the ranges by EnvConfig::validate
         self.quad = Quadrotor::build(plant, RateController::new(&ctrl));
+        if self.sh.described {
+            self.figures = airframe_figures(&airframe).map(|x| x as f32);
+            self.c_ceiling = airframe.c_max();
+        }
+    }
+
+    /// Whether drawn factors `f` make a valid vehicle (plant and controller model).
+    pub(super) fn check_vehicle(&self, f: &PlantFactors) -> Result<()> {
+        let (plant, ctrl, _) = self.sh.vehicle(f);
+        plant.validate().and_then(|_| ctrl.validate())
     }
 }
 

@@ -88,8 +88,7 @@ impl RaceEnv {
         }
         let old_plant = std::mem::replace(&mut self.plant, snap.plant.clone());
         if self.plant != old_plant {
-            let (plant, ctrl) = self.plant.apply(&self.sh.cfg.params);
-            if let Err(e) = plant.validate().and_then(|_| ctrl.validate()) {
+            if let Err(e) = self.check_vehicle(&self.plant) {
                 self.plant = old_plant;
                 return Err(bad(format!("its plant is not valid: {e}")));
             }
