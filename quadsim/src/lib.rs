@@ -71,6 +71,7 @@
 //! | 30..42 | 12 | gate after next: its corners minus the next gate's corners (`next_next = on`) |
 //! | 42..46 | 4 | previous action in `[-1, 1]` (`previous_action = on`) |
 //! | after the previous action | 9 | airframe figures ([`figures`]: thrust ceiling, inertia over mass, motor lag, yaw torque, drag; `airframe = on`, default off) |
+//! | then | 1 | the command latency the flight stack knows (s; `latency = on`, default off) |
 //! | then | 10 k | `history = k` (default 0): per earlier step, newest first, the body velocity and body rates observed then and the action chosen then |
 //!
 //! Other options ([`ObservationConfig`]): `gate = center` (3 + 3 instead of 12 + 12),

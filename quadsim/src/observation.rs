@@ -74,6 +74,7 @@ pub enum Toggle {
 /// | gate after next (`next_next = on`) | 3 / 12 | `Center`: `c' - c`; `Corners`: `corner'_k - corner_k`, in `frame` |
 /// | previous action (`previous_action = on`) | 4 | last action, clipped to `[-1, 1]` |
 /// | airframe (`airframe = on`) | 9 | this episode's airframe figures ([`crate::figures`]) |
+/// | latency (`latency = on`) | 1 | the command latency the flight stack knows (s) |
 ///
 /// `obs_dim`: paper (`Center`, all off) 18; default (`Corners`, all on) 46; `Center` with all on 28;
 /// `Corners` with all off 27. The conditioning is *not* in the observation.
@@ -95,6 +96,12 @@ pub struct ObservationConfig {
     /// over a distribution of described airframes (`randomization.described = true`,
     /// [`crate::Randomization`]). Default `Off`.
     pub airframe: Toggle,
+    /// Include the command latency the flight stack knows (s, one float): the configured
+    /// `action_latency_steps` times `physics_dt`, plus this episode's drawn extra with
+    /// described randomization (`randomization.described = true`). A latency measured on the
+    /// robot and written into the config is then told to the policy, as a described airframe
+    /// is. Default `Off`.
+    pub latency: Toggle,
     /// Steps of history appended last, newest first: for each of the `history` policy steps
     /// before this one, the body velocity (3, m/s) and body rates (3, rad/s) observed then
     /// (noise included) and the action chosen then (4), 10 floats per step. Lets a policy see
@@ -113,6 +120,7 @@ impl Default for ObservationConfig {
             body_rates: Toggle::On,
             previous_action: Toggle::On,
             airframe: Toggle::Off,
+            latency: Toggle::Off,
             history: 0,
         }
     }
@@ -128,6 +136,7 @@ impl ObservationConfig {
             body_rates: Toggle::Off,
             previous_action: Toggle::Off,
             airframe: Toggle::Off,
+            latency: Toggle::Off,
             history: 0,
         }
     }
@@ -220,6 +229,8 @@ impl ObsBlock {
     /// The episode's airframe figures ([`crate::figures`]), with `airframe = on`.
     /// [`crate::AIRFRAME_FIGURES`] floats.
     pub const AIRFRAME: &'static str = "airframe";
+    /// The command latency the flight stack knows (s), with `latency = on`. 1 float.
+    pub const LATENCY: &'static str = "latency";
     /// [`ObservationConfig::history`] entries of [`HISTORY_ENTRY`] floats, newest first:
     /// body velocity (m/s), body rates (rad/s) and the action chosen then.
     pub const HISTORY: &'static str = "history";
@@ -244,6 +255,7 @@ impl ObsBlock {
             Self::NEXT_GATE => gate("next gate minus position:"),
             Self::NEXT_NEXT_GATE => gate("gate after next minus next gate:"),
             Self::PREVIOUS_ACTION => "previous action, in [-1, 1]".into(),
+            Self::LATENCY => "command latency known to the flight stack (s)".into(),
             Self::AIRFRAME => {
                 "airframe figures: ln(c_max/g), ln(J/m) x3, ln(k_mot), kappa/0.01, drag x3".into()
             }
@@ -303,7 +315,7 @@ impl From<ObservationLayout> for LayoutRepr {
 impl ObservationLayout {
     /// The layout of the observation `o` configures, in the order the writer fills it:
     /// position, velocity, attitude, body rates, next gate, gate after next, previous action,
-    /// airframe figures, history (the optional ones only where switched on).
+    /// airframe figures, latency, history (the optional ones only where switched on).
     pub fn new(o: &ObservationConfig) -> Self {
         let gate = match o.gate {
             GateEncoding::Center => 3,
@@ -330,6 +342,7 @@ impl ObservationLayout {
                 BlockFrame::None,
                 on(o.airframe),
             ),
+            (ObsBlock::LATENCY, 1, BlockFrame::None, on(o.latency)),
             (
                 ObsBlock::HISTORY,
                 HISTORY_ENTRY * o.history,

@@ -278,8 +278,9 @@ pub struct Randomization {
     /// thrust ceiling `c_max` and the airframe figures of the observation
     /// (`observation.airframe`, [`crate::figures`]) are `D`'s, and the fixed [`ModelError`]
     /// acts on top of `D` as it acts on `[params]`. What stays the policy's own is what a
-    /// described airframe keeps too: the thrust action scale (`thrust_action_max`). Latency
-    /// and observation noise are drawn as usual and stay unmodelled. For a policy that takes
+    /// described airframe keeps too: the thrust action scale (`thrust_action_max`). The drawn
+    /// latency is known too (the observation's `latency` block shows it where switched on);
+    /// observation noise is drawn as usual. For a policy that takes
     /// the airframe as an input: trained over described airframes, it is told which one it
     /// flies. Refused with the thrust adaptation on, whose prediction is the fixed model's.
     pub described: bool,

@@ -14,7 +14,7 @@ fn every_option() -> Vec<ObservationConfig> {
     let mut all = Vec::new();
     for gate in [GateEncoding::Center, GateEncoding::Corners] {
         for frame in [ObsFrame::World, ObsFrame::Body] {
-            for bits in 0..16u8 {
+            for bits in 0..32u8 {
                 for history in [0, 1, 3] {
                     let t = |k: u8| {
                         if bits & (1 << k) != 0 {
@@ -30,6 +30,7 @@ fn every_option() -> Vec<ObservationConfig> {
                         body_rates: t(1),
                         previous_action: t(2),
                         airframe: t(3),
+                        latency: t(4),
                         history,
                     });
                 }
@@ -170,6 +171,10 @@ fn every_block_holds_what_the_layout_says() {
             ),
             None => assert_eq!(o.airframe, Toggle::Off),
         }
+        match block(ObsBlock::LATENCY) {
+            Some(l) => assert_eq!(l, [0.0]),
+            None => assert_eq!(o.latency, Toggle::Off),
+        }
         match block(ObsBlock::HISTORY) {
             Some(h) => {
                 assert_eq!(h.len(), HISTORY_ENTRY * o.history);
@@ -216,6 +221,7 @@ fn counted(o: &ObservationConfig) -> usize {
         + g * on(o.next_next)
         + 4 * on(o.previous_action)
         + 9 * on(o.airframe)
+        + on(o.latency)
         + HISTORY_ENTRY * o.history
 }
 
@@ -249,6 +255,7 @@ fn blocks_are_present_exactly_where_switched_on() {
             o.previous_action == Toggle::On
         );
         assert_eq!(has(ObsBlock::AIRFRAME), o.airframe == Toggle::On);
+        assert_eq!(has(ObsBlock::LATENCY), o.latency == Toggle::On);
         assert_eq!(has(ObsBlock::HISTORY), o.history > 0);
         let gate = l.block(ObsBlock::NEXT_GATE).unwrap();
         assert_eq!(gate.frame, BlockFrame::from(o.frame));

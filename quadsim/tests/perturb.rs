@@ -745,8 +745,10 @@ fn described_everywhere() -> EnvConfig {
         thrust_action_max: Some(QuadParams::default().c_max()),
         observation: ObservationConfig {
             airframe: Toggle::On,
+            latency: Toggle::On,
             ..ObservationConfig::default()
         },
+        action_latency_steps: 4,
         model_error: ModelError {
             mass: 1.05,
             residual: ResidualScale {
@@ -772,6 +774,7 @@ fn described_everywhere() -> EnvConfig {
             rate_gains: [0.8, 1.2],
             residual: [0.5, 1.5],
             residual_all: [0.0, 2.0],
+            action_latency_steps: [0, 25],
             ..Randomization::default()
         },
         ..EnvConfig::default()
@@ -821,9 +824,15 @@ fn a_described_draw_flies_as_that_airframe_written_into_params() {
             drawn.airframe_figures(),
             airframe_figures(&airframe).map(|x| x as f32)
         );
+        // the drawn latency is known too: the configured 4 steps plus the draw
+        let latency = drawn.action_latency_steps();
+        assert!(latency >= 4);
+        let r = drawn.observation_layout().range(ObsBlock::LATENCY).unwrap();
+        assert_eq!(want[0].0[r], [(latency as f64 * 0.001) as f32]);
         let written = EnvConfig {
             params: airframe.clone(),
             randomization: Randomization::default(),
+            action_latency_steps: latency,
             ..cfg.clone()
         };
         let mut env = RaceEnv::new(written).unwrap();
@@ -833,6 +842,7 @@ fn a_described_draw_flies_as_that_airframe_written_into_params() {
         let exact = EnvConfig {
             params: airframe,
             randomization: Randomization::default(),
+            action_latency_steps: latency,
             model_error: ModelError::default(),
             ..cfg.clone()
         };
@@ -846,6 +856,7 @@ fn unmodelled_draws_keep_the_models_controller_figures_and_ceiling() {
     cfg.randomization.described = false;
     let mut env = RaceEnv::new(cfg.clone()).unwrap();
     let base = airframe_figures(&cfg.params).map(|x| x as f32);
+    let mut extra = 0;
     for seed in 0..3 {
         env.reset(seed);
         assert!(env.plant_factors().mass != 1.05);
@@ -854,7 +865,12 @@ fn unmodelled_draws_keep_the_models_controller_figures_and_ceiling() {
         let obs = env.observation();
         let r = env.observation_layout().range(ObsBlock::AIRFRAME).unwrap();
         assert_eq!(&obs[r], &base[..]);
+        // an unmodelled latency draw is not told: the block shows the configured 4 ms
+        extra += env.action_latency_steps() - 4;
+        let r = env.observation_layout().range(ObsBlock::LATENCY).unwrap();
+        assert_eq!(obs[r], [0.004f32]);
     }
+    assert!(extra > 0);
 }
 
 #[test]

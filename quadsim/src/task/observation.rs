@@ -101,12 +101,28 @@ impl RaceEnv {
             }
             self.block_ends(ObsBlock::AIRFRAME, w.k);
         }
+        if o.latency == Toggle::On {
+            w.put(self.known_latency_s());
+            self.block_ends(ObsBlock::LATENCY, w.k);
+        }
         let k = w.k;
         w.out[k..k + self.history.len()].copy_from_slice(&self.history);
         if !self.history.is_empty() {
             self.block_ends(ObsBlock::HISTORY, k + self.history.len());
         }
         debug_assert_eq!(k + self.history.len(), self.sh.layout.dim());
+    }
+
+    /// The command latency the flight stack knows (s): this episode's with described
+    /// randomization, the configured one otherwise (the observation's `latency` block).
+    pub fn known_latency_s(&self) -> f64 {
+        let cfg = &self.sh.cfg;
+        let steps = if self.sh.described {
+            self.latency
+        } else {
+            cfg.action_latency_steps
+        };
+        steps as f64 * cfg.physics_dt
     }
 
     /// Debug builds: the layout's block `name` ends at float `k`, where the writer is.
