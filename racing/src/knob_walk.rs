@@ -12,11 +12,12 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::Serialize;
 
-use crate::eval::{flight_env, fly, Actor, FlightSettings, TrajectorySample};
+use crate::eval::{flight_env, fly_until, Actor, FlightSettings, TrajectorySample};
 use crate::schedule::{Schedule, SlewLimiter};
 use crate::RacingError;
 use nalgebra::Vector3;
-use quadsim::{ConditioningKind, EnvConfig, Gate};
+use quadsim::{ConditioningKind, EnvConfig, Gate, RaceEnvSnapshot};
+use std::ops::ControlFlow;
 
 /// How a walk turns the knob.
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -78,6 +79,108 @@ pub struct WalkOutcome {
     pub least_accel_to_gate: f64,
     /// The thrust acceleration the knob allows after that last step: `twr_at_end * g` (m/s^2).
     pub accel_allowed: f64,
+    /// The whole flight's state where that last step reached the policy (after the last
+    /// policy step before it; the start when there was none), for [`rescue_from`]: restored
+    /// into the walk's flight environment it continues the flight bit for bit.
+    #[serde(skip)]
+    pub state_at_last_step: Option<RaceEnvSnapshot>,
+    /// The knob after that last step, as the policy was given it (TWR, and the viewing offset
+    /// of a two-knob policy).
+    #[serde(skip)]
+    pub knob_at_end: Vec<f32>,
+}
+
+/// How another policy flew on from a walk's state at its knob's last step
+/// ([`rescue_from`]).
+#[derive(Clone, Copy, Debug, PartialEq, Serialize)]
+pub struct Rescue {
+    /// It crashed before passing the gates asked.
+    pub crashed: bool,
+    /// Gates it passed.
+    pub gates_passed: u32,
+    /// Seconds it flew.
+    pub flown_s: f64,
+}
+
+/// Flies `rescuer` on from `state` (a [`WalkOutcome::state_at_last_step`] of a walk flown in
+/// `base`), with the knob held at `knob`, until it has passed `gates` gates, crashed, or flown
+/// `max_s` seconds (a rescue that neither crashes nor passes them within `max_s` counts as not
+/// crashed). The question it answers: from the state in which the knob changed, can a policy
+/// that flies this knob value well (a fixed-TWR specialist trained at or below it, say) race
+/// on? If one can, the walked policy's crash was not forced by physics.
+///
+/// The rescuer must read the same observation and mean the same thrust by its actions as
+/// the walked policy: `rescuer_env` is its own environment, checked against `base`.
+pub fn rescue_from(
+    base: &EnvConfig,
+    rescuer_env: &EnvConfig,
+    rescuer: &mut dyn Actor,
+    state: &RaceEnvSnapshot,
+    knob: &[f32],
+    gates: u32,
+    max_s: f64,
+) -> Result<Rescue, RacingError> {
+    if let Some(d) = rescuer_env
+        .observation
+        .layout()
+        .difference(&base.observation.layout())
+    {
+        return Err(RacingError::Settings(format!(
+            "the rescuer reads another observation than the walked policy: {d}"
+        )));
+    }
+    let (a, b) = (
+        rescuer_env.thrust_action_scale(),
+        base.thrust_action_scale(),
+    );
+    if a != b || rescuer_env.thrust_limit.scales() != base.thrust_limit.scales() {
+        return Err(RacingError::Settings(format!(
+            "the rescuer's thrust action means {a} m/s^2 at full ({:?}), the walked policy's \
+             {b} m/s^2 ({:?})",
+            rescuer_env.thrust_limit, base.thrust_limit
+        )));
+    }
+    if !(max_s.is_finite() && max_s > 0.0) {
+        return Err(RacingError::Input(format!(
+            "a rescue needs max_s > 0, got {max_s}"
+        )));
+    }
+    let settings = FlightSettings {
+        laps: usize::MAX,
+        // the episode's time limit must outlast the walk's time plus the rescue
+        max_time_s: 1e6,
+    };
+    let mut env = flight_env(base, &settings)?;
+    env.restore(state)?;
+    env.set_conditioning(knob)?;
+    let start = env.time();
+    if env.is_done() {
+        // the knob's step reached the policy in the step that crashed: nothing to fly
+        return Ok(Rescue {
+            crashed: true,
+            gates_passed: 0,
+            flown_s: 0.0,
+        });
+    }
+    let mut obs = vec![0f32; env.obs_dim()];
+    let mut cond = vec![0f32; env.cond_dim()];
+    let mut action = [0f32; 4];
+    let mut passed = 0;
+    loop {
+        env.write_observation(&mut obs);
+        env.write_conditioning(&mut cond);
+        rescuer.act(&obs, &cond, &mut action)?;
+        let r = env.step(&action);
+        passed += r.gates_passed;
+        let flown_s = env.time() - start;
+        if r.terminated || passed >= gates || flown_s >= max_s - 1e-9 {
+            return Ok(Rescue {
+                crashed: r.terminated && passed < gates,
+                gates_passed: passed,
+                flown_s,
+            });
+        }
+    }
 }
 
 /// How far ahead (s) [`least_accel_to_opening`] looks when a walk's crash is explained.
@@ -201,12 +304,26 @@ pub fn fly_walk(
     let mut env = flight_env(base, &settings)?;
     let mut samples: Vec<TrajectorySample> = Vec::new();
     let mut slew = SlewLimiter::from_rates(walk.slew_up, walk.slew_down)?;
-    let f = fly(
+    // the state where each step reaches the policy: after the policy step whose end time the
+    // schedule already puts in the step's segment (the next policy step reads the new knob,
+    // as `fly_until` reads it); the last one is kept
+    let segments = schedule.points().len();
+    let mut next_step = 1;
+    let mut state_at_last_step = None;
+    let f = fly_until(
         &mut env,
         actor,
         &settings,
         &mut |t, _| SlewLimiter::flown(slew.as_mut(), t, schedule.value_at(t)),
-        &mut |s| samples.push(s.clone()),
+        &mut |s, e| {
+            samples.push(s.clone());
+            let segment = schedule.segment_at(e.time());
+            if next_step < segments && segment >= next_step {
+                state_at_last_step = Some(e.snapshot());
+                next_step = segment + 1;
+            }
+            ControlFlow::Continue(())
+        },
     )?;
     let end = f.flight_time;
     let k = schedule.segment_at(end);
@@ -233,6 +350,11 @@ pub fn fly_walk(
         }
         None => f64::NAN,
     };
+    // a walk that crashed before its first step: its state at the start
+    if k == 0 {
+        state_at_last_step = None;
+    }
+    let knob_at_end = pts[k].1.clone();
     Ok(WalkOutcome {
         seed,
         crashed: f.crashed,
@@ -246,6 +368,8 @@ pub fn fly_walk(
         next_gate_at_last_step,
         least_accel_to_gate,
         accel_allowed: twr_at_end * g,
+        state_at_last_step,
+        knob_at_end,
     })
 }
 
@@ -358,6 +482,46 @@ mod tests {
             3.0,
         );
         assert!(b > a, "{b} vs {a}");
+    }
+
+    /// The walked policy itself, flown on from the state at its crashed walk's last step,
+    /// crashes again at the same moment: the state is the flight's, whole.
+    #[test]
+    fn a_rescue_by_the_walked_policy_itself_replays_its_crash() {
+        let lp = crate::run::LoadedPolicy::load(std::path::Path::new(concat!(
+            env!("CARGO_MANIFEST_DIR"),
+            "/assets/default"
+        )))
+        .unwrap();
+        let walk = KnobWalk {
+            max_step: 1.5,
+            ..Default::default()
+        };
+        let mut checked = 0;
+        for seed in 0..12 {
+            let o = fly_walk(&lp.env, &mut lp.actor(), seed, &walk).unwrap();
+            let Some(state) = o.state_at_last_step.as_ref().filter(|_| o.crashed) else {
+                continue;
+            };
+            let r = rescue_from(
+                &lp.env,
+                &lp.env,
+                &mut lp.actor(),
+                state,
+                &o.knob_at_end,
+                1000,
+                30.0,
+            )
+            .unwrap();
+            assert!(r.crashed, "walk {seed}: {r:?} after {o:?}");
+            assert!(
+                (r.flown_s - o.since_last_step_s).abs() < 0.021,
+                "walk {seed}: {r:?} against {} s",
+                o.since_last_step_s
+            );
+            checked += 1;
+        }
+        assert!(checked >= 2, "{checked}");
     }
 
     #[test]

@@ -75,3 +75,64 @@ fn a_slew_limit_on_the_knob_cuts_the_large_walks_crashes_to_one_in_a_hundred() {
     assert_eq!(raw.len(), 25, "without the limit: {raw:?}");
     assert!(crashes_through(dir, 0.6, 100, Some(1.0)).is_empty());
 }
+
+/// Which of the default's large-walk crashes could a policy have flown? Flown on from the
+/// state in which the knob took its last step, with the knob then held (`eval --knob-walks N
+/// --walk-step 1.5 --walk-rescuer DIR...`, `racing::knob_walk::rescue_from`), the committed
+/// fixed-TWR references trained at the highest grid TWR not above the new value (three seeds)
+/// race 5 s on without a crash from walks 0, 10, 14 and 17 of walks 0..20: those crashes were
+/// not forced by physics (17 is a fall, from 3.10 to 2.01, rescued by fixed-1.82-s1). From the
+/// others every reference crashes too, after rises as well as falls, so that says how far off
+/// their own lines the references can fly, not that the falls are impossible. The walked
+/// policy itself, flown on the same way, replays each crash.
+#[test]
+fn some_of_the_large_walks_crashes_are_flown_on_by_a_specialist() {
+    use racing::knob_walk::rescue_from;
+    let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
+    let lp = LoadedPolicy::load(&root.join("racing/assets/default")).unwrap();
+    let grid = [
+        1.60, 1.82, 2.05, 2.27, 2.49, 2.72, 2.94, 3.16, 3.38, 3.61, 3.83, 4.05, 4.28, 4.50,
+    ];
+    let walk = KnobWalk {
+        max_step: 1.5,
+        ..KnobWalk::default()
+    };
+    let rescued: Vec<u64> = (0..20u64)
+        .into_par_iter()
+        .filter_map(|s| {
+            let o = fly_walk(&lp.env, &mut lp.actor(), s, &walk).unwrap();
+            let state = o.state_at_last_step.as_ref().filter(|_| o.crashed)?;
+            let twr = grid
+                .iter()
+                .copied()
+                .filter(|t| *t <= o.twr_at_end + 1e-6)
+                .fold(f64::NAN, f64::max);
+            let fly_on = |p: &LoadedPolicy| {
+                rescue_from(
+                    &lp.env,
+                    &p.env,
+                    &mut p.actor(),
+                    state,
+                    &o.knob_at_end,
+                    u32::MAX,
+                    5.0,
+                )
+                .unwrap()
+            };
+            assert!(
+                fly_on(&lp).crashed,
+                "walk {s}: the walked policy replays its crash"
+            );
+            let any = (1..=3).any(|seed| {
+                let dir = root.join(format!("results/splits-twr/fixed-{twr:.2}-s{seed}"));
+                !fly_on(&LoadedPolicy::load(&dir).unwrap()).crashed
+            });
+            any.then_some(s)
+        })
+        .collect();
+    assert_eq!(
+        rescued,
+        vec![0, 10, 14, 17],
+        "walks a reference flew on from"
+    );
+}

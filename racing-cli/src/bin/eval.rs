@@ -81,6 +81,42 @@ struct Args {
     /// The slew-rate limit on falls alone (TWR per second; overrides `--walk-slew` for falls).
     #[arg(long)]
     walk_slew_down: Option<f64>,
+    /// After each crashed knob walk, fly these policies on from the state in which the knob
+    /// took its last step, with the knob held at its new value, for 5 s
+    /// (`racing::knob_walk::rescue_from`; raced = no crash in them, longer than any crash of
+    /// a walk after its step): can a policy that flies that value race on from there? Of the fixed-TWR policies given, the one trained at the highest TWR not above
+    /// the new value flies (none when all are above it); conditioned policies always fly.
+    /// Repeatable; e.g. every `results/splits-twr/fixed-*-s1`. walks.csv gets a `rescue`
+    /// column (`label:raced` or `label:crashed`, `;`-separated).
+    #[arg(long)]
+    walk_rescuer: Vec<PathBuf>,
+}
+
+/// A rescue's flight (s): it races when it does not crash in them.
+const RESCUE_S: f64 = 5.0;
+
+/// The rescuers that fly from a crash whose knob ended at `twr`: the fixed policy trained at
+/// the highest TWR not above it, and every conditioned one.
+fn rescuers_for(rescuers: &[LoadedPolicy], twr: f64) -> Vec<&LoadedPolicy> {
+    let fixed_twr = |lp: &LoadedPolicy| match lp.env.conditioning.sampling {
+        quadsim::ConditioningSampling::Fixed { twr, .. }
+            if policies::ConditionedPolicy::cond_dim(&lp.policy) == 0 =>
+        {
+            Some(twr)
+        }
+        _ => None,
+    };
+    let mut out: Vec<&LoadedPolicy> = rescuers
+        .iter()
+        .filter(|lp| fixed_twr(lp).is_none())
+        .collect();
+    let below = |lp: &&LoadedPolicy| fixed_twr(lp).filter(|t| *t <= twr + 1e-6);
+    let best = rescuers
+        .iter()
+        .filter_map(|lp| below(&lp))
+        .fold(f64::NAN, f64::max);
+    let fixed = rescuers.iter().filter(|lp| below(lp) == Some(best));
+    fixed.chain(out.drain(..)).collect()
 }
 
 /// `--knob-walks N`: flies the walks for every policy, prints the crashes and writes walks.csv.
@@ -97,9 +133,15 @@ fn knob_walks(a: &Args, loaded: &[LoadedPolicy], n: u64) -> Result<()> {
     let path = a.out.join("walks.csv");
     let mut csv =
         std::fs::File::create(&path).with_context(|| format!("creating {}", path.display()))?;
+    let rescuers = a
+        .walk_rescuer
+        .iter()
+        .map(|p| LoadedPolicy::load(p).with_context(|| format!("loading rescuer {}", p.display())))
+        .collect::<Result<Vec<_>>>()?;
     writeln!(
         csv,
-        "policy,seed,crashed,crash,flight_time_s,laps,twr_at_end,twr_before_last_step,since_last_step_s,speed_at_last_step_mps,next_gate_at_last_step,least_accel_to_gate_mps2,accel_allowed_mps2"
+        "policy,seed,crashed,crash,flight_time_s,laps,twr_at_end,twr_before_last_step,since_last_step_s,speed_at_last_step_mps,next_gate_at_last_step,least_accel_to_gate_mps2,accel_allowed_mps2{}",
+        if rescuers.is_empty() { "" } else { ",rescue" }
     )?;
     for lp in loaded {
         let seeds: Vec<u64> = (0..n).map(|k| a.walk_seed + k).collect();
@@ -109,8 +151,29 @@ fn knob_walks(a: &Args, loaded: &[LoadedPolicy], n: u64) -> Result<()> {
             .collect::<Result<Vec<_>, _>>()
             .with_context(|| format!("flying the knob walks of {}", lp.label))?;
         let mut crashed = 0;
+        let mut rescued = 0;
         for o in &outcomes {
-            writeln!(
+            let mut rescue = Vec::new();
+            if let (true, Some(state)) = (o.crashed, &o.state_at_last_step) {
+                for r in rescuers_for(&rescuers, o.twr_at_end) {
+                    let got = racing::knob_walk::rescue_from(
+                        &lp.env,
+                        &r.env,
+                        &mut r.actor(),
+                        state,
+                        &o.knob_at_end,
+                        u32::MAX,
+                        RESCUE_S,
+                    )
+                    .with_context(|| format!("rescuing walk {} with {}", o.seed, r.label))?;
+                    let what = if got.crashed { "crashed" } else { "raced" };
+                    rescue.push(format!("{}:{what}", r.label));
+                }
+                if rescue.iter().any(|r| r.ends_with(":raced")) {
+                    rescued += 1;
+                }
+            }
+            write!(
                 csv,
                 "{},{},{},{},{:.3},{},{:.4},{:.4},{:.3},{:.2},{},{:.2},{:.2}",
                 lp.label,
@@ -127,6 +190,11 @@ fn knob_walks(a: &Args, loaded: &[LoadedPolicy], n: u64) -> Result<()> {
                 o.least_accel_to_gate,
                 o.accel_allowed
             )?;
+            if rescuers.is_empty() {
+                writeln!(csv)?;
+            } else {
+                writeln!(csv, ",{}", rescue.join(";"))?;
+            }
             if o.crashed {
                 crashed += 1;
                 println!(
@@ -145,7 +213,22 @@ fn knob_walks(a: &Args, loaded: &[LoadedPolicy], n: u64) -> Result<()> {
                     o.least_accel_to_gate,
                     o.accel_allowed
                 );
+                if !rescuers.is_empty() {
+                    let r = if rescue.is_empty() {
+                        "no rescuer flies this knob value".to_string()
+                    } else {
+                        rescue.join(", ")
+                    };
+                    println!("{:<24}   flown on from the knob's step: {r}", "");
+                }
             }
+        }
+        if !rescuers.is_empty() {
+            println!(
+                "{:<24} {rescued} of its {crashed} crashed walks raced on from the knob's last step \
+                 with a rescuer ({RESCUE_S} s without a crash)",
+                lp.label
+            );
         }
         println!(
             "{:<24} crashed in {crashed} of {n} knob walks (steps up to +-{} every {} s over {} s)",
