@@ -102,24 +102,10 @@ pub struct Rescue {
     pub flown_s: f64,
 }
 
-/// Flies `rescuer` on from `state` (a [`WalkOutcome::state_at_last_step`] of a walk flown in
-/// `base`), with the knob held at `knob`, until it has passed `gates` gates, crashed, or flown
-/// `max_s` seconds (a rescue that neither crashes nor passes them within `max_s` counts as not
-/// crashed). The question it answers: from the state in which the knob changed, can a policy
-/// that flies this knob value well (a fixed-TWR specialist trained at or below it, say) race
-/// on? If one can, the walked policy's crash was not forced by physics.
-///
-/// The rescuer must read the same observation and mean the same thrust by its actions as
-/// the walked policy: `rescuer_env` is its own environment, checked against `base`.
-pub fn rescue_from(
-    base: &EnvConfig,
-    rescuer_env: &EnvConfig,
-    rescuer: &mut dyn Actor,
-    state: &RaceEnvSnapshot,
-    knob: &[f32],
-    gates: u32,
-    max_s: f64,
-) -> Result<Rescue, RacingError> {
+/// Whether a policy trained in `rescuer_env` can fly on from the states of a walk flown in
+/// `base` ([`rescue_from`]): the same observation layout, and thrust actions that mean the same
+/// thrust. Callers check every rescuer before flying anything.
+pub fn check_rescuer(base: &EnvConfig, rescuer_env: &EnvConfig) -> Result<(), RacingError> {
     if let Some(d) = rescuer_env
         .observation
         .layout()
@@ -140,6 +126,28 @@ pub fn rescue_from(
             rescuer_env.thrust_limit, base.thrust_limit
         )));
     }
+    Ok(())
+}
+
+/// Flies `rescuer` on from `state` (a [`WalkOutcome::state_at_last_step`] of a walk flown in
+/// `base`), with the knob held at `knob`, until it has passed `gates` gates, crashed, or flown
+/// `max_s` seconds (a rescue that neither crashes nor passes them within `max_s` counts as not
+/// crashed). The question it answers: from the state in which the knob changed, can a policy
+/// that flies this knob value well (a fixed-TWR specialist trained at or below it, say) race
+/// on? If one can, the walked policy's crash was not forced by physics.
+///
+/// The rescuer must read the same observation and mean the same thrust by its actions as
+/// the walked policy: `rescuer_env` is its own environment, checked against `base`.
+pub fn rescue_from(
+    base: &EnvConfig,
+    rescuer_env: &EnvConfig,
+    rescuer: &mut dyn Actor,
+    state: &RaceEnvSnapshot,
+    knob: &[f32],
+    gates: u32,
+    max_s: f64,
+) -> Result<Rescue, RacingError> {
+    check_rescuer(base, rescuer_env)?;
     if !(max_s.is_finite() && max_s > 0.0) {
         return Err(RacingError::Input(format!(
             "a rescue needs max_s > 0, got {max_s}"
@@ -522,6 +530,24 @@ mod tests {
             checked += 1;
         }
         assert!(checked >= 2, "{checked}");
+    }
+
+    #[test]
+    fn a_rescuer_that_reads_or_acts_otherwise_is_refused_by_what_differs() {
+        use quadsim::{ObsFrame, ThrustLimitMode};
+        let base = EnvConfig::default();
+        assert!(check_rescuer(&base, &base).is_ok());
+        let mut body = base.clone();
+        body.observation.frame = ObsFrame::Body;
+        let e = check_rescuer(&base, &body).unwrap_err().to_string();
+        assert!(e.contains("next_gate") && e.contains("body frame"), "{e}");
+        let mut scaled = base.clone();
+        scaled.thrust_limit = ThrustLimitMode::Scale;
+        let e = check_rescuer(&base, &scaled).unwrap_err().to_string();
+        assert!(e.contains("thrust action"), "{e}");
+        let mut other_scale = base.clone();
+        other_scale.thrust_action_max = Some(30.0);
+        assert!(check_rescuer(&base, &other_scale).is_err());
     }
 
     #[test]

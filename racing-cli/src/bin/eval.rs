@@ -144,6 +144,13 @@ fn knob_walks(a: &Args, loaded: &[LoadedPolicy], n: u64) -> Result<()> {
         if rescuers.is_empty() { "" } else { ",rescue" }
     )?;
     for lp in loaded {
+        for r in &rescuers {
+            racing::knob_walk::check_rescuer(&lp.env, &r.env).with_context(|| {
+                format!("{} cannot fly on from the walks of {}", r.label, lp.label)
+            })?;
+        }
+    }
+    for lp in loaded {
         let seeds: Vec<u64> = (0..n).map(|k| a.walk_seed + k).collect();
         let outcomes = seeds
             .par_iter()
