@@ -130,19 +130,11 @@ fn knob_walks(a: &Args, loaded: &[LoadedPolicy], n: u64) -> Result<()> {
         slew_up: a.walk_slew_up.or(a.walk_slew),
         slew_down: a.walk_slew_down.or(a.walk_slew),
     };
-    let path = a.out.join("walks.csv");
-    let mut csv =
-        std::fs::File::create(&path).with_context(|| format!("creating {}", path.display()))?;
     let rescuers = a
         .walk_rescuer
         .iter()
         .map(|p| LoadedPolicy::load(p).with_context(|| format!("loading rescuer {}", p.display())))
         .collect::<Result<Vec<_>>>()?;
-    writeln!(
-        csv,
-        "policy,seed,crashed,crash,flight_time_s,laps,twr_at_end,twr_before_last_step,since_last_step_s,speed_at_last_step_mps,next_gate_at_last_step,least_accel_to_gate_mps2,accel_allowed_mps2{}",
-        if rescuers.is_empty() { "" } else { ",rescue" }
-    )?;
     for lp in loaded {
         for r in &rescuers {
             racing::knob_walk::check_rescuer(&lp.env, &r.env).with_context(|| {
@@ -150,6 +142,14 @@ fn knob_walks(a: &Args, loaded: &[LoadedPolicy], n: u64) -> Result<()> {
             })?;
         }
     }
+    let path = a.out.join("walks.csv");
+    let mut csv =
+        std::fs::File::create(&path).with_context(|| format!("creating {}", path.display()))?;
+    writeln!(
+        csv,
+        "policy,seed,crashed,crash,flight_time_s,laps,twr_at_end,twr_before_last_step,since_last_step_s,speed_at_last_step_mps,next_gate_at_last_step,least_accel_to_gate_mps2,accel_allowed_mps2{}",
+        if rescuers.is_empty() { "" } else { ",rescue" }
+    )?;
     for lp in loaded {
         let seeds: Vec<u64> = (0..n).map(|k| a.walk_seed + k).collect();
         let outcomes = seeds
