@@ -94,7 +94,7 @@ pub struct WalkOutcome {
 /// ([`rescue_from`]).
 #[derive(Clone, Copy, Debug, PartialEq, Serialize)]
 pub struct Rescue {
-    /// It crashed before passing the gates asked.
+    /// It crashed within the flight.
     pub crashed: bool,
     /// Gates it passed.
     pub gates_passed: u32,
@@ -130,9 +130,8 @@ pub fn check_rescuer(base: &EnvConfig, rescuer_env: &EnvConfig) -> Result<(), Ra
 }
 
 /// Flies `rescuer` on from `state` (a [`WalkOutcome::state_at_last_step`] of a walk flown in
-/// `base`), with the knob held at `knob`, until it has passed `gates` gates, crashed, or flown
-/// `max_s` seconds (a rescue that neither crashes nor passes them within `max_s` counts as not
-/// crashed). The question it answers: from the state in which the knob changed, can a policy
+/// `base`), with the knob held at `knob`, for `max_s` seconds or until it crashes. The
+/// question it answers: from the state in which the knob changed, can a policy
 /// that flies this knob value well (a fixed-TWR specialist trained at or below it, say) race
 /// on? If one can, the walked policy's crash was not forced by physics.
 ///
@@ -144,7 +143,6 @@ pub fn rescue_from(
     rescuer: &mut dyn Actor,
     state: &RaceEnvSnapshot,
     knob: &[f32],
-    gates: u32,
     max_s: f64,
 ) -> Result<Rescue, RacingError> {
     check_rescuer(base, rescuer_env)?;
@@ -181,9 +179,9 @@ pub fn rescue_from(
         let r = env.step(&action);
         passed += r.gates_passed;
         let flown_s = env.time() - start;
-        if r.terminated || passed >= gates || flown_s >= max_s - 1e-9 {
+        if r.terminated || flown_s >= max_s - 1e-9 {
             return Ok(Rescue {
-                crashed: r.terminated && passed < gates,
+                crashed: r.terminated,
                 gates_passed: passed,
                 flown_s,
             });
@@ -517,7 +515,6 @@ mod tests {
                 &mut lp.actor(),
                 state,
                 &o.knob_at_end,
-                1000,
                 30.0,
             )
             .unwrap();

@@ -108,16 +108,7 @@ fn some_of_the_large_walks_crashes_are_flown_on_by_a_specialist() {
                 .filter(|t| *t <= o.twr_at_end + 1e-6)
                 .fold(f64::NAN, f64::max);
             let fly_on = |p: &LoadedPolicy| {
-                rescue_from(
-                    &lp.env,
-                    &p.env,
-                    &mut p.actor(),
-                    state,
-                    &o.knob_at_end,
-                    u32::MAX,
-                    5.0,
-                )
-                .unwrap()
+                rescue_from(&lp.env, &p.env, &mut p.actor(), state, &o.knob_at_end, 5.0).unwrap()
             };
             assert!(
                 fly_on(&lp).crashed,

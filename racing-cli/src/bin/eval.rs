@@ -84,10 +84,11 @@ struct Args {
     /// After each crashed knob walk, fly these policies on from the state in which the knob
     /// took its last step, with the knob held at its new value, for 5 s
     /// (`racing::knob_walk::rescue_from`; raced = no crash in them, longer than any crash of
-    /// a walk after its step): can a policy that flies that value race on from there? Of the fixed-TWR policies given, the one trained at the highest TWR not above
-    /// the new value flies (none when all are above it); conditioned policies always fly.
-    /// Repeatable; e.g. every `results/splits-twr/fixed-*-s1`. walks.csv gets a `rescue`
-    /// column (`label:raced` or `label:crashed`, `;`-separated).
+    /// a walk after its step): can a policy that flies that value race on from there? Of the
+    /// fixed-TWR policies given, those trained at the highest TWR not above the new value fly
+    /// (none when all are above it); conditioned policies always fly. Repeatable; e.g. every
+    /// `results/splits-twr/fixed-*`. walks.csv gets a `rescue` column (`label:raced` or
+    /// `label:crashed`, `;`-separated).
     #[arg(long)]
     walk_rescuer: Vec<PathBuf>,
 }
@@ -95,8 +96,8 @@ struct Args {
 /// A rescue's flight (s): it races when it does not crash in them.
 const RESCUE_S: f64 = 5.0;
 
-/// The rescuers that fly from a crash whose knob ended at `twr`: the fixed policy trained at
-/// the highest TWR not above it, and every conditioned one.
+/// The rescuers that fly from a crash whose knob ended at `twr`: the fixed policies trained
+/// at the highest TWR not above it, then every conditioned one.
 fn rescuers_for(rescuers: &[LoadedPolicy], twr: f64) -> Vec<&LoadedPolicy> {
     let fixed_twr = |lp: &LoadedPolicy| match lp.env.conditioning.sampling {
         quadsim::ConditioningSampling::Fixed { twr, .. }
@@ -106,17 +107,11 @@ fn rescuers_for(rescuers: &[LoadedPolicy], twr: f64) -> Vec<&LoadedPolicy> {
         }
         _ => None,
     };
-    let mut out: Vec<&LoadedPolicy> = rescuers
-        .iter()
-        .filter(|lp| fixed_twr(lp).is_none())
-        .collect();
-    let below = |lp: &&LoadedPolicy| fixed_twr(lp).filter(|t| *t <= twr + 1e-6);
-    let best = rescuers
-        .iter()
-        .filter_map(|lp| below(&lp))
-        .fold(f64::NAN, f64::max);
+    let below = |lp: &LoadedPolicy| fixed_twr(lp).filter(|t| *t <= twr + 1e-6);
+    let best = rescuers.iter().filter_map(below).fold(f64::NAN, f64::max);
     let fixed = rescuers.iter().filter(|lp| below(lp) == Some(best));
-    fixed.chain(out.drain(..)).collect()
+    let conditioned = rescuers.iter().filter(|lp| fixed_twr(lp).is_none());
+    fixed.chain(conditioned).collect()
 }
 
 /// `--knob-walks N`: flies the walks for every policy, prints the crashes and writes walks.csv.
@@ -169,7 +164,6 @@ fn knob_walks(a: &Args, loaded: &[LoadedPolicy], n: u64) -> Result<()> {
                         &mut r.actor(),
                         state,
                         &o.knob_at_end,
-                        u32::MAX,
                         RESCUE_S,
                     )
                     .with_context(|| format!("rescuing walk {} with {}", o.seed, r.label))?;
